@@ -1,0 +1,1 @@
+"""The subcommands of ``hregnet``, one module each."""
