@@ -1,0 +1,126 @@
+"""sensor_msgs/PointCloud2 <-> [N, 3] float32 points, without sensor_msgs_py.
+
+The core, :func:`decode_xyz`, works on the message's fields and bytes only (pure numpy), so
+every layout a driver may send can be tested without ROS: fields in any order, any of the
+eight PointField datatypes, padding inside a point (``point_step`` larger than the fields)
+and at the end of a row (``row_step`` larger than ``width * point_step``), big-endian data
+and organised clouds (``height > 1``). Points with a NaN or infinite coordinate are dropped.
+A cloud that cannot give points raises one ``ValueError`` that says what is wrong.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+
+# sensor_msgs/PointField datatype constants -> numpy type (byte order added per cloud).
+DATATYPES = {
+    1: np.int8, 2: np.uint8, 3: np.int16, 4: np.uint16,
+    5: np.int32, 6: np.uint32, 7: np.float32, 8: np.float64,
+}
+FLOAT32 = 7
+XYZ = ("x", "y", "z")
+
+
+@dataclass(frozen=True)
+class Field:
+    """One PointField: ``name`` at byte ``offset`` inside a point, of ``datatype`` (1..8)."""
+
+    name: str
+    offset: int
+    datatype: int
+    count: int = 1
+
+
+def decode_xyz(fields: Sequence[Field], data: bytes | memoryview, *, width: int, height: int,
+               point_step: int, row_step: int, is_bigendian: bool) -> np.ndarray:
+    """Points of a PointCloud2 layout, rows first: -> [N, 3] float32, finite points only.
+
+    ``fields`` are any objects with ``name``, ``offset``, ``datatype`` (PointField works);
+    ``data`` anything with the buffer protocol. Raises ValueError (one line) when the cloud
+    has no x/y/z field, a field outside the point, an unknown datatype, no points, a data
+    buffer shorter than ``row_step * height``, or no finite point.
+    """
+    if width < 0 or height < 0 or point_step < 0 or row_step < 0:
+        raise ValueError("PointCloud2 has a negative width, height, point_step or row_step")
+    if width * height == 0:
+        raise ValueError(f"PointCloud2 is empty (width {width} x height {height})")
+    if row_step < width * point_step:
+        raise ValueError(f"PointCloud2 row_step {row_step} is smaller than "
+                         f"width * point_step = {width * point_step}")
+    buffer = np.frombuffer(data, dtype=np.uint8)
+    if buffer.size < row_step * height:
+        raise ValueError(f"PointCloud2 data has {buffer.size} bytes, fewer than "
+                         f"row_step * height = {row_step * height}")
+    byte_order = ">" if is_bigendian else "<"
+    # float64 beyond float32's range becomes inf here and is dropped below as non-finite
+    with np.errstate(over="ignore"):
+        points = np.stack([_field_column(fields, name, buffer, byte_order, width=width,
+                                         height=height, point_step=point_step,
+                                         row_step=row_step) for name in XYZ], axis=1)
+    points = points[np.isfinite(points).all(axis=1)]
+    if len(points) == 0:
+        raise ValueError(f"PointCloud2 has no finite point among its {width * height}")
+    return points
+
+
+def _field_column(fields: Sequence[Field], name: str, buffer: np.ndarray, byte_order: str, *,
+                  width: int, height: int, point_step: int, row_step: int) -> np.ndarray:
+    """Field ``name`` of every point, rows first, as float32: -> [height * width]."""
+    field = _find_field(fields, name)
+    dtype = np.dtype(DATATYPES[field.datatype]).newbyteorder(byte_order)
+    if field.offset < 0 or field.offset + dtype.itemsize > point_step:
+        raise ValueError(f"PointCloud2 field '{name}' (offset {field.offset}, "
+                         f"{dtype.itemsize} bytes) lies outside point_step {point_step}")
+    view = np.ndarray((height, width), dtype=dtype, buffer=buffer, offset=field.offset,
+                      strides=(row_step, point_step))
+    return view.astype(np.float32).reshape(-1)
+
+
+def _find_field(fields: Sequence[Field], name: str) -> Field:
+    """The first field called ``name``, with a known datatype."""
+    for field in fields:
+        if field.name == name:
+            if field.datatype not in DATATYPES:
+                raise ValueError(f"PointCloud2 field '{name}' has unknown datatype "
+                                 f"{field.datatype} (expected 1..8)")
+            return field
+    present = ", ".join(f.name for f in fields) or "none"
+    raise ValueError(f"PointCloud2 has no '{name}' field (fields: {present})")
+
+
+def cloud_to_xyz(msg) -> np.ndarray:
+    """sensor_msgs/PointCloud2 -> [N, 3] float32 finite points (see :func:`decode_xyz`)."""
+    return decode_xyz(msg.fields, msg.data, width=msg.width, height=msg.height,
+                      point_step=msg.point_step, row_step=msg.row_step,
+                      is_bigendian=msg.is_bigendian)
+
+
+def xyz_to_cloud(points: np.ndarray, *, frame_id: str, stamp=None, height: int = 1):
+    """[N, 3] (or [N, 4] x y z intensity) points -> sensor_msgs/PointCloud2, float32 fields.
+
+    ``stamp`` is a builtin_interfaces/Time (zero when None); ``height > 1`` makes an
+    organised cloud of ``N / height`` columns. For tests and tools.
+    """
+    from sensor_msgs.msg import PointCloud2, PointField
+
+    points = np.ascontiguousarray(points, dtype=np.float32)
+    if points.ndim != 2 or points.shape[1] not in (3, 4) or len(points) % height:
+        raise ValueError(f"points must be [N, 3] or [N, 4] with N divisible by height "
+                         f"{height}, got {points.shape}")
+    names = ("x", "y", "z", "intensity")[: points.shape[1]]
+    msg = PointCloud2()
+    msg.header.frame_id = frame_id
+    if stamp is not None:
+        msg.header.stamp = stamp
+    msg.height = height
+    msg.width = len(points) // height
+    msg.fields = [PointField(name=n, offset=4 * i, datatype=FLOAT32, count=1)
+                  for i, n in enumerate(names)]
+    msg.is_bigendian = False
+    msg.point_step = 4 * len(names)
+    msg.row_step = msg.point_step * msg.width
+    msg.is_dense = bool(np.isfinite(points).all())
+    msg.data = points.tobytes()
+    return msg

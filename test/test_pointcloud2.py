@@ -1,0 +1,153 @@
+"""PointCloud2 decoding: every layout a driver may send, checked against a per-point decoder."""
+from __future__ import annotations
+
+import math
+import struct
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from hregnet_ros.pointcloud2 import Field, cloud_to_xyz, decode_xyz, xyz_to_cloud
+
+STRUCT_CODES = {1: "b", 2: "B", 3: "h", 4: "H", 5: "i", 6: "I", 7: "f", 8: "d"}
+
+
+def reference_decode(fields, data, width, height, point_step, row_step, is_bigendian):
+    """An independent decoding: one struct.unpack per coordinate, per point."""
+    by_name = {}
+    for f in fields:
+        by_name.setdefault(f.name, f)
+    prefix = ">" if is_bigendian else "<"
+    points = []
+    for row in range(height):
+        for col in range(width):
+            start = row * row_step + col * point_step
+            xyz = []
+            for name in ("x", "y", "z"):
+                f = by_name[name]
+                (value,) = struct.unpack_from(prefix + STRUCT_CODES[f.datatype], data,
+                                              start + f.offset)
+                with np.errstate(over="ignore"):  # float64 beyond float32: inf, dropped
+                    xyz.append(np.float32(value))
+            if all(math.isfinite(v) for v in xyz):
+                points.append(xyz)
+    return np.array(points, dtype=np.float32).reshape(-1, 3)
+
+
+def _sometimes(draw, broken, good):
+    """``good`` usually, ``broken`` one time in eight: most layouts must be decodable."""
+    return draw(broken if draw(st.integers(0, 7)) == 0 else good)
+
+
+@st.composite
+def layouts(draw):
+    """A random PointCloud2 layout with random bytes; sometimes broken on purpose."""
+    names = ["x", "y", "z"] + draw(st.lists(st.sampled_from(["intensity", "ring", "x"]),
+                                            max_size=3))
+    names = draw(st.permutations(names))[_sometimes(draw, st.just(1), st.just(0)):]
+    fields, offset = [], 0
+    for name in names:
+        datatype = _sometimes(draw, st.just(9), st.integers(1, 8))  # 9: no such datatype
+        offset += draw(st.integers(0, 3))
+        fields.append(Field(name, offset, datatype))
+        offset += struct.calcsize(STRUCT_CODES.get(datatype, "B"))
+    point_step = offset + _sometimes(draw, st.integers(-2, -1), st.integers(0, 5))
+    width = _sometimes(draw, st.just(0), st.integers(1, 7))
+    height = _sometimes(draw, st.just(0), st.integers(1, 4))
+    row_step = width * point_step + _sometimes(draw, st.just(-1), st.integers(0, 7))
+    size = row_step * height + _sometimes(draw, st.integers(-4, -1), st.integers(0, 3))
+    data = draw(st.binary(min_size=max(size, 0), max_size=max(size, 0)))
+    return dict(fields=fields, data=data, width=width, height=height, point_step=point_step,
+                row_step=row_step, is_bigendian=draw(st.booleans()))
+
+
+@settings(max_examples=400, deadline=None)
+@given(layouts())
+def test_decoding_equals_per_point_decoding_or_raises_value_error(layout):
+    try:
+        points = decode_xyz(**layout)
+    except ValueError as exc:
+        assert str(exc) and "\n" not in str(exc)
+        return
+    expected = reference_decode(**layout)
+    assert points.dtype == np.float32 and points.shape[1] == 3
+    np.testing.assert_array_equal(points, expected)
+
+
+@settings(max_examples=100, deadline=None)
+@given(points=st.lists(st.tuples(*[st.floats(-1e4, 1e4, width=32)] * 3), min_size=1,
+                       max_size=40),
+       datatype=st.sampled_from([7, 8]), big=st.booleans(), pad=st.integers(0, 9),
+       height=st.sampled_from([1, 2]))
+def test_valid_clouds_decode_exactly(points, datatype, big, pad, height):
+    xyz = np.array(points, dtype=np.float32)
+    xyz = xyz[: len(xyz) // height * height] if len(xyz) >= height else np.repeat(xyz, height, 0)
+    width = len(xyz) // height
+    prefix, code = (">" if big else "<"), STRUCT_CODES[datatype]
+    size = struct.calcsize(code)
+    # z first, then y, then x: order in the message is not order of the fields list
+    fields = [Field("x", 2 * size, datatype), Field("y", size, datatype), Field("z", 0, datatype)]
+    point_step = 3 * size + pad
+    row_step = width * point_step + pad
+    data = bytearray(row_step * height)
+    for i, (x, y, z) in enumerate(xyz):
+        start = (i // width) * row_step + (i % width) * point_step
+        struct.pack_into(prefix + code * 3, data, start, z, y, x)
+    decoded = decode_xyz(fields, bytes(data), width=width, height=height,
+                         point_step=point_step, row_step=row_step, is_bigendian=big)
+    np.testing.assert_array_equal(decoded, xyz)
+
+
+def _cloud(fields, rows, point_step, row_step, fmt):
+    data = bytearray(row_step * len(rows))
+    for r, row in enumerate(rows):
+        for c, values in enumerate(row):
+            struct.pack_into(fmt, data, r * row_step + c * point_step, *values)
+    return dict(fields=fields, data=bytes(data), width=len(rows[0]), height=len(rows),
+                point_step=point_step, row_step=row_step, is_bigendian=fmt.startswith(">"))
+
+
+def test_integer_fields_decode_to_their_values():
+    fields = [Field("x", 0, 1), Field("y", 1, 4), Field("z", 3, 5)]
+    cloud = _cloud(fields, [[(-5, 60000, -70000)]], 7, 7, "<bHi")
+    np.testing.assert_array_equal(decode_xyz(**cloud), [[-5, 60000, -70000]])
+
+
+def test_nan_and_inf_points_are_dropped():
+    fields = [Field("x", 0, 7), Field("y", 4, 7), Field("z", 8, 7)]
+    rows = [[(1, 2, 3), (np.nan, 0, 0), (0, np.inf, 0)], [(4, 5, 6), (0, 0, -np.inf), (7, 8, 9)]]
+    cloud = _cloud(fields, rows, 12, 40, "<fff")
+    np.testing.assert_array_equal(decode_xyz(**cloud), [[1, 2, 3], [4, 5, 6], [7, 8, 9]])
+
+
+@pytest.mark.parametrize("change, message", [
+    (dict(fields=[Field("x", 0, 7), Field("y", 4, 7)]), "no 'z' field"),
+    (dict(width=0), "empty"),
+    (dict(data=bytes(20)), "fewer than row_step"),
+    (dict(row_step=8), "row_step 8 is smaller"),
+    (dict(fields=[Field("x", 0, 7), Field("y", 4, 7), Field("z", 10, 7)]), "outside point_step"),
+    (dict(fields=[Field("x", 0, 7), Field("y", 4, 11), Field("z", 8, 7)]), "unknown datatype"),
+])
+def test_malformed_cloud_raises_one_clear_value_error(change, message):
+    cloud = _cloud([Field("x", 0, 7), Field("y", 4, 7), Field("z", 8, 7)],
+                   [[(1, 2, 3), (4, 5, 6)]], 12, 24, "<fff")
+    cloud.update(change)
+    with pytest.raises(ValueError, match=message):
+        decode_xyz(**cloud)
+
+
+def test_all_nan_cloud_raises_value_error():
+    cloud = _cloud([Field("x", 0, 7), Field("y", 4, 7), Field("z", 8, 7)],
+                   [[(np.nan, 0, 0)]], 12, 12, "<fff")
+    with pytest.raises(ValueError, match="no finite point"):
+        decode_xyz(**cloud)
+
+
+def test_encoded_message_round_trips():
+    pytest.importorskip("sensor_msgs.msg")
+    xyz = np.random.default_rng(0).normal(size=(120, 4)).astype(np.float32)
+    msg = xyz_to_cloud(xyz, frame_id="velodyne", height=4)
+    assert (msg.height, msg.width, msg.header.frame_id) == (4, 30, "velodyne")
+    np.testing.assert_array_equal(cloud_to_xyz(msg), xyz[:, :3])
