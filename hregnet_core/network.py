@@ -1,0 +1,277 @@
+"""HRegNet (Lu et al., ICCV 2021): hierarchical keypoints, descriptors and matching.
+
+Module and parameter names follow the authors' implementation so that their checkpoints
+load with ``strict=True``. Data path, top-down: ``FeatureExtraction`` (three layers of
+``KeypointDetector`` + ``DescriptorExtractor``) on each cloud, then ``CoarseMatcher`` on
+layer 3, weighted Kabsch, ``FineMatcher`` on layer 2 then layer 1, each refining the pose.
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from hregnet_core.kabsch import weighted_kabsch
+from hregnet_core.sampling import (farthest_point_sample, fps_weights_from_sigmas,
+                                   gather_points, group_points, knn, square_distance)
+
+# (keypoints M, neighbours k, input feature channels, detector MLP widths, descriptor dim)
+LAYERS = {
+    1: (1024, 64, 0, (32, 32, 64), 64),
+    2: (512, 32, 64, (64, 64, 128), 128),
+    3: (256, 16, 128, (128, 128, 256), 256),
+}
+MATCH_K = 8
+
+
+def conv2d_stack(widths: list[int]) -> nn.Sequential:
+    """``Conv2d(1x1, no bias) -> BatchNorm2d -> ReLU`` per layer, on ``[B, C, M, k]``."""
+    layers: list[nn.Module] = []
+    for c_in, c_out in zip(widths[:-1], widths[1:]):
+        layers += [nn.Conv2d(c_in, c_out, 1, bias=False), nn.BatchNorm2d(c_out), nn.ReLU()]
+    return nn.Sequential(*layers)
+
+
+def conv1d_block(c_in: int, c_out: int) -> nn.Sequential:
+    """``Conv1d(1x1, bias) -> BatchNorm1d -> ReLU`` on ``[B, C, M]``."""
+    return nn.Sequential(nn.Conv1d(c_in, c_out, 1), nn.BatchNorm1d(c_out), nn.ReLU())
+
+
+class ScalarHead(nn.Module):
+    """The 1-D head C -> C -> C -> 1 used for saliency uncertainty and match confidence."""
+
+    def __init__(self, channels: int):
+        super().__init__()
+        self.mlp1 = conv1d_block(channels, channels)
+        self.mlp2 = conv1d_block(channels, channels)
+        self.mlp3 = nn.Sequential(nn.Conv1d(channels, 1, 1))
+
+    def head(self, feature: torch.Tensor) -> torch.Tensor:
+        """``[B, C, M] -> [B, M]`` (before the output nonlinearity)."""
+        return self.mlp3(self.mlp2(self.mlp1(feature))).squeeze(1)
+
+
+class KeypointDetector(ScalarHead):
+    """Samples candidates, refines them by attention over their neighbours, scores them.
+
+    Inputs: ``xyz [B, N, 3]``, ``features [B, C_in, N]`` or None, optional FPS weights
+    ``[B, N]``. Outputs a dict with ``xyz [B, M, 3]``, ``sigmas [B, M]``,
+    ``attentive_feature [B, C, M]``, ``grouped [B, C_in + 4, M, k]``,
+    ``attentive_map [B, C, M, k]`` and ``fps_idx [B, M]``.
+    """
+
+    def __init__(self, num_keypoints: int, k: int, in_channels: int, widths: tuple[int, ...],
+                 knn_backend: str = "torch"):
+        super().__init__(widths[-1])
+        self.num_keypoints, self.k, self.knn_backend = num_keypoints, k, knn_backend
+        self.convs = conv2d_stack([in_channels + 4, *widths])
+
+    def forward(self, xyz, features=None, fps_weights=None):
+        fps_idx = farthest_point_sample(xyz.detach(), self.num_keypoints, fps_weights)
+        candidates = gather_points(xyz, fps_idx)
+        neighbour_idx = knn(candidates.detach(), xyz.detach(), self.k, self.knn_backend)
+        neighbours = group_points(xyz, neighbour_idx)
+        offsets = neighbours - candidates.unsqueeze(2)
+        parts = [offsets, torch.linalg.norm(offsets, dim=-1, keepdim=True)]
+        if features is not None:
+            parts.append(group_points(features.transpose(1, 2), neighbour_idx))
+        grouped = torch.cat(parts, dim=-1).permute(0, 3, 1, 2)
+        mlp_out = self.convs(grouped)
+        attention = F.softmax(mlp_out.max(dim=1).values, dim=-1)
+        keypoints = (attention.unsqueeze(-1) * neighbours).sum(dim=2)
+        attentive_map = mlp_out * attention.unsqueeze(1)
+        attentive_feature = attentive_map.sum(dim=-1)
+        sigmas = F.softplus(self.head(attentive_feature)) + 0.001
+        return {"xyz": keypoints, "sigmas": sigmas, "attentive_feature": attentive_feature,
+                "grouped": grouped, "attentive_map": attentive_map, "fps_idx": fps_idx}
+
+
+class DescriptorExtractor(nn.Module):
+    """Descriptor of each keypoint from its grouped neighbourhood and attentive map.
+
+    ``grouped [B, C_in + 4, M, k]``, ``attentive_map [B, C, M, k]`` -> ``[B, D, M]``.
+    """
+
+    def __init__(self, in_channels: int, widths: tuple[int, ...], desc_dim: int):
+        super().__init__()
+        c = widths[-1]
+        self.convs = conv2d_stack([in_channels + 4, *widths])
+        self.mlp1 = conv2d_stack([3 * c, widths[-2]])
+        self.mlp2 = conv2d_stack([widths[-2], desc_dim])
+
+    def forward(self, grouped, attentive_map):
+        x = self.convs(grouped)
+        x_max = x.max(dim=-1, keepdim=True).values.expand_as(x)
+        x = torch.cat([x_max, x, attentive_map], dim=1)
+        return self.mlp2(self.mlp1(x)).max(dim=-1).values
+
+
+class FeatureExtraction(nn.Module):
+    """The three-layer keypoint/descriptor pyramid of one cloud.
+
+    ``points [B, N, 3]`` -> dict with ``xyz_{1,2,3} [B, M, 3]``, ``sigmas_{1,2,3} [B, M]``,
+    ``desc_{1,2,3} [B, D, M]`` (plus the attentive features and FPS indices per layer).
+    """
+
+    def __init__(self, knn_backend: str = "torch"):
+        super().__init__()
+        for layer, (m, k, c_in, widths, desc_dim) in LAYERS.items():
+            self.add_module(f"detector_{layer}", KeypointDetector(m, k, c_in, widths, knn_backend))
+            self.add_module(f"desc_extractor_{layer}", DescriptorExtractor(c_in, widths, desc_dim))
+
+    def set_knn_backend(self, backend: str) -> None:
+        for layer in LAYERS:
+            getattr(self, f"detector_{layer}").knn_backend = backend
+
+    def forward(self, points):
+        out: dict[str, torch.Tensor] = {}
+        xyz, features, fps_weights = points, None, None
+        for layer in LAYERS:
+            det = getattr(self, f"detector_{layer}")(xyz, features, fps_weights)
+            desc = getattr(self, f"desc_extractor_{layer}")(det["grouped"], det["attentive_map"])
+            out.update({f"xyz_{layer}": det["xyz"], f"sigmas_{layer}": det["sigmas"],
+                        f"desc_{layer}": desc, f"fps_idx_{layer}": det["fps_idx"],
+                        f"attentive_feature_{layer}": det["attentive_feature"]})
+            xyz, features = det["xyz"], det["attentive_feature"]
+            fps_weights = fps_weights_from_sigmas(det["sigmas"]).detach()
+        return out
+
+
+def cosine_similarity(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``[B, N, C] x [B, M, C] -> [B, N, M]`` with HRegNet's ``+1e-6`` on the norm product."""
+    norms = torch.linalg.norm(a, dim=-1).unsqueeze(2) * torch.linalg.norm(b, dim=-1).unsqueeze(1)
+    return torch.matmul(a, b.transpose(1, 2)) / (norms + 1e-6)
+
+
+def normalised_similarities(sim: torch.Tensor, cand_idx: torch.Tensor) -> list[torch.Tensor]:
+    """Forward ``s_ij / max_m s_im`` and backward ``s_ij / max_m s_mj`` at the candidates.
+
+    ``sim [B, N, M]``, ``cand_idx [B, N, k]`` -> two ``[B, N, k, 1]``.
+    """
+    forward = sim / (sim.max(dim=2, keepdim=True).values + 1e-6)
+    backward = sim / (sim.max(dim=1, keepdim=True).values + 1e-6)
+    return [torch.gather(s, 2, cand_idx).unsqueeze(-1) for s in (forward, backward)]
+
+
+class _Matcher(ScalarHead):
+    """Shared part of the coarse and fine matchers: candidate features -> point + confidence."""
+
+    def __init__(self, in_channels: int, width: int):
+        super().__init__(width)
+        self.convs_1 = conv2d_stack([in_channels, width, width, width])
+
+    @staticmethod
+    def candidate_features(src_xyz, src_desc, dst_xyz, dst_desc, src_sigmas, dst_sigmas, cand_idx):
+        """Geometric (10) + descriptor (2D + 2) features ``[B, N, k, 2D + 12]``."""
+        k = cand_idx.shape[-1]
+        cand_xyz = group_points(dst_xyz, cand_idx)
+        src_xyz_k = src_xyz.unsqueeze(2).expand_as(cand_xyz)
+        rel = cand_xyz - src_xyz_k
+        src_desc_t = src_desc.transpose(1, 2)
+        cand_desc = group_points(dst_desc.transpose(1, 2), cand_idx)
+        cand_sig = group_points(dst_sigmas.unsqueeze(-1), cand_idx)
+        src_sig = src_sigmas[..., None, None].expand(-1, -1, k, 1)
+        return [rel, torch.linalg.norm(rel, dim=-1, keepdim=True), src_xyz_k, cand_xyz,
+                src_desc_t.unsqueeze(2).expand(-1, -1, k, -1), cand_desc, src_sig, cand_sig], cand_xyz
+
+    def attend(self, feats: torch.Tensor, cand_xyz: torch.Tensor):
+        """``[B, N, k, C]`` features, ``[B, N, k, 3]`` candidates -> points ``[B, N, 3]``, weights ``[B, N]``."""
+        x = self.convs_1(feats.permute(0, 3, 1, 2))
+        attention = F.softmax(x.max(dim=1).values, dim=-1)
+        corres = (attention.unsqueeze(-1) * cand_xyz).sum(dim=2)
+        attentive = (x * attention.unsqueeze(1)).sum(dim=-1)
+        return corres, torch.sigmoid(self.head(attentive))
+
+
+class CoarseMatcher(_Matcher):
+    """Layer-3 correspondences from descriptor-space candidates with similarity features.
+
+    ``src_xyz [B, N, 3]``, ``src_desc [B, D, N]``, ``dst_xyz [B, M, 3]``, ``dst_desc [B, D, M]``,
+    sigmas ``[B, N]``/``[B, M]`` -> ``corres_xyz [B, N, 3]``, ``weights [B, N]``.
+    """
+
+    def __init__(self, desc_dim: int = 256, width: int = 512):
+        super().__init__(2 * desc_dim + 12 + 4, width)
+        self.convs_2 = conv2d_stack([desc_dim + 4, desc_dim, desc_dim, desc_dim])
+
+    def neighbour_aware(self, xyz: torch.Tensor, desc: torch.Tensor) -> torch.Tensor:
+        """Descriptor attended over the 8 nearest keypoints: ``[B, M, 3], [B, D, M] -> [B, M, D]``."""
+        idx = knn(xyz.detach(), xyz.detach(), MATCH_K)
+        nb_desc = group_points(desc.transpose(1, 2), idx)
+        rel = group_points(xyz, idx) - xyz.unsqueeze(2)
+        x = torch.cat([nb_desc, rel, torch.linalg.norm(rel, dim=-1, keepdim=True)], dim=-1)
+        attention = F.softmax(self.convs_2(x.permute(0, 3, 1, 2)).max(dim=1).values, dim=-1)
+        return (attention.unsqueeze(-1) * nb_desc).sum(dim=2)
+
+    def forward(self, src_xyz, src_desc, dst_xyz, dst_desc, src_sigmas, dst_sigmas,
+                src_nb_desc=None, dst_nb_desc=None):
+        src_d, dst_d = src_desc.transpose(1, 2), dst_desc.transpose(1, 2)
+        cand_idx = torch.topk(square_distance(src_d, dst_d), MATCH_K, dim=-1,
+                              largest=False, sorted=True).indices
+        feats, cand_xyz = self.candidate_features(src_xyz, src_desc, dst_xyz, dst_desc,
+                                                  src_sigmas, dst_sigmas, cand_idx)
+        if src_nb_desc is None:
+            src_nb_desc = self.neighbour_aware(src_xyz, src_desc)
+        if dst_nb_desc is None:
+            dst_nb_desc = self.neighbour_aware(dst_xyz, dst_desc)
+        feats += normalised_similarities(cosine_similarity(src_d, dst_d), cand_idx)
+        feats += normalised_similarities(cosine_similarity(src_nb_desc, dst_nb_desc), cand_idx)
+        return self.attend(torch.cat(feats, dim=-1), cand_xyz)
+
+
+class FineMatcher(_Matcher):
+    """Layer-2/1 correspondences among the spatially nearest target keypoints.
+
+    Same signature as ``CoarseMatcher`` (``src_xyz`` already moved by the current estimate).
+    """
+
+    def __init__(self, desc_dim: int):
+        super().__init__(2 * desc_dim + 12, 2 * desc_dim)
+
+    def forward(self, src_xyz, src_desc, dst_xyz, dst_desc, src_sigmas, dst_sigmas):
+        cand_idx = knn(src_xyz.detach(), dst_xyz.detach(), MATCH_K)
+        feats, cand_xyz = self.candidate_features(src_xyz, src_desc, dst_xyz, dst_desc,
+                                                  src_sigmas, dst_sigmas, cand_idx)
+        return self.attend(torch.cat(feats, dim=-1), cand_xyz)
+
+
+def transform_points(xyz: torch.Tensor, rot: torch.Tensor, trans: torch.Tensor) -> torch.Tensor:
+    """``R x + t`` for ``xyz [B, N, 3]``, ``rot [B, 3, 3]``, ``trans [B, 3]``."""
+    return torch.matmul(xyz, rot.transpose(1, 2)) + trans.unsqueeze(1)
+
+
+class HRegNet(nn.Module):
+    """The full network; ``HRegNet()`` is the paper's KITTI configuration with exact FPS.
+
+    ``forward(src [B, N, 3], dst [B, N, 3])`` returns ``rotation_{1,2,3} [B, 3, 3]`` and
+    ``translation_{1,2,3} [B, 3]`` (layer 3 = coarse, layer 1 = final), mapping src into dst.
+    """
+
+    def __init__(self, knn_backend: str = "torch"):
+        super().__init__()
+        self.feature_extraction = FeatureExtraction(knn_backend)
+        self.coarse_corres = CoarseMatcher(LAYERS[3][4])
+        self.fine_corres_2 = FineMatcher(LAYERS[2][4])
+        self.fine_corres_1 = FineMatcher(LAYERS[1][4])
+
+    def match(self, src: dict, dst: dict) -> dict:
+        """Coarse-to-fine registration of two feature pyramids (see ``FeatureExtraction``)."""
+        corres, weights = self.coarse_corres(
+            src["xyz_3"], src["desc_3"], dst["xyz_3"], dst["desc_3"], src["sigmas_3"],
+            dst["sigmas_3"], src.get("nb_desc_3"), dst.get("nb_desc_3"))
+        rot, trans = weighted_kabsch(src["xyz_3"], corres, weights)
+        out = {"rotation_3": rot, "translation_3": trans, "weights_3": weights}
+        for layer, matcher in ((2, self.fine_corres_2), (1, self.fine_corres_1)):
+            moved = transform_points(src[f"xyz_{layer}"], rot, trans)
+            corres, weights = matcher(moved, src[f"desc_{layer}"], dst[f"xyz_{layer}"],
+                                      dst[f"desc_{layer}"], src[f"sigmas_{layer}"],
+                                      dst[f"sigmas_{layer}"])
+            d_rot, d_trans = weighted_kabsch(moved, corres, weights)
+            rot = torch.matmul(d_rot, rot)
+            trans = torch.matmul(d_rot, trans.unsqueeze(-1)).squeeze(-1) + d_trans
+            out.update({f"rotation_{layer}": rot, f"translation_{layer}": trans,
+                        f"weights_{layer}": weights})
+        return out
+
+    def forward(self, src, dst):
+        return self.match(self.feature_extraction(src), self.feature_extraction(dst))

@@ -1,0 +1,148 @@
+"""``Registrar``: preprocess a scan, compute its feature pyramid once, register pairs.
+
+    reg = Registrar()                          # the shipped default weights
+    target = reg.extract(scan_k_minus_10)      # ScanFeatures, reusable as a later target
+    result = reg.register(scan_k, target)      # result.transform maps scan_k into target
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from hregnet_core.checkpoint import default_weights_path, load_weights
+from hregnet_core.errors import HRegNetError
+from hregnet_core.network import LAYERS, HRegNet
+from hregnet_core.preprocess import preprocess_scan
+
+
+@dataclass
+class ScanFeatures:
+    """One scan's feature pyramid (tensors ``[1, ...]`` on the registrar's device)."""
+
+    pyramid: dict[str, torch.Tensor]
+    num_points: int
+    extract_ms: float
+
+    @property
+    def keypoints(self) -> np.ndarray:
+        """Layer-1 keypoints ``[1024, 3]``."""
+        return self.pyramid["xyz_1"][0].float().cpu().numpy()
+
+
+@dataclass
+class Registration:
+    """Result of registering a source scan into a target scan's frame."""
+
+    transform: np.ndarray  # [4, 4] float64, x_target = T x_source
+    layers: list[np.ndarray]  # coarse (layer 3), fine layer 2, fine layer 1 (= transform)
+    confidence: float  # mean final-layer matching confidence in [0, 1]
+    layer_confidence: dict[int, float]
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def is_finite(self) -> bool:
+        return bool(np.isfinite(self.transform).all())
+
+
+def resolve_device(device: str) -> torch.device:
+    """``auto`` -> CUDA when available else CPU; ``cuda`` without CUDA is an error."""
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise HRegNetError(f"device '{device}' requested but CUDA is not available in this "
+                           f"PyTorch ({torch.__version__}); use device 'cpu' or 'auto'")
+    if device != "cpu" and not device.startswith("cuda"):
+        raise HRegNetError(f"unknown device '{device}' (expected auto, cpu or cuda)")
+    return torch.device(device)
+
+
+def _to_matrix(rot: torch.Tensor, trans: torch.Tensor) -> np.ndarray:
+    mat = np.eye(4)
+    mat[:3, :3] = rot[0].double().cpu().numpy()
+    mat[:3, 3] = trans[0].double().cpu().numpy()
+    return mat
+
+
+class Registrar:
+    """HRegNet registration of LiDAR scans, with per-scan feature caching.
+
+    Args:
+        weights: checkpoint path; None uses the shipped default.
+        device: ``"auto"``, ``"cpu"`` or ``"cuda"``.
+        num_points: points fed to the network per scan (the paper: 16384).
+        voxel_size: voxel grid in metres before sampling (the paper: 0.3).
+        min_range, max_range: range crop in metres.
+        seed: seed of the random sample, so that a run is repeatable.
+        knn_backend: ``"auto"`` (KD-tree on CPU, matrix on CUDA), ``"kdtree"`` or ``"torch"``.
+    """
+
+    def __init__(self, weights: str | Path | None = None, device: str = "auto",
+                 num_points: int = 16384, voxel_size: float = 0.3, min_range: float = 0.0,
+                 max_range: float = 120.0, seed: int = 0, knn_backend: str = "auto"):
+        min_needed = LAYERS[1][0]
+        if num_points < min_needed:
+            raise ValueError(f"num_points must be at least {min_needed} (layer-1 keypoints), got {num_points}")
+        if not 0 <= min_range < max_range:
+            raise ValueError(f"need 0 <= min_range < max_range, got {min_range}, {max_range}")
+        self.device = resolve_device(device)
+        self.num_points, self.voxel_size, self.seed = num_points, voxel_size, seed
+        self.min_range, self.max_range = min_range, max_range
+        self.min_points = min_needed
+        if knn_backend == "auto":
+            knn_backend = "kdtree" if self.device.type == "cpu" else "torch"
+        self.weights_path = Path(weights) if weights is not None else default_weights_path()
+        self.model = HRegNet(knn_backend=knn_backend)
+        self.metadata = load_weights(self.model, self.weights_path)
+        self.model.eval().to(self.device)
+
+    @property
+    def weights_description(self) -> str:
+        return f"{self.weights_path.name} ({self.metadata.get('trained_on', self.metadata.get('kind', 'unknown'))})"
+
+    def preprocess(self, points) -> np.ndarray:
+        """Raw scan ``[N, 3|4]`` -> network input ``[num_points, 3]`` (ValueError if too sparse)."""
+        return preprocess_scan(points, self.num_points, self.voxel_size, self.min_range,
+                               self.max_range, self.min_points, self.seed)
+
+    @torch.inference_mode()
+    def extract(self, points, preprocess: bool = True) -> ScanFeatures:
+        """Compute a scan's feature pyramid once; ``preprocess=False`` takes exactly num_points."""
+        start = time.perf_counter()
+        if preprocess:
+            xyz = self.preprocess(points)
+        else:
+            xyz = np.asarray(points, dtype=np.float32)[:, :3]
+            if xyz.shape[0] != self.num_points or not np.isfinite(xyz).all():
+                raise ValueError(f"without preprocessing the scan must hold exactly "
+                                 f"{self.num_points} finite points, got {xyz.shape[0]}")
+        tensor = torch.from_numpy(np.ascontiguousarray(xyz)).to(self.device).unsqueeze(0)
+        pyramid = self.model.feature_extraction(tensor)
+        pyramid["nb_desc_3"] = self.model.coarse_corres.neighbour_aware(pyramid["xyz_3"], pyramid["desc_3"])
+        self._sync()
+        return ScanFeatures(pyramid, len(xyz), (time.perf_counter() - start) * 1e3)
+
+    @torch.inference_mode()
+    def register(self, source, target) -> Registration:
+        """Register ``source`` into ``target``'s frame; each is an array or ``ScanFeatures``."""
+        timings: dict[str, float] = {}
+        feats = []
+        for name, scan in (("source", source), ("target", target)):
+            if not isinstance(scan, ScanFeatures):
+                scan = self.extract(scan)
+                timings[f"extract_{name}_ms"] = scan.extract_ms
+            feats.append(scan)
+        start = time.perf_counter()
+        out = self.model.match(feats[0].pyramid, feats[1].pyramid)
+        self._sync()
+        timings["match_ms"] = (time.perf_counter() - start) * 1e3
+        layers = [_to_matrix(out[f"rotation_{i}"], out[f"translation_{i}"]) for i in (3, 2, 1)]
+        conf = {i: float(out[f"weights_{i}"].float().mean()) for i in (3, 2, 1)}
+        return Registration(layers[-1], layers, conf[1], conf, timings)
+
+    def _sync(self) -> None:
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
