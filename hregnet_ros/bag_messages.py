@@ -1,0 +1,97 @@
+"""ROS 2 messages for bags, built and read with the rosbags type store (no ROS install needed).
+
+Poses are 4x4 homogeneous matrices (float64); stamps are integer nanoseconds.
+"""
+from __future__ import annotations
+
+from functools import lru_cache
+
+import numpy as np
+
+CLOUD_TYPE = "sensor_msgs/msg/PointCloud2"
+ODOMETRY_TYPE = "nav_msgs/msg/Odometry"
+TF_TYPE = "tf2_msgs/msg/TFMessage"
+
+
+@lru_cache(maxsize=1)
+def typestore():
+    """The ROS 2 Jazzy message definitions shipped with rosbags."""
+    from rosbags.typesys import Stores, get_typestore
+
+    return get_typestore(Stores.ROS2_JAZZY)
+
+
+def header(stamp_ns: int, frame_id: str):
+    """std_msgs/Header at ``stamp_ns``."""
+    types = typestore().types
+    stamp = types["builtin_interfaces/msg/Time"](sec=stamp_ns // 10**9, nanosec=stamp_ns % 10**9)
+    return types["std_msgs/msg/Header"](stamp=stamp, frame_id=frame_id)
+
+
+def stamp_ns(msg_header) -> int:
+    """Integer nanoseconds of a Header's stamp."""
+    return int(msg_header.stamp.sec) * 10**9 + int(msg_header.stamp.nanosec)
+
+
+def point_cloud(points: np.ndarray, stamp: int, frame_id: str):
+    """sensor_msgs/PointCloud2 of KITTI points [N, 4] (x, y, z, intensity): float32, 16 bytes.
+
+    The rosbags twin of :func:`hregnet_ros.pointcloud2.xyz_to_cloud` (which builds the rclpy
+    message), so bags can be written without a ROS install.
+    """
+    from hregnet_ros.pointcloud2 import FLOAT32
+
+    types = typestore().types
+    points = np.ascontiguousarray(points, dtype="<f4")
+    fields = [types["sensor_msgs/msg/PointField"](name=name, offset=4 * i, datatype=FLOAT32,
+                                                   count=1)
+              for i, name in enumerate(("x", "y", "z", "intensity"))]
+    return types[CLOUD_TYPE](
+        header=header(stamp, frame_id), height=1, width=len(points), fields=fields,
+        is_bigendian=False, point_step=16, row_step=16 * len(points),
+        data=points.reshape(-1).view(np.uint8), is_dense=bool(np.isfinite(points).all()))
+
+
+def _position_orientation(pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    from scipy.spatial.transform import Rotation
+
+    return pose[:3, 3], Rotation.from_matrix(pose[:3, :3]).as_quat()  # x, y, z, w
+
+
+def odometry(pose: np.ndarray, stamp: int, frame_id: str, child_frame_id: str):
+    """nav_msgs/Odometry holding ``pose`` [4, 4] of ``child_frame_id`` in ``frame_id``."""
+    types = typestore().types
+    t, q = _position_orientation(pose)
+    msg_pose = types["geometry_msgs/msg/Pose"](
+        position=types["geometry_msgs/msg/Point"](x=t[0], y=t[1], z=t[2]),
+        orientation=types["geometry_msgs/msg/Quaternion"](x=q[0], y=q[1], z=q[2], w=q[3]))
+    zero = types["geometry_msgs/msg/Vector3"](x=0.0, y=0.0, z=0.0)
+    return types[ODOMETRY_TYPE](
+        header=header(stamp, frame_id), child_frame_id=child_frame_id,
+        pose=types["geometry_msgs/msg/PoseWithCovariance"](pose=msg_pose, covariance=np.zeros(36)),
+        twist=types["geometry_msgs/msg/TwistWithCovariance"](
+            twist=types["geometry_msgs/msg/Twist"](linear=zero, angular=zero),
+            covariance=np.zeros(36)))
+
+
+def odometry_pose(msg) -> np.ndarray:
+    """The pose [4, 4] float64 held by a nav_msgs/Odometry."""
+    from scipy.spatial.transform import Rotation
+
+    p, q = msg.pose.pose.position, msg.pose.pose.orientation
+    pose = np.eye(4)
+    pose[:3, :3] = Rotation.from_quat([q.x, q.y, q.z, q.w]).as_matrix()
+    pose[:3, 3] = (p.x, p.y, p.z)
+    return pose
+
+
+def static_transform(pose: np.ndarray, stamp: int, parent: str, child: str):
+    """tf2_msgs/TFMessage with one transform: ``child``'s pose [4, 4] in ``parent``."""
+    types = typestore().types
+    t, q = _position_orientation(pose)
+    transform = types["geometry_msgs/msg/Transform"](
+        translation=types["geometry_msgs/msg/Vector3"](x=t[0], y=t[1], z=t[2]),
+        rotation=types["geometry_msgs/msg/Quaternion"](x=q[0], y=q[1], z=q[2], w=q[3]))
+    stamped = types["geometry_msgs/msg/TransformStamped"](
+        header=header(stamp, parent), child_frame_id=child, transform=transform)
+    return types[TF_TYPE](transforms=[stamped])

@@ -1,0 +1,105 @@
+"""``hregnet kitti2bag``: a KITTI odometry sequence as a ROS 2 bag, written with rosbags.
+
+Topics (stamps = a fixed start epoch + ``times.txt``, so the same input gives the same bag):
+- ``/kitti/velodyne_points`` sensor_msgs/PointCloud2, x y z intensity float32, frame ``velodyne``;
+- ``/kitti/ground_truth`` nav_msgs/Odometry, the LiDAR's ground-truth pose (``inv(Tr) P Tr``)
+  of ``velodyne`` in ``world``;
+- ``/tf_static`` ``base_link -> velodyne`` (identity: KITTI odometry has no vehicle frame).
+The bag is written under a temporary name and renamed when complete.
+"""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+from hregnet_core.errors import DataError
+
+HELP = "convert a KITTI odometry sequence to a ROS 2 bag (PointCloud2, ground truth, tf_static)"
+
+CLOUD_TOPIC = "/kitti/velodyne_points"
+GROUND_TRUTH_TOPIC = "/kitti/ground_truth"
+TF_STATIC_TOPIC = "/tf_static"
+LIDAR_FRAME = "velodyne"
+BASE_FRAME = "base_link"
+WORLD_FRAME = "world"
+# 2011-09-30 00:00 UTC, when KITTI was recorded: a fixed epoch keeps bags reproducible.
+START_EPOCH_NS = 1_317_340_800 * 10**9
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("kitti_root", type=Path,
+                        help="KITTI odometry root (holding sequences/NN/ and poses/NN.txt)")
+    parser.add_argument("--sequence", required=True, help="sequence number, e.g. 07")
+    parser.add_argument("out", type=Path, help="bag folder to create (must not exist)")
+    parser.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap",
+                        help="rosbag2 storage plugin (default: mcap)")
+    parser.add_argument("--start", type=int, default=0, help="first frame (default 0)")
+    parser.add_argument("--end", type=int, default=None,
+                        help="frame to stop before (default: the end of the sequence)")
+
+
+def run(args: argparse.Namespace) -> int:
+    out = convert(args.kitti_root, args.sequence, args.out, storage=args.storage,
+                  start=args.start, end=args.end)
+    print(f"wrote {out}")
+    return 0
+
+
+def convert(kitti_root: Path, sequence: str, out: Path, *, storage: str = "mcap",
+            start: int = 0, end: int | None = None, progress: bool = True) -> Path:
+    """Write frames ``[start, end)`` of KITTI ``sequence`` as the bag folder ``out``.
+
+    Raises DataError when ``out`` exists, a KITTI file is missing or malformed, or the frame
+    range is empty or outside the sequence.
+    """
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from tqdm import tqdm
+
+    from hregnet_core.kitti import KittiSequence
+    from hregnet_ros import bag_messages as msgs
+    from hregnet_ros.atomic import atomic_output
+
+    out = Path(out)
+    if out.exists():
+        raise DataError(f"{out} exists already; not overwriting it (remove it or pick another name)")
+    kitti = KittiSequence(kitti_root, sequence)
+    times_s, poses_lidar = kitti.times, kitti.poses_lidar
+    end = len(times_s) if end is None else end
+    if not 0 <= start < end <= len(times_s):
+        raise DataError(f"frames [{start}, {end}) are outside sequence {sequence}, "
+                        f"which has frames [0, {len(times_s)})")
+    stamps = START_EPOCH_NS + np.round(np.asarray(times_s) * 1e9).astype(np.int64)
+
+    store = msgs.typestore()
+    plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
+    with atomic_output(out) as partial, \
+            Writer(partial, version=Writer.VERSION_LATEST, storage_plugin=plugin) as writer:
+        clouds = writer.add_connection(CLOUD_TOPIC, msgs.CLOUD_TYPE, typestore=store)
+        truth = writer.add_connection(GROUND_TRUTH_TOPIC, msgs.ODOMETRY_TYPE, typestore=store)
+        tf_static = writer.add_connection(TF_STATIC_TOPIC, msgs.TF_TYPE, typestore=store,
+                                          offered_qos_profiles=[_latched_qos()])
+        first = int(stamps[start])
+        tf = msgs.static_transform(np.eye(4), first, BASE_FRAME, LIDAR_FRAME)
+        writer.write(tf_static, first, store.serialize_cdr(tf, msgs.TF_TYPE))
+        for i in tqdm(range(start, end), desc=f"kitti2bag {sequence}", unit="scan",
+                      disable=not progress):
+            stamp = int(stamps[i])
+            cloud = msgs.point_cloud(kitti.scan(i), stamp, LIDAR_FRAME)
+            writer.write(clouds, stamp, store.serialize_cdr(cloud, msgs.CLOUD_TYPE))
+            odom = msgs.odometry(poses_lidar[i], stamp, WORLD_FRAME, LIDAR_FRAME)
+            writer.write(truth, stamp, store.serialize_cdr(odom, msgs.ODOMETRY_TYPE))
+    return out
+
+
+def _latched_qos():
+    """Reliable, transient-local, keep-last-1: how ``/tf_static`` is offered in ROS 2."""
+    from rosbags.interfaces import (Qos, QosDurability, QosHistory, QosLiveliness,
+                                    QosReliability, QosTime)
+
+    never = QosTime(sec=0, nsec=0)
+    return Qos(history=QosHistory.KEEP_LAST, depth=1, reliability=QosReliability.RELIABLE,
+               durability=QosDurability.TRANSIENT_LOCAL, deadline=never, lifespan=never,
+               liveliness=QosLiveliness.AUTOMATIC, liveliness_lease_duration=never,
+               avoid_ros_namespace_conventions=False)
