@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import pickle
-import zipfile
 from pathlib import Path
 
 import torch
@@ -45,7 +44,7 @@ def read_state_dict(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else "unsafe pickle"
         raise CheckpointError(f"{path}: refused to load: it holds Python objects, not only "
                               f"tensors ({first[:120]})") from None
-    except (EOFError, RuntimeError, zipfile.BadZipFile, ValueError, OSError) as exc:
+    except Exception as exc:  # torch raises many types for non-checkpoint bytes
         raise CheckpointError(f"{path}: not a readable checkpoint (truncated or not a "
                               f"PyTorch file: {type(exc).__name__})") from None
     if isinstance(obj, dict) and isinstance(obj.get("state_dict"), dict):

@@ -1,0 +1,52 @@
+"""``hregnet register SRC DST``: register two scans and print the 4x4 transform."""
+from __future__ import annotations
+
+import argparse
+import json
+
+HELP = "register a source scan into a target scan's frame and print the 4x4 transform"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("source", help="source scan (.bin KITTI, .npy, .pcd, .ply)")
+    parser.add_argument("target", help="target scan (same formats)")
+    parser.add_argument("--weights", help="checkpoint (default: the shipped weights)")
+    parser.add_argument("--device", default="auto", help="auto, cpu or cuda (default auto)")
+    parser.add_argument("--num-points", type=int, default=16384)
+    parser.add_argument("--voxel-size", type=float, default=0.3, help="voxel grid in metres")
+    parser.add_argument("--no-preprocess", action="store_true",
+                        help="feed the points as given (exactly --num-points of them)")
+    parser.add_argument("--json", action="store_true", help="print a JSON object")
+
+
+def run(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from hregnet_core.errors import DataError
+    from hregnet_core.pointio import read_points
+    from hregnet_core.registrar import Registrar
+
+    source, target = read_points(args.source), read_points(args.target)
+    registrar = Registrar(args.weights, device=args.device, num_points=args.num_points,
+                          voxel_size=args.voxel_size)
+    try:
+        feats = [registrar.extract(p, preprocess=not args.no_preprocess) for p in (source, target)]
+    except ValueError as exc:
+        raise DataError(str(exc)) from None
+    result = registrar.register(*feats)
+    if args.json:
+        print(json.dumps({
+            "transform": result.transform.tolist(),
+            "confidence": result.confidence,
+            "layers": {"coarse_3": result.layers[0].tolist(), "fine_2": result.layers[1].tolist()},
+            "timings_ms": {"extract_source": feats[0].extract_ms, "extract_target": feats[1].extract_ms,
+                           **result.timings_ms},
+            "device": registrar.device.type,
+            "weights": str(registrar.weights_path),
+        }))
+    else:
+        np.set_printoptions(precision=6, suppress=True)
+        print(f"# source -> target, confidence {result.confidence:.3f}, "
+              f"{feats[0].extract_ms + feats[1].extract_ms + result.timings_ms['match_ms']:.0f} ms")
+        print(result.transform)
+    return 0

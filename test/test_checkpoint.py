@@ -1,0 +1,74 @@
+"""Checkpoints load safely; every bad file gives one clear CheckpointError naming it."""
+import pickle
+
+import pytest
+import torch
+
+from hregnet_core.checkpoint import load_weights, read_state_dict, save_checkpoint
+from hregnet_core.errors import CheckpointError
+from hregnet_core.network import HRegNet
+
+
+class Payload:
+    """Unpickling this would create a marker file: the loader must never run it."""
+
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        return (open, (str(self.marker), "w"))
+
+
+def test_pickle_payload_is_refused_without_running(tmp_path):
+    marker = tmp_path / "pwned"
+    bad = tmp_path / "evil.pth"
+    torch.save({"feature_extraction.x": torch.zeros(1), "payload": Payload(marker)}, bad)
+    with pytest.raises(CheckpointError, match="evil.pth"):
+        read_state_dict(bad)
+    assert not marker.exists()
+
+
+def test_missing_truncated_and_garbage_files_are_named(tmp_path, fixture_checkpoint):
+    with pytest.raises(CheckpointError, match="no such weights file"):
+        read_state_dict(tmp_path / "absent.pth")
+    truncated = tmp_path / "truncated.pth"
+    truncated.write_bytes(fixture_checkpoint.read_bytes()[:100_000])
+    with pytest.raises(CheckpointError, match="truncated.pth"):
+        read_state_dict(truncated)
+    garbage = tmp_path / "garbage.pth"
+    garbage.write_bytes(pickle.dumps([1, 2, 3]))
+    with pytest.raises(CheckpointError, match="garbage.pth"):
+        read_state_dict(garbage)
+
+
+def test_wrong_architecture_names_the_first_offending_keys(tmp_path):
+    other = tmp_path / "other.pth"
+    torch.save({"feature_extraction.detector_1.convs.0.weight": torch.zeros(16, 4, 1, 1),
+                "encoder.layer.weight": torch.zeros(3)}, other)
+    with pytest.raises(CheckpointError) as info:
+        load_weights(HRegNet(), other)
+    message = str(info.value)
+    assert "other.pth" in message and "wrong shape" in message and "encoder.layer.weight" in message
+
+
+def test_features_only_file_needs_explicit_permission(official_feats):
+    with pytest.raises(CheckpointError, match="only the feature extractor"):
+        load_weights(HRegNet(), official_feats)
+
+
+def test_project_checkpoint_round_trips_with_metadata(tmp_path, fixture_checkpoint):
+    model = HRegNet()
+    load_weights(model, fixture_checkpoint)
+    path = save_checkpoint(tmp_path / "mine.safetensors", model, {"num_points": 16384, "trained_on": "test"})
+    fresh = HRegNet()
+    meta = load_weights(fresh, path)
+    assert meta["format"] == "hregnet_ros/1" and meta["trained_on"] == "test" and meta["num_points"] == "16384"
+    for key, value in model.state_dict().items():
+        assert torch.equal(fresh.state_dict()[key], value)
+
+
+def test_corrupt_safetensors_is_named(tmp_path):
+    bad = tmp_path / "bad.safetensors"
+    bad.write_bytes(b"\x10\x00\x00\x00\x00\x00\x00\x00{not json")
+    with pytest.raises(CheckpointError, match="bad.safetensors"):
+        read_state_dict(bad)

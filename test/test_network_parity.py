@@ -1,0 +1,120 @@
+"""The network reproduces the reference computation stage by stage (shared/fixtures)."""
+import numpy as np
+import pytest
+import torch
+
+from hregnet_core.checkpoint import load_weights
+from hregnet_core.kabsch import weighted_kabsch
+from hregnet_core.network import HRegNet
+from hregnet_core.sampling import farthest_point_sample, fps_weights_from_sigmas
+
+
+@pytest.fixture(scope="module")
+def fixture(shared_dir):
+    return dict(np.load(shared_dir / "fixtures" / "parity_kitti.npz"))
+
+
+@pytest.fixture(scope="module")
+def net(fixture_checkpoint):
+    model = HRegNet()
+    load_weights(model, fixture_checkpoint)
+    return model.eval()
+
+
+def t(fixture, key):
+    return torch.from_numpy(fixture[key]).unsqueeze(0)
+
+
+def assert_mostly_close(got, expected, atol, rtol, fraction):
+    """Float32 rounding may flip a near-tie among neighbours: check the share that matches."""
+    close = np.isclose(got, expected, atol=atol, rtol=rtol)
+    assert close.mean() >= fraction, f"only {close.mean():.4f} within tolerance"
+
+
+def test_exact_fps_reproduces_fixture_indices(fixture):
+    idx = farthest_point_sample(t(fixture, "src_points"), 1024)
+    np.testing.assert_array_equal(idx[0].numpy(), fixture["src_l1_fps_idx"])
+
+
+@pytest.mark.parametrize("side", ["src", "dst"])
+def test_weighted_fps_reproduces_fixture_indices(fixture, side):
+    for layer, m in ((2, 512), (3, 256)):
+        xyz = t(fixture, f"{side}_xyz_{layer - 1}")
+        weights = fps_weights_from_sigmas(t(fixture, f"{side}_sigmas_{layer - 1}"))
+        np.testing.assert_allclose(weights[0].numpy(), fixture[f"{side}_fps_weights_{layer}"], rtol=1e-5)
+        idx = farthest_point_sample(xyz, m, weights)
+        np.testing.assert_array_equal(idx[0].numpy(), fixture[f"{side}_l{layer}_fps_idx"])
+
+
+def test_feature_pyramid_matches_fixture_end_to_end(fixture, net):
+    with torch.no_grad():
+        out = net.feature_extraction(t(fixture, "src_points"))
+    for layer, min_fraction in ((1, 0.99), (2, 0.95), (3, 0.85)):
+        err = np.linalg.norm(out[f"xyz_{layer}"][0].numpy() - fixture[f"src_xyz_{layer}"], axis=1)
+        assert (err < 1e-3).mean() >= min_fraction, f"layer {layer}: {(err < 1e-3).mean():.3f}"
+
+
+def test_detector_and_descriptor_teacher_forced(fixture, net):
+    fe = net.feature_extraction
+    with torch.no_grad():
+        for layer in (1, 2, 3):
+            xyz = t(fixture, "src_points") if layer == 1 else t(fixture, f"src_xyz_{layer - 1}")
+            feats = None if layer == 1 else t(fixture, f"src_attentive_feature_{layer - 1}")
+            weights = None if layer == 1 else t(fixture, f"src_fps_weights_{layer}")
+            det = getattr(fe, f"detector_{layer}")(xyz, feats, weights)
+            desc = getattr(fe, f"desc_extractor_{layer}")(det["grouped"], det["attentive_map"])
+            np.testing.assert_array_equal(det["fps_idx"][0].numpy(), fixture[f"src_l{layer}_fps_idx"])
+            for got, key in ((det["xyz"], "xyz"), (det["sigmas"], "sigmas"), (desc, "desc"),
+                             (det["attentive_feature"], "attentive_feature")):
+                assert_mostly_close(got[0].numpy(), fixture[f"src_{key}_{layer}"], 1e-3, 1e-3, 0.995)
+
+
+def test_coarse_matcher_teacher_forced(fixture, net):
+    with torch.no_grad():
+        corres, weights = net.coarse_corres(*(t(fixture, k) for k in (
+            "src_xyz_3", "src_desc_3", "dst_xyz_3", "dst_desc_3", "src_sigmas_3", "dst_sigmas_3")))
+    np.testing.assert_allclose(corres[0].numpy(), fixture["coarse_corres_xyz_3"], atol=5e-4)
+    np.testing.assert_allclose(weights[0].numpy(), fixture["coarse_weights_3"], atol=2e-5)
+
+
+@pytest.mark.parametrize("layer", [2, 1])
+def test_fine_matchers_teacher_forced(fixture, net, layer):
+    matcher = getattr(net, f"fine_corres_{layer}")
+    with torch.no_grad():
+        corres, weights = matcher(t(fixture, f"fine_src_xyz_{layer}_transformed"),
+                                  *(t(fixture, f"{k}_{layer}") for k in (
+                                      "src_desc", "dst_xyz", "dst_desc", "src_sigmas", "dst_sigmas")))
+    np.testing.assert_allclose(corres[0].numpy(), fixture[f"fine_corres_xyz_{layer}"], atol=5e-4)
+    np.testing.assert_allclose(weights[0].numpy(), fixture[f"fine_weights_{layer}"], atol=2e-5)
+
+
+def test_kabsch_reproduces_fixture_stages(fixture):
+    stages = [("src_xyz_3", "coarse_corres_xyz_3", "coarse_weights_3", "3"),
+              ("fine_src_xyz_2_transformed", "fine_corres_xyz_2", "fine_weights_2", None),
+              ("fine_src_xyz_1_transformed", "fine_corres_xyz_1", "fine_weights_1", None)]
+    rot, trans = weighted_kabsch(*(t(fixture, k) for k in stages[0][:3]))
+    np.testing.assert_allclose(rot[0].numpy(), fixture["rotation_3"], atol=1e-5)
+    np.testing.assert_allclose(trans[0].numpy(), fixture["translation_3"], atol=1e-5)
+    for (src, dst, w, _), layer in zip(stages[1:], (2, 1)):
+        d_rot, d_trans = weighted_kabsch(t(fixture, src), t(fixture, dst), t(fixture, w))
+        rot = d_rot @ rot
+        trans = (d_rot @ trans.unsqueeze(-1)).squeeze(-1) + d_trans
+        np.testing.assert_allclose(rot[0].numpy(), fixture[f"rotation_{layer}"], atol=1e-5)
+        np.testing.assert_allclose(trans[0].numpy(), fixture[f"translation_{layer}"], atol=1e-5)
+
+
+def test_official_feature_weights_load_strict(official_feats):
+    model = HRegNet()
+    meta = load_weights(model, official_feats, allow_features_only=True)
+    assert meta["kind"] == "features"
+    reference = torch.load(official_feats, map_location="cpu", weights_only=True)
+    got = model.feature_extraction.state_dict()
+    assert set(got) == set(reference)
+    assert all(torch.equal(got[k], reference[k].cpu()) for k in reference)
+
+
+def test_full_model_has_the_official_tensor_count():
+    model = HRegNet()
+    state = model.state_dict()
+    assert len(state) == 312
+    assert sum(v.numel() for v in state.values()) == 2_485_110
