@@ -1,0 +1,51 @@
+# registration_node parameters with their defaults: a mirror of hregnet_ros/config.py
+# (test_node.py keeps the two from drifting). Use: ros2 run hregnet_ros registration_node
+#   --ros-args --params-file config/registration_node.yaml
+registration_node:
+  ros__parameters:
+    # Scan k is registered against scan k - frame_gap (HRegNet's KITTI protocol: 10)
+    frame_gap: 10
+    # Checkpoint: an official HRegNet .pth or a project .safetensors; empty = the shipped
+    # default weights
+    weights: ""
+    # auto (CUDA when available, else CPU) | cpu | cuda
+    device: "auto"
+    # Points fed to the network per scan, after voxelisation
+    num_points: 16384
+    # Voxel grid before sampling, m
+    voxel_size: 0.3
+    # Points closer to the LiDAR are ignored, m
+    min_range: 0.0
+    # Points farther from the LiDAR are ignored, m
+    max_range: 120.0
+    # Frame of the published poses (REP 105)
+    odom_frame: "odom"
+    # Frame whose pose is published (child frame)
+    base_frame: "base_link"
+    # Expected header.frame_id of the clouds; empty = the first cloud's frame_id. Clouds
+    # from another frame are skipped
+    lidar_frame: ""
+    # Pose of the LiDAR in base_frame: x y z (m) roll pitch yaw (rad); the node does no TF
+    # lookups
+    base_to_lidar: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+    # Pose of base_frame in odom_frame at the first scan: x y z (m) roll pitch yaw (rad)
+    initial_pose: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+    # Broadcast odom_frame -> base_frame on /tf (needs tf2_msgs)
+    publish_tf: true
+    # Broadcast base_frame -> odom_frame instead (when odom_frame already has a parent); the
+    # odom topic is unchanged
+    invert_tf: false
+    # Variance of x, y, z of an accepted pose, m^2
+    position_covariance: 0.01
+    # Variance of roll, pitch, yaw of an accepted pose, rad^2
+    orientation_covariance: 0.001
+    # Covariance multiplier for poses from the constant-velocity fallback
+    fallback_covariance_scale: 100.0
+    # Subscription QoS: sensor_data (best effort, drivers) | reliable (bag playback)
+    qos: "sensor_data"
+    # Registrations implying a faster motion are rejected, m/s
+    max_speed: 50.0
+    # Registrations implying a faster rotation are rejected, rad/s
+    max_yaw_rate: 3.0
+    # Registrations with a lower mean matching confidence (0..1) are rejected
+    min_confidence: 0.0

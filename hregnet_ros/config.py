@@ -1,0 +1,118 @@
+"""The registration node's parameters: one typed dataclass, the single source of truth.
+
+Every field is a ROS parameter of the same name, declared with its default and
+description; ``config/registration_node.yaml`` mirrors the defaults (a test keeps the two
+from drifting). Units follow REP 103: metres, radians, seconds.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, fields
+
+import numpy as np
+
+DEVICES = ("auto", "cpu", "cuda")
+QOS_PROFILES = ("sensor_data", "reliable")
+
+
+def _param(default, description: str):
+    if isinstance(default, list):
+        return field(default_factory=lambda: list(default), metadata={"description": description})
+    return field(default=default, metadata={"description": description})
+
+
+@dataclass
+class NodeConfig:
+    """Parameters of ``registration_node`` with their defaults."""
+
+    frame_gap: int = _param(10, "Scan k is registered against scan k - frame_gap (HRegNet's "
+                                "KITTI protocol: 10)")
+    weights: str = _param("", "Checkpoint: an official HRegNet .pth or a project "
+                              ".safetensors; empty = the shipped default weights")
+    device: str = _param("auto", "auto (CUDA when available, else CPU) | cpu | cuda")
+    num_points: int = _param(16384, "Points fed to the network per scan, after voxelisation")
+    voxel_size: float = _param(0.3, "Voxel grid before sampling, m")
+    min_range: float = _param(0.0, "Points closer to the LiDAR are ignored, m")
+    max_range: float = _param(120.0, "Points farther from the LiDAR are ignored, m")
+    odom_frame: str = _param("odom", "Frame of the published poses (REP 105)")
+    base_frame: str = _param("base_link", "Frame whose pose is published (child frame)")
+    lidar_frame: str = _param("", "Expected header.frame_id of the clouds; empty = the first "
+                                  "cloud's frame_id. Clouds from another frame are skipped")
+    base_to_lidar: list = _param([0.0] * 6, "Pose of the LiDAR in base_frame: x y z (m) roll "
+                                            "pitch yaw (rad); the node does no TF lookups")
+    initial_pose: list = _param([0.0] * 6, "Pose of base_frame in odom_frame at the first scan: "
+                                           "x y z (m) roll pitch yaw (rad)")
+    publish_tf: bool = _param(True, "Broadcast odom_frame -> base_frame on /tf (needs tf2_msgs)")
+    invert_tf: bool = _param(False, "Broadcast base_frame -> odom_frame instead (when odom_frame "
+                                    "already has a parent); the odom topic is unchanged")
+    position_covariance: float = _param(0.01, "Variance of x, y, z of an accepted pose, m^2")
+    orientation_covariance: float = _param(0.001, "Variance of roll, pitch, yaw of an accepted "
+                                                  "pose, rad^2")
+    fallback_covariance_scale: float = _param(100.0, "Covariance multiplier for poses from the "
+                                                     "constant-velocity fallback")
+    qos: str = _param("sensor_data", "Subscription QoS: sensor_data (best effort, drivers) | "
+                                     "reliable (bag playback)")
+    max_speed: float = _param(50.0, "Registrations implying a faster motion are rejected, m/s")
+    max_yaw_rate: float = _param(3.0, "Registrations implying a faster rotation are rejected, "
+                                      "rad/s")
+    min_confidence: float = _param(0.0, "Registrations with a lower mean matching confidence "
+                                        "(0..1) are rejected")
+
+    @staticmethod
+    def descriptions() -> dict[str, str]:
+        return {f.name: f.metadata["description"] for f in fields(NodeConfig)}
+
+    def validate(self) -> None:
+        """Raise ValueError (one line) naming the first parameter with an impossible value."""
+        checks = [
+            (self.frame_gap >= 1, "frame_gap must be at least 1"),
+            (self.device in DEVICES, f"device must be one of {', '.join(DEVICES)}"),
+            (self.qos in QOS_PROFILES, f"qos must be one of {', '.join(QOS_PROFILES)}"),
+            (0 <= self.min_range < self.max_range, "need 0 <= min_range < max_range"),
+            (self.voxel_size >= 0, "voxel_size must not be negative"),
+            (len(self.base_to_lidar) == 6, "base_to_lidar needs 6 numbers: x y z roll pitch yaw"),
+            (len(self.initial_pose) == 6, "initial_pose needs 6 numbers: x y z roll pitch yaw"),
+            (all(map(math.isfinite, [*self.base_to_lidar, *self.initial_pose])),
+             "base_to_lidar and initial_pose must be finite"),
+            (self.position_covariance >= 0 and self.orientation_covariance >= 0,
+             "covariances must not be negative"),
+            (self.fallback_covariance_scale >= 1, "fallback_covariance_scale must be >= 1"),
+            (self.max_speed > 0 and self.max_yaw_rate > 0, "max_speed and max_yaw_rate must be > 0"),
+            (bool(self.odom_frame) and bool(self.base_frame), "odom_frame and base_frame must be set"),
+        ]
+        for ok, message in checks:
+            if not ok:
+                raise ValueError(message)
+
+
+def pose_matrix(xyz_rpy) -> np.ndarray:
+    """x y z (m) roll pitch yaw (rad) -> [4, 4] pose (rotation R = Rz(yaw) Ry(pitch) Rx(roll))."""
+    from scipy.spatial.transform import Rotation
+
+    matrix = np.eye(4)
+    matrix[:3, :3] = Rotation.from_euler("xyz", xyz_rpy[3:]).as_matrix()
+    matrix[:3, 3] = xyz_rpy[:3]
+    return matrix
+
+
+def declare_parameters(node) -> NodeConfig:
+    """Declare every NodeConfig field on an rclpy node -> the values it was given.
+
+    Raises ValueError (one line) for a value of the wrong type or an impossible value.
+    """
+    from rcl_interfaces.msg import ParameterDescriptor
+    from rclpy.exceptions import InvalidParameterTypeException
+
+    values = {}
+    for f in fields(NodeConfig):
+        default = getattr(NodeConfig(), f.name)
+        try:
+            param = node.declare_parameter(
+                f.name, default, ParameterDescriptor(description=f.metadata["description"]))
+        except InvalidParameterTypeException:
+            raise ValueError(f"parameter '{f.name}' has the wrong type: expected a value like "
+                             f"{default!r}") from None
+        values[f.name] = list(param.value) if isinstance(default, list) else param.value
+    config = NodeConfig(**values)
+    config.validate()
+    return config

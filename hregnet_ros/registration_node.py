@@ -1,0 +1,250 @@
+"""``registration_node``: PointCloud2 in, HRegNet frame-gap odometry out.
+
+    points (sensor_msgs/PointCloud2) -> worker: decode -> FrameGapOdometry -> publish
+        odom (nav_msgs/Odometry), transform (geometry_msgs/TransformStamped), /tf
+
+The subscription callback only parks the newest cloud in a one-cloud slot (a cloud still
+waiting there when a newer one arrives is dropped and counted); one worker thread does
+the registration. Bad clouds are skipped with a throttled warning, implausible
+registrations replaced by a constant-velocity prediction with inflated covariance, and
+nothing non-finite is ever published. ``~/reset`` clears the state; ``/diagnostics``
+reports about once a second.
+"""
+from __future__ import annotations
+
+import re
+import sys
+import threading
+import time
+
+import numpy as np
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import TransformStamped
+from nav_msgs.msg import Odometry
+from rclpy.clock import Clock, ClockType
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from sensor_msgs.msg import PointCloud2
+from std_srvs.srv import Trigger
+
+from hregnet_core.errors import HRegNetError
+from hregnet_core.odometry import FrameGapOdometry, OdometryStep, PlausibilityLimits
+from hregnet_ros.config import NodeConfig, declare_parameters, pose_matrix
+from hregnet_ros.node_status import NodeStatus
+from hregnet_ros.pointcloud2 import cloud_to_xyz
+from hregnet_ros.ros_messages import odometry_message, transform_message
+
+NODE_NAME = "registration_node"
+WARN_PERIOD_S = 5.0
+
+
+class StartupError(Exception):
+    """The node cannot start (bad parameter, weights or device): one line for the user."""
+
+
+class RegistrationNode(Node):
+    """The ROS 2 node. ``registrar`` defaults to a Registrar built from the parameters."""
+
+    def __init__(self, registrar=None, **node_kwargs):
+        super().__init__(NODE_NAME, **node_kwargs)
+        try:
+            self.config = config = declare_parameters(self)
+            if registrar is None:
+                registrar = _make_registrar(config)
+        except (ValueError, HRegNetError) as exc:
+            raise StartupError(str(exc)) from None
+        self.status = NodeStatus(device=str(registrar.device),
+                                 weights=registrar.weights_description)
+        self.odometry = FrameGapOdometry(
+            registrar, config.frame_gap, initial_pose=pose_matrix(config.initial_pose),
+            base_to_sensor=pose_matrix(config.base_to_lidar),
+            limits=PlausibilityLimits(config.min_confidence, config.max_speed,
+                                      config.max_yaw_rate))
+        self._lidar_frame = config.lidar_frame or None
+        self._previous: OdometryStep | None = None
+        self._state_lock = threading.Lock()  # odometry state: worker vs ~/reset
+        self._slot = threading.Condition()   # the newest unprocessed cloud
+        self._pending: tuple[PointCloud2, float] | None = None
+        self._stopping = False
+        self._last_warned: dict[str, float] = {}
+
+        qos = qos_profile_sensor_data if config.qos == "sensor_data" else QoSProfile(
+            depth=10, reliability=ReliabilityPolicy.RELIABLE)
+        self.odom_pub = self.create_publisher(Odometry, "odom", 10)
+        self.transform_pub = self.create_publisher(TransformStamped, "transform", 10)
+        self.tf_pub = self._make_tf_publisher() if config.publish_tf else None
+        self.diagnostics_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self.create_service(Trigger, "~/reset", self._on_reset)
+        self.create_timer(1.0, self._publish_diagnostics,
+                          clock=Clock(clock_type=ClockType.STEADY_TIME))
+        self.subscription = self.create_subscription(PointCloud2, "points", self._on_cloud, qos)
+        self._worker = threading.Thread(target=self._work, name="registration", daemon=True)
+        self._worker.start()
+        self.get_logger().info(
+            f"ready: {self.subscription.topic_name} ({config.qos}) -> "
+            f"{self.odom_pub.topic_name}, {self.transform_pub.topic_name}"
+            f"{', /tf' if self.tf_pub else ''}; frame_gap {config.frame_gap}, "
+            f"device {self.status.device}, weights {self.status.weights}")
+
+    def _make_tf_publisher(self):
+        try:
+            from tf2_msgs.msg import TFMessage
+        except ImportError:
+            self.get_logger().warn("tf2_msgs is not importable: TF publishing is unavailable; "
+                                   "odom and transform are still published")
+            return None
+        return self.create_publisher(TFMessage, "/tf", 100)
+
+    # --- executor thread -------------------------------------------------------------
+    def _on_cloud(self, msg: PointCloud2) -> None:
+        """Park the newest cloud for the worker; a cloud still waiting is dropped."""
+        with self._slot:
+            if self._pending is not None:
+                self.status.count("dropped")
+            self._pending = (msg, time.monotonic())
+            self.status.count("received")
+            self._slot.notify()
+
+    def _on_reset(self, request, response):
+        with self._state_lock:
+            self._reset_state()
+        with self._slot:
+            self._pending = None
+        self.get_logger().info("reset: state cleared; the next scan starts at initial_pose")
+        response.success, response.message = True, "state cleared"
+        return response
+
+    def _publish_diagnostics(self) -> None:
+        self.diagnostics_pub.publish(self.status.diagnostics(self.get_clock().now().to_msg()))
+
+    # --- worker thread ---------------------------------------------------------------
+    def _work(self) -> None:
+        while True:
+            with self._slot:
+                self._slot.wait_for(lambda: self._pending is not None or self._stopping)
+                if self._stopping:
+                    return
+                (msg, received_s), self._pending = self._pending, None
+            try:
+                self.process_cloud(msg, received_s)
+            except Exception as exc:  # never let one scan end the node
+                self.status.count("errors")
+                self._warn(f"scan skipped after an unexpected error: "
+                                    f"{type(exc).__name__}: {exc}")
+
+    def process_cloud(self, msg: PointCloud2, received_s: float) -> None:
+        """Decode, register and publish one cloud (``received_s``: time.monotonic())."""
+        stamp = msg.header.stamp
+        stamp_s = stamp.sec + stamp.nanosec * 1e-9
+        frame_id = msg.header.frame_id
+        if self._lidar_frame is not None and frame_id != self._lidar_frame:
+            self._bad_cloud(f"cloud skipped: frame_id '{frame_id}' is not the LiDAR "
+                                     f"frame '{self._lidar_frame}' (set lidar_frame or call "
+                                     f"~/reset)")
+            return
+        try:
+            points = cloud_to_xyz(msg)
+        except ValueError as exc:
+            self._bad_cloud(f"cloud skipped: {exc}")
+            return
+        with self._state_lock:
+            last_s = self.odometry.last_stamp_s
+            if last_s is not None and stamp_s < last_s:
+                self._warn(f"cloud stamp {stamp_s:.3f} s is before the last "
+                                        f"({last_s:.3f} s), as when a bag loops: state reset")
+                self._reset_state()
+            start = time.perf_counter()
+            try:
+                step = self.odometry.process(points, stamp_s)
+            except ValueError as exc:
+                self._bad_cloud(f"cloud skipped: {exc}")
+                return
+            registration_ms = (time.perf_counter() - start) * 1e3
+            self._lidar_frame = self._lidar_frame or frame_id
+            self._publish(step, stamp)
+        self.status.processed(step, registration_ms=registration_ms,
+                              latency_ms=(time.monotonic() - received_s) * 1e3)
+        if step.fallback:
+            self._warn(f"registration of scan {step.index} against scan "
+                                   f"{step.target_index} rejected ({step.reason}): "
+                                   f"constant-velocity pose published, covariance inflated")
+
+    def _publish(self, step: OdometryStep, stamp) -> None:
+        if not np.isfinite(step.pose).all():  # unreachable by construction; never publish NaN
+            self.status.count("errors")
+            return
+        cfg = self.config
+        odom = odometry_message(step, self._previous, stamp, cfg)
+        transform = transform_message(step.pose, stamp, cfg.odom_frame, cfg.base_frame)
+        self.odom_pub.publish(odom)
+        self.transform_pub.publish(transform)
+        if self.tf_pub is not None:
+            self._publish_tf(step.pose, stamp)
+        self._previous = step
+
+    def _publish_tf(self, pose: np.ndarray, stamp) -> None:
+        from tf2_msgs.msg import TFMessage
+
+        cfg = self.config
+        tf = (transform_message(np.linalg.inv(pose), stamp, cfg.base_frame, cfg.odom_frame)
+              if cfg.invert_tf else transform_message(pose, stamp, cfg.odom_frame, cfg.base_frame))
+        self.tf_pub.publish(TFMessage(transforms=[tf]))
+
+    def _reset_state(self) -> None:
+        """Caller holds the state lock."""
+        self.odometry.reset()
+        self._previous = None
+        self._lidar_frame = self.config.lidar_frame or None
+        self.status.count("resets")
+
+    def _bad_cloud(self, message: str) -> None:
+        self.status.count("bad_clouds")
+        self._warn(message)
+
+    def _warn(self, message: str) -> None:
+        """A warning at most every WARN_PERIOD_S per kind of problem (the text, less numbers)."""
+        kind, now = re.sub(r"[\d.]+", "#", message), time.monotonic()
+        if now - self._last_warned.get(kind, -WARN_PERIOD_S) >= WARN_PERIOD_S:
+            if len(self._last_warned) > 100:  # bounded, whatever the drivers send
+                self._last_warned.clear()
+            self._last_warned[kind] = now
+            self.get_logger().warn(message)
+
+    def stop(self) -> None:
+        with self._slot:
+            self._stopping = True
+            self._slot.notify()
+        self._worker.join()
+
+
+def _make_registrar(config: NodeConfig):
+    from hregnet_core.registrar import Registrar
+
+    return Registrar(weights=config.weights or None, device=config.device,
+                     num_points=config.num_points, voxel_size=config.voxel_size,
+                     min_range=config.min_range, max_range=config.max_range)
+
+
+def main(args=None) -> int:
+    rclpy.init(args=args)
+    try:
+        node = RegistrationNode()
+    except StartupError as exc:
+        print(f"{NODE_NAME}: error: {exc}", file=sys.stderr, flush=True)
+        rclpy.try_shutdown()
+        return 2
+    try:
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        node.stop()
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,55 @@
+"""OdometryStep -> nav_msgs/Odometry and geometry_msgs/TransformStamped (REP 105 frames)."""
+from __future__ import annotations
+
+import numpy as np
+from geometry_msgs.msg import Quaternion, TransformStamped, Vector3
+from nav_msgs.msg import Odometry
+
+from hregnet_core.odometry import OdometryStep, body_twist
+
+UNKNOWN_VARIANCE = 1e6  # twist of the first scan after a (re)start: no velocity known yet
+
+
+def quaternion(rotation: np.ndarray) -> Quaternion:
+    """Rotation matrix [3, 3] -> geometry_msgs/Quaternion."""
+    from scipy.spatial.transform import Rotation
+
+    x, y, z, w = Rotation.from_matrix(rotation).as_quat()
+    return Quaternion(x=float(x), y=float(y), z=float(z), w=float(w))
+
+
+def transform_message(pose: np.ndarray, stamp, parent: str, child: str) -> TransformStamped:
+    """Pose [4, 4] of ``child`` in ``parent`` -> TransformStamped."""
+    msg = TransformStamped()
+    msg.header.stamp, msg.header.frame_id, msg.child_frame_id = stamp, parent, child
+    x, y, z = (float(v) for v in pose[:3, 3])
+    msg.transform.translation = Vector3(x=x, y=y, z=z)
+    msg.transform.rotation = quaternion(pose[:3, :3])
+    return msg
+
+
+def odometry_message(step: OdometryStep, previous: OdometryStep | None, stamp, config) -> Odometry:
+    """Odometry of ``config.base_frame`` in ``config.odom_frame`` at ``stamp``.
+
+    The twist is the motion since ``previous`` in the base frame (REP 105: child frame);
+    fallback poses carry the covariance times ``config.fallback_covariance_scale``.
+    """
+    msg = Odometry()
+    msg.header.stamp, msg.header.frame_id = stamp, config.odom_frame
+    msg.child_frame_id = config.base_frame
+    pose = msg.pose.pose
+    pose.position.x, pose.position.y, pose.position.z = (float(v) for v in step.pose[:3, 3])
+    pose.orientation = quaternion(step.pose[:3, :3])
+    variances = np.repeat([config.position_covariance, config.orientation_covariance], 3)
+    if step.fallback:
+        variances = variances * config.fallback_covariance_scale
+    msg.pose.covariance = np.diag(variances).ravel().tolist()
+    if previous is None:
+        msg.twist.covariance = np.diag(np.full(6, UNKNOWN_VARIANCE)).ravel().tolist()
+        return msg
+    dt_s = step.stamp_s - previous.stamp_s
+    linear, angular = body_twist(previous.pose, step.pose, dt_s)
+    msg.twist.twist.linear = Vector3(**dict(zip("xyz", map(float, linear))))
+    msg.twist.twist.angular = Vector3(**dict(zip("xyz", map(float, angular))))
+    msg.twist.covariance = np.diag(2 * variances / dt_s ** 2).ravel().tolist()
+    return msg

@@ -1,0 +1,449 @@
+"""registration_node over real DDS: the installed executable as a subprocess, plus the node's
+pose arithmetic in-process with a registrar that knows the truth."""
+from __future__ import annotations
+
+import math
+import os
+import shutil
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, fields
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from hregnet_ros.config import NodeConfig, pose_matrix
+
+REPO = Path(__file__).resolve().parents[1]
+YAML = REPO / "config" / "registration_node.yaml"
+EXECUTABLE = Path(sys.executable).with_name("registration_node")
+DT_S = 0.1
+START_S = 1000  # stamps of the test drives start here
+
+# what the shared node gets from its parameter file (non-defaults, checked in the output)
+NODE_PARAMS = dict(frame_gap=3, num_points=1024, odom_frame="odom_test", base_frame="base_test",
+                   initial_pose=[5.0, -2.0, 0.5, 0.0, 0.0, 0.3], position_covariance=0.04,
+                   qos="reliable")
+
+
+# --- the configuration's single source of truth ---------------------------------------
+def test_yaml_mirrors_the_config_dataclass():
+    params = yaml.safe_load(YAML.read_text())["registration_node"]["ros__parameters"]
+    defaults = NodeConfig()
+    assert list(params) == [f.name for f in fields(NodeConfig)]
+    for name, value in params.items():
+        default = getattr(defaults, name)
+        assert value == default and type(value) is type(default), name
+        if isinstance(default, list):
+            assert all(type(v) is float for v in value), f"{name}: write floats (0.0, not 0)"
+
+
+def test_config_rejects_impossible_values_with_one_line():
+    for bad in (dict(frame_gap=0), dict(device="tpu"), dict(base_to_lidar=[0.0] * 5),
+                dict(min_range=10.0, max_range=5.0), dict(qos="fast")):
+        with pytest.raises(ValueError) as exc:
+            NodeConfig(**bad).validate()
+        assert "\n" not in str(exc.value) and next(iter(bad)) in str(exc.value)
+
+
+# --- helpers ------------------------------------------------------------------------
+def world_points(seed: int = 0) -> np.ndarray:
+    """A street: ground, two building walls with windows, poles. [N, 3] in the odom frame."""
+    rng = np.random.default_rng(seed)
+    ground = np.c_[rng.uniform(-40, 90, (30000, 2)) * [1, 0.25], np.zeros(30000)]
+    walls = []
+    for y in (-9.0, 9.0):
+        x, z = rng.uniform(-40, 90, 9000), rng.uniform(0, 6, 9000)
+        keep = ~((np.sin(x) > 0.6) & (z > 2) & (z < 4))
+        walls.append(np.c_[x[keep], np.full(keep.sum(), y), z[keep]])
+    poles = [np.c_[np.full(300, px) + rng.normal(0, .1, 300), np.full(300, py), rng.uniform(0, 5, 300)]
+             for px, py in zip(rng.uniform(-40, 90, 30), rng.choice([-6.0, 6.0], 30))]
+    return np.concatenate([ground, *walls, *poles]).astype(np.float32)
+
+
+def true_pose(k: int) -> np.ndarray:
+    """Base pose of scan k: 8 m/s, curving gently."""
+    return pose_matrix([0.8 * k, 0.01 * k * k, 0.0, 0.0, 0.0, 0.02 * k])
+
+
+def scan_points(world: np.ndarray, sensor_pose: np.ndarray) -> np.ndarray:
+    """World points seen from ``sensor_pose`` [4, 4], within 60 m -> [N, 3] sensor frame."""
+    local = (world - sensor_pose[:3, 3]) @ sensor_pose[:3, :3]
+    return local[np.linalg.norm(local, axis=1) < 60.0]
+
+
+def stamp(t_s: float):
+    from builtin_interfaces.msg import Time
+
+    return Time(sec=int(t_s), nanosec=int(round((t_s % 1) * 1e9)))
+
+
+def stamp_s(msg) -> float:
+    return msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
+
+
+def pose_of(msg) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    p, q = msg.pose.pose.position, msg.pose.pose.orientation
+    m = np.eye(4)
+    m[:3, :3] = Rotation.from_quat([q.x, q.y, q.z, q.w]).as_matrix()
+    m[:3, 3] = p.x, p.y, p.z
+    return m
+
+
+class Client:
+    """A test-side rclpy node: publishes clouds, records odom, transform and diagnostics."""
+
+    def __init__(self, namespace: str = ""):
+        import rclpy
+        from diagnostic_msgs.msg import DiagnosticArray
+        from geometry_msgs.msg import TransformStamped
+        from nav_msgs.msg import Odometry
+        from rclpy.executors import SingleThreadedExecutor
+        from sensor_msgs.msg import PointCloud2
+
+        self.node = rclpy.create_node("test_client" + namespace.replace("/", "_"))
+        self.odom, self.transforms, self.diagnostics = [], [], []
+        self.points_pub = self.node.create_publisher(PointCloud2, f"{namespace}/points", 50)
+        self.node.create_subscription(Odometry, f"{namespace}/odom", self.odom.append, 100)
+        self.node.create_subscription(TransformStamped, f"{namespace}/transform",
+                                      self.transforms.append, 100)
+        self.node.create_subscription(DiagnosticArray, "/diagnostics", self.diagnostics.append, 10)
+        self.executor = SingleThreadedExecutor()
+        self.executor.add_node(self.node)
+        threading.Thread(target=self.executor.spin, daemon=True).start()
+
+    def wait(self, predicate, timeout_s: float, what: str):
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if predicate():
+                return
+            time.sleep(0.02)
+        raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+
+    def publish(self, msg, wait_for_odom_s: float | None = 30.0):
+        """Publish a cloud; by default wait until the odometry with its stamp arrives."""
+        self.points_pub.publish(msg)
+        if wait_for_odom_s:
+            self.wait(lambda: self.odom and stamp_s(self.odom[-1]) == stamp_s(msg),
+                      wait_for_odom_s, f"odometry of the cloud stamped {stamp_s(msg)}")
+
+    def counts(self) -> dict[str, str]:
+        """The node's latest diagnostics values, after a fresh report."""
+        seen = len(self.diagnostics)
+        self.wait(lambda: len(self.diagnostics) > seen, 5.0, "a diagnostics report")
+        return {kv.key: kv.value for kv in self.diagnostics[-1].status[0].values}
+
+    def close(self):
+        self.executor.shutdown()
+        self.node.destroy_node()
+
+
+@pytest.fixture(scope="module")
+def rclpy_context():
+    rclpy = pytest.importorskip("rclpy")
+    rclpy.init()
+    yield
+    rclpy.try_shutdown()
+
+
+def node_command(params_file: Path) -> list[str]:
+    return [str(EXECUTABLE), "--ros-args", "--params-file", str(params_file)]
+
+
+@pytest.fixture(scope="module")
+def node(rclpy_context, fixture_checkpoint, tmp_path_factory):
+    """One registration_node subprocess shared by the DDS tests, configured from YAML."""
+    if not EXECUTABLE.is_file():
+        pytest.skip(f"{EXECUTABLE} is not installed (pip install -e .)")
+    config = yaml.safe_load(YAML.read_text())
+    config["registration_node"]["ros__parameters"].update(NODE_PARAMS,
+                                                          weights=str(fixture_checkpoint))
+    params_file = tmp_path_factory.mktemp("node") / "params.yaml"
+    params_file.write_text(yaml.safe_dump(config))
+    log = (params_file.parent / "node.log").open("w+")
+    env = dict(os.environ, PYTHONUNBUFFERED="1", ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
+    proc = subprocess.Popen(node_command(params_file), env=env, stdout=log,
+                            stderr=subprocess.STDOUT, text=True)
+    client = Client()
+    try:
+        client.wait(lambda: "ready:" in Path(log.name).read_text(), 60.0, "the start-up line")
+        client.wait(lambda: client.points_pub.get_subscription_count() > 0, 20.0, "discovery")
+        client.world = world_points()
+        client.log_path = Path(log.name)
+        client.proc = proc
+        yield client
+    finally:
+        client.close()
+        proc.terminate()
+        proc.wait(timeout=20)
+        log.close()
+
+
+def drive_cloud(client, k: int, t_s: float | None = None, frame_id: str = "velodyne"):
+    from hregnet_ros.pointcloud2 import xyz_to_cloud
+
+    points = scan_points(client.world, true_pose(k))
+    return xyz_to_cloud(points, frame_id=frame_id, stamp=stamp(START_S + k * DT_S
+                                                                if t_s is None else t_s))
+
+
+def reset(client):
+    from std_srvs.srv import Trigger
+
+    service = client.node.create_client(Trigger, "/registration_node/reset")
+    assert service.wait_for_service(timeout_sec=10.0)
+    future = service.call_async(Trigger.Request())
+    client.wait(future.done, 30.0, "the reset response")
+    client.node.destroy_client(service)
+    return future.result()
+
+
+# --- the shared node ------------------------------------------------------------------
+def test_node_publishes_odometry_and_transform_for_each_scan(node):
+    assert reset(node).success
+    first = len(node.odom)
+    clouds = [drive_cloud(node, k) for k in range(5)]
+    for cloud in clouds:
+        node.publish(cloud)
+    node.wait(lambda: len(node.transforms) >= len(node.odom), 5.0, "the transforms")
+    odom = node.odom[first:]
+    assert [stamp_s(m) for m in odom] == [stamp_s(c) for c in clouds]
+    assert {(m.header.frame_id, m.child_frame_id) for m in odom} == {("odom_test", "base_test")}
+    np.testing.assert_allclose(pose_of(odom[0]), pose_matrix(NODE_PARAMS["initial_pose"]),
+                               atol=1e-6)
+    by_stamp = {stamp_s(t): t for t in node.transforms}
+    for m in odom:
+        assert np.isfinite(pose_of(m)).all() and np.isfinite(m.twist.covariance).all()
+        t = by_stamp[stamp_s(m)]
+        assert (t.header.frame_id, t.child_frame_id) == ("odom_test", "base_test")
+        assert (t.transform.translation.x, t.transform.translation.y) == (
+            m.pose.pose.position.x, m.pose.pose.position.y)
+        assert t.transform.rotation == m.pose.pose.orientation
+        assert m.pose.covariance[0] >= NODE_PARAMS["position_covariance"]  # from the YAML file
+
+
+def _malformed_clouds(client, k: int):
+    """(name, cloud) of every kind of bad input, arriving after good scan ``k``."""
+    from sensor_msgs.msg import PointField
+
+    from hregnet_ros.pointcloud2 import xyz_to_cloud
+
+    t_s = START_S + (k + 0.5) * DT_S
+    no_x = drive_cloud(client, k, t_s)
+    no_x.fields = [f for f in no_x.fields if f.name != "x"]
+    empty = xyz_to_cloud(np.zeros((0, 3)), frame_id="velodyne", stamp=stamp(t_s))
+    few = xyz_to_cloud(np.random.default_rng(1).uniform(-10, 10, (40, 3)), frame_id="velodyne",
+                       stamp=stamp(t_s))
+    short = drive_cloud(client, k, t_s)
+    short.data = bytes(short.data)[: len(short.data) // 2]
+    nan = xyz_to_cloud(np.full((5000, 3), np.nan), frame_id="velodyne", stamp=stamp(t_s))
+    outside = drive_cloud(client, k, t_s)
+    outside.fields = [PointField(name=f.name, offset=f.offset + 9, datatype=f.datatype, count=1)
+                      for f in outside.fields]
+    return [("no x field", no_x), ("empty", empty), ("too few points", few),
+            ("short buffer", short), ("only NaN", nan), ("field outside point", outside),
+            ("changed frame_id", drive_cloud(client, k, t_s, frame_id="another_lidar")),
+            ("repeated stamp", drive_cloud(client, k))]
+
+
+def test_node_survives_every_malformed_cloud_and_processes_the_next_good_one(node):
+    assert reset(node).success
+    node.publish(drive_cloud(node, 0))
+    before = node.counts()
+    names = []
+    for k in range(len(_malformed_clouds(node, 0))):
+        name, bad = _malformed_clouds(node, k)[k]
+        names.append(name)
+        node.publish(bad, wait_for_odom_s=None)
+        time.sleep(0.5)  # let the worker take it: a cloud still waiting would be dropped
+        node.publish(drive_cloud(node, k + 1))  # processed despite the bad cloud before it
+        assert node.proc.poll() is None, f"node died after a cloud with {name}"
+    after = node.counts()
+    assert int(after["bad_clouds"]) - int(before["bad_clouds"]) == len(names)
+    assert int(after["resets"]) == int(before["resets"])  # none of these reset the state
+    assert int(after["dropped"]) == int(before["dropped"])
+    assert all(np.isfinite(pose_of(m)).all() for m in node.odom)
+    log = node.log_path.read_text()
+    for phrase in ("no 'x' field", "is empty", "too few points", "fewer than row_step",
+                   "no finite point", "outside point_step", "another_lidar", "not after"):
+        assert phrase in log
+
+
+def test_stamp_going_backwards_resets_the_state_as_when_a_bag_loops(node):
+    node.publish(drive_cloud(node, 50))
+    resets = int(node.counts()["resets"])
+    node.publish(drive_cloud(node, 3, t_s=START_S - 100.0))  # earlier stamp: processed anew
+    np.testing.assert_allclose(pose_of(node.odom[-1]), pose_matrix(NODE_PARAMS["initial_pose"]),
+                               atol=1e-6)
+    assert node.odom[-1].twist.covariance[0] > 1e5  # no velocity known after a restart
+    assert int(node.counts()["resets"]) == resets + 1
+
+
+def test_reset_service_starts_again_at_the_initial_pose(node):
+    for k in (60, 61):
+        node.publish(drive_cloud(node, k))
+    assert node.odom[-1].twist.covariance[0] < 1e5
+    response = reset(node)
+    assert response.success and response.message
+    node.publish(drive_cloud(node, 62))
+    np.testing.assert_allclose(pose_of(node.odom[-1]), pose_matrix(NODE_PARAMS["initial_pose"]),
+                               atol=1e-6)
+    assert node.odom[-1].twist.covariance[0] > 1e5
+
+
+def test_burst_faster_than_processing_drops_stale_clouds_and_processes_the_newest(node):
+    reset(node)
+    node.publish(drive_cloud(node, 0))
+    before = node.counts()
+    clouds = [drive_cloud(node, k) for k in range(1, 41)]
+    for cloud in clouds:
+        node.publish(cloud, wait_for_odom_s=None)
+        time.sleep(0.01)
+    node.wait(lambda: stamp_s(node.odom[-1]) == stamp_s(clouds[-1]), 60.0,
+              "odometry of the newest cloud of the burst")
+    after = node.counts()
+    received = int(after["received"]) - int(before["received"])
+    processed = int(after["processed"]) - int(before["processed"])
+    dropped = int(after["dropped"]) - int(before["dropped"])
+    assert dropped > 0 and processed < len(clouds)
+    assert processed + dropped == received  # every cloud that arrived is accounted for
+    assert float(after["rss_mb"]) - float(before["rss_mb"]) < 100.0
+    stamps = [stamp_s(m) for m in node.odom]
+    assert stamps[-processed:] == sorted(stamps[-processed:])
+
+
+def test_diagnostics_report_device_weights_latency_and_counts(node):
+    status = node.diagnostics[-1].status[0]
+    values = {kv.key: kv.value for kv in status.values}
+    assert status.name and status.hardware_id == "cpu" == values["device"]
+    assert "parity_kitti_checkpoint.pth" in values["weights"]
+    assert float(values["latency_ms_mean"]) > 0 and float(values["registration_ms_max"]) > 0
+    assert int(values["processed"]) > 0 and int(values["errors"]) == 0
+
+
+# --- start-up failures: one clear line, non-zero exit -----------------------------------
+def _run_node(args, env, timeout_s=60):
+    return subprocess.run([str(EXECUTABLE), "--ros-args", *args], env=env, capture_output=True,
+                          text=True, timeout=timeout_s)
+
+
+@pytest.mark.parametrize("content", [None, b"not a checkpoint", b"PK\x03\x04truncated"])
+def test_node_exits_at_start_up_naming_a_bad_weights_file(content, tmp_path, ros_env):
+    weights = tmp_path / "weights.pth"
+    if content is not None:
+        weights.write_bytes(content)
+    result = _run_node(["-p", f"weights:={weights}"], ros_env)
+    assert result.returncode == 2
+    lines = [l for l in result.stderr.splitlines() if "error" in l]
+    assert len(lines) == 1 and str(weights) in lines[0] and "Traceback" not in result.stderr
+
+
+def test_node_exits_when_cuda_is_asked_for_but_absent(fixture_checkpoint, ros_env):
+    torch = pytest.importorskip("torch")
+    if torch.cuda.is_available():
+        pytest.skip("CUDA is available here")
+    result = _run_node(["-p", f"weights:={fixture_checkpoint}", "-p", "device:=cuda"], ros_env)
+    assert result.returncode == 2 and "CUDA is not available" in result.stderr
+
+
+def test_node_exits_on_a_parameter_of_the_wrong_type(fixture_checkpoint, ros_env):
+    result = _run_node(["-p", f"weights:={fixture_checkpoint}", "-p", "voxel_size:=fine"],
+                       ros_env)
+    assert result.returncode == 2 and "voxel_size" in result.stderr
+    assert "Traceback" not in result.stderr
+
+
+# --- the node's pose arithmetic, with a registrar that knows the truth -------------------
+@dataclass
+class _Result:
+    transform: np.ndarray
+    confidence: float
+
+
+class TruthRegistrar:
+    """Scan id in the cloud's first x; registers with the true sensor motion."""
+
+    device, weights_description = "cpu", "ground truth"
+
+    def __init__(self, sensor_poses, bad=()):
+        self.sensor_poses, self.bad = sensor_poses, set(bad)
+
+    def extract(self, points):
+        return int(round(points[0, 0]))
+
+    def register(self, source, target):
+        if source in self.bad:
+            return _Result(np.full((4, 4), np.nan), 0.0)
+        return _Result(np.linalg.inv(self.sensor_poses[target]) @ self.sensor_poses[source], 0.9)
+
+
+def test_node_poses_are_of_the_base_frame_with_twist_and_inflated_fallback_covariance(
+        rclpy_context):
+    from rclpy.parameter import Parameter
+
+    from hregnet_ros.pointcloud2 import xyz_to_cloud
+    from hregnet_ros.registration_node import RegistrationNode
+
+    base_to_lidar = [1.0, 0.2, 1.8, 0.0, 0.05, 0.1]
+    lidar = [true_pose(k) @ pose_matrix(base_to_lidar) for k in range(8)]
+    node = RegistrationNode(
+        registrar=TruthRegistrar(lidar, bad={5}), namespace="truth",
+        parameter_overrides=[Parameter("base_to_lidar", value=base_to_lidar),
+                             Parameter("frame_gap", value=2),
+                             Parameter("fallback_covariance_scale", value=50.0)])
+    client = Client("/truth")
+    client.executor.add_node(node)
+    try:
+        client.wait(lambda: client.points_pub.get_subscription_count() > 0, 10.0, "discovery")
+        for k in range(8):
+            cloud = xyz_to_cloud(np.full((10, 3), float(k)), frame_id="velodyne",
+                                 stamp=stamp(START_S + k * DT_S))
+            client.publish(cloud)
+        odom = client.odom
+        for k, m in enumerate(odom):
+            if k not in (5, 7):  # 5 was predicted; 7 was registered against it
+                np.testing.assert_allclose(pose_of(m), true_pose(k), atol=1e-6)
+        assert odom[5].pose.covariance[0] == pytest.approx(50 * odom[4].pose.covariance[0])
+        assert node.status.counts["fallbacks"] == 1
+        # twist: body-frame velocity between consecutive poses
+        delta = np.linalg.inv(true_pose(2)) @ true_pose(3)
+        np.testing.assert_allclose([odom[3].twist.twist.linear.x, odom[3].twist.twist.linear.y],
+                                   delta[:2, 3] / DT_S, atol=1e-6)
+        assert odom[3].twist.twist.angular.z == pytest.approx(0.02 / DT_S, abs=1e-6)
+    finally:
+        client.close()
+        node.stop()
+        node.destroy_node()
+
+
+# --- accuracy: only meaningful with trained weights ---------------------------------------
+TRAINED = sorted((REPO / "hregnet_core" / "weights").glob("*.safetensors"))
+
+
+@pytest.mark.skipif(not TRAINED, reason="no trained default weights in hregnet_core/weights yet")
+def test_node_odometry_follows_the_ground_truth_with_the_default_weights(rclpy_context, tmp_path):
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    proc = subprocess.Popen([str(EXECUTABLE), "--ros-args", "-p", "qos:=reliable",
+                             "-r", "__ns:=/accuracy"], env=env, stderr=subprocess.PIPE, text=True)
+    client = Client("/accuracy")
+    client.world = world_points()
+    try:
+        client.wait(lambda: client.points_pub.get_subscription_count() > 0, 60.0, "the node")
+        n = 15
+        for k in range(n):
+            client.publish(drive_cloud(client, k), wait_for_odom_s=120.0)
+        start = pose_of(client.odom[0])
+        error_m = np.linalg.norm((np.linalg.inv(start) @ pose_of(client.odom[-1]))[:3, 3]
+                                 - (np.linalg.inv(true_pose(0)) @ true_pose(n - 1))[:3, 3])
+        distance_m = np.linalg.norm(true_pose(n - 1)[:3, 3] - true_pose(0)[:3, 3])
+        assert error_m < 0.1 * distance_m
+    finally:
+        client.close()
+        proc.terminate()
+        proc.wait(timeout=20)
