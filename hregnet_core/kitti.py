@@ -1,0 +1,269 @@
+"""KITTI odometry dataset IO: scans, poses, calibration, times and pair lists.
+
+Layout (real KITTI and ``hregnet simulate`` alike)::
+
+    ROOT/sequences/NN/velodyne/000000.bin   float32 [N, 4]: x, y, z, reflectance
+    ROOT/sequences/NN/calib.txt             P0..P3 and Tr (velodyne -> camera 0), 3x4 each
+    ROOT/sequences/NN/times.txt             one timestamp (s) a line
+    ROOT/poses/NN.txt                       3x4 row-major camera-0 poses, 12 numbers a line
+
+Poses in the LiDAR frame are ``inv(Tr) @ P @ Tr``. A relative transform ``T_rel`` of a pair
+``(i, j)`` maps points of scan i (source) into scan j (target): ``T_rel = inv(P_j) @ P_i``.
+Every missing or malformed file raises :class:`DataError` naming the file.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from hregnet_core.errors import DataError
+
+
+def read_velodyne(path: str | Path) -> np.ndarray:
+    """One scan as float32 ``[N, 4]`` (x, y, z, reflectance) from a KITTI ``.bin`` file."""
+    path = Path(path)
+    try:
+        raw = np.fromfile(path, dtype="<f4")
+    except OSError as exc:
+        raise DataError(f"cannot read velodyne scan {path}: {exc.strerror or exc}") from None
+    if raw.size % 4:
+        raise DataError(f"velodyne scan {path} is truncated: {raw.size * 4} bytes "
+                        "is not a multiple of 16 (4 float32 per point)")
+    return raw.reshape(-1, 4).astype(np.float32, copy=False)
+
+
+def write_velodyne(path: str | Path, points: np.ndarray) -> None:
+    """Write ``[N, 4]`` points as KITTI's little-endian float32 ``.bin``."""
+    np.ascontiguousarray(points, dtype="<f4").reshape(-1, 4).tofile(path)
+
+
+def _read_rows(path: Path, what: str) -> list[list[str]]:
+    try:
+        text = Path(path).read_text()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise DataError(f"cannot read {what} {path}: {getattr(exc, 'strerror', None) or exc}") from None
+    return [line.split() for line in text.splitlines()
+            if line.strip() and not line.lstrip().startswith("#")]
+
+
+def _floats(row: list[str], path: Path, line_no: int, what: str) -> list[float]:
+    try:
+        return [float(v) for v in row]
+    except ValueError:
+        raise DataError(f"{what} {path} line {line_no}: not a number in {' '.join(row)[:60]!r}") from None
+
+
+def _to_4x4(rows_12: np.ndarray) -> np.ndarray:
+    """``[F, 12]`` 3x4 row-major rows -> ``[F, 4, 4]`` homogeneous transforms."""
+    poses = np.tile(np.eye(4), (len(rows_12), 1, 1))
+    poses[:, :3, :4] = rows_12.reshape(-1, 3, 4)
+    return poses
+
+
+def _rows_of_12(path: Path, what: str) -> np.ndarray:
+    rows = _read_rows(path, what)
+    if not rows:
+        raise DataError(f"{what} {path} is empty")
+    values = []
+    for n, row in enumerate(rows, 1):
+        if len(row) != 12:
+            raise DataError(f"{what} {path} line {n}: expected 12 numbers (a 3x4 matrix), "
+                            f"found {len(row)}")
+        values.append(_floats(row, path, n, what))
+    return np.array(values, dtype=np.float64)
+
+
+def read_poses_kitti(path: str | Path) -> np.ndarray:
+    """KITTI poses file (12 numbers a line) -> ``[F, 4, 4]`` float64."""
+    return _to_4x4(_rows_of_12(Path(path), "poses file"))
+
+
+def read_calib(path: str | Path) -> dict[str, np.ndarray]:
+    """``calib.txt`` -> ``{"P0": [3, 4], ..., "Tr": [4, 4]}``; ``Tr`` maps velodyne into camera 0."""
+    path = Path(path)
+    calib = {}
+    for n, row in enumerate(_read_rows(path, "calibration file"), 1):
+        key = row[0].rstrip(":")
+        values = _floats(row[1:], path, n, "calibration file")
+        if len(values) != 12:
+            raise DataError(f"calibration file {path} line {n}: {key} has {len(values)} "
+                            "numbers, expected 12")
+        calib[key] = np.array(values).reshape(3, 4)
+    if "Tr" not in calib:
+        raise DataError(f"calibration file {path} has no 'Tr:' line (velodyne to camera 0)")
+    calib["Tr"] = _to_4x4(calib["Tr"].reshape(1, 12))[0]
+    return calib
+
+
+def write_calib(path: str | Path, projections: dict[str, np.ndarray], tr: np.ndarray) -> None:
+    """Write KITTI's ``calib.txt``: ``P0..P3`` (3x4 each) then ``Tr`` (its top 3x4)."""
+    lines = [f"{key}: " + " ".join(f"{v:.12e}" for v in np.asarray(p).reshape(12))
+             for key, p in projections.items()]
+    lines.append("Tr: " + " ".join(f"{v:.12e}" for v in np.asarray(tr)[:3, :4].reshape(12)))
+    Path(path).write_text("\n".join(lines) + "\n")
+
+
+def read_times(path: str | Path) -> np.ndarray:
+    """``times.txt`` -> ``[F]`` float64 seconds."""
+    path = Path(path)
+    rows = _read_rows(path, "times file")
+    if any(len(row) != 1 for row in rows):
+        raise DataError(f"times file {path}: expected one number a line")
+    return np.array([_floats(row, path, n, "times file")[0] for n, row in enumerate(rows, 1)])
+
+
+def write_times(path: str | Path, times: np.ndarray) -> None:
+    """Write ``times.txt`` in KITTI's ``%e`` style, one timestamp a line."""
+    Path(path).write_text("".join(f"{t:e}\n" for t in np.asarray(times)))
+
+
+def camera_to_lidar(poses_camera: np.ndarray, tr: np.ndarray) -> np.ndarray:
+    """Camera-0 poses ``[F, 4, 4]`` -> LiDAR-frame poses ``inv(Tr) @ P @ Tr``."""
+    return np.linalg.inv(tr) @ poses_camera @ tr
+
+
+def lidar_to_camera(poses_lidar: np.ndarray, tr: np.ndarray) -> np.ndarray:
+    """LiDAR-frame poses ``[F, 4, 4]`` -> camera-0 poses ``Tr @ P @ inv(Tr)``."""
+    return tr @ poses_lidar @ np.linalg.inv(tr)
+
+
+def load_poses(path: str | Path) -> tuple[np.ndarray, np.ndarray | None]:
+    """A poses file in KITTI (12 numbers a line) or TUM (``t x y z qx qy qz qw``) format.
+
+    Returns ``(poses [F, 4, 4] float64, times [F] or None)``; times only for TUM files.
+    """
+    path = Path(path)
+    rows = _read_rows(path, "poses file")
+    if rows and len(rows[0]) == 8:
+        return _read_tum(path, rows)
+    return read_poses_kitti(path), None
+
+
+def _read_tum(path: Path, rows: list[list[str]]) -> tuple[np.ndarray, np.ndarray]:
+    from scipy.spatial.transform import Rotation
+
+    values = []
+    for n, row in enumerate(rows, 1):
+        if len(row) != 8:
+            raise DataError(f"poses file {path} line {n}: expected 8 numbers "
+                            f"(TUM: t x y z qx qy qz qw), found {len(row)}")
+        values.append(_floats(row, path, n, "poses file"))
+    table = np.array(values)
+    quats = table[:, 4:8]
+    if np.any(np.linalg.norm(quats, axis=1) < 1e-9):
+        raise DataError(f"poses file {path}: a quaternion has zero length")
+    poses = np.tile(np.eye(4), (len(table), 1, 1))
+    poses[:, :3, :3] = Rotation.from_quat(quats).as_matrix()
+    poses[:, :3, 3] = table[:, 1:4]
+    return poses, table[:, 0]
+
+
+def save_poses_kitti(path: str | Path, poses: np.ndarray) -> None:
+    """Write ``[F, 4, 4]`` poses as 12 numbers a line (3x4 row-major)."""
+    rows = np.asarray(poses)[:, :3, :4].reshape(-1, 12)
+    Path(path).write_text("".join(" ".join(f"{v:.9e}" for v in row) + "\n" for row in rows))
+
+
+def save_poses_tum(path: str | Path, poses: np.ndarray, times: np.ndarray) -> None:
+    """Write ``[F, 4, 4]`` poses with ``[F]`` times as TUM lines ``t x y z qx qy qz qw``."""
+    from scipy.spatial.transform import Rotation
+
+    poses = np.asarray(poses)
+    quats = Rotation.from_matrix(poses[:, :3, :3]).as_quat()
+    table = np.column_stack([np.asarray(times, dtype=np.float64), poses[:, :3, 3], quats])
+    Path(path).write_text("".join(f"{row[0]:.6f} " + " ".join(f"{v:.9f}" for v in row[1:]) + "\n"
+                                  for row in table))
+
+
+def gap_pairs(poses: np.ndarray, gap: int = 10) -> list[tuple[int, int, np.ndarray]]:
+    """All pairs ``(i, i+gap, T_rel)``; ``T_rel = inv(P_{i+gap}) @ P_i`` maps scan i into i+gap."""
+    if gap < 1:
+        raise ValueError(f"gap must be at least 1, got {gap}")
+    return [(i, i + gap, np.linalg.inv(poses[i + gap]) @ poses[i])
+            for i in range(len(poses) - gap)]
+
+
+def write_pair_list(path: str | Path, pairs: list[tuple[int, int, np.ndarray]]) -> None:
+    """The official HRegNet pair list: ``i j`` then the 12 numbers of the 3x4 ``T_rel``."""
+    Path(path).write_text("".join(
+        f"{i} {j} " + " ".join(f"{v:.9e}" for v in np.asarray(t)[:3, :4].reshape(12)) + "\n"
+        for i, j, t in pairs))
+
+
+def read_pair_list(path: str | Path) -> list[tuple[int, int, np.ndarray]]:
+    """Read an HRegNet pair list written by :func:`write_pair_list` (or the authors' scripts)."""
+    path = Path(path)
+    pairs = []
+    for n, row in enumerate(_read_rows(path, "pair list"), 1):
+        if len(row) != 14:
+            raise DataError(f"pair list {path} line {n}: expected 'i j' and 12 numbers, "
+                            f"found {len(row)} fields")
+        values = _floats(row, path, n, "pair list")
+        if values[0] != int(values[0]) or values[1] != int(values[1]):
+            raise DataError(f"pair list {path} line {n}: frame indices must be integers")
+        pairs.append((int(values[0]), int(values[1]), _to_4x4(np.array([values[2:]]))[0]))
+    return pairs
+
+
+class KittiSequence:
+    """One sequence of a KITTI-format root: ``len(seq)`` scans, ``seq.scan(i)`` -> ``[N, 4]``.
+
+    ``poses_lidar`` / ``poses_camera`` are ``[F, 4, 4]`` float64 and ``times`` ``[F]``; they
+    are read on first use, so sequences without ground truth (KITTI 11-21) still give scans.
+    """
+
+    def __init__(self, root: str | Path, sequence: str | int):
+        self.root = Path(root)
+        self.name = f"{int(sequence):02d}" if str(sequence).isdigit() else str(sequence)
+        self.folder = self.root / "sequences" / self.name
+        velodyne = self.folder / "velodyne"
+        if not velodyne.is_dir():
+            raise DataError(f"KITTI sequence folder {velodyne} is missing")
+        self.scan_paths = sorted(velodyne.glob("*.bin"))
+        if not self.scan_paths:
+            raise DataError(f"KITTI sequence folder {velodyne} holds no .bin scans")
+        self._tr = self._poses_camera = self._times = None
+
+    def __len__(self) -> int:
+        return len(self.scan_paths)
+
+    def scan(self, index: int) -> np.ndarray:
+        """Scan ``index`` as float32 ``[N, 4]`` in the LiDAR frame."""
+        return read_velodyne(self.scan_paths[index])
+
+    @property
+    def tr(self) -> np.ndarray:
+        """``[4, 4]`` velodyne -> camera-0 transform from ``calib.txt``."""
+        if self._tr is None:
+            self._tr = read_calib(self.folder / "calib.txt")["Tr"]
+        return self._tr
+
+    @property
+    def poses_camera(self) -> np.ndarray:
+        """``[F, 4, 4]`` ground-truth camera-0 poses from ``ROOT/poses/NN.txt``."""
+        if self._poses_camera is None:
+            path = self.root / "poses" / f"{self.name}.txt"
+            poses = read_poses_kitti(path)
+            if len(poses) != len(self):
+                raise DataError(f"poses file {path} has {len(poses)} poses but the sequence "
+                                f"has {len(self)} scans")
+            self._poses_camera = poses
+        return self._poses_camera
+
+    @property
+    def poses_lidar(self) -> np.ndarray:
+        """``[F, 4, 4]`` ground-truth poses in the LiDAR frame (``inv(Tr) P Tr``)."""
+        return camera_to_lidar(self.poses_camera, self.tr)
+
+    @property
+    def times(self) -> np.ndarray:
+        """``[F]`` timestamps (s) from ``times.txt``."""
+        if self._times is None:
+            path = self.folder / "times.txt"
+            times = read_times(path)
+            if len(times) != len(self):
+                raise DataError(f"times file {path} has {len(times)} lines but the sequence "
+                                f"has {len(self)} scans")
+            self._times = times
+        return self._times

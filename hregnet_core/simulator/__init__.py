@@ -1,0 +1,12 @@
+"""A LiDAR simulator that writes KITTI-format drives (see ``hregnet simulate``).
+
+    simulate_drive(out_root, sequence="00", frames=100, seed=0, trajectory=None, scene="urban")
+    Simulator(seed=0, scene="urban", frames=100).drive()  # -> (points [N, 4], pose_lidar [4, 4])
+
+Scenes: ``urban`` (a seeded town), ``tunnel`` and ``flat`` (degenerate cases).
+"""
+from hregnet_core.simulator.drive import Simulator, kitti_typical_calibration, simulate_drive
+from hregnet_core.simulator.scanner import ScannerConfig
+from hregnet_core.simulator.scenes import SCENES
+
+__all__ = ["SCENES", "ScannerConfig", "Simulator", "kitti_typical_calibration", "simulate_drive"]

@@ -1,0 +1,106 @@
+"""A simulated drive: trajectory + world + scanner, in memory or written as a KITTI sequence."""
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+
+from hregnet_core import kitti
+from hregnet_core.errors import DataError
+from hregnet_core.simulator.scanner import Scanner, ScannerConfig
+from hregnet_core.simulator.scenes import build_world
+from hregnet_core.simulator.trajectory import FRAME_PERIOD_S, procedural_trajectory
+
+
+def kitti_typical_calibration() -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """KITTI-like ``P0..P3`` (a 0.54 m stereo rig, f = 720 px) and ``Tr`` (velodyne -> camera 0).
+
+    ``Tr`` turns x forward / y left / z up into KITTI's camera axes (x right, y down,
+    z forward), with the velodyne 8 cm above and 27 cm behind camera 0.
+    """
+    tr = np.eye(4)
+    tr[:3, :3] = [[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]]
+    tr[:3, 3] = [0.0, -0.08, -0.27]
+    focal_px, cx, cy = 720.0, 610.0, 185.0
+    projections = {}
+    for name, baseline_m in (("P0", 0.0), ("P1", 0.54), ("P2", -0.06), ("P3", 0.47)):
+        projections[name] = np.array([[focal_px, 0, cx, -focal_px * baseline_m],
+                                      [0, focal_px, cy, 0], [0, 0, 1, 0]])
+    return projections, tr
+
+
+class Simulator:
+    """A seeded drive: ``poses_lidar [F, 4, 4]`` (world = the first scan's LiDAR frame), ``times [F]``.
+
+    ``trajectory`` is ``None`` (procedural for ``scene``) or LiDAR poses ``[F, 4, 4]``;
+    ``scan(i)`` gives scan i as float32 ``[N, 4]`` in the sensor frame.
+    """
+
+    def __init__(self, seed: int = 0, scene: str = "urban", frames: int = 100,
+                 trajectory: np.ndarray | None = None, scanner: ScannerConfig = ScannerConfig()):
+        self.seed, self.scene = seed, scene
+        self.scanner = Scanner(scanner)
+        if trajectory is None:
+            self.poses_lidar, self.times = procedural_trajectory(frames, seed, scene, scanner.mount_height_m)
+        else:
+            if len(trajectory) < frames:
+                raise ValueError(f"the trajectory has {len(trajectory)} poses, {frames} frames asked")
+            poses = np.asarray(trajectory[:frames], np.float64)
+            self.poses_lidar = np.linalg.inv(poses[0]) @ poses
+            self.times = np.arange(frames) * FRAME_PERIOD_S
+        self.world = build_world(self.poses_lidar, seed, scene, scanner.mount_height_m, scanner.max_range_m)
+
+    def __len__(self) -> int:
+        return len(self.poses_lidar)
+
+    def scan(self, index: int) -> np.ndarray:
+        """Scan ``index``: float32 ``[N, 4]`` (x, y, z, reflectance), deterministic per seed."""
+        rng = np.random.default_rng([self.seed, index, 1])
+        return self.scanner.scan(self.world, self.poses_lidar[index], rng)
+
+    def drive(self, frames: int | None = None) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+        """Yield ``(points [N, 4] float32, pose_lidar [4, 4])`` for the first ``frames`` scans."""
+        for index in range(len(self) if frames is None else min(frames, len(self))):
+            yield self.scan(index), self.poses_lidar[index]
+
+
+def simulate_drive(out_root: str | Path, sequence: str = "00", frames: int | None = 100, seed: int = 0,
+                   trajectory: str | Path | None = None, scene: str = "urban", progress: bool = True,
+                   calib: str | Path | None = None, scanner: ScannerConfig = ScannerConfig()) -> Path:
+    """Write a drive in KITTI's odometry layout under ``out_root``; returns the sequence folder.
+
+    ``trajectory``: a KITTI poses file (camera-0 frame) to follow, else procedural driving.
+    ``calib``: a KITTI ``calib.txt`` whose ``Tr`` and ``P0..P3`` to use, else KITTI-typical.
+    ``frames=None`` takes every pose of ``trajectory``.
+    """
+    if calib is None:
+        projections, tr = kitti_typical_calibration()
+    else:
+        read = kitti.read_calib(calib)
+        tr = read.pop("Tr")
+        projections = {k: v for k, v in read.items() if k.startswith("P")}
+    poses = None
+    if trajectory is not None:
+        poses = kitti.camera_to_lidar(kitti.load_poses(trajectory)[0], tr)
+        if frames is not None and frames > len(poses):
+            raise DataError(f"poses file {trajectory} has {len(poses)} poses, {frames} frames asked")
+        frames = len(poses) if frames is None else frames
+    elif frames is None:
+        raise ValueError("frames is needed for a procedural trajectory")
+    sim = Simulator(seed, scene, frames, poses, scanner)
+
+    folder = Path(out_root) / "sequences" / sequence
+    (folder / "velodyne").mkdir(parents=True, exist_ok=True)
+    (Path(out_root) / "poses").mkdir(parents=True, exist_ok=True)
+    kitti.write_calib(folder / "calib.txt", projections, tr)
+    kitti.write_times(folder / "times.txt", sim.times)
+    kitti.save_poses_kitti(Path(out_root) / "poses" / f"{sequence}.txt",
+                           kitti.lidar_to_camera(sim.poses_lidar, tr))
+    scans = sim.drive()
+    if progress:
+        from tqdm import tqdm
+        scans = tqdm(scans, total=len(sim), desc=f"simulating {sequence}", unit="scan")
+    for index, (points, _) in enumerate(scans):
+        kitti.write_velodyne(folder / "velodyne" / f"{index:06d}.bin", points)
+    return folder

@@ -1,0 +1,133 @@
+"""Vectorised ray intersections with the world's primitives, over (ray, primitive) pairs.
+
+Every function takes one ray origin ``origin [3]`` (the sensor), unit ray directions
+``dirs [R, 3]`` and candidate pairs ``ray [K]``, ``prim [K]`` (indices), and returns the
+distance along the ray ``t [K]`` (``inf`` where the ray misses) and the cosine of the
+incidence angle ``cos [K]`` (1 when the ray meets the surface head-on).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+
+def intersect_boxes(origin, dirs, ray, prim, centers, half_sizes, yaws):
+    """Boxes turned by ``yaws [P]`` about z: ``centers [P, 3]``, ``half_sizes [P, 3]``."""
+    cos_yaw, sin_yaw = np.cos(yaws).astype(np.float32), np.sin(yaws).astype(np.float32)
+    rel = (origin - centers).astype(np.float32)
+    local_origin = np.stack([cos_yaw * rel[:, 0] + sin_yaw * rel[:, 1],
+                             -sin_yaw * rel[:, 0] + cos_yaw * rel[:, 1], rel[:, 2]], axis=1)
+    d = dirs[ray]
+    c, s = cos_yaw[prim], sin_yaw[prim]
+    local_dir = (c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], d[:, 2])
+    o, h = local_origin[prim], half_sizes.astype(np.float32)[prim]
+    entry, leave, entry_cos = None, None, None
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for axis in range(3):
+            inv = 1.0 / local_dir[axis]
+            t1, t2 = (-h[:, axis] - o[:, axis]) * inv, (h[:, axis] - o[:, axis]) * inv
+            near, far = np.minimum(t1, t2), np.maximum(t1, t2)
+            axis_cos = np.abs(local_dir[axis])
+            if entry is None:
+                entry, leave, entry_cos = near, far, axis_cos
+            else:
+                later = near > entry
+                entry = np.where(later, near, entry)
+                entry_cos = np.where(later, axis_cos, entry_cos)
+                leave = np.minimum(leave, far)
+        hit = (leave >= entry) & (entry > 0)
+    return np.where(hit, entry, np.inf), entry_cos
+
+
+def intersect_cylinders(origin, dirs, ray, prim, centers_xy, radii, z_ranges):
+    """Vertical cylinders: axis at ``centers_xy [P, 2]``, ``radii [P]``, ``z_ranges [P, 2]``."""
+    rel = (origin[:2] - centers_xy).astype(np.float32)[prim]
+    d = dirs[ray]
+    r = radii.astype(np.float32)[prim]
+    a = d[:, 0] ** 2 + d[:, 1] ** 2
+    b = rel[:, 0] * d[:, 0] + rel[:, 1] * d[:, 1]
+    c = rel[:, 0] ** 2 + rel[:, 1] ** 2 - r ** 2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = (-b - np.sqrt(b * b - a * c)) / a
+        z = origin[2] + t * d[:, 2]
+        zr = z_ranges.astype(np.float32)[prim]
+        hit = (t > 0) & (z >= zr[:, 0]) & (z <= zr[:, 1])
+        cos = np.abs((rel[:, 0] + t * d[:, 0]) * d[:, 0] + (rel[:, 1] + t * d[:, 1]) * d[:, 1]) / r
+    return np.where(hit, t, np.inf), cos
+
+
+def intersect_spheres(origin, dirs, ray, prim, centers, radii):
+    """Spheres: ``centers [P, 3]``, ``radii [P]``."""
+    rel = (origin - centers).astype(np.float32)[prim]
+    d = dirs[ray]
+    r = radii.astype(np.float32)[prim]
+    b = np.einsum("ij,ij->i", rel, d)
+    c = np.einsum("ij,ij->i", rel, rel) - r * r
+    with np.errstate(invalid="ignore"):
+        t = -b - np.sqrt(b * b - c)
+        cos = np.abs(b + t) / r
+    return np.where(t > 0, t, np.inf), cos
+
+
+class HeightField:
+    """Ground ``z = h(x, y)`` on a regular grid: ``heights [ny, nx]``, ``materials [ny, nx]``.
+
+    Cell (0, 0) is centred at ``origin_xy``; cells are ``cell_m`` wide; outside the grid the
+    border values continue.
+    """
+
+    def __init__(self, origin_xy, cell_m, heights, materials):
+        self.origin_xy = np.asarray(origin_xy, np.float32)
+        self.cell_m = float(cell_m)
+        self.heights = heights.astype(np.float32)
+        self.materials = materials
+        gy, gx = np.gradient(self.heights, self.cell_m)
+        self.slopes = np.stack([gx, gy], axis=-1).astype(np.float32)
+        self._last_cell = (np.array(self.heights.shape[::-1]) - 1 - 1e-3).astype(np.float32)
+
+    def _cells(self, xy):
+        f = ((xy - self.origin_xy) / self.cell_m).astype(np.float32)
+        f = np.minimum(np.maximum(f, 0), self._last_cell)
+        i = f.astype(np.int64)
+        return i, f - i
+
+    def height(self, xy):
+        """Bilinear height at ``xy [K, 2]``: ``[K]``."""
+        i, w = self._cells(xy)
+        flat = self.heights.ravel()
+        corner = i[:, 1] * self.heights.shape[1] + i[:, 0]
+        wx, wy = w[:, 0], w[:, 1]
+        top = flat[corner] + wx * (flat[corner + 1] - flat[corner])
+        row = corner + self.heights.shape[1]
+        bottom = flat[row] + wx * (flat[row + 1] - flat[row])
+        return top + wy * (bottom - top)
+
+    def intersect(self, origin, dirs, max_range_m, iterations=6, tolerance_m=0.005):
+        """Rays that meet the ground: ``(ray [K], t [K], cos [K], material [K])``.
+
+        Fixed-point iteration on ``t = (h(o + t d) - o_z) / d_z`` from the plane at the
+        sensor's ground height; rays stop iterating once their height changes < tolerance.
+        """
+        origin = np.asarray(origin, np.float32)
+        h0 = self.height(origin[None, :2])[0]
+        ray = np.nonzero(dirs[:, 2] < -1e-3)[0]
+        t = (h0 - origin[2]) / dirs[ray, 2]
+        keep = t < 2 * max_range_m
+        ray, t = ray[keep], t[keep]
+        active = np.arange(len(ray))
+        for _ in range(iterations):
+            d = dirs[ray[active]]
+            t_new = (self.height(origin[:2] + t[active, None] * d[:, :2]) - origin[2]) / d[:, 2]
+            moving = np.abs((t_new - t[active]) * d[:, 2]) > tolerance_m
+            t[active] = np.minimum(t_new, 2 * max_range_m)
+            active = active[moving]
+        converged = np.ones(len(ray), bool)
+        converged[active] = False
+        keep = converged & (t > 0) & (t < max_range_m)
+        ray, t = ray[keep], t[keep]
+        d = dirs[ray]
+        i, _ = self._cells(origin[:2] + t[:, None] * d[:, :2])
+        slope = self.slopes[i[:, 1], i[:, 0]]
+        normal = np.column_stack([-slope, np.ones(len(slope), np.float32)])
+        normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+        cos = np.abs(np.einsum("ij,ij->i", normal, d))
+        return ray, t, cos, self.materials[i[:, 1], i[:, 0]]

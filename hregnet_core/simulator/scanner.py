@@ -1,0 +1,149 @@
+"""A Velodyne HDL-64E-like scanner: 64 beams in two blocks, one revolution per scan.
+
+Rays are a ``[beams, azimuth_steps]`` grid in the sensor frame (x forward, y left, z up).
+For each primitive only the rays inside its bounding cone are tested (the beams whose
+elevation and the columns whose azimuth can reach it), so a scan costs a few hundred
+thousand vectorised ray-primitive tests rather than rays x primitives.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from hregnet_core.simulator import geometry
+from hregnet_core.simulator.materials import ALBEDO, DARK, JITTER_M, OPACITY
+
+
+def hdl64_elevations_deg() -> np.ndarray:
+    """Upper block: 32 lasers +2.0..-8.33 deg (1/3 deg apart); lower: 32 lasers -8.83..-24.9 deg."""
+    return np.concatenate([np.linspace(2.0, -8.33, 32), np.linspace(-8.83, -24.9, 32)])
+
+
+@dataclass(frozen=True)
+class ScannerConfig:
+    """Scanner parameters; the defaults are KITTI's HDL-64E."""
+
+    azimuth_steps: int = 2083  # 0.173 deg, the HDL-64E at 10 Hz
+    max_range_m: float = 120.0
+    min_range_m: float = 0.9
+    mount_height_m: float = 1.73
+    range_noise_m: float = 0.02
+    dropout: float = 0.01
+    ego_roof_m: tuple = (-1.2, 0.4, 0.7, -0.35)  # x from, x to, half width, top z: hides low beams
+
+
+class Scanner:
+    """Casts one revolution of rays into a :class:`World` from a sensor pose."""
+
+    def __init__(self, config: ScannerConfig = ScannerConfig()):
+        self.config = config
+        self.elevations = np.radians(hdl64_elevations_deg())
+        steps = config.azimuth_steps
+        self.azimuth_step = 2 * np.pi / steps
+        azimuths = np.pi - (np.arange(steps) + 0.5) * self.azimuth_step  # from behind, clockwise
+        el, az = np.meshgrid(self.elevations, azimuths, indexing="ij")
+        self.directions = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)],
+                                   -1).reshape(-1, 3).astype(np.float32)
+        self.unblocked = np.nonzero(~self._hits_ego_roof(self.directions))[0]
+        self.compact_index = np.full(len(self.directions), -1)  # grid ray -> cast ray, -1 if hidden
+        self.compact_index[self.unblocked] = np.arange(len(self.unblocked))
+
+    def _hits_ego_roof(self, dirs: np.ndarray) -> np.ndarray:
+        """Rays ``[R, 3]`` (sensor frame) stopped by the roof of the car carrying the sensor."""
+        x0, x1, half_width, top = self.config.ego_roof_m
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = top / dirs[:, 2]
+        x, y = t * dirs[:, 0], t * dirs[:, 1]
+        return (dirs[:, 2] < 0) & (x > x0) & (x < x1) & (np.abs(y) < half_width)
+
+    def _candidate_pairs(self, bounds, rotation, origin):
+        """(ray, primitive) index pairs whose ray can reach the primitive's bounding cylinder.
+
+        ``bounds``: centres ``[P, 2]``, horizontal radii ``[P]`` and z ranges ``[P, 2]`` of
+        vertical cylinders around the primitives. The sensor's tilt widens the windows.
+        """
+        centers_xy, radii, z_ranges = bounds
+        offset = centers_xy - origin[:2]
+        dist = np.hypot(offset[:, 0], offset[:, 1])
+        near = np.nonzero(dist - radii < self.config.max_range_m)[0]
+        offset, dist, radii, z_ranges = offset[near], dist[near], radii[near], z_ranges[near]
+        tilt = np.arccos(np.clip(rotation[2, 2], -1, 1))
+        d_near, d_far = np.maximum(dist - radii, 1e-6), dist + radii
+        top, bottom = z_ranges[:, 1] - origin[2], z_ranges[:, 0] - origin[2]
+        el_hi = np.arctan2(top, np.where(top > 0, d_near, d_far)) + tilt
+        el_lo = np.arctan2(bottom, np.where(bottom < 0, d_near, d_far)) - tilt
+        ascending = -self.elevations  # beams ordered from the highest elevation down
+        b0 = np.searchsorted(ascending, -el_hi, "left")
+        b1 = np.searchsorted(ascending, -el_lo, "right")
+        yaw = np.arctan2(rotation[1, 0], rotation[0, 0])
+        az = np.arctan2(offset[:, 1], offset[:, 0]) - yaw
+        steepest = np.maximum(np.abs(np.tan(np.clip(el_hi, -1.4, 1.4))), np.abs(np.tan(np.clip(el_lo, -1.4, 1.4))))
+        half_az = np.arcsin(np.clip(radii / np.maximum(dist, 1e-9), 0, 1)) + tilt * (1 + steepest)
+        steps = self.config.azimuth_steps
+        first = np.floor((np.pi - az - half_az) / self.azimuth_step - 0.5).astype(np.int64)
+        count = np.minimum(np.ceil(2 * half_az / self.azimuth_step).astype(np.int64) + 2, steps)
+        sizes = np.maximum(b1 - b0, 0) * count
+        prim = np.repeat(np.arange(len(near)), sizes)
+        local_index = np.arange(sizes.sum()) - np.repeat(np.cumsum(sizes) - sizes, sizes)
+        width = count[prim]
+        beam = b0[prim] + local_index // width
+        column = (first[prim] + local_index % width) % steps
+        return beam * steps + column, near[prim]
+
+    def _cast(self, world, rotation, origin, dirs, rng):
+        """Nearest hit per ray: ``t [R]`` (inf for none), incidence cosine, material."""
+        t_best = np.full(len(dirs), np.inf, np.float32)
+        ray_g, t_g, cos_g, mat_g = world.ground.intersect(origin, dirs, self.config.max_range_m)
+        hits = [(ray_g, t_g.astype(np.float32), cos_g, mat_g.astype(np.int64))]
+        kinds = {
+            "box": lambda ray, prim: geometry.intersect_boxes(
+                origin, dirs, ray, prim, world.box_centers, world.box_half_sizes, world.box_yaws),
+            "cyl": lambda ray, prim: geometry.intersect_cylinders(
+                origin, dirs, ray, prim, world.cyl_centers_xy, world.cyl_radii, world.cyl_z_ranges),
+            "sph": lambda ray, prim: geometry.intersect_spheres(
+                origin, dirs, ray, prim, world.sph_centers, world.sph_radii),
+        }
+        for kind, intersect in kinds.items():
+            if not len(world.bounds[kind][1]):
+                continue
+            ray, prim = self._candidate_pairs(world.bounds[kind], rotation, origin)
+            ray = self.compact_index[ray]
+            ray, prim = ray[ray >= 0], prim[ray >= 0]
+            t, cos = intersect(ray, prim)
+            material = getattr(world, f"{kind}_materials")[prim]
+            passes = rng.random(len(t)) >= OPACITY[material]  # fences and leaves let some through
+            keep = np.isfinite(t) & ~passes
+            hits.append((ray[keep], t[keep].astype(np.float32), cos[keep], material[keep]))
+        ray, t, cos, material = (np.concatenate(column) for column in zip(*hits))
+        np.minimum.at(t_best, ray, t)
+        winner = t == t_best[ray]
+        cos_best = np.zeros(len(dirs), np.float32)
+        mat_best = np.zeros(len(dirs), np.int64)
+        cos_best[ray[winner]] = cos[winner]
+        mat_best[ray[winner]] = material[winner]
+        return t_best, cos_best, mat_best
+
+    def scan(self, world, pose: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """One revolution from sensor ``pose [4, 4]`` (world frame): float32 ``[N, 4]`` x y z r."""
+        cfg = self.config
+        rotation, origin = pose[:3, :3], pose[:3, 3].astype(np.float64)
+        dirs = self.directions[self.unblocked] @ rotation.T.astype(np.float32)
+        t, cos, material = self._cast(world, rotation, origin, dirs, rng)
+        hit = np.nonzero(t < cfg.max_range_m)[0]
+        ray = self.unblocked[hit]
+        t, cos, material = t[hit], np.clip(cos[hit], 0.0, 1.0), material[hit]
+        n = len(t)
+        f32 = np.float32
+        measured = t + cfg.range_noise_m * rng.standard_normal(n, f32)
+        measured += JITTER_M[material] * (2 * rng.random(n, f32) - 1)
+        # Weak returns are lost: grazing incidence, far range, dark surfaces.
+        energy = ALBEDO[material] * (0.2 + 0.8 * cos) / (1 + (t / 70.0) ** 2)
+        lost = rng.random(n, f32) < cfg.dropout + 0.6 * np.clip(0.08 - energy, 0, None) / 0.08
+        reflectance = ALBEDO[material] * (0.35 + 0.65 * cos) * (1 + 0.12 * rng.standard_normal(n, f32))
+        reflectance[rng.random(n, f32) < DARK[material]] = 0.0
+        keep = ~lost & (measured > cfg.min_range_m) & (measured < cfg.max_range_m)
+        points = np.empty((int(keep.sum()), 4), np.float32)
+        points[:, :3] = self.directions[ray[keep]] * measured[keep, None]
+        points[:, 3] = np.clip(reflectance[keep], 0.0, 1.0)
+        return points

@@ -1,0 +1,101 @@
+"""Sensor trajectories at 10 Hz: procedural urban driving, straight drives, or a KITTI poses file.
+
+All trajectories are LiDAR poses ``[F, 4, 4]`` in the frame of the first scan (so the first
+pose is the identity), with timestamps ``[F]`` in seconds.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+FRAME_PERIOD_S = 0.1
+MAX_SPEED_MPS = 15.0
+LATERAL_ACCEL_MPS2 = 2.5
+ACCEL_MPS2, DECEL_MPS2 = 1.5, 2.5
+STEP_M = 0.25
+
+
+def _road_layout(rng, length_m: float, scene: str) -> np.ndarray:
+    """Curvature (1/m) every ``STEP_M`` along the road: straights, bends and corner turns."""
+    if scene != "urban":
+        return np.zeros(int(length_m / STEP_M) + 2)
+    pieces = []
+    total = 0.0
+    while total < length_m:
+        straight = rng.uniform(30, 150)
+        pieces.append(np.zeros(int(straight / STEP_M)))
+        angle = rng.choice([np.pi / 2, rng.uniform(0.2, 0.8)]) * rng.choice([-1, 1])
+        radius = rng.uniform(10, 20) if abs(angle) > 1 else rng.uniform(40, 120)
+        pieces.append(np.full(int(abs(angle) * radius / STEP_M), np.sign(angle) / radius))
+        total += straight + abs(angle) * radius
+    return np.concatenate(pieces)
+
+
+def _speed_profile(rng, curvature: np.ndarray, scene: str) -> tuple[np.ndarray, list[int]]:
+    """Speed limit (m/s) at each road step, and the steps where the car stops."""
+    n = len(curvature)
+    cruise = np.full(n, rng.uniform(11, MAX_SPEED_MPS) if scene != "urban" else 0.0)
+    stops = []
+    if scene == "urban":
+        step = 0
+        while step < n:  # each block has its own cruising speed
+            block = int(rng.uniform(60, 200) / STEP_M)
+            cruise[step:step + block] = rng.uniform(7, MAX_SPEED_MPS)
+            step += block
+            if step < n and rng.random() < 0.35:
+                stops.append(step)
+    with np.errstate(divide="ignore"):
+        limit = np.minimum(cruise, np.sqrt(LATERAL_ACCEL_MPS2 / np.abs(curvature)))
+    limit[stops] = 0.0
+    limit[0] = min(limit[0], cruise[0] * 0.6)
+    for i in range(1, n):  # acceleration limit, then braking limit
+        limit[i] = min(limit[i], np.sqrt(limit[i - 1] ** 2 + 2 * ACCEL_MPS2 * STEP_M))
+    for i in range(n - 2, -1, -1):
+        limit[i] = min(limit[i], np.sqrt(limit[i + 1] ** 2 + 2 * DECEL_MPS2 * STEP_M))
+    return limit, stops
+
+
+def _drive(speed: np.ndarray, stops: list[int], frames: int, rng) -> np.ndarray:
+    """Arc length (m) of the car at each frame, waiting 1-4 s at every stop."""
+    positions = np.zeros(frames)
+    s, wait, next_stop = 0.0, 0, iter(stops + [len(speed) + 1])
+    stop = next(next_stop)
+    for k in range(1, frames):
+        if wait > 0:
+            wait -= 1
+            if wait == 0:
+                s = stop * STEP_M + 0.1
+                stop = next(next_stop)
+        else:
+            s_half = s + 0.5 * FRAME_PERIOD_S * np.interp(s / STEP_M, np.arange(len(speed)), speed)
+            s += FRAME_PERIOD_S * max(np.interp(s_half / STEP_M, np.arange(len(speed)), speed), 0.0)
+            if stop * STEP_M - s < 0.3:
+                s, wait = stop * STEP_M, int(rng.uniform(10, 40))
+        positions[k] = s
+    return positions
+
+
+def procedural_trajectory(frames: int, seed: int, scene: str = "urban",
+                          mount_height_m: float = 1.73) -> tuple[np.ndarray, np.ndarray]:
+    """Poses ``[F, 4, 4]`` and times ``[F]`` of a car driving a seeded road at 10 Hz."""
+    rng = np.random.default_rng([seed, 7])
+    length_m = frames * FRAME_PERIOD_S * MAX_SPEED_MPS + 50.0
+    curvature = _road_layout(rng, length_m, scene)
+    speed, stops = _speed_profile(rng, curvature, scene)
+    heading_road = np.concatenate([[0.0], np.cumsum(curvature[:-1] * STEP_M)])
+    xy_road = np.concatenate([[[0.0, 0.0]], np.cumsum(
+        STEP_M * np.column_stack([np.cos(heading_road[:-1]), np.sin(heading_road[:-1])]), axis=0)])
+    s = _drive(speed, stops, frames, rng)
+    steps = np.arange(len(curvature)) * STEP_M
+    heading = np.interp(s, steps, heading_road)
+    x, y = np.interp(s, steps, xy_road[:, 0]), np.interp(s, steps, xy_road[:, 1])
+    grade_m, wave_m, phase = (rng.uniform(0.5, 2.0), rng.uniform(250, 500), rng.uniform(0, 2 * np.pi)) \
+        if scene == "urban" else (0.0, 1.0, 0.0)
+    z = grade_m * np.sin(2 * np.pi * s / wave_m + phase)
+    pitch = np.arctan(grade_m * 2 * np.pi / wave_m * np.cos(2 * np.pi * s / wave_m + phase))
+    poses = np.tile(np.eye(4), (frames, 1, 1))
+    ch, sh, cp, sp = np.cos(heading), np.sin(heading), np.cos(pitch), np.sin(pitch)
+    poses[:, :3, :3] = np.stack([np.stack([ch * cp, -sh, -ch * sp], -1),  # Rz(heading) Ry(-pitch)
+                                 np.stack([sh * cp, ch, -sh * sp], -1),
+                                 np.stack([sp, np.zeros(frames), cp], -1)], axis=1)
+    poses[:, :3, 3] = np.column_stack([x, y, z]) + poses[:, :3, 2] * mount_height_m
+    return np.linalg.inv(poses[0]) @ poses, np.arange(frames) * FRAME_PERIOD_S
