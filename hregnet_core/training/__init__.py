@@ -1,0 +1,1 @@
+"""Training HRegNet with the paper's recipe (see ``trainer``)."""

@@ -1,0 +1,116 @@
+"""Training pairs from KITTI-format roots, and an on-disk cache of frozen feature pyramids.
+
+A pair is (source frame i, target frame j) of one sequence with the ground-truth transform
+mapping source points into the target frame. Rotation augmentation turns the source scan
+about the LiDAR's z axis by a random yaw before its features are computed; the ground
+truth is adjusted to match.
+"""
+from __future__ import annotations
+
+import hashlib
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from hregnet_core.preprocess import preprocess_scan
+
+FEATURE_KEYS = [f"{name}_{layer}" for layer in (1, 2, 3) for name in ("xyz", "sigmas", "desc")]
+
+
+@dataclass(frozen=True)
+class PairSpec:
+    """One training pair; ``transform`` maps the (yawed) source into the target frame."""
+
+    root: str
+    sequence: str
+    source: int
+    target: int
+    transform: np.ndarray
+    source_yaw_deg: float = 0.0
+
+
+def yaw_matrix(yaw_deg: float) -> np.ndarray:
+    c, s = np.cos(np.radians(yaw_deg)), np.sin(np.radians(yaw_deg))
+    mat = np.eye(4)
+    mat[:2, :2] = [[c, -s], [s, c]]
+    return mat
+
+
+def list_pairs(roots: list[str], sequences: list[str], gap: int = 10, gap_jitter: int = 0,
+               rotation_aug_deg: float = 0.0, stride: int = 1, seed: int = 0) -> list[PairSpec]:
+    """All ``(i, i + gap')`` pairs (``gap'`` drawn within ``gap +- gap_jitter``), seeded."""
+    from hregnet_core.kitti import KittiSequence
+
+    rng = np.random.default_rng(seed)
+    pairs = []
+    for root in roots:
+        for seq in sequences:
+            if not (Path(root) / "sequences" / seq).is_dir():
+                continue
+            poses = KittiSequence(root, seq).poses_lidar
+            for i in range(0, len(poses), stride):
+                j = i + gap + (int(rng.integers(-gap_jitter, gap_jitter + 1)) if gap_jitter else 0)
+                if j >= len(poses) or j <= i:
+                    continue
+                yaw = float(rng.uniform(-rotation_aug_deg, rotation_aug_deg)) if rotation_aug_deg else 0.0
+                rel = np.linalg.inv(poses[j]) @ poses[i] @ np.linalg.inv(yaw_matrix(yaw))
+                pairs.append(PairSpec(str(root), seq, i, j, rel, yaw))
+    return pairs
+
+
+def load_scan(root: str, sequence: str, frame: int, yaw_deg: float = 0.0) -> np.ndarray:
+    """A scan's xyz, turned by ``yaw_deg`` about z when augmenting."""
+    from hregnet_core.kitti import KittiSequence
+
+    xyz = KittiSequence(root, sequence).scan(frame)[:, :3]
+    if yaw_deg:
+        xyz = xyz @ yaw_matrix(yaw_deg)[:3, :3].T.astype(np.float32)
+    return xyz
+
+
+class FeatureCache:
+    """Frozen feature pyramids, computed once per (scan, yaw) and kept on disk.
+
+    The file name carries a fingerprint of the feature weights and preprocessing, so a cache
+    made with other features is never reused by mistake.
+    """
+
+    def __init__(self, directory: str | Path, feature_extraction: torch.nn.Module,
+                 num_points: int, voxel_size_m: float, device: torch.device):
+        self.directory = Path(directory)
+        self.directory.mkdir(parents=True, exist_ok=True)
+        self.features, self.device = feature_extraction, device
+        self.num_points, self.voxel_size_m = num_points, voxel_size_m
+        digest = hashlib.sha1(f"{num_points}/{voxel_size_m}".encode())
+        for key, value in sorted(feature_extraction.state_dict().items()):
+            digest.update(key.encode())
+            digest.update(value.detach().cpu().numpy().tobytes())
+        self.fingerprint = digest.hexdigest()[:12]
+
+    def path(self, root: str, sequence: str, frame: int, yaw_deg: float) -> Path:
+        tag = hashlib.sha1(str(Path(root).resolve()).encode()).hexdigest()[:8]
+        return self.directory / f"{tag}_{sequence}_{frame:06d}_{yaw_deg:+08.3f}_{self.fingerprint}.pt"
+
+    @torch.inference_mode()
+    def get(self, root: str, sequence: str, frame: int, yaw_deg: float = 0.0) -> dict[str, torch.Tensor]:
+        """The pyramid ``{xyz_l [M, 3], sigmas_l [M], desc_l [D, M]}`` of one scan (CPU)."""
+        path = self.path(root, sequence, frame, yaw_deg)
+        if path.is_file():
+            return torch.load(path, map_location="cpu", weights_only=True)
+        seed = (frame * 7919 + int(round(yaw_deg * 1000))) % (2 ** 31)
+        xyz = preprocess_scan(load_scan(root, sequence, frame, yaw_deg), self.num_points,
+                              self.voxel_size_m, 0.0, 120.0, 1024, seed)
+        pyramid = self.features(torch.from_numpy(xyz).unsqueeze(0).to(self.device))
+        out = {k: pyramid[k][0].cpu().contiguous() for k in FEATURE_KEYS}
+        tmp = path.with_suffix(f".{os.getpid()}.tmp")
+        torch.save(out, tmp)
+        tmp.replace(path)
+        return out
+
+
+def collate(pyramids: list[dict[str, torch.Tensor]], device: torch.device) -> dict[str, torch.Tensor]:
+    """Stack per-scan pyramids into a batch ``[B, ...]`` on ``device``."""
+    return {k: torch.stack([p[k] for p in pyramids]).to(device) for k in pyramids[0]}

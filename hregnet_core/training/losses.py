@@ -1,0 +1,49 @@
+"""The paper's training losses: transformation, probabilistic chamfer, descriptor matching."""
+from __future__ import annotations
+
+import torch
+
+from hregnet_core.network import transform_points
+from hregnet_core.sampling import square_distance
+
+
+def transformation_loss(out: dict, rot_gt: torch.Tensor, trans_gt: torch.Tensor,
+                        alpha: float = 1.8) -> torch.Tensor:
+    """Mean over the three layers of ``|t - t_gt| + alpha |R^T R_gt - I|_F``, batch-averaged.
+
+    ``rot_gt [B, 3, 3]``, ``trans_gt [B, 3]``.
+    """
+    eye = torch.eye(3, dtype=rot_gt.dtype, device=rot_gt.device)
+    losses = []
+    for layer in (3, 2, 1):
+        rot, trans = out[f"rotation_{layer}"], out[f"translation_{layer}"]
+        t_err = torch.linalg.norm(trans - trans_gt, dim=-1)
+        r_err = torch.linalg.norm(torch.matmul(rot.transpose(1, 2), rot_gt) - eye, dim=(1, 2))
+        losses.append((t_err + alpha * r_err).mean())
+    return torch.stack(losses).mean()
+
+
+def probabilistic_chamfer_loss(src: dict, dst: dict, rot_gt, trans_gt, layer: int) -> torch.Tensor:
+    """Keypoint repeatability: chamfer distance between the clouds' keypoints after the
+    ground-truth motion, each term weighted by the pair's mean uncertainty (``log s + d / s``)."""
+    src_xyz = transform_points(src[f"xyz_{layer}"], rot_gt, trans_gt)
+    dist = square_distance(src_xyz, dst[f"xyz_{layer}"]).clamp_min(0).sqrt()
+    loss = 0.0
+    for d, sig_a, sig_b, dim in ((dist, src[f"sigmas_{layer}"], dst[f"sigmas_{layer}"], 2),
+                                 (dist, dst[f"sigmas_{layer}"], src[f"sigmas_{layer}"], 1)):
+        nearest, idx = d.min(dim=dim)
+        sigma = 0.5 * (sig_a + torch.gather(sig_b, 1, idx))
+        loss = loss + (torch.log(sigma) + nearest / sigma).mean()
+    return loss
+
+
+def descriptor_matching_loss(src: dict, dst: dict, rot_gt, trans_gt, layer: int,
+                             temperature: float = 0.1) -> torch.Tensor:
+    """Soft correspondences from descriptor distances (softmax at ``temperature``) should
+    land where the ground truth moves each source keypoint."""
+    src_desc = torch.nn.functional.normalize(src[f"desc_{layer}"], dim=1).transpose(1, 2)
+    dst_desc = torch.nn.functional.normalize(dst[f"desc_{layer}"], dim=1).transpose(1, 2)
+    prob = torch.softmax(-square_distance(src_desc, dst_desc) / temperature, dim=-1)
+    predicted = torch.matmul(prob, dst[f"xyz_{layer}"])
+    target = transform_points(src[f"xyz_{layer}"], rot_gt, trans_gt)
+    return torch.linalg.norm(predicted - target, dim=-1).mean()

@@ -1,0 +1,273 @@
+"""The paper's training recipe, staged: detector, descriptor, then registration heads.
+
+Stages:
+- ``detector``: probabilistic chamfer loss on each layer's keypoints (descriptors unused).
+- ``descriptor``: matching loss on each layer's descriptors, the detector frozen.
+- ``registration``: transformation loss over the three layers (alpha 1.8), the feature
+  extractor frozen; its pyramids are cached on disk so each step costs only the heads.
+
+Adam, lr 1e-3 halved every ``lr_halve_every`` epochs. A checkpoint every epoch
+(``last.safetensors`` + ``last_state.pt`` for ``resume``) and the best by validation loss
+(``best.safetensors``). Under ``torchrun`` it trains with DistributedDataParallel (gloo on
+CPU, NCCL on CUDA), each rank on its own share of the pairs.
+"""
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from hregnet_core.checkpoint import load_weights, save_checkpoint
+from hregnet_core.errors import HRegNetError
+from hregnet_core.network import HRegNet
+from hregnet_core.preprocess import preprocess_scan
+from hregnet_core.registrar import resolve_device
+from hregnet_core.training.data import FeatureCache, PairSpec, collate, list_pairs, load_scan
+from hregnet_core.training.losses import (descriptor_matching_loss, probabilistic_chamfer_loss,
+                                          transformation_loss)
+
+STAGES = ("detector", "descriptor", "registration")
+
+
+@dataclass
+class TrainConfig:
+    """Everything a run depends on; saved next to its checkpoints."""
+
+    roots: list[str]
+    out_dir: str
+    train_sequences: list[str] = field(default_factory=lambda: ["00", "01", "02", "03", "04", "05"])
+    val_sequences: list[str] = field(default_factory=lambda: ["06", "07"])
+    stage: str = "registration"
+    init_features: str | None = None
+    init_weights: str | None = None
+    epochs: int = 10
+    batch_size: int = 4
+    lr: float = 1e-3
+    lr_halve_every: int = 10
+    alpha: float = 1.8
+    gap: int = 10
+    gap_jitter: int = 0
+    rotation_aug_deg: float = 0.0
+    stride: int = 1
+    max_pairs: int | None = None
+    num_points: int = 16384
+    voxel_size: float = 0.3
+    seed: int = 0
+    device: str = "auto"
+    cache_dir: str | None = None
+    resume: bool = False
+
+
+class _Objective(nn.Module):
+    """The trainable computation of a stage, as one module so DDP can wrap it."""
+
+    def __init__(self, model: HRegNet, stage: str, alpha: float):
+        super().__init__()
+        self.model, self.stage, self.alpha = model, stage, alpha
+
+    def forward(self, src, dst, rot_gt, trans_gt):
+        if self.stage == "registration":
+            return transformation_loss(self.model.match(src, dst), rot_gt, trans_gt, self.alpha)
+        src, dst = self.model.feature_extraction(src), self.model.feature_extraction(dst)
+        loss_fn = probabilistic_chamfer_loss if self.stage == "detector" else descriptor_matching_loss
+        return sum(loss_fn(src, dst, rot_gt, trans_gt, layer) for layer in (1, 2, 3)) / 3
+
+
+def _distributed() -> tuple[int, int]:
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world > 1 and not torch.distributed.is_initialized():
+        backend = "nccl" if torch.cuda.is_available() else "gloo"
+        torch.distributed.init_process_group(backend)
+    return (torch.distributed.get_rank() if world > 1 else 0), world
+
+
+def _set_trainable(model: HRegNet, stage: str) -> None:
+    model.requires_grad_(False)
+    if stage == "registration":
+        for part in (model.coarse_corres, model.fine_corres_2, model.fine_corres_1):
+            part.requires_grad_(True)
+        return
+    for layer in (1, 2, 3):
+        if stage == "detector":
+            getattr(model.feature_extraction, f"detector_{layer}").requires_grad_(True)
+        else:
+            getattr(model.feature_extraction, f"desc_extractor_{layer}").requires_grad_(True)
+
+
+def _set_modes(model: HRegNet, stage: str, training: bool) -> None:
+    model.eval()
+    if training:
+        for module in model.modules():
+            if any(p.requires_grad for p in module.parameters(recurse=False)):
+                module.train()
+
+
+class Trainer:
+    """Runs one stage of training as configured (see module docstring)."""
+
+    def __init__(self, config: TrainConfig):
+        if config.stage not in STAGES:
+            raise HRegNetError(f"unknown stage '{config.stage}' (expected one of {', '.join(STAGES)})")
+        self.cfg = config
+        self.rank, self.world = _distributed()
+        self.device = resolve_device(config.device)
+        if self.device.type == "cuda" and self.world > 1:
+            self.device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
+        torch.manual_seed(config.seed)
+        self.out = Path(config.out_dir)
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.model = HRegNet(knn_backend="kdtree" if self.device.type == "cpu" else "torch")
+        if config.init_weights:
+            load_weights(self.model, config.init_weights, allow_features_only=True)
+        if config.init_features:
+            load_weights(self.model, config.init_features, allow_features_only=True)
+        self.model.to(self.device)
+        _set_trainable(self.model, config.stage)
+        self.objective = _Objective(self.model, config.stage, config.alpha)
+        self.step_module: nn.Module = self.objective
+        if self.world > 1:
+            self.step_module = nn.parallel.DistributedDataParallel(
+                self.objective, device_ids=[self.device.index] if self.device.type == "cuda" else None)
+        params = [p for p in self.model.parameters() if p.requires_grad]
+        self.optimizer = torch.optim.Adam(params, lr=config.lr)
+        self.scheduler = torch.optim.lr_scheduler.StepLR(self.optimizer, config.lr_halve_every, 0.5)
+        self.cache = None
+        if config.stage == "registration":
+            self.cache = FeatureCache(config.cache_dir or self.out / "feature_cache",
+                                      self.model.feature_extraction.eval(), config.num_points,
+                                      config.voxel_size, self.device)
+        self.train_pairs = self._pairs(config.train_sequences, config.rotation_aug_deg, config.seed)
+        self.val_pairs = self._pairs(config.val_sequences, 0.0, config.seed + 1)
+        if not self.train_pairs:
+            raise HRegNetError(f"no training pairs in {config.roots} for sequences {config.train_sequences}")
+        self.epoch, self.best_val, self.history = 0, float("inf"), []
+        if config.resume:
+            self._resume()
+
+    def _pairs(self, sequences, rotation_deg, seed) -> list[PairSpec]:
+        pairs = list_pairs(self.cfg.roots, sequences, self.cfg.gap, self.cfg.gap_jitter,
+                           rotation_deg, self.cfg.stride, seed)
+        return pairs[: self.cfg.max_pairs] if self.cfg.max_pairs else pairs
+
+    def _scan_input(self, root, seq, frame, yaw) -> torch.Tensor:
+        seed = (frame * 7919 + int(round(yaw * 1000))) % (2 ** 31)
+        xyz = preprocess_scan(load_scan(root, seq, frame, yaw), self.cfg.num_points,
+                              self.cfg.voxel_size, 0.0, 120.0, 1024, seed)
+        return torch.from_numpy(xyz)
+
+    def _batch(self, pairs: list[PairSpec]):
+        if self.cache is not None:
+            src = collate([self.cache.get(p.root, p.sequence, p.source, p.source_yaw_deg) for p in pairs], self.device)
+            dst = collate([self.cache.get(p.root, p.sequence, p.target) for p in pairs], self.device)
+        else:
+            src = torch.stack([self._scan_input(p.root, p.sequence, p.source, p.source_yaw_deg) for p in pairs]).to(self.device)
+            dst = torch.stack([self._scan_input(p.root, p.sequence, p.target, 0.0) for p in pairs]).to(self.device)
+        gt = torch.from_numpy(np.stack([p.transform for p in pairs])).float().to(self.device)
+        return src, dst, gt[:, :3, :3], gt[:, :3, 3]
+
+    def warm_cache(self, progress: bool = True) -> int:
+        """Compute every cached pyramid up front (its own progress bar); returns the count."""
+        if self.cache is None:
+            return 0
+        from tqdm import tqdm
+
+        keys = sorted({(p.root, p.sequence, p.source, p.source_yaw_deg) for p in self.train_pairs + self.val_pairs}
+                      | {(p.root, p.sequence, p.target, 0.0) for p in self.train_pairs + self.val_pairs})
+        keys = keys[self.rank::self.world]
+        for key in tqdm(keys, desc="caching features", unit="scan", disable=not progress or self.rank):
+            self.cache.get(*key)
+        if self.world > 1:
+            torch.distributed.barrier()
+        return len(keys)
+
+    def run(self, progress: bool = True) -> list[dict]:
+        from tqdm import tqdm
+
+        self.warm_cache(progress)
+        rng = np.random.default_rng(self.cfg.seed + self.epoch)
+        for epoch in range(self.epoch, self.cfg.epochs):
+            order = rng.permutation(len(self.train_pairs))[self.rank::self.world]
+            batches = [order[i:i + self.cfg.batch_size] for i in range(0, len(order), self.cfg.batch_size)]
+            _set_modes(self.model, self.cfg.stage, training=True)
+            losses, start = [], time.perf_counter()
+            bar = tqdm(batches, desc=f"epoch {epoch + 1}/{self.cfg.epochs}", unit="it",
+                       disable=not progress or self.rank)
+            for batch in bar:
+                loss = self.step_module(*self._batch([self.train_pairs[i] for i in batch]))
+                self.optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                self.optimizer.step()
+                losses.append(loss.item())
+                bar.set_postfix(loss=f"{np.mean(losses[-20:]):.3f}")
+            self.scheduler.step()
+            elapsed = time.perf_counter() - start
+            record = {"epoch": epoch + 1, "train_loss": float(np.mean(losses)),
+                      "iterations_per_s": len(batches) / elapsed,
+                      "pairs_per_s": len(order) / elapsed, **self.validate()}
+            self.history.append(record)
+            self.epoch = epoch + 1
+            if self.rank == 0:
+                self._save(record)
+                print(json.dumps(record), flush=True)
+        return self.history
+
+    @torch.no_grad()
+    def validate(self) -> dict:
+        """Validation loss, and for the registration stage RTE/RRE recall on the pairs."""
+        from hregnet_core.metrics import registration_summary, rte_rre
+
+        if not self.val_pairs:
+            return {"val_loss": None}
+        _set_modes(self.model, self.cfg.stage, training=False)
+        losses, estimates, truths = [], [], []
+        for i in range(0, len(self.val_pairs), self.cfg.batch_size):
+            pairs = self.val_pairs[i:i + self.cfg.batch_size]
+            src, dst, rot_gt, trans_gt = self._batch(pairs)
+            losses.append(self.objective(src, dst, rot_gt, trans_gt).item() * len(pairs))
+            if self.cfg.stage == "registration":
+                out = self.model.match(src, dst)
+                est = np.tile(np.eye(4), (len(pairs), 1, 1))
+                est[:, :3, :3] = out["rotation_1"].double().cpu().numpy()
+                est[:, :3, 3] = out["translation_1"].double().cpu().numpy()
+                estimates.append(est)
+                truths.append(np.stack([p.transform for p in pairs]))
+        result = {"val_loss": float(np.sum(losses) / len(self.val_pairs))}
+        if estimates:
+            rte, rre = rte_rre(np.concatenate(estimates), np.concatenate(truths))
+            summary = registration_summary(rte, rre)
+            result.update({f"val_{k}": v for k, v in summary.items()})
+        return result
+
+    def _metadata(self, record: dict) -> dict:
+        return {"num_points": self.cfg.num_points, "voxel_size": self.cfg.voxel_size,
+                "stage": self.cfg.stage, "trained_on": ",".join(map(str, self.cfg.roots)),
+                "config": asdict(self.cfg), "epoch": record["epoch"], "val_loss": record.get("val_loss")}
+
+    def _save(self, record: dict) -> None:
+        save_checkpoint(self.out / "last.safetensors", self.model, self._metadata(record))
+        val = record.get("val_loss")
+        if val is None or val < self.best_val:
+            self.best_val = val if val is not None else self.best_val
+            save_checkpoint(self.out / "best.safetensors", self.model, self._metadata(record))
+        state = {"optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(),
+                 "epoch": self.epoch, "best_val": self.best_val, "history": json.dumps(self.history)}
+        tmp = self.out / "last_state.pt.tmp"
+        torch.save(state, tmp)
+        tmp.replace(self.out / "last_state.pt")
+
+    def _resume(self) -> None:
+        state_path = self.out / "last_state.pt"
+        if not state_path.is_file():
+            raise HRegNetError(f"--resume: no {state_path} to resume from")
+        load_weights(self.model, self.out / "last.safetensors")
+        state = torch.load(state_path, map_location="cpu", weights_only=True)
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.scheduler.load_state_dict(state["scheduler"])
+        self.epoch, self.best_val = int(state["epoch"]), float(state["best_val"])
+        self.history = json.loads(state["history"])

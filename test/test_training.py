@@ -1,0 +1,74 @@
+"""A tiny training run lowers the loss, writes a loadable checkpoint and resumes."""
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+from hregnet_core.checkpoint import read_state_dict
+from hregnet_core.registrar import Registrar
+from hregnet_core.simulator import ScannerConfig, simulate_drive
+from hregnet_core.training.trainer import TrainConfig, Trainer
+
+
+@pytest.fixture(scope="module")
+def tiny_root(tmp_path_factory):
+    root = tmp_path_factory.mktemp("tiny_kitti")
+    simulate_drive(root, "00", frames=9, seed=5, progress=False, scanner=ScannerConfig(azimuth_steps=900))
+    return root
+
+
+def config(tiny_root, out, official_feats, **kw):
+    base = dict(roots=[str(tiny_root)], out_dir=str(out), train_sequences=["00"], val_sequences=["00"],
+                init_features=str(official_feats), epochs=3, batch_size=2, gap=4, stride=2,
+                max_pairs=2, num_points=4096, lr=2e-3)
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def test_tiny_registration_run_lowers_loss_and_writes_loadable_checkpoint(tiny_root, tmp_path, official_feats):
+    history = Trainer(config(tiny_root, tmp_path / "run", official_feats)).run(progress=False)
+    assert history[-1]["train_loss"] < history[0]["train_loss"]
+    best = tmp_path / "run" / "best.safetensors"
+    _, meta = read_state_dict(best)
+    assert meta["stage"] == "registration" and json.loads(meta["num_points"]) == 4096
+    registrar = Registrar(best, num_points=4096)
+    assert registrar.metadata["kind"] == "full"
+
+
+def test_resume_continues_from_the_last_epoch(tiny_root, tmp_path, official_feats):
+    cache = tmp_path / "cache"
+    Trainer(config(tiny_root, tmp_path / "run", official_feats, epochs=1, cache_dir=str(cache))).run(progress=False)
+    resumed = Trainer(config(tiny_root, tmp_path / "run", official_feats, epochs=2, resume=True,
+                             cache_dir=str(cache)))
+    assert resumed.epoch == 1 and len(resumed.history) == 1
+    history = resumed.run(progress=False)
+    assert [h["epoch"] for h in history] == [1, 2]
+
+
+@pytest.mark.parametrize("stage", ["detector", "descriptor"])
+def test_feature_stages_take_a_step(tiny_root, tmp_path, official_feats, stage):
+    trainer = Trainer(config(tiny_root, tmp_path / stage, official_feats, stage=stage, epochs=1,
+                             max_pairs=1, batch_size=1, val_sequences=[]))
+    before = {k: v.clone() for k, v in trainer.model.state_dict().items()}
+    trainer.run(progress=False)
+    after = trainer.model.state_dict()
+    changed = {k.split(".")[1].rsplit("_", 1)[0] for k in before
+               if before[k].is_floating_point() and not before[k].equal(after[k])}
+    assert changed == {"detector" if stage == "detector" else "desc_extractor"}
+
+
+def test_torchrun_two_cpu_processes_on_gloo(tiny_root, tmp_path, official_feats):
+    torchrun = os.path.join(os.path.dirname(sys.executable), "torchrun")
+    out = tmp_path / "ddp"
+    cmd = [torchrun, "--nproc_per_node", "2", "--master_port", str(29500 + os.getpid() % 1000),
+           "-m", "hregnet_core.cli", "train", str(tiny_root), "--out", str(out),
+           "--train-sequences", "00", "--val-sequences", "00", "--init-features", str(official_feats),
+           "--epochs", "1", "--batch-size", "1", "--gap", "4", "--stride", "2", "--max-pairs", "2",
+           "--num-points", "4096", "--device", "cpu", "--no-progress"]
+    result = subprocess.run(cmd, capture_output=True, text=True, timeout=600,
+                            env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert (out / "best.safetensors").is_file()
+    assert result.stdout.count('"epoch": 1') == 1  # only rank 0 reports and saves
