@@ -2,12 +2,7 @@
 pose arithmetic in-process with a registrar that knows the truth."""
 from __future__ import annotations
 
-import math
-import os
-import shutil
 import subprocess
-import sys
-import threading
 import time
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -18,9 +13,13 @@ import yaml
 
 from hregnet_ros.config import NodeConfig, pose_matrix
 
+pytest.importorskip("rclpy")
+from hregnet_ros.node_client import (  # noqa: E402  (needs rclpy)
+    EXECUTABLE, NodeClient, pose_of, start_node, stamp_s, to_time)
+from hregnet_ros.pointcloud2 import xyz_to_cloud  # noqa: E402
+
 REPO = Path(__file__).resolve().parents[1]
 YAML = REPO / "config" / "registration_node.yaml"
-EXECUTABLE = Path(sys.executable).with_name("registration_node")
 DT_S = 0.1
 START_S = 1000  # stamps of the test drives start here
 
@@ -76,84 +75,13 @@ def scan_points(world: np.ndarray, sensor_pose: np.ndarray) -> np.ndarray:
     return local[np.linalg.norm(local, axis=1) < 60.0]
 
 
-def stamp(t_s: float):
-    from builtin_interfaces.msg import Time
-
-    return Time(sec=int(t_s), nanosec=int(round((t_s % 1) * 1e9)))
-
-
-def stamp_s(msg) -> float:
-    return msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
-
-
-def pose_of(msg) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
-
-    p, q = msg.pose.pose.position, msg.pose.pose.orientation
-    m = np.eye(4)
-    m[:3, :3] = Rotation.from_quat([q.x, q.y, q.z, q.w]).as_matrix()
-    m[:3, 3] = p.x, p.y, p.z
-    return m
-
-
-class Client:
-    """A test-side rclpy node: publishes clouds, records odom, transform and diagnostics."""
-
-    def __init__(self, namespace: str = ""):
-        import rclpy
-        from diagnostic_msgs.msg import DiagnosticArray
-        from geometry_msgs.msg import TransformStamped
-        from nav_msgs.msg import Odometry
-        from rclpy.executors import SingleThreadedExecutor
-        from sensor_msgs.msg import PointCloud2
-
-        self.node = rclpy.create_node("test_client" + namespace.replace("/", "_"))
-        self.odom, self.transforms, self.diagnostics = [], [], []
-        self.points_pub = self.node.create_publisher(PointCloud2, f"{namespace}/points", 50)
-        self.node.create_subscription(Odometry, f"{namespace}/odom", self.odom.append, 100)
-        self.node.create_subscription(TransformStamped, f"{namespace}/transform",
-                                      self.transforms.append, 100)
-        self.node.create_subscription(DiagnosticArray, "/diagnostics", self.diagnostics.append, 10)
-        self.executor = SingleThreadedExecutor()
-        self.executor.add_node(self.node)
-        threading.Thread(target=self.executor.spin, daemon=True).start()
-
-    def wait(self, predicate, timeout_s: float, what: str):
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            if predicate():
-                return
-            time.sleep(0.02)
-        raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
-
-    def publish(self, msg, wait_for_odom_s: float | None = 30.0):
-        """Publish a cloud; by default wait until the odometry with its stamp arrives."""
-        self.points_pub.publish(msg)
-        if wait_for_odom_s:
-            self.wait(lambda: self.odom and stamp_s(self.odom[-1]) == stamp_s(msg),
-                      wait_for_odom_s, f"odometry of the cloud stamped {stamp_s(msg)}")
-
-    def counts(self) -> dict[str, str]:
-        """The node's latest diagnostics values, after a fresh report."""
-        seen = len(self.diagnostics)
-        self.wait(lambda: len(self.diagnostics) > seen, 5.0, "a diagnostics report")
-        return {kv.key: kv.value for kv in self.diagnostics[-1].status[0].values}
-
-    def close(self):
-        self.executor.shutdown()
-        self.node.destroy_node()
-
-
 @pytest.fixture(scope="module")
 def rclpy_context():
-    rclpy = pytest.importorskip("rclpy")
+    import rclpy
+
     rclpy.init()
     yield
     rclpy.try_shutdown()
-
-
-def node_command(params_file: Path) -> list[str]:
-    return [str(EXECUTABLE), "--ros-args", "--params-file", str(params_file)]
 
 
 @pytest.fixture(scope="module")
@@ -167,13 +95,11 @@ def node(rclpy_context, fixture_checkpoint, tmp_path_factory):
     params_file = tmp_path_factory.mktemp("node") / "params.yaml"
     params_file.write_text(yaml.safe_dump(config))
     log = (params_file.parent / "node.log").open("w+")
-    env = dict(os.environ, PYTHONUNBUFFERED="1", ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
-    proc = subprocess.Popen(node_command(params_file), env=env, stdout=log,
-                            stderr=subprocess.STDOUT, text=True)
-    client = Client()
+    proc = start_node(["--params-file", str(params_file)], log)
+    client = NodeClient()
     try:
         client.wait(lambda: "ready:" in Path(log.name).read_text(), 60.0, "the start-up line")
-        client.wait(lambda: client.points_pub.get_subscription_count() > 0, 20.0, "discovery")
+        client.wait_for_node()
         client.world = world_points()
         client.log_path = Path(log.name)
         client.proc = proc
@@ -183,13 +109,12 @@ def node(rclpy_context, fixture_checkpoint, tmp_path_factory):
         proc.terminate()
         proc.wait(timeout=20)
         log.close()
+        log.close()
 
 
 def drive_cloud(client, k: int, t_s: float | None = None, frame_id: str = "velodyne"):
-    from hregnet_ros.pointcloud2 import xyz_to_cloud
-
     points = scan_points(client.world, true_pose(k))
-    return xyz_to_cloud(points, frame_id=frame_id, stamp=stamp(START_S + k * DT_S
+    return xyz_to_cloud(points, frame_id=frame_id, stamp=to_time(START_S + k * DT_S
                                                                 if t_s is None else t_s))
 
 
@@ -232,17 +157,15 @@ def _malformed_clouds(client, k: int):
     """(name, cloud) of every kind of bad input, arriving after good scan ``k``."""
     from sensor_msgs.msg import PointField
 
-    from hregnet_ros.pointcloud2 import xyz_to_cloud
-
     t_s = START_S + (k + 0.5) * DT_S
     no_x = drive_cloud(client, k, t_s)
     no_x.fields = [f for f in no_x.fields if f.name != "x"]
-    empty = xyz_to_cloud(np.zeros((0, 3)), frame_id="velodyne", stamp=stamp(t_s))
+    empty = xyz_to_cloud(np.zeros((0, 3)), frame_id="velodyne", stamp=to_time(t_s))
     few = xyz_to_cloud(np.random.default_rng(1).uniform(-10, 10, (40, 3)), frame_id="velodyne",
-                       stamp=stamp(t_s))
+                       stamp=to_time(t_s))
     short = drive_cloud(client, k, t_s)
     short.data = bytes(short.data)[: len(short.data) // 2]
-    nan = xyz_to_cloud(np.full((5000, 3), np.nan), frame_id="velodyne", stamp=stamp(t_s))
+    nan = xyz_to_cloud(np.full((5000, 3), np.nan), frame_id="velodyne", stamp=to_time(t_s))
     outside = drive_cloud(client, k, t_s)
     outside.fields = [PointField(name=f.name, offset=f.offset + 9, datatype=f.datatype, count=1)
                       for f in outside.fields]
@@ -255,7 +178,7 @@ def _malformed_clouds(client, k: int):
 def test_node_survives_every_malformed_cloud_and_processes_the_next_good_one(node):
     assert reset(node).success
     node.publish(drive_cloud(node, 0))
-    before = node.counts()
+    before = node.status_values()
     names = []
     for k in range(len(_malformed_clouds(node, 0))):
         name, bad = _malformed_clouds(node, k)[k]
@@ -264,7 +187,7 @@ def test_node_survives_every_malformed_cloud_and_processes_the_next_good_one(nod
         time.sleep(0.5)  # let the worker take it: a cloud still waiting would be dropped
         node.publish(drive_cloud(node, k + 1))  # processed despite the bad cloud before it
         assert node.proc.poll() is None, f"node died after a cloud with {name}"
-    after = node.counts()
+    after = node.status_values()
     assert int(after["bad_clouds"]) - int(before["bad_clouds"]) == len(names)
     assert int(after["resets"]) == int(before["resets"])  # none of these reset the state
     assert int(after["dropped"]) == int(before["dropped"])
@@ -277,12 +200,12 @@ def test_node_survives_every_malformed_cloud_and_processes_the_next_good_one(nod
 
 def test_stamp_going_backwards_resets_the_state_as_when_a_bag_loops(node):
     node.publish(drive_cloud(node, 50))
-    resets = int(node.counts()["resets"])
+    resets = int(node.status_values()["resets"])
     node.publish(drive_cloud(node, 3, t_s=START_S - 100.0))  # earlier stamp: processed anew
     np.testing.assert_allclose(pose_of(node.odom[-1]), pose_matrix(NODE_PARAMS["initial_pose"]),
                                atol=1e-6)
     assert node.odom[-1].twist.covariance[0] > 1e5  # no velocity known after a restart
-    assert int(node.counts()["resets"]) == resets + 1
+    assert int(node.status_values()["resets"]) == resets + 1
 
 
 def test_reset_service_starts_again_at_the_initial_pose(node):
@@ -300,14 +223,14 @@ def test_reset_service_starts_again_at_the_initial_pose(node):
 def test_burst_faster_than_processing_drops_stale_clouds_and_processes_the_newest(node):
     reset(node)
     node.publish(drive_cloud(node, 0))
-    before = node.counts()
+    before = node.status_values()
     clouds = [drive_cloud(node, k) for k in range(1, 41)]
     for cloud in clouds:
         node.publish(cloud, wait_for_odom_s=None)
         time.sleep(0.01)
     node.wait(lambda: stamp_s(node.odom[-1]) == stamp_s(clouds[-1]), 60.0,
               "odometry of the newest cloud of the burst")
-    after = node.counts()
+    after = node.status_values()
     received = int(after["received"]) - int(before["received"])
     processed = int(after["processed"]) - int(before["processed"])
     dropped = int(after["dropped"]) - int(before["dropped"])
@@ -387,7 +310,6 @@ def test_node_poses_are_of_the_base_frame_with_twist_and_inflated_fallback_covar
         rclpy_context):
     from rclpy.parameter import Parameter
 
-    from hregnet_ros.pointcloud2 import xyz_to_cloud
     from hregnet_ros.registration_node import RegistrationNode
 
     base_to_lidar = [1.0, 0.2, 1.8, 0.0, 0.05, 0.1]
@@ -397,13 +319,13 @@ def test_node_poses_are_of_the_base_frame_with_twist_and_inflated_fallback_covar
         parameter_overrides=[Parameter("base_to_lidar", value=base_to_lidar),
                              Parameter("frame_gap", value=2),
                              Parameter("fallback_covariance_scale", value=50.0)])
-    client = Client("/truth")
+    client = NodeClient("/truth")
     client.executor.add_node(node)
     try:
-        client.wait(lambda: client.points_pub.get_subscription_count() > 0, 10.0, "discovery")
+        client.wait_for_node(10.0)
         for k in range(8):
             cloud = xyz_to_cloud(np.full((10, 3), float(k)), frame_id="velodyne",
-                                 stamp=stamp(START_S + k * DT_S))
+                                 stamp=to_time(START_S + k * DT_S))
             client.publish(cloud)
         odom = client.odom
         for k, m in enumerate(odom):
@@ -428,22 +350,23 @@ TRAINED = sorted((REPO / "hregnet_core" / "weights").glob("*.safetensors"))
 
 @pytest.mark.skipif(not TRAINED, reason="no trained default weights in hregnet_core/weights yet")
 def test_node_odometry_follows_the_ground_truth_with_the_default_weights(rclpy_context, tmp_path):
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
-    proc = subprocess.Popen([str(EXECUTABLE), "--ros-args", "-p", "qos:=reliable",
-                             "-r", "__ns:=/accuracy"], env=env, stderr=subprocess.PIPE, text=True)
-    client = Client("/accuracy")
-    client.world = world_points()
+    simulator = pytest.importorskip("hregnet_core.simulator")
+    drive = simulator.Simulator(seed=7, frames=25)
+    log = (tmp_path / "node.log").open("w")
+    proc = start_node(["-p", "qos:=reliable", "-r", "__ns:=/accuracy"], log)
+    client = NodeClient("/accuracy")
     try:
-        client.wait(lambda: client.points_pub.get_subscription_count() > 0, 60.0, "the node")
-        n = 15
-        for k in range(n):
-            client.publish(drive_cloud(client, k), wait_for_odom_s=120.0)
-        start = pose_of(client.odom[0])
-        error_m = np.linalg.norm((np.linalg.inv(start) @ pose_of(client.odom[-1]))[:3, 3]
-                                 - (np.linalg.inv(true_pose(0)) @ true_pose(n - 1))[:3, 3])
-        distance_m = np.linalg.norm(true_pose(n - 1)[:3, 3] - true_pose(0)[:3, 3])
-        assert error_m < 0.1 * distance_m
+        client.wait_for_node()
+        for k, (points, _) in enumerate(drive.drive()):
+            client.publish(xyz_to_cloud(points, frame_id="velodyne", stamp=to_time(
+                START_S + drive.times[k])), wait_for_odom_s=120.0)
+        assert int(client.status_values()["fallbacks"]) <= 2
+        estimated = np.linalg.inv(pose_of(client.odom[0])) @ pose_of(client.odom[-1])
+        true = np.linalg.inv(drive.poses_lidar[0]) @ drive.poses_lidar[-1]
+        error_m = np.linalg.norm(estimated[:3, 3] - true[:3, 3])
+        assert error_m < 0.1 * np.linalg.norm(true[:3, 3])  # under 10 % of the distance driven
     finally:
         client.close()
         proc.terminate()
         proc.wait(timeout=20)
+        log.close()

@@ -1,0 +1,109 @@
+"""The other side of registration_node, for its benchmarks and tests: start it, publish
+clouds to it, record its odom, transform and diagnostics."""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import rclpy
+from builtin_interfaces.msg import Time
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import TransformStamped
+from nav_msgs.msg import Odometry
+from rclpy.executors import SingleThreadedExecutor
+from sensor_msgs.msg import PointCloud2
+
+EXECUTABLE = Path(sys.executable).with_name("registration_node")
+
+
+def to_time(t_s: float) -> Time:
+    sec = int(t_s // 1)
+    return Time(sec=sec, nanosec=min(int(round((t_s - sec) * 1e9)), 999_999_999))
+
+
+def stamp_s(msg) -> float:
+    return msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
+
+
+def pose_of(odom: Odometry) -> np.ndarray:
+    """nav_msgs/Odometry -> pose [4, 4]."""
+    from scipy.spatial.transform import Rotation
+
+    p, q = odom.pose.pose.position, odom.pose.pose.orientation
+    pose = np.eye(4)
+    pose[:3, :3] = Rotation.from_quat([q.x, q.y, q.z, q.w]).as_matrix()
+    pose[:3, 3] = p.x, p.y, p.z
+    return pose
+
+
+def start_node(ros_args: list[str], log, env: dict[str, str] | None = None) -> subprocess.Popen:
+    """The installed registration_node with ``--ros-args *ros_args``, output to ``log``."""
+    env = dict(os.environ if env is None else env, PYTHONUNBUFFERED="1",
+               ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
+    return subprocess.Popen([str(EXECUTABLE), "--ros-args", *ros_args], env=env, stdout=log,
+                            stderr=subprocess.STDOUT, text=True)
+
+
+def process_usage(pid: int) -> dict[str, float]:
+    """Resident memory (MB), threads and open file descriptors of a Linux process."""
+    with open(f"/proc/{pid}/statm") as statm:
+        rss_mb = int(statm.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 1e6
+    return {"rss_mb": rss_mb, "threads": len(os.listdir(f"/proc/{pid}/task")),
+            "fds": len(os.listdir(f"/proc/{pid}/fd"))}
+
+
+class NodeClient:
+    """An rclpy node, spun on its own thread, talking to registration_node in ``namespace``.
+
+    Call ``rclpy.init()`` first. ``odom``, ``transforms`` and ``diagnostics`` are the
+    messages received so far, oldest first.
+    """
+
+    def __init__(self, namespace: str = ""):
+        self.node = rclpy.create_node("node_client" + namespace.replace("/", "_"))
+        self.odom: list[Odometry] = []
+        self.transforms: list[TransformStamped] = []
+        self.diagnostics: list[DiagnosticArray] = []
+        self.points_pub = self.node.create_publisher(PointCloud2, f"{namespace}/points", 50)
+        self.node.create_subscription(Odometry, f"{namespace}/odom", self.odom.append, 100)
+        self.node.create_subscription(TransformStamped, f"{namespace}/transform",
+                                      self.transforms.append, 100)
+        self.node.create_subscription(DiagnosticArray, "/diagnostics", self.diagnostics.append, 10)
+        self.executor = SingleThreadedExecutor()
+        self.executor.add_node(self.node)
+        self._spinner = threading.Thread(target=self.executor.spin, daemon=True)
+        self._spinner.start()
+
+    @staticmethod
+    def wait(predicate, timeout_s: float, what: str) -> None:
+        deadline = time.monotonic() + timeout_s
+        while not predicate():
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"timed out after {timeout_s} s waiting for {what}")
+            time.sleep(0.005)
+
+    def wait_for_node(self, timeout_s: float = 60.0) -> None:
+        self.wait(lambda: self.points_pub.get_subscription_count() > 0, timeout_s,
+                  "registration_node to subscribe")
+
+    def publish(self, cloud: PointCloud2, wait_for_odom_s: float | None = 30.0) -> None:
+        """Publish a cloud; unless ``wait_for_odom_s`` is None, wait for its odometry."""
+        self.points_pub.publish(cloud)
+        if wait_for_odom_s:
+            self.wait(lambda: self.odom and stamp_s(self.odom[-1]) == stamp_s(cloud),
+                      wait_for_odom_s, f"odometry of the cloud stamped {stamp_s(cloud):.3f}")
+
+    def status_values(self, timeout_s: float = 5.0) -> dict[str, str]:
+        """The key/values of the node's next diagnostics report."""
+        seen = len(self.diagnostics)
+        self.wait(lambda: len(self.diagnostics) > seen, timeout_s, "a diagnostics report")
+        return {kv.key: kv.value for kv in self.diagnostics[-1].status[0].values}
+
+    def close(self) -> None:
+        self.executor.shutdown()
+        self.node.destroy_node()
