@@ -9,7 +9,8 @@ Layout (real KITTI and ``hregnet simulate`` alike)::
 
 Poses in the LiDAR frame are ``inv(Tr) @ P @ Tr``. A relative transform ``T_rel`` of a pair
 ``(i, j)`` maps points of scan i (source) into scan j (target): ``T_rel = inv(P_j) @ P_i``.
-Every missing or malformed file raises :class:`DataError` naming the file.
+Scans are read with :func:`hregnet_core.pointio.read_points`. Every missing or malformed
+file raises :class:`DataError` naming the file.
 """
 from __future__ import annotations
 
@@ -18,24 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from hregnet_core.errors import DataError
-
-
-def read_velodyne(path: str | Path) -> np.ndarray:
-    """One scan as float32 ``[N, 4]`` (x, y, z, reflectance) from a KITTI ``.bin`` file."""
-    path = Path(path)
-    try:
-        raw = np.fromfile(path, dtype="<f4")
-    except OSError as exc:
-        raise DataError(f"cannot read velodyne scan {path}: {exc.strerror or exc}") from None
-    if raw.size % 4:
-        raise DataError(f"velodyne scan {path} is truncated: {raw.size * 4} bytes "
-                        "is not a multiple of 16 (4 float32 per point)")
-    return raw.reshape(-1, 4).astype(np.float32, copy=False)
-
-
-def write_velodyne(path: str | Path, points: np.ndarray) -> None:
-    """Write ``[N, 4]`` points as KITTI's little-endian float32 ``.bin``."""
-    np.ascontiguousarray(points, dtype="<f4").reshape(-1, 4).tofile(path)
+from hregnet_core.pointio import read_points
 
 
 def _read_rows(path: Path, what: str) -> list[list[str]]:
@@ -230,7 +214,7 @@ class KittiSequence:
 
     def scan(self, index: int) -> np.ndarray:
         """Scan ``index`` as float32 ``[N, 4]`` in the LiDAR frame."""
-        return read_velodyne(self.scan_paths[index])
+        return read_points(self.scan_paths[index])
 
     @property
     def tr(self) -> np.ndarray:

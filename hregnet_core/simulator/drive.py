@@ -8,6 +8,7 @@ import numpy as np
 
 from hregnet_core import kitti
 from hregnet_core.errors import DataError
+from hregnet_core.pointio import write_points
 from hregnet_core.simulator.scanner import Scanner, ScannerConfig
 from hregnet_core.simulator.scenes import build_world
 from hregnet_core.simulator.trajectory import FRAME_PERIOD_S, procedural_trajectory
@@ -70,6 +71,8 @@ def simulate_drive(out_root: str | Path, sequence: str = "00", frames: int | Non
                    calib: str | Path | None = None, scanner: ScannerConfig = ScannerConfig()) -> Path:
     """Write a drive in KITTI's odometry layout under ``out_root``; returns the sequence folder.
 
+    An existing sequence of the same name is replaced.
+
     ``trajectory``: a KITTI poses file (camera-0 frame) to follow, else procedural driving.
     ``calib``: a KITTI ``calib.txt`` whose ``Tr`` and ``P0..P3`` to use, else KITTI-typical.
     ``frames=None`` takes every pose of ``trajectory``.
@@ -92,6 +95,8 @@ def simulate_drive(out_root: str | Path, sequence: str = "00", frames: int | Non
 
     folder = Path(out_root) / "sequences" / sequence
     (folder / "velodyne").mkdir(parents=True, exist_ok=True)
+    for stale in (folder / "velodyne").glob("*.bin"):  # a rerun replaces the sequence
+        stale.unlink()
     (Path(out_root) / "poses").mkdir(parents=True, exist_ok=True)
     kitti.write_calib(folder / "calib.txt", projections, tr)
     kitti.write_times(folder / "times.txt", sim.times)
@@ -102,5 +107,5 @@ def simulate_drive(out_root: str | Path, sequence: str = "00", frames: int | Non
         from tqdm import tqdm
         scans = tqdm(scans, total=len(sim), desc=f"simulating {sequence}", unit="scan")
     for index, (points, _) in enumerate(scans):
-        kitti.write_velodyne(folder / "velodyne" / f"{index:06d}.bin", points)
+        write_points(folder / "velodyne" / f"{index:06d}.bin", points)
     return folder

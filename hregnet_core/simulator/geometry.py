@@ -87,8 +87,8 @@ class HeightField:
     def _cells(self, xy):
         f = ((xy - self.origin_xy) / self.cell_m).astype(np.float32)
         f = np.minimum(np.maximum(f, 0), self._last_cell)
-        i = f.astype(np.int64)
-        return i, f - i
+        corner = np.floor(f)
+        return corner.astype(np.int64), f - corner
 
     def height(self, xy):
         """Bilinear height at ``xy [K, 2]``: ``[K]``."""
@@ -104,26 +104,38 @@ class HeightField:
     def intersect(self, origin, dirs, max_range_m, iterations=6, tolerance_m=0.005):
         """Rays that meet the ground: ``(ray [K], t [K], cos [K], material [K])``.
 
-        Fixed-point iteration on ``t = (h(o + t d) - o_z) / d_z`` from the plane at the
-        sensor's ground height; rays stop iterating once their height changes < tolerance.
+        Secant iterations on ``f(t) = o_z + t d_z - h(o + t d)``, starting from the plane at
+        the sensor's ground height; a ray is done once ``|f| < tolerance_m`` (rays that do
+        not converge, grazing far-away relief, are dropped).
         """
         origin = np.asarray(origin, np.float32)
         h0 = self.height(origin[None, :2])[0]
         ray = np.nonzero(dirs[:, 2] < -1e-3)[0]
-        t = (h0 - origin[2]) / dirs[ray, 2]
-        keep = t < 2 * max_range_m
-        ray, t = ray[keep], t[keep]
+        t_prev = (h0 - origin[2]) / dirs[ray, 2]
+        keep = t_prev < 2 * max_range_m
+        ray, t_prev = ray[keep], t_prev[keep]
+        d = dirs[ray]
+
+        def residual(t, d):
+            return origin[2] + t * d[:, 2] - self.height(origin[:2] + t[:, None] * d[:, :2])
+
+        f_prev = residual(t_prev, d)
+        t = t_prev - f_prev / d[:, 2]
         active = np.arange(len(ray))
+        t_final = np.full(len(ray), np.nan, np.float32)
         for _ in range(iterations):
-            d = dirs[ray[active]]
-            t_new = (self.height(origin[:2] + t[active, None] * d[:, :2]) - origin[2]) / d[:, 2]
-            moving = np.abs((t_new - t[active]) * d[:, 2]) > tolerance_m
-            t[active] = np.minimum(t_new, 2 * max_range_m)
-            active = active[moving]
-        converged = np.ones(len(ray), bool)
-        converged[active] = False
-        keep = converged & (t > 0) & (t < max_range_m)
-        ray, t = ray[keep], t[keep]
+            f = residual(t, d)
+            done = np.abs(f) < tolerance_m
+            t_final[active[done]] = t[done]
+            todo = ~done
+            active, t, f, t_prev, f_prev, d = active[todo], t[todo], f[todo], t_prev[todo], f_prev[todo], d[todo]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                slope = (f - f_prev) / (t - t_prev)
+            slope = np.where(np.abs(slope) > 1e-6, slope, d[:, 2])
+            t_prev, f_prev = t, f
+            t = np.clip(t - f / slope, 0.0, 2 * max_range_m)
+        keep = (t_final > 0) & (t_final < max_range_m)
+        ray, t = ray[keep], t_final[keep]
         d = dirs[ray]
         i, _ = self._cells(origin[:2] + t[:, None] * d[:, :2])
         slope = self.slopes[i[:, 1], i[:, 0]]

@@ -48,6 +48,7 @@ class Scanner:
         self.unblocked = np.nonzero(~self._hits_ego_roof(self.directions))[0]
         self.compact_index = np.full(len(self.directions), -1)  # grid ray -> cast ray, -1 if hidden
         self.compact_index[self.unblocked] = np.arange(len(self.unblocked))
+        self.cast_directions = self.directions[self.unblocked]
 
     def _hits_ego_roof(self, dirs: np.ndarray) -> np.ndarray:
         """Rays ``[R, 3]`` (sensor frame) stopped by the roof of the car carrying the sensor."""
@@ -128,7 +129,9 @@ class Scanner:
         """One revolution from sensor ``pose [4, 4]`` (world frame): float32 ``[N, 4]`` x y z r."""
         cfg = self.config
         rotation, origin = pose[:3, :3], pose[:3, 3].astype(np.float64)
-        dirs = self.directions[self.unblocked] @ rotation.T.astype(np.float32)
+        r = rotation.astype(np.float32)
+        d = self.cast_directions  # rotated column by column: no BLAS threads for a 3x3 product
+        dirs = d[:, 0:1] * r[:, 0] + d[:, 1:2] * r[:, 1] + d[:, 2:3] * r[:, 2]
         t, cos, material = self._cast(world, rotation, origin, dirs, rng)
         hit = np.nonzero(t < cfg.max_range_m)[0]
         ray = self.unblocked[hit]
@@ -138,8 +141,8 @@ class Scanner:
         measured = t + cfg.range_noise_m * rng.standard_normal(n, f32)
         measured += JITTER_M[material] * (2 * rng.random(n, f32) - 1)
         # Weak returns are lost: grazing incidence, far range, dark surfaces.
-        energy = ALBEDO[material] * (0.2 + 0.8 * cos) / (1 + (t / 70.0) ** 2)
-        lost = rng.random(n, f32) < cfg.dropout + 0.6 * np.clip(0.08 - energy, 0, None) / 0.08
+        energy = ALBEDO[material] * (0.15 + 0.85 * cos) / (1 + (t / 45.0) ** 2)
+        lost = rng.random(n, f32) < cfg.dropout + np.clip(0.1 - energy, 0, None) / 0.1
         reflectance = ALBEDO[material] * (0.35 + 0.65 * cos) * (1 + 0.12 * rng.standard_normal(n, f32))
         reflectance[rng.random(n, f32) < DARK[material]] = 0.0
         keep = ~lost & (measured > cfg.min_range_m) & (measured < cfg.max_range_m)
