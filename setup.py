@@ -30,6 +30,7 @@ setup(
         "hregnet.commands": [
             "kitti2bag = hregnet_ros.kitti2bag",
             "replay = hregnet_ros.replay",
+            "bench-node = hregnet_ros.bench_node",
         ],
     },
 )

@@ -54,28 +54,31 @@ def decode_xyz(fields: Sequence[Field], data: bytes | memoryview, *, width: int,
         raise ValueError(f"PointCloud2 data has {buffer.size} bytes, fewer than "
                          f"row_step * height = {row_step * height}")
     byte_order = ">" if is_bigendian else "<"
+    points = np.empty((width * height, 3), dtype=np.float32)
     # float64 beyond float32's range becomes inf here and is dropped below as non-finite
     with np.errstate(over="ignore"):
-        points = np.stack([_field_column(fields, name, buffer, byte_order, width=width,
-                                         height=height, point_step=point_step,
-                                         row_step=row_step) for name in XYZ], axis=1)
-    points = points[np.isfinite(points).all(axis=1)]
-    if len(points) == 0:
-        raise ValueError(f"PointCloud2 has no finite point among its {width * height}")
+        for axis, name in enumerate(XYZ):
+            points[:, axis] = _field_view(fields, name, buffer, byte_order, width=width,
+                                          height=height, point_step=point_step,
+                                          row_step=row_step).reshape(-1)
+    if not np.isfinite(points).all():  # per-column masks: much faster than per-row reductions
+        points = points[np.isfinite(points[:, 0]) & np.isfinite(points[:, 1])
+                        & np.isfinite(points[:, 2])]
+        if len(points) == 0:
+            raise ValueError(f"PointCloud2 has no finite point among its {width * height}")
     return points
 
 
-def _field_column(fields: Sequence[Field], name: str, buffer: np.ndarray, byte_order: str, *,
-                  width: int, height: int, point_step: int, row_step: int) -> np.ndarray:
-    """Field ``name`` of every point, rows first, as float32: -> [height * width]."""
+def _field_view(fields: Sequence[Field], name: str, buffer: np.ndarray, byte_order: str, *,
+                width: int, height: int, point_step: int, row_step: int) -> np.ndarray:
+    """Field ``name`` of every point, in place in the buffer: -> [height, width]."""
     field = _find_field(fields, name)
     dtype = np.dtype(DATATYPES[field.datatype]).newbyteorder(byte_order)
     if field.offset < 0 or field.offset + dtype.itemsize > point_step:
         raise ValueError(f"PointCloud2 field '{name}' (offset {field.offset}, "
                          f"{dtype.itemsize} bytes) lies outside point_step {point_step}")
-    view = np.ndarray((height, width), dtype=dtype, buffer=buffer, offset=field.offset,
+    return np.ndarray((height, width), dtype=dtype, buffer=buffer, offset=field.offset,
                       strides=(row_step, point_step))
-    return view.astype(np.float32).reshape(-1)
 
 
 def _find_field(fields: Sequence[Field], name: str) -> Field:
