@@ -31,7 +31,8 @@ def rte_rre(estimated: np.ndarray, ground_truth: np.ndarray) -> tuple[np.ndarray
 
 
 def registration_summary(rte_m: np.ndarray, rre_deg: np.ndarray) -> dict:
-    """Recall and mean/std of RTE and RRE over successful pairs (the paper's table)."""
+    """Recall and mean/std of RTE and RRE over successful pairs (the paper's table), and the
+    medians over all pairs."""
     rte_m, rre_deg = np.asarray(rte_m, float), np.asarray(rre_deg, float)
     ok = (rte_m < SUCCESS_RTE_M) & (rre_deg < SUCCESS_RRE_DEG)
 
@@ -40,6 +41,8 @@ def registration_summary(rte_m: np.ndarray, rre_deg: np.ndarray) -> dict:
 
     return {"pairs": int(len(ok)), "successful": int(ok.sum()),
             "recall": float(ok.mean()) if len(ok) else None,
+            "rte_median_all_m": float(np.median(rte_m)) if len(ok) else None,
+            "rre_median_all_deg": float(np.median(rre_deg)) if len(ok) else None,
             "rte_mean_m": stat(rte_m, np.mean), "rte_std_m": stat(rte_m, np.std),
             "rre_mean_deg": stat(rre_deg, np.mean), "rre_std_deg": stat(rre_deg, np.std)}
 
@@ -106,14 +109,16 @@ def ate_errors_m(gt: np.ndarray, est: np.ndarray) -> np.ndarray:
 
 
 def rpe(gt: np.ndarray, est: np.ndarray, gap: int = 10) -> dict:
-    """Relative pose error at a frame gap: translation RMSE (m), rotation mean (deg)."""
+    """Relative pose error at a frame gap (error ``inv(dEst) dGt`` of each gap-frame motion):
+    translation RMSE (m) and mean rotation angle (deg)."""
     if len(gt) <= gap:
         return {"rpe_gap_frames": gap, "rpe_trans_rmse_m": None, "rpe_rot_mean_deg": None}
     delta_gt = np.linalg.inv(gt[:-gap]) @ gt[gap:]
     delta_est = np.linalg.inv(est[:-gap]) @ est[gap:]
-    rte_m, rre_deg = rte_rre(delta_est, delta_gt)
-    return {"rpe_gap_frames": gap, "rpe_trans_rmse_m": float(np.sqrt(np.mean(rte_m ** 2))),
-            "rpe_rot_mean_deg": float(rre_deg.mean())}
+    error = np.linalg.inv(delta_est) @ delta_gt
+    trans_m = np.linalg.norm(error[:, :3, 3], axis=1)
+    return {"rpe_gap_frames": gap, "rpe_trans_rmse_m": float(np.sqrt(np.mean(trans_m ** 2))),
+            "rpe_rot_mean_deg": float(rotation_angle_deg(error[:, :3, :3]).mean())}
 
 
 def odometry_summary(gt: np.ndarray, est: np.ndarray, gap: int = 10) -> dict:

@@ -1,0 +1,71 @@
+"""Figures for ``hregnet evaluate`` and ``hregnet benchmark`` (matplotlib, Agg backend)."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def ground_plane_axes(positions: np.ndarray) -> tuple[int, int]:
+    """The two axes of ``[F, 3]`` positions with the widest spread: the view from above.
+
+    x-y for LiDAR-frame trajectories, x-z for KITTI's camera frame (y points down).
+    """
+    spread = np.ptp(positions, axis=0)
+    first, second = sorted(np.argsort(spread)[1:])
+    return int(first), int(second)
+
+
+def plot_trajectories(path: str | Path, gt: np.ndarray, est: np.ndarray,
+                      position_error_m: np.ndarray, distance_m: np.ndarray, title: str = "") -> None:
+    """Ground truth and estimate ``[F, 4, 4]`` from above, and position error vs distance."""
+    plt = _pyplot()
+    a, b = ground_plane_axes(gt[:, :3, 3])
+    names = "xyz"
+    fig, (top, err) = plt.subplots(1, 2, figsize=(12, 5.5))
+    top.plot(gt[:, a, 3], gt[:, b, 3], "k-", label="ground truth")
+    top.plot(est[:, a, 3], est[:, b, 3], "r-", label="estimate")
+    top.plot(gt[0, a, 3], gt[0, b, 3], "ko", label="start")
+    top.set_xlabel(f"{names[a]} (m)")
+    top.set_ylabel(f"{names[b]} (m)")
+    top.set_aspect("equal", adjustable="datalim")
+    top.legend()
+    top.set_title("trajectories from above")
+    err.plot(distance_m, position_error_m, "r-")
+    err.set_xlabel("distance travelled (m)")
+    err.set_ylabel("position error after SE(3) alignment (m)")
+    err.set_title("error vs distance")
+    err.grid(True, alpha=0.3)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def plot_recall_curves(path: str | Path, rte_thresholds_m, rte_recall, rre_thresholds_deg,
+                       rre_recall, title: str = "") -> None:
+    """Registration recall against RTE and RRE thresholds (each ``[T]``, recall in [0, 1])."""
+    plt = _pyplot()
+    fig, (left, right) = plt.subplots(1, 2, figsize=(11, 4.5))
+    for axis, thresholds, recall, label in ((left, rte_thresholds_m, rte_recall, "RTE threshold (m)"),
+                                            (right, rre_thresholds_deg, rre_recall, "RRE threshold (deg)")):
+        axis.plot(thresholds, 100 * np.asarray(recall), "b-")
+        axis.set_xlabel(label)
+        axis.set_ylabel("pairs below threshold (%)")
+        axis.set_ylim(0, 101)
+        axis.grid(True, alpha=0.3)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
