@@ -1,0 +1,168 @@
+"""The ROS 2 side of ``hregnet replay``: the node under test and the player that feeds it.
+
+:class:`NodeProcess` starts ``registration_node`` as a subprocess (argument list, no shell;
+discovery kept on loopback unless the user chose otherwise). :class:`Player` publishes
+``/clock`` and serialized clouds straight from the bag and records the node's odometry,
+keyed by stamp, with the wall time it arrived.
+"""
+from __future__ import annotations
+
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from hregnet_core.errors import HRegNetError
+
+PARAM_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_.]*$")
+
+
+def ros_environment() -> dict[str, str]:
+    """This process's environment with DDS discovery on loopback unless the user set it."""
+    env = dict(os.environ)
+    env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    env["PYTHONUNBUFFERED"] = "1"
+    return env
+
+
+def find_node_executable() -> str:
+    """``registration_node`` next to this Python (its venv or install) or on PATH."""
+    beside = Path(sys.executable).parent / "registration_node"
+    found = str(beside) if beside.is_file() else shutil.which("registration_node")
+    if not found:
+        raise HRegNetError("registration_node not found next to this Python or on PATH; "
+                           "install the package (pip install -e . or colcon build)")
+    return found
+
+
+def node_arguments(cloud_topic: str, odom_topic: str, params: list[str]) -> list[str]:
+    """``--ros-args`` for bag playback: sim time, reliable QoS, the user's ``NAME=VALUE``."""
+    args = ["--ros-args", "-p", "use_sim_time:=true", "-p", "qos:=reliable"]
+    for param in params:
+        name, sep, value = param.partition("=")
+        if not sep or not PARAM_NAME.match(name):
+            raise HRegNetError(f"--param {param!r} is not NAME=VALUE with a ROS parameter name")
+        args += ["-p", f"{name}:={value}"]
+    return args + ["-r", f"points:={cloud_topic}", "-r", f"odom:={odom_topic}"]
+
+
+class NodeProcess:
+    """``registration_node`` running as a subprocess, its output in ``log_path``."""
+
+    def __init__(self, arguments: list[str], log_path: Path):
+        self.log_path = log_path
+        self._log = open(log_path, "wb")
+        self.process = subprocess.Popen([find_node_executable(), *arguments], env=ros_environment(),
+                                        stdout=self._log, stderr=subprocess.STDOUT)
+
+    def alive(self) -> bool:
+        return self.process.poll() is None
+
+    def exit_message(self) -> str:
+        """One line: the exit code and the node's last log line."""
+        self._log.flush()
+        lines = [ln for ln in self.log_path.read_text(errors="replace").splitlines() if ln.strip()]
+        last = lines[-1].strip() if lines else "no output"
+        return f"registration_node exited with code {self.process.returncode}: {last}"
+
+    def stop(self) -> None:
+        """SIGINT (a clean ROS shutdown), then SIGTERM and SIGKILL if it does not exit."""
+        for sig, wait_s in ((signal.SIGINT, 10), (signal.SIGTERM, 5), (signal.SIGKILL, 5)):
+            if not self.alive():
+                break
+            self.process.send_signal(sig)
+            try:
+                self.process.wait(wait_s)
+            except subprocess.TimeoutExpired:
+                continue
+        self._log.close()
+
+
+@dataclass(frozen=True)
+class Received:
+    """One odometry message of the node: when it arrived and its serialized bytes."""
+
+    wall_s: float
+    raw: bytes
+
+
+class Player:
+    """An rclpy node publishing ``/clock`` and clouds, subscribed to the odometry topic."""
+
+    def __init__(self, cloud_topic: str, odom_topic: str):
+        for key, value in ros_environment().items():
+            os.environ.setdefault(key, value)
+        import rclpy
+        from nav_msgs.msg import Odometry
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.qos import QoSProfile, ReliabilityPolicy
+        from rosgraph_msgs.msg import Clock
+        from sensor_msgs.msg import PointCloud2
+
+        from hregnet_ros import bag_messages as msgs
+
+        self._store, self._odom_type = msgs.typestore(), msgs.ODOMETRY_TYPE
+        self._clock_type = Clock
+        self.received: dict[int, Received] = {}
+        self._arrived = threading.Condition()
+        self._context = rclpy.Context()
+        rclpy.init(context=self._context)
+        self.node = rclpy.create_node("hregnet_replay", context=self._context)
+        reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+        self._clock = self.node.create_publisher(Clock, "/clock", reliable)
+        self._clouds = self.node.create_publisher(PointCloud2, cloud_topic, reliable)
+        self._odom = self.node.create_subscription(
+            Odometry, odom_topic, self._on_odometry, QoSProfile(depth=1000), raw=True)
+        self._executor = SingleThreadedExecutor(context=self._context)
+        self._executor.add_node(self.node)
+        self._spin = threading.Thread(target=self._executor.spin, daemon=True)
+        self._spin.start()
+
+    def _on_odometry(self, raw: bytes) -> None:
+        from hregnet_ros.bag_messages import stamp_ns
+
+        odom = self._store.deserialize_cdr(raw, self._odom_type)
+        with self._arrived:
+            self.received[stamp_ns(odom.header)] = Received(time.monotonic(), bytes(raw))
+            self._arrived.notify_all()
+
+    def wait_for_node(self, timeout_s: float, node: NodeProcess | None) -> None:
+        """Until the node subscribes to the clouds and publishes odometry, or raise."""
+        deadline = time.monotonic() + timeout_s
+        while (self._clouds.get_subscription_count() == 0
+               or self._odom.get_publisher_count() == 0):
+            if node is not None and not node.alive():
+                raise HRegNetError(node.exit_message())
+            if time.monotonic() > deadline:
+                raise HRegNetError(f"no registration_node answered on {self._clouds.topic_name} "
+                                   f"and {self._odom.topic_name} within {timeout_s:.0f} s")
+            time.sleep(0.1)
+
+    def publish(self, stamp: int, raw_cloud: bytes) -> float:
+        """Advance ``/clock`` to ``stamp`` (ns), publish the cloud; -> wall time (s) sent."""
+        from builtin_interfaces.msg import Time
+
+        self._clock.publish(self._clock_type(clock=Time(sec=stamp // 10**9,
+                                                        nanosec=stamp % 10**9)))
+        self._clouds.publish(raw_cloud)
+        return time.monotonic()
+
+    def wait_for(self, stamp: int, timeout_s: float) -> Received | None:
+        """The odometry stamped ``stamp``, waiting up to ``timeout_s``; None if it never came."""
+        with self._arrived:
+            self._arrived.wait_for(lambda: stamp in self.received, timeout_s)
+            return self.received.get(stamp)
+
+    def close(self) -> None:
+        import rclpy
+
+        self._executor.shutdown()
+        self.node.destroy_node()
+        rclpy.shutdown(context=self._context)
+        self._spin.join(timeout=5)

@@ -1,0 +1,191 @@
+"""The results of one replay: trajectory files, an MCAP for Foxglove, metrics and plots.
+
+Every file is written under a temporary name and renamed when complete; ``summary.json``
+comes last and says whether the replay was ``complete`` (and if not, the ``error``).
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from hregnet_ros.atomic import atomic_output
+
+DEFAULT_FRAME_GAP = 10
+
+
+@dataclass
+class Replayed:
+    """What a replay did: ``sent`` = ``[(stamp ns, wall s)]``, ``received`` = stamp -> Received.
+
+    ``ground_truth`` maps stamp ns (from the bag) or, with ``ground_truth_by_frame``, the
+    frame index (from a poses file) to a pose [4, 4].
+    """
+
+    bag: str
+    topic: str
+    rate: float | None
+    params: list[str]
+    ground_truth: dict
+    ground_truth_by_frame: bool
+    ground_truth_source: str | None
+    sent: list = field(default_factory=list)
+    received: dict = field(default_factory=dict)
+    error: str | None = None
+
+    @property
+    def frame_gap(self) -> int:
+        for param in self.params:
+            name, _, value = param.partition("=")
+            if name == "frame_gap" and value.strip().isdigit():
+                return int(value)
+        return DEFAULT_FRAME_GAP
+
+
+def ground_truth_from_file(poses: Path, calib: Path | None) -> dict[int, np.ndarray]:
+    """``{frame index: pose [4, 4]}`` from a KITTI/TUM poses file (camera-0 if ``calib``)."""
+    from hregnet_core.kitti import camera_to_lidar, load_poses, read_calib
+
+    trajectory, _ = load_poses(poses)
+    if calib is not None:
+        trajectory = camera_to_lidar(trajectory, read_calib(calib)["Tr"])
+    return dict(enumerate(trajectory))
+
+
+def write_results(out: Path, played: Replayed) -> dict:
+    """Write every output of ``played`` into ``out``; -> the summary (also summary.json)."""
+    from hregnet_core.kitti import save_poses_kitti, save_poses_tum
+    from hregnet_core.metrics import odometry_summary
+    from hregnet_ros import bag_messages as msgs
+
+    store = msgs.typestore()
+    done = [(i, stamp, sent, played.received[stamp])
+            for i, (stamp, sent) in enumerate(played.sent) if stamp in played.received]
+    odometry = [store.deserialize_cdr(r.raw, msgs.ODOMETRY_TYPE) for *_, r in done]
+    estimate = np.array([msgs.odometry_pose(o) for o in odometry]).reshape(-1, 4, 4)
+    stamps = np.array([stamp for _, stamp, _, _ in done], dtype=np.int64)
+    latency_ms = np.array([(r.wall_s - sent) * 1e3 for _, _, sent, r in done])
+
+    with atomic_output(out / "trajectory.kitti.txt") as path:
+        save_poses_kitti(path, estimate)
+    with atomic_output(out / "trajectory.tum.txt") as path:
+        save_poses_tum(path, estimate, stamps * 1e-9)
+    truth = _matched_ground_truth(played, done, estimate)
+    _write_mcap(out / "odometry.mcap", done, truth, odometry)
+
+    summary = {
+        "bag": played.bag, "topic": played.topic,
+        "mode": "lockstep" if played.rate is None else "rate", "rate": played.rate,
+        "params": played.params,
+        "frames": len(played.sent), "published": len(done),
+        "dropped": len(played.sent) - len(done),
+        "latency_ms": _percentiles(latency_ms),
+        "ground_truth": played.ground_truth_source,
+        "evaluated_frames": 0,
+    }
+    evaluated = [k for k, pose in enumerate(truth) if pose is not None]
+    if len(evaluated) >= 2:
+        gt = np.stack([truth[k] for k in evaluated])
+        metrics = odometry_summary(gt, estimate[evaluated], played.frame_gap)
+        metrics.pop("frames")
+        summary.update(metrics, evaluated_frames=len(evaluated))
+        _write_plots(out, gt, estimate[evaluated])
+    summary.update(complete=played.error is None, error=played.error)
+    with atomic_output(out / "summary.json") as path:
+        path.write_text(json.dumps(summary, indent=2) + "\n")
+    return summary
+
+
+def _matched_ground_truth(played: Replayed, done: list, estimate: np.ndarray) -> list:
+    """The ground-truth pose [4, 4] of each scan with odometry (None where there is none).
+
+    Re-anchored so that the first scan with both starts where the estimate starts: drift,
+    ATE and RPE do not change, and plots and the MCAP show both in the odometry frame.
+    """
+    truth = [played.ground_truth.get(i if played.ground_truth_by_frame else stamp)
+             for i, stamp, _, _ in done]
+    first = next((k for k, pose in enumerate(truth) if pose is not None), None)
+    if first is None:
+        return truth
+    anchor = estimate[first] @ np.linalg.inv(truth[first])
+    return [None if pose is None else anchor @ pose for pose in truth]
+
+
+def _percentiles(latency_ms: np.ndarray) -> dict:
+    if not len(latency_ms):
+        return {"p50": None, "p95": None, "max": None}
+    return {"p50": float(np.percentile(latency_ms, 50)),
+            "p95": float(np.percentile(latency_ms, 95)), "max": float(latency_ms.max())}
+
+
+def _write_mcap(path: Path, done: list, truth: list, odometry: list) -> None:
+    """The node's odometry (as received) and the ground truth in its frame: one MCAP file."""
+    from rosbags.rosbag2 import StoragePlugin, Writer
+
+    from hregnet_ros import bag_messages as msgs
+    from hregnet_ros.kitti2bag import GROUND_TRUTH_TOPIC, LIDAR_FRAME
+
+    store = msgs.typestore()
+    with atomic_output(path) as staged:
+        bag = staged.with_suffix("")
+        with Writer(bag, version=Writer.VERSION_LATEST,
+                    storage_plugin=StoragePlugin.MCAP) as writer:
+            estimate = writer.add_connection("/odom", msgs.ODOMETRY_TYPE, typestore=store)
+            reference = writer.add_connection(GROUND_TRUTH_TOPIC, msgs.ODOMETRY_TYPE,
+                                              typestore=store)
+            for (_, stamp, _, received), pose, odom in zip(done, truth, odometry):
+                writer.write(estimate, stamp, received.raw)
+                if pose is not None:
+                    gt = msgs.odometry(pose, stamp, odom.header.frame_id, LIDAR_FRAME)
+                    writer.write(reference, stamp, store.serialize_cdr(gt, msgs.ODOMETRY_TYPE))
+        (bag / f"{bag.name}.mcap").rename(staged)
+
+
+def _write_plots(out: Path, gt: np.ndarray, estimate: np.ndarray) -> None:
+    """``trajectory.png`` (from above) and ``errors.png`` (error against distance travelled)."""
+    from hregnet_core import metrics, plots
+
+    with atomic_output(out / "trajectory.png") as path:
+        plots.plot_trajectories(path, gt, estimate, metrics.ate_errors_m(gt, estimate),
+                                metrics.trajectory_distances_m(gt), title="hregnet replay")
+    with atomic_output(out / "errors.png") as path:
+        _plot_errors_vs_distance(path, gt, estimate)
+
+
+def _plot_errors_vs_distance(path: Path, gt: np.ndarray, estimate: np.ndarray) -> None:
+    """The KITTI devkit's figure: drift (%, deg/100 m) against segment length (m).
+
+    A drive shorter than the first segment (100 m) shows the aligned position error against
+    distance travelled instead.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from hregnet_core import metrics
+
+    segments = np.array(metrics.kitti_segment_errors(gt, estimate)).reshape(-1, 4)
+    fig, axes = plt.subplots(1, 2 if len(segments) else 1, figsize=(11, 4.5), squeeze=False)
+    if len(segments):
+        lengths = np.unique(segments[:, 1])
+        t_err = [100 * segments[segments[:, 1] == n, 2].mean() for n in lengths]
+        r_err = [100 * np.degrees(segments[segments[:, 1] == n, 3].mean()) for n in lengths]
+        for axis, values, label in ((axes[0, 0], t_err, "translation error (%)"),
+                                    (axes[0, 1], r_err, "rotation error (deg/100 m)")):
+            axis.plot(lengths, values, "ro-")
+            axis.set_xlabel("path length (m)")
+            axis.set_ylabel(label)
+            axis.grid(True, alpha=0.3)
+    else:
+        axis = axes[0, 0]
+        axis.plot(metrics.trajectory_distances_m(gt), metrics.ate_errors_m(gt, estimate), "r-")
+        axis.set_xlabel("distance travelled (m)")
+        axis.set_ylabel("position error after SE(3) alignment (m)")
+        axis.set_title("drive shorter than 100 m: no KITTI segments")
+        axis.grid(True, alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)

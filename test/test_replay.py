@@ -1,0 +1,156 @@
+"""``hregnet replay``: a short drive through the real ``registration_node`` over loopback DDS.
+
+The fixture weights have random matching heads, so these tests check the replay's
+bookkeeping and outputs, not accuracy. Each replay runs ``hregnet`` as a subprocess.
+"""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from rosbags.rosbag2 import Reader
+
+from hregnet_core.simulator import ScannerConfig, simulate_drive
+from hregnet_ros import bag_messages as msgs
+from hregnet_ros.kitti2bag import convert
+
+FRAMES = 14
+FRAME_GAP = 5
+OUTPUTS = ("odometry.mcap", "trajectory.kitti.txt", "trajectory.tum.txt", "summary.json",
+           "trajectory.png", "errors.png")
+# Few points per scan keep one registration of the fixture network well under a second.
+FAST_NODE = ["--param", "num_points=1024", "--param", "device=cpu",
+             "--param", f"frame_gap={FRAME_GAP}"]
+
+
+@pytest.fixture(scope="module")
+def bag(tmp_path_factory) -> Path:
+    """A short simulated urban drive with sparse scans (300 azimuth steps), as a bag."""
+    root = tmp_path_factory.mktemp("drive")
+    simulate_drive(root / "kitti", "00", frames=FRAMES, seed=3, progress=False,
+                   scanner=ScannerConfig(azimuth_steps=300))
+    return convert(root / "kitti", "00", root / "bag", progress=False)
+
+
+def _replay(bag: Path, out: Path, env: dict, checkpoint: Path, *extra: str):
+    assert env["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "LOCALHOST"
+    command = [sys.executable, "-m", "hregnet_core.cli", "replay", str(bag), "--out", str(out),
+               "--param", f"weights={checkpoint}", *FAST_NODE, "--timeout", "60", *extra]
+    return subprocess.run(command, env=env, capture_output=True, text=True, timeout=240)
+
+
+def _bag_stamps(bag: Path) -> list[int]:
+    with Reader(bag) as reader:
+        clouds = [c for c in reader.connections if c.topic == "/kitti/velodyne_points"]
+        return [t for _, t, _ in reader.messages(connections=clouds)]
+
+
+def _check_consistent(out: Path, bag_stamps: list[int]) -> dict:
+    """The summary agrees with itself and with the trajectory files and the MCAP."""
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["frames"] == summary["published"] + summary["dropped"]
+    kitti_rows = np.loadtxt(out / "trajectory.kitti.txt", ndmin=2)
+    tum_rows = np.loadtxt(out / "trajectory.tum.txt", ndmin=2)
+    assert kitti_rows.shape == (summary["published"], 12)
+    assert tum_rows.shape == (summary["published"], 8)
+    assert set(np.round(tum_rows[:, 0] * 1e9).astype(np.int64)) <= set(bag_stamps)
+    np.testing.assert_allclose(kitti_rows[:, [3, 7, 11]], tum_rows[:, 1:4], atol=1e-6)
+    store = msgs.typestore()
+    with Reader(out / "odometry.mcap") as reader:
+        topics = {}
+        for connection, _, raw in reader.messages():
+            topics.setdefault(connection.topic, []).append(
+                store.deserialize_cdr(raw, connection.msgtype))
+    assert len(topics["/odom"]) == summary["published"]
+    np.testing.assert_allclose([msgs.odometry_pose(o)[:3, 3] for o in topics["/odom"]],
+                               kitti_rows[:, [3, 7, 11]], atol=1e-6)
+    assert len(topics["/kitti/ground_truth"]) == summary["evaluated_frames"]
+    if summary["published"]:
+        latency = summary["latency_ms"]
+        assert 0 < latency["p50"] <= latency["p95"] <= latency["max"]
+    return summary
+
+
+def test_lockstep_replay_writes_every_output_consistently(bag, tmp_path, ros_env,
+                                                          fixture_checkpoint):
+    out = tmp_path / "replay"
+    result = _replay(bag, out, ros_env, fixture_checkpoint, "--lockstep")
+    assert result.returncode == 0, result.stderr[-2000:]
+    for name in OUTPUTS:
+        assert (out / name).stat().st_size > 0, name
+    assert not [p.name for p in out.iterdir() if p.name.startswith(".")]  # no staging left
+
+    summary = _check_consistent(out, _bag_stamps(bag))
+    assert summary["complete"] and summary["error"] is None
+    assert summary["mode"] == "lockstep"
+    assert summary["frames"] == summary["published"] == FRAMES  # lockstep: nothing dropped
+    assert summary["evaluated_frames"] == FRAMES
+    assert summary["ground_truth"] == "bag /kitti/ground_truth"
+    assert summary["t_err_pct"] is None and summary["r_err_deg_per_100m"] is None  # 13 m drive
+    assert np.isfinite(summary["ate_m"]) and summary["rpe_gap_frames"] == FRAME_GAP
+    assert np.isfinite(summary["rpe_trans_rmse_m"])
+
+
+def test_rate_replay_accounts_for_every_scan(bag, tmp_path, ros_env, fixture_checkpoint):
+    out = tmp_path / "replay"
+    result = _replay(bag, out, ros_env, fixture_checkpoint, "--rate", "2")
+    assert result.returncode == 0, result.stderr[-2000:]
+    stamps = _bag_stamps(bag)
+    summary = _check_consistent(out, stamps)
+    assert summary["mode"] == "rate" and summary["rate"] == 2.0
+    assert summary["frames"] == FRAMES
+    tum_rows = np.loadtxt(out / "trajectory.tum.txt", ndmin=2)
+    assert round(tum_rows[-1, 0] * 1e9) == stamps[-1]  # the newest scan is never dropped
+
+
+def test_truncated_bag_reports_one_error_and_keeps_what_was_replayed(bag, tmp_path, ros_env,
+                                                                     fixture_checkpoint):
+    cut = tmp_path / "cut"
+    cut.mkdir()
+    (cut / "metadata.yaml").write_bytes((bag / "metadata.yaml").read_bytes())
+    recording = (bag / "bag.mcap").read_bytes()
+    (cut / "bag.mcap").write_bytes(recording[: len(recording) * 6 // 10])
+    out = tmp_path / "replay"
+    result = _replay(cut, out, ros_env, fixture_checkpoint)
+    assert result.returncode == 2
+    error = result.stderr.strip().splitlines()[-1]
+    assert error.startswith("hregnet replay: error:") and "truncated" in error
+    summary = _check_consistent(out, _bag_stamps(bag))
+    assert not summary["complete"] and "truncated" in summary["error"]
+    assert 0 < summary["frames"] < FRAMES
+
+
+@pytest.mark.parametrize("topic, message", [
+    ("/kitti/ground_truth", "carries nav_msgs/msg/Odometry, not sensor_msgs/msg/PointCloud2"),
+    ("/velodyne_points", "has no topic /velodyne_points"),
+])
+def test_wrong_topic_fails_with_one_line_before_starting_anything(bag, tmp_path, ros_env,
+                                                                  fixture_checkpoint, topic,
+                                                                  message):
+    out = tmp_path / "replay"
+    result = _replay(bag, out, ros_env, fixture_checkpoint, "--topic", topic)
+    assert result.returncode == 2
+    assert result.stderr.strip().count("\n") == 0 and message in result.stderr
+    assert not out.exists()
+
+
+def test_node_that_cannot_start_is_reported_with_its_reason(bag, tmp_path, ros_env):
+    missing = tmp_path / "no_such_weights.pth"
+    result = _replay(bag, tmp_path / "replay", ros_env, missing)
+    assert result.returncode == 2
+    error = result.stderr.strip().splitlines()[-1]
+    assert "registration_node exited" in error and str(missing) in error
+    assert not (tmp_path / "replay" / "summary.json").exists()
+
+
+def test_replay_keeps_discovery_on_loopback_unless_the_user_chose(monkeypatch):
+    from hregnet_ros.replay_player import ros_environment
+
+    monkeypatch.delenv("ROS_AUTOMATIC_DISCOVERY_RANGE")
+    assert ros_environment()["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "LOCALHOST"
+    monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "SUBNET")
+    assert ros_environment()["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "SUBNET"
