@@ -18,6 +18,12 @@ def weighted_kabsch(src: torch.Tensor, dst: torch.Tensor,
     Returns:
         R ``[B, 3, 3]`` with det +1, t ``[B, 3]``.
     """
+    with torch.autocast(src.device.type, enabled=False):  # SVD needs full precision
+        return _kabsch(*(x if x.dtype in (torch.float32, torch.float64) else x.float()
+                         for x in (src, dst, weights)))
+
+
+def _kabsch(src, dst, weights):
     w = weights / (weights.sum(dim=1, keepdim=True) + 1e-4)
     centroid_denominator = w.sum(dim=1, keepdim=True).unsqueeze(-1) + 1e-4
     src_mean = (w.unsqueeze(-1) * src).sum(dim=1, keepdim=True) / centroid_denominator

@@ -61,13 +61,14 @@ class KeypointDetector(ScalarHead):
     """
 
     def __init__(self, num_keypoints: int, k: int, in_channels: int, widths: tuple[int, ...],
-                 knn_backend: str = "torch"):
+                 knn_backend: str = "torch", fps_backend: str = "auto"):
         super().__init__(widths[-1])
-        self.num_keypoints, self.k, self.knn_backend = num_keypoints, k, knn_backend
+        self.num_keypoints, self.k = num_keypoints, k
+        self.knn_backend, self.fps_backend = knn_backend, fps_backend
         self.convs = conv2d_stack([in_channels + 4, *widths])
 
     def forward(self, xyz, features=None, fps_weights=None):
-        fps_idx = farthest_point_sample(xyz.detach(), self.num_keypoints, fps_weights)
+        fps_idx = farthest_point_sample(xyz.detach(), self.num_keypoints, fps_weights, self.fps_backend)
         candidates = gather_points(xyz, fps_idx)
         neighbour_idx = knn(candidates.detach(), xyz.detach(), self.k, self.knn_backend)
         neighbours = group_points(xyz, neighbour_idx)
@@ -76,8 +77,9 @@ class KeypointDetector(ScalarHead):
         if features is not None:
             parts.append(group_points(features.transpose(1, 2), neighbour_idx))
         grouped = torch.cat(parts, dim=-1).permute(0, 3, 1, 2)
+        grouped = grouped.contiguous(memory_format=torch.channels_last)
         mlp_out = self.convs(grouped)
-        attention = F.softmax(mlp_out.max(dim=1).values, dim=-1)
+        attention = F.softmax(mlp_out.amax(dim=1), dim=-1)
         keypoints = (attention.unsqueeze(-1) * neighbours).sum(dim=2)
         attentive_map = mlp_out * attention.unsqueeze(1)
         attentive_feature = attentive_map.sum(dim=-1)
@@ -101,9 +103,14 @@ class DescriptorExtractor(nn.Module):
 
     def forward(self, grouped, attentive_map):
         x = self.convs(grouped)
-        x_max = x.max(dim=-1, keepdim=True).values.expand_as(x)
-        x = torch.cat([x_max, x, attentive_map], dim=1)
-        return self.mlp2(self.mlp1(x)).max(dim=-1).values
+        # mlp1 on [max over k (repeated), x, attentive map]: the 1x1 conv is linear, so apply
+        # its three weight blocks separately and broadcast the max term instead of
+        # materialising the 3C-channel concatenation.
+        conv = self.mlp1[0]
+        w_max, w_x, w_att = conv.weight.split(x.shape[1], dim=1)
+        y = F.conv2d(x, w_x, conv.bias) + F.conv2d(attentive_map, w_att)
+        y = y + F.conv2d(x.amax(dim=-1, keepdim=True), w_max)
+        return self.mlp2(self.mlp1[1:](y)).amax(dim=-1)
 
 
 class FeatureExtraction(nn.Module):
@@ -113,15 +120,11 @@ class FeatureExtraction(nn.Module):
     ``desc_{1,2,3} [B, D, M]`` (plus the attentive features and FPS indices per layer).
     """
 
-    def __init__(self, knn_backend: str = "torch"):
+    def __init__(self, knn_backend: str = "torch", fps_backend: str = "auto"):
         super().__init__()
         for layer, (m, k, c_in, widths, desc_dim) in LAYERS.items():
-            self.add_module(f"detector_{layer}", KeypointDetector(m, k, c_in, widths, knn_backend))
+            self.add_module(f"detector_{layer}", KeypointDetector(m, k, c_in, widths, knn_backend, fps_backend))
             self.add_module(f"desc_extractor_{layer}", DescriptorExtractor(c_in, widths, desc_dim))
-
-    def set_knn_backend(self, backend: str) -> None:
-        for layer in LAYERS:
-            getattr(self, f"detector_{layer}").knn_backend = backend
 
     def forward(self, points):
         out: dict[str, torch.Tensor] = {}
@@ -177,7 +180,7 @@ class _Matcher(ScalarHead):
     def attend(self, feats: torch.Tensor, cand_xyz: torch.Tensor):
         """``[B, N, k, C]`` features, ``[B, N, k, 3]`` candidates -> points ``[B, N, 3]``, weights ``[B, N]``."""
         x = self.convs_1(feats.permute(0, 3, 1, 2))
-        attention = F.softmax(x.max(dim=1).values, dim=-1)
+        attention = F.softmax(x.amax(dim=1), dim=-1)
         corres = (attention.unsqueeze(-1) * cand_xyz).sum(dim=2)
         attentive = (x * attention.unsqueeze(1)).sum(dim=-1)
         return corres, torch.sigmoid(self.head(attentive))
@@ -200,7 +203,7 @@ class CoarseMatcher(_Matcher):
         nb_desc = group_points(desc.transpose(1, 2), idx)
         rel = group_points(xyz, idx) - xyz.unsqueeze(2)
         x = torch.cat([nb_desc, rel, torch.linalg.norm(rel, dim=-1, keepdim=True)], dim=-1)
-        attention = F.softmax(self.convs_2(x.permute(0, 3, 1, 2)).max(dim=1).values, dim=-1)
+        attention = F.softmax(self.convs_2(x.permute(0, 3, 1, 2)).amax(dim=1), dim=-1)
         return (attention.unsqueeze(-1) * nb_desc).sum(dim=2)
 
     def forward(self, src_xyz, src_desc, dst_xyz, dst_desc, src_sigmas, dst_sigmas,
@@ -243,13 +246,16 @@ def transform_points(xyz: torch.Tensor, rot: torch.Tensor, trans: torch.Tensor) 
 class HRegNet(nn.Module):
     """The full network; ``HRegNet()`` is the paper's KITTI configuration with exact FPS.
 
+    ``knn_backend`` (``torch``/``kdtree``) and ``fps_backend`` (``auto``/``torch``/``numba``
+    exact, ``bucket`` approximate for layer 1) choose implementations, not the architecture.
+
     ``forward(src [B, N, 3], dst [B, N, 3])`` returns ``rotation_{1,2,3} [B, 3, 3]`` and
     ``translation_{1,2,3} [B, 3]`` (layer 3 = coarse, layer 1 = final), mapping src into dst.
     """
 
-    def __init__(self, knn_backend: str = "torch"):
+    def __init__(self, knn_backend: str = "torch", fps_backend: str = "auto"):
         super().__init__()
-        self.feature_extraction = FeatureExtraction(knn_backend)
+        self.feature_extraction = FeatureExtraction(knn_backend, fps_backend)
         self.coarse_corres = CoarseMatcher(LAYERS[3][4])
         self.fine_corres_2 = FineMatcher(LAYERS[2][4])
         self.fine_corres_1 = FineMatcher(LAYERS[1][4])
@@ -275,3 +281,24 @@ class HRegNet(nn.Module):
 
     def forward(self, src, dst):
         return self.match(self.feature_extraction(src), self.feature_extraction(dst))
+
+
+@torch.no_grad()
+def fold_batchnorm(model: nn.Module) -> nn.Module:
+    """Fold every eval-mode BatchNorm into the 1x1 convolution before it, in place.
+
+    For inference only: the result computes the same function (up to rounding) with one
+    fewer pass over each feature map, and no longer loads official checkpoints.
+    """
+    for seq in [m for m in model.modules() if isinstance(m, nn.Sequential)]:
+        for i in range(len(seq) - 1):
+            conv, bn = seq[i], seq[i + 1]
+            if isinstance(conv, (nn.Conv1d, nn.Conv2d)) and isinstance(bn, (nn.BatchNorm1d, nn.BatchNorm2d)):
+                scale = bn.weight / torch.sqrt(bn.running_var + bn.eps)
+                shape = (-1,) + (1,) * (conv.weight.dim() - 1)
+                bias = conv.bias if conv.bias is not None else torch.zeros_like(bn.running_mean)
+                fused = type(conv)(conv.in_channels, conv.out_channels, 1, bias=True)
+                fused.weight.copy_(conv.weight * scale.view(shape))
+                fused.bias.copy_((bias - bn.running_mean) * scale + bn.bias)
+                seq[i], seq[i + 1] = fused, nn.Identity()
+    return model

@@ -15,7 +15,7 @@ import torch
 
 from hregnet_core.checkpoint import default_weights_path, load_weights
 from hregnet_core.errors import HRegNetError
-from hregnet_core.network import LAYERS, HRegNet
+from hregnet_core.network import LAYERS, HRegNet, fold_batchnorm
 from hregnet_core.preprocess import preprocess_scan
 
 
@@ -78,11 +78,14 @@ class Registrar:
         min_range, max_range: range crop in metres.
         seed: seed of the random sample, so that a run is repeatable.
         knn_backend: ``"auto"`` (KD-tree on CPU, matrix on CUDA), ``"kdtree"`` or ``"torch"``.
+        fps_backend: ``"auto"`` (compiled exact FPS on CPU), ``"torch"`` or ``"bucket"``.
+        fuse: fold BatchNorm into the convolutions (same function, faster).
     """
 
     def __init__(self, weights: str | Path | None = None, device: str = "auto",
                  num_points: int = 16384, voxel_size: float = 0.3, min_range: float = 0.0,
-                 max_range: float = 120.0, seed: int = 0, knn_backend: str = "auto"):
+                 max_range: float = 120.0, seed: int = 0, knn_backend: str = "auto",
+                 fps_backend: str = "auto", fuse: bool = True):
         min_needed = LAYERS[1][0]
         if num_points < min_needed:
             raise ValueError(f"num_points must be at least {min_needed} (layer-1 keypoints), got {num_points}")
@@ -95,9 +98,11 @@ class Registrar:
         if knn_backend == "auto":
             knn_backend = "kdtree" if self.device.type == "cpu" else "torch"
         self.weights_path = Path(weights) if weights is not None else default_weights_path()
-        self.model = HRegNet(knn_backend=knn_backend)
+        self.model = HRegNet(knn_backend=knn_backend, fps_backend=fps_backend)
         self.metadata = load_weights(self.model, self.weights_path)
         self.model.eval().to(self.device)
+        if fuse:
+            fold_batchnorm(self.model)
 
     @property
     def weights_description(self) -> str:

@@ -7,11 +7,12 @@ to ties: ``"torch"`` (distance matrix + top-k, any device, what the reference do
 """
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 
 def farthest_point_sample(points: torch.Tensor, num_samples: int,
-                          weights: torch.Tensor | None = None) -> torch.Tensor:
+                          weights: torch.Tensor | None = None, backend: str = "auto") -> torch.Tensor:
     """Exact (weighted) farthest point sampling.
 
     Args:
@@ -19,9 +20,17 @@ def farthest_point_sample(points: torch.Tensor, num_samples: int,
         num_samples: M.
         weights: optional ``[B, N]``; the squared distance of each point is multiplied by
             its weight before the running minimum (weighted FPS of HRegNet's layers 2, 3).
+        backend: ``"torch"`` (a loop of tensor ops, any device), ``"numba"`` (a compiled
+            loop, CPU) or ``"auto"`` (numba on CPU when installed). Both give the same indices.
     Returns:
         ``[B, M]`` int64 indices into ``points``, the first one 0.
     """
+    if backend != "torch" and points.device.type == "cpu" and _numba_fps() is not None:
+        return _fps_numba(points, num_samples, weights)
+    return _fps_torch(points, num_samples, weights)
+
+
+def _fps_torch(points: torch.Tensor, num_samples: int, weights: torch.Tensor | None) -> torch.Tensor:
     batch, n, _ = points.shape
     x, y, z = points.unbind(-1)
     min_dist = torch.full((batch, n), 1e10, dtype=points.dtype, device=points.device)
@@ -38,6 +47,51 @@ def farthest_point_sample(points: torch.Tensor, num_samples: int,
         last = torch.argmax(min_dist, dim=1)
         chosen[:, i] = last
     return chosen
+
+
+_NUMBA_KERNEL = []
+
+
+def _numba_fps():
+    """The compiled FPS kernel, or None when numba is not installed (compiled once, cached)."""
+    if not _NUMBA_KERNEL:
+        try:
+            import numba
+        except ImportError:
+            _NUMBA_KERNEL.append(None)
+            return None
+
+        @numba.njit(cache=True, nogil=True, boundscheck=False)
+        def kernel(x, y, z, weights, num_samples):
+            # Same float32 operations in the same order as the tensor loop: identical indices.
+            n = x.shape[0]
+            min_dist = np.full(n, np.float32(1e10), dtype=np.float32)
+            chosen = np.zeros(num_samples, dtype=np.int64)
+            last = 0
+            for i in range(1, num_samples):
+                px, py, pz = x[last], y[last], z[last]
+                for j in range(n):
+                    dx, dy, dz = x[j] - px, y[j] - py, z[j] - pz
+                    d = (dx * dx + dy * dy + dz * dz) * weights[j]
+                    min_dist[j] = min(min_dist[j], d)
+                last = np.argmax(min_dist)
+                chosen[i] = last
+            return chosen
+
+        _NUMBA_KERNEL.append(kernel)
+    return _NUMBA_KERNEL[0]
+
+
+def _fps_numba(points: torch.Tensor, num_samples: int, weights: torch.Tensor | None) -> torch.Tensor:
+    kernel = _numba_fps()
+    pts = points.detach().float().numpy()
+    out = []
+    for b in range(pts.shape[0]):
+        xyz = np.ascontiguousarray(pts[b].T)
+        w = (np.ones(pts.shape[1], np.float32) if weights is None
+             else np.ascontiguousarray(weights[b].detach().float().numpy()))
+        out.append(torch.from_numpy(kernel(xyz[0], xyz[1], xyz[2], w, num_samples)))
+    return torch.stack(out)
 
 
 def fps_weights_from_sigmas(sigmas: torch.Tensor) -> torch.Tensor:

@@ -31,18 +31,22 @@ def assert_mostly_close(got, expected, atol, rtol, fraction):
     assert close.mean() >= fraction, f"only {close.mean():.4f} within tolerance"
 
 
-def test_exact_fps_reproduces_fixture_indices(fixture):
-    idx = farthest_point_sample(t(fixture, "src_points"), 1024)
+@pytest.mark.parametrize("backend", ["torch", "numba"])
+def test_exact_fps_reproduces_fixture_indices(fixture, backend):
+    pytest.importorskip(backend)
+    idx = farthest_point_sample(t(fixture, "src_points"), 1024, backend=backend)
     np.testing.assert_array_equal(idx[0].numpy(), fixture["src_l1_fps_idx"])
 
 
+@pytest.mark.parametrize("backend", ["torch", "numba"])
 @pytest.mark.parametrize("side", ["src", "dst"])
-def test_weighted_fps_reproduces_fixture_indices(fixture, side):
+def test_weighted_fps_reproduces_fixture_indices(fixture, side, backend):
+    pytest.importorskip(backend)
     for layer, m in ((2, 512), (3, 256)):
         xyz = t(fixture, f"{side}_xyz_{layer - 1}")
         weights = fps_weights_from_sigmas(t(fixture, f"{side}_sigmas_{layer - 1}"))
         np.testing.assert_allclose(weights[0].numpy(), fixture[f"{side}_fps_weights_{layer}"], rtol=1e-5)
-        idx = farthest_point_sample(xyz, m, weights)
+        idx = farthest_point_sample(xyz, m, weights, backend=backend)
         np.testing.assert_array_equal(idx[0].numpy(), fixture[f"{side}_l{layer}_fps_idx"])
 
 
@@ -118,3 +122,24 @@ def test_full_model_has_the_official_tensor_count():
     state = model.state_dict()
     assert len(state) == 312
     assert sum(v.numel() for v in state.values()) == 2_485_110
+
+
+def test_folded_batchnorm_computes_the_same_pyramid(fixture, fixture_checkpoint):
+    from hregnet_core.network import fold_batchnorm
+
+    reference, folded = HRegNet(), HRegNet()
+    load_weights(reference, fixture_checkpoint)
+    load_weights(folded, fixture_checkpoint)
+    fold_batchnorm(folded.eval())
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in folded.modules())
+    with torch.no_grad():
+        a = reference.eval().feature_extraction(t(fixture, "src_points"))
+        b = folded.feature_extraction(t(fixture, "src_points"))
+        corres_a, w_a = reference.fine_corres_1(t(fixture, "fine_src_xyz_1_transformed"), a["desc_1"],
+                                                a["xyz_1"], a["desc_1"], a["sigmas_1"], a["sigmas_1"])
+        corres_b, w_b = folded.fine_corres_1(t(fixture, "fine_src_xyz_1_transformed"), a["desc_1"],
+                                             a["xyz_1"], a["desc_1"], a["sigmas_1"], a["sigmas_1"])
+    err = np.linalg.norm(a["xyz_1"][0].numpy() - b["xyz_1"][0].numpy(), axis=1)
+    assert (err < 1e-3).mean() > 0.99
+    assert np.abs(corres_a.numpy() - corres_b.numpy()).max() < 5e-4
+    assert np.abs(w_a.numpy() - w_b.numpy()).max() < 2e-5
