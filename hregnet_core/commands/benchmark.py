@@ -24,15 +24,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--plot", metavar="OUT.png", help="write the recall curves")
 
 
-def _register_sequence(registrar, sequence, gap: int, limit: int | None, progress):
-    """RTE ``[P]``, RRE ``[P]`` and the extraction / matching times (ms) of one sequence."""
+def _register_sequence(registrar, sequence, pairs, progress):
+    """RTE ``[P]``, RRE ``[P]`` and the extraction / matching times (ms) of one sequence's pairs."""
     import numpy as np
 
     from hregnet_core.errors import DataError
-    from hregnet_core.kitti import gap_pairs
     from hregnet_core.metrics import rte_rre
 
-    pairs = gap_pairs(sequence.poses_lidar, gap)[:limit]
     features, rte, rre, extract_ms, match_ms = {}, [], [], [], []
 
     def extract(index):
@@ -58,31 +56,31 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
     from tqdm import tqdm
 
-    from hregnet_core.kitti import KittiSequence
+    from hregnet_core.kitti import KittiSequence, gap_pairs
     from hregnet_core.metrics import SUCCESS_RRE_DEG, SUCCESS_RTE_M, recall_curve, registration_summary
     from hregnet_core.registrar import Registrar
 
     if args.gap < 1 or (args.limit is not None and args.limit < 1):
         raise ValueError("--gap and --limit must be at least 1")
     sequences = [KittiSequence(args.root, name) for name in args.sequences]
+    pairs = {seq.name: gap_pairs(seq.poses_lidar, args.gap)[:args.limit] for seq in sequences}
     registrar = Registrar(args.weights, device=args.device)
     report = {"root": args.root, "gap": args.gap, "weights": registrar.weights_description,
               "device": registrar.device.type, "sequences": {}}
     all_rte, all_rre, all_extract, all_match = [], [], [], []
     for sequence in sequences:
-        rte, rre, extract_ms, match_ms = _register_sequence(registrar, sequence, args.gap, args.limit, tqdm)
+        rte, rre, extract_ms, match_ms = _register_sequence(registrar, sequence, pairs[sequence.name], tqdm)
         report["sequences"][sequence.name] = registration_summary(rte, rre)
         all_rte.append(rte)
         all_rre.append(rre)
         all_extract += extract_ms
         all_match += match_ms
     rte, rre = np.concatenate(all_rte), np.concatenate(all_rre)
-    pairs = max(len(rte), 1)
     report["overall"] = registration_summary(rte, rre)
     report["timing_ms"] = {
         "extract_per_scan": float(np.mean(all_extract)) if all_extract else None,
         "match_per_pair": float(np.mean(all_match)) if all_match else None,
-        "per_pair_amortised": float((np.sum(all_extract) + np.sum(all_match)) / pairs),
+        "per_pair_amortised": float((np.sum(all_extract) + np.sum(all_match)) / max(len(rte), 1)),
         "per_pair_two_extractions": float(2 * np.mean(all_extract) + np.mean(all_match)) if all_match else None,
     }
     rte_thresholds = np.linspace(0, SUCCESS_RTE_M, 41)

@@ -1,0 +1,85 @@
+"""``hregnet simulate``, ``hregnet evaluate`` and ``hregnet benchmark`` from the command line."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from hregnet_core import kitti
+from hregnet_core.cli import main
+
+
+def straight_drive(frames: int, step_m: float) -> np.ndarray:
+    poses = np.tile(np.eye(4), (frames, 1, 1))
+    poses[:, 2, 3] = np.arange(frames) * step_m  # camera frame: z forward
+    return poses
+
+
+@pytest.fixture(scope="module")
+def sim_root(tmp_path_factory):
+    root = tmp_path_factory.mktemp("kitti")
+    assert main(["simulate", str(root), "--sequence", "05", "--frames", "12", "--seed", "2",
+                 "--azimuth-steps", "700"]) == 0
+    return root
+
+
+def test_simulate_writes_a_sequence_and_reports_speed_and_memory(sim_root, capsys):
+    assert len(kitti.KittiSequence(sim_root, "05")) == 12
+    assert len(kitti.read_poses_kitti(sim_root / "poses" / "05.txt")) == 12
+    assert main(["simulate", str(sim_root), "--sequence", "06", "--frames", "2", "--scene", "tunnel",
+                 "--azimuth-steps", "200"]) == 0
+    out = capsys.readouterr().out
+    assert "scans/s" in out and "peak RSS" in out
+
+
+def test_evaluate_prints_json_with_drift_ate_rpe_and_writes_a_plot(tmp_path, capsys):
+    gt = straight_drive(300, 1.0)
+    est = gt.copy()
+    est[:, :3, 3] *= 1.01
+    kitti.save_poses_kitti(tmp_path / "gt.txt", gt)
+    kitti.save_poses_kitti(tmp_path / "est.txt", est)
+    plot = tmp_path / "traj.png"
+    assert main(["evaluate", str(tmp_path / "gt.txt"), str(tmp_path / "est.txt"), "--json",
+                 "--plot", str(plot)]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["t_err_pct"] == pytest.approx(1.0, abs=0.02)
+    assert report["r_err_deg_per_100m"] == pytest.approx(0.0, abs=1e-6)
+    assert report["ate_m"] > 0.1 and report["rpe_trans_rmse_m"] == pytest.approx(0.1, rel=1e-3)
+    assert plot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_evaluate_matches_tum_files_by_timestamp_and_reports_null_drift_under_100_m(tmp_path, capsys):
+    gt = straight_drive(50, 1.0)
+    times = np.arange(50) * 0.1
+    kitti.save_poses_tum(tmp_path / "gt.tum", gt, times)
+    kitti.save_poses_tum(tmp_path / "est.tum", gt[::2], times[::2] + 0.003)  # every other scan
+    assert main(["evaluate", str(tmp_path / "gt.tum"), str(tmp_path / "est.tum"), "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["frames"] == 25 and report["t_err_pct"] is None and report["r_err_deg_per_100m"] is None
+    assert report["ate_m"] == pytest.approx(0.0, abs=1e-5)
+
+
+def test_evaluate_names_a_missing_file_in_one_line(tmp_path, capsys):
+    kitti.save_poses_kitti(tmp_path / "gt.txt", straight_drive(5, 1.0))
+    assert main(["evaluate", str(tmp_path / "gt.txt"), str(tmp_path / "nope.txt")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "nope.txt" in err and len(err.splitlines()) == 1
+
+
+def test_benchmark_registers_gap_pairs_and_reports_finite_figures(sim_root, fixture_checkpoint, tmp_path, capsys):
+    plot = tmp_path / "recall.png"
+    assert main(["benchmark", str(sim_root), "--sequences", "05", "--gap", "10", "--limit", "2",
+                 "--weights", str(fixture_checkpoint), "--json", "--plot", str(plot)]) == 0
+    report = json.loads(capsys.readouterr().out)
+    overall = report["overall"]
+    assert overall["pairs"] == 2 and 0.0 <= overall["recall"] <= 1.0
+    assert np.isfinite(overall["rte_median_all_m"]) and np.isfinite(overall["rre_median_all_deg"])
+    assert report["timing_ms"]["match_per_pair"] > 0 and report["sequences"]["05"]["pairs"] == 2
+    assert plot.read_bytes()[:4] == b"\x89PNG"
+
+
+def test_benchmark_names_a_sequence_without_poses(sim_root, fixture_checkpoint, tmp_path, capsys):
+    (tmp_path / "sequences").symlink_to(sim_root / "sequences")
+    assert main(["benchmark", str(tmp_path), "--sequences", "05", "--weights", str(fixture_checkpoint)]) == 2
+    assert "05.txt" in capsys.readouterr().err
