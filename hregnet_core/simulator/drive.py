@@ -62,7 +62,11 @@ class Simulator:
 
     def drive(self, frames: int | None = None) -> Iterator[tuple[np.ndarray, np.ndarray]]:
         """Yield ``(points [N, 4] float32, pose_lidar [4, 4])`` for the first ``frames`` scans."""
-        for index in range(len(self) if frames is None else min(frames, len(self))):
+        frames = len(self) if frames is None else frames
+        if frames > len(self):
+            raise ValueError(f"this drive was built for {len(self)} frames, {frames} asked: "
+                             "pass frames= to Simulator")
+        for index in range(frames):
             yield self.scan(index), self.poses_lidar[index]
 
 
