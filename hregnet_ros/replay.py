@@ -34,7 +34,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--timeout", type=float, default=60.0,
                         help="seconds to wait for one scan's odometry (default 60)")
     parser.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
-                        help="registration_node parameter, e.g. weights=model.pth (repeatable)")
+                        help="registration_node parameter, e.g. weights=model.pth (repeatable; "
+                             "frame_gap also sets the RPE's gap)")
     parser.add_argument("--attach", action="store_true",
                         help="use a registration_node already running (on sim time, reliable "
                              "QoS, subscribed to the bag's topic) instead of starting one")
@@ -47,13 +48,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from hregnet_ros.replay_report import format_summary
+
     if args.rate is not None and args.rate <= 0:
         raise HRegNetError(f"--rate must be positive, got {args.rate}")
+    if args.attach and any(not p.startswith("frame_gap=") for p in args.param):
+        raise HRegNetError("with --attach the running node keeps its own parameters: only "
+                           "--param frame_gap=N (for the RPE) is used")
     summary = replay(args.bag, args.out, topic=args.topic, odom_topic=args.odom_topic,
                      rate=args.rate, timeout_s=args.timeout, params=args.param,
                      attach=args.attach, poses=args.poses, calib=args.calib)
-    print(f"{summary['published']}/{summary['frames']} scans got odometry, "
-          f"{summary['dropped']} dropped; results in {args.out}")
+    print(format_summary(summary, args.out))
     return 0
 
 
@@ -122,7 +127,7 @@ def _play(source, player, node, played, rate: float | None, timeout_s: float,
             if rate is None and player.wait_for(stamp, timeout_s) is None:
                 _check_alive(node)
             bar.update()
-            bar.set_postfix(dropped=len(played.sent) - len(player.received), refresh=False)
+            bar.set_postfix(odometry=len(player.received), refresh=False)
         if played.sent:
             player.wait_for(played.sent[-1][0], timeout_s)
             _check_alive(node)

@@ -98,6 +98,37 @@ def write_results(out: Path, played: Replayed) -> dict:
     return summary
 
 
+def format_summary(summary: dict, out: Path, **extra_rows: str) -> str:
+    """A replay's summary as an aligned table: scans, drift, ATE, RPE, latency, files."""
+    def fmt(value, unit: str, digits: int = 2) -> str:
+        return "n/a" if value is None else f"{value:.{digits}f}{unit}"
+
+    latency = summary["latency_ms"]
+    mode = "lockstep" if summary["rate"] is None else f"{summary['rate']:g}x real time"
+    rows = {
+        "scans": f"{summary['frames']} replayed ({mode}), {summary['published']} with "
+                 f"odometry, {summary['dropped']} dropped",
+        "drive length": fmt(summary.get("length_m"), " m", 1),
+        "KITTI drift": (f"{fmt(summary.get('t_err_pct'), ' %')}, "
+                        f"{fmt(summary.get('r_err_deg_per_100m'), ' deg/100 m', 3)}"
+                        if summary.get("t_err_pct") is not None else "n/a (drive < 100 m)"),
+        "ATE (RMSE)": fmt(summary.get("ate_m"), " m"),
+        f"RPE @{summary.get('rpe_gap_frames')} frames":
+            f"{fmt(summary.get('rpe_trans_rmse_m'), ' m', 3)}, "
+            f"{fmt(summary.get('rpe_rot_mean_deg'), ' deg', 3)}",
+        "latency": f"p50 {fmt(latency['p50'], ' ms', 0)}, p95 {fmt(latency['p95'], ' ms', 0)}, "
+                   f"max {fmt(latency['max'], ' ms', 0)}",
+        **extra_rows,
+        "plots": f"{out / 'trajectory.png'}, {out / 'errors.png'}",
+        "Foxglove": str(out / "odometry.mcap"),
+        "summary": str(out / "summary.json"),
+    }
+    if summary.get("ground_truth") is None:
+        rows["KITTI drift"] = "n/a (no ground truth)"
+    width = max(len(name) for name in rows)
+    return "\n".join(f"  {name:<{width}}  {value}" for name, value in rows.items())
+
+
 def _matched_ground_truth(played: Replayed, done: list, estimate: np.ndarray) -> list:
     """The ground-truth pose [4, 4] of each scan with odometry (None where there is none).
 

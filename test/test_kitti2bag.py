@@ -6,8 +6,9 @@ import pytest
 from rosbags.rosbag2 import Reader
 
 from hregnet_core import cli
-from hregnet_core.kitti import (camera_to_lidar, save_poses_kitti, write_calib, write_times,
-                                write_velodyne)
+from hregnet_core.kitti import (camera_to_lidar, read_calib, read_poses_kitti, read_times,
+                                save_poses_kitti, write_calib, write_times)
+from hregnet_core.pointio import read_points, write_points
 from hregnet_ros import bag_messages as msgs
 from hregnet_ros.kitti2bag import START_EPOCH_NS
 
@@ -33,7 +34,7 @@ def kitti_root(tmp_path):
     (root / "poses").mkdir()
     for i in range(FRAMES):
         points = rng.normal(scale=15.0, size=(500 + 37 * i, 4)).astype(np.float32)
-        write_velodyne(seq / "velodyne" / f"{i:06d}.bin", points)
+        write_points(seq / "velodyne" / f"{i:06d}.bin", points)
     save_poses_kitti(root / "poses" / "04.txt", np.stack([_random_pose(rng) for _ in range(FRAMES)]))
     write_calib(seq / "calib.txt", {f"P{k}": np.eye(3, 4) for k in range(4)}, _random_pose(rng))
     write_times(seq / "times.txt", 0.1036 * np.arange(FRAMES) + 0.0003)
@@ -52,10 +53,8 @@ def _read_bag(path):
 
 
 def _kitti_files(root):
-    from hregnet_core.kitti import read_calib, read_poses_kitti, read_times, read_velodyne
-
     seq = root / "sequences" / "04"
-    scans = [read_velodyne(seq / "velodyne" / f"{i:06d}.bin") for i in range(FRAMES)]
+    scans = [read_points(seq / "velodyne" / f"{i:06d}.bin") for i in range(FRAMES)]
     poses = camera_to_lidar(read_poses_kitti(root / "poses" / "04.txt"),
                             read_calib(seq / "calib.txt")["Tr"])
     return scans, poses, read_times(seq / "times.txt")

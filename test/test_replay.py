@@ -22,9 +22,11 @@ FRAMES = 14
 FRAME_GAP = 5
 OUTPUTS = ("odometry.mcap", "trajectory.kitti.txt", "trajectory.tum.txt", "summary.json",
            "trajectory.png", "errors.png")
-# Few points per scan keep one registration of the fixture network well under a second.
-FAST_NODE = ["--param", "num_points=1024", "--param", "device=cpu",
-             "--param", f"frame_gap={FRAME_GAP}"]
+
+
+def _fast_node(checkpoint: Path) -> list[str]:
+    """Node parameters: few points per scan keep a registration well under a second."""
+    return [f"weights={checkpoint}", "num_points=1024", "device=cpu", f"frame_gap={FRAME_GAP}"]
 
 
 @pytest.fixture(scope="module")
@@ -36,10 +38,12 @@ def bag(tmp_path_factory) -> Path:
     return convert(root / "kitti", "00", root / "bag", progress=False)
 
 
-def _replay(bag: Path, out: Path, env: dict, checkpoint: Path, *extra: str):
+def _replay(bag: Path, out: Path, env: dict, checkpoint: Path | None, *extra: str):
+    """``hregnet replay`` as a subprocess, starting a fast node unless ``checkpoint`` is None."""
     assert env["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "LOCALHOST"
+    params = [] if checkpoint is None else _fast_node(checkpoint)
     command = [sys.executable, "-m", "hregnet_core.cli", "replay", str(bag), "--out", str(out),
-               "--param", f"weights={checkpoint}", *FAST_NODE, "--timeout", "60", *extra]
+               *[arg for p in params for arg in ("--param", p)], "--timeout", "60", *extra]
     return subprocess.run(command, env=env, capture_output=True, text=True, timeout=240)
 
 
@@ -105,6 +109,25 @@ def test_rate_replay_accounts_for_every_scan(bag, tmp_path, ros_env, fixture_che
     assert summary["frames"] == FRAMES
     tum_rows = np.loadtxt(out / "trajectory.tum.txt", ndmin=2)
     assert round(tum_rows[-1, 0] * 1e9) == stamps[-1]  # the newest scan is never dropped
+
+
+def test_attach_replays_through_a_node_already_running(bag, tmp_path, ros_env,
+                                                       fixture_checkpoint):
+    from hregnet_ros.replay_player import find_node_executable, node_arguments
+
+    node = subprocess.Popen([find_node_executable(), *node_arguments(
+                                "/kitti/velodyne_points", "/odom", _fast_node(fixture_checkpoint))],
+                            env=ros_env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        out = tmp_path / "replay"
+        result = _replay(bag, out, ros_env, None, "--attach", "--param", "frame_gap=5")
+    finally:
+        node.terminate()
+        node.wait(30)
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert not (out / "node.log").exists()  # no node of its own
+    summary = _check_consistent(out, _bag_stamps(bag))
+    assert summary["published"] == FRAMES
 
 
 def test_truncated_bag_reports_one_error_and_keeps_what_was_replayed(bag, tmp_path, ros_env,
