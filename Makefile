@@ -36,7 +36,7 @@ test: $(STAMP)
 	$(BIN)/python -m pytest -q test
 
 demo: $(STAMP)
-	$(BIN)/python -m hregnet_core.demo --out demo_out
+	$(BIN)/python -m hregnet_ros.demo --out demo_out
 
 weights: $(STAMP)
 	$(BIN)/python -m hregnet_core.training.recipe
