@@ -1,0 +1,170 @@
+"""``hregnet bench``: per-scan latency of streaming odometry, optionally against baselines.
+
+The drive is simulated in a child process first (so its memory does not count), then
+streamed through ``FrameGapOdometry`` exactly as the node does: one feature extraction per
+new scan, the target's features cached. ``--compare naive`` runs a reference-equivalent
+path on the same scans (tensor-loop FPS, distance-matrix kNN, BatchNorm unfused, both
+scans extracted for every pair); ``--compare kiss-icp`` runs KISS-ICP with its defaults.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+
+HELP = "benchmark streaming latency (p50/p95/max, scans/s, peak RSS) against naive and KISS-ICP"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--device", default="auto", help="auto, cpu or cuda")
+    parser.add_argument("--weights", help="checkpoint (default: the shipped weights)")
+    parser.add_argument("--frames", type=int, default=60, help="scans streamed (default 60)")
+    parser.add_argument("--warmup", type=int, default=3, help="scans not counted (default 3)")
+    parser.add_argument("--frame-gap", type=int, default=10)
+    parser.add_argument("--num-points", type=int, default=16384)
+    parser.add_argument("--fps-backend", default="auto", help="auto (exact, compiled), torch or bucket")
+    parser.add_argument("--seed", type=int, default=7, help="simulated drive seed")
+    parser.add_argument("--root", help="stream a KITTI-format root instead of simulating")
+    parser.add_argument("--sequence", default="00")
+    parser.add_argument("--compare", action="append", default=[], choices=["naive", "kiss-icp"])
+    parser.add_argument("--naive-frames", type=int, default=4, help="scans for the slow naive path")
+    parser.add_argument("--json", action="store_true")
+
+
+def _percentiles(values_ms: list[float]) -> dict:
+    import numpy as np
+
+    arr = np.asarray(values_ms)
+    return {"p50_ms": float(np.percentile(arr, 50)), "p95_ms": float(np.percentile(arr, 95)),
+            "max_ms": float(arr.max()), "scans_per_s": float(1e3 / arr.mean())}
+
+
+def _peak_rss_mb() -> float:
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def _drive(args, tmp) -> tuple[list, "object"]:
+    import subprocess
+    import sys
+
+    from hregnet_core.kitti import KittiSequence
+
+    root = args.root
+    if root is None:
+        root = tmp
+        subprocess.run([sys.executable, "-m", "hregnet_core.cli", "simulate", root, "--sequence",
+                        args.sequence, "--frames", str(args.frames), "--seed", str(args.seed)], check=True)
+    seq = KittiSequence(root, args.sequence)
+    frames = min(args.frames, len(seq))
+    return [seq.scan(i) for i in range(frames)], seq.poses_lidar[:frames], seq.times[:frames]
+
+
+def _stream(registrar, scans, times, frame_gap, warmup):
+    import time
+
+    import numpy as np
+
+    from hregnet_core.odometry import FrameGapOdometry
+
+    odometry = FrameGapOdometry(registrar, frame_gap)
+    latencies, poses, fallbacks = [], [], 0
+    from tqdm import tqdm
+
+    for i, (scan, stamp) in enumerate(tqdm(list(zip(scans, times)), desc="streaming", unit="scan")):
+        start = time.perf_counter()
+        step = odometry.process(scan, float(stamp))
+        if i >= warmup:
+            latencies.append((time.perf_counter() - start) * 1e3)
+        poses.append(step.pose)
+        fallbacks += step.fallback
+    return latencies, np.stack(poses), fallbacks
+
+
+def _naive(args, scans):
+    import time
+
+    from hregnet_core.registrar import Registrar
+
+    naive = Registrar(args.weights, device=args.device, num_points=args.num_points,
+                      knn_backend="torch", fps_backend="torch", fuse=False)
+    latencies = []
+    for k in range(1, min(len(scans), args.naive_frames + 2)):
+        start = time.perf_counter()
+        naive.register(scans[k], scans[max(0, k - args.frame_gap)])
+        latencies.append((time.perf_counter() - start) * 1e3)
+    return latencies[1:]  # the first pair warms up
+
+
+def _kiss_icp(scans):
+    import time
+
+    import numpy as np
+
+    try:
+        from kiss_icp.config import load_config
+        from kiss_icp.kiss_icp import KissICP
+    except ImportError:
+        from hregnet_core.errors import HRegNetError
+        raise HRegNetError("--compare kiss-icp needs the kiss-icp package (pip install kiss-icp)") from None
+    config = load_config(None)
+    config.data.deskew = False  # KITTI-style scans carry no per-point timestamps
+    odometry = KissICP(config)
+    latencies, poses = [], []
+    for scan in scans:
+        start = time.perf_counter()
+        odometry.register_frame(scan[:, :3].astype(np.float64), np.zeros(len(scan)))
+        latencies.append((time.perf_counter() - start) * 1e3)
+        poses.append(odometry.last_pose.copy())
+    return latencies[1:], np.stack(poses)
+
+
+def run(args: argparse.Namespace) -> int:
+    import tempfile
+
+    import numpy as np
+
+    from hregnet_core.metrics import odometry_summary
+    from hregnet_core.registrar import Registrar
+
+    with tempfile.TemporaryDirectory() as tmp:
+        scans, gt, times = _drive(args, tmp)
+    registrar = Registrar(args.weights, device=args.device, num_points=args.num_points,
+                          fps_backend=args.fps_backend)
+    latencies, poses, fallbacks = _stream(registrar, scans, times, args.frame_gap, args.warmup)
+    gt_rel = np.linalg.inv(gt[0]) @ gt
+    report = {"device": registrar.device.type, "weights": str(registrar.weights_path),
+              "frames": len(scans), "num_points": args.num_points, "fps_backend": args.fps_backend,
+              **_percentiles(latencies), "peak_rss_mb": _peak_rss_mb(), "fallbacks": fallbacks,
+              "hregnet": odometry_summary(gt_rel, poses, args.frame_gap)}
+    if "naive" in args.compare:
+        naive = _percentiles(_naive(args, scans))
+        report.update({"naive_p50_ms": naive["p50_ms"], "naive_p95_ms": naive["p95_ms"],
+                       "speedup_vs_naive": naive["p50_ms"] / report["p50_ms"]})
+    if "kiss-icp" in args.compare:
+        kiss_lat, kiss_poses = _kiss_icp(scans)
+        kiss = _percentiles(kiss_lat)
+        report.update({"kiss_icp_p50_ms": kiss["p50_ms"], "kiss_icp_p95_ms": kiss["p95_ms"],
+                       "kiss_icp": odometry_summary(gt_rel, kiss_poses, args.frame_gap)})
+    if args.json:
+        print(json.dumps(report))
+    else:
+        _print_table(report)
+    return 0
+
+
+def _print_table(r: dict) -> None:
+    def fmt(value, unit=""):
+        return "-" if value is None else f"{value:.2f}{unit}"
+
+    rows = [("HRegNet (this)", r["p50_ms"], r["p95_ms"], r["hregnet"]["t_err_pct"], r["hregnet"]["ate_m"])]
+    if "naive_p50_ms" in r:
+        rows.append(("naive port", r["naive_p50_ms"], r["naive_p95_ms"], None, None))
+    if "kiss_icp_p50_ms" in r:
+        rows.append(("KISS-ICP", r["kiss_icp_p50_ms"], r["kiss_icp_p95_ms"], r["kiss_icp"]["t_err_pct"], r["kiss_icp"]["ate_m"]))
+    print(f"device {r['device']}, {r['frames']} scans, {r['num_points']} points, peak RSS {r['peak_rss_mb']:.0f} MB")
+    print(f"{'method':<16}{'p50 ms':>10}{'p95 ms':>10}{'drift %':>10}{'ATE m':>10}")
+    for name, p50, p95, drift, ate in rows:
+        print(f"{name:<16}{fmt(p50):>10}{fmt(p95):>10}{fmt(drift):>10}{fmt(ate):>10}")
+    if "speedup_vs_naive" in r:
+        print(f"speed-up over the naive port: {r['speedup_vs_naive']:.1f}x")
