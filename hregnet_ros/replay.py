@@ -18,6 +18,7 @@ from hregnet_core.errors import DataError, HRegNetError
 HELP = "replay a bag's clouds through registration_node and evaluate its odometry"
 
 NODE_START_TIMEOUT_S = 120.0
+DIAGNOSTICS_WAIT_S = 3.0  # the node reports its counters about once a second
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -98,6 +99,9 @@ def replay(bag: Path, out: Path, *, topic: str | None = None, odom_topic: str = 
             raise
         finally:
             if player is not None:
+                if played.sent:
+                    played.node_counts = player.wait_for_node_counts(len(player.received),
+                                                                     DIAGNOSTICS_WAIT_S)
                 played.received = dict(player.received)
                 player.close()
             if node is not None:

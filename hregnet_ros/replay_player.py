@@ -93,12 +93,17 @@ class Received:
 
 
 class Player:
-    """An rclpy node publishing ``/clock`` and clouds, subscribed to the odometry topic."""
+    """An rclpy node publishing ``/clock`` and clouds, subscribed to the odometry topic.
+
+    ``received`` maps stamp ns -> :class:`Received`; ``node_counts`` holds the node's
+    counters (see ``node_status.COUNTERS``) from its latest ``/diagnostics``.
+    """
 
     def __init__(self, cloud_topic: str, odom_topic: str):
         for key, value in ros_environment().items():
             os.environ.setdefault(key, value)
         import rclpy
+        from diagnostic_msgs.msg import DiagnosticArray
         from nav_msgs.msg import Odometry
         from rclpy.executors import SingleThreadedExecutor
         from rclpy.qos import QoSProfile, ReliabilityPolicy
@@ -110,6 +115,7 @@ class Player:
         self._store, self._odom_type = msgs.typestore(), msgs.ODOMETRY_TYPE
         self._clock_type = Clock
         self.received: dict[int, Received] = {}
+        self.node_counts: dict[str, int] = {}
         self._arrived = threading.Condition()
         self._context = rclpy.Context()
         rclpy.init(context=self._context)
@@ -119,6 +125,8 @@ class Player:
         self._clouds = self.node.create_publisher(PointCloud2, cloud_topic, reliable)
         self._odom = self.node.create_subscription(
             Odometry, odom_topic, self._on_odometry, QoSProfile(depth=1000), raw=True)
+        self._diagnostics = self.node.create_subscription(
+            DiagnosticArray, "/diagnostics", self._on_diagnostics, 10)
         self._executor = SingleThreadedExecutor(context=self._context)
         self._executor.add_node(self.node)
         self._spin = threading.Thread(target=self._executor.spin, daemon=True)
@@ -131,6 +139,23 @@ class Player:
         with self._arrived:
             self.received[stamp_ns(odom.header)] = Received(time.monotonic(), bytes(raw))
             self._arrived.notify_all()
+
+    def _on_diagnostics(self, msg) -> None:
+        from hregnet_ros.node_status import COUNTERS, STATUS_NAME
+
+        for status in msg.status:
+            if status.name == STATUS_NAME:
+                counts = {kv.key: int(kv.value) for kv in status.values if kv.key in COUNTERS}
+                with self._arrived:
+                    self.node_counts = counts
+                    self._arrived.notify_all()
+
+    def wait_for_node_counts(self, processed: int, timeout_s: float) -> dict[str, int]:
+        """The node's counters once its diagnostics cover ``processed`` scans (or at timeout)."""
+        with self._arrived:
+            self._arrived.wait_for(lambda: self.node_counts.get("processed", 0) >= processed,
+                                   timeout_s)
+            return dict(self.node_counts)
 
     def wait_for_node(self, timeout_s: float, node: NodeProcess | None) -> None:
         """Until the node subscribes to the clouds and publishes odometry, or raise."""

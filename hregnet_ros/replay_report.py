@@ -33,6 +33,7 @@ class Replayed:
     ground_truth_source: str | None
     sent: list = field(default_factory=list)
     received: dict = field(default_factory=dict)
+    node_counts: dict = field(default_factory=dict)  # the node's diagnostics counters
     error: str | None = None
 
     @property
@@ -82,6 +83,7 @@ def write_results(out: Path, played: Replayed) -> dict:
         "frames": len(played.sent), "published": len(done),
         "dropped": len(played.sent) - len(done),
         "latency_ms": _percentiles(latency_ms),
+        "node": played.node_counts or None,
         "ground_truth": played.ground_truth_source,
         "evaluated_frames": 0,
     }
@@ -118,6 +120,9 @@ def format_summary(summary: dict, out: Path, **extra_rows: str) -> str:
             f"{fmt(summary.get('rpe_rot_mean_deg'), ' deg', 3)}",
         "latency": f"p50 {fmt(latency['p50'], ' ms', 0)}, p95 {fmt(latency['p95'], ' ms', 0)}, "
                    f"max {fmt(latency['max'], ' ms', 0)}",
+        "node": ("no diagnostics" if not summary.get("node") else
+                 "{fallbacks} fallbacks, {bad_clouds} bad clouds, {dropped} dropped, "
+                 "{errors} errors (node counters)".format(**summary["node"])),
         **extra_rows,
         "plots": f"{out / 'trajectory.png'}, {out / 'errors.png'}",
         "Foxglove": str(out / "odometry.mcap"),

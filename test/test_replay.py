@@ -73,6 +73,8 @@ def _check_consistent(out: Path, bag_stamps: list[int]) -> dict:
     np.testing.assert_allclose([msgs.odometry_pose(o)[:3, 3] for o in topics["/odom"]],
                                kitti_rows[:, [3, 7, 11]], atol=1e-6)
     assert len(topics["/kitti/ground_truth"]) == summary["evaluated_frames"]
+    node = summary["node"]  # the node's own counters agree
+    assert node["received"] == summary["frames"] and node["processed"] == summary["published"]
     if summary["published"]:
         latency = summary["latency_ms"]
         assert 0 < latency["p50"] <= latency["p95"] <= latency["max"]
