@@ -10,6 +10,7 @@ A bag that breaks part-way still gets its outputs for the scans played, then one
 from __future__ import annotations
 
 import argparse
+import signal
 import time
 from pathlib import Path
 
@@ -51,6 +52,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from hregnet_ros.replay_report import format_summary
 
+    signal.signal(signal.SIGTERM, _interrupt)  # stop the node and keep the results, as Ctrl-C
     if args.rate is not None and args.rate <= 0:
         raise HRegNetError(f"--rate must be positive, got {args.rate}")
     if args.attach and any(not p.startswith("frame_gap=") for p in args.param):
@@ -137,6 +139,10 @@ def _play(source, player, node, played, rate: float | None, timeout_s: float,
             _check_alive(node)
     finally:
         bar.close()
+
+
+def _interrupt(signum, frame) -> None:
+    raise KeyboardInterrupt
 
 
 def _check_alive(node) -> None:
