@@ -125,3 +125,30 @@ def test_tunnel_and_flat_scenes_are_degenerate():
 def test_unknown_scene_is_refused():
     with pytest.raises(ValueError, match="scene"):
         Simulator(seed=0, scene="forest", frames=2, scanner=COARSE)
+
+
+def test_ray_culling_misses_no_surface_within_range(monkeypatch):
+    from hregnet_core.simulator import scanner as scanner_module
+
+    # Without see-through surfaces the nearest hit does not depend on the random stream.
+    monkeypatch.setattr(scanner_module, "OPACITY", np.ones_like(scanner_module.OPACITY))
+    sim = Simulator(seed=6, frames=40, scanner=ScannerConfig(azimuth_steps=180))
+    culled_windows = sim.world.windows
+
+    def everything(kind, origin_xy):  # every primitive in every direction at every range
+        az, half, _, d_far = culled_windows(kind, origin_xy)
+        return az, np.full_like(half, np.pi), np.full_like(d_far, 1e-6), d_far
+
+    def nearest_hits(index):
+        pose = sim.poses_lidar[index]
+        dirs = sim.scanner.cast_directions @ pose[:3, :3].T.astype(np.float32)
+        t = sim.scanner._cast(sim.world, pose[:3, :3], pose[:3, 3], dirs, np.random.default_rng(0))[0]
+        return np.where(t < sim.scanner.config.max_range_m, t, np.inf)
+
+    for index in (5, 39):
+        culled = nearest_hits(index)
+        monkeypatch.setattr(sim.world, "windows", everything)
+        brute_force = nearest_hits(index)
+        monkeypatch.setattr(sim.world, "windows", culled_windows)
+        assert np.isfinite(culled).sum() > 5000
+        np.testing.assert_allclose(culled, brute_force, atol=1e-4)

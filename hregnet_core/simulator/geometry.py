@@ -68,6 +68,33 @@ def intersect_spheres(origin, dirs, ray, prim, centers, radii):
     return np.where(t > 0, t, np.inf), cos
 
 
+def disc_windows(centers_xy, radii, origin_xy):
+    """Seen from ``origin_xy``, the horizontal window of discs ``[P]``: centre azimuth, half
+    width (rad; pi when the origin is inside), nearest and farthest distance (m)."""
+    offset = centers_xy - origin_xy
+    dist = np.hypot(offset[:, 0], offset[:, 1])
+    half = np.where(dist > radii, np.arcsin(np.clip(radii / np.maximum(dist, 1e-9), 0, 1)), np.pi)
+    return np.arctan2(offset[:, 1], offset[:, 0]), half, np.maximum(dist - radii, 1e-6), dist + radii
+
+
+def rectangle_windows(centers_xy, half_xy, yaws, origin_xy):
+    """The same window for rectangles ``[P]`` turned by ``yaws``, exact from their corners."""
+    c, s = np.cos(yaws), np.sin(yaws)
+    rel = origin_xy - centers_xy
+    local = np.abs(np.column_stack([c * rel[:, 0] + s * rel[:, 1], -s * rel[:, 0] + c * rel[:, 1]]))
+    outside = np.maximum(local - half_xy, 0.0)
+    d_near = np.maximum(np.hypot(outside[:, 0], outside[:, 1]), 1e-6)
+    signs = np.array([[1, 1], [1, -1], [-1, 1], [-1, -1]], np.float64)
+    u, v = signs[None, :, 0] * half_xy[:, :1], signs[None, :, 1] * half_xy[:, 1:]
+    corners = np.stack([c[:, None] * u - s[:, None] * v, s[:, None] * u + c[:, None] * v], -1) - rel[:, None]
+    d_far = np.hypot(corners[..., 0], corners[..., 1]).max(1)
+    centre_az = np.arctan2(-rel[:, 1], -rel[:, 0])
+    spread = np.angle(np.exp(1j * (np.arctan2(corners[..., 1], corners[..., 0]) - centre_az[:, None])))
+    lo, hi = spread.min(1), spread.max(1)
+    inside = (local[:, 0] <= half_xy[:, 0]) & (local[:, 1] <= half_xy[:, 1])
+    return centre_az + (lo + hi) / 2, np.where(inside, np.pi, (hi - lo) / 2), d_near, d_far
+
+
 class HeightField:
     """Ground ``z = h(x, y)`` on a regular grid: ``heights [ny, nx]``, ``materials [ny, nx]``.
 

@@ -58,29 +58,27 @@ class Scanner:
         x, y = t * dirs[:, 0], t * dirs[:, 1]
         return (dirs[:, 2] < 0) & (x > x0) & (x < x1) & (np.abs(y) < half_width)
 
-    def _candidate_pairs(self, bounds, rotation, origin):
-        """(ray, primitive) index pairs whose ray can reach the primitive's bounding cylinder.
+    def _candidate_pairs(self, windows, z_ranges, rotation, origin):
+        """(ray, primitive) index pairs whose ray can reach the primitive.
 
-        ``bounds``: centres ``[P, 2]``, horizontal radii ``[P]`` and z ranges ``[P, 2]`` of
-        vertical cylinders around the primitives. The sensor's tilt widens the windows.
+        ``windows``: each primitive's horizontal window from the sensor (azimuth, half width,
+        nearest and farthest distance), ``z_ranges [P, 2]`` its heights; together they give
+        the beams and azimuth columns to test. The sensor's tilt widens both.
         """
-        centers_xy, radii, z_ranges = bounds
-        offset = centers_xy - origin[:2]
-        dist = np.hypot(offset[:, 0], offset[:, 1])
-        near = np.nonzero(dist - radii < self.config.max_range_m)[0]
-        offset, dist, radii, z_ranges = offset[near], dist[near], radii[near], z_ranges[near]
+        az, half_az, d_near, d_far = windows
+        near = np.nonzero(d_near < self.config.max_range_m)[0]
+        az, half_az, d_near, d_far, z_ranges = az[near], half_az[near], d_near[near], d_far[near], z_ranges[near]
         tilt = np.arccos(np.clip(rotation[2, 2], -1, 1))
-        d_near, d_far = np.maximum(dist - radii, 1e-6), dist + radii
         top, bottom = z_ranges[:, 1] - origin[2], z_ranges[:, 0] - origin[2]
         el_hi = np.arctan2(top, np.where(top > 0, d_near, d_far)) + tilt
         el_lo = np.arctan2(bottom, np.where(bottom < 0, d_near, d_far)) - tilt
         ascending = -self.elevations  # beams ordered from the highest elevation down
         b0 = np.searchsorted(ascending, -el_hi, "left")
         b1 = np.searchsorted(ascending, -el_lo, "right")
-        yaw = np.arctan2(rotation[1, 0], rotation[0, 0])
-        az = np.arctan2(offset[:, 1], offset[:, 0]) - yaw
+        # A tilted sensor sees a world azimuth shifted by about tilt * tan(elevation).
         steepest = np.maximum(np.abs(np.tan(np.clip(el_hi, -1.4, 1.4))), np.abs(np.tan(np.clip(el_lo, -1.4, 1.4))))
-        half_az = np.arcsin(np.clip(radii / np.maximum(dist, 1e-9), 0, 1)) + tilt * (1 + steepest)
+        half_az = half_az + tilt * (steepest + tilt)
+        az = az - np.arctan2(rotation[1, 0], rotation[0, 0])
         steps = self.config.azimuth_steps
         first = np.floor((np.pi - az - half_az) / self.azimuth_step - 0.5).astype(np.int64)
         count = np.minimum(np.ceil(2 * half_az / self.azimuth_step).astype(np.int64) + 2, steps)
@@ -106,9 +104,10 @@ class Scanner:
                 origin, dirs, ray, prim, world.sph_centers, world.sph_radii),
         }
         for kind, intersect in kinds.items():
-            if not len(world.bounds[kind][1]):
+            if not len(world.z_ranges[kind]):
                 continue
-            ray, prim = self._candidate_pairs(world.bounds[kind], rotation, origin)
+            ray, prim = self._candidate_pairs(world.windows(kind, origin[:2]), world.z_ranges[kind],
+                                              rotation, origin)
             ray = self.compact_index[ray]
             ray, prim = ray[ray >= 0], prim[ray >= 0]
             t, cos = intersect(ray, prim)

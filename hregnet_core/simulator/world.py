@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from hregnet_core.simulator.geometry import HeightField
+from hregnet_core.simulator.geometry import HeightField, disc_windows, rectangle_windows
 from hregnet_core.simulator.materials import INDEX
 
 
@@ -100,20 +100,26 @@ class Primitives:
 
 
 class World:
-    """Ground plus primitive arrays, with a vertical bounding cylinder of each for culling."""
+    """Ground plus primitive arrays: boxes, vertical cylinders, spheres (``z_ranges`` of each)."""
 
     def __init__(self, ground: HeightField, primitives: Primitives):
         self.ground = ground
         a = primitives.arrays()
         self.__dict__.update(a)
         half = a["box_half_sizes"]
-        box_z = a["box_centers"][:, 2:3] + np.column_stack([-half[:, 2], half[:, 2]])
         sph_z = a["sph_centers"][:, 2:3] + np.column_stack([-a["sph_radii"], a["sph_radii"]])
-        self.bounds = {  # vertical bounding cylinders: centre xy, horizontal radius, z range
-            "box": (a["box_centers"][:, :2], np.hypot(half[:, 0], half[:, 1]), box_z),
-            "cyl": (a["cyl_centers_xy"], a["cyl_radii"], a["cyl_z_ranges"]),
-            "sph": (a["sph_centers"][:, :2], a["sph_radii"], sph_z),
-        }
+        self.z_ranges = {"box": a["box_centers"][:, 2:3] + np.column_stack([-half[:, 2], half[:, 2]]),
+                         "cyl": a["cyl_z_ranges"], "sph": sph_z}
 
     def __len__(self) -> int:
-        return sum(len(radii) for _, radii, _ in self.bounds.values())
+        return sum(len(z) for z in self.z_ranges.values())
+
+    def windows(self, kind: str, origin_xy: np.ndarray):
+        """Horizontal windows of one kind of primitive seen from ``origin_xy`` (for culling):
+        azimuth ``[P]``, half width ``[P]``, nearest and farthest distance ``[P]`` (m)."""
+        if kind == "box":
+            return rectangle_windows(self.box_centers[:, :2], self.box_half_sizes[:, :2],
+                                     self.box_yaws, origin_xy)
+        if kind == "cyl":
+            return disc_windows(self.cyl_centers_xy, self.cyl_radii, origin_xy)
+        return disc_windows(self.sph_centers[:, :2], self.sph_radii, origin_xy)
