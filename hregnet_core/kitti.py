@@ -121,6 +121,9 @@ def load_poses(path: str | Path) -> tuple[np.ndarray, np.ndarray | None]:
     rows = _read_rows(path, "poses file")
     if rows and len(rows[0]) == 8:
         return _read_tum(path, rows)
+    if rows and len(rows[0]) != 12:
+        raise DataError(f"poses file {path} line 1: {len(rows[0])} numbers, expected 12 (KITTI "
+                        "3x4 matrix) or 8 (TUM: t x y z qx qy qz qw)")
     return read_poses_kitti(path), None
 
 

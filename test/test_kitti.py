@@ -119,3 +119,9 @@ def test_missing_velodyne_folder_and_truncated_scan_are_named(tmp_path):
     scan.write_bytes(scan.read_bytes()[:-3])
     with pytest.raises(DataError, match="000001.bin"):
         kitti.KittiSequence(tmp_path, "04").scan(1)
+
+
+def test_load_poses_names_a_file_that_is_neither_kitti_nor_tum(tmp_path):
+    (tmp_path / "odd.txt").write_text("1 2 3 4 5\n")
+    with pytest.raises(DataError, match="odd.txt.*KITTI.*TUM"):
+        kitti.load_poses(tmp_path / "odd.txt")
