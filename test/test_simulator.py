@@ -4,6 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
 
 from hregnet_core import kitti
 from hregnet_core.pointio import read_points
@@ -152,3 +153,18 @@ def test_ray_culling_misses_no_surface_within_range(monkeypatch):
         monkeypatch.setattr(sim.world, "windows", culled_windows)
         assert np.isfinite(culled).sum() > 5000
         np.testing.assert_allclose(culled, brute_force, atol=1e-4)
+
+
+def test_motion_distortion_records_each_azimuth_from_where_the_sensor_was():
+    still = Simulator(seed=9, frames=20, scanner=ScannerConfig(azimuth_steps=400))
+    moving = Simulator(seed=9, frames=20, scanner=ScannerConfig(azimuth_steps=400, motion_distortion=True))
+    instant, distorted = still.scan(10), moving.scan(10)
+    motion = np.linalg.inv(still.poses_lidar[10]) @ still.poses_lidar[11]
+    # Firing starts behind the car and turns clockwise; the pose is the forward-facing instant.
+    fraction = (np.pi - np.arctan2(instant[:, 1], instant[:, 0])) / (2 * np.pi) - 0.5
+    partial = Rotation.from_rotvec(fraction[:, None] * Rotation.from_matrix(motion[:3, :3]).as_rotvec())
+    expected = partial.inv().apply(instant[:, :3] - fraction[:, None] * motion[:3, 3])
+    np.testing.assert_allclose(distorted[:, :3], expected, atol=2e-3)
+    shift_m = np.linalg.norm(distorted[:, :3] - instant[:, :3], axis=1)
+    assert shift_m.max() > 0.2 and shift_m[np.abs(fraction) < 0.01].max() < 0.02
+    np.testing.assert_array_equal(distorted[:, 3], instant[:, 3])

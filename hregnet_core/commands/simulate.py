@@ -3,6 +3,9 @@ from __future__ import annotations
 
 import argparse
 
+from hregnet_core.simulator.scanner import ScannerConfig
+from hregnet_core.simulator.scenes import SCENES
+
 HELP = "simulate a HDL-64E drive and write it as a KITTI odometry sequence"
 
 
@@ -23,20 +26,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                                              "default: procedural urban driving at 10 Hz")
     parser.add_argument("--calib", help="KITTI calib.txt whose Tr (and P0..P3) to use "
                                         "(default: a KITTI-typical calibration)")
-    parser.add_argument("--scene", default="urban", choices=("urban", "tunnel", "flat"),
+    parser.add_argument("--scene", default="urban", choices=SCENES,
                         help="urban town (default), or a degenerate tunnel / flat field")
-    parser.add_argument("--azimuth-steps", type=_positive_int, default=None,
-                        help="laser firings per revolution (default 2083, as the HDL-64E at 10 Hz)")
+    default_steps = ScannerConfig.azimuth_steps
+    parser.add_argument("--azimuth-steps", type=_positive_int, default=default_steps,
+                        help=f"laser firings per revolution (default {default_steps}, the HDL-64E at 10 Hz)")
+    parser.add_argument("--motion-distortion", action="store_true",
+                        help="record each azimuth from where the moving sensor was, as KITTI's "
+                             "uncompensated scans (default: every scan taken at one instant)")
 
 
 def run(args: argparse.Namespace) -> int:
     import resource
     import time
 
-    from hregnet_core.simulator import ScannerConfig, simulate_drive
+    from hregnet_core.simulator import simulate_drive
 
     frames = args.frames if args.frames is not None or args.trajectory else 200
-    scanner = ScannerConfig() if args.azimuth_steps is None else ScannerConfig(azimuth_steps=args.azimuth_steps)
+    scanner = ScannerConfig(azimuth_steps=args.azimuth_steps, motion_distortion=args.motion_distortion)
     wall, cpu = time.perf_counter(), time.process_time()
     folder = simulate_drive(args.out, args.sequence, frames, args.seed, args.trajectory,
                             args.scene, progress=True, calib=args.calib, scanner=scanner)

@@ -58,7 +58,11 @@ class Simulator:
     def scan(self, index: int) -> np.ndarray:
         """Scan ``index``: float32 ``[N, 4]`` (x, y, z, reflectance), deterministic per seed."""
         rng = np.random.default_rng([self.seed, index, 1])
-        return self.scanner.scan(self.world, self.poses_lidar[index], rng)
+        motion = None
+        if self.scanner.config.motion_distortion and len(self) > 1:
+            after = min(index + 1, len(self) - 1)  # the last scan keeps the previous motion
+            motion = np.linalg.inv(self.poses_lidar[after - 1]) @ self.poses_lidar[after]
+        return self.scanner.scan(self.world, self.poses_lidar[index], rng, motion)
 
     def drive(self, frames: int | None = None) -> Iterator[tuple[np.ndarray, np.ndarray]]:
         """Yield ``(points [N, 4] float32, pose_lidar [4, 4])`` for the first ``frames`` scans."""

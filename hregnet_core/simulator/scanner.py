@@ -31,6 +31,7 @@ class ScannerConfig:
     range_noise_m: float = 0.02
     dropout: float = 0.01
     ego_roof_m: tuple = (-1.2, 0.4, 0.7, -0.35)  # x from, x to, half width, top z: hides low beams
+    motion_distortion: bool = False  # record each azimuth from where the sensor was (as KITTI)
 
 
 class Scanner:
@@ -124,8 +125,15 @@ class Scanner:
         mat_best[ray[winner]] = material[winner]
         return t_best, cos_best, mat_best
 
-    def scan(self, world, pose: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        """One revolution from sensor ``pose [4, 4]`` (world frame): float32 ``[N, 4]`` x y z r."""
+    def scan(self, world, pose: np.ndarray, rng: np.random.Generator,
+             revolution_motion: np.ndarray | None = None) -> np.ndarray:
+        """One revolution from sensor ``pose [4, 4]`` (world frame): float32 ``[N, 4]`` x y z r.
+
+        ``revolution_motion [4, 4]``: the sensor's motion during one revolution (in its own
+        frame); when given, each point is recorded from where the sensor was when that
+        azimuth fired, as KITTI's uncompensated scans are. ``pose`` is the pose when the
+        lasers face forward (mid-revolution), as KITTI's poses are.
+        """
         cfg = self.config
         rotation, origin = pose[:3, :3], pose[:3, 3].astype(np.float64)
         r = rotation.astype(np.float32)
@@ -148,4 +156,26 @@ class Scanner:
         points = np.empty((int(keep.sum()), 4), np.float32)
         points[:, :3] = self.directions[ray[keep]] * measured[keep, None]
         points[:, 3] = np.clip(reflectance[keep], 0.0, 1.0)
+        if revolution_motion is not None:
+            fraction = (ray[keep] % cfg.azimuth_steps + 0.5) / cfg.azimuth_steps - 0.5
+            points[:, :3] = _seen_from_moved_sensor(points[:, :3], fraction, revolution_motion)
         return points
+
+
+def _seen_from_moved_sensor(xyz: np.ndarray, fraction: np.ndarray, motion: np.ndarray) -> np.ndarray:
+    """Points ``[K, 3]`` re-expressed in the sensor frame after ``fraction [K]`` of ``motion``.
+
+    The partial motion is ``exp(fraction * log(motion))``, taken as rotation by ``fraction``
+    of the rotation vector and translation by ``fraction`` of the translation.
+    """
+    from scipy.spatial.transform import Rotation
+
+    rotvec = Rotation.from_matrix(motion[:3, :3]).as_rotvec()
+    angle = np.linalg.norm(rotvec)
+    v = xyz - fraction[:, None] * motion[:3, 3]
+    if angle < 1e-12:
+        return v.astype(np.float32)
+    axis = rotvec / angle
+    theta = -fraction * angle  # the inverse rotation, applied by Rodrigues' formula
+    cos, sin = np.cos(theta)[:, None], np.sin(theta)[:, None]
+    return (v * cos + np.cross(axis, v) * sin + axis * (v @ axis)[:, None] * (1 - cos)).astype(np.float32)
