@@ -1,7 +1,9 @@
 """HRegNet (Lu et al., ICCV 2021): hierarchical keypoints, descriptors and matching.
 
 Module and parameter names follow the authors' implementation so that their checkpoints
-load with ``strict=True``. Data path, top-down: ``FeatureExtraction`` (three layers of
+load with ``strict=True``. The 1x1 convolutions are applied as matrix products on
+channels-last features ``[..., C]`` (``pointwise``): the same function, laid out so that the
+reductions over channels and neighbours run over contiguous memory. Data path, top-down: ``FeatureExtraction`` (three layers of
 ``KeypointDetector`` + ``DescriptorExtractor``) on each cloud, then ``CoarseMatcher`` on
 layer 3, weighted Kabsch, ``FineMatcher`` on layer 2 then layer 1, each refining the pose.
 """
@@ -37,6 +39,46 @@ def conv1d_block(c_in: int, c_out: int) -> nn.Sequential:
     return nn.Sequential(nn.Conv1d(c_in, c_out, 1), nn.BatchNorm1d(c_out), nn.ReLU())
 
 
+def _batch_norm_last(bn: nn.modules.batchnorm._BatchNorm, x: torch.Tensor) -> torch.Tensor:
+    """BatchNorm over the last dimension of ``[..., C]`` (statistics over all the others)."""
+    if not bn.training:
+        scale = bn.weight * torch.rsqrt(bn.running_var + bn.eps)
+        return x * scale + (bn.bias - bn.running_mean * scale)
+    bn.num_batches_tracked += 1
+    flat = F.batch_norm(x.reshape(-1, x.shape[-1]), bn.running_mean, bn.running_var, bn.weight,
+                        bn.bias, True, bn.momentum, bn.eps)
+    return flat.view_as(x)
+
+
+def pointwise(stack: nn.Sequential, x: torch.Tensor, dtype: torch.dtype | None = None) -> torch.Tensor:
+    """Apply a stack of 1x1 convolutions, BatchNorms and ReLUs to channels-last ``[..., C]``.
+
+    ``dtype`` (e.g. bfloat16, inference only) runs the convolutions in that precision and
+    returns float32.
+    """
+    if dtype is not None:
+        x = x.to(dtype)
+    first = x
+    for layer in stack:
+        if isinstance(layer, (nn.Conv1d, nn.Conv2d)):
+            weight, bias = layer.weight.flatten(1), layer.bias
+            if dtype is not None:
+                weight, bias = weight.to(dtype), None if bias is None else bias.to(dtype)
+            x = F.linear(x, weight, bias)
+        elif isinstance(layer, nn.modules.batchnorm._BatchNorm):
+            x = _batch_norm_last(layer, x)
+        elif isinstance(layer, nn.ReLU):
+            x = F.relu(x, inplace=x is not first)  # in place on our own intermediates
+        else:
+            x = layer(x)
+    return x if dtype is None else x.float()
+
+
+def attend_sum(attention: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
+    """Attention-weighted sum over neighbours: ``[B, M, k] x [B, M, k, C] -> [B, M, C]``."""
+    return torch.matmul(attention.unsqueeze(-2), values).squeeze(-2)
+
+
 class ScalarHead(nn.Module):
     """The 1-D head C -> C -> C -> 1 used for saliency uncertainty and match confidence."""
 
@@ -47,8 +89,10 @@ class ScalarHead(nn.Module):
         self.mlp3 = nn.Sequential(nn.Conv1d(channels, 1, 1))
 
     def head(self, feature: torch.Tensor) -> torch.Tensor:
-        """``[B, C, M] -> [B, M]`` (before the output nonlinearity)."""
-        return self.mlp3(self.mlp2(self.mlp1(feature))).squeeze(1)
+        """Channels-last ``[B, M, C] -> [B, M]`` (before the output nonlinearity)."""
+        for block in (self.mlp1, self.mlp2, self.mlp3):
+            feature = pointwise(block, feature)
+        return feature.squeeze(-1)
 
 
 class KeypointDetector(ScalarHead):
@@ -56,8 +100,9 @@ class KeypointDetector(ScalarHead):
 
     Inputs: ``xyz [B, N, 3]``, ``features [B, C_in, N]`` or None, optional FPS weights
     ``[B, N]``. Outputs a dict with ``xyz [B, M, 3]``, ``sigmas [B, M]``,
-    ``attentive_feature [B, C, M]``, ``grouped [B, C_in + 4, M, k]``,
-    ``attentive_map [B, C, M, k]`` and ``fps_idx [B, M]``.
+    ``attentive_feature [B, C, M]``, and for the descriptor the channels-last grouped
+    input ``grouped [B, M, k, C_in + 4]``, MLP output ``mlp_out [B, M, k, C]`` and attention
+    ``attention [B, M, k]`` (the attentive map is ``mlp_out * attention``), and ``fps_idx [B, M]``.
     """
 
     def __init__(self, num_keypoints: int, k: int, in_channels: int, widths: tuple[int, ...],
@@ -76,22 +121,21 @@ class KeypointDetector(ScalarHead):
         parts = [offsets, torch.linalg.norm(offsets, dim=-1, keepdim=True)]
         if features is not None:
             parts.append(group_points(features.transpose(1, 2), neighbour_idx))
-        grouped = torch.cat(parts, dim=-1).permute(0, 3, 1, 2)
-        grouped = grouped.contiguous(memory_format=torch.channels_last)
-        mlp_out = self.convs(grouped)
-        attention = F.softmax(mlp_out.amax(dim=1), dim=-1)
-        keypoints = (attention.unsqueeze(-1) * neighbours).sum(dim=2)
-        attentive_map = mlp_out * attention.unsqueeze(1)
-        attentive_feature = attentive_map.sum(dim=-1)
+        grouped = torch.cat(parts, dim=-1)
+        mlp_out = pointwise(self.convs, grouped)
+        attention = F.softmax(mlp_out.amax(dim=-1), dim=-1)
+        keypoints = attend_sum(attention, neighbours)
+        attentive_feature = attend_sum(attention, mlp_out)
         sigmas = F.softplus(self.head(attentive_feature)) + 0.001
-        return {"xyz": keypoints, "sigmas": sigmas, "attentive_feature": attentive_feature,
-                "grouped": grouped, "attentive_map": attentive_map, "fps_idx": fps_idx}
+        return {"xyz": keypoints, "sigmas": sigmas, "attentive_feature": attentive_feature.transpose(1, 2),
+                "grouped": grouped, "mlp_out": mlp_out, "attention": attention, "fps_idx": fps_idx}
 
 
 class DescriptorExtractor(nn.Module):
     """Descriptor of each keypoint from its grouped neighbourhood and attentive map.
 
-    ``grouped [B, C_in + 4, M, k]``, ``attentive_map [B, C, M, k]`` -> ``[B, D, M]``.
+    ``grouped [B, M, k, C_in + 4]``, detector ``mlp_out [B, M, k, C]`` and ``attention
+    [B, M, k]`` (attentive map = their product) -> ``[B, D, M]``.
     """
 
     def __init__(self, in_channels: int, widths: tuple[int, ...], desc_dim: int):
@@ -101,16 +145,17 @@ class DescriptorExtractor(nn.Module):
         self.mlp1 = conv2d_stack([3 * c, widths[-2]])
         self.mlp2 = conv2d_stack([widths[-2], desc_dim])
 
-    def forward(self, grouped, attentive_map):
-        x = self.convs(grouped)
+    def forward(self, grouped, mlp_out, attention):
+        x = pointwise(self.convs, grouped)
         # mlp1 on [max over k (repeated), x, attentive map]: the 1x1 conv is linear, so apply
-        # its three weight blocks separately and broadcast the max term instead of
-        # materialising the 3C-channel concatenation.
+        # its three weight blocks separately, broadcast the max term and scale the attentive
+        # term by the attention, instead of materialising the 3C-channel concatenation.
         conv = self.mlp1[0]
-        w_max, w_x, w_att = conv.weight.split(x.shape[1], dim=1)
-        y = F.conv2d(x, w_x, conv.bias) + F.conv2d(attentive_map, w_att)
-        y = y + F.conv2d(x.amax(dim=-1, keepdim=True), w_max)
-        return self.mlp2(self.mlp1[1:](y)).amax(dim=-1)
+        w_max, w_x, w_att = conv.weight.flatten(1).split(x.shape[-1], dim=1)
+        y = F.linear(x, w_x, conv.bias) + F.linear(mlp_out, w_att) * attention.unsqueeze(-1)
+        y = y + F.linear(x.amax(dim=2, keepdim=True), w_max)
+        y = pointwise(self.mlp2, pointwise(self.mlp1[1:], y))
+        return y.amax(dim=2).transpose(1, 2)
 
 
 class FeatureExtraction(nn.Module):
@@ -131,7 +176,7 @@ class FeatureExtraction(nn.Module):
         xyz, features, fps_weights = points, None, None
         for layer in LAYERS:
             det = getattr(self, f"detector_{layer}")(xyz, features, fps_weights)
-            desc = getattr(self, f"desc_extractor_{layer}")(det["grouped"], det["attentive_map"])
+            desc = getattr(self, f"desc_extractor_{layer}")(det["grouped"], det["mlp_out"], det["attention"])
             out.update({f"xyz_{layer}": det["xyz"], f"sigmas_{layer}": det["sigmas"],
                         f"desc_{layer}": desc, f"fps_idx_{layer}": det["fps_idx"],
                         f"attentive_feature_{layer}": det["attentive_feature"]})
@@ -162,6 +207,7 @@ class _Matcher(ScalarHead):
     def __init__(self, in_channels: int, width: int):
         super().__init__(width)
         self.convs_1 = conv2d_stack([in_channels, width, width, width])
+        self.mlp_dtype: torch.dtype | None = None  # bfloat16: a faster, approximate inference
 
     @staticmethod
     def candidate_features(src_xyz, src_desc, dst_xyz, dst_desc, src_sigmas, dst_sigmas, cand_idx):
@@ -179,11 +225,9 @@ class _Matcher(ScalarHead):
 
     def attend(self, feats: torch.Tensor, cand_xyz: torch.Tensor):
         """``[B, N, k, C]`` features, ``[B, N, k, 3]`` candidates -> points ``[B, N, 3]``, weights ``[B, N]``."""
-        x = self.convs_1(feats.permute(0, 3, 1, 2))
-        attention = F.softmax(x.amax(dim=1), dim=-1)
-        corres = (attention.unsqueeze(-1) * cand_xyz).sum(dim=2)
-        attentive = (x * attention.unsqueeze(1)).sum(dim=-1)
-        return corres, torch.sigmoid(self.head(attentive))
+        x = pointwise(self.convs_1, feats, self.mlp_dtype)
+        attention = F.softmax(x.amax(dim=-1), dim=-1)
+        return attend_sum(attention, cand_xyz), torch.sigmoid(self.head(attend_sum(attention, x)))
 
 
 class CoarseMatcher(_Matcher):
@@ -203,8 +247,8 @@ class CoarseMatcher(_Matcher):
         nb_desc = group_points(desc.transpose(1, 2), idx)
         rel = group_points(xyz, idx) - xyz.unsqueeze(2)
         x = torch.cat([nb_desc, rel, torch.linalg.norm(rel, dim=-1, keepdim=True)], dim=-1)
-        attention = F.softmax(self.convs_2(x.permute(0, 3, 1, 2)).amax(dim=1), dim=-1)
-        return (attention.unsqueeze(-1) * nb_desc).sum(dim=2)
+        attention = F.softmax(pointwise(self.convs_2, x, self.mlp_dtype).amax(dim=-1), dim=-1)
+        return attend_sum(attention, nb_desc)
 
     def forward(self, src_xyz, src_desc, dst_xyz, dst_desc, src_sigmas, dst_sigmas,
                 src_nb_desc=None, dst_nb_desc=None):

@@ -19,6 +19,9 @@ from hregnet_core.network import LAYERS, HRegNet, fold_batchnorm
 from hregnet_core.preprocess import preprocess_scan
 
 
+MATCHER_PRECISIONS = {"float32": None, "bfloat16": torch.bfloat16}
+
+
 @dataclass
 class ScanFeatures:
     """One scan's feature pyramid (tensors ``[1, ...]`` on the registrar's device)."""
@@ -80,12 +83,14 @@ class Registrar:
         knn_backend: ``"auto"`` (KD-tree on CPU, matrix on CUDA), ``"kdtree"`` or ``"torch"``.
         fps_backend: ``"auto"`` (compiled exact FPS on CPU), ``"torch"`` or ``"bucket"``.
         fuse: fold BatchNorm into the convolutions (same function, faster).
+        matcher_precision: ``"float32"`` or ``"bfloat16"`` for the matchers' MLPs (faster
+            where the CPU has AMX/AVX-512 bf16 or on CUDA; approximate).
     """
 
     def __init__(self, weights: str | Path | None = None, device: str = "auto",
                  num_points: int = 16384, voxel_size: float = 0.3, min_range: float = 0.0,
                  max_range: float = 120.0, seed: int = 0, knn_backend: str = "auto",
-                 fps_backend: str = "auto", fuse: bool = True):
+                 fps_backend: str = "auto", fuse: bool = True, matcher_precision: str = "float32"):
         min_needed = LAYERS[1][0]
         if num_points < min_needed:
             raise ValueError(f"num_points must be at least {min_needed} (layer-1 keypoints), got {num_points}")
@@ -103,6 +108,11 @@ class Registrar:
         self.model.eval().to(self.device)
         if fuse:
             fold_batchnorm(self.model)
+        if matcher_precision not in MATCHER_PRECISIONS:
+            raise ValueError(f"matcher_precision must be float32 or bfloat16, got '{matcher_precision}'")
+        self.matcher_precision = matcher_precision
+        for matcher in (self.model.coarse_corres, self.model.fine_corres_2, self.model.fine_corres_1):
+            matcher.mlp_dtype = MATCHER_PRECISIONS[matcher_precision]
 
     @property
     def weights_description(self) -> str:

@@ -66,7 +66,7 @@ def test_detector_and_descriptor_teacher_forced(fixture, net):
             feats = None if layer == 1 else t(fixture, f"src_attentive_feature_{layer - 1}")
             weights = None if layer == 1 else t(fixture, f"src_fps_weights_{layer}")
             det = getattr(fe, f"detector_{layer}")(xyz, feats, weights)
-            desc = getattr(fe, f"desc_extractor_{layer}")(det["grouped"], det["attentive_map"])
+            desc = getattr(fe, f"desc_extractor_{layer}")(det["grouped"], det["mlp_out"], det["attention"])
             np.testing.assert_array_equal(det["fps_idx"][0].numpy(), fixture[f"src_l{layer}_fps_idx"])
             for got, key in ((det["xyz"], "xyz"), (det["sigmas"], "sigmas"), (desc, "desc"),
                              (det["attentive_feature"], "attentive_feature")):

@@ -1,0 +1,76 @@
+"""The recipe of the shipped default weights: ``make weights`` (or ``python -m
+hregnet_core.training.recipe``) rebuilds them from nothing.
+
+1. Simulate the training drives and the held-out drives (fixed seeds; held-out drives use
+   other seeds and other trajectories than training).
+2. Train the registration heads on the authors' KITTI feature weights (frozen), with the
+   paper's loss, pairs ``(i, i + 10 +- 2)`` and +-30 deg source yaw augmentation.
+3. Evaluate the paper's pair protocol on the held-out drives, then install the checkpoint
+   as ``hregnet_core/weights/hregnet_sim.safetensors``.
+
+The authors' feature weights come from ``$HREGNET_SHARED/weights/official/kitti_feats.pth``
+(MIT); real KITTI trajectories for two drives from ``$HREGNET_SHARED/data/kitti_poses``.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+from hregnet_core.checkpoint import DEFAULT_WEIGHTS
+
+# (sequence, frames, seed, trajectory poses file or None for procedural urban driving)
+TRAIN_DRIVES = [("00", 200, 11, None), ("01", 200, 12, None), ("02", 200, 13, "05.txt"),
+                ("03", 200, 14, None), ("06", 60, 21, None)]
+TRAIN_SEQUENCES, VAL_SEQUENCES = ["00", "01", "02", "03"], ["06"]
+HELD_OUT_DRIVES = [("08", 110, 31, "08.txt"), ("09", 110, 32, None)]
+TRAIN_ARGS = ["--epochs", "8", "--batch-size", "4", "--gap", "10", "--gap-jitter", "2",
+              "--rotation-aug-deg", "30", "--stride", "2", "--lr", "1e-3", "--lr-halve-every", "3",
+              "--seed", "0"]
+
+
+def shared_dir() -> Path:
+    return Path(os.environ.get("HREGNET_SHARED", Path(__file__).resolve().parents[2].parent / "shared"))
+
+
+def simulate(root: Path, drives) -> None:
+    from hregnet_core.simulator import simulate_drive
+
+    poses_dir = shared_dir() / "data" / "kitti_poses"
+    for sequence, frames, seed, trajectory in drives:
+        if (root / "sequences" / sequence / "velodyne" / f"{frames - 1:06d}.bin").is_file():
+            continue
+        simulate_drive(root, sequence, frames=frames, seed=seed,
+                       trajectory=poses_dir / trajectory if trajectory else None)
+
+
+def hregnet(*args: str) -> None:
+    subprocess.run([sys.executable, "-m", "hregnet_core.cli", *args], check=True)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--work", type=Path, default=Path("runs/recipe"), help="data and run folder")
+    parser.add_argument("--no-install", action="store_true", help="do not replace the shipped weights")
+    args = parser.parse_args(argv)
+    train_root, test_root, run = args.work / "sim_train", args.work / "sim_test", args.work / "run"
+    simulate(train_root, TRAIN_DRIVES)
+    simulate(test_root, HELD_OUT_DRIVES)
+    hregnet("train", str(train_root), "--out", str(run), "--train-sequences", *TRAIN_SEQUENCES,
+            "--val-sequences", *VAL_SEQUENCES, "--init-features",
+            str(shared_dir() / "weights" / "official" / "kitti_feats.pth"), *TRAIN_ARGS)
+    best = run / "best.safetensors"
+    hregnet("benchmark", str(test_root), "--sequences", *[d[0] for d in HELD_OUT_DRIVES],
+            "--weights", str(best), "--plot", str(args.work / "recall.png"))
+    if not args.no_install:
+        DEFAULT_WEIGHTS.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(best, DEFAULT_WEIGHTS)
+        print(f"installed {DEFAULT_WEIGHTS}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
