@@ -1,9 +1,10 @@
 """A Velodyne HDL-64E-like scanner: 64 beams in two blocks, one revolution per scan.
 
 Rays are a ``[beams, azimuth_steps]`` grid in the sensor frame (x forward, y left, z up).
-For each primitive only the rays inside its bounding cone are tested (the beams whose
-elevation and the columns whose azimuth can reach it), so a scan costs a few hundred
-thousand vectorised ray-primitive tests rather than rays x primitives.
+For each primitive only the rays inside its window are tested (the beams whose elevation
+and the columns whose azimuth can reach its footprint and height), so a scan costs a few
+hundred thousand vectorised ray-primitive tests rather than rays x primitives. Rays that
+the carrying car's roof hides are never cast.
 """
 from __future__ import annotations
 
