@@ -14,6 +14,8 @@ import numpy as np
 from hregnet_ros.atomic import atomic_output
 
 DEFAULT_FRAME_GAP = 10
+ACCURACY_KEYS = ("length_m", "t_err_pct", "r_err_deg_per_100m", "ate_m", "ate_max_m",
+                 "rpe_trans_rmse_m", "rpe_rot_mean_deg")
 
 
 @dataclass
@@ -86,6 +88,8 @@ def write_results(out: Path, played: Replayed) -> dict:
         "node": played.node_counts or None,
         "ground_truth": played.ground_truth_source,
         "evaluated_frames": 0,
+        **dict.fromkeys(ACCURACY_KEYS),  # null without ground truth
+        "rpe_gap_frames": played.frame_gap,
     }
     evaluated = [k for k, pose in enumerate(truth) if pose is not None]
     if len(evaluated) >= 2:
@@ -124,7 +128,8 @@ def format_summary(summary: dict, out: Path, **extra_rows: str) -> str:
                  "{fallbacks} fallbacks, {bad_clouds} bad clouds, {dropped} dropped, "
                  "{errors} errors (node counters)".format(**summary["node"])),
         **extra_rows,
-        "plots": f"{out / 'trajectory.png'}, {out / 'errors.png'}",
+        "plots": (f"{out / 'trajectory.png'}, {out / 'errors.png'}"
+                  if summary["evaluated_frames"] else "none (no ground truth to compare with)"),
         "Foxglove": str(out / "odometry.mcap"),
         "summary": str(out / "summary.json"),
     }

@@ -172,6 +172,59 @@ def test_node_that_cannot_start_is_reported_with_its_reason(bag, tmp_path, ros_e
     assert not (tmp_path / "replay" / "summary.json").exists()
 
 
+def _offline_replay(bag: Path, ground_truth: dict, by_frame: bool, drop: int):
+    """A Replayed as if a node answered every scan but ``drop`` with a drifting estimate."""
+    from hregnet_ros.bag_source import BagSource
+    from hregnet_ros.replay_player import Received
+    from hregnet_ros.replay_report import Replayed
+
+    with BagSource(bag) as source:
+        truth_by_stamp = source.ground_truth()
+    store, played = msgs.typestore(), Replayed(
+        bag=str(bag), topic="/kitti/velodyne_points", rate=None, params=["frame_gap=4"],
+        ground_truth=ground_truth, ground_truth_by_frame=by_frame,
+        ground_truth_source="test" if ground_truth else None)
+    for i, stamp in enumerate(_bag_stamps(bag)):
+        played.sent.append((stamp, 10.0 * i))
+        if i != drop:
+            estimate = truth_by_stamp[stamp].copy()
+            estimate[:3, 3] *= 1.05
+            odom = msgs.odometry(estimate, stamp, "odom", "base_link")
+            played.received[stamp] = Received(10.0 * i + 0.25,
+                                              bytes(store.serialize_cdr(odom, msgs.ODOMETRY_TYPE)))
+    return played
+
+
+def test_camera_poses_with_calib_evaluate_like_the_bags_ground_truth(bag, tmp_path):
+    from hregnet_ros.bag_source import BagSource
+    from hregnet_ros.replay_report import ACCURACY_KEYS, ground_truth_from_file, write_results
+
+    kitti = bag.parent / "kitti"
+    from_file = ground_truth_from_file(kitti / "poses" / "00.txt",
+                                       kitti / "sequences" / "00" / "calib.txt")
+    with BagSource(bag) as source:
+        from_bag = source.ground_truth()
+    (tmp_path / "a").mkdir(), (tmp_path / "b").mkdir()
+    by_stamp = write_results(tmp_path / "a", _offline_replay(bag, from_bag, False, drop=3))
+    by_frame = write_results(tmp_path / "b", _offline_replay(bag, from_file, True, drop=3))
+    assert by_stamp["frames"] == FRAMES and by_stamp["dropped"] == 1
+    assert by_stamp["evaluated_frames"] == by_frame["evaluated_frames"] == FRAMES - 1
+    assert by_stamp["latency_ms"]["max"] == pytest.approx(250.0)
+    assert by_stamp["ate_m"] > 0.01  # the 5 % scale error is seen
+    for key in ACCURACY_KEYS:
+        assert by_frame[key] == pytest.approx(by_stamp[key], abs=1e-3), key
+
+
+def test_without_ground_truth_accuracy_is_null_and_the_trajectory_is_kept(bag, tmp_path):
+    from hregnet_ros.replay_report import ACCURACY_KEYS, write_results
+
+    summary = write_results(tmp_path, _offline_replay(bag, {}, False, drop=0))
+    assert all(summary[key] is None for key in ACCURACY_KEYS)
+    assert summary["evaluated_frames"] == 0 and summary["published"] == FRAMES - 1
+    assert np.loadtxt(tmp_path / "trajectory.kitti.txt").shape == (FRAMES - 1, 12)
+    assert not (tmp_path / "trajectory.png").exists()
+
+
 def test_replay_keeps_discovery_on_loopback_unless_the_user_chose(monkeypatch):
     from hregnet_ros.replay_player import ros_environment
 
