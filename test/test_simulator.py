@@ -52,8 +52,9 @@ def test_same_seed_gives_the_same_drive_and_another_seed_another():
     c = Simulator(seed=12, frames=3, scanner=COARSE)
     assert a.scan(2).tobytes() == b.scan(2).tobytes()
     np.testing.assert_array_equal(a.poses_lidar, b.poses_lidar)
-    assert not np.array_equal(a.world.box_centers, c.world.box_centers) or len(a.world) != len(c.world)
-    assert a.scan(2).shape != c.scan(2).shape or not np.array_equal(a.scan(2), c.scan(2))
+    assert a.world.box_centers.tobytes() != c.world.box_centers.tobytes()
+    assert a.scan(2).tobytes() != c.scan(2).tobytes()
+    assert not np.allclose(a.poses_lidar, c.poses_lidar)
 
 
 def test_ground_truth_moves_a_scan_onto_the_scan_ten_frames_later():
