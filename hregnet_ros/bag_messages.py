@@ -52,19 +52,21 @@ def point_cloud(points: np.ndarray, stamp: int, frame_id: str):
         data=points.reshape(-1).view(np.uint8), is_dense=bool(np.isfinite(points).all()))
 
 
-def _position_orientation(pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _translation_rotation(pose: np.ndarray, point_type: str) -> tuple[object, object]:
+    """Pose [4, 4] -> (``point_type`` message of its translation, geometry_msgs/Quaternion)."""
     from scipy.spatial.transform import Rotation
 
-    return pose[:3, 3], Rotation.from_matrix(pose[:3, :3]).as_quat()  # x, y, z, w
+    types = typestore().types
+    t, q = pose[:3, 3], Rotation.from_matrix(pose[:3, :3]).as_quat()  # x, y, z, w
+    return (types[point_type](x=t[0], y=t[1], z=t[2]),
+            types["geometry_msgs/msg/Quaternion"](x=q[0], y=q[1], z=q[2], w=q[3]))
 
 
 def odometry(pose: np.ndarray, stamp: int, frame_id: str, child_frame_id: str):
     """nav_msgs/Odometry holding ``pose`` [4, 4] of ``child_frame_id`` in ``frame_id``."""
     types = typestore().types
-    t, q = _position_orientation(pose)
-    msg_pose = types["geometry_msgs/msg/Pose"](
-        position=types["geometry_msgs/msg/Point"](x=t[0], y=t[1], z=t[2]),
-        orientation=types["geometry_msgs/msg/Quaternion"](x=q[0], y=q[1], z=q[2], w=q[3]))
+    position, orientation = _translation_rotation(pose, "geometry_msgs/msg/Point")
+    msg_pose = types["geometry_msgs/msg/Pose"](position=position, orientation=orientation)
     zero = types["geometry_msgs/msg/Vector3"](x=0.0, y=0.0, z=0.0)
     return types[ODOMETRY_TYPE](
         header=header(stamp, frame_id), child_frame_id=child_frame_id,
@@ -88,10 +90,8 @@ def odometry_pose(msg) -> np.ndarray:
 def static_transform(pose: np.ndarray, stamp: int, parent: str, child: str):
     """tf2_msgs/TFMessage with one transform: ``child``'s pose [4, 4] in ``parent``."""
     types = typestore().types
-    t, q = _position_orientation(pose)
-    transform = types["geometry_msgs/msg/Transform"](
-        translation=types["geometry_msgs/msg/Vector3"](x=t[0], y=t[1], z=t[2]),
-        rotation=types["geometry_msgs/msg/Quaternion"](x=q[0], y=q[1], z=q[2], w=q[3]))
+    translation, rotation = _translation_rotation(pose, "geometry_msgs/msg/Vector3")
+    transform = types["geometry_msgs/msg/Transform"](translation=translation, rotation=rotation)
     stamped = types["geometry_msgs/msg/TransformStamped"](
         header=header(stamp, parent), child_frame_id=child, transform=transform)
     return types[TF_TYPE](transforms=[stamped])
