@@ -114,9 +114,10 @@ def bench_overhead(args, clouds) -> int:
     from sensor_msgs.msg import PointCloud2
 
     from hregnet_ros.pointcloud2 import cloud_to_xyz
-    from hregnet_ros.registration_node import RegistrationNode
+    from hregnet_ros.registration_node import RegistrationNode, limit_heap_retention
 
     scans = args.scans or 300
+    limit_heap_retention()  # as registration_node's main() does
     node = RegistrationNode(registrar=InstantRegistrar())
     total_ms, decode_ms, transport_ms = [], [], []
     try:
@@ -154,7 +155,10 @@ def running_node(args):
     """The installed registration_node and a NodeClient talking to it."""
     from hregnet_ros.node_client import NodeClient, start_node
 
-    ros_args = ["-p", f"device:={args.device}", "-p", f"num_points:={args.num_points}"]
+    # reliable: Fast DDS's default transports lose best-effort clouds of over ~1 MB between
+    # processes (UDP fragments); drivers of big clouds need a tuned transport for sensor_data
+    ros_args = ["-p", f"device:={args.device}", "-p", f"num_points:={args.num_points}",
+                "-p", "qos:=reliable"]
     if args.weights:
         ros_args += ["-p", f"weights:={args.weights}"]
     with tempfile.NamedTemporaryFile("w+", prefix="registration_node_", suffix=".log") as log:
@@ -204,6 +208,25 @@ def _poses_consistent(client, published_stamps: set[float]) -> tuple[bool, str]:
                                           f"of a published cloud {known}, increasing {ordered}")
 
 
+def _usage_verdicts(samples: list[dict[str, float]], before_mb: float) -> list[bool]:
+    """Growth between the first and the last sixth of ``samples`` (medians: RSS jitters by
+    the clouds in flight), and no thread or file-handle growth beyond the first sixth."""
+    window = max(1, len(samples) // 6)
+    first, last = samples[:window], samples[-window:]
+    first_mb = float(np.median([u["rss_mb"] for u in first]))
+    last_mb = float(np.median([u["rss_mb"] for u in last]))
+    peak_mb = max(u["rss_mb"] for u in samples)
+    print(f"  RSS {before_mb:.0f} MB before; median {first_mb:.0f} MB over the first "
+          f"{window} samples, {last_mb:.0f} MB over the last {window}; peak {peak_mb:.0f} MB")
+    return [
+        _verdict("memory", last_mb - first_mb < MEMORY_GROWTH_LIMIT_MB,
+                 f"RSS grew {last_mb - first_mb:+.1f} MB (limit {MEMORY_GROWTH_LIMIT_MB:g} MB)"),
+        *(_verdict(name, max(u[key] for u in samples) <= max(u[key] for u in first),
+                   f"{max(u[key] for u in first)} early, at most {max(u[key] for u in samples)}")
+          for name, key in (("threads", "threads"), ("file handles", "fds"))),
+    ]
+
+
 def bench_overload(args, clouds) -> int:
     from hregnet_ros.node_client import process_usage, stamp_s
 
@@ -213,7 +236,7 @@ def bench_overload(args, clouds) -> int:
         published: set[float] = set()
         period_ms = float(np.median(_closed_loop(client, clouds, 0, 8, published)[3:]))
         rate_hz = args.rate_factor * 1e3 / period_ms
-        before, usage = client.status_values(), [process_usage(proc.pid)]
+        before, before_mb, usage = client.status_values(), process_usage(proc.pid)["rss_mb"], []
         print(f"  processing: {period_ms:.0f} ms per scan -> publishing at {rate_hz:.1f} Hz")
         i, start = 8, time.monotonic()
         next_sample = start + 1.0
@@ -225,21 +248,21 @@ def bench_overload(args, clouds) -> int:
             if time.monotonic() >= next_sample:
                 usage.append(process_usage(proc.pid))
                 next_sample += 1.0
+                if len(usage) % 10 == 0:
+                    print(f"    {len(usage):4d} s: RSS {usage[-1]['rss_mb']:.0f} MB, threads "
+                          f"{usage[-1]['threads']}, fds {usage[-1]['fds']}", flush=True)
             time.sleep(max(0.0, start + (i - 8) / rate_hz - time.monotonic()))
         time.sleep(3 * period_ms / 1e3)  # let the last one through
         after = client.status_values()
         consistent, detail = _poses_consistent(client, published)
     counts = {k: int(after[k]) - int(before[k]) for k in ("received", "processed", "dropped",
                                                           "bad_clouds", "errors")}
-    growth_mb = max(u["rss_mb"] for u in usage) - usage[0]["rss_mb"]
     latency_max_ms = float(after["latency_ms_max"])
     print(f"  published {i - 8}, node: " + ", ".join(f"{k} {v}" for k, v in counts.items()))
     print(f"  latency (arrival -> publication, last 100 scans): mean {after['latency_ms_mean']} ms,"
-          f" max {latency_max_ms:.0f} ms; RSS {usage[0]['rss_mb']:.0f} -> "
-          f"{usage[-1]['rss_mb']:.0f} MB (peak +{growth_mb:.1f} MB)")
+          f" max {latency_max_ms:.0f} ms")
     checks = [
-        _verdict("memory", growth_mb < MEMORY_GROWTH_LIMIT_MB,
-                 f"RSS grew {growth_mb:.1f} MB (limit {MEMORY_GROWTH_LIMIT_MB:g} MB)"),
+        *_usage_verdicts(usage, before_mb),
         _verdict("latency", latency_max_ms < 3 * period_ms,
                  f"max {latency_max_ms:.0f} ms (bound: 3 processing periods, "
                  f"{3 * period_ms:.0f} ms)"),
@@ -257,30 +280,23 @@ def bench_soak(args, clouds) -> int:
     scans = args.scans or 3000
     warm_up = min(100, scans // 10)
     print(f"registration_node soak: {scans} scans one at a time (num_points {args.num_points}, "
-          f"device {args.device}); usage compared after {warm_up} warm-up scans")
+          f"device {args.device}); usage sampled every 10 scans after {warm_up} warm-up scans")
     published: set[float] = set()
     with running_node(args) as (proc, client):
         round_trips_ms = _closed_loop(client, clouds, 0, warm_up, published)
-        warm, peak = process_usage(proc.pid), process_usage(proc.pid)
-        for first in range(warm_up, scans, 100):
-            round_trips_ms += _closed_loop(client, clouds, first, min(100, scans - first),
+        before_mb, usage = process_usage(proc.pid)["rss_mb"], []
+        for first in range(warm_up, scans, 10):
+            round_trips_ms += _closed_loop(client, clouds, first, min(10, scans - first),
                                            published)
-            now = process_usage(proc.pid)
-            peak = {k: max(peak[k], now[k]) for k in peak}
-            print(f"    {first + 100:5d} scans: RSS {now['rss_mb']:.0f} MB, threads "
-                  f"{now['threads']}, fds {now['fds']}", flush=True)
-        end = process_usage(proc.pid)
+            usage.append(process_usage(proc.pid))
+            if len(usage) % 20 == 0:
+                print(f"    {first + 10:5d} scans: RSS {usage[-1]['rss_mb']:.0f} MB, threads "
+                      f"{usage[-1]['threads']}, fds {usage[-1]['fds']}", flush=True)
         consistent, detail = _poses_consistent(client, published)
-    growth_mb = peak["rss_mb"] - warm["rss_mb"]
+        processed = len(client.odom)
     print(f"  scan round trip: {_percentiles(round_trips_ms)}")
     checks = [
-        _verdict("memory", growth_mb < MEMORY_GROWTH_LIMIT_MB,
-                 f"RSS {warm['rss_mb']:.0f} MB after warm-up, peak +{growth_mb:.1f} MB, "
-                 f"end {end['rss_mb']:.0f} MB (limit +{MEMORY_GROWTH_LIMIT_MB:g} MB)"),
-        _verdict("threads", peak["threads"] <= warm["threads"],
-                 f"{warm['threads']} after warm-up, peak {peak['threads']}"),
-        _verdict("file handles", peak["fds"] <= warm["fds"],
-                 f"{warm['fds']} after warm-up, peak {peak['fds']}"),
-        _verdict("poses", consistent and len(client.odom) == scans, detail),
+        *_usage_verdicts(usage, before_mb),
+        _verdict("poses", consistent and processed == scans, detail),
     ]
     return 0 if all(checks) else 1

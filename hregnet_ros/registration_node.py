@@ -12,6 +12,7 @@ reports about once a second.
 """
 from __future__ import annotations
 
+import ctypes
 import re
 import sys
 import threading
@@ -219,6 +220,20 @@ class RegistrationNode(Node):
         self._worker.join()
 
 
+def limit_heap_retention(threshold_bytes: int = 1 << 20) -> None:
+    """Serve buffers of ``threshold_bytes`` and more (clouds and their copies) from mmap.
+
+    They go back to the OS when freed. Otherwise glibc raises its mmap threshold after the
+    first such free and keeps freed cloud buffers in its per-thread heaps: hundreds of MB
+    once clouds arrive faster than they are processed. No-op without glibc.
+    """
+    m_mmap_threshold = -3  # glibc <malloc.h>
+    try:
+        ctypes.CDLL("libc.so.6").mallopt(m_mmap_threshold, threshold_bytes)
+    except (OSError, AttributeError):
+        pass
+
+
 def _make_registrar(config: NodeConfig):
     from hregnet_core.registrar import Registrar
 
@@ -228,6 +243,7 @@ def _make_registrar(config: NodeConfig):
 
 
 def main(args=None) -> int:
+    limit_heap_retention()
     rclpy.init(args=args)
     try:
         node = RegistrationNode()
