@@ -18,15 +18,29 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import rclpy
+from builtin_interfaces.msg import Time
+from diagnostic_msgs.msg import DiagnosticArray
+from nav_msgs.msg import Odometry
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import PointCloud2
+
 from hregnet_core.errors import HRegNetError
+from hregnet_ros import bag_messages as msgs
+from hregnet_ros.node_status import COUNTERS, STATUS_NAME
 
 PARAM_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_.]*$")
+
+
+DISCOVERY_RANGE = "ROS_AUTOMATIC_DISCOVERY_RANGE"
 
 
 def ros_environment() -> dict[str, str]:
     """This process's environment with DDS discovery on loopback unless the user set it."""
     env = dict(os.environ)
-    env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    env.setdefault(DISCOVERY_RANGE, "LOCALHOST")
     env["PYTHONUNBUFFERED"] = "1"
     return env
 
@@ -100,20 +114,7 @@ class Player:
     """
 
     def __init__(self, cloud_topic: str, odom_topic: str):
-        for key, value in ros_environment().items():
-            os.environ.setdefault(key, value)
-        import rclpy
-        from diagnostic_msgs.msg import DiagnosticArray
-        from nav_msgs.msg import Odometry
-        from rclpy.executors import SingleThreadedExecutor
-        from rclpy.qos import QoSProfile, ReliabilityPolicy
-        from rosgraph_msgs.msg import Clock
-        from sensor_msgs.msg import PointCloud2
-
-        from hregnet_ros import bag_messages as msgs
-
-        self._store, self._odom_type = msgs.typestore(), msgs.ODOMETRY_TYPE
-        self._clock_type = Clock
+        os.environ.setdefault(DISCOVERY_RANGE, ros_environment()[DISCOVERY_RANGE])
         self.received: dict[int, Received] = {}
         self.node_counts: dict[str, int] = {}
         self._arrived = threading.Condition()
@@ -133,16 +134,12 @@ class Player:
         self._spin.start()
 
     def _on_odometry(self, raw: bytes) -> None:
-        from hregnet_ros.bag_messages import stamp_ns
-
-        odom = self._store.deserialize_cdr(raw, self._odom_type)
+        odom = msgs.typestore().deserialize_cdr(raw, msgs.ODOMETRY_TYPE)
         with self._arrived:
-            self.received[stamp_ns(odom.header)] = Received(time.monotonic(), bytes(raw))
+            self.received[msgs.stamp_ns(odom.header)] = Received(time.monotonic(), bytes(raw))
             self._arrived.notify_all()
 
-    def _on_diagnostics(self, msg) -> None:
-        from hregnet_ros.node_status import COUNTERS, STATUS_NAME
-
+    def _on_diagnostics(self, msg: DiagnosticArray) -> None:
         for status in msg.status:
             if status.name == STATUS_NAME:
                 counts = {kv.key: int(kv.value) for kv in status.values if kv.key in COUNTERS}
@@ -171,10 +168,7 @@ class Player:
 
     def publish(self, stamp: int, raw_cloud: bytes) -> float:
         """Advance ``/clock`` to ``stamp`` (ns), publish the cloud; -> wall time (s) sent."""
-        from builtin_interfaces.msg import Time
-
-        self._clock.publish(self._clock_type(clock=Time(sec=stamp // 10**9,
-                                                        nanosec=stamp % 10**9)))
+        self._clock.publish(Clock(clock=Time(sec=stamp // 10**9, nanosec=stamp % 10**9)))
         self._clouds.publish(raw_cloud)
         return time.monotonic()
 
@@ -185,8 +179,6 @@ class Player:
             return self.received.get(stamp)
 
     def close(self) -> None:
-        import rclpy
-
         self._executor.shutdown()
         self.node.destroy_node()
         rclpy.shutdown(context=self._context)

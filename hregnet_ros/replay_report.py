@@ -10,8 +10,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from rosbags.rosbag2 import StoragePlugin, Writer
 
+from hregnet_core import metrics, plots
+from hregnet_core.kitti import (camera_to_lidar, load_poses, read_calib, save_poses_kitti,
+                                save_poses_tum)
+from hregnet_ros import bag_messages as msgs
 from hregnet_ros.atomic import atomic_output
+from hregnet_ros.kitti2bag import GROUND_TRUTH_TOPIC, LIDAR_FRAME
 
 DEFAULT_FRAME_GAP = 10
 ACCURACY_KEYS = ("length_m", "t_err_pct", "r_err_deg_per_100m", "ate_m", "ate_max_m",
@@ -49,8 +55,6 @@ class Replayed:
 
 def ground_truth_from_file(poses: Path, calib: Path | None) -> dict[int, np.ndarray]:
     """``{frame index: pose [4, 4]}`` from a KITTI/TUM poses file (camera-0 if ``calib``)."""
-    from hregnet_core.kitti import camera_to_lidar, load_poses, read_calib
-
     trajectory, _ = load_poses(poses)
     if calib is not None:
         trajectory = camera_to_lidar(trajectory, read_calib(calib)["Tr"])
@@ -59,10 +63,6 @@ def ground_truth_from_file(poses: Path, calib: Path | None) -> dict[int, np.ndar
 
 def write_results(out: Path, played: Replayed) -> dict:
     """Write every output of ``played`` into ``out``; -> the summary (also summary.json)."""
-    from hregnet_core.kitti import save_poses_kitti, save_poses_tum
-    from hregnet_core.metrics import odometry_summary
-    from hregnet_ros import bag_messages as msgs
-
     store = msgs.typestore()
     done = [(i, stamp, sent, played.received[stamp])
             for i, (stamp, sent) in enumerate(played.sent) if stamp in played.received]
@@ -94,9 +94,9 @@ def write_results(out: Path, played: Replayed) -> dict:
     evaluated = [k for k, pose in enumerate(truth) if pose is not None]
     if len(evaluated) >= 2:
         gt = np.stack([truth[k] for k in evaluated])
-        metrics = odometry_summary(gt, estimate[evaluated], played.frame_gap)
-        metrics.pop("frames")
-        summary.update(metrics, evaluated_frames=len(evaluated))
+        accuracy = metrics.odometry_summary(gt, estimate[evaluated], played.frame_gap)
+        accuracy.pop("frames")
+        summary.update(accuracy, evaluated_frames=len(evaluated))
         _write_plots(out, gt, estimate[evaluated])
     summary.update(complete=played.error is None, error=played.error)
     with atomic_output(out / "summary.json") as path:
@@ -163,11 +163,6 @@ def _percentiles(latency_ms: np.ndarray) -> dict:
 
 def _write_mcap(path: Path, done: list, truth: list, odometry: list) -> None:
     """The node's odometry (as received) and the ground truth in its frame: one MCAP file."""
-    from rosbags.rosbag2 import StoragePlugin, Writer
-
-    from hregnet_ros import bag_messages as msgs
-    from hregnet_ros.kitti2bag import GROUND_TRUTH_TOPIC, LIDAR_FRAME
-
     store = msgs.typestore()
     with atomic_output(path) as staged:
         bag = staged.with_suffix("")
@@ -186,8 +181,6 @@ def _write_mcap(path: Path, done: list, truth: list, odometry: list) -> None:
 
 def _write_plots(out: Path, gt: np.ndarray, estimate: np.ndarray) -> None:
     """``trajectory.png`` (from above) and ``errors.png`` (error against distance travelled)."""
-    from hregnet_core import metrics, plots
-
     with atomic_output(out / "trajectory.png") as path:
         plots.plot_trajectories(path, gt, estimate, metrics.ate_errors_m(gt, estimate),
                                 metrics.trajectory_distances_m(gt), title="hregnet replay")
@@ -205,8 +198,6 @@ def _plot_errors_vs_distance(path: Path, gt: np.ndarray, estimate: np.ndarray) -
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from hregnet_core import metrics
 
     segments = np.array(metrics.kitti_segment_errors(gt, estimate)).reshape(-1, 4)
     fig, axes = plt.subplots(1, 2 if len(segments) else 1, figsize=(11, 4.5), squeeze=False)
