@@ -52,7 +52,8 @@ def convert(kitti_root: Path, sequence: str, out: Path, *, storage: str = "mcap"
     """Write frames ``[start, end)`` of KITTI ``sequence`` as the bag folder ``out``.
 
     Raises DataError when ``out`` exists, a KITTI file is missing or malformed, or the frame
-    range is empty or outside the sequence.
+    range is empty or outside the sequence. Without ``poses/NN.txt`` (KITTI's test sequences
+    11-21) the bag has no ground truth topic.
     """
     from rosbags.rosbag2 import StoragePlugin, Writer
     from tqdm import tqdm
@@ -65,7 +66,7 @@ def convert(kitti_root: Path, sequence: str, out: Path, *, storage: str = "mcap"
     if out.exists():
         raise DataError(f"{out} exists already; not overwriting it (remove it or pick another name)")
     kitti = KittiSequence(kitti_root, sequence)
-    times_s, poses_lidar = kitti.times, kitti.poses_lidar
+    times_s, poses_lidar = kitti.times, _ground_truth(kitti)
     end = len(times_s) if end is None else end
     if not 0 <= start < end <= len(times_s):
         raise DataError(f"frames [{start}, {end}) are outside sequence {sequence}, "
@@ -77,7 +78,8 @@ def convert(kitti_root: Path, sequence: str, out: Path, *, storage: str = "mcap"
     with atomic_output(out) as partial, \
             Writer(partial, version=Writer.VERSION_LATEST, storage_plugin=plugin) as writer:
         clouds = writer.add_connection(CLOUD_TOPIC, msgs.CLOUD_TYPE, typestore=store)
-        truth = writer.add_connection(GROUND_TRUTH_TOPIC, msgs.ODOMETRY_TYPE, typestore=store)
+        truth = None if poses_lidar is None else writer.add_connection(
+            GROUND_TRUTH_TOPIC, msgs.ODOMETRY_TYPE, typestore=store)
         tf_static = writer.add_connection(TF_STATIC_TOPIC, msgs.TF_TYPE, typestore=store,
                                           offered_qos_profiles=[_latched_qos()])
         first = int(stamps[start])
@@ -88,9 +90,19 @@ def convert(kitti_root: Path, sequence: str, out: Path, *, storage: str = "mcap"
             stamp = int(stamps[i])
             cloud = msgs.point_cloud(kitti.scan(i), stamp, LIDAR_FRAME)
             writer.write(clouds, stamp, store.serialize_cdr(cloud, msgs.CLOUD_TYPE))
-            odom = msgs.odometry(poses_lidar[i], stamp, WORLD_FRAME, LIDAR_FRAME)
-            writer.write(truth, stamp, store.serialize_cdr(odom, msgs.ODOMETRY_TYPE))
+            if truth is not None:
+                odom = msgs.odometry(poses_lidar[i], stamp, WORLD_FRAME, LIDAR_FRAME)
+                writer.write(truth, stamp, store.serialize_cdr(odom, msgs.ODOMETRY_TYPE))
     return out
+
+
+def _ground_truth(kitti) -> np.ndarray | None:
+    """LiDAR-frame poses [F, 4, 4], or None for a sequence without a poses file (11-21)."""
+    poses_file = kitti.root / "poses" / f"{kitti.name}.txt"
+    if not poses_file.exists():
+        print(f"kitti2bag: note: no {poses_file}; the bag has no {GROUND_TRUTH_TOPIC}")
+        return None
+    return kitti.poses_lidar
 
 
 def _latched_qos():

@@ -124,6 +124,16 @@ def test_missing_calibration_is_named_and_leaves_no_bag(kitti_root, tmp_path, ca
     assert list(tmp_path.iterdir()) == [kitti_root]
 
 
+def test_sequence_without_poses_gives_a_bag_without_ground_truth(kitti_root, tmp_path):
+    (kitti_root / "poses" / "04.txt").unlink()
+    (kitti_root / "sequences" / "04" / "calib.txt").unlink()  # only needed for the poses
+    out = tmp_path / "bag"
+    assert cli.main(["kitti2bag", str(kitti_root), "--sequence", "04", str(out)]) == 0
+    topics, _ = _read_bag(out)
+    assert sorted(topics) == ["/kitti/velodyne_points", "/tf_static"]
+    assert len(topics["/kitti/velodyne_points"]) == FRAMES
+
+
 def test_scan_malformed_mid_sequence_leaves_nothing_that_looks_complete(kitti_root, tmp_path,
                                                                         capsys):
     bad = kitti_root / "sequences" / "04" / "velodyne" / "000004.bin"
