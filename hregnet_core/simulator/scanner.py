@@ -114,8 +114,9 @@ class Scanner:
             ray, prim = ray[ray >= 0], prim[ray >= 0]
             t, cos = intersect(ray, prim)
             material = getattr(world, f"{kind}_materials")[prim]
-            passes = rng.random(len(t)) >= OPACITY[material]  # fences and leaves let some through
-            keep = np.isfinite(t) & ~passes
+            keep = np.isfinite(t)
+            porous = np.nonzero(keep & (OPACITY[material] < 1))[0]  # fences and leaves let some through
+            keep[porous] = rng.random(len(porous), np.float32) < OPACITY[material[porous]]
             hits.append((ray[keep], t[keep].astype(np.float32), cos[keep], material[keep]))
         ray, t, cos, material = (np.concatenate(column) for column in zip(*hits))
         np.minimum.at(t_best, ray, t)
@@ -149,9 +150,10 @@ class Scanner:
         measured = t + cfg.range_noise_m * rng.standard_normal(n, f32)
         measured += JITTER_M[material] * (2 * rng.random(n, f32) - 1)
         # Weak returns are lost: grazing incidence, far range, dark surfaces.
-        energy = ALBEDO[material] * (0.15 + 0.85 * cos) / (1 + (t / 45.0) ** 2)
+        albedo = ALBEDO[material]
+        energy = albedo * (0.15 + 0.85 * cos) / (1 + (t / 45.0) ** 2)
         lost = rng.random(n, f32) < cfg.dropout + np.clip(0.1 - energy, 0, None) / 0.1
-        reflectance = ALBEDO[material] * (0.35 + 0.65 * cos) * (1 + 0.12 * rng.standard_normal(n, f32))
+        reflectance = albedo * (0.35 + 0.65 * cos) * (1 + 0.12 * rng.standard_normal(n, f32))
         reflectance[rng.random(n, f32) < DARK[material]] = 0.0
         keep = ~lost & (measured > cfg.min_range_m) & (measured < cfg.max_range_m)
         points = np.empty((int(keep.sum()), 4), np.float32)

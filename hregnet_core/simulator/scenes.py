@@ -162,6 +162,21 @@ def _urban(p: _Placer, rng, road_m, sidewalk_m):
         while s < end:
             _pole(p, rng, s, side, road_m)
             s += rng.uniform(18, 45)
+        _hinterland(p, rng, side, start, end, road_m + sidewalk_m)
+
+
+def _hinterland(p: _Placer, rng, side, start, end, front_m):
+    """Buildings and tree clumps 25-100 m off the road, seen through gaps and over walls."""
+    s = start + rng.uniform(0, 30)
+    while s < end:
+        across = rng.uniform(25, 100)
+        if rng.random() < 0.6:
+            p.box(s, side, across, rng.uniform(10, 35), rng.uniform(10, 25), -1.0, rng.uniform(6, 25),
+                  "facade", front_m + 5, rng.uniform(-0.4, 0.4))
+        else:
+            for _ in range(rng.integers(3, 8)):
+                _tree(p, rng, s + rng.uniform(-10, 10), side, across + rng.uniform(-8, 8), front_m + 3)
+        s += rng.uniform(15, 40)
 
 
 def _tunnel(p: _Placer, half_width_m=5.0, height_m=6.0, piece_m=20.0):
