@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import signal
+import sys
 import time
 from pathlib import Path
 
@@ -94,6 +95,10 @@ def replay(bag: Path, out: Path, *, topic: str | None = None, odom_topic: str = 
         player = summary = None
         try:
             player = Player(source.topic, odom_topic)
+            if progress:
+                print(f"replay: waiting for registration_node on {source.topic} "
+                      f"({'attached' if attach else 'starting, log in ' + str(node.log_path)})",
+                      file=sys.stderr)
             player.wait_for_node(NODE_START_TIMEOUT_S, node)
             _play(source, player, node, played, rate, timeout_s, progress)
         except (HRegNetError, KeyboardInterrupt) as exc:
