@@ -45,22 +45,21 @@ def _to_4x4(rows_12: np.ndarray) -> np.ndarray:
     return poses
 
 
-def _rows_of_12(path: Path, what: str) -> np.ndarray:
-    rows = _read_rows(path, what)
+def _kitti_poses(path: Path, rows: list[list[str]]) -> np.ndarray:
     if not rows:
-        raise DataError(f"{what} {path} is empty")
+        raise DataError(f"poses file {path} is empty")
     values = []
     for n, row in enumerate(rows, 1):
         if len(row) != 12:
-            raise DataError(f"{what} {path} line {n}: expected 12 numbers (a 3x4 matrix), "
+            raise DataError(f"poses file {path} line {n}: expected 12 numbers (a 3x4 matrix), "
                             f"found {len(row)}")
-        values.append(_floats(row, path, n, what))
-    return np.array(values, dtype=np.float64)
+        values.append(_floats(row, path, n, "poses file"))
+    return _to_4x4(np.array(values, dtype=np.float64))
 
 
 def read_poses_kitti(path: str | Path) -> np.ndarray:
     """KITTI poses file (12 numbers a line) -> ``[F, 4, 4]`` float64."""
-    return _to_4x4(_rows_of_12(Path(path), "poses file"))
+    return _kitti_poses(Path(path), _read_rows(Path(path), "poses file"))
 
 
 def read_calib(path: str | Path) -> dict[str, np.ndarray]:
@@ -124,7 +123,7 @@ def load_poses(path: str | Path) -> tuple[np.ndarray, np.ndarray | None]:
     if rows and len(rows[0]) != 12:
         raise DataError(f"poses file {path} line 1: {len(rows[0])} numbers, expected 12 (KITTI "
                         "3x4 matrix) or 8 (TUM: t x y z qx qy qz qw)")
-    return read_poses_kitti(path), None
+    return _kitti_poses(path, rows), None
 
 
 def _read_tum(path: Path, rows: list[list[str]]) -> tuple[np.ndarray, np.ndarray]:

@@ -109,15 +109,14 @@ def _lot(p: _Placer, rng, kind, s0, s1, side, road_m, sidewalk_m):
             p.sphere(s, side, road_m + sidewalk_m + rng.uniform(1, 15), r, 0.3 * r, "foliage", road_m + 1)
     if kind in ("wall", "fence", "open") and rng.random() < 0.5:  # a building further back
         _facade_lot(p, rng, s0, s1, side, road_m, sidewalk_m + rng.uniform(8, 25))
-    if kind != "facade" or rng.random() < 0.3:
-        return
-    for s in np.arange(s0 + rng.uniform(2, 8), s1, rng.uniform(8, 14)):  # street trees
-        _tree(p, rng, s, side, road_m + sidewalk_m * 0.5, road_m + 0.3)
+    if kind == "facade" and rng.random() < 0.7:  # street trees in front of the buildings
+        for s in np.arange(s0 + rng.uniform(2, 8), s1, rng.uniform(8, 14)):
+            _tree(p, rng, s, side, road_m + sidewalk_m * 0.5, road_m + 0.3)
 
 
 def _car(p: _Placer, rng, s, side, road_m):
     length, width = rng.uniform(3.8, 4.9), rng.uniform(1.7, 1.95)
-    yaw = rng.normal(0, 0.04) + rng.choice([0.0, np.pi])
+    yaw = rng.normal(0, 0.04)
     across = road_m - 0.2 - width / 2
     clearance = across - width / 2 - 0.3
     if rng.random() < 0.15:  # a van
