@@ -108,7 +108,8 @@ class BagSource:
                         f"choose one with --topic")
 
     def _topics_with_types(self) -> str:
-        return ", ".join(f"{t} [{c.msgtype}]" for t, c in sorted(self.connections.items())) or "none"
+        topics = sorted(self.connections.items())
+        return ", ".join(f"{t} [{c.msgtype}]" for t, c in topics) or "none"
 
 
 def _open_cut_mcap(path: Path, error: Exception):

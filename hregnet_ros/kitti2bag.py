@@ -64,7 +64,8 @@ def convert(kitti_root: Path, sequence: str, out: Path, *, storage: str = "mcap"
 
     out = Path(out)
     if out.exists():
-        raise DataError(f"{out} exists already; not overwriting it (remove it or pick another name)")
+        raise DataError(f"{out} exists already; not overwriting it (remove it or choose "
+                        "another name)")
     kitti = KittiSequence(kitti_root, sequence)
     times_s, poses_lidar = kitti.times, _ground_truth(kitti)
     end = len(times_s) if end is None else end

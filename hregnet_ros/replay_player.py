@@ -35,6 +35,7 @@ PARAM_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_.]*$")
 
 
 DISCOVERY_RANGE = "ROS_AUTOMATIC_DISCOVERY_RANGE"
+NODE_EXECUTABLE = "registration_node"
 
 
 def ros_environment() -> dict[str, str]:
@@ -46,12 +47,19 @@ def ros_environment() -> dict[str, str]:
 
 
 def find_node_executable() -> str:
-    """``registration_node`` next to this Python (its venv or install) or on PATH."""
-    beside = Path(sys.executable).parent / "registration_node"
-    found = str(beside) if beside.is_file() else shutil.which("registration_node")
+    """``registration_node`` beside this Python (venv), in the ament index (colcon), on PATH."""
+    candidates = [Path(sys.executable).parent / NODE_EXECUTABLE]
+    try:
+        from ament_index_python.packages import get_package_prefix
+
+        candidates.append(Path(get_package_prefix("hregnet_ros")) / "lib" / "hregnet_ros"
+                          / NODE_EXECUTABLE)
+    except (ImportError, LookupError, OSError):  # no ament index, or the package not in it
+        pass
+    found = next((str(c) for c in candidates if c.is_file()), None) or shutil.which(NODE_EXECUTABLE)
     if not found:
-        raise HRegNetError("registration_node not found next to this Python or on PATH; "
-                           "install the package (pip install -e . or colcon build)")
+        raise HRegNetError("registration_node not found beside this Python, in the ament index "
+                           "or on PATH; install the package (pip install -e . or colcon build)")
     return found
 
 

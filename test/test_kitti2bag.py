@@ -35,7 +35,8 @@ def kitti_root(tmp_path):
     for i in range(FRAMES):
         points = rng.normal(scale=15.0, size=(500 + 37 * i, 4)).astype(np.float32)
         write_points(seq / "velodyne" / f"{i:06d}.bin", points)
-    save_poses_kitti(root / "poses" / "04.txt", np.stack([_random_pose(rng) for _ in range(FRAMES)]))
+    poses = np.stack([_random_pose(rng) for _ in range(FRAMES)])
+    save_poses_kitti(root / "poses" / "04.txt", poses)
     write_calib(seq / "calib.txt", {f"P{k}": np.eye(3, 4) for k in range(4)}, _random_pose(rng))
     write_times(seq / "times.txt", 0.1036 * np.arange(FRAMES) + 0.0003)
     return root
