@@ -209,8 +209,8 @@ def _poses_consistent(client, published_stamps: set[float]) -> tuple[bool, str]:
 
 
 def _usage_verdicts(samples: list[dict[str, float]], before_mb: float) -> list[bool]:
-    """Growth between the first and the last sixth of ``samples`` (medians: RSS jitters by
-    the clouds in flight), and no thread or file-handle growth beyond the first sixth."""
+    """Growth between the first and the last sixth of ``samples``, by medians: RSS jitters
+    with the clouds in flight, and DDS starts a short-lived thread now and then."""
     window = max(1, len(samples) // 6)
     first, last = samples[:window], samples[-window:]
     first_mb = float(np.median([u["rss_mb"] for u in first]))
@@ -221,8 +221,9 @@ def _usage_verdicts(samples: list[dict[str, float]], before_mb: float) -> list[b
     return [
         _verdict("memory", last_mb - first_mb < MEMORY_GROWTH_LIMIT_MB,
                  f"RSS grew {last_mb - first_mb:+.1f} MB (limit {MEMORY_GROWTH_LIMIT_MB:g} MB)"),
-        *(_verdict(name, max(u[key] for u in samples) <= max(u[key] for u in first),
-                   f"{max(u[key] for u in first)} early, at most {max(u[key] for u in samples)}")
+        *(_verdict(name, np.median([u[key] for u in last]) <= max(u[key] for u in first),
+                   f"{max(u[key] for u in first)} early, {np.median([u[key] for u in last]):g} "
+                   f"late (median), {max(u[key] for u in samples)} at most")
           for name, key in (("threads", "threads"), ("file handles", "fds"))),
     ]
 

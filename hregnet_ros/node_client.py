@@ -76,8 +76,13 @@ class NodeClient:
         self.node.create_subscription(DiagnosticArray, "/diagnostics", self.diagnostics.append, 10)
         self.executor = SingleThreadedExecutor()
         self.executor.add_node(self.node)
-        self._spinner = threading.Thread(target=self.executor.spin, daemon=True)
+        self._closing = threading.Event()
+        self._spinner = threading.Thread(target=self._spin, daemon=True)
         self._spinner.start()
+
+    def _spin(self) -> None:
+        while not self._closing.is_set():
+            self.executor.spin_once(timeout_sec=0.05)
 
     @staticmethod
     def wait(predicate, timeout_s: float, what: str) -> None:
@@ -105,5 +110,7 @@ class NodeClient:
         return {kv.key: kv.value for kv in self.diagnostics[-1].status[0].values}
 
     def close(self) -> None:
+        self._closing.set()
+        self._spinner.join()
         self.executor.shutdown()
         self.node.destroy_node()

@@ -118,10 +118,10 @@ def drive_cloud(client, k: int, t_s: float | None = None, frame_id: str = "velod
                                                                 if t_s is None else t_s))
 
 
-def reset(client):
+def reset(client, service_name: str = "/registration_node/reset"):
     from std_srvs.srv import Trigger
 
-    service = client.node.create_client(Trigger, "/registration_node/reset")
+    service = client.node.create_client(Trigger, service_name)
     assert service.wait_for_service(timeout_sec=10.0)
     future = service.call_async(Trigger.Request())
     client.wait(future.done, 30.0, "the reset response")
@@ -306,42 +306,100 @@ class TruthRegistrar:
         return _Result(np.linalg.inv(self.sensor_poses[target]) @ self.sensor_poses[source], 0.9)
 
 
-def test_node_poses_are_of_the_base_frame_with_twist_and_inflated_fallback_covariance(
-        rclpy_context):
+BASE_TO_LIDAR = [1.0, 0.2, 1.8, 0.0, 0.05, 0.1]
+
+
+@pytest.fixture(scope="module")
+def truth_node(rclpy_context):
+    """An in-process RegistrationNode (frame_gap 2) whose registrar returns the true motion
+    (except for scan 5: NaN), driven over DDS by a NodeClient in /truth."""
     from rclpy.parameter import Parameter
 
     from hregnet_ros.registration_node import RegistrationNode
 
-    base_to_lidar = [1.0, 0.2, 1.8, 0.0, 0.05, 0.1]
-    lidar = [true_pose(k) @ pose_matrix(base_to_lidar) for k in range(8)]
+    lidar = [true_pose(k) @ pose_matrix(BASE_TO_LIDAR) for k in range(1000)]
     node = RegistrationNode(
         registrar=TruthRegistrar(lidar, bad={5}), namespace="truth",
-        parameter_overrides=[Parameter("base_to_lidar", value=base_to_lidar),
+        parameter_overrides=[Parameter("base_to_lidar", value=BASE_TO_LIDAR),
                              Parameter("frame_gap", value=2),
                              Parameter("fallback_covariance_scale", value=50.0)])
     client = NodeClient("/truth")
     client.executor.add_node(node)
-    try:
-        client.wait_for_node(10.0)
-        for k in range(8):
-            cloud = xyz_to_cloud(np.full((10, 3), float(k)), frame_id="velodyne",
-                                 stamp=to_time(START_S + k * DT_S))
-            client.publish(cloud)
-        odom = client.odom
-        for k, m in enumerate(odom):
-            if k not in (5, 7):  # 5 was predicted; 7 was registered against it
-                np.testing.assert_allclose(pose_of(m), true_pose(k), atol=1e-6)
-        assert odom[5].pose.covariance[0] == pytest.approx(50 * odom[4].pose.covariance[0])
-        assert node.status.counts["fallbacks"] == 1
-        # twist: body-frame velocity between consecutive poses
-        delta = np.linalg.inv(true_pose(2)) @ true_pose(3)
-        np.testing.assert_allclose([odom[3].twist.twist.linear.x, odom[3].twist.twist.linear.y],
-                                   delta[:2, 3] / DT_S, atol=1e-6)
-        assert odom[3].twist.twist.angular.z == pytest.approx(0.02 / DT_S, abs=1e-6)
-    finally:
-        client.close()
-        node.stop()
-        node.destroy_node()
+    client.wait_for_node(10.0)
+    yield node, client
+    client.close()
+    node.stop()
+    node.destroy_node()
+
+
+def truth_cloud(k: int, t_s: float | None = None):
+    """Scan k for the TruthRegistrar: its id in every coordinate."""
+    return xyz_to_cloud(np.full((10, 3), float(k)), frame_id="velodyne",
+                        stamp=to_time(START_S + k * DT_S if t_s is None else t_s))
+
+
+def test_node_poses_are_of_the_base_frame_with_twist_and_inflated_fallback_covariance(
+        truth_node):
+    node, client = truth_node
+    for k in range(8):
+        client.publish(truth_cloud(k))
+    odom = client.odom[-8:]
+    for k, m in enumerate(odom):
+        if k not in (5, 7):  # 5 was predicted; 7 was registered against it
+            np.testing.assert_allclose(pose_of(m), true_pose(k), atol=1e-6)
+    assert odom[5].pose.covariance[0] == pytest.approx(50 * odom[4].pose.covariance[0])
+    assert node.status.counts["fallbacks"] == 1
+    # twist: body-frame velocity between consecutive poses
+    delta = np.linalg.inv(true_pose(2)) @ true_pose(3)
+    np.testing.assert_allclose([odom[3].twist.twist.linear.x, odom[3].twist.twist.linear.y],
+                               delta[:2, 3] / DT_S, atol=1e-6)
+    assert odom[3].twist.twist.angular.z == pytest.approx(0.02 / DT_S, abs=1e-6)
+
+
+def _as_message(layout: dict, t_s: float):
+    from sensor_msgs.msg import PointCloud2, PointField
+
+    msg = PointCloud2(height=layout["height"], width=layout["width"],
+                      point_step=layout["point_step"], row_step=layout["row_step"],
+                      is_bigendian=layout["is_bigendian"], data=layout["data"])
+    msg.fields = [PointField(name=f.name, offset=f.offset, datatype=f.datatype, count=1)
+                  for f in layout["fields"]]
+    msg.header.stamp, msg.header.frame_id = to_time(t_s), "velodyne"
+    return msg
+
+
+def test_node_fed_fuzzed_malformed_clouds_keeps_its_state(truth_node):
+    from hypothesis import HealthCheck, assume, given, settings
+    from test_pointcloud2 import layouts
+
+    from hregnet_ros.pointcloud2 import decode_xyz
+
+    node, client = truth_node
+    reset(client, "/truth/registration_node/reset")
+    first = 100
+    client.publish(truth_cloud(first))
+    scans = [first]
+
+    @settings(max_examples=40, deadline=None, suppress_health_check=list(HealthCheck))
+    @given(layout=layouts())
+    def feed(layout):
+        assume(min(layout["point_step"], layout["row_step"]) >= 0)
+        try:
+            decode_xyz(**layout)
+            assume(False)  # decodable: a scan, not a malformed cloud
+        except ValueError:
+            pass
+        bad_before = node.status.counts["bad_clouds"]
+        client.publish(_as_message(layout, START_S + (scans[-1] + 0.5) * DT_S), None)
+        client.wait(lambda: node.status.counts["bad_clouds"] == bad_before + 1, 10.0,
+                    "the node to count the malformed cloud")
+        scans.append(scans[-1] + 1)
+        client.publish(truth_cloud(scans[-1]))
+        relative = np.linalg.inv(true_pose(first)) @ true_pose(scans[-1])
+        np.testing.assert_allclose(pose_of(client.odom[-1]), relative, atol=1e-6)
+
+    feed()
+    assert len(scans) > 10 and node.status.counts["errors"] == 0
 
 
 # --- accuracy: only meaningful with trained weights ---------------------------------------
