@@ -70,13 +70,13 @@ def test_ground_truth_moves_a_scan_onto_the_scan_ten_frames_later():
     def median_gap_m(transform):
         return np.median(tree.query(source @ transform[:3, :3].T + transform[:3, 3])[0])
 
-    nudge, turn = np.eye(4), np.eye(4)
-    nudge[0, 3] = 0.3
+    sideways, turn = np.eye(4), np.eye(4)
+    sideways[1, 3] = 0.3
     turn[:2, :2] = [[np.cos(0.0175), -np.sin(0.0175)], [np.sin(0.0175), np.cos(0.0175)]]
     assert median_gap_m(t_rel) < 0.1
-    # 0.3 m or 1 deg away from the ground truth, the scans visibly disagree.
-    assert median_gap_m(nudge @ t_rel) > 1.8 * median_gap_m(t_rel)
-    assert median_gap_m(turn @ t_rel) > 1.8 * median_gap_m(t_rel)
+    # 0.3 m across the street or 1 deg away from the ground truth, the scans visibly disagree.
+    assert median_gap_m(sideways @ t_rel) > 2 * median_gap_m(t_rel)
+    assert median_gap_m(turn @ t_rel) > 2 * median_gap_m(t_rel)
 
 
 def test_procedural_driving_turns_stops_and_keeps_to_15_mps():
