@@ -112,7 +112,9 @@ class RegistrationNode(Node):
         with self._state_lock:
             self._reset_state()
         with self._slot:
-            self._pending = None
+            if self._pending is not None:  # from before the reset: dropped
+                self.status.count("dropped")
+                self._pending = None
         self.get_logger().info("reset: state cleared; the next scan starts at initial_pose")
         response.success, response.message = True, "state cleared"
         return response

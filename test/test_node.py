@@ -26,7 +26,7 @@ START_S = 1000  # stamps of the test drives start here
 # what the shared node gets from its parameter file (non-defaults, checked in the output)
 NODE_PARAMS = dict(frame_gap=3, num_points=1024, odom_frame="odom_test", base_frame="base_test",
                    initial_pose=[5.0, -2.0, 0.5, 0.0, 0.0, 0.3], position_covariance=0.04,
-                   qos="reliable")
+                   qos="reliable", use_sim_time=True)
 
 
 # --- the configuration's single source of truth ---------------------------------------
@@ -248,6 +248,20 @@ def test_diagnostics_report_device_weights_latency_and_counts(node):
     assert "parity_kitti_checkpoint.pth" in values["weights"]
     assert float(values["latency_ms_mean"]) > 0 and float(values["registration_ms_max"]) > 0
     assert int(values["processed"]) > 0 and int(values["errors"]) == 0
+
+
+def test_use_sim_time_makes_the_node_follow_the_clock_topic(node):
+    from rosgraph_msgs.msg import Clock
+
+    clock_pub = node.node.create_publisher(Clock, "/clock", 10)
+    deadline = time.monotonic() + 10.0
+    while time.monotonic() < deadline:
+        clock_pub.publish(Clock(clock=to_time(123456.5)))
+        if node.diagnostics and node.diagnostics[-1].header.stamp.sec == 123456:
+            break
+        time.sleep(0.1)
+    node.node.destroy_publisher(clock_pub)
+    assert node.diagnostics[-1].header.stamp.sec == 123456  # stamped in simulated time
 
 
 # --- start-up failures: one clear line, non-zero exit -----------------------------------
