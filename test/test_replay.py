@@ -232,3 +232,19 @@ def test_replay_keeps_discovery_on_loopback_unless_the_user_chose(monkeypatch):
     assert ros_environment()["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "LOCALHOST"
     monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "SUBNET")
     assert ros_environment()["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "SUBNET"
+
+
+def test_demo_runs_the_whole_chain_and_prints_where_the_results_are(tmp_path, ros_env,
+                                                                     fixture_checkpoint):
+    out = tmp_path / "demo_out"
+    result = subprocess.run(
+        [sys.executable, "-m", "hregnet_ros.demo", "--out", str(out), "--frames", "12",
+         "--num-points", "1024", "--weights", str(fixture_checkpoint)],
+        env=ros_env, capture_output=True, text=True, timeout=240)
+    assert result.returncode == 0, result.stderr[-2000:]
+    summary = json.loads((out / "replay" / "summary.json").read_text())
+    assert summary["frames"] == summary["published"] == 12 and summary["complete"]
+    for line in ("12 replayed (lockstep), 12 with odometry, 0 dropped", "KITTI drift",
+                 "ATE (RMSE)", "latency", str(out / "replay" / "trajectory.png")):
+        assert line in result.stdout, line
+    assert (out / "drive_bag" / "metadata.yaml").is_file()
