@@ -151,7 +151,7 @@ class Scanner:
         measured += JITTER_M[material] * (2 * rng.random(n, f32) - 1)
         # Weak returns are lost: grazing incidence, far range, dark surfaces.
         albedo = ALBEDO[material]
-        energy = albedo * (0.15 + 0.85 * cos) / (1 + (t / 45.0) ** 2)
+        energy = albedo * (0.15 + 0.85 * cos) / (1 + (t / 40.0) ** 2)
         lost = rng.random(n, f32) < cfg.dropout + np.clip(0.1 - energy, 0, None) / 0.1
         reflectance = albedo * (0.35 + 0.65 * cos) * (1 + 0.12 * rng.standard_normal(n, f32))
         reflectance[rng.random(n, f32) < DARK[material]] = 0.0

@@ -165,10 +165,10 @@ def _urban(p: _Placer, rng, road_m, sidewalk_m):
 
 
 def _hinterland(p: _Placer, rng, side, start, end, front_m):
-    """Buildings and tree clumps 25-100 m off the road, seen through gaps and over walls."""
+    """Buildings and tree clumps 25-75 m off the road, seen through gaps and over walls."""
     s = start + rng.uniform(0, 30)
     while s < end:
-        across = rng.uniform(25, 100)
+        across = rng.uniform(25, 75)
         if rng.random() < 0.6:
             p.box(s, side, across, rng.uniform(10, 35), rng.uniform(10, 25), -1.0, rng.uniform(6, 25),
                   "facade", front_m + 5, rng.uniform(-0.4, 0.4))
