@@ -107,7 +107,8 @@ class FrameGapOdometry:
         try:
             result = self.registrar.register(features, target.features)
             confidence = float(result.confidence)
-            motion = self.base_to_sensor @ np.asarray(result.transform, float) @ self._sensor_to_base
+            sensor_motion = np.asarray(result.transform, float)
+            motion = self.base_to_sensor @ sensor_motion @ self._sensor_to_base
             reason = self._implausibility(motion, confidence, stamp_s - target.stamp_s)
         except Exception as exc:  # a failing registration must not end the odometry
             reason = f"registration raised {type(exc).__name__}: {exc}"

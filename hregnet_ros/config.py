@@ -77,8 +77,10 @@ class NodeConfig:
             (self.position_covariance >= 0 and self.orientation_covariance >= 0,
              "covariances must not be negative"),
             (self.fallback_covariance_scale >= 1, "fallback_covariance_scale must be >= 1"),
-            (self.max_speed > 0 and self.max_yaw_rate > 0, "max_speed and max_yaw_rate must be > 0"),
-            (bool(self.odom_frame) and bool(self.base_frame), "odom_frame and base_frame must be set"),
+            (self.max_speed > 0 and self.max_yaw_rate > 0,
+             "max_speed and max_yaw_rate must be > 0"),
+            (bool(self.odom_frame) and bool(self.base_frame),
+             "odom_frame and base_frame must be set"),
         ]
         for ok, message in checks:
             if not ok:

@@ -59,7 +59,7 @@ def world_points(seed: int = 0) -> np.ndarray:
         x, z = rng.uniform(-40, 90, 9000), rng.uniform(0, 6, 9000)
         keep = ~((np.sin(x) > 0.6) & (z > 2) & (z < 4))
         walls.append(np.c_[x[keep], np.full(keep.sum(), y), z[keep]])
-    poles = [np.c_[np.full(300, px) + rng.normal(0, .1, 300), np.full(300, py), rng.uniform(0, 5, 300)]
+    poles = [np.c_[px + rng.normal(0, .1, 300), np.full(300, py), rng.uniform(0, 5, 300)]
              for px, py in zip(rng.uniform(-40, 90, 30), rng.choice([-6.0, 6.0], 30))]
     return np.concatenate([ground, *walls, *poles]).astype(np.float32)
 
