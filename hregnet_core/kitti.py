@@ -45,21 +45,26 @@ def _to_4x4(rows_12: np.ndarray) -> np.ndarray:
     return poses
 
 
-def _kitti_poses(path: Path, rows: list[list[str]]) -> np.ndarray:
+def _table(path: Path, rows: list[list[str]], what: str, layout: str) -> np.ndarray:
+    """Rows of numbers, all as wide as ``layout`` has words: ``[F, width]`` float64."""
+    width = len(layout.split())
     if not rows:
-        raise DataError(f"poses file {path} is empty")
-    values = []
+        raise DataError(f"{what} {path} is empty")
     for n, row in enumerate(rows, 1):
-        if len(row) != 12:
-            raise DataError(f"poses file {path} line {n}: expected 12 numbers (a 3x4 matrix), "
-                            f"found {len(row)}")
-        values.append(_floats(row, path, n, "poses file"))
-    return _to_4x4(np.array(values, dtype=np.float64))
+        if len(row) != width:
+            raise DataError(f"{what} {path} line {n}: expected {width} number{'s' * (width > 1)} "
+                            f"({layout}), found {len(row)}")
+    return np.array([_floats(row, path, n, what) for n, row in enumerate(rows, 1)], dtype=np.float64)
+
+
+KITTI_LAYOUT = "r11 r12 r13 tx r21 r22 r23 ty r31 r32 r33 tz"
+TUM_LAYOUT = "t x y z qx qy qz qw"
 
 
 def read_poses_kitti(path: str | Path) -> np.ndarray:
     """KITTI poses file (12 numbers a line) -> ``[F, 4, 4]`` float64."""
-    return _kitti_poses(Path(path), _read_rows(Path(path), "poses file"))
+    path = Path(path)
+    return _to_4x4(_table(path, _read_rows(path, "poses file"), "poses file", KITTI_LAYOUT))
 
 
 def read_calib(path: str | Path) -> dict[str, np.ndarray]:
@@ -90,10 +95,7 @@ def write_calib(path: str | Path, projections: dict[str, np.ndarray], tr: np.nda
 def read_times(path: str | Path) -> np.ndarray:
     """``times.txt`` -> ``[F]`` float64 seconds."""
     path = Path(path)
-    rows = _read_rows(path, "times file")
-    if any(len(row) != 1 for row in rows):
-        raise DataError(f"times file {path}: expected one number a line")
-    return np.array([_floats(row, path, n, "times file")[0] for n, row in enumerate(rows, 1)])
+    return _table(path, _read_rows(path, "times file"), "times file", "seconds")[:, 0]
 
 
 def write_times(path: str | Path, times: np.ndarray) -> None:
@@ -122,20 +124,14 @@ def load_poses(path: str | Path) -> tuple[np.ndarray, np.ndarray | None]:
         return _read_tum(path, rows)
     if rows and len(rows[0]) != 12:
         raise DataError(f"poses file {path} line 1: {len(rows[0])} numbers, expected 12 (KITTI "
-                        "3x4 matrix) or 8 (TUM: t x y z qx qy qz qw)")
-    return _kitti_poses(path, rows), None
+                        f"3x4 matrix) or 8 (TUM: {TUM_LAYOUT})")
+    return _to_4x4(_table(path, rows, "poses file", KITTI_LAYOUT)), None
 
 
 def _read_tum(path: Path, rows: list[list[str]]) -> tuple[np.ndarray, np.ndarray]:
     from scipy.spatial.transform import Rotation
 
-    values = []
-    for n, row in enumerate(rows, 1):
-        if len(row) != 8:
-            raise DataError(f"poses file {path} line {n}: expected 8 numbers "
-                            f"(TUM: t x y z qx qy qz qw), found {len(row)}")
-        values.append(_floats(row, path, n, "poses file"))
-    table = np.array(values)
+    table = _table(path, rows, "poses file", TUM_LAYOUT)
     quats = table[:, 4:8]
     if np.any(np.linalg.norm(quats, axis=1) < 1e-9):
         raise DataError(f"poses file {path}: a quaternion has zero length")
@@ -180,16 +176,11 @@ def write_pair_list(path: str | Path, pairs: list[tuple[int, int, np.ndarray]]) 
 def read_pair_list(path: str | Path) -> list[tuple[int, int, np.ndarray]]:
     """Read an HRegNet pair list written by :func:`write_pair_list` (or the authors' scripts)."""
     path = Path(path)
-    pairs = []
-    for n, row in enumerate(_read_rows(path, "pair list"), 1):
-        if len(row) != 14:
-            raise DataError(f"pair list {path} line {n}: expected 'i j' and 12 numbers, "
-                            f"found {len(row)} fields")
-        values = _floats(row, path, n, "pair list")
-        if values[0] != int(values[0]) or values[1] != int(values[1]):
-            raise DataError(f"pair list {path} line {n}: frame indices must be integers")
-        pairs.append((int(values[0]), int(values[1]), _to_4x4(np.array([values[2:]]))[0]))
-    return pairs
+    table = _table(path, _read_rows(path, "pair list"), "pair list", "i j " + KITTI_LAYOUT)
+    frames = table[:, :2]
+    if np.any(frames != np.round(frames)):
+        raise DataError(f"pair list {path}: frame indices must be integers")
+    return [(int(i), int(j), t) for (i, j), t in zip(frames, _to_4x4(table[:, 2:]))]
 
 
 class KittiSequence:

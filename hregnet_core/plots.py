@@ -15,6 +15,14 @@ def _pyplot():
     return plt
 
 
+def _save(plt, fig, path, title: str) -> None:
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
 def ground_plane_axes(positions: np.ndarray) -> tuple[int, int]:
     """The two axes of ``[F, 3]`` positions with the widest spread: the view from above.
 
@@ -45,11 +53,7 @@ def plot_trajectories(path: str | Path, gt: np.ndarray, est: np.ndarray,
     err.set_ylabel("position error after SE(3) alignment (m)")
     err.set_title("error vs distance")
     err.grid(True, alpha=0.3)
-    if title:
-        fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    _save(plt, fig, path, title)
 
 
 def plot_recall_curves(path: str | Path, rte_thresholds_m, rte_recall, rre_thresholds_deg,
@@ -64,8 +68,4 @@ def plot_recall_curves(path: str | Path, rte_thresholds_m, rte_recall, rre_thres
         axis.set_ylabel("pairs below threshold (%)")
         axis.set_ylim(0, 101)
         axis.grid(True, alpha=0.3)
-    if title:
-        fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    _save(plt, fig, path, title)
