@@ -169,3 +169,14 @@ def test_motion_distortion_records_each_azimuth_from_where_the_sensor_was():
     shift_m = np.linalg.norm(distorted[:, :3] - instant[:, :3], axis=1)
     assert shift_m.max() > 0.2 and shift_m[np.abs(fraction) < 0.01].max() < 0.02
     np.testing.assert_array_equal(distorted[:, 3], instant[:, 3])
+
+
+def test_drive_yields_scans_with_their_lidar_poses_and_refuses_frames_it_has_not_built():
+    sim = Simulator(seed=5, frames=3, scanner=ScannerConfig(azimuth_steps=120))
+    drive = list(sim.drive())
+    assert len(drive) == 3
+    for index, (points, pose) in enumerate(drive):
+        assert points.dtype == np.float32 and points.shape[1] == 4
+        np.testing.assert_array_equal(pose, sim.poses_lidar[index])
+    with pytest.raises(ValueError, match="3 frames"):
+        next(sim.drive(4))
