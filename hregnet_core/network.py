@@ -341,7 +341,8 @@ def fold_batchnorm(model: nn.Module) -> nn.Module:
                 scale = bn.weight / torch.sqrt(bn.running_var + bn.eps)
                 shape = (-1,) + (1,) * (conv.weight.dim() - 1)
                 bias = conv.bias if conv.bias is not None else torch.zeros_like(bn.running_mean)
-                fused = type(conv)(conv.in_channels, conv.out_channels, 1, bias=True)
+                fused = type(conv)(conv.in_channels, conv.out_channels, 1, bias=True,
+                                   device=conv.weight.device, dtype=conv.weight.dtype)
                 fused.weight.copy_(conv.weight * scale.view(shape))
                 fused.bias.copy_((bias - bn.running_mean) * scale + bn.bias)
                 seq[i], seq[i + 1] = fused, nn.Identity()

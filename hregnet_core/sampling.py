@@ -21,10 +21,14 @@ def farthest_point_sample(points: torch.Tensor, num_samples: int,
         weights: optional ``[B, N]``; the squared distance of each point is multiplied by
             its weight before the running minimum (weighted FPS of HRegNet's layers 2, 3).
         backend: ``"torch"`` (a loop of tensor ops, any device), ``"numba"`` (a compiled
-            loop, CPU) or ``"auto"`` (numba on CPU when installed). Both give the same indices.
+            loop, CPU) or ``"auto"`` (numba on CPU when installed): all give the same indices.
+            ``"bucket"``: an approximate, faster FPS (fpsample's bucket k-d line sampler) for
+            unweighted sampling on CPU; weighted sampling stays exact.
     Returns:
         ``[B, M]`` int64 indices into ``points``, the first one 0.
     """
+    if backend == "bucket" and weights is None and points.device.type == "cpu":
+        return _fps_bucket(points, num_samples)
     if backend != "torch" and points.device.type == "cpu" and _numba_fps() is not None:
         return _fps_numba(points, num_samples, weights)
     return _fps_torch(points, num_samples, weights)
@@ -92,6 +96,16 @@ def _fps_numba(points: torch.Tensor, num_samples: int, weights: torch.Tensor | N
              else np.ascontiguousarray(weights[b].detach().float().numpy()))
         out.append(torch.from_numpy(kernel(xyz[0], xyz[1], xyz[2], w, num_samples)))
     return torch.stack(out)
+
+
+def _fps_bucket(points: torch.Tensor, num_samples: int) -> torch.Tensor:
+    try:
+        import fpsample
+    except ImportError:
+        raise ImportError("fps_backend 'bucket' needs the fpsample package (pip install fpsample)") from None
+    pts = points.detach().float().numpy()
+    return torch.stack([torch.from_numpy(np.asarray(
+        fpsample.bucket_fps_kdline_sampling(p, num_samples, h=7, start_idx=0), dtype=np.int64)) for p in pts])
 
 
 def fps_weights_from_sigmas(sigmas: torch.Tensor) -> torch.Tensor:

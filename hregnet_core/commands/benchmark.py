@@ -24,7 +24,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--plot", metavar="OUT.png", help="write the recall curves")
 
 
-def _register_sequence(registrar, sequence, pairs, progress):
+def register_sequence(registrar, sequence, pairs, progress):
     """RTE ``[P]``, RRE ``[P]`` and the extraction / matching times (ms) of one sequence's pairs."""
     import numpy as np
 
@@ -69,7 +69,7 @@ def run(args: argparse.Namespace) -> int:
               "device": registrar.device.type, "sequences": {}}
     all_rte, all_rre, all_extract, all_match = [], [], [], []
     for sequence in sequences:
-        rte, rre, extract_ms, match_ms = _register_sequence(registrar, sequence, pairs[sequence.name], tqdm)
+        rte, rre, extract_ms, match_ms = register_sequence(registrar, sequence, pairs[sequence.name], tqdm)
         report["sequences"][sequence.name] = registration_summary(rte, rre)
         all_rte.append(rte)
         all_rre.append(rre)

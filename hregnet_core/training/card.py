@@ -1,0 +1,90 @@
+"""The measurements of MODEL_CARD.md: held-out drives and the real scan pair.
+
+    python -m hregnet_core.training.card WEIGHTS --held-out ROOT [--variants]
+
+- The paper's pair protocol (gap 10) on held-out simulated drives (other seeds and
+  trajectories than training), for the default inference path and, with ``--variants``,
+  for the faster approximate ones (bf16 matchers, bucket FPS).
+- The real scan pair of ``$HREGNET_SHARED/data/real_scans/ply_pair`` against its reference
+  transform, and the same pair with the target rigidly moved by 30 deg yaw and 8 m.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+
+LARGE_MOTION = {"yaw_deg": 30.0, "translation_m": [8.0, 0.0, 0.0]}
+VARIANTS = {"exact (default)": {}, "bf16 matchers": {"matcher_precision": "bfloat16"},
+            "bucket FPS": {"fps_backend": "bucket"}}
+
+
+def large_motion() -> np.ndarray:
+    from hregnet_core.training.data import yaw_matrix
+
+    motion = yaw_matrix(LARGE_MOTION["yaw_deg"])
+    motion[:3, 3] = LARGE_MOTION["translation_m"]
+    return motion
+
+
+def real_pair_errors(registrar, shared: Path) -> dict:
+    """RTE/RRE on the real pair, as given and with the target moved by ``large_motion()``."""
+    from hregnet_core.metrics import rte_rre
+    from hregnet_core.pointio import read_points
+
+    folder = shared / "data" / "real_scans" / "ply_pair"
+    source, target = read_points(folder / "source.ply"), read_points(folder / "target.ply")
+    reference = np.loadtxt(folder / "T_target_source.txt")
+    motion = large_motion()
+    moved = target[:, :3] @ motion[:3, :3].T + motion[:3, 3]
+    out = {}
+    for name, tgt, expected in (("as given", target, reference), ("moved 30 deg, 8 m", moved, motion @ reference)):
+        result = registrar.register(source, tgt)
+        rte, rre = rte_rre(result.transform, expected)
+        out[name] = {"rte_m": float(rte), "rre_deg": float(rre), "confidence": result.confidence}
+    return out
+
+
+def held_out(registrar, root: str, sequences: list[str], gap: int = 10) -> dict:
+    """The pair protocol's summary over ``sequences`` of ``root``."""
+    from hregnet_core.commands.benchmark import register_sequence
+    from hregnet_core.kitti import KittiSequence, gap_pairs
+    from hregnet_core.metrics import registration_summary
+
+    rte, rre, times = [], [], []
+    for name in sequences:
+        seq = KittiSequence(root, name)
+        r, e, extract_ms, match_ms = register_sequence(registrar, seq, gap_pairs(seq.poses_lidar, gap), lambda x, **_: x)
+        rte.append(r)
+        rre.append(e)
+        times.append(np.mean(extract_ms) + np.mean(match_ms))
+    return {**registration_summary(np.concatenate(rte), np.concatenate(rre)),
+            "ms_per_scan_streaming": float(np.mean(times))}
+
+
+def main(argv: list[str] | None = None) -> int:
+    from hregnet_core.registrar import Registrar
+
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("weights")
+    parser.add_argument("--held-out", required=True, help="KITTI-format root of held-out drives")
+    parser.add_argument("--sequences", nargs="+", default=["08", "09"])
+    parser.add_argument("--variants", action="store_true", help="also the approximate fast paths")
+    args = parser.parse_args(argv)
+    shared = Path(os.environ.get("HREGNET_SHARED", "../shared"))
+    report = {}
+    for name, options in VARIANTS.items() if args.variants else list(VARIANTS.items())[:1]:
+        registrar = Registrar(args.weights, **options)
+        report[name] = {"held_out": held_out(registrar, args.held_out, args.sequences),
+                        "real_pair": real_pair_errors(registrar, shared)}
+        print(name, json.dumps(report[name]), flush=True)
+    print(json.dumps(report))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
