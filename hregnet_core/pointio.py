@@ -58,6 +58,15 @@ def _columns(names: list[str], table: np.ndarray) -> np.ndarray:
     return np.stack([table[c].astype(np.float32) for c in cols], axis=1)
 
 
+def _ascii_table(body: bytes, names: list[str], rows_max: int | None = None) -> np.ndarray:
+    """Whitespace-separated rows -> a structured array with one float64 field per name."""
+    rows = np.loadtxt(body.decode("ascii").splitlines()[:rows_max], ndmin=2)
+    table = np.zeros(len(rows), dtype=np.dtype([(n, "f8") for n in names]))
+    for i, n in enumerate(names):
+        table[n] = rows[:, i]
+    return table
+
+
 def _read_pcd(path: Path) -> np.ndarray:
     data = path.read_bytes()
     header: dict[str, list[str]] = {}
@@ -77,10 +86,7 @@ def _read_pcd(path: Path) -> np.ndarray:
     num = int(header.get("POINTS", [int(header["WIDTH"][0]) * int(header["HEIGHT"][0])])[0])
     kind = header["DATA"][0].lower()
     if kind == "ascii":
-        rows = np.loadtxt(data[offset:].decode("ascii").splitlines(), ndmin=2)
-        table = np.zeros(len(rows), dtype=np.dtype([(n, "f8") for n in names]))
-        for i, n in enumerate(names):
-            table[n] = rows[:, i]
+        table = _ascii_table(data[offset:], names)
     elif kind == "binary":
         if len(data) - offset < num * dtype.itemsize:
             raise DataError(f"{path}: truncated binary PCD ({len(data) - offset} bytes for {num} points)")
@@ -114,10 +120,7 @@ def _read_ply(path: Path) -> np.ndarray:
             props.append((parts[2], PLY_TYPES[parts[1]]))
     names = [n for n, _ in props]
     if fmt == "ascii":
-        rows = np.loadtxt(data[end:].decode("ascii").splitlines()[:num], ndmin=2)
-        table = np.zeros(len(rows), dtype=np.dtype([(n, "f8") for n in names]))
-        for i, n in enumerate(names):
-            table[n] = rows[:, i]
+        table = _ascii_table(data[end:], names, num)
     elif fmt in ("binary_little_endian", "binary_big_endian"):
         order = "<" if fmt == "binary_little_endian" else ">"
         dtype = np.dtype([(n, order + t) for n, t in props])

@@ -1,0 +1,40 @@
+"""The shipped default weights register held-out data within the figures MODEL_CARD.md reports."""
+import numpy as np
+import pytest
+
+from hregnet_core.checkpoint import DEFAULT_WEIGHTS
+from hregnet_core.metrics import rte_rre
+from hregnet_core.registrar import Registrar
+from hregnet_core.simulator import Simulator
+from hregnet_core.training.card import real_pair_errors
+
+pytestmark = pytest.mark.skipif(not DEFAULT_WEIGHTS.is_file(), reason="no default weights installed")
+
+# Thresholds: a margin over MODEL_CARD.md's measured figures.
+SIM_RTE_M, SIM_RRE_DEG = 0.6, 1.5
+REAL_RTE_M, REAL_RRE_DEG = 0.8, 5.0
+
+
+@pytest.fixture(scope="module")
+def registrar():
+    return Registrar()
+
+
+def test_registrar_without_arguments_uses_the_shipped_weights(registrar):
+    assert registrar.weights_path == DEFAULT_WEIGHTS
+    assert registrar.metadata["format"] == "hregnet_ros/1" and registrar.metadata["kind"] == "full"
+
+
+def test_default_registers_a_held_out_simulated_pair(registrar):
+    sim = Simulator(seed=4242, scene="urban", frames=11)  # a seed and drive unseen in training
+    scans = [sim.scan(0), sim.scan(10)]
+    truth = np.linalg.inv(sim.poses_lidar[10]) @ sim.poses_lidar[0]
+    result = registrar.register(scans[0], scans[1])
+    rte, rre = rte_rre(result.transform, truth)
+    assert rte < SIM_RTE_M and rre < SIM_RRE_DEG, (rte, rre)
+
+
+def test_default_registers_the_real_pair_moved_by_a_large_motion(registrar, shared_dir):
+    errors = real_pair_errors(registrar, shared_dir)
+    for case in ("as given", "moved 30 deg, 8 m"):
+        assert errors[case]["rte_m"] < REAL_RTE_M and errors[case]["rre_deg"] < REAL_RRE_DEG, errors
