@@ -135,7 +135,7 @@ class RegistrationNode(Node):
             except Exception as exc:  # never let one scan end the node
                 self.status.count("errors")
                 self._warn(f"scan skipped after an unexpected error: "
-                                    f"{type(exc).__name__}: {exc}")
+                           f"{type(exc).__name__}: {exc}")
 
     def process_cloud(self, msg: PointCloud2, received_s: float) -> None:
         """Decode, register and publish one cloud (``received_s``: time.monotonic())."""
@@ -143,9 +143,8 @@ class RegistrationNode(Node):
         stamp_s = stamp.sec + stamp.nanosec * 1e-9
         frame_id = msg.header.frame_id
         if self._lidar_frame is not None and frame_id != self._lidar_frame:
-            self._bad_cloud(f"cloud skipped: frame_id '{frame_id}' is not the LiDAR "
-                                     f"frame '{self._lidar_frame}' (set lidar_frame or call "
-                                     f"~/reset)")
+            self._bad_cloud(f"cloud skipped: frame_id '{frame_id}' is not the LiDAR frame "
+                            f"'{self._lidar_frame}' (set lidar_frame or call ~/reset)")
             return
         try:
             points = cloud_to_xyz(msg)
@@ -155,8 +154,8 @@ class RegistrationNode(Node):
         with self._state_lock:
             last_s = self.odometry.last_stamp_s
             if last_s is not None and stamp_s < last_s:
-                self._warn(f"cloud stamp {stamp_s:.3f} s is before the last "
-                                        f"({last_s:.3f} s), as when a bag loops: state reset")
+                self._warn(f"cloud stamp {stamp_s:.3f} s is before the last ({last_s:.3f} s), "
+                           f"as when a bag loops: state reset")
                 self._reset_state()
             start = time.perf_counter()
             try:
@@ -170,9 +169,9 @@ class RegistrationNode(Node):
         self.status.processed(step, registration_ms=registration_ms,
                               latency_ms=(time.monotonic() - received_s) * 1e3)
         if step.fallback:
-            self._warn(f"registration of scan {step.index} against scan "
-                                   f"{step.target_index} rejected ({step.reason}): "
-                                   f"constant-velocity pose published, covariance inflated")
+            self._warn(f"registration of scan {step.index} against scan {step.target_index} "
+                       f"rejected ({step.reason}): constant-velocity pose published, "
+                       f"covariance inflated")
 
     def _publish(self, step: OdometryStep, stamp) -> None:
         if not np.isfinite(step.pose).all():  # unreachable by construction; never publish NaN
