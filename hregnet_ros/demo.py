@@ -6,7 +6,7 @@
 2. Convert it to a bag -> ``OUT/drive_bag``.
 3. Replay it in lockstep through the node (shipped default weights) -> ``OUT/replay``.
 4. Print drift, ATE, RPE, latency and drops, and where the plots are.
-Each run starts from an empty ``OUT`` (the demo owns that folder).
+Each run first removes what an earlier run left in ``OUT`` (those three folders only).
 """
 from __future__ import annotations
 
@@ -20,6 +20,7 @@ from hregnet_core.errors import HRegNetError
 from hregnet_ros.replay_report import format_summary
 
 SEQUENCE = "00"
+OUTPUTS = ("kitti", "drive_bag", "replay")
 DEFAULTS = {"frames": 300, "seed": 7, "num_points": 16384}
 
 
@@ -39,6 +40,9 @@ def main(argv: list[str] | None = None) -> int:
     except HRegNetError as exc:
         print(f"demo: error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print("demo: interrupted", file=sys.stderr)
+        return 130
     print("\nHRegNet odometry demo")
     steps = ", ".join(f"{step} {seconds:.0f} s" for step, seconds in timings_s.items())
     print(format_summary(summary, args.out / "replay", **{
@@ -53,7 +57,8 @@ def run_demo(out: Path, frames: int, seed: int, num_points: int,
     from hregnet_ros.kitti2bag import convert
     from hregnet_ros.replay import replay
 
-    shutil.rmtree(out, ignore_errors=True)
+    for own in OUTPUTS:  # only what an earlier demo left: --out may hold other files
+        shutil.rmtree(out / own, ignore_errors=True)
     timings_s = {}
     start = time.monotonic()
     simulate_drive(out / "kitti", SEQUENCE, frames=frames, seed=seed)
