@@ -86,6 +86,10 @@ def replay(bag: Path, out: Path, *, topic: str | None = None, odom_topic: str = 
     with BagSource(bag, topic) as source:
         arguments = node_arguments(source.topic, odom_topic, list(params))
         truth = ground_truth_from_file(poses, calib) if poses else source.ground_truth()
+        if poses and source.num_clouds not in (None, len(truth)):
+            raise DataError(f"poses file {poses} has {len(truth)} poses but bag {bag} has "
+                            f"{source.num_clouds} clouds on {source.topic}: give one pose per "
+                            f"cloud, in order")
         played = Replayed(bag=str(bag), topic=source.topic, rate=rate, params=list(params),
                           ground_truth=truth, ground_truth_by_frame=poses is not None,
                           ground_truth_source=str(poses) if poses else

@@ -163,6 +163,15 @@ def test_wrong_topic_fails_with_one_line_before_starting_anything(bag, tmp_path,
     assert not out.exists()
 
 
+def test_poses_file_of_another_length_is_refused(bag, tmp_path, ros_env, fixture_checkpoint):
+    poses = tmp_path / "poses.txt"
+    lines = (bag.parent / "kitti" / "poses" / "00.txt").read_text().splitlines()
+    poses.write_text("\n".join(lines[2:]) + "\n")  # as for a bag made with --start 2
+    result = _replay(bag, tmp_path / "replay", ros_env, fixture_checkpoint, "--poses", str(poses))
+    assert result.returncode == 2
+    assert f"has {FRAMES - 2} poses but bag" in result.stderr and result.stderr.count("\n") == 1
+
+
 def test_node_that_cannot_start_is_reported_with_its_reason(bag, tmp_path, ros_env):
     missing = tmp_path / "no_such_weights.pth"
     result = _replay(bag, tmp_path / "replay", ros_env, missing)
