@@ -17,6 +17,7 @@ from hregnet_core.kitti import (camera_to_lidar, load_poses, read_calib, save_po
                                 save_poses_tum)
 from hregnet_ros import bag_messages as msgs
 from hregnet_ros.atomic import atomic_output
+from hregnet_ros.config import pose_matrix
 from hregnet_ros.kitti2bag import GROUND_TRUTH_TOPIC, LIDAR_FRAME
 
 DEFAULT_FRAME_GAP = 10
@@ -44,13 +45,29 @@ class Replayed:
     node_counts: dict = field(default_factory=dict)  # the node's diagnostics counters
     error: str | None = None
 
+    def _param(self, wanted: str):
+        """The node parameter ``wanted`` as the node parses it (YAML), None if not given."""
+        import yaml
+
+        values = [value for name, _, value in (p.partition("=") for p in self.params)
+                  if name == wanted]
+        try:
+            return yaml.safe_load(values[-1]) if values else None
+        except yaml.YAMLError:
+            return None
+
     @property
     def frame_gap(self) -> int:
-        for param in self.params:
-            name, _, value = param.partition("=")
-            if name == "frame_gap" and value.strip().isdigit():
-                return int(value)
-        return DEFAULT_FRAME_GAP
+        gap = self._param("frame_gap")
+        return gap if isinstance(gap, int) and gap > 0 else DEFAULT_FRAME_GAP
+
+    @property
+    def base_to_lidar(self) -> np.ndarray:
+        """[4, 4] LiDAR pose in the node's base frame: its poses, times this, are LiDAR poses."""
+        xyz_rpy = self._param("base_to_lidar")
+        if isinstance(xyz_rpy, list) and len(xyz_rpy) == 6:
+            return pose_matrix([float(v) for v in xyz_rpy])
+        return np.eye(4)
 
 
 def ground_truth_from_file(poses: Path, calib: Path | None) -> dict[int, np.ndarray]:
@@ -75,7 +92,8 @@ def write_results(out: Path, played: Replayed) -> dict:
         save_poses_kitti(path, estimate)
     with atomic_output(out / "trajectory.tum.txt") as path:
         save_poses_tum(path, estimate, stamps * 1e-9)
-    truth = _matched_ground_truth(played, done, estimate)
+    lidar = estimate @ played.base_to_lidar  # the ground truth is of the LiDAR
+    truth = _matched_ground_truth(played, done, lidar)
     _write_mcap(out / "odometry.mcap", done, truth, odometry)
 
     summary = {
@@ -94,10 +112,10 @@ def write_results(out: Path, played: Replayed) -> dict:
     evaluated = [k for k, pose in enumerate(truth) if pose is not None]
     if len(evaluated) >= 2:
         gt = np.stack([truth[k] for k in evaluated])
-        accuracy = metrics.odometry_summary(gt, estimate[evaluated], played.frame_gap)
+        accuracy = metrics.odometry_summary(gt, lidar[evaluated], played.frame_gap)
         accuracy.pop("frames")
         summary.update(accuracy, evaluated_frames=len(evaluated))
-        _write_plots(out, gt, estimate[evaluated])
+        _write_plots(out, gt, lidar[evaluated])
     summary.update(complete=played.error is None, error=played.error)
     with atomic_output(out / "summary.json") as path:
         path.write_text(json.dumps(summary, indent=2) + "\n")
@@ -142,7 +160,8 @@ def format_summary(summary: dict, out: Path, **extra_rows: str) -> str:
 def _matched_ground_truth(played: Replayed, done: list, estimate: np.ndarray) -> list:
     """The ground-truth pose [4, 4] of each scan with odometry (None where there is none).
 
-    Re-anchored so that the first scan with both starts where the estimate starts: drift,
+    ``estimate`` [F, 4, 4] are the LiDAR poses. The ground truth is re-anchored so that the
+    first scan with both starts where the estimate starts: drift,
     ATE and RPE do not change, and plots and the MCAP show both in the odometry frame.
     """
     truth = [played.ground_truth.get(i if played.ground_truth_by_frame else stamp)

@@ -181,8 +181,11 @@ def test_node_that_cannot_start_is_reported_with_its_reason(bag, tmp_path, ros_e
     assert not (tmp_path / "replay" / "summary.json").exists()
 
 
-def _offline_replay(bag: Path, ground_truth: dict, by_frame: bool, drop: int):
-    """A Replayed as if a node answered every scan but ``drop`` with a drifting estimate."""
+def _offline_replay(bag: Path, ground_truth: dict, by_frame: bool, drop: int,
+                    base_to_lidar: list | None = None, scale: float = 1.05):
+    """A Replayed as if a node answered every scan but ``drop``, its translations scaled."""
+    from hregnet_ros.config import pose_matrix
+
     from hregnet_ros.bag_source import BagSource
     from hregnet_ros.replay_player import Received
     from hregnet_ros.replay_report import Replayed
@@ -190,15 +193,17 @@ def _offline_replay(bag: Path, ground_truth: dict, by_frame: bool, drop: int):
     with BagSource(bag) as source:
         truth_by_stamp = source.ground_truth()
     store, played = msgs.typestore(), Replayed(
-        bag=str(bag), topic="/kitti/velodyne_points", rate=None, params=["frame_gap=4"],
+        bag=str(bag), topic="/kitti/velodyne_points", rate=None,
+        params=["frame_gap=4"] + ([f"base_to_lidar={base_to_lidar}"] if base_to_lidar else []),
         ground_truth=ground_truth, ground_truth_by_frame=by_frame,
         ground_truth_source="test" if ground_truth else None)
     for i, stamp in enumerate(_bag_stamps(bag)):
         played.sent.append((stamp, 10.0 * i))
         if i != drop:
-            estimate = truth_by_stamp[stamp].copy()
-            estimate[:3, 3] *= 1.05
-            odom = msgs.odometry(estimate, stamp, "odom", "base_link")
+            lidar = truth_by_stamp[stamp].copy()
+            lidar[:3, 3] *= scale
+            base = lidar @ np.linalg.inv(pose_matrix(base_to_lidar or [0.0] * 6))
+            odom = msgs.odometry(base, stamp, "odom", "base_link")
             played.received[stamp] = Received(10.0 * i + 0.25,
                                               bytes(store.serialize_cdr(odom, msgs.ODOMETRY_TYPE)))
     return played
@@ -222,6 +227,25 @@ def test_camera_poses_with_calib_evaluate_like_the_bags_ground_truth(bag, tmp_pa
     assert by_stamp["ate_m"] > 0.01  # the 5 % scale error is seen
     for key in ACCURACY_KEYS:
         assert by_frame[key] == pytest.approx(by_stamp[key], abs=1e-3), key
+
+
+def test_base_frame_poses_are_compared_as_lidar_poses(bag, tmp_path):
+    from hregnet_ros.bag_source import BagSource
+    from hregnet_ros.replay_report import write_results
+
+    with BagSource(bag) as source:
+        truth = source.ground_truth()
+    mount = [0.3, -0.1, 1.73, 0.02, -0.01, 0.4]  # the node's base_to_lidar parameter
+    summary = write_results(tmp_path, _offline_replay(bag, truth, False, drop=-1,
+                                                      base_to_lidar=mount, scale=1.0))
+    assert summary["ate_m"] < 1e-6 and summary["rpe_trans_rmse_m"] < 1e-6
+    assert summary["rpe_rot_mean_deg"] < 1e-3
+    from hregnet_ros.config import pose_matrix
+
+    first_base = np.loadtxt(tmp_path / "trajectory.kitti.txt")[0, [3, 7, 11]]
+    lidar_start = next(iter(truth.values()))  # the files keep the node's base-frame poses
+    np.testing.assert_allclose(first_base, (lidar_start @ np.linalg.inv(pose_matrix(mount)))[:3, 3],
+                               atol=1e-6)
 
 
 def test_without_ground_truth_accuracy_is_null_and_the_trajectory_is_kept(bag, tmp_path):
