@@ -78,9 +78,10 @@ class NodeProcess:
     """``registration_node`` running as a subprocess, its output in ``log_path``."""
 
     def __init__(self, arguments: list[str], log_path: Path):
+        executable = find_node_executable()
         self.log_path = log_path
         self._log = open(log_path, "wb")
-        self.process = subprocess.Popen([find_node_executable(), *arguments], env=ros_environment(),
+        self.process = subprocess.Popen([executable, *arguments], env=ros_environment(),
                                         stdout=self._log, stderr=subprocess.STDOUT)
 
     def alive(self) -> bool:
