@@ -82,7 +82,8 @@ class NodeProcess:
         self.log_path = log_path
         self._log = open(log_path, "wb")
         self.process = subprocess.Popen([executable, *arguments], env=ros_environment(),
-                                        stdout=self._log, stderr=subprocess.STDOUT)
+                                        stdout=self._log, stderr=subprocess.STDOUT,
+                                        preexec_fn=_end_with_parent)
 
     def alive(self) -> bool:
         return self.process.poll() is None
@@ -105,6 +106,14 @@ class NodeProcess:
             except subprocess.TimeoutExpired:
                 continue
         self._log.close()
+
+
+def _end_with_parent() -> None:
+    """In the child before exec: SIGTERM when replay dies, even by SIGKILL (Linux only)."""
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        ctypes.CDLL(None).prctl(1, signal.SIGTERM)  # 1 = PR_SET_PDEATHSIG
 
 
 @dataclass(frozen=True)
