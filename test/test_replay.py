@@ -72,7 +72,7 @@ def _check_consistent(out: Path, bag_stamps: list[int]) -> dict:
     assert len(topics["/odom"]) == summary["published"]
     np.testing.assert_allclose([msgs.odometry_pose(o)[:3, 3] for o in topics["/odom"]],
                                kitti_rows[:, [3, 7, 11]], atol=1e-6)
-    assert len(topics["/kitti/ground_truth"]) == summary["evaluated_frames"]
+    assert len(topics.get("/kitti/ground_truth", [])) == summary["evaluated_frames"]
     node = summary["node"]  # the node's own counters agree
     assert node["received"] == summary["frames"] and node["processed"] == summary["published"]
     if summary["published"]:
