@@ -14,7 +14,7 @@ export HREGNET_SHARED
 
 # torch is pinned to the CPU wheel; a plain `pip install torch` would pull a CUDA build.
 TORCH := torch==2.13.0
-PY_DEPS := numpy scipy numba safetensors tqdm matplotlib pyyaml rosbags
+PY_DEPS := numpy scipy numba safetensors tqdm matplotlib pyyaml rosbags==0.11.9 fpsample
 TEST_DEPS := pytest hypothesis colcon-common-extensions kiss-icp
 ROS_DEPS := ros-jazzy-rclpy ros-jazzy-sensor-msgs ros-jazzy-geometry-msgs ros-jazzy-nav-msgs \
             ros-jazzy-std-srvs ros-jazzy-diagnostic-msgs ros-jazzy-rmw-fastrtps-cpp
