@@ -9,7 +9,8 @@ setup(
     name=PACKAGE,
     version="0.1.0",
     packages=find_packages(include=["hregnet_core", "hregnet_core.*", "hregnet_ros", "hregnet_ros.*"]),
-    package_data={"hregnet_core": ["weights/*.safetensors", "weights/*.json"]},
+    package_data={"hregnet_core": ["weights/*.safetensors", "weights/*.json"],
+                  "hregnet_ros": ["fastdds_large_clouds.xml"]},
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),

@@ -33,6 +33,7 @@ from std_srvs.srv import Trigger
 from hregnet_core.errors import HRegNetError
 from hregnet_core.odometry import FrameGapOdometry, OdometryStep, PlausibilityLimits
 from hregnet_ros.config import NodeConfig, declare_parameters, pose_matrix
+from hregnet_ros.dds import use_large_cloud_transport
 from hregnet_ros.node_status import NodeStatus
 from hregnet_ros.pointcloud2 import cloud_to_xyz
 from hregnet_ros.ros_messages import odometry_message, transform_message
@@ -245,6 +246,7 @@ def _make_registrar(config: NodeConfig):
 
 def main(args=None) -> int:
     limit_heap_retention()
+    use_large_cloud_transport()
     rclpy.init(args=args)
     try:
         node = RegistrationNode()

@@ -29,6 +29,7 @@ from sensor_msgs.msg import PointCloud2
 
 from hregnet_core.errors import HRegNetError
 from hregnet_ros import bag_messages as msgs
+from hregnet_ros.dds import use_large_cloud_transport
 from hregnet_ros.node_status import COUNTERS, STATUS_NAME
 
 PARAM_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_.]*$")
@@ -42,6 +43,7 @@ def ros_environment() -> dict[str, str]:
     """This process's environment with DDS discovery on loopback unless the user set it."""
     env = dict(os.environ)
     env.setdefault(DISCOVERY_RANGE, "LOCALHOST")
+    use_large_cloud_transport(env)
     env["PYTHONUNBUFFERED"] = "1"
     return env
 
@@ -133,6 +135,7 @@ class Player:
 
     def __init__(self, cloud_topic: str, odom_topic: str):
         os.environ.setdefault(DISCOVERY_RANGE, ros_environment()[DISCOVERY_RANGE])
+        use_large_cloud_transport()
         self.received: dict[int, Received] = {}
         self.node_counts: dict[str, int] = {}
         self._arrived = threading.Condition()

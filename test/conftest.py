@@ -6,6 +6,8 @@ from pathlib import Path
 
 import pytest
 
+from hregnet_ros.dds import use_large_cloud_transport
+
 REPO = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("HREGNET_SHARED", REPO.parent / "shared")).resolve()
 
@@ -14,6 +16,7 @@ os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 os.environ.setdefault("ROS_DOMAIN_ID", str(100 + os.getpid() % 100))
 os.environ.setdefault("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp")
+use_large_cloud_transport()
 
 
 @pytest.fixture(scope="session")
