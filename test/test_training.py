@@ -4,6 +4,7 @@ import os
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from hregnet_core.checkpoint import read_state_dict
@@ -72,3 +73,17 @@ def test_torchrun_two_cpu_processes_on_gloo(tiny_root, tmp_path, official_feats)
     assert result.returncode == 0, result.stderr[-2000:]
     assert (out / "best.safetensors").is_file()
     assert result.stdout.count('"epoch": 1') == 1  # only rank 0 reports and saves
+
+
+def test_pairs_backwards_and_yawed_carry_the_matching_ground_truth(tiny_root):
+    from hregnet_core.kitti import KittiSequence
+    from hregnet_core.training.data import list_pairs, yaw_matrix
+
+    poses = KittiSequence(tiny_root, "00").poses_lidar
+    forward = list_pairs([str(tiny_root)], ["00"], gap=4)
+    backward = list_pairs([str(tiny_root)], ["00"], gap=4, reverse_fraction=1.0, rotation_aug_deg=30)
+    assert all(p.source < p.target for p in forward) and all(p.source > p.target for p in backward)
+    for p in backward:
+        expected = np.linalg.inv(poses[p.target]) @ poses[p.source] @ np.linalg.inv(yaw_matrix(p.source_yaw_deg))
+        np.testing.assert_allclose(p.transform, expected)
+    assert len({round(p.source_yaw_deg, 3) for p in backward}) == len(backward)

@@ -22,6 +22,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--gap", type=int, default=10, help="frame gap of a pair")
     parser.add_argument("--gap-jitter", type=int, default=0, help="random gap in gap +- jitter")
     parser.add_argument("--rotation-aug-deg", type=float, default=0.0, help="random source yaw in +- deg")
+    parser.add_argument("--reverse-fraction", type=float, default=0.0,
+                        help="share of pairs registered backwards (later scan into earlier), as odometry does")
     parser.add_argument("--stride", type=int, default=1, help="take every n-th source frame")
     parser.add_argument("--max-pairs", type=int, help="cap the number of pairs per split")
     parser.add_argument("--num-points", type=int, default=16384)
@@ -41,7 +43,8 @@ def run(args: argparse.Namespace) -> int:
         val_sequences=args.val_sequences, stage=args.stage, init_features=args.init_features,
         init_weights=args.init_weights, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
         lr_halve_every=args.lr_halve_every, alpha=args.alpha, gap=args.gap,
-        gap_jitter=args.gap_jitter, rotation_aug_deg=args.rotation_aug_deg, stride=args.stride,
+        gap_jitter=args.gap_jitter, rotation_aug_deg=args.rotation_aug_deg,
+        reverse_fraction=args.reverse_fraction, stride=args.stride,
         max_pairs=args.max_pairs, num_points=args.num_points, voxel_size=args.voxel_size,
         seed=args.seed, device=args.device, cache_dir=args.cache_dir, resume=args.resume)
     trainer = Trainer(config)

@@ -40,8 +40,13 @@ def yaw_matrix(yaw_deg: float) -> np.ndarray:
 
 
 def list_pairs(roots: list[str], sequences: list[str], gap: int = 10, gap_jitter: int = 0,
-               rotation_aug_deg: float = 0.0, stride: int = 1, seed: int = 0) -> list[PairSpec]:
-    """All ``(i, i + gap')`` pairs (``gap'`` drawn within ``gap +- gap_jitter``), seeded."""
+               rotation_aug_deg: float = 0.0, stride: int = 1, seed: int = 0,
+               reverse_fraction: float = 0.0) -> list[PairSpec]:
+    """All ``(i, i + gap')`` pairs (``gap'`` drawn within ``gap +- gap_jitter``), seeded.
+
+    ``reverse_fraction`` of them are registered backwards (source ``i + gap'`` into target
+    ``i``), as odometry does: the paper's protocol has only the forward direction.
+    """
     from hregnet_core.kitti import KittiSequence
 
     rng = np.random.default_rng(seed)
@@ -55,9 +60,10 @@ def list_pairs(roots: list[str], sequences: list[str], gap: int = 10, gap_jitter
                 j = i + gap + (int(rng.integers(-gap_jitter, gap_jitter + 1)) if gap_jitter else 0)
                 if j >= len(poses) or j <= i:
                     continue
+                source, target = (j, i) if reverse_fraction and rng.random() < reverse_fraction else (i, j)
                 yaw = float(rng.uniform(-rotation_aug_deg, rotation_aug_deg)) if rotation_aug_deg else 0.0
-                rel = np.linalg.inv(poses[j]) @ poses[i] @ np.linalg.inv(yaw_matrix(yaw))
-                pairs.append(PairSpec(str(root), seq, i, j, rel, yaw))
+                rel = np.linalg.inv(poses[target]) @ poses[source] @ np.linalg.inv(yaw_matrix(yaw))
+                pairs.append(PairSpec(str(root), seq, source, target, rel, yaw))
     return pairs
 
 

@@ -4,7 +4,8 @@ hregnet_core.training.recipe``) rebuilds them from nothing.
 1. Simulate the training drives and the held-out drives (fixed seeds; held-out drives use
    other seeds and other trajectories than training).
 2. Train the registration heads on the authors' KITTI feature weights (frozen), with the
-   paper's loss, pairs ``(i, i + 10 +- 2)`` and +-30 deg source yaw augmentation.
+   paper's loss, pairs ``(i, i + 10 +- 2)`` (half of them backwards, ``i + 10`` into ``i``,
+   as the odometry node registers) and +-30 deg source yaw augmentation.
 3. Evaluate the paper's pair protocol on the held-out drives, then install the checkpoint
    as ``hregnet_core/weights/hregnet_sim.safetensors``.
 
@@ -28,7 +29,7 @@ TRAIN_DRIVES = [("00", 200, 11, None), ("01", 200, 12, None), ("02", 200, 13, "0
 TRAIN_SEQUENCES, VAL_SEQUENCES = ["00", "01", "02", "03"], ["06"]
 HELD_OUT_DRIVES = [("08", 110, 31, "08.txt"), ("09", 110, 32, None)]
 TRAIN_ARGS = ["--epochs", "8", "--batch-size", "4", "--gap", "10", "--gap-jitter", "2",
-              "--rotation-aug-deg", "30", "--stride", "2", "--lr", "1e-3", "--lr-halve-every", "3",
+              "--rotation-aug-deg", "30", "--reverse-fraction", "0.5", "--stride", "2", "--lr", "1e-3", "--lr-halve-every", "3",
               "--seed", "0"]
 
 

@@ -54,6 +54,7 @@ class TrainConfig:
     gap: int = 10
     gap_jitter: int = 0
     rotation_aug_deg: float = 0.0
+    reverse_fraction: float = 0.0
     stride: int = 1
     max_pairs: int | None = None
     num_points: int = 16384
@@ -152,7 +153,7 @@ class Trainer:
 
     def _pairs(self, sequences, rotation_deg, seed) -> list[PairSpec]:
         pairs = list_pairs(self.cfg.roots, sequences, self.cfg.gap, self.cfg.gap_jitter,
-                           rotation_deg, self.cfg.stride, seed)
+                           rotation_deg, self.cfg.stride, seed, self.cfg.reverse_fraction)
         return pairs[: self.cfg.max_pairs] if self.cfg.max_pairs else pairs
 
     def _scan_input(self, root, seq, frame, yaw) -> torch.Tensor:
