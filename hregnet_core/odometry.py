@@ -3,9 +3,9 @@
 Scan k (source) is registered against scan k - frame_gap (target; the oldest scan held
 while fewer have arrived) and its pose is ``pose[k - frame_gap] @ T``. Each scan's features
 are extracted once and cached for the ``frame_gap`` registrations that use it. A
-registration judged implausible (non-finite, low confidence, faster than the limits allow)
-is replaced by a constant-velocity prediction and flagged. No ROS here: the node and
-``hregnet bench`` both drive this class.
+registration judged implausible (a degenerate scene, non-finite, low confidence, faster than
+the limits allow) is replaced by a constant-velocity prediction and flagged. No ROS here:
+the node and ``hregnet bench`` both drive this class.
 """
 from __future__ import annotations
 
@@ -15,6 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from hregnet_core.degeneracy import DEFAULT_MIN_OBSERVABILITY
+
 
 @dataclass(frozen=True)
 class PlausibilityLimits:
@@ -23,6 +25,7 @@ class PlausibilityLimits:
     min_confidence: float = 0.0
     max_speed_mps: float = 50.0
     max_yaw_rate_radps: float = 3.0  # rotation angle of the relative motion per second
+    min_observability: float = DEFAULT_MIN_OBSERVABILITY  # see hregnet_core.degeneracy
 
 
 @dataclass(frozen=True)
@@ -104,19 +107,30 @@ class FrameGapOdometry:
                           stamp_s: float) -> OdometryStep:
         """Register the new scan (source) against ``target``; fall back if implausible."""
         confidence = None
-        try:
-            result = self.registrar.register(features, target.features)
-            confidence = float(result.confidence)
-            sensor_motion = np.asarray(result.transform, float)
-            motion = self.base_to_sensor @ sensor_motion @ self._sensor_to_base
-            reason = self._implausibility(motion, confidence, stamp_s - target.stamp_s)
-        except Exception as exc:  # a failing registration must not end the odometry
-            reason = f"registration raised {type(exc).__name__}: {exc}"
+        # A scene that cannot constrain translation makes any registration's answer arbitrary
+        reason = self._degeneracy(features) or self._degeneracy(target.features)
+        if not reason:
+            try:
+                result = self.registrar.register(features, target.features)
+                confidence = float(result.confidence)
+                sensor_motion = np.asarray(result.transform, float)
+                motion = self.base_to_sensor @ sensor_motion @ self._sensor_to_base
+                reason = self._implausibility(motion, confidence, stamp_s - target.stamp_s)
+            except Exception as exc:  # a failing registration must not end the odometry
+                reason = f"registration raised {type(exc).__name__}: {exc}"
         if reason:
             return OdometryStep(index, stamp_s, self._predict(stamp_s), target.index,
                                 confidence, True, reason)
         return OdometryStep(index, stamp_s, target.pose @ motion, target.index, confidence,
                             False, "")
+
+    def _degeneracy(self, features) -> str:
+        """Why a scan's geometry cannot support a registration ("" if it can, or if unmeasured)."""
+        measured = getattr(features, "observability", None)  # registrars may not measure it
+        if measured is None or measured.ratio >= self.limits.min_observability:
+            return ""
+        return (f"degenerate scene (observability {measured.ratio:.3f} < "
+                f"{self.limits.min_observability} along {measured.weakest_axis})")
 
     def _implausibility(self, motion: np.ndarray, confidence: float, dt_s: float) -> str:
         """Why a relative base motion [4, 4] over ``dt_s`` is not believable ("" if it is)."""

@@ -14,6 +14,7 @@ import numpy as np
 import torch
 
 from hregnet_core.checkpoint import default_weights_path, load_weights
+from hregnet_core.degeneracy import Observability, observability
 from hregnet_core.errors import HRegNetError
 from hregnet_core.network import LAYERS, HRegNet, fold_batchnorm
 from hregnet_core.preprocess import preprocess_scan
@@ -29,6 +30,7 @@ class ScanFeatures:
     pyramid: dict[str, torch.Tensor]
     num_points: int
     extract_ms: float
+    observability: Observability | None = None  # of the network input; None: not measured
 
     @property
     def keypoints(self) -> np.ndarray:
@@ -138,7 +140,8 @@ class Registrar:
         pyramid = self.model.feature_extraction(tensor)
         pyramid["nb_desc_3"] = self.model.coarse_corres.neighbour_aware(pyramid["xyz_3"], pyramid["desc_3"])
         self._sync()
-        return ScanFeatures(pyramid, len(xyz), (time.perf_counter() - start) * 1e3)
+        return ScanFeatures(pyramid, len(xyz), (time.perf_counter() - start) * 1e3,
+                            observability(xyz))
 
     @torch.inference_mode()
     def register(self, source, target) -> Registration:
