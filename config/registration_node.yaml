@@ -49,3 +49,6 @@ registration_node:
     max_yaw_rate: 3.0
     # Registrations with a lower mean matching confidence (0..1) are rejected
     min_confidence: 0.0
+    # Scans whose surface normals constrain translation less (lambda_min / lambda_max, 0..1;
+    # a tunnel or an empty field: ~0) are not registered; 0 = never
+    min_observability: 0.025

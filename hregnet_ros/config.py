@@ -11,6 +11,8 @@ from dataclasses import dataclass, field, fields
 
 import numpy as np
 
+from hregnet_core.degeneracy import DEFAULT_MIN_OBSERVABILITY
+
 DEVICES = ("auto", "cpu", "cuda")
 QOS_PROFILES = ("sensor_data", "reliable")
 
@@ -57,6 +59,10 @@ class NodeConfig:
                                       "rad/s")
     min_confidence: float = _param(0.0, "Registrations with a lower mean matching confidence "
                                         "(0..1) are rejected")
+    min_observability: float = _param(DEFAULT_MIN_OBSERVABILITY, "Scans whose surface normals "
+                                      "constrain translation less (lambda_min / lambda_max, 0..1; "
+                                      "a tunnel or an empty field: ~0) are not registered; "
+                                      "0 = never")
 
     @staticmethod
     def descriptions() -> dict[str, str]:
@@ -79,6 +85,7 @@ class NodeConfig:
             (self.fallback_covariance_scale >= 1, "fallback_covariance_scale must be >= 1"),
             (self.max_speed > 0 and self.max_yaw_rate > 0,
              "max_speed and max_yaw_rate must be > 0"),
+            (0 <= self.min_observability <= 1, "min_observability must be in 0..1"),
             (bool(self.odom_frame) and bool(self.base_frame),
              "odom_frame and base_frame must be set"),
         ]

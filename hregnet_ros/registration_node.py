@@ -63,7 +63,7 @@ class RegistrationNode(Node):
             registrar, config.frame_gap, initial_pose=pose_matrix(config.initial_pose),
             base_to_sensor=pose_matrix(config.base_to_lidar),
             limits=PlausibilityLimits(config.min_confidence, config.max_speed,
-                                      config.max_yaw_rate))
+                                      config.max_yaw_rate, config.min_observability))
         self._lidar_frame = config.lidar_frame or None
         self._previous: OdometryStep | None = None
         self._state_lock = threading.Lock()  # odometry state: worker vs ~/reset
