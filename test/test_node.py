@@ -26,7 +26,8 @@ START_S = 1000  # stamps of the test drives start here
 # what the shared node gets from its parameter file (non-defaults, checked in the output)
 NODE_PARAMS = dict(frame_gap=3, num_points=1024, odom_frame="odom_test", base_frame="base_test",
                    initial_pose=[5.0, -2.0, 0.5, 0.0, 0.0, 0.3], position_covariance=0.04,
-                   qos="reliable", use_sim_time=True)
+                   qos="reliable", use_sim_time=True,
+                   min_observability=0.0)  # the synthetic street is degenerate along x by design
 
 
 # --- the configuration's single source of truth ---------------------------------------

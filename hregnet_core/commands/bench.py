@@ -22,6 +22,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--frame-gap", type=int, default=10)
     parser.add_argument("--num-points", type=int, default=16384)
     parser.add_argument("--fps-backend", default="auto", help="auto (exact, compiled), torch or bucket")
+    parser.add_argument("--matcher-precision", default="float32", help="float32 or bfloat16")
     parser.add_argument("--seed", type=int, default=7, help="simulated drive seed")
     parser.add_argument("--root", help="stream a KITTI-format root instead of simulating")
     parser.add_argument("--sequence", default="00")
@@ -67,18 +68,19 @@ def _stream(registrar, scans, times, frame_gap, warmup):
 
     from hregnet_core.odometry import FrameGapOdometry
 
-    odometry = FrameGapOdometry(registrar, frame_gap)
-    latencies, poses, fallbacks = [], [], 0
     from tqdm import tqdm
 
+    odometry = FrameGapOdometry(registrar, frame_gap)
+    latencies, cpu_ms, poses, fallbacks = [], [], [], 0
     for i, (scan, stamp) in enumerate(tqdm(list(zip(scans, times)), desc="streaming", unit="scan")):
-        start = time.perf_counter()
+        start, start_cpu = time.perf_counter(), time.process_time()
         step = odometry.process(scan, float(stamp))
         if i >= warmup:
             latencies.append((time.perf_counter() - start) * 1e3)
+            cpu_ms.append((time.process_time() - start_cpu) * 1e3)
         poses.append(step.pose)
         fallbacks += step.fallback
-    return latencies, np.stack(poses), fallbacks
+    return latencies, cpu_ms, np.stack(poses), fallbacks
 
 
 def _naive(args, scans):
@@ -130,12 +132,14 @@ def run(args: argparse.Namespace) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         scans, gt, times = _drive(args, tmp)
     registrar = Registrar(args.weights, device=args.device, num_points=args.num_points,
-                          fps_backend=args.fps_backend)
-    latencies, poses, fallbacks = _stream(registrar, scans, times, args.frame_gap, args.warmup)
+                          fps_backend=args.fps_backend, matcher_precision=args.matcher_precision)
+    latencies, cpu_ms, poses, fallbacks = _stream(registrar, scans, times, args.frame_gap, args.warmup)
     gt_rel = np.linalg.inv(gt[0]) @ gt
     report = {"device": registrar.device.type, "weights": str(registrar.weights_path),
               "frames": len(scans), "num_points": args.num_points, "fps_backend": args.fps_backend,
-              **_percentiles(latencies), "peak_rss_mb": _peak_rss_mb(), "fallbacks": fallbacks,
+              "matcher_precision": args.matcher_precision,
+              **_percentiles(latencies), "cpu_ms_per_scan_p50": float(np.median(cpu_ms)),
+              "peak_rss_mb": _peak_rss_mb(), "fallbacks": fallbacks,
               "hregnet": odometry_summary(gt_rel, poses, args.frame_gap)}
     if "naive" in args.compare:
         naive = _percentiles(_naive(args, scans))
@@ -162,7 +166,8 @@ def _print_table(r: dict) -> None:
         rows.append(("naive port", r["naive_p50_ms"], r["naive_p95_ms"], None, None))
     if "kiss_icp_p50_ms" in r:
         rows.append(("KISS-ICP", r["kiss_icp_p50_ms"], r["kiss_icp_p95_ms"], r["kiss_icp"]["t_err_pct"], r["kiss_icp"]["ate_m"]))
-    print(f"device {r['device']}, {r['frames']} scans, {r['num_points']} points, peak RSS {r['peak_rss_mb']:.0f} MB")
+    print(f"device {r['device']}, {r['frames']} scans, {r['num_points']} points, peak RSS {r['peak_rss_mb']:.0f} MB, "
+          f"{r['cpu_ms_per_scan_p50']:.0f} ms CPU time per scan (p50), {r['scans_per_s']:.1f} scans/s")
     print(f"{'method':<16}{'p50 ms':>10}{'p95 ms':>10}{'drift %':>10}{'ATE m':>10}")
     for name, p50, p95, drift, ate in rows:
         print(f"{name:<16}{fmt(p50):>10}{fmt(p95):>10}{fmt(drift):>10}{fmt(ate):>10}")
