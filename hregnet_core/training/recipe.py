@@ -28,7 +28,7 @@ TRAIN_DRIVES = [("00", 200, 11, None), ("01", 200, 12, None), ("02", 200, 13, "0
                 ("03", 200, 14, None), ("06", 60, 21, None)]
 TRAIN_SEQUENCES, VAL_SEQUENCES = ["00", "01", "02", "03"], ["06"]
 HELD_OUT_DRIVES = [("08", 110, 31, "08.txt"), ("09", 110, 32, None)]
-TRAIN_ARGS = ["--epochs", "8", "--batch-size", "4", "--gap", "10", "--gap-jitter", "2",
+TRAIN_ARGS = ["--epochs", "12", "--batch-size", "4", "--gap", "10", "--gap-jitter", "2",
               "--rotation-aug-deg", "30", "--reverse-fraction", "0.5", "--stride", "2", "--lr", "1e-3", "--lr-halve-every", "3",
               "--seed", "0"]
 
