@@ -221,12 +221,14 @@ class KittiSequence:
         """``[F, 4, 4]`` ground-truth camera-0 poses from ``ROOT/poses/NN.txt``."""
         if self._poses_camera is None:
             path = self.root / "poses" / f"{self.name}.txt"
-            poses = read_poses_kitti(path)
-            if len(poses) != len(self):
-                raise DataError(f"poses file {path} has {len(poses)} poses but the sequence "
-                                f"has {len(self)} scans")
-            self._poses_camera = poses
+            self._poses_camera = self._one_per_scan(read_poses_kitti(path), path, "poses")
         return self._poses_camera
+
+    def _one_per_scan(self, values: np.ndarray, path: Path, what: str) -> np.ndarray:
+        if len(values) != len(self):
+            raise DataError(f"{what} file {path} has {len(values)} entries but the sequence "
+                            f"has {len(self)} scans")
+        return values
 
     @property
     def poses_lidar(self) -> np.ndarray:
@@ -238,9 +240,5 @@ class KittiSequence:
         """``[F]`` timestamps (s) from ``times.txt``."""
         if self._times is None:
             path = self.folder / "times.txt"
-            times = read_times(path)
-            if len(times) != len(self):
-                raise DataError(f"times file {path} has {len(times)} lines but the sequence "
-                                f"has {len(self)} scans")
-            self._times = times
+            self._times = self._one_per_scan(read_times(path), path, "times")
         return self._times

@@ -67,6 +67,13 @@ def _ascii_table(body: bytes, names: list[str], rows_max: int | None = None) -> 
     return table
 
 
+def _binary_table(path: Path, data: bytes, dtype: np.dtype, num: int, offset: int) -> np.ndarray:
+    """``num`` packed records of ``dtype`` from ``offset``; DataError when the file is short."""
+    if len(data) - offset < num * dtype.itemsize:
+        raise DataError(f"{path}: truncated ({len(data) - offset} bytes of data for {num} points)")
+    return np.frombuffer(data, dtype=dtype, count=num, offset=offset)
+
+
 def _read_pcd(path: Path) -> np.ndarray:
     data = path.read_bytes()
     header: dict[str, list[str]] = {}
@@ -88,9 +95,7 @@ def _read_pcd(path: Path) -> np.ndarray:
     if kind == "ascii":
         table = _ascii_table(data[offset:], names)
     elif kind == "binary":
-        if len(data) - offset < num * dtype.itemsize:
-            raise DataError(f"{path}: truncated binary PCD ({len(data) - offset} bytes for {num} points)")
-        table = np.frombuffer(data, dtype=dtype, count=num, offset=offset)
+        table = _binary_table(path, data, dtype, num, offset)
     else:
         raise DataError(f"{path}: PCD DATA '{kind}' is not supported (use ascii or binary)")
     return _columns(names, table)
@@ -124,9 +129,7 @@ def _read_ply(path: Path) -> np.ndarray:
     elif fmt in ("binary_little_endian", "binary_big_endian"):
         order = "<" if fmt == "binary_little_endian" else ">"
         dtype = np.dtype([(n, order + t) for n, t in props])
-        if len(data) - end < num * dtype.itemsize:
-            raise DataError(f"{path}: truncated binary PLY")
-        table = np.frombuffer(data, dtype=dtype, count=num, offset=end)
+        table = _binary_table(path, data, dtype, num, end)
     else:
         raise DataError(f"{path}: unknown PLY format '{fmt}'")
     return _columns(names, table)
