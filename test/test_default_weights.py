@@ -10,10 +10,10 @@ from hregnet_core.training.card import real_pair_errors
 
 pytestmark = pytest.mark.skipif(not DEFAULT_WEIGHTS.is_file(), reason="no default weights installed")
 
-# Thresholds: a margin over the figures MODEL_CARD.md reports (held-out pair here: 0.47 m,
-# 0.73 deg; real pair 1.30 m, 0.71 deg as given and 0.53 m, 1.23 deg moved by 30 deg, 8 m).
-SIM_RTE_M, SIM_RRE_DEG = 1.0, 2.0
-REAL_RTE_M, REAL_RRE_DEG = 1.6, 2.5
+# Thresholds: a margin over the figures MODEL_CARD.md reports (held-out pair here: 0.06 m,
+# 0.28 deg; real pair 0.53 m, 2.12 deg as given and 0.12 m, 1.23 deg moved by 30 deg, 8 m).
+SIM_RTE_M, SIM_RRE_DEG = 0.5, 1.0
+REAL_RTE_M, REAL_RRE_DEG = 1.0, 3.0
 
 
 @pytest.fixture(scope="module")

@@ -25,10 +25,11 @@ from hregnet_core.checkpoint import DEFAULT_WEIGHTS
 
 # (sequence, frames, seed, trajectory poses file or None for procedural urban driving)
 TRAIN_DRIVES = [("00", 200, 11, None), ("01", 200, 12, None), ("02", 200, 13, "05.txt"),
-                ("03", 200, 14, None), ("06", 60, 21, None)]
-TRAIN_SEQUENCES, VAL_SEQUENCES = ["00", "01", "02", "03"], ["06"]
+                ("03", 200, 14, None), ("04", 200, 15, "00.txt"), ("05", 200, 16, None),
+                ("10", 200, 17, None), ("11", 200, 18, "07.txt"), ("06", 60, 21, None)]
+TRAIN_SEQUENCES, VAL_SEQUENCES = ["00", "01", "02", "03", "04", "05", "10", "11"], ["06"]
 HELD_OUT_DRIVES = [("08", 110, 31, "08.txt"), ("09", 110, 32, None)]
-TRAIN_ARGS = ["--epochs", "12", "--batch-size", "4", "--gap", "10", "--gap-jitter", "2",
+TRAIN_ARGS = ["--epochs", "9", "--batch-size", "4", "--gap", "10", "--gap-jitter", "2",
               "--rotation-aug-deg", "30", "--reverse-fraction", "0.5", "--stride", "2", "--lr", "1e-3", "--lr-halve-every", "3",
               "--seed", "0"]
 
