@@ -1,5 +1,4 @@
 """Large best-effort clouds cross between processes with the shipped Fast DDS profile."""
-import os
 import subprocess
 import sys
 import textwrap

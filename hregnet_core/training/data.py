@@ -77,6 +77,15 @@ def load_scan(root: str, sequence: str, frame: int, yaw_deg: float = 0.0) -> np.
     return xyz
 
 
+def network_input(root: str, sequence: str, frame: int, yaw_deg: float, num_points: int,
+                  voxel_size_m: float) -> np.ndarray:
+    """A scan preprocessed as the network sees it ``[num_points, 3]``, sampled with a seed of
+    its own (frame, yaw), so every run and every process draws the same points."""
+    seed = (frame * 7919 + int(round(yaw_deg * 1000))) % (2 ** 31)
+    return preprocess_scan(load_scan(root, sequence, frame, yaw_deg), num_points, voxel_size_m,
+                           0.0, 120.0, 1024, seed)
+
+
 class FeatureCache:
     """Frozen feature pyramids, computed once per (scan, yaw) and kept on disk.
 
@@ -106,9 +115,7 @@ class FeatureCache:
         path = self.path(root, sequence, frame, yaw_deg)
         if path.is_file():
             return torch.load(path, map_location="cpu", weights_only=True)
-        seed = (frame * 7919 + int(round(yaw_deg * 1000))) % (2 ** 31)
-        xyz = preprocess_scan(load_scan(root, sequence, frame, yaw_deg), self.num_points,
-                              self.voxel_size_m, 0.0, 120.0, 1024, seed)
+        xyz = network_input(root, sequence, frame, yaw_deg, self.num_points, self.voxel_size_m)
         pyramid = self.features(torch.from_numpy(xyz).unsqueeze(0).to(self.device))
         out = {k: pyramid[k][0].cpu().contiguous() for k in FEATURE_KEYS}
         tmp = path.with_suffix(f".{os.getpid()}.tmp")

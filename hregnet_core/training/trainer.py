@@ -26,9 +26,8 @@ from torch import nn
 from hregnet_core.checkpoint import load_weights, save_checkpoint
 from hregnet_core.errors import HRegNetError
 from hregnet_core.network import HRegNet
-from hregnet_core.preprocess import preprocess_scan
 from hregnet_core.registrar import resolve_device
-from hregnet_core.training.data import FeatureCache, PairSpec, collate, list_pairs, load_scan
+from hregnet_core.training.data import FeatureCache, PairSpec, collate, list_pairs, network_input
 from hregnet_core.training.losses import (descriptor_matching_loss, probabilistic_chamfer_loss,
                                           transformation_loss)
 
@@ -157,10 +156,7 @@ class Trainer:
         return pairs[: self.cfg.max_pairs] if self.cfg.max_pairs else pairs
 
     def _scan_input(self, root, seq, frame, yaw) -> torch.Tensor:
-        seed = (frame * 7919 + int(round(yaw * 1000))) % (2 ** 31)
-        xyz = preprocess_scan(load_scan(root, seq, frame, yaw), self.cfg.num_points,
-                              self.cfg.voxel_size, 0.0, 120.0, 1024, seed)
-        return torch.from_numpy(xyz)
+        return torch.from_numpy(network_input(root, seq, frame, yaw, self.cfg.num_points, self.cfg.voxel_size))
 
     def _batch(self, pairs: list[PairSpec]):
         if self.cache is not None:
