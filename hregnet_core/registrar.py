@@ -32,11 +32,6 @@ class ScanFeatures:
     extract_ms: float
     observability: Observability | None = None  # of the network input; None: not measured
 
-    @property
-    def keypoints(self) -> np.ndarray:
-        """Layer-1 keypoints ``[1024, 3]``."""
-        return self.pyramid["xyz_1"][0].float().cpu().numpy()
-
 
 @dataclass
 class Registration:
@@ -47,10 +42,6 @@ class Registration:
     confidence: float  # mean final-layer matching confidence in [0, 1]
     layer_confidence: dict[int, float]
     timings_ms: dict[str, float] = field(default_factory=dict)
-
-    @property
-    def is_finite(self) -> bool:
-        return bool(np.isfinite(self.transform).all())
 
 
 def resolve_device(device: str) -> torch.device:
@@ -98,6 +89,8 @@ class Registrar:
             raise ValueError(f"num_points must be at least {min_needed} (layer-1 keypoints), got {num_points}")
         if not 0 <= min_range < max_range:
             raise ValueError(f"need 0 <= min_range < max_range, got {min_range}, {max_range}")
+        if matcher_precision not in MATCHER_PRECISIONS:
+            raise ValueError(f"matcher_precision must be float32 or bfloat16, got '{matcher_precision}'")
         self.device = resolve_device(device)
         self.num_points, self.voxel_size, self.seed = num_points, voxel_size, seed
         self.min_range, self.max_range = min_range, max_range
@@ -110,8 +103,6 @@ class Registrar:
         self.model.eval().to(self.device)
         if fuse:
             fold_batchnorm(self.model)
-        if matcher_precision not in MATCHER_PRECISIONS:
-            raise ValueError(f"matcher_precision must be float32 or bfloat16, got '{matcher_precision}'")
         self.matcher_precision = matcher_precision
         for matcher in (self.model.coarse_corres, self.model.fine_corres_2, self.model.fine_corres_1):
             matcher.mlp_dtype = MATCHER_PRECISIONS[matcher_precision]
