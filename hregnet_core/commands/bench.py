@@ -45,7 +45,8 @@ def _peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def _drive(args, tmp) -> tuple[list, "object"]:
+def _drive(args, tmp):
+    """The scans ``[N, 4]``, LiDAR poses ``[F, 4, 4]`` and stamps ``[F]`` to stream."""
     import subprocess
     import sys
 
