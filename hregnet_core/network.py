@@ -50,25 +50,42 @@ def _batch_norm_last(bn: nn.modules.batchnorm._BatchNorm, x: torch.Tensor) -> to
     return flat.view_as(x)
 
 
+def _fused_linear_relu():
+    """oneDNN's linear + ReLU in one pass (CPU inference), or None where PyTorch lacks it."""
+    op = getattr(torch.ops.mkldnn, "_linear_pointwise", None) if torch.backends.mkldnn.is_available() else None
+    return op
+
+
+_LINEAR_RELU = _fused_linear_relu()
+
+
 def pointwise(stack: nn.Sequential, x: torch.Tensor, dtype: torch.dtype | None = None) -> torch.Tensor:
     """Apply a stack of 1x1 convolutions, BatchNorms and ReLUs to channels-last ``[..., C]``.
 
     ``dtype`` (e.g. bfloat16, inference only) runs the convolutions in that precision and
-    returns float32.
+    returns float32. In CPU inference a convolution followed directly by a ReLU (as after
+    ``fold_batchnorm``) runs as one oneDNN call: the same products and sums, one pass over
+    memory instead of three (bias copy, matrix product, ReLU).
     """
     if dtype is not None:
         x = x.to(dtype)
+    fuse = _LINEAR_RELU is not None and x.device.type == "cpu" and not torch.is_grad_enabled()
     first = x
-    for layer in stack:
+    layers = [layer for layer in stack if not isinstance(layer, nn.Identity)]
+    skip_relu = False
+    for i, layer in enumerate(layers):
         if isinstance(layer, (nn.Conv1d, nn.Conv2d)):
             weight, bias = layer.weight.flatten(1), layer.bias
             if dtype is not None:
                 weight, bias = weight.to(dtype), None if bias is None else bias.to(dtype)
-            x = F.linear(x, weight, bias)
+            skip_relu = fuse and i + 1 < len(layers) and isinstance(layers[i + 1], nn.ReLU)
+            x = _LINEAR_RELU(x, weight, bias, "relu", [], "") if skip_relu else F.linear(x, weight, bias)
         elif isinstance(layer, nn.modules.batchnorm._BatchNorm):
             x = _batch_norm_last(layer, x)
         elif isinstance(layer, nn.ReLU):
-            x = F.relu(x, inplace=x is not first)  # in place on our own intermediates
+            if not skip_relu:
+                x = F.relu(x, inplace=x is not first)  # in place on our own intermediates
+            skip_relu = False
         else:
             x = layer(x)
     return x if dtype is None else x.float()

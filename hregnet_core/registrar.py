@@ -7,6 +7,7 @@
 from __future__ import annotations
 
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -18,6 +19,7 @@ from hregnet_core.degeneracy import Observability, observability
 from hregnet_core.errors import HRegNetError
 from hregnet_core.network import LAYERS, HRegNet, fold_batchnorm
 from hregnet_core.preprocess import preprocess_scan
+from hregnet_core.runtime import keep_freed_memory
 
 
 MATCHER_PRECISIONS = {"float32": None, "bfloat16": torch.bfloat16}
@@ -92,6 +94,8 @@ class Registrar:
         if matcher_precision not in MATCHER_PRECISIONS:
             raise ValueError(f"matcher_precision must be float32 or bfloat16, got '{matcher_precision}'")
         self.device = resolve_device(device)
+        if self.device.type == "cpu":
+            keep_freed_memory()
         self.num_points, self.voxel_size, self.seed = num_points, voxel_size, seed
         self.min_range, self.max_range = min_range, max_range
         self.min_points = min_needed
@@ -104,6 +108,7 @@ class Registrar:
         if fuse:
             fold_batchnorm(self.model)
         self.matcher_precision = matcher_precision
+        self._side = ThreadPoolExecutor(max_workers=1, thread_name_prefix="hregnet-observability")
         for matcher in (self.model.coarse_corres, self.model.fine_corres_2, self.model.fine_corres_1):
             matcher.mlp_dtype = MATCHER_PRECISIONS[matcher_precision]
 
@@ -127,12 +132,14 @@ class Registrar:
             if xyz.shape[0] != self.num_points or not np.isfinite(xyz).all():
                 raise ValueError(f"without preprocessing the scan must hold exactly "
                                  f"{self.num_points} finite points, got {xyz.shape[0]}")
+        # The degeneracy check (numpy/scipy, which release the GIL) runs beside the network:
+        # it fills the second core while the network's sequential steps (FPS) hold one.
+        pending = self._side.submit(observability, xyz)
         tensor = torch.from_numpy(np.ascontiguousarray(xyz)).to(self.device).unsqueeze(0)
         pyramid = self.model.feature_extraction(tensor)
         pyramid["nb_desc_3"] = self.model.coarse_corres.neighbour_aware(pyramid["xyz_3"], pyramid["desc_3"])
         self._sync()
-        return ScanFeatures(pyramid, len(xyz), (time.perf_counter() - start) * 1e3,
-                            observability(xyz))
+        return ScanFeatures(pyramid, len(xyz), (time.perf_counter() - start) * 1e3, pending.result())
 
     @torch.inference_mode()
     def register(self, source, target) -> Registration:

@@ -54,10 +54,22 @@ def _fps_torch(points: torch.Tensor, num_samples: int, weights: torch.Tensor | N
 
 
 _NUMBA_KERNEL = []
+FPS_BLOCK = 32  # points per spatial block of the compiled FPS (fastest measured of 32/64/128)
 
 
 def _numba_fps():
-    """The compiled FPS kernel, or None when numba is not installed (compiled once, cached)."""
+    """The compiled FPS kernel, or None when numba is not installed (compiled once, cached).
+
+    The kernel is the reference algorithm with exact pruning. Points are sorted along a
+    Morton curve and cut into blocks of ``FPS_BLOCK``; each block keeps its bounding box,
+    its smallest weight and the largest running distance among its points. When a new
+    sample is farther from a block's box (squared, times that smallest weight, with a
+    1e-5 safety margin that covers float32 rounding) than the block's largest running
+    distance, no point of the block can change, so the block is skipped. Distances are
+    computed with the same float32 operations as the tensor loop and ties go to the lowest
+    original index, so the indices are identical to the reference; about 5x fewer
+    operations on a 16384-point scan.
+    """
     if not _NUMBA_KERNEL:
         try:
             import numba
@@ -66,19 +78,64 @@ def _numba_fps():
             return None
 
         @numba.njit(cache=True, nogil=True, boundscheck=False)
-        def kernel(x, y, z, weights, num_samples):
-            # Same float32 operations in the same order as the tensor loop: identical indices.
-            n = x.shape[0]
+        def morton_order(x, y, z):
+            lo = np.array([x.min(), y.min(), z.min()], dtype=np.float64)
+            span = np.array([x.max(), y.max(), z.max()], dtype=np.float64) - lo
+            scale = 1023.0 / np.maximum(span, 1e-9)
+            codes = np.zeros(x.shape[0], dtype=np.int64)
+            for j in range(x.shape[0]):
+                cell = (int((x[j] - lo[0]) * scale[0]), int((y[j] - lo[1]) * scale[1]),
+                        int((z[j] - lo[2]) * scale[2]))
+                code = 0
+                for bit in range(10):
+                    for axis in range(3):
+                        code |= ((cell[axis] >> bit) & 1) << (3 * bit + axis)
+                codes[j] = code
+            return np.argsort(codes, kind="mergesort")
+
+        # nnan/ninf/nsz only: no reassociation or contraction, so every float32 result is
+        # the one the tensor loop computes; they let the block max vectorise.
+        @numba.njit(cache=True, nogil=True, boundscheck=False, fastmath={"nnan", "ninf", "nsz"})
+        def kernel(x0, y0, z0, w0, num_samples, block):
+            n = x0.shape[0]
+            order = morton_order(x0, y0, z0)
+            x, y, z, w = x0[order], y0[order], z0[order], w0[order]
+            num_blocks = (n + block - 1) // block
+            box_lo, box_hi = np.empty((num_blocks, 3)), np.empty((num_blocks, 3))
+            block_w = np.empty(num_blocks)
+            block_max = np.full(num_blocks, np.float32(1e10), dtype=np.float32)
+            block_arg = np.empty(num_blocks, dtype=np.int64)  # original index; lowest on ties
+            for b in range(num_blocks):
+                s, e = b * block, min(n, (b + 1) * block)
+                box_lo[b, 0], box_lo[b, 1], box_lo[b, 2] = x[s:e].min(), y[s:e].min(), z[s:e].min()
+                box_hi[b, 0], box_hi[b, 1], box_hi[b, 2] = x[s:e].max(), y[s:e].max(), z[s:e].max()
+                block_w[b] = w[s:e].min()
+                block_arg[b] = order[s:e].min()
             min_dist = np.full(n, np.float32(1e10), dtype=np.float32)
             chosen = np.zeros(num_samples, dtype=np.int64)
             last = 0
             for i in range(1, num_samples):
-                px, py, pz = x[last], y[last], z[last]
-                for j in range(n):
-                    dx, dy, dz = x[j] - px, y[j] - py, z[j] - pz
-                    d = (dx * dx + dy * dy + dz * dz) * weights[j]
-                    min_dist[j] = min(min_dist[j], d)
-                last = np.argmax(min_dist)
+                px, py, pz = x0[last], y0[last], z0[last]
+                for b in range(num_blocks):
+                    gx = max(box_lo[b, 0] - px, 0.0, px - box_hi[b, 0])
+                    gy = max(box_lo[b, 1] - py, 0.0, py - box_hi[b, 1])
+                    gz = max(box_lo[b, 2] - pz, 0.0, pz - box_hi[b, 2])
+                    if (gx * gx + gy * gy + gz * gz) * block_w[b] * (1.0 - 1e-5) > block_max[b]:
+                        continue
+                    s, e = b * block, min(n, (b + 1) * block)
+                    for j in range(s, e):
+                        dx, dy, dz = x[j] - px, y[j] - py, z[j] - pz
+                        min_dist[j] = min(min_dist[j], (dx * dx + dy * dy + dz * dz) * w[j])
+                    best = min_dist[s:e].max()
+                    arg = n
+                    for j in range(s, e):
+                        if min_dist[j] == best and order[j] < arg:
+                            arg = order[j]
+                    block_max[b], block_arg[b] = best, arg
+                best, last = block_max[0], block_arg[0]
+                for b in range(1, num_blocks):
+                    if block_max[b] > best or (block_max[b] == best and block_arg[b] < last):
+                        best, last = block_max[b], block_arg[b]
                 chosen[i] = last
             return chosen
 
@@ -94,7 +151,7 @@ def _fps_numba(points: torch.Tensor, num_samples: int, weights: torch.Tensor | N
         xyz = np.ascontiguousarray(pts[b].T)
         w = (np.ones(pts.shape[1], np.float32) if weights is None
              else np.ascontiguousarray(weights[b].detach().float().numpy()))
-        out.append(torch.from_numpy(kernel(xyz[0], xyz[1], xyz[2], w, num_samples)))
+        out.append(torch.from_numpy(kernel(xyz[0], xyz[1], xyz[2], w, num_samples, FPS_BLOCK)))
     return torch.stack(out)
 
 

@@ -143,3 +143,20 @@ def test_folded_batchnorm_computes_the_same_pyramid(fixture, fixture_checkpoint)
     assert (err < 1e-3).mean() > 0.99
     assert np.abs(corres_a.numpy() - corres_b.numpy()).max() < 5e-4
     assert np.abs(w_a.numpy() - w_b.numpy()).max() < 2e-5
+
+
+def test_fused_inference_mlp_is_the_training_mlp():
+    # CPU inference runs conv + ReLU as one oneDNN call; it must compute what the
+    # differentiable path does.
+    from hregnet_core.network import conv2d_stack, fold_batchnorm, pointwise
+
+    torch.manual_seed(0)
+    stack = conv2d_stack([6, 32, 64]).eval()
+    for bn in stack[1::3]:
+        bn.running_mean.uniform_(-1, 1), bn.running_var.uniform_(0.5, 2)
+    fold_batchnorm(stack)
+    x = torch.randn(1, 300, 16, 6)
+    trained = pointwise(stack, x)  # grad mode: F.linear + ReLU
+    with torch.inference_mode():
+        fused = pointwise(stack, x)
+    assert torch.allclose(fused, trained, atol=1e-5)

@@ -27,3 +27,17 @@ def test_compiled_and_tensor_fps_agree_on_batches_with_weights():
         b = farthest_point_sample(points, 256, w, backend="numba")
         assert torch.equal(a, b)
         assert a[0, 0] == 0 and len(set(a[0].tolist())) == 256
+
+
+def test_compiled_fps_prunes_exactly_on_duplicates_and_clusters():
+    # The compiled kernel skips blocks of points far from each new sample; on a cloud with
+    # exact duplicates (ties) and tight clusters next to a sparse field, its indices must
+    # still be the tensor loop's, including the lowest-index choice among equal distances.
+    gen = torch.Generator().manual_seed(2)
+    field = torch.rand(3000, 3, generator=gen) * torch.tensor([80.0, 80.0, 5.0])
+    cluster = torch.randn(1000, 3, generator=gen) * 0.2 + 10.0
+    cloud = torch.cat([field, cluster, field[:1500]])[torch.randperm(5500, generator=gen)]
+    points = cloud.unsqueeze(0)
+    a = farthest_point_sample(points, 1024, None, backend="torch")
+    b = farthest_point_sample(points, 1024, None, backend="numba")
+    assert torch.equal(a, b)
