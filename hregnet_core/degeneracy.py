@@ -39,14 +39,14 @@ class Observability:
 
 
 def surface_normals(xyz: np.ndarray, num_samples: int = 1500, neighbours: int = 16,
-                    planarity: float = 0.1, seed: int = 0) -> np.ndarray:
+                    planarity: float = 0.1, seed: int = 0, tree=None) -> np.ndarray:
     """Unit normals [M, 3] (M <= num_samples) of the planar neighbourhoods of ``xyz`` [N, 3].
 
     Normals come from local PCA over the ``neighbours`` nearest points of a random sample
     of ``num_samples`` points. With covariance eigenvalues e0 <= e1 <= e2, a neighbourhood
     is planar when e0 < planarity * e1 (not a corner, pole or foliage) and
     e1 > planarity * e2 (not a line of points, such as one scan ring, whose "normal" is any
-    direction across it).
+    direction across it). ``tree``: a scipy ``cKDTree`` of ``xyz`` already built.
     """
     from scipy.spatial import cKDTree
 
@@ -55,7 +55,7 @@ def surface_normals(xyz: np.ndarray, num_samples: int = 1500, neighbours: int = 
         return np.zeros((0, 3))
     rng = np.random.default_rng(seed)
     centres = xyz[rng.choice(len(xyz), min(num_samples, len(xyz)), replace=False)]
-    _, idx = cKDTree(xyz).query(centres, neighbours)
+    _, idx = (cKDTree(xyz) if tree is None else tree).query(centres, neighbours)
     patches = xyz[idx] - xyz[idx].mean(axis=1, keepdims=True)        # [M, k, 3]
     eigenvalues, eigenvectors = np.linalg.eigh(np.einsum("mki,mkj->mij", patches, patches))
     planar = ((eigenvalues[:, 0] < planarity * eigenvalues[:, 1])

@@ -81,7 +81,8 @@ def pointwise(stack: nn.Sequential, x: torch.Tensor, dtype: torch.dtype | None =
             skip_relu = fuse and i + 1 < len(layers) and isinstance(layers[i + 1], nn.ReLU)
             x = _LINEAR_RELU(x, weight, bias, "relu", [], "") if skip_relu else F.linear(x, weight, bias)
         elif isinstance(layer, nn.modules.batchnorm._BatchNorm):
-            x = _batch_norm_last(layer, x)
+            x = _batch_norm_last(layer, x)  # float32 parameters: back to dtype after
+            x = x if dtype is None else x.to(dtype)
         elif isinstance(layer, nn.ReLU):
             if not skip_relu:
                 x = F.relu(x, inplace=x is not first)  # in place on our own intermediates
@@ -129,10 +130,10 @@ class KeypointDetector(ScalarHead):
         self.knn_backend, self.fps_backend = knn_backend, fps_backend
         self.convs = conv2d_stack([in_channels + 4, *widths])
 
-    def forward(self, xyz, features=None, fps_weights=None):
+    def forward(self, xyz, features=None, fps_weights=None, tree=None):
         fps_idx = farthest_point_sample(xyz.detach(), self.num_keypoints, fps_weights, self.fps_backend)
         candidates = gather_points(xyz, fps_idx)
-        neighbour_idx = knn(candidates.detach(), xyz.detach(), self.k, self.knn_backend)
+        neighbour_idx = knn(candidates.detach(), xyz.detach(), self.k, self.knn_backend, tree)
         neighbours = group_points(xyz, neighbour_idx)
         offsets = neighbours - candidates.unsqueeze(2)
         parts = [offsets, torch.linalg.norm(offsets, dim=-1, keepdim=True)]
@@ -188,11 +189,12 @@ class FeatureExtraction(nn.Module):
             self.add_module(f"detector_{layer}", KeypointDetector(m, k, c_in, widths, knn_backend, fps_backend))
             self.add_module(f"desc_extractor_{layer}", DescriptorExtractor(c_in, widths, desc_dim))
 
-    def forward(self, points):
+    def forward(self, points, tree=None):
+        """``tree``: optional KD-tree (or future of one) of ``points`` for layer 1's kNN."""
         out: dict[str, torch.Tensor] = {}
         xyz, features, fps_weights = points, None, None
         for layer in LAYERS:
-            det = getattr(self, f"detector_{layer}")(xyz, features, fps_weights)
+            det = getattr(self, f"detector_{layer}")(xyz, features, fps_weights, tree if layer == 1 else None)
             desc = getattr(self, f"desc_extractor_{layer}")(det["grouped"], det["mlp_out"], det["attention"])
             out.update({f"xyz_{layer}": det["xyz"], f"sigmas_{layer}": det["sigmas"],
                         f"desc_{layer}": desc, f"fps_idx_{layer}": det["fps_idx"],

@@ -21,6 +21,45 @@ def crop_range(xyz: np.ndarray, min_range_m: float, max_range_m: float) -> np.nd
     return xyz[(r2 >= min_range_m ** 2) & (r2 <= max_range_m ** 2)]
 
 
+def clean_and_crop(points, min_range_m: float, max_range_m: float) -> np.ndarray:
+    """``crop_range(clean_points(points), ...)`` in one compiled pass where numba is installed."""
+    kernel = _crop_kernel()
+    arr = np.asarray(points)
+    if kernel is None or arr.dtype != np.float32 or arr.ndim != 2 or arr.shape[1] not in (3, 4):
+        return crop_range(clean_points(points), min_range_m, max_range_m)
+    return kernel(arr, np.float32(min_range_m) ** 2, np.float32(max_range_m) ** 2)
+
+
+_CROP_KERNEL = []
+
+
+def _crop_kernel():
+    """Finite points inside the range limits, float32 ``[N', 3]`` (None without numba)."""
+    if not _CROP_KERNEL:
+        try:
+            import numba
+        except ImportError:
+            _CROP_KERNEL.append(None)
+            return None
+
+        @numba.njit(cache=True, nogil=True, boundscheck=False)
+        def kernel(arr, min2, max2):
+            out = np.empty((arr.shape[0], 3), dtype=np.float32)
+            count = 0
+            for j in range(arr.shape[0]):
+                x, y, z = arr[j, 0], arr[j, 1], arr[j, 2]
+                if not (np.isfinite(x) and np.isfinite(y) and np.isfinite(z)):
+                    continue
+                r2 = x * x + y * y + z * z
+                if r2 >= min2 and r2 <= max2:
+                    out[count, 0], out[count, 1], out[count, 2] = x, y, z
+                    count += 1
+            return out[:count].copy()
+
+        _CROP_KERNEL.append(kernel)
+    return _CROP_KERNEL[0]
+
+
 def voxel_downsample(xyz: np.ndarray, voxel_size_m: float) -> np.ndarray:
     """One point per occupied voxel: the centroid of the points inside it.
 
@@ -120,7 +159,7 @@ def preprocess_scan(points, num_points: int, voxel_size_m: float, min_range_m: f
 
     Raises ValueError when fewer than ``min_points`` distinct voxels remain.
     """
-    xyz = voxel_downsample(crop_range(clean_points(points), min_range_m, max_range_m), voxel_size_m)
+    xyz = voxel_downsample(clean_and_crop(points, min_range_m, max_range_m), voxel_size_m)
     if len(xyz) < min_points:
         raise ValueError(f"too few points after preprocessing: {len(xyz)} (need at least "
                          f"{min_points}; range {min_range_m}-{max_range_m} m, voxel {voxel_size_m} m)")

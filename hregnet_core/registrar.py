@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from scipy.spatial import cKDTree
 
 from hregnet_core.checkpoint import default_weights_path, load_weights
 from hregnet_core.degeneracy import Observability, observability
@@ -58,6 +59,22 @@ def resolve_device(device: str) -> torch.device:
     return torch.device(device)
 
 
+def native_bf16(device: torch.device) -> bool:
+    """Whether bfloat16 matrix products run natively (faster than float32) on ``device``."""
+    if device.type == "cuda":
+        return torch.cuda.is_bf16_supported()
+    # oneDNN also "supports" bf16 on plain AVX-512 by emulation, which is slower than float32:
+    # ask for the instructions themselves.
+    check = getattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", None)
+    if check is None or not torch.backends.mkldnn.is_available() or not check():
+        return False
+    try:
+        flags = Path("/proc/cpuinfo").read_text().split()
+    except OSError:
+        return False
+    return "amx_bf16" in flags or "avx512_bf16" in flags
+
+
 def _to_matrix(rot: torch.Tensor, trans: torch.Tensor) -> np.ndarray:
     mat = np.eye(4)
     mat[:3, :3] = rot[0].double().cpu().numpy()
@@ -78,22 +95,26 @@ class Registrar:
         knn_backend: ``"auto"`` (KD-tree on CPU, matrix on CUDA), ``"kdtree"`` or ``"torch"``.
         fps_backend: ``"auto"`` (compiled exact FPS on CPU), ``"torch"`` or ``"bucket"``.
         fuse: fold BatchNorm into the convolutions (same function, faster).
-        matcher_precision: ``"float32"`` or ``"bfloat16"`` for the matchers' MLPs (faster
-            where the CPU has AMX/AVX-512 bf16 or on CUDA; approximate).
+        matcher_precision: ``"float32"`` (exact), ``"bfloat16"`` for the matchers' MLPs, or
+            ``"auto"``: bfloat16 on CUDA and on CPUs with native bf16 matrix units
+            (AMX/AVX-512 BF16), else float32. On the held-out drives bf16 matchers changed
+            recall by 0 and mean RTE/RRE by < 0.1 % (MODEL_CARD.md).
     """
 
     def __init__(self, weights: str | Path | None = None, device: str = "auto",
                  num_points: int = 16384, voxel_size: float = 0.3, min_range: float = 0.0,
                  max_range: float = 120.0, seed: int = 0, knn_backend: str = "auto",
-                 fps_backend: str = "auto", fuse: bool = True, matcher_precision: str = "float32"):
+                 fps_backend: str = "auto", fuse: bool = True, matcher_precision: str = "auto"):
         min_needed = LAYERS[1][0]
         if num_points < min_needed:
             raise ValueError(f"num_points must be at least {min_needed} (layer-1 keypoints), got {num_points}")
         if not 0 <= min_range < max_range:
             raise ValueError(f"need 0 <= min_range < max_range, got {min_range}, {max_range}")
-        if matcher_precision not in MATCHER_PRECISIONS:
-            raise ValueError(f"matcher_precision must be float32 or bfloat16, got '{matcher_precision}'")
+        if matcher_precision not in (*MATCHER_PRECISIONS, "auto"):
+            raise ValueError(f"matcher_precision must be auto, float32 or bfloat16, got '{matcher_precision}'")
         self.device = resolve_device(device)
+        if matcher_precision == "auto":
+            matcher_precision = "bfloat16" if native_bf16(self.device) else "float32"
         if self.device.type == "cpu":
             keep_freed_memory()
         self.num_points, self.voxel_size, self.seed = num_points, voxel_size, seed
@@ -108,7 +129,8 @@ class Registrar:
         if fuse:
             fold_batchnorm(self.model)
         self.matcher_precision = matcher_precision
-        self._side = ThreadPoolExecutor(max_workers=1, thread_name_prefix="hregnet-observability")
+        self._side = ThreadPoolExecutor(max_workers=1, thread_name_prefix="hregnet-side")
+        self._share_tree = knn_backend == "kdtree" and self.device.type == "cpu"
         for matcher in (self.model.coarse_corres, self.model.fine_corres_2, self.model.fine_corres_1):
             matcher.mlp_dtype = MATCHER_PRECISIONS[matcher_precision]
 
@@ -132,11 +154,13 @@ class Registrar:
             if xyz.shape[0] != self.num_points or not np.isfinite(xyz).all():
                 raise ValueError(f"without preprocessing the scan must hold exactly "
                                  f"{self.num_points} finite points, got {xyz.shape[0]}")
-        # The degeneracy check (numpy/scipy, which release the GIL) runs beside the network:
-        # it fills the second core while the network's sequential steps (FPS) hold one.
-        pending = self._side.submit(observability, xyz)
+        # Beside the network (numpy/scipy release the GIL): the KD-tree of the points, which
+        # layer 1's kNN and the degeneracy check share, then the degeneracy check. They fill
+        # the second core while the network's sequential FPS holds one.
+        tree = self._side.submit(cKDTree, xyz) if self._share_tree else None
+        pending = self._side.submit(lambda: observability(xyz, tree=tree and tree.result()))
         tensor = torch.from_numpy(np.ascontiguousarray(xyz)).to(self.device).unsqueeze(0)
-        pyramid = self.model.feature_extraction(tensor)
+        pyramid = self.model.feature_extraction(tensor, tree)
         pyramid["nb_desc_3"] = self.model.coarse_corres.neighbour_aware(pyramid["xyz_3"], pyramid["desc_3"])
         self._sync()
         return ScanFeatures(pyramid, len(xyz), (time.perf_counter() - start) * 1e3, pending.result())

@@ -179,26 +179,52 @@ def square_distance(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return dist
 
 
-def knn(query: torch.Tensor, points: torch.Tensor, k: int, backend: str = "torch") -> torch.Tensor:
+def knn(query: torch.Tensor, points: torch.Tensor, k: int, backend: str = "torch",
+        tree=None) -> torch.Tensor:
     """Indices of the k nearest ``points`` of each query, nearest first.
 
     Args:
         query: ``[B, M, C]``; points: ``[B, N, C]``.
         backend: ``"torch"`` or ``"kdtree"`` (CPU, C = 3 typical; no gradient needed).
+        tree: with ``"kdtree"`` and B = 1, a scipy ``cKDTree`` already built on ``points``
+            (or a future of one), so that the build can overlap other work.
     Returns:
         ``[B, M, k]`` int64.
     """
     if backend == "kdtree" and query.device.type == "cpu":
-        return _knn_kdtree(query, points, k)
+        return _knn_kdtree(query, points, k, tree)
     return torch.topk(square_distance(query, points), k, dim=-1, largest=False, sorted=True).indices
 
 
-def _knn_kdtree(query: torch.Tensor, points: torch.Tensor, k: int) -> torch.Tensor:
+_QUERY_POOL: list = []
+PARALLEL_QUERY_MIN = 16384  # queries x k from which a KD-tree query is split over two threads
+
+
+def _split_query(tree, query: np.ndarray, k: int) -> np.ndarray:
+    """``tree.query(query, k)`` indices; large queries are split between this thread and one
+    persistent helper (scipy's ``workers=-1`` starts fresh threads on every call, ~1 ms)."""
+    if len(query) * k < PARALLEL_QUERY_MIN:
+        return tree.query(query, k=k)[1]
+    if not _QUERY_POOL:
+        from concurrent.futures import ThreadPoolExecutor
+        _QUERY_POOL.append(ThreadPoolExecutor(max_workers=1, thread_name_prefix="hregnet-knn"))
+    half = len(query) // 2
+    other = _QUERY_POOL[0].submit(lambda: tree.query(query[half:], k=k)[1])
+    first = tree.query(query[:half], k=k)[1]
+    return np.concatenate([first, other.result()])
+
+
+def _knn_kdtree(query: torch.Tensor, points: torch.Tensor, k: int, tree=None) -> torch.Tensor:
     from scipy.spatial import cKDTree
 
+    if tree is not None and hasattr(tree, "result"):
+        tree = tree.result()
+    if tree is not None and (query.shape[0] != 1 or tree.n != points.shape[1]):
+        raise ValueError(f"a prebuilt tree serves one cloud of {tree.n} points, got "
+                         f"{points.shape[0]} clouds of {points.shape[1]}")
     out = []
     for q, p in zip(query.detach().numpy(), points.detach().numpy()):
-        _, idx = cKDTree(p).query(q, k=k, workers=-1)
+        idx = _split_query(cKDTree(p) if tree is None else tree, q, k)
         out.append(torch.from_numpy(idx.reshape(len(q), k)))
     return torch.stack(out).to(torch.long)
 

@@ -35,3 +35,14 @@ def test_preprocess_crops_and_samples_repeatably():
     assert r.min() >= 2.0 - 0.3 and r.max() <= 50.0 + 0.3  # centroids of cropped points
     with pytest.raises(ValueError, match="too few points"):
         P.preprocess_scan(pts[:500], 4096, 0.3, 0.0, 120.0, 1024, seed=0)
+
+
+def test_compiled_clean_and_crop_matches_the_numpy_steps():
+    rng = np.random.default_rng(5)
+    scan = (rng.standard_normal((20000, 4)) * 40).astype(np.float32)
+    scan[::97, 1] = np.inf
+    scan[::89, 2] = np.nan
+    reference = P.crop_range(P.clean_points(scan), 3.0, 60.0)
+    got = P.clean_and_crop(scan, 3.0, 60.0)
+    assert got.dtype == np.float32 and np.array_equal(got, reference)
+    assert np.array_equal(P.clean_and_crop(scan[:, :3].astype(np.float64), 3.0, 60.0), reference)

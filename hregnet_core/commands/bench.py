@@ -22,7 +22,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--frame-gap", type=int, default=10)
     parser.add_argument("--num-points", type=int, default=16384)
     parser.add_argument("--fps-backend", default="auto", help="auto (exact, compiled), torch or bucket")
-    parser.add_argument("--matcher-precision", default="float32", help="float32 or bfloat16")
+    parser.add_argument("--matcher-precision", default="auto",
+                        help="auto (bf16 where the hardware has it), float32 (exact) or bfloat16")
     parser.add_argument("--seed", type=int, default=7, help="simulated drive seed")
     parser.add_argument("--root", help="stream a KITTI-format root instead of simulating")
     parser.add_argument("--sequence", default="00")
@@ -90,7 +91,8 @@ def _naive(args, scans):
     from hregnet_core.registrar import Registrar
 
     naive = Registrar(args.weights, device=args.device, num_points=args.num_points,
-                      knn_backend="torch", fps_backend="torch", fuse=False)
+                      knn_backend="torch", fps_backend="torch", fuse=False,
+                      matcher_precision="float32")
     latencies = []
     for k in range(1, min(len(scans), args.naive_frames + 2)):
         start = time.perf_counter()
@@ -138,7 +140,7 @@ def run(args: argparse.Namespace) -> int:
     gt_rel = np.linalg.inv(gt[0]) @ gt
     report = {"device": registrar.device.type, "weights": str(registrar.weights_path),
               "frames": len(scans), "num_points": args.num_points, "fps_backend": args.fps_backend,
-              "matcher_precision": args.matcher_precision,
+              "matcher_precision": registrar.matcher_precision,
               **_percentiles(latencies), "cpu_ms_per_scan_p50": float(np.median(cpu_ms)),
               "peak_rss_mb": _peak_rss_mb(), "fallbacks": fallbacks,
               "hregnet": odometry_summary(gt_rel, poses, args.frame_gap)}
