@@ -221,7 +221,16 @@ def normalised_similarities(sim: torch.Tensor, cand_idx: torch.Tensor) -> list[t
 
 
 class _Matcher(ScalarHead):
-    """Shared part of the coarse and fine matchers: candidate features -> point + confidence."""
+    """Shared part of the coarse and fine matchers: candidate features -> point + confidence.
+
+    The first 1x1 convolution sees, per source point and candidate, the concatenation
+    ``[rel (3), |rel| (1), src xyz (3), cand xyz (3), src desc (D), cand desc (D), src sigma,
+    cand sigma, (coarse: 4 similarities)]``. Being linear, it is applied part by part: the
+    source-descriptor term once per source point (not k times), the candidate-descriptor
+    term once per target point and then gathered, and one small product over the rest.
+    The same function as the reference's concatenation, without its ``[B, N, k, 2D + 12]``
+    tensor and with about 8x fewer multiplications in the coarse matcher.
+    """
 
     def __init__(self, in_channels: int, width: int):
         super().__init__(width)
@@ -229,22 +238,42 @@ class _Matcher(ScalarHead):
         self.mlp_dtype: torch.dtype | None = None  # bfloat16: a faster, approximate inference
 
     @staticmethod
-    def candidate_features(src_xyz, src_desc, dst_xyz, dst_desc, src_sigmas, dst_sigmas, cand_idx):
-        """Geometric (10) + descriptor (2D + 2) features ``[B, N, k, 2D + 12]``."""
+    def candidate_geometry(src_xyz, dst_xyz, src_sigmas, dst_sigmas, cand_idx):
+        """The non-descriptor channels ``[B, N, k, 10]`` and ``[B, N, k, 2]`` (sigmas), and the
+        candidates ``[B, N, k, 3]``."""
         k = cand_idx.shape[-1]
         cand_xyz = group_points(dst_xyz, cand_idx)
         src_xyz_k = src_xyz.unsqueeze(2).expand_as(cand_xyz)
         rel = cand_xyz - src_xyz_k
-        src_desc_t = src_desc.transpose(1, 2)
-        cand_desc = group_points(dst_desc.transpose(1, 2), cand_idx)
-        cand_sig = group_points(dst_sigmas.unsqueeze(-1), cand_idx)
-        src_sig = src_sigmas[..., None, None].expand(-1, -1, k, 1)
-        return [rel, torch.linalg.norm(rel, dim=-1, keepdim=True), src_xyz_k, cand_xyz,
-                src_desc_t.unsqueeze(2).expand(-1, -1, k, -1), cand_desc, src_sig, cand_sig], cand_xyz
+        geometry = torch.cat([rel, torch.linalg.norm(rel, dim=-1, keepdim=True), src_xyz_k, cand_xyz], dim=-1)
+        sigmas = torch.cat([src_sigmas[..., None, None].expand(-1, -1, k, 1),
+                            group_points(dst_sigmas.unsqueeze(-1), cand_idx)], dim=-1)
+        return geometry, sigmas, cand_xyz
 
-    def attend(self, feats: torch.Tensor, cand_xyz: torch.Tensor):
-        """``[B, N, k, C]`` features, ``[B, N, k, 3]`` candidates -> points ``[B, N, 3]``, weights ``[B, N]``."""
-        x = pointwise(self.convs_1, feats, self.mlp_dtype)
+    def first_layer(self, geometry, sigmas, extra, src_desc, dst_desc, cand_idx):
+        """The first convolution (before its BatchNorm/ReLU) on the implicit concatenation.
+
+        ``src_desc [B, D, N]``, ``dst_desc [B, D, M]``, ``extra [B, N, k, E]`` or None (the
+        coarse matcher's similarities) -> ``[B, N, k, C]``.
+        """
+        conv, d = self.convs_1[0], src_desc.shape[1]
+        weight, bias = conv.weight.flatten(1), conv.bias
+        w_geo, w_src, w_cand, w_rest = weight.split([10, d, d, weight.shape[1] - 10 - 2 * d], dim=1)
+        rest = sigmas if extra is None else torch.cat([sigmas, extra], dim=-1)
+        src_d, dst_d = src_desc.transpose(1, 2), dst_desc.transpose(1, 2)
+        small, w_small = torch.cat([geometry, rest], dim=-1), torch.cat([w_geo, w_rest], dim=1)
+        if self.mlp_dtype is not None:
+            cast = [t.to(self.mlp_dtype) for t in (small, w_small, src_d, w_src, dst_d, w_cand)]
+            small, w_small, src_d, w_src, dst_d, w_cand = cast
+            bias = None if bias is None else bias.to(self.mlp_dtype)
+        y = F.linear(small, w_small, bias)
+        y = y + F.linear(src_d, w_src).unsqueeze(2)
+        return y + group_points(F.linear(dst_d, w_cand), cand_idx)
+
+    def attend(self, first: torch.Tensor, cand_xyz: torch.Tensor):
+        """First-layer output ``[B, N, k, C]``, candidates ``[B, N, k, 3]`` -> points
+        ``[B, N, 3]``, weights ``[B, N]``."""
+        x = pointwise(self.convs_1[1:], first, self.mlp_dtype)
         attention = F.softmax(x.amax(dim=-1), dim=-1)
         return attend_sum(attention, cand_xyz), torch.sigmoid(self.head(attend_sum(attention, x)))
 
@@ -274,15 +303,15 @@ class CoarseMatcher(_Matcher):
         src_d, dst_d = src_desc.transpose(1, 2), dst_desc.transpose(1, 2)
         cand_idx = torch.topk(square_distance(src_d, dst_d), MATCH_K, dim=-1,
                               largest=False, sorted=True).indices
-        feats, cand_xyz = self.candidate_features(src_xyz, src_desc, dst_xyz, dst_desc,
-                                                  src_sigmas, dst_sigmas, cand_idx)
+        geometry, sigmas, cand_xyz = self.candidate_geometry(src_xyz, dst_xyz, src_sigmas, dst_sigmas, cand_idx)
         if src_nb_desc is None:
             src_nb_desc = self.neighbour_aware(src_xyz, src_desc)
         if dst_nb_desc is None:
             dst_nb_desc = self.neighbour_aware(dst_xyz, dst_desc)
-        feats += normalised_similarities(cosine_similarity(src_d, dst_d), cand_idx)
-        feats += normalised_similarities(cosine_similarity(src_nb_desc, dst_nb_desc), cand_idx)
-        return self.attend(torch.cat(feats, dim=-1), cand_xyz)
+        similarities = torch.cat(normalised_similarities(cosine_similarity(src_d, dst_d), cand_idx)
+                                 + normalised_similarities(cosine_similarity(src_nb_desc, dst_nb_desc), cand_idx), dim=-1)
+        first = self.first_layer(geometry, sigmas, similarities, src_desc, dst_desc, cand_idx)
+        return self.attend(first, cand_xyz)
 
 
 class FineMatcher(_Matcher):
@@ -291,14 +320,14 @@ class FineMatcher(_Matcher):
     Same signature as ``CoarseMatcher`` (``src_xyz`` already moved by the current estimate).
     """
 
-    def __init__(self, desc_dim: int):
+    def __init__(self, desc_dim: int, knn_backend: str = "torch"):
         super().__init__(2 * desc_dim + 12, 2 * desc_dim)
+        self.knn_backend = knn_backend
 
     def forward(self, src_xyz, src_desc, dst_xyz, dst_desc, src_sigmas, dst_sigmas):
-        cand_idx = knn(src_xyz.detach(), dst_xyz.detach(), MATCH_K)
-        feats, cand_xyz = self.candidate_features(src_xyz, src_desc, dst_xyz, dst_desc,
-                                                  src_sigmas, dst_sigmas, cand_idx)
-        return self.attend(torch.cat(feats, dim=-1), cand_xyz)
+        cand_idx = knn(src_xyz.detach(), dst_xyz.detach(), MATCH_K, self.knn_backend)
+        geometry, sigmas, cand_xyz = self.candidate_geometry(src_xyz, dst_xyz, src_sigmas, dst_sigmas, cand_idx)
+        return self.attend(self.first_layer(geometry, sigmas, None, src_desc, dst_desc, cand_idx), cand_xyz)
 
 
 def transform_points(xyz: torch.Tensor, rot: torch.Tensor, trans: torch.Tensor) -> torch.Tensor:
@@ -320,8 +349,8 @@ class HRegNet(nn.Module):
         super().__init__()
         self.feature_extraction = FeatureExtraction(knn_backend, fps_backend)
         self.coarse_corres = CoarseMatcher(LAYERS[3][4])
-        self.fine_corres_2 = FineMatcher(LAYERS[2][4])
-        self.fine_corres_1 = FineMatcher(LAYERS[1][4])
+        self.fine_corres_2 = FineMatcher(LAYERS[2][4], knn_backend)
+        self.fine_corres_1 = FineMatcher(LAYERS[1][4], knn_backend)
 
     def match(self, src: dict, dst: dict) -> dict:
         """Coarse-to-fine registration of two feature pyramids (see ``FeatureExtraction``)."""

@@ -131,8 +131,14 @@ class Registrar:
         self.matcher_precision = matcher_precision
         self._side = ThreadPoolExecutor(max_workers=1, thread_name_prefix="hregnet-side")
         self._share_tree = knn_backend == "kdtree" and self.device.type == "cpu"
+        dtype = MATCHER_PRECISIONS[matcher_precision]
         for matcher in (self.model.coarse_corres, self.model.fine_corres_2, self.model.fine_corres_1):
-            matcher.mlp_dtype = MATCHER_PRECISIONS[matcher_precision]
+            matcher.mlp_dtype = dtype
+            if dtype is not None and fuse:  # keep the reduced-precision weights, not a copy per call
+                for stack in (matcher.convs_1, getattr(matcher, "convs_2", ())):
+                    for layer in stack:
+                        if isinstance(layer, (torch.nn.Conv1d, torch.nn.Conv2d)):
+                            layer.to(dtype)
 
     @property
     def weights_description(self) -> str:

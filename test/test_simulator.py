@@ -102,6 +102,27 @@ def test_drive_along_a_kitti_trajectory_keeps_its_poses_and_calibration(shared_d
     assert len(read_points(seq.scan_paths[2])) > 5000
 
 
+def test_trajectory_window_starts_at_its_own_origin_and_implausible_climbs_are_refused(shared_dir, tmp_path):
+    from hregnet_core.errors import DataError
+    from hregnet_core.simulator.drive import implausible_motion
+
+    poses_file = shared_dir / "data" / "kitti_poses" / "08.txt"
+    truth = kitti.read_poses_kitti(poses_file)
+    # KITTI 08's ground truth climbs 16 m at walking pace in frames 12-65
+    assert "climbs" in implausible_motion(truth[:110])
+    assert implausible_motion(truth[100:210]) == ""
+    with pytest.raises(DataError, match="climbs"):
+        simulate_drive(tmp_path, "08", frames=40, seed=1, trajectory=poses_file, progress=False,
+                       scanner=ScannerConfig(azimuth_steps=200))
+    simulate_drive(tmp_path, "08", frames=3, seed=1, trajectory=poses_file, progress=False,
+                   scanner=ScannerConfig(azimuth_steps=200), start=100)
+    seq = kitti.KittiSequence(tmp_path, "08")
+    np.testing.assert_allclose(seq.poses_camera, np.linalg.inv(truth[100]) @ truth[100:103], atol=1e-6)
+    with pytest.raises(DataError, match="start"):
+        simulate_drive(tmp_path, "08", frames=3, seed=1, trajectory=poses_file, progress=False,
+                       start=len(truth))
+
+
 def test_scan_resembles_a_real_kitti_scan():
     points = Simulator(seed=8, frames=30).scan(25)  # the HDL-64E defaults
     r = np.linalg.norm(points[:, :3], axis=1)

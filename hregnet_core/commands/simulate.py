@@ -24,6 +24,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="seed of the world and the noise")
     parser.add_argument("--trajectory", help="KITTI poses file (camera-0 frame) to drive along; "
                                              "default: procedural urban driving at 10 Hz")
+    parser.add_argument("--start", type=int, default=0,
+                        help="first pose of --trajectory to drive from (default 0)")
     parser.add_argument("--calib", help="KITTI calib.txt whose Tr (and P0..P3) to use "
                                         "(default: a KITTI-typical calibration)")
     parser.add_argument("--scene", default="urban", choices=SCENES,
@@ -46,7 +48,8 @@ def run(args: argparse.Namespace) -> int:
     scanner = ScannerConfig(azimuth_steps=args.azimuth_steps, motion_distortion=args.motion_distortion)
     wall, cpu = time.perf_counter(), time.process_time()
     folder = simulate_drive(args.out, args.sequence, frames, args.seed, args.trajectory,
-                            args.scene, progress=True, calib=args.calib, scanner=scanner)
+                            args.scene, progress=True, calib=args.calib, scanner=scanner,
+                            start=args.start)
     wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
     scans = len(list((folder / "velodyne").glob("*.bin")))
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024

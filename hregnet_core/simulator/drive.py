@@ -74,16 +74,44 @@ class Simulator:
             yield self.scan(index), self.poses_lidar[index]
 
 
+MAX_CLIMB_RATIO = 0.5  # vertical / horizontal travel over one second; roads stay below ~0.15
+MIN_CLIMB_M = 0.5
+
+
+def implausible_motion(poses_camera: np.ndarray, window: int = 10) -> str:
+    """Why camera-0 poses ``[F, 4, 4]`` (KITTI axes, y down) are no car's motion, or ``""``.
+
+    Over every ``window`` frames (1 s at 10 Hz) the vertical travel must stay below
+    ``MIN_CLIMB_M`` or below ``MAX_CLIMB_RATIO`` times the horizontal travel. The ground
+    truth of KITTI 08 breaks this in frames 12-65 (16 m straight up at walking pace, no
+    pitch), so a simulated world along it has no road that explains its scans.
+    """
+    if len(poses_camera) <= window:
+        return ""
+    step = poses_camera[window:, :3, 3] - poses_camera[:-window, :3, 3]
+    vertical, horizontal = np.abs(step[:, 1]), np.hypot(step[:, 0], step[:, 2])
+    bad = np.flatnonzero((vertical > MIN_CLIMB_M) & (vertical > MAX_CLIMB_RATIO * horizontal))
+    if len(bad) == 0:
+        return ""
+    i = int(bad[0])
+    return (f"from frame {i} to {i + window} it climbs {vertical[i]:.2f} m over "
+            f"{horizontal[i]:.2f} m of road ({len(bad)} such windows)")
+
+
 def simulate_drive(out_root: str | Path, sequence: str = "00", frames: int | None = 100, seed: int = 0,
                    trajectory: str | Path | None = None, scene: str = "urban", progress: bool = True,
-                   calib: str | Path | None = None, scanner: ScannerConfig = ScannerConfig()) -> Path:
+                   calib: str | Path | None = None, scanner: ScannerConfig = ScannerConfig(),
+                   start: int = 0) -> Path:
     """Write a drive in KITTI's odometry layout under ``out_root``; returns the sequence folder.
 
     An existing sequence of the same name is replaced.
 
     ``trajectory``: a KITTI poses file (camera-0 frame) to follow, else procedural driving.
     ``calib``: a KITTI ``calib.txt`` whose ``Tr`` and ``P0..P3`` to use, else KITTI-typical.
-    ``frames=None`` takes every pose of ``trajectory``.
+    ``frames=None`` takes every pose of ``trajectory`` from ``start``; ``start`` skips its first
+    poses (the drive's first scan is then the origin of its poses).
+
+    A trajectory window that is not a drivable motion (``implausible_motion``) is refused.
     """
     if calib is None:
         projections, tr = kitti_typical_calibration()
@@ -93,10 +121,19 @@ def simulate_drive(out_root: str | Path, sequence: str = "00", frames: int | Non
         projections = {k: v for k, v in read.items() if k.startswith("P")}
     poses = None
     if trajectory is not None:
-        poses = kitti.camera_to_lidar(kitti.load_poses(trajectory)[0], tr)
-        if frames is not None and frames > len(poses):
-            raise DataError(f"poses file {trajectory} has {len(poses)} poses, {frames} frames asked")
-        frames = len(poses) if frames is None else frames
+        camera = kitti.load_poses(trajectory)[0]
+        if not 0 <= start < len(camera):
+            raise DataError(f"poses file {trajectory} has {len(camera)} poses, start {start} asked")
+        camera = np.linalg.inv(camera[start]) @ camera[start:]
+        if frames is not None and frames > len(camera):
+            raise DataError(f"poses file {trajectory} has {len(camera)} poses from {start}, "
+                            f"{frames} frames asked")
+        frames = len(camera) if frames is None else frames
+        problem = implausible_motion(camera[:frames])
+        if problem:
+            raise DataError(f"poses file {trajectory}, frames {start}-{start + frames - 1}: {problem}; "
+                            f"choose another window (start)")
+        poses = kitti.camera_to_lidar(camera, tr)
     elif frames is None:
         raise ValueError("frames is needed for a procedural trajectory")
     sim = Simulator(seed, scene, frames, poses, scanner)

@@ -15,6 +15,7 @@ The authors' feature weights come from ``$HREGNET_SHARED/weights/official/kitti_
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import shutil
 import subprocess
@@ -23,12 +24,15 @@ from pathlib import Path
 
 from hregnet_core.checkpoint import DEFAULT_WEIGHTS
 
-# (sequence, frames, seed, trajectory poses file or None for procedural urban driving)
-TRAIN_DRIVES = [("00", 200, 11, None), ("01", 200, 12, None), ("02", 200, 13, "05.txt"),
-                ("03", 200, 14, None), ("04", 200, 15, "00.txt"), ("05", 200, 16, None),
-                ("10", 200, 17, None), ("11", 200, 18, "07.txt"), ("06", 60, 21, None)]
+# (sequence, frames, seed, trajectory poses file or None for procedural urban driving,
+#  first pose of the trajectory)
+TRAIN_DRIVES = [("00", 200, 11, None, 0), ("01", 200, 12, None, 0), ("02", 200, 13, "05.txt", 0),
+                ("03", 200, 14, None, 0), ("04", 200, 15, "00.txt", 0), ("05", 200, 16, None, 0),
+                ("10", 200, 17, None, 0), ("11", 200, 18, "07.txt", 0), ("06", 60, 21, None, 0)]
 TRAIN_SEQUENCES, VAL_SEQUENCES = ["00", "01", "02", "03", "04", "05", "10", "11"], ["06"]
-HELD_OUT_DRIVES = [("08", 110, 31, "08.txt"), ("09", 110, 32, None)]
+# KITTI 08 from its pose 100: its ground truth climbs 16 m at walking pace in frames 12-65,
+# which no simulated road can explain (see simulator.drive.implausible_motion).
+HELD_OUT_DRIVES = [("08", 110, 31, "08.txt", 100), ("09", 110, 32, None, 0)]
 TRAIN_ARGS = ["--epochs", "9", "--batch-size", "4", "--gap", "10", "--gap-jitter", "2",
               "--rotation-aug-deg", "30", "--reverse-fraction", "0.5", "--stride", "2", "--lr", "1e-3", "--lr-halve-every", "3",
               "--seed", "0"]
@@ -42,11 +46,14 @@ def simulate(root: Path, drives) -> None:
     from hregnet_core.simulator import simulate_drive
 
     poses_dir = shared_dir() / "data" / "kitti_poses"
-    for sequence, frames, seed, trajectory in drives:
-        if (root / "sequences" / sequence / "velodyne" / f"{frames - 1:06d}.bin").is_file():
-            continue
+    for drive in drives:
+        sequence, frames, seed, trajectory, start = drive
+        marker = root / "sequences" / sequence / "drive.json"
+        if marker.is_file() and json.loads(marker.read_text()) == list(drive):
+            continue  # simulated before with the same settings
         simulate_drive(root, sequence, frames=frames, seed=seed,
-                       trajectory=poses_dir / trajectory if trajectory else None)
+                       trajectory=poses_dir / trajectory if trajectory else None, start=start)
+        marker.write_text(json.dumps(list(drive)))
 
 
 def hregnet(*args: str) -> None:
