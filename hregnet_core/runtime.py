@@ -5,6 +5,10 @@ returns them to the kernel on free, so every layer pays for fresh zeroed pages (
 10 ms per scan on the 2-core reference machine). ``keep_freed_memory`` asks glibc to serve
 blocks up to 32 MB from its heap and to keep up to 256 MB of freed heap, so the same pages
 are reused scan after scan; ``hregnet bench`` reports the peak RSS that results.
+
+A fixed threshold also stops glibc's dynamic one, which otherwise rises after the first
+large free and lets per-thread heaps hold freed point clouds: under a 3x overload the node's
+RSS stays flat with this setting (``hregnet bench-node overload``).
 """
 from __future__ import annotations
 

@@ -114,10 +114,11 @@ def bench_overhead(args, clouds) -> int:
     from sensor_msgs.msg import PointCloud2
 
     from hregnet_ros.pointcloud2 import cloud_to_xyz
-    from hregnet_ros.registration_node import RegistrationNode, limit_heap_retention
+    from hregnet_core.runtime import keep_freed_memory
+    from hregnet_ros.registration_node import RegistrationNode
 
     scans = args.scans or 300
-    limit_heap_retention()  # as registration_node's main() does
+    keep_freed_memory()  # as registration_node's main() does
     node = RegistrationNode(registrar=InstantRegistrar())
     total_ms, decode_ms, transport_ms = [], [], []
     try:

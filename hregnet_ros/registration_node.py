@@ -12,7 +12,6 @@ reports about once a second.
 """
 from __future__ import annotations
 
-import ctypes
 import re
 import sys
 import threading
@@ -32,6 +31,7 @@ from std_srvs.srv import Trigger
 
 from hregnet_core.errors import HRegNetError
 from hregnet_core.odometry import FrameGapOdometry, OdometryStep, PlausibilityLimits
+from hregnet_core.runtime import keep_freed_memory
 from hregnet_ros.config import NodeConfig, declare_parameters, pose_matrix
 from hregnet_ros.dds import use_large_cloud_transport
 from hregnet_ros.node_status import NodeStatus
@@ -222,20 +222,6 @@ class RegistrationNode(Node):
         self._worker.join()
 
 
-def limit_heap_retention(threshold_bytes: int = 1 << 20) -> None:
-    """Serve buffers of ``threshold_bytes`` and more (clouds and their copies) from mmap.
-
-    They go back to the OS when freed. Otherwise glibc raises its mmap threshold after the
-    first such free and keeps freed cloud buffers in its per-thread heaps: hundreds of MB
-    once clouds arrive faster than they are processed. No-op without glibc.
-    """
-    m_mmap_threshold = -3  # glibc <malloc.h>
-    try:
-        ctypes.CDLL("libc.so.6").mallopt(m_mmap_threshold, threshold_bytes)
-    except (OSError, AttributeError):
-        pass
-
-
 def _make_registrar(config: NodeConfig):
     from hregnet_core.registrar import Registrar
 
@@ -245,7 +231,7 @@ def _make_registrar(config: NodeConfig):
 
 
 def main(args=None) -> int:
-    limit_heap_retention()
+    keep_freed_memory()  # before any cloud arrives: one allocator policy for the whole process
     use_large_cloud_transport()
     rclpy.init(args=args)
     try:
