@@ -5,9 +5,11 @@ hregnet_core.training.recipe``) rebuilds them from nothing.
    other seeds and other trajectories than training).
 2. Train the registration heads on the authors' KITTI feature weights (frozen), with the
    paper's loss, pairs ``(i, i + 10 +- 2)`` (half of them backwards, ``i + 10`` into ``i``,
-   as the odometry node registers) and +-30 deg source yaw augmentation.
-3. Evaluate the paper's pair protocol on the held-out drives, then install the checkpoint
-   as ``hregnet_core/weights/hregnet_sim.safetensors``.
+   as the odometry node registers) and +-30 deg source yaw augmentation: 9 epochs on the
+   first eight drives, then 5 epochs at half the learning rate on all sixteen, starting
+   from the first run's best checkpoint.
+3. Evaluate the paper's pair protocol on the held-out drives, then install the second
+   run's best checkpoint as ``hregnet_core/weights/hregnet_sim.safetensors``.
 
 The authors' feature weights come from ``$HREGNET_SHARED/weights/official/kitti_feats.pth``
 (MIT); real KITTI trajectories for two drives from ``$HREGNET_SHARED/data/kitti_poses``.
@@ -28,14 +30,20 @@ from hregnet_core.checkpoint import DEFAULT_WEIGHTS
 #  first pose of the trajectory)
 TRAIN_DRIVES = [("00", 200, 11, None, 0), ("01", 200, 12, None, 0), ("02", 200, 13, "05.txt", 0),
                 ("03", 200, 14, None, 0), ("04", 200, 15, "00.txt", 0), ("05", 200, 16, None, 0),
-                ("10", 200, 17, None, 0), ("11", 200, 18, "07.txt", 0), ("06", 60, 21, None, 0)]
+                ("10", 200, 17, None, 0), ("11", 200, 18, "07.txt", 0), ("06", 60, 21, None, 0),
+                # added for the fine-tuning run
+                ("12", 200, 41, None, 0), ("13", 200, 42, None, 0), ("14", 200, 43, None, 0),
+                ("15", 200, 44, None, 0), ("16", 200, 45, "01.txt", 0), ("17", 200, 46, "10.txt", 0),
+                ("18", 200, 47, "09.txt", 0), ("19", 200, 48, "03.txt", 0)]
 TRAIN_SEQUENCES, VAL_SEQUENCES = ["00", "01", "02", "03", "04", "05", "10", "11"], ["06"]
+FINETUNE_SEQUENCES = TRAIN_SEQUENCES + ["12", "13", "14", "15", "16", "17", "18", "19"]
 # KITTI 08 from its pose 100: its ground truth climbs 16 m at walking pace in frames 12-65,
 # which no simulated road can explain (see simulator.drive.implausible_motion).
 HELD_OUT_DRIVES = [("08", 110, 31, "08.txt", 100), ("09", 110, 32, None, 0)]
-TRAIN_ARGS = ["--epochs", "9", "--batch-size", "4", "--gap", "10", "--gap-jitter", "2",
-              "--rotation-aug-deg", "30", "--reverse-fraction", "0.5", "--stride", "2", "--lr", "1e-3", "--lr-halve-every", "3",
-              "--seed", "0"]
+PAIR_ARGS = ["--batch-size", "4", "--gap", "10", "--gap-jitter", "2", "--rotation-aug-deg", "30",
+             "--reverse-fraction", "0.5", "--stride", "2"]
+TRAIN_ARGS = ["--epochs", "9", *PAIR_ARGS, "--lr", "1e-3", "--lr-halve-every", "3", "--seed", "0"]
+FINETUNE_ARGS = ["--epochs", "5", *PAIR_ARGS, "--lr", "5e-4", "--lr-halve-every", "2", "--seed", "1"]
 
 
 def shared_dir() -> Path:
@@ -71,7 +79,11 @@ def main(argv: list[str] | None = None) -> int:
     hregnet("train", str(train_root), "--out", str(run), "--train-sequences", *TRAIN_SEQUENCES,
             "--val-sequences", *VAL_SEQUENCES, "--init-features",
             str(shared_dir() / "weights" / "official" / "kitti_feats.pth"), *TRAIN_ARGS)
-    best = run / "best.safetensors"
+    finetune = args.work / "run_finetune"
+    hregnet("train", str(train_root), "--out", str(finetune), "--train-sequences", *FINETUNE_SEQUENCES,
+            "--val-sequences", *VAL_SEQUENCES, "--init-weights", str(run / "best.safetensors"),
+            "--cache-dir", str(run / "feature_cache"), *FINETUNE_ARGS)
+    best = finetune / "best.safetensors"
     hregnet("benchmark", str(test_root), "--sequences", *[d[0] for d in HELD_OUT_DRIVES],
             "--weights", str(best), "--plot", str(args.work / "recall.png"))
     if not args.no_install:
