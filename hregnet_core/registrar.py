@@ -189,6 +189,17 @@ class Registrar:
         conf = {i: float(out[f"weights_{i}"].float().mean()) for i in (3, 2, 1)}
         return Registration(layers[-1], layers, conf[1], conf, timings)
 
+    def warm_up(self) -> float:
+        """Register a synthetic scene with itself so that the first real scan does not pay for
+        compiling the FPS and voxel kernels (seconds on a fresh install) or for the first
+        oneDNN calls; returns the seconds it took."""
+        start = time.perf_counter()
+        rng = np.random.default_rng(0)
+        box = rng.uniform([-40.0, -40.0, -2.0], [40.0, 40.0, 3.0], (4 * self.num_points, 3))
+        features = self.extract(box.astype(np.float32))
+        self.register(features, features)
+        return time.perf_counter() - start
+
     def _sync(self) -> None:
         if self.device.type == "cuda":
             torch.cuda.synchronize(self.device)

@@ -55,8 +55,12 @@ class RegistrationNode(Node):
             self.config = config = declare_parameters(self)
             if registrar is None:
                 registrar = _make_registrar(config)
+            # before subscribing: the first scan must not wait for kernels to compile
+            warm_up_s = registrar.warm_up() if hasattr(registrar, "warm_up") else 0.0
         except (ValueError, HRegNetError) as exc:
             raise StartupError(str(exc)) from None
+        except RuntimeError as exc:  # e.g. out of device memory
+            raise StartupError(f"the network failed its warm-up on {registrar.device}: {exc}") from None
         self.status = NodeStatus(device=str(registrar.device),
                                  weights=registrar.weights_description)
         self.odometry = FrameGapOdometry(
@@ -88,7 +92,8 @@ class RegistrationNode(Node):
             f"ready: {self.subscription.topic_name} ({config.qos}) -> "
             f"{self.odom_pub.topic_name}, {self.transform_pub.topic_name}"
             f"{', /tf' if self.tf_pub else ''}; frame_gap {config.frame_gap}, "
-            f"device {self.status.device}, weights {self.status.weights}")
+            f"device {self.status.device}, weights {self.status.weights}; "
+            f"warmed up in {warm_up_s:.1f} s")
 
     def _make_tf_publisher(self):
         try:

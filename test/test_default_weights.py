@@ -39,3 +39,10 @@ def test_default_registers_the_real_pair_moved_by_a_large_motion(registrar, shar
     errors = real_pair_errors(registrar, shared_dir)
     for case, (rte_m, rre_deg) in REAL_LIMITS.items():
         assert errors[case]["rte_m"] < rte_m and errors[case]["rre_deg"] < rre_deg, errors
+
+
+def test_warm_up_runs_the_network_and_leaves_no_state(registrar):
+    sim = Simulator(seed=4243, scene="urban", frames=11)
+    before = registrar.register(sim.scan(0), sim.scan(10)).transform
+    assert registrar.warm_up() > 0.0
+    np.testing.assert_array_equal(registrar.register(sim.scan(0), sim.scan(10)).transform, before)

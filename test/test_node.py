@@ -226,9 +226,8 @@ def test_burst_faster_than_processing_drops_stale_clouds_and_processes_the_newes
     node.publish(drive_cloud(node, 0))
     before = node.status_values()
     clouds = [drive_cloud(node, k) for k in range(1, 41)]
-    for cloud in clouds:
+    for cloud in clouds:  # back to back: far faster than the node can register them
         node.publish(cloud, wait_for_odom_s=None)
-        time.sleep(0.01)
     node.wait(lambda: stamp_s(node.odom[-1]) == stamp_s(clouds[-1]), 60.0,
               "odometry of the newest cloud of the burst")
     after = node.status_values()
