@@ -46,3 +46,19 @@ def test_warm_up_runs_the_network_and_leaves_no_state(registrar):
     before = registrar.register(sim.scan(0), sim.scan(10)).transform
     assert registrar.warm_up() > 0.0
     np.testing.assert_array_equal(registrar.register(sim.scan(0), sim.scan(10)).transform, before)
+
+
+def test_the_cuda_code_path_run_on_cpu_registers_like_the_cpu_path(registrar, monkeypatch):
+    # No GPU here: run what a CUDA device runs (tensor-loop FPS, matrix kNN everywhere, no
+    # oneDNN fusion, no shared KD-tree) on the CPU and compare with the CPU defaults.
+    import hregnet_core.network as network
+
+    sim = Simulator(seed=4244, scene="urban", frames=11)
+    scans = [sim.scan(0), sim.scan(10)]
+    expected = registrar.register(*scans).transform
+    monkeypatch.setattr(network, "_LINEAR_RELU", None)
+    cuda_like = Registrar(knn_backend="torch", fps_backend="torch",
+                          matcher_precision=registrar.matcher_precision)
+    got = cuda_like.register(*scans).transform
+    rte, rre = rte_rre(got, expected)
+    assert rte < 0.02 and rre < 0.05, (rte, rre)
