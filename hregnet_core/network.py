@@ -59,18 +59,20 @@ def _fused_linear_relu():
 _LINEAR_RELU = _fused_linear_relu()
 
 
-def pointwise(stack: nn.Sequential, x: torch.Tensor, dtype: torch.dtype | None = None) -> torch.Tensor:
+def pointwise(stack: nn.Sequential, x: torch.Tensor, dtype: torch.dtype | None = None,
+              own_input: bool = False) -> torch.Tensor:
     """Apply a stack of 1x1 convolutions, BatchNorms and ReLUs to channels-last ``[..., C]``.
 
     ``dtype`` (e.g. bfloat16, inference only) runs the convolutions in that precision and
-    returns float32. In CPU inference a convolution followed directly by a ReLU (as after
+    returns float32. ``own_input``: ``x`` is the caller's scratch, which a ReLU may overwrite.
+    In CPU inference a convolution followed directly by a ReLU (as after
     ``fold_batchnorm``) runs as one oneDNN call: the same products and sums, one pass over
     memory instead of three (bias copy, matrix product, ReLU).
     """
     if dtype is not None:
         x = x.to(dtype)
     fuse = _LINEAR_RELU is not None and x.device.type == "cpu" and not torch.is_grad_enabled()
-    first = x
+    first = None if own_input and not torch.is_grad_enabled() else x
     layers = [layer for layer in stack if not isinstance(layer, nn.Identity)]
     skip_relu = False
     for i, layer in enumerate(layers):
@@ -170,9 +172,14 @@ class DescriptorExtractor(nn.Module):
         # term by the attention, instead of materialising the 3C-channel concatenation.
         conv = self.mlp1[0]
         w_max, w_x, w_att = conv.weight.flatten(1).split(x.shape[-1], dim=1)
-        y = F.linear(x, w_x, conv.bias) + F.linear(mlp_out, w_att) * attention.unsqueeze(-1)
-        y = y + F.linear(x.amax(dim=2, keepdim=True), w_max)
-        y = pointwise(self.mlp2, pointwise(self.mlp1[1:], y))
+        if torch.is_grad_enabled():
+            y = F.linear(x, w_x, conv.bias) + F.linear(mlp_out, w_att) * attention.unsqueeze(-1)
+            y = y + F.linear(x.amax(dim=2, keepdim=True), w_max)
+        else:  # the same sums in place: two fewer passes over [B, M, k, C]
+            y = F.linear(x, w_x, conv.bias)
+            y.addcmul_(F.linear(mlp_out, w_att), attention.unsqueeze(-1))
+            y += F.linear(x.amax(dim=2, keepdim=True), w_max)
+        y = pointwise(self.mlp2, pointwise(self.mlp1[1:], y, own_input=True))
         return y.amax(dim=2).transpose(1, 2)
 
 
@@ -273,7 +280,7 @@ class _Matcher(ScalarHead):
     def attend(self, first: torch.Tensor, cand_xyz: torch.Tensor):
         """First-layer output ``[B, N, k, C]``, candidates ``[B, N, k, 3]`` -> points
         ``[B, N, 3]``, weights ``[B, N]``."""
-        x = pointwise(self.convs_1[1:], first, self.mlp_dtype)
+        x = pointwise(self.convs_1[1:], first, self.mlp_dtype, own_input=True)
         attention = F.softmax(x.amax(dim=-1), dim=-1)
         return attend_sum(attention, cand_xyz), torch.sigmoid(self.head(attend_sum(attention, x)))
 
