@@ -60,11 +60,11 @@ _LINEAR_RELU = _fused_linear_relu()
 
 
 def pointwise(stack: nn.Sequential, x: torch.Tensor, dtype: torch.dtype | None = None,
-              own_input: bool = False) -> torch.Tensor:
+              own_input: bool = False, keep: bool = False) -> torch.Tensor:
     """Apply a stack of 1x1 convolutions, BatchNorms and ReLUs to channels-last ``[..., C]``.
 
     ``dtype`` (e.g. bfloat16, inference only) runs the convolutions in that precision and
-    returns float32. ``own_input``: ``x`` is the caller's scratch, which a ReLU may overwrite.
+    returns float32 (``keep``: in that precision). ``own_input``: ``x`` is the caller's scratch, which a ReLU may overwrite.
     In CPU inference a convolution followed directly by a ReLU (as after
     ``fold_batchnorm``) runs as one oneDNN call: the same products and sums, one pass over
     memory instead of three (bias copy, matrix product, ReLU).
@@ -91,7 +91,7 @@ def pointwise(stack: nn.Sequential, x: torch.Tensor, dtype: torch.dtype | None =
             skip_relu = False
         else:
             x = layer(x)
-    return x if dtype is None else x.float()
+    return x if dtype is None or keep else x.float()
 
 
 def attend_sum(attention: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
@@ -131,6 +131,7 @@ class KeypointDetector(ScalarHead):
         self.num_keypoints, self.k = num_keypoints, k
         self.knn_backend, self.fps_backend = knn_backend, fps_backend
         self.convs = conv2d_stack([in_channels + 4, *widths])
+        self.mlp_dtype: torch.dtype | None = None  # bfloat16: a faster, approximate inference
 
     def forward(self, xyz, features=None, fps_weights=None, tree=None):
         fps_idx = farthest_point_sample(xyz.detach(), self.num_keypoints, fps_weights, self.fps_backend)
@@ -142,10 +143,12 @@ class KeypointDetector(ScalarHead):
         if features is not None:
             parts.append(group_points(features.transpose(1, 2), neighbour_idx))
         grouped = torch.cat(parts, dim=-1)
-        mlp_out = pointwise(self.convs, grouped)
-        attention = F.softmax(mlp_out.amax(dim=-1), dim=-1)
+        if self.mlp_dtype is not None:  # cast once; the descriptor reads it too
+            grouped = grouped.to(self.mlp_dtype)
+        mlp_out = pointwise(self.convs, grouped, self.mlp_dtype, keep=True)
+        attention = F.softmax(mlp_out.amax(dim=-1).float(), dim=-1)
         keypoints = attend_sum(attention, neighbours)
-        attentive_feature = attend_sum(attention, mlp_out)
+        attentive_feature = attend_sum(attention.to(mlp_out.dtype), mlp_out).float()
         sigmas = F.softplus(self.head(attentive_feature)) + 0.001
         return {"xyz": keypoints, "sigmas": sigmas, "attentive_feature": attentive_feature.transpose(1, 2),
                 "grouped": grouped, "mlp_out": mlp_out, "attention": attention, "fps_idx": fps_idx}
@@ -164,23 +167,27 @@ class DescriptorExtractor(nn.Module):
         self.convs = conv2d_stack([in_channels + 4, *widths])
         self.mlp1 = conv2d_stack([3 * c, widths[-2]])
         self.mlp2 = conv2d_stack([widths[-2], desc_dim])
+        self.mlp_dtype: torch.dtype | None = None  # bfloat16: a faster, approximate inference
 
     def forward(self, grouped, mlp_out, attention):
-        x = pointwise(self.convs, grouped)
+        dtype = self.mlp_dtype
+        x = pointwise(self.convs, grouped, dtype, keep=True)
         # mlp1 on [max over k (repeated), x, attentive map]: the 1x1 conv is linear, so apply
         # its three weight blocks separately, broadcast the max term and scale the attentive
         # term by the attention, instead of materialising the 3C-channel concatenation.
         conv = self.mlp1[0]
-        w_max, w_x, w_att = conv.weight.flatten(1).split(x.shape[-1], dim=1)
+        w_max, w_x, w_att = conv.weight.flatten(1).to(x.dtype).split(x.shape[-1], dim=1)
+        bias = None if conv.bias is None else conv.bias.to(x.dtype)
+        attention = attention.to(x.dtype)
         if torch.is_grad_enabled():
-            y = F.linear(x, w_x, conv.bias) + F.linear(mlp_out, w_att) * attention.unsqueeze(-1)
+            y = F.linear(x, w_x, bias) + F.linear(mlp_out, w_att) * attention.unsqueeze(-1)
             y = y + F.linear(x.amax(dim=2, keepdim=True), w_max)
         else:  # the same sums in place: two fewer passes over [B, M, k, C]
-            y = F.linear(x, w_x, conv.bias)
+            y = F.linear(x, w_x, bias)
             y.addcmul_(F.linear(mlp_out, w_att), attention.unsqueeze(-1))
             y += F.linear(x.amax(dim=2, keepdim=True), w_max)
-        y = pointwise(self.mlp2, pointwise(self.mlp1[1:], y, own_input=True))
-        return y.amax(dim=2).transpose(1, 2)
+        y = pointwise(self.mlp1[1:], y, dtype, own_input=True, keep=True)
+        return pointwise(self.mlp2, y, dtype, keep=True).amax(dim=2).float().transpose(1, 2)
 
 
 class FeatureExtraction(nn.Module):

@@ -95,6 +95,9 @@ class Registrar:
         knn_backend: ``"auto"`` (KD-tree on CPU, matrix on CUDA), ``"kdtree"`` or ``"torch"``.
         fps_backend: ``"auto"`` (compiled exact FPS on CPU), ``"torch"`` or ``"bucket"``.
         fuse: fold BatchNorm into the convolutions (same function, faster).
+        feature_precision: the same choice for the feature extractor's neighbourhood MLPs.
+            On the held-out drives bf16 features (with bf16 matchers) changed recall by
+            -0.5 points (one pair of 200) and mean RTE/RRE by -5.6 % / -1.4 % (lower).
         matcher_precision: ``"float32"`` (exact), ``"bfloat16"`` for the matchers' MLPs, or
             ``"auto"``: bfloat16 on CUDA and on CPUs with native bf16 matrix units
             (AMX/AVX-512 BF16), else float32. On the held-out drives bf16 matchers changed
@@ -104,17 +107,20 @@ class Registrar:
     def __init__(self, weights: str | Path | None = None, device: str = "auto",
                  num_points: int = 16384, voxel_size: float = 0.3, min_range: float = 0.0,
                  max_range: float = 120.0, seed: int = 0, knn_backend: str = "auto",
-                 fps_backend: str = "auto", fuse: bool = True, matcher_precision: str = "auto"):
+                 fps_backend: str = "auto", fuse: bool = True, matcher_precision: str = "auto",
+                 feature_precision: str = "auto"):
         min_needed = LAYERS[1][0]
         if num_points < min_needed:
             raise ValueError(f"num_points must be at least {min_needed} (layer-1 keypoints), got {num_points}")
         if not 0 <= min_range < max_range:
             raise ValueError(f"need 0 <= min_range < max_range, got {min_range}, {max_range}")
-        if matcher_precision not in (*MATCHER_PRECISIONS, "auto"):
-            raise ValueError(f"matcher_precision must be auto, float32 or bfloat16, got '{matcher_precision}'")
+        for name, value in (("matcher_precision", matcher_precision), ("feature_precision", feature_precision)):
+            if value not in (*MATCHER_PRECISIONS, "auto"):
+                raise ValueError(f"{name} must be auto, float32 or bfloat16, got '{value}'")
         self.device = resolve_device(device)
-        if matcher_precision == "auto":
-            matcher_precision = "bfloat16" if native_bf16(self.device) else "float32"
+        native = native_bf16(self.device)
+        matcher_precision, feature_precision = (
+            ("bfloat16" if native else "float32") if p == "auto" else p for p in (matcher_precision, feature_precision))
         if self.device.type == "cpu":
             keep_freed_memory()
         self.num_points, self.voxel_size, self.seed = num_points, voxel_size, seed
@@ -131,14 +137,24 @@ class Registrar:
         self.matcher_precision = matcher_precision
         self._side = ThreadPoolExecutor(max_workers=1, thread_name_prefix="hregnet-side")
         self._share_tree = knn_backend == "kdtree" and self.device.type == "cpu"
-        dtype = MATCHER_PRECISIONS[matcher_precision]
-        for matcher in (self.model.coarse_corres, self.model.fine_corres_2, self.model.fine_corres_1):
-            matcher.mlp_dtype = dtype
+        self.feature_precision = feature_precision
+        fe = self.model.feature_extraction
+        stacks = {matcher: [matcher.convs_1, getattr(matcher, "convs_2", ())] for matcher in
+                  (self.model.coarse_corres, self.model.fine_corres_2, self.model.fine_corres_1)}
+        matcher_dtype = MATCHER_PRECISIONS[matcher_precision]
+        feature_dtype = MATCHER_PRECISIONS[feature_precision]
+        for layer in LAYERS:
+            detector, describe = getattr(fe, f"detector_{layer}"), getattr(fe, f"desc_extractor_{layer}")
+            stacks[detector] = [detector.convs]
+            stacks[describe] = [describe.convs, describe.mlp1, describe.mlp2]
+        for module, module_stacks in stacks.items():
+            dtype = feature_dtype if module in (*fe.children(),) else matcher_dtype
+            module.mlp_dtype = dtype
             if dtype is not None and fuse:  # keep the reduced-precision weights, not a copy per call
-                for stack in (matcher.convs_1, getattr(matcher, "convs_2", ())):
-                    for layer in stack:
-                        if isinstance(layer, (torch.nn.Conv1d, torch.nn.Conv2d)):
-                            layer.to(dtype)
+                for stack in module_stacks:
+                    for conv in stack:
+                        if isinstance(conv, (torch.nn.Conv1d, torch.nn.Conv2d)):
+                            conv.to(dtype)
 
     @property
     def weights_description(self) -> str:

@@ -53,12 +53,13 @@ def test_the_cuda_code_path_run_on_cpu_registers_like_the_cpu_path(registrar, mo
     # oneDNN fusion, no shared KD-tree) on the CPU and compare with the CPU defaults.
     import hregnet_core.network as network
 
+    # In float32, where the two must agree to rounding (bf16 is checked on the held-out drives).
     sim = Simulator(seed=4244, scene="urban", frames=11)
     scans = [sim.scan(0), sim.scan(10)]
-    expected = registrar.register(*scans).transform
+    exact = dict(matcher_precision="float32", feature_precision="float32")
+    expected = Registrar(**exact).register(*scans).transform
     monkeypatch.setattr(network, "_LINEAR_RELU", None)
-    cuda_like = Registrar(knn_backend="torch", fps_backend="torch",
-                          matcher_precision=registrar.matcher_precision)
+    cuda_like = Registrar(knn_backend="torch", fps_backend="torch", **exact)
     got = cuda_like.register(*scans).transform
     rte, rre = rte_rre(got, expected)
     assert rte < 0.02 and rre < 0.05, (rte, rre)

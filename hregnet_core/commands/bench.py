@@ -24,6 +24,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--fps-backend", default="auto", help="auto (exact, compiled), torch or bucket")
     parser.add_argument("--matcher-precision", default="auto",
                         help="auto (bf16 where the hardware has it), float32 (exact) or bfloat16")
+    parser.add_argument("--feature-precision", default="auto",
+                        help="auto (bf16 where the hardware has it), float32 (exact) or bfloat16")
     parser.add_argument("--seed", type=int, default=7, help="simulated drive seed")
     parser.add_argument("--root", help="stream a KITTI-format root instead of simulating")
     parser.add_argument("--sequence", default="00")
@@ -92,7 +94,7 @@ def _naive(args, scans):
 
     naive = Registrar(args.weights, device=args.device, num_points=args.num_points,
                       knn_backend="torch", fps_backend="torch", fuse=False,
-                      matcher_precision="float32")
+                      matcher_precision="float32", feature_precision="float32")
     latencies = []
     for k in range(1, min(len(scans), args.naive_frames + 2)):
         start = time.perf_counter()
@@ -135,12 +137,14 @@ def run(args: argparse.Namespace) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         scans, gt, times = _drive(args, tmp)
     registrar = Registrar(args.weights, device=args.device, num_points=args.num_points,
-                          fps_backend=args.fps_backend, matcher_precision=args.matcher_precision)
+                          fps_backend=args.fps_backend, matcher_precision=args.matcher_precision,
+                          feature_precision=args.feature_precision)
     latencies, cpu_ms, poses, fallbacks = _stream(registrar, scans, times, args.frame_gap, args.warmup)
     gt_rel = np.linalg.inv(gt[0]) @ gt
     report = {"device": registrar.device.type, "weights": str(registrar.weights_path),
               "frames": len(scans), "num_points": args.num_points, "fps_backend": args.fps_backend,
               "matcher_precision": registrar.matcher_precision,
+              "feature_precision": registrar.feature_precision,
               **_percentiles(latencies), "cpu_ms_per_scan_p50": float(np.median(cpu_ms)),
               "peak_rss_mb": _peak_rss_mb(), "fallbacks": fallbacks,
               "hregnet": odometry_summary(gt_rel, poses, args.frame_gap)}

@@ -21,7 +21,9 @@ import numpy as np
 
 LARGE_MOTION = {"yaw_deg": 30.0, "translation_m": [8.0, 0.0, 0.0]}
 VARIANTS = {"default": {}, "exact float32": {"matcher_precision": "float32"},
-            "bf16 matchers": {"matcher_precision": "bfloat16"}, "bucket FPS": {"fps_backend": "bucket"}}
+            "bf16 matchers": {"matcher_precision": "bfloat16"},
+            "bf16 features and matchers": {"feature_precision": "bfloat16", "matcher_precision": "bfloat16"},
+            "bucket FPS": {"fps_backend": "bucket"}}
 
 
 def large_motion() -> np.ndarray:
