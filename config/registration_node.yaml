@@ -10,6 +10,9 @@ registration_node:
     weights: ""
     # auto (CUDA when available, else CPU) | cpu | cuda
     device: "auto"
+    # Network MLPs: auto (bfloat16 where the CPU or GPU runs it natively, else float32) |
+    # float32 (exact) | bfloat16
+    precision: "auto"
     # Points fed to the network per scan, after voxelisation
     num_points: 16384
     # Voxel grid before sampling, m

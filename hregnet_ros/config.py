@@ -14,6 +14,7 @@ import numpy as np
 from hregnet_core.degeneracy import DEFAULT_MIN_OBSERVABILITY
 
 DEVICES = ("auto", "cpu", "cuda")
+PRECISIONS = ("auto", "float32", "bfloat16")
 QOS_PROFILES = ("sensor_data", "reliable")
 
 
@@ -32,6 +33,8 @@ class NodeConfig:
     weights: str = _param("", "Checkpoint: an official HRegNet .pth or a project "
                               ".safetensors; empty = the shipped default weights")
     device: str = _param("auto", "auto (CUDA when available, else CPU) | cpu | cuda")
+    precision: str = _param("auto", "Network MLPs: auto (bfloat16 where the CPU or GPU runs it "
+                                    "natively, else float32) | float32 (exact) | bfloat16")
     num_points: int = _param(16384, "Points fed to the network per scan, after voxelisation")
     voxel_size: float = _param(0.3, "Voxel grid before sampling, m")
     min_range: float = _param(0.0, "Points closer to the LiDAR are ignored, m")
@@ -73,6 +76,7 @@ class NodeConfig:
         checks = [
             (self.frame_gap >= 1, "frame_gap must be at least 1"),
             (self.device in DEVICES, f"device must be one of {', '.join(DEVICES)}"),
+            (self.precision in PRECISIONS, f"precision must be one of {', '.join(PRECISIONS)}"),
             (self.qos in QOS_PROFILES, f"qos must be one of {', '.join(QOS_PROFILES)}"),
             (0 <= self.min_range < self.max_range, "need 0 <= min_range < max_range"),
             (self.voxel_size >= 0, "voxel_size must not be negative"),

@@ -232,7 +232,8 @@ def _make_registrar(config: NodeConfig):
 
     return Registrar(weights=config.weights or None, device=config.device,
                      num_points=config.num_points, voxel_size=config.voxel_size,
-                     min_range=config.min_range, max_range=config.max_range)
+                     min_range=config.min_range, max_range=config.max_range,
+                     matcher_precision=config.precision, feature_precision=config.precision)
 
 
 def main(args=None) -> int:

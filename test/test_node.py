@@ -289,10 +289,10 @@ def test_node_exits_when_cuda_is_asked_for_but_absent(fixture_checkpoint, ros_en
     assert result.returncode == 2 and "CUDA is not available" in result.stderr
 
 
-def test_node_exits_on_a_parameter_of_the_wrong_type(fixture_checkpoint, ros_env):
-    result = _run_node(["-p", f"weights:={fixture_checkpoint}", "-p", "voxel_size:=fine"],
-                       ros_env)
-    assert result.returncode == 2 and "voxel_size" in result.stderr
+@pytest.mark.parametrize("param", ["voxel_size:=fine", "precision:=half"])
+def test_node_exits_on_a_parameter_of_the_wrong_type_or_value(fixture_checkpoint, ros_env, param):
+    result = _run_node(["-p", f"weights:={fixture_checkpoint}", "-p", param], ros_env)
+    assert result.returncode == 2 and param.split(":=")[0] in result.stderr
     assert "Traceback" not in result.stderr
 
 
