@@ -100,8 +100,8 @@ class Registrar:
             -0.5 points (one pair of 200) and mean RTE/RRE by -5.6 % / -1.4 % (lower).
         matcher_precision: ``"float32"`` (exact), ``"bfloat16"`` for the matchers' MLPs, or
             ``"auto"``: bfloat16 on CUDA and on CPUs with native bf16 matrix units
-            (AMX/AVX-512 BF16), else float32. On the held-out drives bf16 matchers changed
-            recall by 0 and mean RTE/RRE by < 0.1 % (MODEL_CARD.md).
+            (AMX/AVX-512 BF16), else float32. On the held-out drives bf16 matchers alone
+            changed recall by 0 and mean RTE/RRE by < 0.1 % (MODEL_CARD.md).
     """
 
     def __init__(self, weights: str | Path | None = None, device: str = "auto",

@@ -3,9 +3,9 @@
     python -m hregnet_core.training.card WEIGHTS --held-out ROOT [--variants]
 
 - The paper's pair protocol (gap 10) on held-out simulated drives (other seeds and
-  trajectories than training), for the default inference path (bf16 matchers where the
+  trajectories than training), for the default inference path (bf16 MLPs where the
   hardware has native bf16) and, with ``--variants``, for the exact float32 path and the
-  approximate ones (bf16 matchers everywhere, bucket FPS).
+  approximate ones (bf16 matchers only, bf16 everywhere, bucket FPS).
 - The real scan pair of ``$HREGNET_SHARED/data/real_scans/ply_pair`` against its reference
   transform, and the same pair with the target rigidly moved by 30 deg yaw and 8 m.
 """
@@ -20,10 +20,11 @@ from pathlib import Path
 import numpy as np
 
 LARGE_MOTION = {"yaw_deg": 30.0, "translation_m": [8.0, 0.0, 0.0]}
-VARIANTS = {"default": {}, "exact float32": {"matcher_precision": "float32"},
-            "bf16 matchers": {"matcher_precision": "bfloat16"},
+EXACT = {"feature_precision": "float32", "matcher_precision": "float32"}
+VARIANTS = {"default": {}, "exact float32": EXACT,
+            "bf16 matchers only": {**EXACT, "matcher_precision": "bfloat16"},
             "bf16 features and matchers": {"feature_precision": "bfloat16", "matcher_precision": "bfloat16"},
-            "bucket FPS": {"fps_backend": "bucket"}}
+            "bucket FPS (float32)": {**EXACT, "fps_backend": "bucket"}}
 
 
 def large_motion() -> np.ndarray:
