@@ -1,6 +1,7 @@
 """The shipped default weights register held-out data within the figures MODEL_CARD.md reports."""
 import numpy as np
 import pytest
+import torch
 
 from hregnet_core.checkpoint import DEFAULT_WEIGHTS
 from hregnet_core.metrics import rte_rre
@@ -64,3 +65,19 @@ def test_the_cuda_code_path_run_on_cpu_registers_like_the_cpu_path(registrar, mo
     got = cuda_like.register(*scans).transform
     rte, rre = rte_rre(got, expected)
     assert rte < 0.02 and rre < 0.05, (rte, rre)
+
+
+def test_auto_precision_is_exact_float32_without_native_bf16(monkeypatch):
+    import hregnet_core.registrar as registrar_module
+
+    monkeypatch.setattr(registrar_module, "native_bf16", lambda device: False)
+    plain = Registrar()
+    assert (plain.matcher_precision, plain.feature_precision) == ("float32", "float32")
+    assert plain.model.coarse_corres.mlp_dtype is None
+    assert plain.model.feature_extraction.detector_1.mlp_dtype is None
+    assert plain.model.coarse_corres.convs_1[0].weight.dtype == torch.float32
+    monkeypatch.setattr(registrar_module, "native_bf16", lambda device: True)
+    fast = Registrar()
+    assert (fast.matcher_precision, fast.feature_precision) == ("bfloat16", "bfloat16")
+    assert fast.model.feature_extraction.desc_extractor_1.mlp2[0].weight.dtype == torch.bfloat16
+    assert fast.model.feature_extraction.detector_1.mlp1[0].weight.dtype == torch.float32  # head
