@@ -50,13 +50,9 @@ def _batch_norm_last(bn: nn.modules.batchnorm._BatchNorm, x: torch.Tensor) -> to
     return flat.view_as(x)
 
 
-def _fused_linear_relu():
-    """oneDNN's linear + ReLU in one pass (CPU inference), or None where PyTorch lacks it."""
-    op = getattr(torch.ops.mkldnn, "_linear_pointwise", None) if torch.backends.mkldnn.is_available() else None
-    return op
-
-
-_LINEAR_RELU = _fused_linear_relu()
+# oneDNN's linear + ReLU in one pass (CPU inference), or None where PyTorch lacks it
+_LINEAR_RELU = (getattr(torch.ops.mkldnn, "_linear_pointwise", None)
+                if torch.backends.mkldnn.is_available() else None)
 
 
 def pointwise(stack: nn.Sequential, x: torch.Tensor, dtype: torch.dtype | None = None,
@@ -64,8 +60,9 @@ def pointwise(stack: nn.Sequential, x: torch.Tensor, dtype: torch.dtype | None =
     """Apply a stack of 1x1 convolutions, BatchNorms and ReLUs to channels-last ``[..., C]``.
 
     ``dtype`` (e.g. bfloat16, inference only) runs the convolutions in that precision and
-    returns float32 (``keep``: in that precision). ``own_input``: ``x`` is the caller's scratch, which a ReLU may overwrite.
-    In CPU inference a convolution followed directly by a ReLU (as after
+    returns float32 (``keep``: in that precision). ``own_input``: ``x`` is the caller's
+    scratch, which a ReLU may overwrite. In CPU inference a convolution followed directly
+    by a ReLU (as after
     ``fold_batchnorm``) runs as one oneDNN call: the same products and sums, one pass over
     memory instead of three (bias copy, matrix product, ReLU).
     """
@@ -273,9 +270,9 @@ class _Matcher(ScalarHead):
         conv, d = self.convs_1[0], src_desc.shape[1]
         weight, bias = conv.weight.flatten(1), conv.bias
         w_geo, w_src, w_cand, w_rest = weight.split([10, d, d, weight.shape[1] - 10 - 2 * d], dim=1)
-        rest = sigmas if extra is None else torch.cat([sigmas, extra], dim=-1)
+        small = torch.cat([geometry, sigmas] + ([] if extra is None else [extra]), dim=-1)
+        w_small = torch.cat([w_geo, w_rest], dim=1)
         src_d, dst_d = src_desc.transpose(1, 2), dst_desc.transpose(1, 2)
-        small, w_small = torch.cat([geometry, rest], dim=-1), torch.cat([w_geo, w_rest], dim=1)
         if self.mlp_dtype is not None:
             cast = [t.to(self.mlp_dtype) for t in (small, w_small, src_d, w_src, dst_d, w_cand)]
             small, w_small, src_d, w_src, dst_d, w_cand = cast

@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from hregnet_core.compiled import numba_kernel
+
 
 def clean_points(points) -> np.ndarray:
     """Validate an ``[N, 3]`` or ``[N, 4]`` array (intensity ignored) -> finite ``[N', 3]`` float32."""
@@ -30,34 +32,24 @@ def clean_and_crop(points, min_range_m: float, max_range_m: float) -> np.ndarray
     return kernel(arr, np.float32(min_range_m) ** 2, np.float32(max_range_m) ** 2)
 
 
-_CROP_KERNEL = []
+@numba_kernel
+def _crop_kernel(numba):
+    """Finite points inside the range limits, float32 ``[N', 3]``."""
+    @numba.njit(cache=True, nogil=True, boundscheck=False)
+    def kernel(arr, min2, max2):
+        out = np.empty((arr.shape[0], 3), dtype=np.float32)
+        count = 0
+        for j in range(arr.shape[0]):
+            x, y, z = arr[j, 0], arr[j, 1], arr[j, 2]
+            if not (np.isfinite(x) and np.isfinite(y) and np.isfinite(z)):
+                continue
+            r2 = x * x + y * y + z * z
+            if r2 >= min2 and r2 <= max2:
+                out[count, 0], out[count, 1], out[count, 2] = x, y, z
+                count += 1
+        return out[:count].copy()
 
-
-def _crop_kernel():
-    """Finite points inside the range limits, float32 ``[N', 3]`` (None without numba)."""
-    if not _CROP_KERNEL:
-        try:
-            import numba
-        except ImportError:
-            _CROP_KERNEL.append(None)
-            return None
-
-        @numba.njit(cache=True, nogil=True, boundscheck=False)
-        def kernel(arr, min2, max2):
-            out = np.empty((arr.shape[0], 3), dtype=np.float32)
-            count = 0
-            for j in range(arr.shape[0]):
-                x, y, z = arr[j, 0], arr[j, 1], arr[j, 2]
-                if not (np.isfinite(x) and np.isfinite(y) and np.isfinite(z)):
-                    continue
-                r2 = x * x + y * y + z * z
-                if r2 >= min2 and r2 <= max2:
-                    out[count, 0], out[count, 1], out[count, 2] = x, y, z
-                    count += 1
-            return out[:count].copy()
-
-        _CROP_KERNEL.append(kernel)
-    return _CROP_KERNEL[0]
+    return kernel
 
 
 def voxel_downsample(xyz: np.ndarray, voxel_size_m: float) -> np.ndarray:
@@ -89,62 +81,52 @@ def _voxel_numpy(xyz: np.ndarray, keys: np.ndarray) -> np.ndarray:
     return (sums / counts[:, None]).astype(np.float32)
 
 
-_VOXEL_KERNEL = []
-
-
-def _voxel_kernel():
-    """The compiled voxel-centroid pass, or None without numba (compiled once, cached)."""
-    if not _VOXEL_KERNEL:
-        try:
-            import numba
-        except ImportError:
-            _VOXEL_KERNEL.append(None)
-            return None
-
-        @numba.njit(cache=True, nogil=True, boundscheck=False)
-        def kernel(xyz, voxel):
-            n = xyz.shape[0]
-            cells = np.empty((n, 3), dtype=np.int64)
-            for j in range(n):
-                for axis in range(3):
-                    cells[j, axis] = np.int64(np.floor(xyz[j, axis] / voxel))  # float32, as numpy
-            lo = np.empty(3, dtype=np.int64)
-            span = np.empty(3, dtype=np.int64)
+@numba_kernel
+def _voxel_kernel(numba):
+    """The compiled voxel-centroid pass."""
+    @numba.njit(cache=True, nogil=True, boundscheck=False)
+    def kernel(xyz, voxel):
+        n = xyz.shape[0]
+        cells = np.empty((n, 3), dtype=np.int64)
+        for j in range(n):
             for axis in range(3):
-                lo[axis] = cells[:, axis].min()
-                span[axis] = cells[:, axis].max() - lo[axis] + 1
-            keys = ((cells[:, 0] - lo[0]) * span[1] + (cells[:, 1] - lo[1])) * span[2] + (cells[:, 2] - lo[2])
-            size = 1
-            while size < 2 * n:
-                size *= 2
-            slot_key = np.full(size, -1, dtype=np.int64)
-            slot_voxel = np.empty(size, dtype=np.int64)
-            voxel_key = np.empty(n, dtype=np.int64)
-            sums = np.zeros((n, 3))
-            counts = np.zeros(n, dtype=np.int64)
-            num = 0
-            for j in range(n):
-                key = keys[j]
-                slot = (key * 0x9E3779B97F4A7C15) & (size - 1)  # multiplicative hash
-                while slot_key[slot] != -1 and slot_key[slot] != key:
-                    slot = (slot + 1) & (size - 1)
-                if slot_key[slot] == -1:
-                    slot_key[slot], slot_voxel[slot], voxel_key[num] = key, num, key
-                    num += 1
-                v = slot_voxel[slot]
-                # float64 sums in input order: the additions np.bincount makes
-                sums[v, 0] += xyz[j, 0]
-                sums[v, 1] += xyz[j, 1]
-                sums[v, 2] += xyz[j, 2]
-                counts[v] += 1
-            out = np.empty((num, 3), dtype=np.float32)
-            for rank, v in enumerate(np.argsort(voxel_key[:num])):
-                for axis in range(3):
-                    out[rank, axis] = np.float32(sums[v, axis] / counts[v])
-            return out
+                cells[j, axis] = np.int64(np.floor(xyz[j, axis] / voxel))  # float32, as numpy
+        lo = np.empty(3, dtype=np.int64)
+        span = np.empty(3, dtype=np.int64)
+        for axis in range(3):
+            lo[axis] = cells[:, axis].min()
+            span[axis] = cells[:, axis].max() - lo[axis] + 1
+        keys = ((cells[:, 0] - lo[0]) * span[1] + (cells[:, 1] - lo[1])) * span[2] + (cells[:, 2] - lo[2])
+        size = 1
+        while size < 2 * n:
+            size *= 2
+        slot_key = np.full(size, -1, dtype=np.int64)
+        slot_voxel = np.empty(size, dtype=np.int64)
+        voxel_key = np.empty(n, dtype=np.int64)
+        sums = np.zeros((n, 3))
+        counts = np.zeros(n, dtype=np.int64)
+        num = 0
+        for j in range(n):
+            key = keys[j]
+            slot = (key * 0x9E3779B97F4A7C15) & (size - 1)  # multiplicative hash
+            while slot_key[slot] != -1 and slot_key[slot] != key:
+                slot = (slot + 1) & (size - 1)
+            if slot_key[slot] == -1:
+                slot_key[slot], slot_voxel[slot], voxel_key[num] = key, num, key
+                num += 1
+            v = slot_voxel[slot]
+            # float64 sums in input order: the additions np.bincount makes
+            sums[v, 0] += xyz[j, 0]
+            sums[v, 1] += xyz[j, 1]
+            sums[v, 2] += xyz[j, 2]
+            counts[v] += 1
+        out = np.empty((num, 3), dtype=np.float32)
+        for rank, v in enumerate(np.argsort(voxel_key[:num])):
+            for axis in range(3):
+                out[rank, axis] = np.float32(sums[v, axis] / counts[v])
+        return out
 
-        _VOXEL_KERNEL.append(kernel)
-    return _VOXEL_KERNEL[0]
+    return kernel
 
 
 def sample_points(xyz: np.ndarray, num_points: int, rng: np.random.Generator) -> np.ndarray:

@@ -118,9 +118,10 @@ class Registrar:
             if value not in (*MATCHER_PRECISIONS, "auto"):
                 raise ValueError(f"{name} must be auto, float32 or bfloat16, got '{value}'")
         self.device = resolve_device(device)
-        native = native_bf16(self.device)
-        matcher_precision, feature_precision = (
-            ("bfloat16" if native else "float32") if p == "auto" else p for p in (matcher_precision, feature_precision))
+        if "auto" in (matcher_precision, feature_precision):
+            auto = "bfloat16" if native_bf16(self.device) else "float32"
+            matcher_precision, feature_precision = (
+                auto if p == "auto" else p for p in (matcher_precision, feature_precision))
         if self.device.type == "cpu":
             keep_freed_memory()
         self.num_points, self.voxel_size, self.seed = num_points, voxel_size, seed
@@ -134,21 +135,20 @@ class Registrar:
         self.model.eval().to(self.device)
         if fuse:
             fold_batchnorm(self.model)
-        self.matcher_precision = matcher_precision
         self._side = ThreadPoolExecutor(max_workers=1, thread_name_prefix="hregnet-side")
         self._share_tree = knn_backend == "kdtree" and self.device.type == "cpu"
-        self.feature_precision = feature_precision
-        fe = self.model.feature_extraction
-        stacks = {matcher: [matcher.convs_1, getattr(matcher, "convs_2", ())] for matcher in
-                  (self.model.coarse_corres, self.model.fine_corres_2, self.model.fine_corres_1)}
-        matcher_dtype = MATCHER_PRECISIONS[matcher_precision]
+        self.matcher_precision, self.feature_precision = matcher_precision, feature_precision
+        fe, model = self.model.feature_extraction, self.model
         feature_dtype = MATCHER_PRECISIONS[feature_precision]
+        matcher_dtype = MATCHER_PRECISIONS[matcher_precision]
+        # (precision, module, its convolution stacks that run in that precision)
+        plan = [(matcher_dtype, m, [m.convs_1, getattr(m, "convs_2", ())])
+                for m in (model.coarse_corres, model.fine_corres_2, model.fine_corres_1)]
         for layer in LAYERS:
             detector, describe = getattr(fe, f"detector_{layer}"), getattr(fe, f"desc_extractor_{layer}")
-            stacks[detector] = [detector.convs]
-            stacks[describe] = [describe.convs, describe.mlp1, describe.mlp2]
-        for module, module_stacks in stacks.items():
-            dtype = feature_dtype if module in (*fe.children(),) else matcher_dtype
+            plan += [(feature_dtype, detector, [detector.convs]),
+                     (feature_dtype, describe, [describe.convs, describe.mlp1, describe.mlp2])]
+        for dtype, module, module_stacks in plan:
             module.mlp_dtype = dtype
             if dtype is not None and fuse:  # keep the reduced-precision weights, not a copy per call
                 for stack in module_stacks:

@@ -18,7 +18,7 @@ import sys
 
 _M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3  # glibc <malloc.h>
 MMAP_THRESHOLD_BYTES = 32 * 1024 * 1024  # glibc's upper limit for this setting (64-bit)
-TRIM_THRESHOLD_BYTES = 268435456
+TRIM_THRESHOLD_BYTES = 256 * 1024 * 1024
 _DONE: list[bool] = []
 
 

@@ -10,6 +10,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from hregnet_core.compiled import numba_kernel
+
 
 def farthest_point_sample(points: torch.Tensor, num_samples: int,
                           weights: torch.Tensor | None = None, backend: str = "auto") -> torch.Tensor:
@@ -53,12 +55,12 @@ def _fps_torch(points: torch.Tensor, num_samples: int, weights: torch.Tensor | N
     return chosen
 
 
-_NUMBA_KERNEL = []
 FPS_BLOCK = 32  # points per spatial block of the compiled FPS (fastest measured of 32/64/128)
 
 
-def _numba_fps():
-    """The compiled FPS kernel, or None when numba is not installed (compiled once, cached).
+@numba_kernel
+def _numba_fps(numba):
+    """The compiled FPS kernel (``None`` when numba is not installed).
 
     The kernel is the reference algorithm with exact pruning. Points are sorted along a
     Morton curve and cut into blocks of ``FPS_BLOCK``; each block keeps its bounding box,
@@ -70,77 +72,70 @@ def _numba_fps():
     original index, so the indices are identical to the reference; about 5x fewer
     operations on a 16384-point scan.
     """
-    if not _NUMBA_KERNEL:
-        try:
-            import numba
-        except ImportError:
-            _NUMBA_KERNEL.append(None)
-            return None
 
-        @numba.njit(cache=True, nogil=True, boundscheck=False)
-        def morton_order(x, y, z):
-            lo = np.array([x.min(), y.min(), z.min()], dtype=np.float64)
-            span = np.array([x.max(), y.max(), z.max()], dtype=np.float64) - lo
-            scale = 1023.0 / np.maximum(span, 1e-9)
-            codes = np.zeros(x.shape[0], dtype=np.int64)
-            for j in range(x.shape[0]):
-                cell = (int((x[j] - lo[0]) * scale[0]), int((y[j] - lo[1]) * scale[1]),
-                        int((z[j] - lo[2]) * scale[2]))
-                code = 0
-                for bit in range(10):
-                    for axis in range(3):
-                        code |= ((cell[axis] >> bit) & 1) << (3 * bit + axis)
-                codes[j] = code
-            return np.argsort(codes, kind="mergesort")
+    @numba.njit(cache=True, nogil=True, boundscheck=False)
+    def morton_order(x, y, z):
+        lo = np.array([x.min(), y.min(), z.min()], dtype=np.float64)
+        span = np.array([x.max(), y.max(), z.max()], dtype=np.float64) - lo
+        scale = 1023.0 / np.maximum(span, 1e-9)
+        codes = np.zeros(x.shape[0], dtype=np.int64)
+        for j in range(x.shape[0]):
+            cell = (int((x[j] - lo[0]) * scale[0]), int((y[j] - lo[1]) * scale[1]),
+                    int((z[j] - lo[2]) * scale[2]))
+            code = 0
+            for bit in range(10):
+                for axis in range(3):
+                    code |= ((cell[axis] >> bit) & 1) << (3 * bit + axis)
+            codes[j] = code
+        return np.argsort(codes, kind="mergesort")
 
-        # nnan/ninf/nsz only: no reassociation or contraction, so every float32 result is
-        # the one the tensor loop computes; they let the block max vectorise.
-        @numba.njit(cache=True, nogil=True, boundscheck=False, fastmath={"nnan", "ninf", "nsz"})
-        def kernel(x0, y0, z0, w0, num_samples, block):
-            n = x0.shape[0]
-            order = morton_order(x0, y0, z0)
-            x, y, z, w = x0[order], y0[order], z0[order], w0[order]
-            num_blocks = (n + block - 1) // block
-            box_lo, box_hi = np.empty((num_blocks, 3)), np.empty((num_blocks, 3))
-            block_w = np.empty(num_blocks)
-            block_max = np.full(num_blocks, np.float32(1e10), dtype=np.float32)
-            block_arg = np.empty(num_blocks, dtype=np.int64)  # original index; lowest on ties
+    # nnan/ninf/nsz only: no reassociation or contraction, so every float32 result is
+    # the one the tensor loop computes; they let the block max vectorise.
+    @numba.njit(cache=True, nogil=True, boundscheck=False, fastmath={"nnan", "ninf", "nsz"})
+    def kernel(x0, y0, z0, w0, num_samples, block):
+        n = x0.shape[0]
+        order = morton_order(x0, y0, z0)
+        x, y, z, w = x0[order], y0[order], z0[order], w0[order]
+        num_blocks = (n + block - 1) // block
+        box_lo, box_hi = np.empty((num_blocks, 3)), np.empty((num_blocks, 3))
+        block_w = np.empty(num_blocks)
+        block_max = np.full(num_blocks, np.float32(1e10), dtype=np.float32)
+        block_arg = np.empty(num_blocks, dtype=np.int64)  # original index; lowest on ties
+        for b in range(num_blocks):
+            s, e = b * block, min(n, (b + 1) * block)
+            box_lo[b, 0], box_lo[b, 1], box_lo[b, 2] = x[s:e].min(), y[s:e].min(), z[s:e].min()
+            box_hi[b, 0], box_hi[b, 1], box_hi[b, 2] = x[s:e].max(), y[s:e].max(), z[s:e].max()
+            block_w[b] = w[s:e].min()
+            block_arg[b] = order[s:e].min()
+        min_dist = np.full(n, np.float32(1e10), dtype=np.float32)
+        chosen = np.zeros(num_samples, dtype=np.int64)
+        last = 0
+        for i in range(1, num_samples):
+            px, py, pz = x0[last], y0[last], z0[last]
             for b in range(num_blocks):
+                gx = max(box_lo[b, 0] - px, 0.0, px - box_hi[b, 0])
+                gy = max(box_lo[b, 1] - py, 0.0, py - box_hi[b, 1])
+                gz = max(box_lo[b, 2] - pz, 0.0, pz - box_hi[b, 2])
+                if (gx * gx + gy * gy + gz * gz) * block_w[b] * (1.0 - 1e-5) > block_max[b]:
+                    continue
                 s, e = b * block, min(n, (b + 1) * block)
-                box_lo[b, 0], box_lo[b, 1], box_lo[b, 2] = x[s:e].min(), y[s:e].min(), z[s:e].min()
-                box_hi[b, 0], box_hi[b, 1], box_hi[b, 2] = x[s:e].max(), y[s:e].max(), z[s:e].max()
-                block_w[b] = w[s:e].min()
-                block_arg[b] = order[s:e].min()
-            min_dist = np.full(n, np.float32(1e10), dtype=np.float32)
-            chosen = np.zeros(num_samples, dtype=np.int64)
-            last = 0
-            for i in range(1, num_samples):
-                px, py, pz = x0[last], y0[last], z0[last]
-                for b in range(num_blocks):
-                    gx = max(box_lo[b, 0] - px, 0.0, px - box_hi[b, 0])
-                    gy = max(box_lo[b, 1] - py, 0.0, py - box_hi[b, 1])
-                    gz = max(box_lo[b, 2] - pz, 0.0, pz - box_hi[b, 2])
-                    if (gx * gx + gy * gy + gz * gz) * block_w[b] * (1.0 - 1e-5) > block_max[b]:
-                        continue
-                    s, e = b * block, min(n, (b + 1) * block)
-                    for j in range(s, e):
-                        dx, dy, dz = x[j] - px, y[j] - py, z[j] - pz
-                        min_dist[j] = min(min_dist[j], (dx * dx + dy * dy + dz * dz) * w[j])
-                    best = min_dist[s:e].max()
-                    arg = n
-                    for j in range(s, e):
-                        if min_dist[j] == best and order[j] < arg:
-                            arg = order[j]
-                    block_max[b], block_arg[b] = best, arg
-                best, last = block_max[0], block_arg[0]
-                for b in range(1, num_blocks):
-                    if block_max[b] > best or (block_max[b] == best and block_arg[b] < last):
-                        best, last = block_max[b], block_arg[b]
-                chosen[i] = last
-            return chosen
+                for j in range(s, e):
+                    dx, dy, dz = x[j] - px, y[j] - py, z[j] - pz
+                    min_dist[j] = min(min_dist[j], (dx * dx + dy * dy + dz * dz) * w[j])
+                best = min_dist[s:e].max()
+                arg = n
+                for j in range(s, e):
+                    if min_dist[j] == best and order[j] < arg:
+                        arg = order[j]
+                block_max[b], block_arg[b] = best, arg
+            best, last = block_max[0], block_arg[0]
+            for b in range(1, num_blocks):
+                if block_max[b] > best or (block_max[b] == best and block_arg[b] < last):
+                    best, last = block_max[b], block_arg[b]
+            chosen[i] = last
+        return chosen
 
-        _NUMBA_KERNEL.append(kernel)
-    return _NUMBA_KERNEL[0]
+    return kernel
 
 
 def _fps_numba(points: torch.Tensor, num_samples: int, weights: torch.Tensor | None) -> torch.Tensor:
