@@ -87,3 +87,43 @@ def test_pairs_backwards_and_yawed_carry_the_matching_ground_truth(tiny_root):
         expected = np.linalg.inv(poses[p.target]) @ poses[p.source] @ np.linalg.inv(yaw_matrix(p.source_yaw_deg))
         np.testing.assert_allclose(p.transform, expected)
     assert len({round(p.source_yaw_deg, 3) for p in backward}) == len(backward)
+
+
+def test_chamfer_gradient_stays_finite_where_keypoints_coincide():
+    import torch
+
+    from hregnet_core.training.losses import probabilistic_chamfer_loss
+
+    # Far from the origin the quadratic expansion rounds a zero distance to +-1e-3 m^2.
+    xyz = (torch.randn(1, 64, 3) * 2 + torch.tensor([60.0, -40.0, 1.0])).requires_grad_(True)
+    sigmas = torch.full((1, 64), 0.5, requires_grad=True)
+    cloud = {"xyz_1": xyz, "sigmas_1": sigmas}
+    eye, zero = torch.eye(3)[None], torch.zeros(1, 3)
+    probabilistic_chamfer_loss(cloud, cloud, eye, zero, 1).backward()
+    assert torch.isfinite(xyz.grad).all() and torch.isfinite(sigmas.grad).all()
+
+
+def test_detector_from_random_weights_trains_with_finite_weights(tiny_root, tmp_path, official_feats):
+    import torch
+
+    trainer = Trainer(config(tiny_root, tmp_path / "scratch", official_feats, stage="detector",
+                             init_features=None, epochs=2, max_pairs=2, batch_size=1, val_sequences=[]))
+    history = trainer.run(progress=False)
+    assert all(np.isfinite(h["train_loss"]) for h in history)
+    assert all(torch.isfinite(v).all() for v in trainer.model.state_dict().values() if v.is_floating_point())
+
+
+def test_a_non_finite_loss_stops_the_run_before_it_reaches_the_weights(tiny_root, tmp_path, official_feats,
+                                                                       monkeypatch):
+    import torch
+
+    from hregnet_core.errors import HRegNetError
+
+    trainer = Trainer(config(tiny_root, tmp_path / "nan", official_feats, epochs=1, val_sequences=[]))
+    before = {k: v.detach().clone() for k, v in trainer.model.named_parameters()}
+    objective = trainer.step_module.forward
+    monkeypatch.setattr(trainer.step_module, "forward", lambda *a: objective(*a) * float("nan"))
+    with pytest.raises(HRegNetError, match="non-finite"):
+        trainer.run(progress=False)
+    assert all(torch.equal(before[k], v) for k, v in trainer.model.named_parameters())
+    assert not (tmp_path / "nan" / "last.safetensors").exists()

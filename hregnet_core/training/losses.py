@@ -27,7 +27,9 @@ def probabilistic_chamfer_loss(src: dict, dst: dict, rot_gt, trans_gt, layer: in
     """Keypoint repeatability: chamfer distance between the clouds' keypoints after the
     ground-truth motion, each term weighted by the pair's mean uncertainty (``log s + d / s``)."""
     src_xyz = transform_points(src[f"xyz_{layer}"], rot_gt, trans_gt)
-    dist = square_distance(src_xyz, dst[f"xyz_{layer}"]).clamp_min(0).sqrt()
+    # The quadratic expansion can round a near-zero distance below zero; clamping it at 0
+    # would give sqrt an infinite slope there and the step a NaN gradient.
+    dist = square_distance(src_xyz, dst[f"xyz_{layer}"]).clamp_min(1e-12).sqrt()
     loss = 0.0
     for d, sig_a, sig_b, dim in ((dist, src[f"sigmas_{layer}"], dst[f"sigmas_{layer}"], 2),
                                  (dist, dst[f"sigmas_{layer}"], src[f"sigmas_{layer}"], 1)):

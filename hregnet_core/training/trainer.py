@@ -199,6 +199,7 @@ class Trainer:
                 loss = self.step_module(*self._batch([self.train_pairs[i] for i in batch]))
                 self.optimizer.zero_grad(set_to_none=True)
                 loss.backward()
+                self._check_finite(loss, epoch, len(losses))
                 self.optimizer.step()
                 losses.append(loss.item())
                 bar.set_postfix(loss=f"{np.mean(losses[-20:]):.3f}")
@@ -213,6 +214,15 @@ class Trainer:
                 self._save(record)
                 print(json.dumps(record), flush=True)
         return self.history
+
+    def _check_finite(self, loss: torch.Tensor, epoch: int, step: int) -> None:
+        """Stop before a non-finite loss or gradient reaches the weights and the checkpoints."""
+        grads = [p.grad for p in self.optimizer.param_groups[0]["params"] if p.grad is not None]
+        if torch.isfinite(loss) and all(torch.isfinite(g).all() for g in grads):
+            return
+        raise HRegNetError(f"non-finite loss or gradient in epoch {epoch + 1}, step {step + 1} of stage "
+                           f"'{self.cfg.stage}' (loss {loss.item():.4g}); the weights were not updated. "
+                           f"Try a lower --lr, or --resume from the last checkpoint")
 
     @torch.no_grad()
     def validate(self) -> dict:
