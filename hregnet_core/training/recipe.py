@@ -40,10 +40,15 @@ FINETUNE_SEQUENCES = TRAIN_SEQUENCES + ["12", "13", "14", "15", "16", "17", "18"
 # KITTI 08 from its pose 100: its ground truth climbs 16 m at walking pace in frames 12-65,
 # which no simulated road can explain (see simulator.drive.implausible_motion).
 HELD_OUT_DRIVES = [("08", 110, 31, "08.txt", 100), ("09", 110, 32, None, 0)]
-PAIR_ARGS = ["--batch-size", "4", "--gap", "10", "--gap-jitter", "2", "--rotation-aug-deg", "30",
-             "--reverse-fraction", "0.5", "--stride", "2"]
+PAIRS = ["--batch-size", "4", "--gap", "10", "--gap-jitter", "2", "--rotation-aug-deg", "30",
+         "--reverse-fraction", "0.5"]
+PAIR_ARGS = [*PAIRS, "--stride", "2"]
 TRAIN_ARGS = ["--epochs", "9", *PAIR_ARGS, "--lr", "1e-3", "--lr-halve-every", "3", "--seed", "0"]
 FINETUNE_ARGS = ["--epochs", "5", *PAIR_ARGS, "--lr", "5e-4", "--lr-halve-every", "2", "--seed", "1"]
+# The comparison arm (--scratch-features): the paper's feature stages from random weights on
+# the same eight drives (every fifth source frame, 2 epochs each, about 35 min here), then
+# the first run's heads recipe on those features.
+FEATURE_STAGE_ARGS = ["--epochs", "2", *PAIRS, "--stride", "5", "--lr", "1e-3", "--lr-halve-every", "1"]
 
 
 def shared_dir() -> Path:
@@ -68,14 +73,35 @@ def hregnet(*args: str) -> None:
     subprocess.run([sys.executable, "-m", "hregnet_core.cli", *args], check=True)
 
 
+def train_scratch_features(train_root: Path, work: Path) -> Path:
+    """Detector, then descriptor (detector frozen), then heads, all from random weights."""
+    split = ["--train-sequences", *TRAIN_SEQUENCES, "--val-sequences", *VAL_SEQUENCES]
+    detector, descriptor, heads = work / "scratch_detector", work / "scratch_descriptor", work / "scratch_heads"
+    hregnet("train", str(train_root), "--out", str(detector), "--stage", "detector", *split,
+            *FEATURE_STAGE_ARGS, "--seed", "2")
+    hregnet("train", str(train_root), "--out", str(descriptor), "--stage", "descriptor", *split,
+            "--init-weights", str(detector / "best.safetensors"), *FEATURE_STAGE_ARGS, "--seed", "3")
+    hregnet("train", str(train_root), "--out", str(heads), *split,
+            "--init-weights", str(descriptor / "best.safetensors"), *TRAIN_ARGS)
+    return heads / "best.safetensors"
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--work", type=Path, default=Path("runs/recipe"), help="data and run folder")
     parser.add_argument("--no-install", action="store_true", help="do not replace the shipped weights")
+    parser.add_argument("--scratch-features", action="store_true",
+                        help="train the comparison arm instead: features from random weights, not the "
+                             "authors'; evaluates it on the held-out drives and installs nothing")
     args = parser.parse_args(argv)
     train_root, test_root, run = args.work / "sim_train", args.work / "sim_test", args.work / "run"
     simulate(train_root, TRAIN_DRIVES)
     simulate(test_root, HELD_OUT_DRIVES)
+    if args.scratch_features:
+        best = train_scratch_features(train_root, args.work)
+        hregnet("benchmark", str(test_root), "--sequences", *[d[0] for d in HELD_OUT_DRIVES],
+                "--weights", str(best), "--plot", str(args.work / "recall_scratch.png"))
+        return 0
     hregnet("train", str(train_root), "--out", str(run), "--train-sequences", *TRAIN_SEQUENCES,
             "--val-sequences", *VAL_SEQUENCES, "--init-features",
             str(shared_dir() / "weights" / "official" / "kitti_feats.pth"), *TRAIN_ARGS)
