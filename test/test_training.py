@@ -127,3 +127,52 @@ def test_a_non_finite_loss_stops_the_run_before_it_reaches_the_weights(tiny_root
         trainer.run(progress=False)
     assert all(torch.equal(before[k], v) for k, v in trainer.model.named_parameters())
     assert not (tmp_path / "nan" / "last.safetensors").exists()
+
+
+def _noisy_copy(tiny_root, tmp_path, rng):
+    """The tiny drive with decimetre, degree-level noise on its ground-truth poses."""
+    import shutil
+
+    from hregnet_core.kitti import KittiSequence, save_poses_kitti
+    from hregnet_core.training.data import yaw_matrix
+
+    noisy = tmp_path / "noisy"
+    shutil.copytree(tiny_root, noisy)
+    poses = KittiSequence(tiny_root, "00").poses_camera.copy()
+    for pose in poses[1:]:
+        pose[:3, 3] += rng.uniform(-0.3, 0.3, 3)
+        pose[:] = pose @ yaw_matrix(rng.uniform(-1.5, 1.5))
+    save_poses_kitti(noisy / "poses" / "00.txt", poses)
+    return noisy
+
+
+def test_icp_refined_ground_truth_undoes_pose_noise(tiny_root, tmp_path, official_feats):
+    from hregnet_core.metrics import rte_rre
+
+    noisy = _noisy_copy(tiny_root, tmp_path, np.random.default_rng(3))
+    kw = dict(stage="detector", val_sequences=[], gap=4, stride=1, max_pairs=None,
+              rotation_aug_deg=30, reverse_fraction=0.5)
+    truth = Trainer(config(tiny_root, tmp_path / "truth", official_feats, **kw)).train_pairs
+    given = Trainer(config(noisy, tmp_path / "given", official_feats, **kw)).train_pairs
+    refined = Trainer(config(noisy, tmp_path / "icp", official_feats, refine_gt_icp=True, **kw)).train_pairs
+    assert [(p.source, p.target, p.source_yaw_deg) for p in refined] == \
+        [(p.source, p.target, p.source_yaw_deg) for p in truth]
+
+    def errors(pairs):
+        return rte_rre(np.stack([p.transform for p in pairs]), np.stack([p.transform for p in truth]))
+
+    (given_m, given_deg), (icp_m, icp_deg) = errors(given), errors(refined)
+    assert given_m.mean() > 0.2 and given_deg.mean() > 0.5
+    assert icp_m.max() < 0.05 and icp_deg.max() < 0.2
+    assert (tmp_path / "icp" / "gt_icp.json").is_file()
+
+
+def test_icp_keeps_the_given_pose_where_it_cannot_confirm_it(tiny_root, tmp_path):
+    from hregnet_core.training.data import list_pairs, refine_ground_truth
+
+    pair = list_pairs([str(tiny_root)], ["00"], gap=4)[0]
+    far = pair.transform.copy()
+    far[:3, 3] += [25.0, 0.0, 0.0]  # no overlap left for ICP to lock on to
+    from dataclasses import replace
+    [kept] = refine_ground_truth([replace(pair, transform=far)], tmp_path / "gt_icp.json")
+    np.testing.assert_array_equal(kept.transform, far)

@@ -32,6 +32,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default="auto")
     parser.add_argument("--cache-dir", help="feature cache folder (default OUT/feature_cache)")
     parser.add_argument("--resume", action="store_true", help="continue from OUT/last_state.pt")
+    parser.add_argument("--refine-gt-icp", action="store_true",
+                        help="refine each pair's ground truth by point-to-plane ICP first, as the paper "
+                             "did for KITTI (for real data; simulated poses are exact)")
     parser.add_argument("--no-progress", action="store_true")
 
 
@@ -46,7 +49,8 @@ def run(args: argparse.Namespace) -> int:
         gap_jitter=args.gap_jitter, rotation_aug_deg=args.rotation_aug_deg,
         reverse_fraction=args.reverse_fraction, stride=args.stride,
         max_pairs=args.max_pairs, num_points=args.num_points, voxel_size=args.voxel_size,
-        seed=args.seed, device=args.device, cache_dir=args.cache_dir, resume=args.resume)
+        seed=args.seed, device=args.device, cache_dir=args.cache_dir, resume=args.resume,
+        refine_gt_icp=args.refine_gt_icp)
     trainer = Trainer(config)
     history = trainer.run(progress=not args.no_progress)
     if trainer.rank == 0 and history:

@@ -8,8 +8,9 @@ truth is adjusted to match.
 from __future__ import annotations
 
 import hashlib
+import json
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -65,6 +66,53 @@ def list_pairs(roots: list[str], sequences: list[str], gap: int = 10, gap_jitter
                 rel = np.linalg.inv(poses[target]) @ poses[source] @ np.linalg.inv(yaw_matrix(yaw))
                 pairs.append(PairSpec(str(root), seq, source, target, rel, yaw))
     return pairs
+
+
+def refine_ground_truth(pairs: list[PairSpec], cache_path: Path, write: bool = True,
+                        min_fitness: float = 0.3, max_change_m: float = 1.0,
+                        max_change_deg: float = 3.0) -> list[PairSpec]:
+    """The pairs with their ground truth refined by point-to-plane ICP (``training.icp``).
+
+    ICP starts from the given relative pose of the two unturned scans; its result replaces
+    the ground truth unless ICP did not converge, found too little overlap (fitness below
+    ``min_fitness``) or moved the pose by more than ``max_change_m`` / ``max_change_deg``
+    (then the given pose stays). Results are kept in ``cache_path`` (JSON) so a resumed or repeated run reuses
+    them; a summary is printed.
+    """
+    from tqdm import tqdm
+
+    from hregnet_core.metrics import rte_rre
+    from hregnet_core.training.icp import icp_refine
+
+    cache = json.loads(cache_path.read_text()) if cache_path.is_file() else {}
+    refined, kept, changes = [], 0, []
+    for pair in tqdm(pairs, desc="ICP-refining ground truth", unit="pair", disable=not write):
+        given = pair.transform @ yaw_matrix(pair.source_yaw_deg)  # the unturned scans' pose
+        key = f"{Path(pair.root).resolve()}|{pair.sequence}|{pair.source}|{pair.target}"
+        if key not in cache:
+            motion, fitness, converged = icp_refine(load_scan(pair.root, pair.sequence, pair.source),
+                                                    load_scan(pair.root, pair.sequence, pair.target), given)
+            cache[key] = {"transform": motion.tolist(), "fitness": fitness, "converged": converged}
+        entry = cache[key]
+        motion = np.array(entry["transform"])
+        change_m, change_deg = (float(v[0]) for v in rte_rre(motion[None], given[None]))
+        if (not entry["converged"] or entry["fitness"] < min_fitness or change_m > max_change_m
+                or change_deg > max_change_deg):
+            kept += 1
+            refined.append(pair)
+            continue
+        changes.append((change_m, change_deg))
+        refined.append(replace(pair, transform=motion @ np.linalg.inv(yaw_matrix(pair.source_yaw_deg))))
+    if write:
+        cache_path.parent.mkdir(parents=True, exist_ok=True)
+        cache_path.write_text(json.dumps(cache))
+        if changes:
+            moved = np.array(changes)
+            print(f"ICP-refined ground truth of {len(changes)} pairs: median change "
+                  f"{np.median(moved[:, 0]):.3f} m / {np.median(moved[:, 1]):.3f} deg, largest "
+                  f"{moved[:, 0].max():.3f} m / {moved[:, 1].max():.3f} deg; {kept} kept as given "
+                  f"(no convergence, too little overlap or too large a change)", flush=True)
+    return refined
 
 
 def load_scan(root: str, sequence: str, frame: int, yaw_deg: float = 0.0) -> np.ndarray:

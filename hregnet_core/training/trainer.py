@@ -27,7 +27,8 @@ from hregnet_core.checkpoint import load_weights, save_checkpoint
 from hregnet_core.errors import HRegNetError
 from hregnet_core.network import HRegNet
 from hregnet_core.registrar import resolve_device
-from hregnet_core.training.data import FeatureCache, PairSpec, collate, list_pairs, network_input
+from hregnet_core.training.data import (FeatureCache, PairSpec, collate, list_pairs, network_input,
+                                        refine_ground_truth)
 from hregnet_core.training.losses import (descriptor_matching_loss, probabilistic_chamfer_loss,
                                           transformation_loss)
 
@@ -62,6 +63,7 @@ class TrainConfig:
     device: str = "auto"
     cache_dir: str | None = None
     resume: bool = False
+    refine_gt_icp: bool = False
 
 
 class _Objective(nn.Module):
@@ -153,7 +155,10 @@ class Trainer:
     def _pairs(self, sequences, rotation_deg, seed) -> list[PairSpec]:
         pairs = list_pairs(self.cfg.roots, sequences, self.cfg.gap, self.cfg.gap_jitter,
                            rotation_deg, self.cfg.stride, seed, self.cfg.reverse_fraction)
-        return pairs[: self.cfg.max_pairs] if self.cfg.max_pairs else pairs
+        pairs = pairs[: self.cfg.max_pairs] if self.cfg.max_pairs else pairs
+        if self.cfg.refine_gt_icp:
+            pairs = refine_ground_truth(pairs, self.out / "gt_icp.json", write=self.rank == 0)
+        return pairs
 
     def _scan_input(self, root, seq, frame, yaw) -> torch.Tensor:
         return torch.from_numpy(network_input(root, seq, frame, yaw, self.cfg.num_points, self.cfg.voxel_size))
