@@ -1,0 +1,24 @@
+"""The recipe's comparison arm chains the paper's three stages from random weights."""
+from pathlib import Path
+
+from hregnet_core.training import recipe
+
+
+def _value(args, flag):
+    return args[args.index(flag) + 1] if flag in args else None
+
+
+def test_scratch_arm_trains_detector_then_descriptor_then_heads_without_the_authors_features(monkeypatch,
+                                                                                             tmp_path):
+    calls = []
+    monkeypatch.setattr(recipe, "hregnet", lambda *args: calls.append(list(args)))
+    best = recipe.train_scratch_features(tmp_path / "sim_train", tmp_path)
+    assert [_value(c, "--stage") for c in calls] == ["detector", "descriptor", None]  # None: registration
+    assert not any("--init-features" in c for c in calls)
+    outs = [Path(_value(c, "--out")) for c in calls]
+    assert _value(calls[0], "--init-weights") is None
+    assert [Path(_value(c, "--init-weights")) for c in calls[1:]] == [o / "best.safetensors" for o in outs[:2]]
+    assert best == outs[2] / "best.safetensors"
+    # the heads use the default recipe's first run, so the two arms differ only in their features
+    assert calls[2][calls[2].index("--epochs"):] == recipe.TRAIN_ARGS
+    assert all(_value(c, "--train-sequences") == recipe.TRAIN_SEQUENCES[0] for c in calls)
