@@ -176,3 +176,15 @@ def test_icp_keeps_the_given_pose_where_it_cannot_confirm_it(tiny_root, tmp_path
     from dataclasses import replace
     [kept] = refine_ground_truth([replace(pair, transform=far)], tmp_path / "gt_icp.json")
     np.testing.assert_array_equal(kept.transform, far)
+
+
+def test_a_feature_stage_limited_to_layer_3_trains_only_that_layer(tiny_root, tmp_path, official_feats):
+    trainer = Trainer(config(tiny_root, tmp_path / "layer3", official_feats, stage="descriptor", epochs=1,
+                             max_pairs=1, batch_size=1, val_sequences=[], feature_layers=[3]))
+    before = {k: v.clone() for k, v in trainer.model.state_dict().items()}
+    trainer.run(progress=False)
+    changed = {k.split(".")[1] for k, v in trainer.model.state_dict().items()
+               if v.is_floating_point() and not before[k].equal(v)}
+    assert changed == {"desc_extractor_3"}
+    with pytest.raises(Exception, match="feature layers"):
+        Trainer(config(tiny_root, tmp_path / "bad", official_feats, stage="descriptor", feature_layers=[4]))

@@ -3,6 +3,9 @@
 Stages:
 - ``detector``: probabilistic chamfer loss on each layer's keypoints (descriptors unused).
 - ``descriptor``: matching loss on each layer's descriptors, the detector frozen.
+
+``feature_layers`` limits a feature stage to some layers (their modules train, their losses
+count): ``[3]`` fine-tunes only the coarse layer's descriptor, for instance.
 - ``registration``: transformation loss over the three layers (alpha 1.8), the feature
   extractor frozen; its pyramids are cached on disk so each step costs only the heads.
 
@@ -64,21 +67,22 @@ class TrainConfig:
     cache_dir: str | None = None
     resume: bool = False
     refine_gt_icp: bool = False
+    feature_layers: list[int] = field(default_factory=lambda: [1, 2, 3])
 
 
 class _Objective(nn.Module):
     """The trainable computation of a stage, as one module so DDP can wrap it."""
 
-    def __init__(self, model: HRegNet, stage: str, alpha: float):
+    def __init__(self, model: HRegNet, stage: str, alpha: float, layers=(1, 2, 3)):
         super().__init__()
-        self.model, self.stage, self.alpha = model, stage, alpha
+        self.model, self.stage, self.alpha, self.layers = model, stage, alpha, tuple(layers)
 
     def forward(self, src, dst, rot_gt, trans_gt):
         if self.stage == "registration":
             return transformation_loss(self.model.match(src, dst), rot_gt, trans_gt, self.alpha)
         src, dst = self.model.feature_extraction(src), self.model.feature_extraction(dst)
         loss_fn = probabilistic_chamfer_loss if self.stage == "detector" else descriptor_matching_loss
-        return sum(loss_fn(src, dst, rot_gt, trans_gt, layer) for layer in (1, 2, 3)) / 3
+        return sum(loss_fn(src, dst, rot_gt, trans_gt, layer) for layer in self.layers) / len(self.layers)
 
 
 def _distributed() -> tuple[int, int]:
@@ -89,13 +93,13 @@ def _distributed() -> tuple[int, int]:
     return (torch.distributed.get_rank() if world > 1 else 0), world
 
 
-def _set_trainable(model: HRegNet, stage: str) -> None:
+def _set_trainable(model: HRegNet, stage: str, layers=(1, 2, 3)) -> None:
     model.requires_grad_(False)
     if stage == "registration":
         for part in (model.coarse_corres, model.fine_corres_2, model.fine_corres_1):
             part.requires_grad_(True)
         return
-    for layer in (1, 2, 3):
+    for layer in layers:
         if stage == "detector":
             getattr(model.feature_extraction, f"detector_{layer}").requires_grad_(True)
         else:
@@ -130,8 +134,10 @@ class Trainer:
         if config.init_features:
             load_weights(self.model, config.init_features, allow_features_only=True)
         self.model.to(self.device)
-        _set_trainable(self.model, config.stage)
-        self.objective = _Objective(self.model, config.stage, config.alpha)
+        if not config.feature_layers or set(config.feature_layers) - {1, 2, 3}:
+            raise HRegNetError(f"feature layers must be among 1, 2, 3 (got {config.feature_layers})")
+        _set_trainable(self.model, config.stage, config.feature_layers)
+        self.objective = _Objective(self.model, config.stage, config.alpha, config.feature_layers)
         self.step_module: nn.Module = self.objective
         if self.world > 1:
             self.step_module = nn.parallel.DistributedDataParallel(
