@@ -188,3 +188,15 @@ def test_a_feature_stage_limited_to_layer_3_trains_only_that_layer(tiny_root, tm
     assert changed == {"desc_extractor_3"}
     with pytest.raises(Exception, match="feature layers"):
         Trainer(config(tiny_root, tmp_path / "bad", official_feats, stage="descriptor", feature_layers=[4]))
+
+
+def test_a_registration_stage_limited_to_the_coarse_head_trains_only_it(tiny_root, tmp_path, official_feats):
+    trainer = Trainer(config(tiny_root, tmp_path / "coarse", official_feats, epochs=1, max_pairs=1,
+                             batch_size=1, val_sequences=[], heads=["coarse"]))
+    before = {k: v.clone() for k, v in trainer.model.state_dict().items()}
+    trainer.run(progress=False)
+    changed = {k.split(".")[0] for k, v in trainer.model.state_dict().items()
+               if v.is_floating_point() and not before[k].equal(v)}
+    assert changed == {"coarse_corres"}
+    with pytest.raises(Exception, match="heads must be"):
+        Trainer(config(tiny_root, tmp_path / "bad", official_feats, heads=["fine3"]))

@@ -37,6 +37,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "did for KITTI (for real data; simulated poses are exact)")
     parser.add_argument("--feature-layers", nargs="+", type=int, default=[1, 2, 3],
                         help="layers a detector or descriptor stage trains (default all three)")
+    parser.add_argument("--heads", nargs="+", default=["coarse", "fine2", "fine1"],
+                        choices=["coarse", "fine2", "fine1"],
+                        help="heads the registration stage trains (default all three)")
     parser.add_argument("--no-progress", action="store_true")
 
 
@@ -52,7 +55,8 @@ def run(args: argparse.Namespace) -> int:
         reverse_fraction=args.reverse_fraction, stride=args.stride,
         max_pairs=args.max_pairs, num_points=args.num_points, voxel_size=args.voxel_size,
         seed=args.seed, device=args.device, cache_dir=args.cache_dir, resume=args.resume,
-        refine_gt_icp=args.refine_gt_icp, feature_layers=args.feature_layers)
+        refine_gt_icp=args.refine_gt_icp, feature_layers=args.feature_layers,
+        heads=args.heads)
     trainer = Trainer(config)
     history = trainer.run(progress=not args.no_progress)
     if trainer.rank == 0 and history:

@@ -5,7 +5,8 @@ Stages:
 - ``descriptor``: matching loss on each layer's descriptors, the detector frozen.
 
 ``feature_layers`` limits a feature stage to some layers (their modules train, their losses
-count): ``[3]`` fine-tunes only the coarse layer's descriptor, for instance.
+count): ``[3]`` fine-tunes only the coarse layer's descriptor, for instance; ``heads`` limits
+the registration stage to some of its heads (``coarse``, ``fine2``, ``fine1``).
 - ``registration``: transformation loss over the three layers (alpha 1.8), the feature
   extractor frozen; its pyramids are cached on disk so each step costs only the heads.
 
@@ -36,6 +37,7 @@ from hregnet_core.training.losses import (descriptor_matching_loss, probabilisti
                                           transformation_loss)
 
 STAGES = ("detector", "descriptor", "registration")
+HEADS = {"coarse": "coarse_corres", "fine2": "fine_corres_2", "fine1": "fine_corres_1"}
 
 
 @dataclass
@@ -68,6 +70,7 @@ class TrainConfig:
     resume: bool = False
     refine_gt_icp: bool = False
     feature_layers: list[int] = field(default_factory=lambda: [1, 2, 3])
+    heads: list[str] = field(default_factory=lambda: list(HEADS))
 
 
 class _Objective(nn.Module):
@@ -93,11 +96,11 @@ def _distributed() -> tuple[int, int]:
     return (torch.distributed.get_rank() if world > 1 else 0), world
 
 
-def _set_trainable(model: HRegNet, stage: str, layers=(1, 2, 3)) -> None:
+def _set_trainable(model: HRegNet, stage: str, layers=(1, 2, 3), heads=tuple(HEADS)) -> None:
     model.requires_grad_(False)
     if stage == "registration":
-        for part in (model.coarse_corres, model.fine_corres_2, model.fine_corres_1):
-            part.requires_grad_(True)
+        for head in heads:
+            getattr(model, HEADS[head]).requires_grad_(True)
         return
     for layer in layers:
         if stage == "detector":
@@ -136,7 +139,9 @@ class Trainer:
         self.model.to(self.device)
         if not config.feature_layers or set(config.feature_layers) - {1, 2, 3}:
             raise HRegNetError(f"feature layers must be among 1, 2, 3 (got {config.feature_layers})")
-        _set_trainable(self.model, config.stage, config.feature_layers)
+        if not config.heads or set(config.heads) - set(HEADS):
+            raise HRegNetError(f"heads must be among {', '.join(HEADS)} (got {config.heads})")
+        _set_trainable(self.model, config.stage, config.feature_layers, config.heads)
         self.objective = _Objective(self.model, config.stage, config.alpha, config.feature_layers)
         self.step_module: nn.Module = self.objective
         if self.world > 1:
