@@ -8,8 +8,11 @@ hregnet_core.training.recipe``) rebuilds them from nothing.
    as the odometry node registers) and +-30 deg source yaw augmentation: 9 epochs on the
    first eight drives, then 5 epochs at half the learning rate on all sixteen, starting
    from the first run's best checkpoint.
-3. Evaluate the paper's pair protocol on the held-out drives, then install the second
-   run's best checkpoint as ``hregnet_core/weights/hregnet_sim.safetensors``.
+3. Fine-tune the coarse layer's descriptor on the simulated drives (the paper's matching
+   loss; layers 1-2 and the detectors keep the authors' weights), then retrain the coarse
+   head on it (the fine heads stay as trained).
+4. Evaluate the paper's pair protocol on the held-out drives, then install the last run's
+   best checkpoint as ``hregnet_core/weights/hregnet_sim.safetensors``.
 
 The authors' feature weights come from ``$HREGNET_SHARED/weights/official/kitti_feats.pth``
 (MIT); real KITTI trajectories for two drives from ``$HREGNET_SHARED/data/kitti_poses``.
@@ -45,6 +48,12 @@ PAIRS = ["--batch-size", "4", "--gap", "10", "--gap-jitter", "2", "--rotation-au
 PAIR_ARGS = [*PAIRS, "--stride", "2"]
 TRAIN_ARGS = ["--epochs", "9", *PAIR_ARGS, "--lr", "1e-3", "--lr-halve-every", "3", "--seed", "0"]
 FINETUNE_ARGS = ["--epochs", "5", *PAIR_ARGS, "--lr", "5e-4", "--lr-halve-every", "2", "--seed", "1"]
+# Then the coarse layer's descriptor (only it: layers 1-2 keep the authors' weights) with the
+# paper's matching loss, and the coarse head on it (the fine heads stay as trained).
+DESCRIPTOR3_ARGS = ["--stage", "descriptor", "--feature-layers", "3", "--epochs", "2", *PAIRS,
+                    "--stride", "10", "--lr", "2e-4", "--lr-halve-every", "1", "--seed", "4"]
+COARSE_ARGS = ["--heads", "coarse", "--epochs", "1", *PAIRS, "--stride", "4", "--lr", "5e-4",
+               "--lr-halve-every", "1", "--seed", "5"]
 # The comparison arm (--scratch-features): the paper's feature stages from random weights on
 # the same eight drives (every fifth source frame, 2 epochs each, about 35 min here), then
 # the first run's heads recipe on those features.
@@ -109,7 +118,14 @@ def main(argv: list[str] | None = None) -> int:
     hregnet("train", str(train_root), "--out", str(finetune), "--train-sequences", *FINETUNE_SEQUENCES,
             "--val-sequences", *VAL_SEQUENCES, "--init-weights", str(run / "best.safetensors"),
             "--cache-dir", str(run / "feature_cache"), *FINETUNE_ARGS)
-    best = finetune / "best.safetensors"
+    descriptor3, coarse = args.work / "run_descriptor3", args.work / "run_coarse"
+    hregnet("train", str(train_root), "--out", str(descriptor3), "--train-sequences", *FINETUNE_SEQUENCES,
+            "--val-sequences", *VAL_SEQUENCES, "--init-weights", str(finetune / "best.safetensors"),
+            *DESCRIPTOR3_ARGS)
+    hregnet("train", str(train_root), "--out", str(coarse), "--train-sequences", *FINETUNE_SEQUENCES,
+            "--val-sequences", *VAL_SEQUENCES, "--init-weights", str(descriptor3 / "best.safetensors"),
+            *COARSE_ARGS)
+    best = coarse / "best.safetensors"
     hregnet("benchmark", str(test_root), "--sequences", *[d[0] for d in HELD_OUT_DRIVES],
             "--weights", str(best), "--plot", str(args.work / "recall.png"))
     if not args.no_install:
