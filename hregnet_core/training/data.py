@@ -76,8 +76,8 @@ def refine_ground_truth(pairs: list[PairSpec], cache_path: Path, write: bool = T
     ICP starts from the given relative pose of the two unturned scans; its result replaces
     the ground truth unless ICP did not converge, found too little overlap (fitness below
     ``min_fitness``) or moved the pose by more than ``max_change_m`` / ``max_change_deg``
-    (then the given pose stays). Results are kept in ``cache_path`` (JSON) so a resumed or repeated run reuses
-    them; a summary is printed.
+    (then the given pose stays). Results are kept in ``cache_path`` (JSON), so a resumed or
+    repeated run reuses them; a summary is printed.
     """
     from tqdm import tqdm
 

@@ -40,8 +40,8 @@ def icp_refine(source: np.ndarray, target: np.ndarray, initial: np.ndarray,
     Both clouds are thinned on a ``voxel_size_m`` grid; pairs further apart than
     ``max_distance_m`` (halved after the first half of the iterations) are ignored.
     Returns the refined transform, its fitness (the share of source points with a target
-    point within the final distance) and whether it converged (the last update below 0.1 mm
-    and 0.01 mrad).
+    point within the final distance) and whether it converged (the last update below
+    0.01 mm and 0.01 mrad).
     """
     from scipy.spatial import cKDTree
 
