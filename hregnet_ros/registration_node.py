@@ -240,19 +240,19 @@ def main(args=None) -> int:
     keep_freed_memory()  # before any cloud arrives: one allocator policy for the whole process
     use_large_cloud_transport()
     rclpy.init(args=args)
-    try:
+    node = None
+    try:  # one handler from construction on: a Ctrl-C just after "ready:" is a clean stop too
         node = RegistrationNode()
+        rclpy.spin(node)
     except StartupError as exc:
         print(f"{NODE_NAME}: error: {exc}", file=sys.stderr, flush=True)
-        rclpy.try_shutdown()
         return 2
-    try:
-        rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
-        node.stop()
-        node.destroy_node()
+        if node is not None:
+            node.stop()
+            node.destroy_node()
         rclpy.try_shutdown()
     return 0
 
