@@ -24,18 +24,23 @@ def test_scratch_arm_trains_detector_then_descriptor_then_heads_without_the_auth
     assert all(_value(c, "--train-sequences") == recipe.TRAIN_SEQUENCES[0] for c in calls)
 
 
-def test_default_recipe_chains_its_runs_and_evaluates_the_last(monkeypatch, tmp_path):
+def test_default_recipe_chains_its_runs_and_installs_the_second(monkeypatch, tmp_path):
     calls = []
     monkeypatch.setattr(recipe, "hregnet", lambda *args: calls.append(list(args)))
     monkeypatch.setattr(recipe, "simulate", lambda root, drives: None)
-    assert recipe.main(["--work", str(tmp_path), "--no-install"]) == 0
+    installed = tmp_path / "installed.safetensors"
+    monkeypatch.setattr(recipe, "DEFAULT_WEIGHTS", installed)
+    monkeypatch.setattr(recipe.shutil, "copyfile", lambda src, dst: calls.append(["copy", src, dst]))
+    assert recipe.main(["--work", str(tmp_path), "--coarse-descriptor"]) == 0
     trains = [c for c in calls if c[0] == "train"]
-    outs = [Path(_value(c, "--out")).name for c in trains]
-    assert outs == ["run", "run_finetune", "run_descriptor3", "run_coarse"]
+    assert [Path(_value(c, "--out")).name for c in trains] == ["run", "run_finetune", "run_descriptor3",
+                                                               "run_coarse"]
     assert _value(trains[0], "--init-features").endswith("kitti_feats.pth")
     for earlier, later in zip(trains, trains[1:]):
         assert Path(_value(later, "--init-weights")) == Path(_value(earlier, "--out")) / "best.safetensors"
     assert _value(trains[2], "--stage") == "descriptor" and _value(trains[2], "--feature-layers") == "3"
     assert _value(trains[3], "--heads") == "coarse"
-    [bench] = [c for c in calls if c[0] == "benchmark"]
-    assert Path(_value(bench, "--weights")) == tmp_path / "run_coarse" / "best.safetensors"
+    benched = [Path(_value(c, "--weights")).parent.name for c in calls if c[0] == "benchmark"]
+    assert benched == ["run_finetune", "run_coarse"]
+    [copy] = [c for c in calls if c[0] == "copy"]
+    assert Path(copy[1]) == tmp_path / "run_finetune" / "best.safetensors" and copy[2] == installed

@@ -8,11 +8,13 @@ hregnet_core.training.recipe``) rebuilds them from nothing.
    as the odometry node registers) and +-30 deg source yaw augmentation: 9 epochs on the
    first eight drives, then 5 epochs at half the learning rate on all sixteen, starting
    from the first run's best checkpoint.
-3. Fine-tune the coarse layer's descriptor on the simulated drives (the paper's matching
-   loss; layers 1-2 and the detectors keep the authors' weights), then retrain the coarse
-   head on it (the fine heads stay as trained).
-4. Evaluate the paper's pair protocol on the held-out drives, then install the last run's
-   best checkpoint as ``hregnet_core/weights/hregnet_sim.safetensors``.
+3. Evaluate the paper's pair protocol on the held-out drives, then install the second
+   run's best checkpoint as ``hregnet_core/weights/hregnet_sim.safetensors``.
+
+Two comparison arms, measured in MODEL_CARD.md and not installed: ``--scratch-features``
+(the feature extractor trained from random weights instead of the authors') and
+``--coarse-descriptor`` (the layer-3 descriptor fine-tuned on the simulator, then the coarse
+head retrained on it).
 
 The authors' feature weights come from ``$HREGNET_SHARED/weights/official/kitti_feats.pth``
 (MIT); real KITTI trajectories for two drives from ``$HREGNET_SHARED/data/kitti_poses``.
@@ -48,8 +50,9 @@ PAIRS = ["--batch-size", "4", "--gap", "10", "--gap-jitter", "2", "--rotation-au
 PAIR_ARGS = [*PAIRS, "--stride", "2"]
 TRAIN_ARGS = ["--epochs", "9", *PAIR_ARGS, "--lr", "1e-3", "--lr-halve-every", "3", "--seed", "0"]
 FINETUNE_ARGS = ["--epochs", "5", *PAIR_ARGS, "--lr", "5e-4", "--lr-halve-every", "2", "--seed", "1"]
-# Then the coarse layer's descriptor (only it: layers 1-2 keep the authors' weights) with the
-# paper's matching loss, and the coarse head on it (the fine heads stay as trained).
+# The comparison arm (--coarse-descriptor): from the default, the coarse layer's descriptor
+# (only it: layers 1-2 keep the authors' weights) with the paper's matching loss, then the
+# coarse head on it (the fine heads stay as trained).
 DESCRIPTOR3_ARGS = ["--stage", "descriptor", "--feature-layers", "3", "--epochs", "2", *PAIRS,
                     "--stride", "10", "--lr", "2e-4", "--lr-halve-every", "1", "--seed", "4"]
 COARSE_ARGS = ["--heads", "coarse", "--epochs", "1", *PAIRS, "--stride", "4", "--lr", "5e-4",
@@ -95,6 +98,17 @@ def train_scratch_features(train_root: Path, work: Path) -> Path:
     return heads / "best.safetensors"
 
 
+def train_coarse_descriptor(train_root: Path, work: Path, start: Path) -> Path:
+    """The layer-3 descriptor fine-tuned from ``start``, then the coarse head retrained on it."""
+    split = ["--train-sequences", *FINETUNE_SEQUENCES, "--val-sequences", *VAL_SEQUENCES]
+    descriptor3, coarse = work / "run_descriptor3", work / "run_coarse"
+    hregnet("train", str(train_root), "--out", str(descriptor3), *split, "--init-weights", str(start),
+            *DESCRIPTOR3_ARGS)
+    hregnet("train", str(train_root), "--out", str(coarse), *split,
+            "--init-weights", str(descriptor3 / "best.safetensors"), *COARSE_ARGS)
+    return coarse / "best.safetensors"
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--work", type=Path, default=Path("runs/recipe"), help="data and run folder")
@@ -102,6 +116,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--scratch-features", action="store_true",
                         help="train the comparison arm instead: features from random weights, not the "
                              "authors'; evaluates it on the held-out drives and installs nothing")
+    parser.add_argument("--coarse-descriptor", action="store_true",
+                        help="also train the comparison arm with the layer-3 descriptor fine-tuned and "
+                             "the coarse head retrained on it; evaluates it, installs the default")
     args = parser.parse_args(argv)
     train_root, test_root, run = args.work / "sim_train", args.work / "sim_test", args.work / "run"
     simulate(train_root, TRAIN_DRIVES)
@@ -118,16 +135,13 @@ def main(argv: list[str] | None = None) -> int:
     hregnet("train", str(train_root), "--out", str(finetune), "--train-sequences", *FINETUNE_SEQUENCES,
             "--val-sequences", *VAL_SEQUENCES, "--init-weights", str(run / "best.safetensors"),
             "--cache-dir", str(run / "feature_cache"), *FINETUNE_ARGS)
-    descriptor3, coarse = args.work / "run_descriptor3", args.work / "run_coarse"
-    hregnet("train", str(train_root), "--out", str(descriptor3), "--train-sequences", *FINETUNE_SEQUENCES,
-            "--val-sequences", *VAL_SEQUENCES, "--init-weights", str(finetune / "best.safetensors"),
-            *DESCRIPTOR3_ARGS)
-    hregnet("train", str(train_root), "--out", str(coarse), "--train-sequences", *FINETUNE_SEQUENCES,
-            "--val-sequences", *VAL_SEQUENCES, "--init-weights", str(descriptor3 / "best.safetensors"),
-            *COARSE_ARGS)
-    best = coarse / "best.safetensors"
+    best = finetune / "best.safetensors"
     hregnet("benchmark", str(test_root), "--sequences", *[d[0] for d in HELD_OUT_DRIVES],
             "--weights", str(best), "--plot", str(args.work / "recall.png"))
+    if args.coarse_descriptor:
+        arm = train_coarse_descriptor(train_root, args.work, best)
+        hregnet("benchmark", str(test_root), "--sequences", *[d[0] for d in HELD_OUT_DRIVES],
+                "--weights", str(arm), "--plot", str(args.work / "recall_coarse_descriptor.png"))
     if not args.no_install:
         DEFAULT_WEIGHTS.parent.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(best, DEFAULT_WEIGHTS)
