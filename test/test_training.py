@@ -28,6 +28,14 @@ def config(tiny_root, out, official_feats, **kw):
     return TrainConfig(**base)
 
 
+def changed_by_a_run(trainer, part_of) -> set[str]:
+    """Run ``trainer``; the names ``part_of(key)`` of the floating-point tensors it changed."""
+    before = {k: v.clone() for k, v in trainer.model.state_dict().items()}
+    trainer.run(progress=False)
+    return {part_of(k) for k, v in trainer.model.state_dict().items()
+            if v.is_floating_point() and not before[k].equal(v)}
+
+
 def test_tiny_registration_run_lowers_loss_and_writes_loadable_checkpoint(tiny_root, tmp_path, official_feats):
     history = Trainer(config(tiny_root, tmp_path / "run", official_feats)).run(progress=False)
     assert history[-1]["train_loss"] < history[0]["train_loss"]
@@ -52,11 +60,7 @@ def test_resume_continues_from_the_last_epoch(tiny_root, tmp_path, official_feat
 def test_feature_stages_take_a_step(tiny_root, tmp_path, official_feats, stage):
     trainer = Trainer(config(tiny_root, tmp_path / stage, official_feats, stage=stage, epochs=1,
                              max_pairs=1, batch_size=1, val_sequences=[]))
-    before = {k: v.clone() for k, v in trainer.model.state_dict().items()}
-    trainer.run(progress=False)
-    after = trainer.model.state_dict()
-    changed = {k.split(".")[1].rsplit("_", 1)[0] for k in before
-               if before[k].is_floating_point() and not before[k].equal(after[k])}
+    changed = changed_by_a_run(trainer, lambda k: k.split(".")[1].rsplit("_", 1)[0])
     assert changed == {"detector" if stage == "detector" else "desc_extractor"}
 
 
@@ -168,12 +172,13 @@ def test_icp_refined_ground_truth_undoes_pose_noise(tiny_root, tmp_path, officia
 
 
 def test_icp_keeps_the_given_pose_where_it_cannot_confirm_it(tiny_root, tmp_path):
+    from dataclasses import replace
+
     from hregnet_core.training.data import list_pairs, refine_ground_truth
 
     pair = list_pairs([str(tiny_root)], ["00"], gap=4)[0]
     far = pair.transform.copy()
     far[:3, 3] += [25.0, 0.0, 0.0]  # no overlap left for ICP to lock on to
-    from dataclasses import replace
     [kept] = refine_ground_truth([replace(pair, transform=far)], tmp_path / "gt_icp.json")
     np.testing.assert_array_equal(kept.transform, far)
 
@@ -181,11 +186,7 @@ def test_icp_keeps_the_given_pose_where_it_cannot_confirm_it(tiny_root, tmp_path
 def test_a_feature_stage_limited_to_layer_3_trains_only_that_layer(tiny_root, tmp_path, official_feats):
     trainer = Trainer(config(tiny_root, tmp_path / "layer3", official_feats, stage="descriptor", epochs=1,
                              max_pairs=1, batch_size=1, val_sequences=[], feature_layers=[3]))
-    before = {k: v.clone() for k, v in trainer.model.state_dict().items()}
-    trainer.run(progress=False)
-    changed = {k.split(".")[1] for k, v in trainer.model.state_dict().items()
-               if v.is_floating_point() and not before[k].equal(v)}
-    assert changed == {"desc_extractor_3"}
+    assert changed_by_a_run(trainer, lambda k: k.split(".")[1]) == {"desc_extractor_3"}
     with pytest.raises(Exception, match="feature layers"):
         Trainer(config(tiny_root, tmp_path / "bad", official_feats, stage="descriptor", feature_layers=[4]))
 
@@ -193,10 +194,6 @@ def test_a_feature_stage_limited_to_layer_3_trains_only_that_layer(tiny_root, tm
 def test_a_registration_stage_limited_to_the_coarse_head_trains_only_it(tiny_root, tmp_path, official_feats):
     trainer = Trainer(config(tiny_root, tmp_path / "coarse", official_feats, epochs=1, max_pairs=1,
                              batch_size=1, val_sequences=[], heads=["coarse"]))
-    before = {k: v.clone() for k, v in trainer.model.state_dict().items()}
-    trainer.run(progress=False)
-    changed = {k.split(".")[0] for k, v in trainer.model.state_dict().items()
-               if v.is_floating_point() and not before[k].equal(v)}
-    assert changed == {"coarse_corres"}
+    assert changed_by_a_run(trainer, lambda k: k.split(".")[0]) == {"coarse_corres"}
     with pytest.raises(Exception, match="heads must be"):
         Trainer(config(tiny_root, tmp_path / "bad", official_feats, heads=["fine3"]))
