@@ -85,6 +85,12 @@ def hregnet(*args: str) -> None:
     subprocess.run([sys.executable, "-m", "hregnet_core.cli", *args], check=True)
 
 
+def evaluate(test_root: Path, weights: Path, plot: Path) -> None:
+    """The paper's pair protocol on the held-out drives, with a recall plot."""
+    hregnet("benchmark", str(test_root), "--sequences", *[d[0] for d in HELD_OUT_DRIVES],
+            "--weights", str(weights), "--plot", str(plot))
+
+
 def train_scratch_features(train_root: Path, work: Path) -> Path:
     """Detector, then descriptor (detector frozen), then heads, all from random weights."""
     split = ["--train-sequences", *TRAIN_SEQUENCES, "--val-sequences", *VAL_SEQUENCES]
@@ -125,8 +131,7 @@ def main(argv: list[str] | None = None) -> int:
     simulate(test_root, HELD_OUT_DRIVES)
     if args.scratch_features:
         best = train_scratch_features(train_root, args.work)
-        hregnet("benchmark", str(test_root), "--sequences", *[d[0] for d in HELD_OUT_DRIVES],
-                "--weights", str(best), "--plot", str(args.work / "recall_scratch.png"))
+        evaluate(test_root, best, args.work / "recall_scratch.png")
         return 0
     hregnet("train", str(train_root), "--out", str(run), "--train-sequences", *TRAIN_SEQUENCES,
             "--val-sequences", *VAL_SEQUENCES, "--init-features",
@@ -136,12 +141,10 @@ def main(argv: list[str] | None = None) -> int:
             "--val-sequences", *VAL_SEQUENCES, "--init-weights", str(run / "best.safetensors"),
             "--cache-dir", str(run / "feature_cache"), *FINETUNE_ARGS)
     best = finetune / "best.safetensors"
-    hregnet("benchmark", str(test_root), "--sequences", *[d[0] for d in HELD_OUT_DRIVES],
-            "--weights", str(best), "--plot", str(args.work / "recall.png"))
+    evaluate(test_root, best, args.work / "recall.png")
     if args.coarse_descriptor:
         arm = train_coarse_descriptor(train_root, args.work, best)
-        hregnet("benchmark", str(test_root), "--sequences", *[d[0] for d in HELD_OUT_DRIVES],
-                "--weights", str(arm), "--plot", str(args.work / "recall_coarse_descriptor.png"))
+        evaluate(test_root, arm, args.work / "recall_coarse_descriptor.png")
     if not args.no_install:
         DEFAULT_WEIGHTS.parent.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(best, DEFAULT_WEIGHTS)
