@@ -1,15 +1,26 @@
-"""Shared fixtures: the read-only ../shared folder and a loopback-only ROS 2 environment."""
+"""Shared fixtures: the read-only ../shared folder, the project's own parts (shipped weights,
+numba, simulator) and a loopback-only ROS 2 environment.
+
+The project's own parts are dependencies, not options: a test that needs one fails when it
+is missing. ``HREGNET_ALLOW_MISSING=weights,numba,simulator`` (any subset) turns that
+failure into a skip, for an installation that leaves them out on purpose (apt-ROS CI). The
+shared folder is external: without it the tests that need it skip, saying so.
+"""
 from __future__ import annotations
 
+import importlib
 import os
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from hregnet_ros.dds import use_large_cloud_transport
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("HREGNET_SHARED", REPO.parent / "shared")).resolve()
+SHIPPED_WEIGHTS = REPO / "hregnet_core" / "weights" / "hregnet_sim.safetensors"
+ALLOW_MISSING = "HREGNET_ALLOW_MISSING"
 
 # DDS discovery must stay on loopback; each test session gets its own domain.
 os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
@@ -22,8 +33,55 @@ use_large_cloud_transport()
 @pytest.fixture(scope="session")
 def shared_dir() -> Path:
     if not SHARED.is_dir():
-        pytest.skip(f"shared folder not found at {SHARED} (set HREGNET_SHARED)")
+        pytest.skip(f"the shared folder (external test data) is not at {SHARED}; "
+                    "set HREGNET_SHARED to it")
     return SHARED
+
+
+def require_part(part: str, present: bool, what: str) -> None:
+    """Fail when ``what``, a part of the project, is missing, unless HREGNET_ALLOW_MISSING
+    names ``part``: then skip, saying so."""
+    if present:
+        return
+    allowed = {name.strip() for name in os.environ.get(ALLOW_MISSING, "").split(",")}
+    if part in allowed:
+        pytest.skip(f"{what} is missing ({ALLOW_MISSING} allows '{part}')")
+    pytest.fail(f"{what} is missing; it is part of the project (set {ALLOW_MISSING}={part} "
+                "to skip the tests that need it instead)", pytrace=False)
+
+
+def _importable(module: str) -> bool:
+    """Whether ``module`` imports; a missing dependency *inside* it still raises."""
+    try:
+        importlib.import_module(module)
+    except ModuleNotFoundError as exc:
+        if exc.name != module:
+            raise
+        return False
+    return True
+
+
+@pytest.fixture(scope="session")
+def shipped_weights() -> Path:
+    """The default weights that ship in the package (hregnet_core/weights)."""
+    require_part("weights", SHIPPED_WEIGHTS.is_file(), f"the shipped weights {SHIPPED_WEIGHTS}")
+    return SHIPPED_WEIGHTS
+
+
+@pytest.fixture(scope="session")
+def numba_installed() -> None:
+    """The compiled CPU kernels (FPS, voxel grid, crop); without numba they fall back to
+    their numpy/torch twins silently, so a test comparing the two would compare a twin
+    with itself."""
+    require_part("numba", _importable("numba"), "numba (the compiled CPU kernels)")
+
+
+@pytest.fixture(scope="session")
+def simulator():
+    """The project's LiDAR simulator module, ``hregnet_core.simulator``."""
+    require_part("simulator", _importable("hregnet_core.simulator"),
+                 "the simulator (hregnet_core.simulator)")
+    return importlib.import_module("hregnet_core.simulator")
 
 
 @pytest.fixture(scope="session")
@@ -35,6 +93,33 @@ def fixture_checkpoint(shared_dir) -> Path:
 @pytest.fixture(scope="session")
 def official_feats(shared_dir) -> Path:
     return shared_dir / "weights" / "official" / "kitti_feats.pth"
+
+
+def yaw_motion(yaw_deg: float, translation_m) -> np.ndarray:
+    """The rigid motion ``[4, 4]``: a rotation of ``yaw_deg`` about z, then ``translation_m``."""
+    c, s = np.cos(np.radians(yaw_deg)), np.sin(np.radians(yaw_deg))
+    motion = np.eye(4)
+    motion[:2, :2] = [[c, -s], [s, c]]
+    motion[:3, 3] = translation_m
+    return motion
+
+
+# The issue's large motion for the real pair, whose own motion (0.5 m, 0.7 deg) is too small
+# for "not registering at all" to fail an accuracy check.
+REAL_PAIR_MOTION = yaw_motion(30.0, [8.0, 0.0, 0.0])
+
+
+@pytest.fixture(scope="session")
+def real_pair_moved(shared_dir):
+    """The shared real scan pair with its target moved by REAL_PAIR_MOTION: ``(source [N, 4],
+    target [M, 3], T [4, 4])`` where ``x_target = T x_source``."""
+    from hregnet_core.pointio import read_points
+
+    folder = shared_dir / "data" / "real_scans" / "ply_pair"
+    source, target = read_points(folder / "source.ply"), read_points(folder / "target.ply")
+    motion = REAL_PAIR_MOTION
+    moved = (target[:, :3] @ motion[:3, :3].T + motion[:3, 3]).astype(np.float32)
+    return source, moved, motion @ np.loadtxt(folder / "T_target_source.txt")
 
 
 @pytest.fixture()

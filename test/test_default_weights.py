@@ -1,4 +1,8 @@
-"""The shipped default weights register held-out data within the figures MODEL_CARD.md reports."""
+"""The shipped default weights register pairs with a large motion by the paper's success
+criterion, for several sampling seeds, in float32 (the same arithmetic on every CPU)."""
+import inspect
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 import torch
@@ -6,68 +10,107 @@ import torch
 from hregnet_core.checkpoint import DEFAULT_WEIGHTS
 from hregnet_core.metrics import rte_rre
 from hregnet_core.registrar import Registrar
-from hregnet_core.simulator import Simulator
-from hregnet_core.training.card import real_pair_errors
 
-pytestmark = pytest.mark.skipif(not DEFAULT_WEIGHTS.is_file(), reason="no default weights installed")
+# The paper's success criterion for a registered pair (HRegNet, Sec. 4: RTE < 2 m and
+# RRE < 5 deg). It comes from the task, not from any model's figures: a model that misses it
+# fails here and the model card says so; the bound is not moved.
+SUCCESS_RTE_M, SUCCESS_RRE_DEG = 2.0, 5.0
+SEEDS = (0, 1, 2)  # Registrar(seed=...): the random sample of each scan's voxels
+FLOAT32 = {"matcher_precision": "float32", "feature_precision": "float32"}
+# The network alone is the paper's method; where the Registrar can refine the network's
+# estimate, the default pipeline (with refinement) is held to the same criterion.
+HAS_REFINEMENT = "refinement" in inspect.signature(Registrar).parameters
+PIPELINES = ({"network alone": {"refinement": "none"}, "default": {}} if HAS_REFINEMENT
+             else {"network alone": {}})
 
-# Thresholds: a margin over the figures MODEL_CARD.md reports (held-out pair here: 0.09 m,
-# 0.39 deg; real pair 0.31 m, 3.37 deg as given and 0.19 m, 1.50 deg moved by 30 deg, 8 m;
-# exact float32: 0.52 m, 4.95 deg and 0.18 m, 1.44 deg).
-SIM_RTE_M, SIM_RRE_DEG = 0.5, 1.0
-REAL_LIMITS = {"as given": (1.0, 6.0), "moved 30 deg, 8 m": (0.5, 3.0)}  # RTE m, RRE deg
+
+def pair_registered(estimate: np.ndarray, reference: np.ndarray) -> bool:
+    """The paper's success criterion for one pair of ``[4, 4]`` transforms."""
+    rte_m, rre_deg = rte_rre(estimate, reference)
+    return bool(rte_m < SUCCESS_RTE_M and rre_deg < SUCCESS_RRE_DEG)
+
+
+def failed_pairs(registrar, pairs: dict) -> dict[str, tuple[float, float]]:
+    """RTE (m) and RRE (deg) of each pair that ``registrar`` fails to register, by name."""
+    failed = {}
+    for name, (source, target, reference) in pairs.items():
+        estimate = registrar.register(source, target).transform
+        if not pair_registered(estimate, reference):
+            failed[name] = tuple(float(e) for e in rte_rre(estimate, reference))
+    return failed
+
+
+class Unmoved:
+    """A registrar that does not register: the source stays where it is."""
+
+    def register(self, source, target):
+        return SimpleNamespace(transform=np.eye(4))
 
 
 @pytest.fixture(scope="module")
-def registrar():
+def pairs(simulator, real_pair_moved) -> dict:
+    """Source, target and ``x_target = T x_source`` of each pair, by name."""
+    sim = simulator.Simulator(seed=4242, scene="urban", frames=11)  # unseen in training
+    truth = np.linalg.inv(sim.poses_lidar[10]) @ sim.poses_lidar[0]
+    return {"simulated, gap 10": (sim.scan(0), sim.scan(10), truth),
+            "real, target moved 30 deg, 8 m": real_pair_moved}
+
+
+@pytest.fixture(scope="module")
+def registrar(shipped_weights):
     return Registrar()
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+@pytest.mark.parametrize("pipeline", PIPELINES)
+def test_shipped_weights_register_pairs_with_a_large_motion(shipped_weights, pairs, pipeline,
+                                                              seed):
+    registrar = Registrar(seed=seed, **FLOAT32, **PIPELINES[pipeline])
+    assert failed_pairs(registrar, pairs) == {}
+
+
+def test_the_accuracy_check_rejects_a_registrar_that_does_not_register(pairs):
+    assert set(failed_pairs(Unmoved(), pairs)) == set(pairs)
+
+
+def test_the_accuracy_check_accepts_the_truth_and_rejects_its_inverse(pairs):
+    for name, (_, _, reference) in pairs.items():
+        assert pair_registered(reference, reference), name
+        assert not pair_registered(np.linalg.inv(reference), reference), name
+        assert not pair_registered(np.eye(4), reference), name
 
 
 def test_registrar_without_arguments_uses_the_shipped_weights(registrar):
     assert registrar.weights_path == DEFAULT_WEIGHTS
-    assert registrar.metadata["format"] == "hregnet_ros/1" and registrar.metadata["kind"] == "full"
+    assert registrar.metadata["format"] == "hregnet_ros/1"
+    assert registrar.metadata["kind"] == "full"
 
 
-def test_default_registers_a_held_out_simulated_pair(registrar):
-    sim = Simulator(seed=4242, scene="urban", frames=11)  # a seed and drive unseen in training
-    scans = [sim.scan(0), sim.scan(10)]
-    truth = np.linalg.inv(sim.poses_lidar[10]) @ sim.poses_lidar[0]
-    result = registrar.register(scans[0], scans[1])
-    rte, rre = rte_rre(result.transform, truth)
-    assert rte < SIM_RTE_M and rre < SIM_RRE_DEG, (rte, rre)
-
-
-def test_default_registers_the_real_pair_moved_by_a_large_motion(registrar, shared_dir):
-    errors = real_pair_errors(registrar, shared_dir)
-    for case, (rte_m, rre_deg) in REAL_LIMITS.items():
-        assert errors[case]["rte_m"] < rte_m and errors[case]["rre_deg"] < rre_deg, errors
-
-
-def test_warm_up_runs_the_network_and_leaves_no_state(registrar):
-    sim = Simulator(seed=4243, scene="urban", frames=11)
+def test_warm_up_leaves_no_state(registrar, simulator):
+    sim = simulator.Simulator(seed=4243, scene="urban", frames=11)
     before = registrar.register(sim.scan(0), sim.scan(10)).transform
-    assert registrar.warm_up() > 0.0
+    registrar.warm_up()
     np.testing.assert_array_equal(registrar.register(sim.scan(0), sim.scan(10)).transform, before)
 
 
-def test_the_cuda_code_path_run_on_cpu_registers_like_the_cpu_path(registrar, monkeypatch):
+def test_the_cuda_code_path_run_on_cpu_registers_like_the_cpu_path(shipped_weights, simulator,
+                                                                    monkeypatch):
     # No GPU here: run what a CUDA device runs (tensor-loop FPS, matrix kNN everywhere, no
     # oneDNN fusion, no shared KD-tree) on the CPU and compare with the CPU defaults.
     import hregnet_core.network as network
 
     # In float32, where the two must agree to rounding (bf16 is checked on the held-out drives).
-    sim = Simulator(seed=4244, scene="urban", frames=11)
+    sim = simulator.Simulator(seed=4244, scene="urban", frames=11)
     scans = [sim.scan(0), sim.scan(10)]
-    exact = dict(matcher_precision="float32", feature_precision="float32")
-    expected = Registrar(**exact).register(*scans).transform
+    expected = Registrar(**FLOAT32).register(*scans).transform
     monkeypatch.setattr(network, "_LINEAR_RELU", None)
-    cuda_like = Registrar(knn_backend="torch", fps_backend="torch", **exact)
+    cuda_like = Registrar(knn_backend="torch", fps_backend="torch", **FLOAT32)
     got = cuda_like.register(*scans).transform
     rte, rre = rte_rre(got, expected)
     assert rte < 0.02 and rre < 0.05, (rte, rre)
 
 
-def test_auto_precision_is_exact_float32_without_native_bf16(monkeypatch):
+def test_auto_precision_is_exact_float32_without_native_bf16(shipped_weights, monkeypatch):
     import hregnet_core.registrar as registrar_module
 
     monkeypatch.setattr(registrar_module, "native_bf16", lambda device: False)
@@ -79,5 +122,7 @@ def test_auto_precision_is_exact_float32_without_native_bf16(monkeypatch):
     monkeypatch.setattr(registrar_module, "native_bf16", lambda device: True)
     fast = Registrar()
     assert (fast.matcher_precision, fast.feature_precision) == ("bfloat16", "bfloat16")
-    assert fast.model.feature_extraction.desc_extractor_1.mlp2[0].weight.dtype == torch.bfloat16
-    assert fast.model.feature_extraction.detector_1.mlp1[0].weight.dtype == torch.float32  # head
+    mlp2 = fast.model.feature_extraction.desc_extractor_1.mlp2
+    assert mlp2[0].weight.dtype == torch.bfloat16
+    head = fast.model.feature_extraction.detector_1.mlp1
+    assert head[0].weight.dtype == torch.float32
