@@ -46,6 +46,9 @@ registration_node:
     fallback_covariance_scale: 100.0
     # Subscription QoS: sensor_data (best effort, drivers) | reliable (bag playback)
     qos: "sensor_data"
+    # A cloud stamped more than this before the last scan restarts the odometry (a looping
+    # bag), s; one stamped less before it (out of order) is dropped
+    loop_reset_s: 3.0
     # Registrations implying a faster motion are rejected, m/s
     max_speed: 50.0
     # Registrations implying a faster rotation are rejected, rad/s

@@ -57,6 +57,9 @@ class NodeConfig:
                                                      "constant-velocity fallback")
     qos: str = _param("sensor_data", "Subscription QoS: sensor_data (best effort, drivers) | "
                                      "reliable (bag playback)")
+    loop_reset_s: float = _param(3.0, "A cloud stamped more than this before the last scan "
+                                      "restarts the odometry (a looping bag), s; one stamped "
+                                      "less before it (out of order) is dropped")
     max_speed: float = _param(50.0, "Registrations implying a faster motion are rejected, m/s")
     max_yaw_rate: float = _param(3.0, "Registrations implying a faster rotation are rejected, "
                                       "rad/s")
@@ -87,6 +90,7 @@ class NodeConfig:
             (self.position_covariance >= 0 and self.orientation_covariance >= 0,
              "covariances must not be negative"),
             (self.fallback_covariance_scale >= 1, "fallback_covariance_scale must be >= 1"),
+            (self.loop_reset_s >= 0, "loop_reset_s must not be negative"),
             (self.max_speed > 0 and self.max_yaw_rate > 0,
              "max_speed and max_yaw_rate must be > 0"),
             (0 <= self.min_observability <= 1, "min_observability must be in 0..1"),

@@ -9,7 +9,8 @@ import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from std_msgs.msg import Header
 
-COUNTERS = ("received", "processed", "dropped", "bad_clouds", "fallbacks", "errors", "resets")
+COUNTERS = ("received", "processed", "dropped", "bad_clouds", "out_of_order", "duplicates",
+            "fallbacks", "errors", "resets")
 STATUS_NAME = "hregnet_ros: registration_node"
 
 

@@ -63,12 +63,15 @@ class RegistrationNode(Node):
             raise StartupError(f"the network failed its warm-up on {registrar.device}: {exc}") from None
         self.status = NodeStatus(device=str(registrar.device),
                                  weights=registrar.weights_description)
+        self._preprocess = getattr(registrar, "preprocess", _finite_points)
         self.odometry = FrameGapOdometry(
-            registrar, config.frame_gap, initial_pose=pose_matrix(config.initial_pose),
+            PreprocessedScans(registrar) if hasattr(registrar, "preprocess") else registrar,
+            config.frame_gap, initial_pose=pose_matrix(config.initial_pose),
             base_to_sensor=pose_matrix(config.base_to_lidar),
             limits=PlausibilityLimits(config.min_confidence, config.max_speed,
                                       config.max_yaw_rate, config.min_observability))
         self._lidar_frame = config.lidar_frame or None
+        self._last_stamp_s: float | None = None
         self._previous: OdometryStep | None = None
         self._state_lock = threading.Lock()  # odometry state: worker vs ~/reset
         self._slot = threading.Condition()   # the newest unprocessed cloud
@@ -144,7 +147,11 @@ class RegistrationNode(Node):
                            f"{type(exc).__name__}: {exc}")
 
     def process_cloud(self, msg: PointCloud2, received_s: float) -> None:
-        """Decode, register and publish one cloud (``received_s``: time.monotonic())."""
+        """Validate, register and publish one cloud (``received_s``: time.monotonic()).
+
+        A cloud touches the odometry only once it has passed every check (frame, stamp,
+        decoding, preprocessing): a bad cloud, whatever its stamp, changes nothing.
+        """
         stamp = msg.header.stamp
         stamp_s = stamp.sec + stamp.nanosec * 1e-9
         frame_id = msg.header.frame_id
@@ -152,24 +159,26 @@ class RegistrationNode(Node):
             self._bad_cloud(f"cloud skipped: frame_id '{frame_id}' is not the LiDAR frame "
                             f"'{self._lidar_frame}' (set lidar_frame or call ~/reset)")
             return
+        step_back_s = self._step_back_s(stamp_s)
+        if step_back_s is not None and step_back_s <= self.config.loop_reset_s:
+            self._drop_stamp(stamp_s, step_back_s)
+            return
         try:
-            points = cloud_to_xyz(msg)
+            points = self._preprocess(cloud_to_xyz(msg))
         except ValueError as exc:
             self._bad_cloud(f"cloud skipped: {exc}")
             return
         with self._state_lock:
-            last_s = self.odometry.last_stamp_s
-            if last_s is not None and stamp_s < last_s:
-                self._warn(f"cloud stamp {stamp_s:.3f} s is before the last ({last_s:.3f} s), "
-                           f"as when a bag loops: state reset")
+            if step_back_s is not None and self._last_stamp_s is not None:
+                self.get_logger().warn(
+                    f"cloud stamp {stamp_s:.3f} s is {step_back_s:.1f} s before the last scan's "
+                    f"(more than loop_reset_s {self.config.loop_reset_s} s), as when a bag "
+                    f"loops: state reset")
                 self._reset_state()
             start = time.perf_counter()
-            try:
-                step = self.odometry.process(points, stamp_s)
-            except ValueError as exc:
-                self._bad_cloud(f"cloud skipped: {exc}")
-                return
+            step = self.odometry.process(points, stamp_s)
             registration_ms = (time.perf_counter() - start) * 1e3
+            self._last_stamp_s = stamp_s
             self._lidar_frame = self._lidar_frame or frame_id
             self._publish(step, stamp)
         self.status.processed(step, registration_ms=registration_ms,
@@ -178,6 +187,22 @@ class RegistrationNode(Node):
             self._warn(f"registration of scan {step.index} against scan {step.target_index} "
                        f"rejected ({step.reason}): constant-velocity pose published, "
                        f"covariance inflated")
+
+    def _step_back_s(self, stamp_s: float) -> float | None:
+        """How far ``stamp_s`` is not after the last scan's stamp (0: the same); None if after."""
+        last_s = self._last_stamp_s
+        return None if last_s is None or stamp_s > last_s else last_s - stamp_s
+
+    def _drop_stamp(self, stamp_s: float, step_back_s: float) -> None:
+        """A repeated stamp or one a little before the last: a duplicate or late cloud."""
+        if step_back_s == 0:
+            self.status.count("duplicates")
+            self._warn(f"cloud dropped: duplicate stamp {stamp_s:.3f} s (the last scan's)")
+            return
+        self.status.count("out_of_order")
+        self._warn(f"cloud dropped: stamp {stamp_s:.3f} s is {step_back_s:.3f} s before the last "
+                   f"scan's (out of order; a step back of more than loop_reset_s "
+                   f"{self.config.loop_reset_s} s resets the state)")
 
     def _publish(self, step: OdometryStep, stamp) -> None:
         if not np.isfinite(step.pose).all():  # unreachable by construction; never publish NaN
@@ -203,6 +228,7 @@ class RegistrationNode(Node):
     def _reset_state(self) -> None:
         """Caller holds the state lock."""
         self.odometry.reset()
+        self._last_stamp_s = None
         self._previous = None
         self._lidar_frame = self.config.lidar_frame or None
         self.status.count("resets")
@@ -225,6 +251,28 @@ class RegistrationNode(Node):
             self._stopping = True
             self._slot.notify()
         self._worker.join()
+
+
+class PreprocessedScans:
+    """A registrar fed scans that the node has already preprocessed (to validate them).
+
+    ``extract`` takes the preprocessed ``[num_points, 3]`` as they are, so that no scan is
+    preprocessed twice; everything else is the registrar's own.
+    """
+
+    def __init__(self, registrar):
+        self.registrar = registrar
+
+    def extract(self, points):
+        return self.registrar.extract(points, preprocess=False)
+
+    def __getattr__(self, name):
+        return getattr(self.registrar, name)
+
+
+def _finite_points(points: np.ndarray) -> np.ndarray:
+    """The validation of a registrar without ``preprocess``: decoding kept finite points."""
+    return points
 
 
 def _make_registrar(config: NodeConfig):

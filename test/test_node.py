@@ -180,26 +180,29 @@ def test_node_survives_every_malformed_cloud_and_processes_the_next_good_one(nod
     assert reset(node).success
     node.publish(drive_cloud(node, 0))
     before = node.status_values()
-    names = []
-    for k in range(len(_malformed_clouds(node, 0))):
-        name, bad = _malformed_clouds(node, k)[k]
-        names.append(name)
+    bad_clouds = _malformed_clouds(node, 0)
+    for k, ((name, _), phrase) in enumerate(zip(bad_clouds, MALFORMED_LOG_PHRASES)):
+        _, bad = _malformed_clouds(node, k)[k]
         node.publish(bad, wait_for_odom_s=None)
-        time.sleep(0.5)  # let the worker take it: a cloud still waiting would be dropped
+        # the worker has taken it once it says why it skipped it: a cloud still waiting
+        # when the next arrives would be dropped instead
+        node.wait(lambda: phrase in node.log_path.read_text(), 30.0, f"the {name} warning")
         node.publish(drive_cloud(node, k + 1))  # processed despite the bad cloud before it
         assert node.proc.poll() is None, f"node died after a cloud with {name}"
     after = node.status_values()
-    assert int(after["bad_clouds"]) - int(before["bad_clouds"]) == len(names)
+    assert int(after["bad_clouds"]) - int(before["bad_clouds"]) == len(bad_clouds) - 1
+    assert int(after["duplicates"]) - int(before["duplicates"]) == 1
     assert int(after["resets"]) == int(before["resets"])  # none of these reset the state
     assert int(after["dropped"]) == int(before["dropped"])
     assert all(np.isfinite(pose_of(m)).all() for m in node.odom)
-    log = node.log_path.read_text()
-    for phrase in ("no 'x' field", "is empty", "too few points", "fewer than row_step",
-                   "no finite point", "outside point_step", "another_lidar", "not after"):
-        assert phrase in log
 
 
-def test_stamp_going_backwards_resets_the_state_as_when_a_bag_loops(node):
+MALFORMED_LOG_PHRASES = ("no 'x' field", "is empty", "too few points", "fewer than row_step",
+                         "no finite point", "outside point_step", "another_lidar",
+                         "duplicate stamp")
+
+
+def test_stamp_going_back_more_than_loop_reset_s_resets_the_state_as_when_a_bag_loops(node):
     node.publish(drive_cloud(node, 50))
     resets = int(node.status_values()["resets"])
     node.publish(drive_cloud(node, 3, t_s=START_S - 100.0))  # earlier stamp: processed anew
@@ -207,6 +210,7 @@ def test_stamp_going_backwards_resets_the_state_as_when_a_bag_loops(node):
                                atol=1e-6)
     assert node.odom[-1].twist.covariance[0] > 1e5  # no velocity known after a restart
     assert int(node.status_values()["resets"]) == resets + 1
+    assert "as when a bag loops: state reset" in node.log_path.read_text()
 
 
 def test_reset_service_starts_again_at_the_initial_pose(node):
@@ -304,14 +308,23 @@ class _Result:
 
 
 class TruthRegistrar:
-    """Scan id in the cloud's first x; registers with the true sensor motion."""
+    """Scan id in the cloud's first x; registers with the true sensor motion. Like the real
+    Registrar, its preprocessing rejects a scan of fewer than MIN_POINTS points."""
 
     device, weights_description = "cpu", "ground truth"
+    MIN_POINTS = 5
 
     def __init__(self, sensor_poses, bad=()):
         self.sensor_poses, self.bad = sensor_poses, set(bad)
 
-    def extract(self, points):
+    def preprocess(self, points):
+        if len(points) < self.MIN_POINTS:
+            raise ValueError(f"too few points after preprocessing: {len(points)}")
+        return points
+
+    def extract(self, points, preprocess=True):
+        if preprocess:
+            points = self.preprocess(points)
         return int(round(points[0, 0]))
 
     def register(self, source, target):
@@ -368,6 +381,66 @@ def test_node_poses_are_of_the_base_frame_with_twist_and_inflated_fallback_covar
     np.testing.assert_allclose([odom[3].twist.twist.linear.x, odom[3].twist.twist.linear.y],
                                delta[:2, 3] / DT_S, atol=1e-6)
     assert odom[3].twist.twist.angular.z == pytest.approx(0.02 / DT_S, abs=1e-6)
+
+
+def _counts_after(node, client, cloud, counter: str) -> dict[str, int]:
+    """Publish ``cloud`` and wait until the node has counted it under ``counter``."""
+    before = dict(node.status.counts)
+    client.publish(cloud, wait_for_odom_s=None)
+    client.wait(lambda: node.status.counts[counter] > before[counter], 10.0,
+                f"the node to count the cloud under {counter}")
+    return {name: n - before[name] for name, n in node.status.counts.items()}
+
+
+def test_malformed_cloud_with_an_old_stamp_changes_nothing(truth_node):
+    node, client = truth_node
+    reset(client, "/truth/registration_node/reset")
+    first = 20
+    for k in range(first, first + 4):
+        client.publish(truth_cloud(k))
+    last_s = START_S + (first + 3) * DT_S
+    few = xyz_to_cloud(np.full((TruthRegistrar.MIN_POINTS - 1, 3), 1.0), frame_id="velodyne",
+                       stamp=to_time(last_s - 100.0))  # a bag-loop stamp, but no scan
+    undecodable = truth_cloud(first, t_s=last_s - 100.0)
+    undecodable.fields = [f for f in undecodable.fields if f.name != "x"]
+    for bad in (few, undecodable):
+        counted = _counts_after(node, client, bad, "bad_clouds")
+        assert counted["resets"] == 0 and counted["processed"] == 0
+    client.publish(truth_cloud(first + 4))
+    relative = np.linalg.inv(true_pose(first)) @ true_pose(first + 4)
+    np.testing.assert_allclose(pose_of(client.odom[-1]), relative, atol=1e-6)
+    assert client.odom[-1].twist.covariance[0] < 1e5  # the velocity survived too
+
+
+def test_out_of_order_and_duplicate_scans_are_dropped(truth_node):
+    node, client = truth_node
+    reset(client, "/truth/registration_node/reset")
+    first = 30
+    for k in range(first, first + 3):
+        client.publish(truth_cloud(k))
+    published = len(client.odom)
+    late = truth_cloud(first + 5, t_s=START_S + (first + 1.5) * DT_S)  # between scans 1 and 2
+    counted = _counts_after(node, client, late, "out_of_order")
+    assert counted["out_of_order"] == 1 and counted["resets"] == 0
+    counted = _counts_after(node, client, truth_cloud(first + 2), "duplicates")
+    assert counted["duplicates"] == 1 and counted["processed"] == 0
+    client.publish(truth_cloud(first + 3))
+    assert len(client.odom) == published + 1  # nothing was published for the two dropped
+    relative = np.linalg.inv(true_pose(first)) @ true_pose(first + 3)
+    np.testing.assert_allclose(pose_of(client.odom[-1]), relative, atol=1e-6)
+
+
+def test_a_step_back_of_more_than_loop_reset_s_restarts_at_the_initial_pose(truth_node):
+    node, client = truth_node
+    reset(client, "/truth/registration_node/reset")
+    first = 40
+    for k in range(first, first + 3):
+        client.publish(truth_cloud(k))
+    resets = node.status.counts["resets"]
+    loop_s = START_S + (first + 2) * DT_S - node.config.loop_reset_s - 1.0
+    client.publish(truth_cloud(first + 3, t_s=loop_s))
+    np.testing.assert_allclose(pose_of(client.odom[-1]), np.eye(4), atol=1e-6)
+    assert client.odom[-1].twist.covariance[0] > 1e5 and node.status.counts["resets"] == resets + 1
 
 
 def _as_message(layout: dict, t_s: float):
