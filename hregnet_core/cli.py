@@ -21,6 +21,7 @@ CORE_COMMANDS = {
     "benchmark": "hregnet_core.commands.benchmark",
     "train": "hregnet_core.commands.train",
     "bench": "hregnet_core.commands.bench",
+    "odometry": "hregnet_core.commands.odometry",
 }
 
 

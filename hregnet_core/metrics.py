@@ -118,7 +118,24 @@ def rpe(gt: np.ndarray, est: np.ndarray, gap: int = 10) -> dict:
     error = np.linalg.inv(delta_est) @ delta_gt
     trans_m = np.linalg.norm(error[:, :3, 3], axis=1)
     return {"rpe_gap_frames": gap, "rpe_trans_rmse_m": float(np.sqrt(np.mean(trans_m ** 2))),
+            "rpe_trans_max_m": float(trans_m.max()),
             "rpe_rot_mean_deg": float(rotation_angle_deg(error[:, :3, :3]).mean())}
+
+
+JUMP_M = 0.5  # a one-frame error this large is a visible jump of the odometry
+
+
+def one_frame_errors(gt: np.ndarray, est: np.ndarray) -> dict:
+    """The error of each scan-to-scan motion: RMSE and max (m), and how many exceed
+    ``JUMP_M``: what a controller that differentiates the odometry sees."""
+    if len(gt) < 2:
+        return {"rpe1_trans_rmse_m": None, "rpe1_trans_max_m": None, "jumps_over_0p5_m": 0}
+    error = np.linalg.inv(np.linalg.inv(est[:-1]) @ est[1:]) @ (np.linalg.inv(gt[:-1]) @ gt[1:])
+    trans_m = np.linalg.norm(error[:, :3, 3], axis=1)
+    return {"rpe1_trans_rmse_m": float(np.sqrt(np.mean(trans_m ** 2))),
+            "rpe1_trans_max_m": float(trans_m.max()),
+            "rpe1_rot_max_deg": float(rotation_angle_deg(error[:, :3, :3]).max()),
+            "jumps_over_0p5_m": int((trans_m > JUMP_M).sum())}
 
 
 def odometry_summary(gt: np.ndarray, est: np.ndarray, gap: int = 10) -> dict:
@@ -130,4 +147,4 @@ def odometry_summary(gt: np.ndarray, est: np.ndarray, gap: int = 10) -> dict:
     return {"frames": int(len(gt)), "length_m": float(trajectory_distances_m(gt)[-1]),
             "t_err_pct": t_err_pct, "r_err_deg_per_100m": r_err,
             "ate_m": float(np.sqrt(np.mean(ate ** 2))), "ate_max_m": float(ate.max()),
-            **rpe(gt, est, gap)}
+            **rpe(gt, est, gap), **one_frame_errors(gt, est)}

@@ -1,31 +1,62 @@
-"""Frame-gap LiDAR odometry: each scan registered against the scan ``frame_gap`` earlier.
+"""LiDAR odometry from HRegNet registrations: refined, verified, continuous.
 
-Scan k (source) is registered against scan k - frame_gap (target; the oldest scan held
-while fewer have arrived) and its pose is ``pose[k - frame_gap] @ T``. Each scan's features
-are extracted once and cached for the ``frame_gap`` registrations that use it. A
-registration judged implausible (a degenerate scene, non-finite, low confidence, faster than
-the limits allow) is replaced by a constant-velocity prediction and flagged. No ROS here:
-the node and ``hregnet bench`` both drive this class.
+For each scan k (``FrameGapOdometry.process``):
+
+1. Extract its features once (network pyramid and GICP input); they serve every
+   registration that uses the scan.
+2. Predict its pose at constant velocity from the last two scans and their stamps (a
+   dropped scan or an irregular rate scales the prediction).
+3. Consecutive constraint: GICP of scan k into scan k-1 from that prediction.
+4. Frame-gap constraint (the backbone, HRegNet's KITTI protocol): the network registers
+   scan k into scan k - ``frame_gap`` with no prior, and GICP refines it.
+5. Verify: each constraint needs enough GICP inliers (``min_fitness``) and a plausible
+   motion. Where the two disagree, GICP on the consecutive pair from the frame-gap
+   constraint's pose decides which one is right (the higher inlier share wins).
+6. Publish one continuous pose: scan k-1's pose moved by the consecutive constraint,
+   fused with the frame-gap constraint by their information matrices. Only when both
+   constraints fail is the prediction published (``fallback``, flagged and counted).
+
+The first ``frame_gap`` scans have no frame-gap partner: they are registered against the
+previous scan from the network's pose and the prediction, each refined, the better fit
+kept. A registrar without ``refine`` (``refinement="none"``, or a test double) gives the
+paper's chained frame-gap odometry, ``pose[k] = pose[k - frame_gap] @ T``.
+
+Poses are of the base frame; registrations are of the sensor and are conjugated with
+``base_to_sensor``. No ROS here: the node, ``hregnet bench`` and ``hregnet odometry`` all
+drive this class.
 """
 from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from hregnet_core.degeneracy import DEFAULT_MIN_OBSERVABILITY
+from hregnet_core.refinement import covariance
 
 
 @dataclass(frozen=True)
 class PlausibilityLimits:
     """What a registration may claim before it is judged failed."""
 
-    min_confidence: float = 0.0
+    min_confidence: float = 0.0  # the network's mean matching confidence, 0..1
     max_speed_mps: float = 50.0
     max_yaw_rate_radps: float = 3.0  # rotation angle of the relative motion per second
     min_observability: float = DEFAULT_MIN_OBSERVABILITY  # see hregnet_core.degeneracy
+
+
+@dataclass(frozen=True)
+class VerificationLimits:
+    """How refined registrations are checked against the scans and against each other."""
+
+    min_fitness: float = 0.35  # GICP inlier share below which a registration is gated
+    max_disagreement_m: float = 0.3  # consecutive vs frame-gap estimate of the same pose
+    max_disagreement_rad: float = 0.02
+    fitness_margin: float = 0.02  # how much better a fit must be to overrule the other
+    position_variance_m2: float = 1e-4  # added to the GICP covariance (residuals correlate)
+    orientation_variance_rad2: float = 1e-6
 
 
 @dataclass(frozen=True)
@@ -35,10 +66,15 @@ class OdometryStep:
     index: int                  # scans processed since the last reset, from 0
     stamp_s: float
     pose: np.ndarray
-    target_index: int | None    # the scan registered against; None for the first scan
-    confidence: float | None    # the registration's confidence; None if none ran
+    target_index: int | None    # the frame-gap partner (or previous scan); None for the first
+    confidence: float | None    # the network's confidence; None if it did not run
     fallback: bool              # True: constant-velocity prediction instead of registration
-    reason: str                 # why the registration was rejected ("" when accepted)
+    reason: str                 # why a constraint was rejected ("" when none was)
+    source: str = "first"       # first | fused | consecutive | frame_gap | network | fallback
+    covariance: np.ndarray | None = None  # [6, 6] of this scan's motion, base frame, ROS order
+    fitness: float | None = None  # GICP inlier share of the published constraint
+    candidates: dict[str, str] = field(default_factory=dict)  # constraint -> winning guess
+    gated: tuple[str, ...] = ()  # constraints rejected by verification
 
 
 @dataclass
@@ -46,29 +82,43 @@ class _HeldScan:
     index: int
     stamp_s: float
     features: object
-    pose: np.ndarray
+    sensor_pose: np.ndarray  # [4, 4] of the sensor in the odometry frame
+
+
+@dataclass
+class _Constraint:
+    """One refined registration of the new scan against a held one, as a sensor pose."""
+
+    name: str
+    pose: np.ndarray          # the new scan's sensor pose it implies
+    fitness: float
+    information: np.ndarray   # [6, 6], sensor frame of the new scan
+    guess: str                # which initial guess won
+    confidence: float | None = None
 
 
 class FrameGapOdometry:
     """Odometry from a :class:`hregnet_core.Registrar` (or anything with extract/register).
 
-    ``base_to_sensor`` [4, 4] maps sensor points into the base frame: registrations are
-    conjugated with it so poses are of the base frame. ``initial_pose`` [4, 4] is the first
-    scan's pose. Stamps (seconds) must increase.
+    ``base_to_sensor`` [4, 4] maps sensor points into the base frame. ``initial_pose``
+    [4, 4] is the first scan's base pose. Stamps (seconds) must increase.
     """
 
     def __init__(self, registrar, frame_gap: int = 10, *, initial_pose: np.ndarray | None = None,
                  base_to_sensor: np.ndarray | None = None,
-                 limits: PlausibilityLimits = PlausibilityLimits()):
+                 limits: PlausibilityLimits = PlausibilityLimits(),
+                 verification: VerificationLimits = VerificationLimits()):
         if frame_gap < 1:
             raise ValueError(f"frame_gap must be at least 1, got {frame_gap}")
         self.registrar = registrar
         self.frame_gap = frame_gap
-        self.limits = limits
+        self.limits, self.verification = limits, verification
         self.initial_pose = np.eye(4) if initial_pose is None else np.asarray(initial_pose, float)
-        self.base_to_sensor = np.eye(4) if base_to_sensor is None else np.asarray(base_to_sensor,
-                                                                                   float)
+        self.base_to_sensor = (np.eye(4) if base_to_sensor is None
+                               else np.asarray(base_to_sensor, float))
         self._sensor_to_base = np.linalg.inv(self.base_to_sensor)
+        self.refines = (callable(getattr(registrar, "refine", None))
+                        and getattr(registrar, "refinement", "gicp") != "none")
         self.reset()
 
     def reset(self) -> None:
@@ -90,40 +140,170 @@ class FrameGapOdometry:
         if self.last_stamp_s is not None and not stamp_s > self.last_stamp_s:
             raise ValueError(f"scan stamp {stamp_s:.6f} s is not after the last one "
                              f"({self.last_stamp_s:.6f} s)")
-        # Extract the scan's features once; they serve the next frame_gap registrations
         features = self.registrar.extract(points)
         index = self._next_index
         if not self._held:
+            sensor_pose = self.initial_pose @ self.base_to_sensor
             step = OdometryStep(index, stamp_s, self.initial_pose.copy(), None, None, False, "")
+        elif self.refines:
+            step, sensor_pose = self._robust_step(features, index, stamp_s)
         else:
-            step = self._register_against(self._held[0], features, index, stamp_s)
-        scan = _HeldScan(index, stamp_s, features, step.pose)
+            step, sensor_pose = self._network_step(features, index, stamp_s)
+        scan = _HeldScan(index, stamp_s, features, sensor_pose)
         self._held.append(scan)
         self._recent.append(scan)
         self._next_index += 1
         return step
 
-    def _register_against(self, target: _HeldScan, features, index: int,
-                          stamp_s: float) -> OdometryStep:
-        """Register the new scan (source) against ``target``; fall back if implausible."""
-        confidence = None
-        # A scene that cannot constrain translation makes any registration's answer arbitrary
+    # --- the refined, verified odometry ----------------------------------------------
+    def _robust_step(self, features, index: int, stamp_s: float):
+        last, prior = self._recent[-1], self._predict(stamp_s)
+        reason = self._degeneracy(features) or self._degeneracy(last.features)
+        if reason:  # a scene that cannot constrain translation: no registration is believable
+            return self._fallback(index, stamp_s, prior, last.index, reason)
+        rejected: dict[str, str] = {}
+        gap_target = self._held[0] if len(self._held) == self.frame_gap else None
+        if gap_target is None or gap_target is last:  # warm-up: the previous scan only
+            consecutive = self._network_constraint("consecutive", features, last, stamp_s,
+                                                   prior, rejected)
+            gap = None
+        else:
+            consecutive = self._gicp_constraint("consecutive", features, last, stamp_s,
+                                                prior, "prior", rejected)
+            gap = self._network_constraint(
+                "frame_gap", features, gap_target, stamp_s,
+                consecutive.pose if consecutive else prior, rejected)
+            consecutive = self._reconcile(consecutive, gap, features, last, stamp_s, rejected)
+        chosen = self._combine(consecutive, gap)
+        reason = "; ".join(f"{name}: {why}" for name, why in rejected.items())
+        if chosen is None:
+            return self._fallback(index, stamp_s, prior, last.index, reason, tuple(rejected))
+        source, sensor_pose, information, fitness = chosen
+        base_cov = self._to_base(covariance(information, np.repeat(
+            [self.verification.position_variance_m2,
+             self.verification.orientation_variance_rad2], 3)))
+        candidates = {c.name: c.guess for c in (consecutive, gap) if c is not None}
+        confidence = next((c.confidence for c in (gap, consecutive)
+                           if c is not None and c.confidence is not None), None)
+        step = OdometryStep(index, stamp_s, sensor_pose @ self._sensor_to_base,
+                            (gap_target or last).index, confidence, False, reason, source,
+                            base_cov, fitness, candidates, tuple(rejected))
+        return step, sensor_pose
+
+    def _network_constraint(self, name, features, target: _HeldScan, stamp_s, guess_pose,
+                            rejected) -> _Constraint | None:
+        """The network's registration against ``target`` and GICP from it and from
+        ``guess_pose`` (the new scan's sensor pose as predicted); the better fit, verified."""
+        try:
+            result = self.registrar.register(
+                features, target.features,
+                guesses={"prior": np.linalg.inv(target.sensor_pose) @ guess_pose})
+        except Exception as exc:  # a failing registration must not end the odometry
+            rejected[name] = f"registration raised {type(exc).__name__}: {exc}"
+            return None
+        constraint = _Constraint(name, target.sensor_pose @ result.transform,
+                                 float(result.fitness), result.information, result.candidate,
+                                 float(result.confidence))
+        return self._verified(constraint, target, stamp_s, rejected)
+
+    def _gicp_constraint(self, name, features, target: _HeldScan, stamp_s, guess_pose,
+                         guess_name, rejected) -> _Constraint | None:
+        """GICP alone against ``target`` from ``guess_pose``, verified."""
+        try:
+            refined = self.registrar.refine(features, target.features,
+                                            np.linalg.inv(target.sensor_pose) @ guess_pose)
+        except Exception as exc:
+            rejected[name] = f"refinement raised {type(exc).__name__}: {exc}"
+            return None
+        constraint = _Constraint(name, target.sensor_pose @ refined.transform,
+                                 float(refined.fitness), refined.information, guess_name)
+        return self._verified(constraint, target, stamp_s, rejected)
+
+    def _verified(self, constraint: _Constraint, target: _HeldScan, stamp_s: float,
+                  rejected) -> _Constraint | None:
+        sensor_motion = np.linalg.inv(target.sensor_pose) @ constraint.pose
+        motion = self.base_to_sensor @ sensor_motion @ self._sensor_to_base
+        confidence = constraint.confidence if constraint.guess == "network" else None
+        reason = self._implausibility(motion, confidence, stamp_s - target.stamp_s)
+        if not reason and not constraint.fitness >= self.verification.min_fitness:
+            reason = (f"fitness {constraint.fitness:.2f} below min_fitness "
+                      f"{self.verification.min_fitness}")
+        if reason:
+            rejected[constraint.name] = reason
+            return None
+        rejected.pop(constraint.name, None)
+        return constraint
+
+    def _reconcile(self, consecutive, gap, features, last: _HeldScan, stamp_s, rejected):
+        """Where the frame-gap constraint disagrees with (or stands in for) the consecutive
+        one, GICP on the consecutive pair from the frame-gap pose: the better fit stays."""
+        if gap is None or (consecutive is not None and self._agree(consecutive.pose, gap.pose)):
+            return consecutive
+        trial = self._gicp_constraint("consecutive", features, last, stamp_s, gap.pose,
+                                      "frame_gap", {})
+        if trial is None:
+            return consecutive
+        margin = self.verification.fitness_margin
+        if consecutive is None or trial.fitness > consecutive.fitness + margin:
+            rejected.pop("consecutive", None)
+            return trial
+        return consecutive
+
+    def _combine(self, consecutive, gap):
+        """(source, sensor pose, information, fitness) to publish, or None if none holds."""
+        if consecutive is None and gap is None:
+            return None
+        if consecutive is None:
+            return "frame_gap", gap.pose, gap.information, gap.fitness
+        if gap is None or not self._agree(consecutive.pose, gap.pose):
+            return "consecutive", consecutive.pose, consecutive.information, consecutive.fitness
+        # one Gauss-Newton step of the two-constraint pose graph over the new pose (earlier
+        # poses are published and stay): the information-weighted mean in the tangent space
+        delta = se3_log(np.linalg.inv(consecutive.pose) @ gap.pose)
+        total = consecutive.information + gap.information
+        step = np.linalg.solve(total + 1e-12 * np.eye(6), gap.information @ delta)
+        return "fused", consecutive.pose @ se3_exp(step), total, consecutive.fitness
+
+    def _agree(self, a: np.ndarray, b: np.ndarray) -> bool:
+        delta = np.linalg.inv(a) @ b
+        angle = float(np.linalg.norm(rotation_vector(delta[:3, :3])))
+        return bool(np.linalg.norm(delta[:3, 3]) <= self.verification.max_disagreement_m
+                    and angle <= self.verification.max_disagreement_rad)
+
+    def _fallback(self, index, stamp_s, sensor_pose, target_index, reason, gated=()):
+        step = OdometryStep(index, stamp_s, sensor_pose @ self._sensor_to_base, target_index,
+                            None, True, reason, "fallback", None, None, {}, gated)
+        return step, sensor_pose
+
+    def _to_base(self, sensor_cov: np.ndarray) -> np.ndarray:
+        """A covariance [6, 6] of a right perturbation of the sensor pose -> of the base pose."""
+        adjoint = se3_adjoint(self.base_to_sensor)
+        return adjoint @ sensor_cov @ adjoint.T
+
+    # --- the paper's chained frame-gap odometry (no refinement) ----------------------
+    def _network_step(self, features, index: int, stamp_s: float):
+        """Register against the oldest held scan; fall back if implausible."""
+        target = self._held[0]
+        confidence, motion = None, None
         reason = self._degeneracy(features) or self._degeneracy(target.features)
         if not reason:
             try:
                 result = self.registrar.register(features, target.features)
                 confidence = float(result.confidence)
-                sensor_motion = np.asarray(result.transform, float)
-                motion = self.base_to_sensor @ sensor_motion @ self._sensor_to_base
-                reason = self._implausibility(motion, confidence, stamp_s - target.stamp_s)
+                motion = np.asarray(result.transform, float)
+                base_motion = self.base_to_sensor @ motion @ self._sensor_to_base
+                reason = self._implausibility(base_motion, confidence, stamp_s - target.stamp_s)
             except Exception as exc:  # a failing registration must not end the odometry
                 reason = f"registration raised {type(exc).__name__}: {exc}"
         if reason:
-            return OdometryStep(index, stamp_s, self._predict(stamp_s), target.index,
-                                confidence, True, reason)
-        return OdometryStep(index, stamp_s, target.pose @ motion, target.index, confidence,
-                            False, "")
+            step, pose = self._fallback(index, stamp_s, self._predict(stamp_s), target.index,
+                                        reason, ("frame_gap",))
+            return step, pose
+        sensor_pose = target.sensor_pose @ motion
+        return OdometryStep(index, stamp_s, sensor_pose @ self._sensor_to_base, target.index,
+                            confidence, False, "", "network"), sensor_pose
 
+    # --- checks and the motion prior ---------------------------------------------------
     def _degeneracy(self, features) -> str:
         """Why a scan's geometry cannot support a registration ("" if it can, or if unmeasured)."""
         measured = getattr(features, "observability", None)  # registrars may not measure it
@@ -132,11 +312,11 @@ class FrameGapOdometry:
         return (f"degenerate scene (observability {measured.ratio:.3f} < "
                 f"{self.limits.min_observability} along {measured.weakest_axis})")
 
-    def _implausibility(self, motion: np.ndarray, confidence: float, dt_s: float) -> str:
+    def _implausibility(self, motion: np.ndarray, confidence: float | None, dt_s: float) -> str:
         """Why a relative base motion [4, 4] over ``dt_s`` is not believable ("" if it is)."""
-        if not (np.isfinite(motion).all() and math.isfinite(confidence)):
+        if not (np.isfinite(motion).all() and (confidence is None or math.isfinite(confidence))):
             return "non-finite registration"
-        if confidence < self.limits.min_confidence:
+        if confidence is not None and confidence < self.limits.min_confidence:
             return f"confidence {confidence:.3f} below min_confidence {self.limits.min_confidence}"
         speed_mps = float(np.linalg.norm(motion[:3, 3])) / dt_s
         if speed_mps > self.limits.max_speed_mps:
@@ -148,14 +328,14 @@ class FrameGapOdometry:
         return ""
 
     def _predict(self, stamp_s: float) -> np.ndarray:
-        """Constant-velocity pose [4, 4] at ``stamp_s`` from the last two poses."""
+        """Constant-velocity sensor pose [4, 4] at ``stamp_s`` from the last two scans."""
         last = self._recent[-1]
         if len(self._recent) < 2:
-            return last.pose.copy()
+            return last.sensor_pose.copy()
         before = self._recent[0]
-        motion = np.linalg.inv(before.pose) @ last.pose
+        motion = np.linalg.inv(before.sensor_pose) @ last.sensor_pose
         fraction = (stamp_s - last.stamp_s) / (last.stamp_s - before.stamp_s)
-        return last.pose @ scale_motion(motion, fraction)
+        return last.sensor_pose @ scale_motion(motion, fraction)
 
 
 def rotation_vector(rotation: np.ndarray) -> np.ndarray:
@@ -175,7 +355,35 @@ def scale_motion(motion: np.ndarray, fraction: float) -> np.ndarray:
     return scaled
 
 
+def se3_log(motion: np.ndarray) -> np.ndarray:
+    """A small rigid motion [4, 4] -> (translation [3], rotation vector [3]) in ROS order."""
+    return np.concatenate([motion[:3, 3], rotation_vector(motion[:3, :3])])
+
+
+def se3_exp(vector: np.ndarray) -> np.ndarray:
+    """The inverse of :func:`se3_log` (translation applied after the rotation)."""
+    from scipy.spatial.transform import Rotation
+
+    motion = np.eye(4)
+    motion[:3, :3] = Rotation.from_rotvec(vector[3:]).as_matrix()
+    motion[:3, 3] = vector[:3]
+    return motion
+
+
+def se3_adjoint(transform: np.ndarray) -> np.ndarray:
+    """Adjoint [6, 6] (translation first) of ``transform``: maps a right perturbation of
+    ``X @ transform`` to a right perturbation of ``X``."""
+    rotation, t = transform[:3, :3], transform[:3, 3]
+    skew = np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
+    adjoint = np.zeros((6, 6))
+    adjoint[:3, :3] = adjoint[3:, 3:] = rotation
+    adjoint[:3, 3:] = skew @ rotation
+    return adjoint
+
+
 def body_twist(previous_pose: np.ndarray, pose: np.ndarray, dt_s: float):
-    """Velocity between two poses [4, 4], in the later pose's frame -> (linear [3], angular [3])."""
+    """Velocity between two poses [4, 4] in the later pose's own frame (REP 105's child
+    frame) -> (linear [3], angular [3])."""
     motion = np.linalg.inv(previous_pose) @ pose
-    return motion[:3, 3] / dt_s, rotation_vector(motion[:3, :3]) / dt_s
+    linear_in_previous = motion[:3, 3] / dt_s
+    return motion[:3, :3].T @ linear_in_previous, rotation_vector(motion[:3, :3]) / dt_s

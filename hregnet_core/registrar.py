@@ -1,8 +1,13 @@
 """``Registrar``: preprocess a scan, compute its feature pyramid once, register pairs.
 
-    reg = Registrar()                          # the shipped default weights
+    reg = Registrar()                          # the shipped default weights, GICP-refined
     target = reg.extract(scan_k_minus_10)      # ScanFeatures, reusable as a later target
     result = reg.register(scan_k, target)      # result.transform maps scan_k into target
+
+The data path of ``register``: preprocess -> features (cached per scan) -> coarse match ->
+fine match x2 (the network, HRegNet) -> GICP from the network's pose and from any motion
+prior given (``refinement="gicp"``) -> the candidate with the most inliers.
+``refinement="none"`` is the paper's network alone.
 """
 from __future__ import annotations
 
@@ -20,6 +25,7 @@ from hregnet_core.degeneracy import Observability, observability
 from hregnet_core.errors import HRegNetError
 from hregnet_core.network import LAYERS, HRegNet, fold_batchnorm
 from hregnet_core.preprocess import preprocess_scan
+from hregnet_core.refinement import REFINEMENTS, GicpSettings, Refined, RefineInput, prepare, refine
 from hregnet_core.runtime import keep_freed_memory
 
 
@@ -34,17 +40,25 @@ class ScanFeatures:
     num_points: int
     extract_ms: float
     observability: Observability | None = None  # of the network input; None: not measured
+    refine_input: RefineInput | None = None  # GICP's input; None without refinement
 
 
 @dataclass
 class Registration:
     """Result of registering a source scan into a target scan's frame."""
 
-    transform: np.ndarray  # [4, 4] float64, x_target = T x_source
-    layers: list[np.ndarray]  # coarse (layer 3), fine layer 2, fine layer 1 (= transform)
-    confidence: float  # mean final-layer matching confidence in [0, 1]
-    layer_confidence: dict[int, float]
+    transform: np.ndarray  # [4, 4] float64, x_target = T x_source (refined when refining)
+    layers: list[np.ndarray]  # the network's coarse (layer 3), fine layer 2, fine layer 1
+    confidence: float  # the network's mean final-layer matching confidence in [0, 1]
     timings_ms: dict[str, float] = field(default_factory=dict)
+    fitness: float | None = None  # GICP inlier share of the winner; None without refinement
+    information: np.ndarray | None = None  # [6, 6] GICP information (hregnet_core.refinement)
+    candidate: str = "network"  # which initial guess won: "network" or a key of ``guesses``
+
+    @property
+    def network_transform(self) -> np.ndarray:
+        """The network's own answer [4, 4], before any refinement."""
+        return self.layers[-1]
 
 
 def resolve_device(device: str) -> torch.device:
@@ -95,6 +109,10 @@ class Registrar:
         knn_backend: ``"auto"`` (KD-tree on CPU, matrix on CUDA), ``"kdtree"`` or ``"torch"``.
         fps_backend: ``"auto"`` (compiled exact FPS on CPU), ``"torch"`` or ``"bucket"``.
         fuse: fold BatchNorm into the convolutions (same function, faster).
+        refinement: ``"gicp"`` refines every registration with GICP (small_gicp) from the
+            network's pose and from the caller's guesses, keeping the best fit; ``"none"``
+            returns the network's pose, as in the paper.
+        gicp: the GICP settings (``hregnet_core.refinement.GicpSettings``).
         feature_precision: the same choice for the feature extractor's neighbourhood MLPs.
             On the held-out drives bf16 features (with bf16 matchers) changed recall by
             -0.5 points (one pair of 200) and mean RTE/RRE by -5.6 % / -1.4 % (lower).
@@ -108,7 +126,8 @@ class Registrar:
                  num_points: int = 16384, voxel_size: float = 0.3, min_range: float = 0.0,
                  max_range: float = 120.0, seed: int = 0, knn_backend: str = "auto",
                  fps_backend: str = "auto", fuse: bool = True, matcher_precision: str = "auto",
-                 feature_precision: str = "auto"):
+                 feature_precision: str = "auto", refinement: str = "gicp",
+                 gicp: GicpSettings = GicpSettings()):
         min_needed = LAYERS[1][0]
         if num_points < min_needed:
             raise ValueError(f"num_points must be at least {min_needed} (layer-1 keypoints), got {num_points}")
@@ -117,6 +136,9 @@ class Registrar:
         for name, value in (("matcher_precision", matcher_precision), ("feature_precision", feature_precision)):
             if value not in (*MATCHER_PRECISIONS, "auto"):
                 raise ValueError(f"{name} must be auto, float32 or bfloat16, got '{value}'")
+        if refinement not in REFINEMENTS:
+            raise ValueError(f"refinement must be one of {', '.join(REFINEMENTS)}, got '{refinement}'")
+        self.refinement, self.gicp = refinement, gicp
         self.device = resolve_device(device)
         if "auto" in (matcher_precision, feature_precision):
             auto = "bfloat16" if native_bf16(self.device) else "float32"
@@ -181,15 +203,21 @@ class Registrar:
         # the second core while the network's sequential FPS holds one.
         tree = self._side.submit(cKDTree, xyz) if self._share_tree else None
         pending = self._side.submit(lambda: observability(xyz, tree=tree and tree.result()))
+        gicp_input = self._side.submit(prepare, xyz, self.gicp) if self.refinement == "gicp" else None
         tensor = torch.from_numpy(np.ascontiguousarray(xyz)).to(self.device).unsqueeze(0)
         pyramid = self.model.feature_extraction(tensor, tree)
         pyramid["nb_desc_3"] = self.model.coarse_corres.neighbour_aware(pyramid["xyz_3"], pyramid["desc_3"])
         self._sync()
-        return ScanFeatures(pyramid, len(xyz), (time.perf_counter() - start) * 1e3, pending.result())
+        return ScanFeatures(pyramid, len(xyz), (time.perf_counter() - start) * 1e3, pending.result(),
+                            gicp_input.result() if gicp_input is not None else None)
 
     @torch.inference_mode()
-    def register(self, source, target) -> Registration:
-        """Register ``source`` into ``target``'s frame; each is an array or ``ScanFeatures``."""
+    def register(self, source, target, guesses: dict[str, np.ndarray] | None = None) -> Registration:
+        """Register ``source`` into ``target``'s frame; each is an array or ``ScanFeatures``.
+
+        With refinement, GICP runs from the network's pose and from each of ``guesses``
+        (name -> [4, 4], e.g. a motion prior); the candidate with the highest fitness wins.
+        """
         timings: dict[str, float] = {}
         feats = []
         for name, scan in (("source", source), ("target", target)):
@@ -202,8 +230,34 @@ class Registrar:
         self._sync()
         timings["match_ms"] = (time.perf_counter() - start) * 1e3
         layers = [_to_matrix(out[f"rotation_{i}"], out[f"translation_{i}"]) for i in (3, 2, 1)]
-        conf = {i: float(out[f"weights_{i}"].float().mean()) for i in (3, 2, 1)}
-        return Registration(layers[-1], layers, conf[1], conf, timings)
+        result = Registration(layers[-1], layers, float(out["weights_1"].float().mean()), timings)
+        if self.refinement == "none":
+            return result
+        start = time.perf_counter()
+        best, name = self._best_refined(feats[0], feats[1], {"network": layers[-1], **(guesses or {})})
+        timings["refine_ms"] = (time.perf_counter() - start) * 1e3
+        result.transform, result.fitness, result.information = best.transform, best.fitness, best.information
+        result.candidate = name
+        return result
+
+    def refine(self, source: ScanFeatures, target: ScanFeatures, initial: np.ndarray) -> Refined:
+        """GICP of one extracted scan into another from ``initial`` [4, 4] (no network)."""
+        if source.refine_input is None or target.refine_input is None:
+            raise ValueError("refine needs scans extracted with refinement 'gicp'")
+        return refine(source.refine_input, target.refine_input, initial, self.gicp)
+
+    def _best_refined(self, source: ScanFeatures, target: ScanFeatures,
+                      guesses: dict[str, np.ndarray]) -> tuple[Refined, str]:
+        """Refine every distinct guess; the one with the highest fitness, and its name."""
+        best, best_name, started = None, "", []
+        for name, guess in guesses.items():
+            if any(same_motion(guess, other) for other in started):
+                continue  # GICP would converge to the same optimum
+            started.append(guess)
+            refined = self.refine(source, target, guess)
+            if best is None or refined.fitness > best.fitness:
+                best, best_name = refined, name
+        return best, best_name
 
     def warm_up(self) -> float:
         """Register a synthetic scene with itself so that the first real scan does not pay for
@@ -219,3 +273,13 @@ class Registrar:
     def _sync(self) -> None:
         if self.device.type == "cuda":
             torch.cuda.synchronize(self.device)
+
+
+SAME_START_M, SAME_START_RAD = 0.05, 0.005
+
+
+def same_motion(a: np.ndarray, b: np.ndarray) -> bool:
+    """Whether two initial guesses [4, 4] are so close that GICP would end in one optimum."""
+    delta = np.linalg.inv(a) @ b
+    angle = np.arccos(np.clip((np.trace(delta[:3, :3]) - 1) / 2, -1.0, 1.0))
+    return bool(np.linalg.norm(delta[:3, 3]) < SAME_START_M and angle < SAME_START_RAD)

@@ -104,26 +104,10 @@ def _naive(args, scans):
 
 
 def _kiss_icp(scans):
-    import time
+    from hregnet_core.baselines import kiss_icp_odometry
 
-    import numpy as np
-
-    try:
-        from kiss_icp.config import load_config
-        from kiss_icp.kiss_icp import KissICP
-    except ImportError:
-        from hregnet_core.errors import HRegNetError
-        raise HRegNetError("--compare kiss-icp needs the kiss-icp package (pip install kiss-icp)") from None
-    config = load_config(None)
-    config.data.deskew = False  # KITTI-style scans carry no per-point timestamps
-    odometry = KissICP(config)
-    latencies, poses = [], []
-    for scan in scans:
-        start = time.perf_counter()
-        odometry.register_frame(scan[:, :3].astype(np.float64), np.zeros(len(scan)))
-        latencies.append((time.perf_counter() - start) * 1e3)
-        poses.append(odometry.last_pose.copy())
-    return latencies[1:], np.stack(poses)
+    latencies, poses = kiss_icp_odometry(scans)
+    return latencies[1:], poses
 
 
 def run(args: argparse.Namespace) -> int:

@@ -11,7 +11,8 @@ from hregnet_core.errors import DataError
 from hregnet_core.pointio import write_points
 from hregnet_core.simulator.scanner import Scanner, ScannerConfig
 from hregnet_core.simulator.scenes import build_world
-from hregnet_core.simulator.trajectory import FRAME_PERIOD_S, procedural_trajectory
+from hregnet_core.simulator.trajectory import (FRAME_PERIOD_S, add_yaw_shake,
+                                               procedural_trajectory)
 
 
 def kitti_typical_calibration() -> tuple[dict[str, np.ndarray], np.ndarray]:
@@ -35,11 +36,13 @@ class Simulator:
     """A seeded drive: ``poses_lidar [F, 4, 4]`` (world = the first scan's LiDAR frame), ``times [F]``.
 
     ``trajectory`` is ``None`` (procedural for ``scene``) or LiDAR poses ``[F, 4, 4]``;
-    ``scan(i)`` gives scan i as float32 ``[N, 4]`` in the sensor frame.
+    ``scan(i)`` gives scan i as float32 ``[N, 4]`` in the sensor frame. ``shake`` =
+    ``(amplitude_deg, frequency_hz)`` adds a yaw oscillation to the trajectory.
     """
 
     def __init__(self, seed: int = 0, scene: str = "urban", frames: int = 100,
-                 trajectory: np.ndarray | None = None, scanner: ScannerConfig = ScannerConfig()):
+                 trajectory: np.ndarray | None = None, scanner: ScannerConfig = ScannerConfig(),
+                 shake: tuple[float, float] | None = None):
         self.seed, self.scene = seed, scene
         self.scanner = Scanner(scanner)
         if trajectory is None:
@@ -50,6 +53,8 @@ class Simulator:
             poses = np.asarray(trajectory[:frames], np.float64)
             self.poses_lidar = np.linalg.inv(poses[0]) @ poses
             self.times = np.arange(frames) * FRAME_PERIOD_S
+        if shake is not None and shake[0] != 0.0:  # both kinds of trajectory
+            self.poses_lidar = add_yaw_shake(self.poses_lidar, self.times, *shake)
         self.world = build_world(self.poses_lidar, seed, scene, scanner.mount_height_m, scanner.max_range_m)
 
     def __len__(self) -> int:
@@ -101,7 +106,7 @@ def implausible_motion(poses_camera: np.ndarray, window: int = 10) -> str:
 def simulate_drive(out_root: str | Path, sequence: str = "00", frames: int | None = 100, seed: int = 0,
                    trajectory: str | Path | None = None, scene: str = "urban", progress: bool = True,
                    calib: str | Path | None = None, scanner: ScannerConfig = ScannerConfig(),
-                   start: int = 0) -> Path:
+                   start: int = 0, shake: tuple[float, float] | None = None) -> Path:
     """Write a drive in KITTI's odometry layout under ``out_root``; returns the sequence folder.
 
     An existing sequence of the same name is replaced.
@@ -110,6 +115,8 @@ def simulate_drive(out_root: str | Path, sequence: str = "00", frames: int | Non
     ``calib``: a KITTI ``calib.txt`` whose ``Tr`` and ``P0..P3`` to use, else KITTI-typical.
     ``frames=None`` takes every pose of ``trajectory`` from ``start``; ``start`` skips its first
     poses (the drive's first scan is then the origin of its poses).
+
+    ``shake``: ``(amplitude_deg, frequency_hz)`` of a yaw oscillation added to the trajectory.
 
     A trajectory window that is not a drivable motion (``implausible_motion``) is refused.
     """
@@ -136,7 +143,7 @@ def simulate_drive(out_root: str | Path, sequence: str = "00", frames: int | Non
         poses = kitti.camera_to_lidar(camera, tr)
     elif frames is None:
         raise ValueError("frames is needed for a procedural trajectory")
-    sim = Simulator(seed, scene, frames, poses, scanner)
+    sim = Simulator(seed, scene, frames, poses, scanner, shake)
 
     folder = Path(out_root) / "sequences" / sequence
     (folder / "velodyne").mkdir(parents=True, exist_ok=True)

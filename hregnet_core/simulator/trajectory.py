@@ -99,3 +99,19 @@ def procedural_trajectory(frames: int, seed: int, scene: str = "urban",
                                  np.stack([sp, np.zeros(frames), cp], -1)], axis=1)
     poses[:, :3, 3] = np.column_stack([x, y, z]) + poses[:, :3, 2] * mount_height_m
     return np.linalg.inv(poses[0]) @ poses, np.arange(frames) * FRAME_PERIOD_S
+
+
+def add_yaw_shake(poses: np.ndarray, times_s: np.ndarray, amplitude_deg: float,
+                  frequency_hz: float) -> np.ndarray:
+    """Poses ``[F, 4, 4]`` with a yaw oscillation about each pose's own z axis added.
+
+    ``amplitude_deg * sin(2 pi frequency_hz t)``: the sensor shakes as on a hand-held or
+    legged platform while its path stays the same. The first pose stays the identity.
+    """
+    yaw = np.deg2rad(amplitude_deg) * np.sin(2 * np.pi * frequency_hz * np.asarray(times_s))
+    shaken = np.array(poses, dtype=np.float64, copy=True)
+    c, s = np.cos(yaw), np.sin(yaw)
+    rz = np.tile(np.eye(3), (len(yaw), 1, 1))
+    rz[:, 0, 0], rz[:, 0, 1], rz[:, 1, 0], rz[:, 1, 1] = c, -s, s, c
+    shaken[:, :3, :3] = shaken[:, :3, :3] @ rz
+    return shaken

@@ -1,0 +1,105 @@
+"""Geometric refinement of a registration: GICP (small_gicp) from an initial guess.
+
+The network gives a registration with no prior, good to a few decimetres; GICP started
+from it (or from a motion prior) converges to the nearby optimum and says how well the two
+scans agree (the inlier share) and how well that optimum is constrained (its information
+matrix). Each scan's GICP input (voxelised points with covariances and a KD-tree) is made
+once, in ``Registrar.extract``, and cached with its features.
+
+Information and covariance matrices here are ``[6, 6]`` in ROS order: x, y, z, roll,
+pitch, yaw (translation first), for a perturbation of the source scan's pose on the right.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from hregnet_core.errors import HRegNetError
+
+REFINEMENTS = ("gicp", "none")
+
+
+@dataclass(frozen=True)
+class GicpSettings:
+    """small_gicp's GICP as the refinement uses it."""
+
+    voxel_size_m: float = 0.5         # downsampling of the network input before GICP
+    neighbours: int = 10              # points per local covariance
+    max_correspondence_m: float = 1.0  # farther pairs are outliers (and not inliers)
+    max_iterations: int = 20
+    threads: int = 2
+
+
+@dataclass
+class RefineInput:
+    """One scan's GICP input: ``cloud`` (small_gicp.PointCloud with covariances) and ``tree``."""
+
+    cloud: object
+    tree: object
+
+    @property
+    def size(self) -> int:
+        return int(self.cloud.size())
+
+
+@dataclass(frozen=True)
+class Refined:
+    """GICP's answer: ``transform`` [4, 4] (x_target = T x_source) and how well it fits."""
+
+    transform: np.ndarray
+    fitness: float            # inliers / source points, 0..1
+    information: np.ndarray   # [6, 6], ROS order, of the source pose
+    converged: bool
+
+
+def _small_gicp():
+    try:
+        import small_gicp
+    except ImportError:
+        raise HRegNetError("refinement 'gicp' needs the small-gicp package (pip install "
+                           "small-gicp), or use refinement 'none'") from None
+    return small_gicp
+
+
+def prepare(points: np.ndarray, settings: GicpSettings) -> RefineInput:
+    """Points [N, 3] -> the scan's cached GICP input."""
+    small_gicp = _small_gicp()
+    xyz = np.ascontiguousarray(points[:, :3], dtype=np.float64)
+    cloud, tree = small_gicp.preprocess_points(xyz, settings.voxel_size_m, settings.neighbours,
+                                               settings.threads)
+    return RefineInput(cloud, tree)
+
+
+def refine(source: RefineInput, target: RefineInput, initial: np.ndarray,
+           settings: GicpSettings) -> Refined:
+    """GICP of ``source`` into ``target`` from ``initial`` [4, 4]."""
+    small_gicp = _small_gicp()
+    result = small_gicp.align(target.cloud, source.cloud, target.tree,
+                              init_T_target_source=np.asarray(initial, np.float64),
+                              registration_type="GICP",
+                              max_correspondence_distance=settings.max_correspondence_m,
+                              num_threads=settings.threads,
+                              max_iterations=settings.max_iterations)
+    hessian = np.asarray(result.H, np.float64)  # small_gicp's order: rotation, translation
+    order = [3, 4, 5, 0, 1, 2]
+    information = hessian[np.ix_(order, order)]
+    inliers = int(result.num_inliers)
+    # least-squares scaling: H^-1 times the residual variance per inlier (error = 0.5 sum r^2)
+    residual_variance = 2.0 * float(result.error) / max(inliers - 6, 1)
+    if residual_variance > 0:
+        information = information / residual_variance
+    return Refined(np.asarray(result.T_target_source, np.float64),
+                   inliers / max(source.size, 1), information, bool(result.converged))
+
+
+def covariance(information: np.ndarray, floor: np.ndarray | None = None) -> np.ndarray:
+    """Information [6, 6] -> covariance [6, 6]; ``floor`` [6] is added on the diagonal, since
+    neighbouring residuals are not independent. An unconstrained direction (a tunnel's
+    axis) gets a huge variance, not the pseudo-inverse's zero."""
+    symmetric = 0.5 * (information + information.T)
+    ridge = 1e-9 * max(float(np.trace(symmetric)), 1e-12)
+    cov = np.linalg.inv(symmetric + ridge * np.eye(6))
+    if floor is not None:
+        cov = cov + np.diag(floor)
+    return cov
