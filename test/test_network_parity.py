@@ -8,6 +8,13 @@ from hregnet_core.kabsch import weighted_kabsch
 from hregnet_core.network import HRegNet
 from hregnet_core.sampling import farthest_point_sample, fps_weights_from_sigmas
 
+# Teacher-forced detector and descriptor: float32 rounding of a correct implementation stays
+# well inside these; a change of the arithmetic (e.g. the 1e-3 added to the sigmas) does not.
+DETECTOR_ATOL, DETECTOR_RTOL = 1e-4, 1e-5
+# HRegNet.match on the fixture's pyramids: the fixture's rotations and translations to the
+# rounding of three chained float32 Kabsch steps (translations of about a metre).
+MATCH_ROTATION_ATOL, MATCH_TRANSLATION_ATOL_M = 1e-5, 2e-5
+
 
 @pytest.fixture(scope="module")
 def fixture(shared_dir):
@@ -25,27 +32,24 @@ def t(fixture, key):
     return torch.from_numpy(fixture[key]).unsqueeze(0)
 
 
-def assert_mostly_close(got, expected, atol, rtol, fraction):
-    """Float32 rounding may flip a near-tie among neighbours: check the share that matches."""
-    close = np.isclose(got, expected, atol=atol, rtol=rtol)
-    assert close.mean() >= fraction, f"only {close.mean():.4f} within tolerance"
-
-
 @pytest.mark.parametrize("backend", ["torch", "numba"])
-def test_exact_fps_reproduces_fixture_indices(fixture, backend):
-    pytest.importorskip(backend)
+def test_exact_fps_reproduces_fixture_indices(fixture, backend, request):
+    if backend == "numba":
+        request.getfixturevalue("numba_installed")
     idx = farthest_point_sample(t(fixture, "src_points"), 1024, backend=backend)
     np.testing.assert_array_equal(idx[0].numpy(), fixture["src_l1_fps_idx"])
 
 
 @pytest.mark.parametrize("backend", ["torch", "numba"])
 @pytest.mark.parametrize("side", ["src", "dst"])
-def test_weighted_fps_reproduces_fixture_indices(fixture, side, backend):
-    pytest.importorskip(backend)
+def test_weighted_fps_reproduces_fixture_indices(fixture, side, backend, request):
+    if backend == "numba":
+        request.getfixturevalue("numba_installed")
     for layer, m in ((2, 512), (3, 256)):
         xyz = t(fixture, f"{side}_xyz_{layer - 1}")
         weights = fps_weights_from_sigmas(t(fixture, f"{side}_sigmas_{layer - 1}"))
-        np.testing.assert_allclose(weights[0].numpy(), fixture[f"{side}_fps_weights_{layer}"], rtol=1e-5)
+        np.testing.assert_allclose(weights[0].numpy(), fixture[f"{side}_fps_weights_{layer}"],
+                                   rtol=1e-5)
         idx = farthest_point_sample(xyz, m, weights, backend=backend)
         np.testing.assert_array_equal(idx[0].numpy(), fixture[f"{side}_l{layer}_fps_idx"])
 
@@ -66,11 +70,19 @@ def test_detector_and_descriptor_teacher_forced(fixture, net):
             feats = None if layer == 1 else t(fixture, f"src_attentive_feature_{layer - 1}")
             weights = None if layer == 1 else t(fixture, f"src_fps_weights_{layer}")
             det = getattr(fe, f"detector_{layer}")(xyz, feats, weights)
-            desc = getattr(fe, f"desc_extractor_{layer}")(det["grouped"], det["mlp_out"], det["attention"])
-            np.testing.assert_array_equal(det["fps_idx"][0].numpy(), fixture[f"src_l{layer}_fps_idx"])
-            for got, key in ((det["xyz"], "xyz"), (det["sigmas"], "sigmas"), (desc, "desc"),
+            desc = getattr(fe, f"desc_extractor_{layer}")(det["grouped"], det["mlp_out"],
+                                                          det["attention"])
+            np.testing.assert_array_equal(det["fps_idx"][0].numpy(),
+                                          fixture[f"src_l{layer}_fps_idx"])
+            for got, key in ((det["xyz"], "xyz"), (det["sigmas"], "sigmas"),
                              (det["attentive_feature"], "attentive_feature")):
-                assert_mostly_close(got[0].numpy(), fixture[f"src_{key}_{layer}"], 1e-3, 1e-3, 0.995)
+                np.testing.assert_allclose(got[0].numpy(), fixture[f"src_{key}_{layer}"],
+                                           atol=DETECTOR_ATOL, rtol=DETECTOR_RTOL, err_msg=key)
+            # A descriptor pools over a keypoint's neighbours: a near-tie among them, flipped
+            # by rounding, changes that one keypoint's descriptor. Count keypoints, not values.
+            close = np.isclose(desc[0].numpy(), fixture[f"src_desc_{layer}"],
+                               atol=DETECTOR_ATOL, rtol=DETECTOR_RTOL).all(axis=0)
+            assert close.mean() >= 0.995, f"layer {layer}: {close.mean():.4f} of the keypoints"
 
 
 def test_coarse_matcher_teacher_forced(fixture, net):
@@ -85,26 +97,32 @@ def test_coarse_matcher_teacher_forced(fixture, net):
 def test_fine_matchers_teacher_forced(fixture, net, layer):
     matcher = getattr(net, f"fine_corres_{layer}")
     with torch.no_grad():
-        corres, weights = matcher(t(fixture, f"fine_src_xyz_{layer}_transformed"),
-                                  *(t(fixture, f"{k}_{layer}") for k in (
-                                      "src_desc", "dst_xyz", "dst_desc", "src_sigmas", "dst_sigmas")))
+        corres, weights = matcher(t(fixture, f"fine_src_xyz_{layer}_transformed"), *(
+            t(fixture, f"{k}_{layer}")
+            for k in ("src_desc", "dst_xyz", "dst_desc", "src_sigmas", "dst_sigmas")))
     np.testing.assert_allclose(corres[0].numpy(), fixture[f"fine_corres_xyz_{layer}"], atol=5e-4)
     np.testing.assert_allclose(weights[0].numpy(), fixture[f"fine_weights_{layer}"], atol=2e-5)
 
 
-def test_kabsch_reproduces_fixture_stages(fixture):
-    stages = [("src_xyz_3", "coarse_corres_xyz_3", "coarse_weights_3", "3"),
-              ("fine_src_xyz_2_transformed", "fine_corres_xyz_2", "fine_weights_2", None),
-              ("fine_src_xyz_1_transformed", "fine_corres_xyz_1", "fine_weights_1", None)]
-    rot, trans = weighted_kabsch(*(t(fixture, k) for k in stages[0][:3]))
+def test_kabsch_reproduces_the_coarse_stage(fixture):
+    rot, trans = weighted_kabsch(*(t(fixture, k) for k in (
+        "src_xyz_3", "coarse_corres_xyz_3", "coarse_weights_3")))
     np.testing.assert_allclose(rot[0].numpy(), fixture["rotation_3"], atol=1e-5)
     np.testing.assert_allclose(trans[0].numpy(), fixture["translation_3"], atol=1e-5)
-    for (src, dst, w, _), layer in zip(stages[1:], (2, 1)):
-        d_rot, d_trans = weighted_kabsch(t(fixture, src), t(fixture, dst), t(fixture, w))
-        rot = d_rot @ rot
-        trans = (d_rot @ trans.unsqueeze(-1)).squeeze(-1) + d_trans
-        np.testing.assert_allclose(rot[0].numpy(), fixture[f"rotation_{layer}"], atol=1e-5)
-        np.testing.assert_allclose(trans[0].numpy(), fixture[f"translation_{layer}"], atol=1e-5)
+
+
+def test_match_chains_coarse_and_fine_stages_as_the_reference_does(fixture, net):
+    def pyramid(side):
+        return {f"{key}_{layer}": t(fixture, f"{side}_{key}_{layer}")
+                for key in ("xyz", "desc", "sigmas") for layer in (1, 2, 3)}
+
+    with torch.no_grad():
+        out = net.match(pyramid("src"), pyramid("dst"))
+    for layer in (3, 2, 1):
+        np.testing.assert_allclose(out[f"rotation_{layer}"][0].numpy(),
+                                   fixture[f"rotation_{layer}"], atol=MATCH_ROTATION_ATOL)
+        np.testing.assert_allclose(out[f"translation_{layer}"][0].numpy(),
+                                   fixture[f"translation_{layer}"], atol=MATCH_TRANSLATION_ATOL_M)
 
 
 def test_official_feature_weights_load_strict(official_feats):
@@ -135,10 +153,10 @@ def test_folded_batchnorm_computes_the_same_pyramid(fixture, fixture_checkpoint)
     with torch.no_grad():
         a = reference.eval().feature_extraction(t(fixture, "src_points"))
         b = folded.feature_extraction(t(fixture, "src_points"))
-        corres_a, w_a = reference.fine_corres_1(t(fixture, "fine_src_xyz_1_transformed"), a["desc_1"],
-                                                a["xyz_1"], a["desc_1"], a["sigmas_1"], a["sigmas_1"])
-        corres_b, w_b = folded.fine_corres_1(t(fixture, "fine_src_xyz_1_transformed"), a["desc_1"],
-                                             a["xyz_1"], a["desc_1"], a["sigmas_1"], a["sigmas_1"])
+        inputs = (t(fixture, "fine_src_xyz_1_transformed"), a["desc_1"], a["xyz_1"], a["desc_1"],
+                  a["sigmas_1"], a["sigmas_1"])
+        corres_a, w_a = reference.fine_corres_1(*inputs)
+        corres_b, w_b = folded.fine_corres_1(*inputs)
     err = np.linalg.norm(a["xyz_1"][0].numpy() - b["xyz_1"][0].numpy(), axis=1)
     assert (err < 1e-3).mean() > 0.99
     assert np.abs(corres_a.numpy() - corres_b.numpy()).max() < 5e-4
