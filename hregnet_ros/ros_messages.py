@@ -28,11 +28,27 @@ def transform_message(pose: np.ndarray, stamp, parent: str, child: str) -> Trans
     return msg
 
 
+def step_covariance(step: OdometryStep, config) -> np.ndarray:
+    """Covariance [6, 6] (x y z roll pitch yaw) of the scan's motion in the base frame.
+
+    A refined registration carries its own (GICP's information, plus the configured
+    variances as a floor); the network alone gets the configured variances; a fallback
+    gets them times ``config.fallback_covariance_scale``.
+    """
+    floor = np.diag(np.repeat([config.position_covariance, config.orientation_covariance], 3))
+    if step.fallback:
+        return floor * config.fallback_covariance_scale
+    if step.covariance is None:
+        return floor
+    return step.covariance + floor
+
+
 def odometry_message(step: OdometryStep, previous: OdometryStep | None, stamp, config) -> Odometry:
     """Odometry of ``config.base_frame`` in ``config.odom_frame`` at ``stamp``.
 
-    The twist is the motion since ``previous`` in the base frame (REP 105: child frame);
-    fallback poses carry the covariance times ``config.fallback_covariance_scale``.
+    The pose covariance is that of this scan's registration, turned into the odom frame's
+    axes (header.frame_id); the twist and its covariance are in the base frame
+    (child_frame_id, REP 105), from the motion since ``previous``.
     """
     msg = Odometry()
     msg.header.stamp, msg.header.frame_id = stamp, config.odom_frame
@@ -40,10 +56,9 @@ def odometry_message(step: OdometryStep, previous: OdometryStep | None, stamp, c
     pose = msg.pose.pose
     pose.position.x, pose.position.y, pose.position.z = (float(v) for v in step.pose[:3, 3])
     pose.orientation = quaternion(step.pose[:3, :3])
-    variances = np.repeat([config.position_covariance, config.orientation_covariance], 3)
-    if step.fallback:
-        variances = variances * config.fallback_covariance_scale
-    msg.pose.covariance = np.diag(variances).ravel().tolist()
+    body_cov = step_covariance(step, config)
+    rotate = np.kron(np.eye(2), step.pose[:3, :3])  # both blocks into the odom axes
+    msg.pose.covariance = (rotate @ body_cov @ rotate.T).ravel().tolist()
     if previous is None:
         msg.twist.covariance = np.diag(np.full(6, UNKNOWN_VARIANCE)).ravel().tolist()
         return msg
@@ -51,5 +66,5 @@ def odometry_message(step: OdometryStep, previous: OdometryStep | None, stamp, c
     linear, angular = body_twist(previous.pose, step.pose, dt_s)
     msg.twist.twist.linear = Vector3(**dict(zip("xyz", map(float, linear))))
     msg.twist.twist.angular = Vector3(**dict(zip("xyz", map(float, angular))))
-    msg.twist.covariance = np.diag(2 * variances / dt_s ** 2).ravel().tolist()
+    msg.twist.covariance = (body_cov / dt_s ** 2).ravel().tolist()
     return msg

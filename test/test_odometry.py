@@ -139,8 +139,11 @@ def test_bad_scans_raise_value_error_and_leave_the_state_alone():
     np.testing.assert_allclose(step.pose, truth[2], atol=1e-9)
 
 
-def test_body_twist_is_the_velocity_in_the_moving_frame():
+def test_body_twist_is_the_velocity_in_the_later_frame():
+    # 1 m along the earlier frame's x while turning by 0.1 rad: in the later (child) frame the
+    # velocity points 0.1 rad to the right of its own x axis
     linear, angular = body_twist(pose(0.0, yaw=np.pi / 2), pose(0.0, 1.0, yaw=np.pi / 2 + 0.1),
                                  0.5)
-    np.testing.assert_allclose(linear, [2.0, 0.0, 0.0], atol=1e-9)  # forward, in its own frame
+    np.testing.assert_allclose(linear, [2.0 * math.cos(0.1), -2.0 * math.sin(0.1), 0.0],
+                               atol=1e-9)
     np.testing.assert_allclose(angular, [0.0, 0.0, 0.2], atol=1e-9)
