@@ -49,6 +49,12 @@ registration_node:
     # A cloud stamped more than this before the last scan restarts the odometry (a looping
     # bag), s; one stamped less before it (out of order) is dropped
     loop_reset_s: 3.0
+    # Diagnostics WARN when no cloud arrived for this long, s; 0 = never
+    stale_input_s: 2.0
+    # Diagnostics ERROR once this many scans in a row fell back or failed; 0 = never
+    error_after_failures: 5
+    # hardware_id of the diagnostics; empty = the LiDAR frame
+    hardware_id: ""
     # Registrations implying a faster motion are rejected, m/s
     max_speed: 50.0
     # Registrations implying a faster rotation are rejected, rad/s

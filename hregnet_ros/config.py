@@ -60,6 +60,11 @@ class NodeConfig:
     loop_reset_s: float = _param(3.0, "A cloud stamped more than this before the last scan "
                                       "restarts the odometry (a looping bag), s; one stamped "
                                       "less before it (out of order) is dropped")
+    stale_input_s: float = _param(2.0, "Diagnostics WARN when no cloud arrived for this long, s; "
+                                       "0 = never")
+    error_after_failures: int = _param(5, "Diagnostics ERROR once this many scans in a row fell "
+                                          "back or failed; 0 = never")
+    hardware_id: str = _param("", "hardware_id of the diagnostics; empty = the LiDAR frame")
     max_speed: float = _param(50.0, "Registrations implying a faster motion are rejected, m/s")
     max_yaw_rate: float = _param(3.0, "Registrations implying a faster rotation are rejected, "
                                       "rad/s")
@@ -91,6 +96,8 @@ class NodeConfig:
              "covariances must not be negative"),
             (self.fallback_covariance_scale >= 1, "fallback_covariance_scale must be >= 1"),
             (self.loop_reset_s >= 0, "loop_reset_s must not be negative"),
+            (self.stale_input_s >= 0, "stale_input_s must not be negative"),
+            (self.error_after_failures >= 0, "error_after_failures must not be negative"),
             (self.max_speed > 0 and self.max_yaw_rate > 0,
              "max_speed and max_yaw_rate must be > 0"),
             (0 <= self.min_observability <= 1, "min_observability must be in 0..1"),

@@ -18,6 +18,8 @@ from nav_msgs.msg import Odometry
 from rclpy.executors import SingleThreadedExecutor
 from sensor_msgs.msg import PointCloud2
 
+from hregnet_ros.node_status import status_name
+
 EXECUTABLE = Path(sys.executable).with_name("registration_node")
 
 
@@ -60,11 +62,12 @@ def process_usage(pid: int) -> dict[str, float]:
 class NodeClient:
     """An rclpy node, spun on its own thread, talking to registration_node in ``namespace``.
 
-    Call ``rclpy.init()`` first. ``odom``, ``transforms`` and ``diagnostics`` are the
-    messages received so far, oldest first.
+    Call ``rclpy.init()`` first. ``odom``, ``transforms`` and ``diagnostics`` (the node's own
+    reports only) are the messages received so far, oldest first.
     """
 
-    def __init__(self, namespace: str = ""):
+    def __init__(self, namespace: str = "", node_name: str = "registration_node"):
+        self.status_name = status_name(f"{namespace}/{node_name}")
         self.node = rclpy.create_node("node_client" + namespace.replace("/", "_"))
         self.odom: list[Odometry] = []
         self.transforms: list[TransformStamped] = []
@@ -73,12 +76,16 @@ class NodeClient:
         self.node.create_subscription(Odometry, f"{namespace}/odom", self.odom.append, 100)
         self.node.create_subscription(TransformStamped, f"{namespace}/transform",
                                       self.transforms.append, 100)
-        self.node.create_subscription(DiagnosticArray, "/diagnostics", self.diagnostics.append, 10)
+        self.node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diagnostics, 10)
         self.executor = SingleThreadedExecutor()
         self.executor.add_node(self.node)
         self._closing = threading.Event()
         self._spinner = threading.Thread(target=self._spin, daemon=True)
         self._spinner.start()
+
+    def _on_diagnostics(self, msg: DiagnosticArray) -> None:
+        if msg.status and msg.status[0].name == self.status_name:
+            self.diagnostics.append(msg)
 
     def _spin(self) -> None:
         while not self._closing.is_set():

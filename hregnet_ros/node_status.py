@@ -3,7 +3,9 @@ from __future__ import annotations
 
 import os
 import threading
+import time
 from collections import deque
+from dataclasses import asdict, is_dataclass
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -11,7 +13,28 @@ from std_msgs.msg import Header
 
 COUNTERS = ("received", "processed", "dropped", "bad_clouds", "out_of_order", "duplicates",
             "fallbacks", "errors", "resets")
-STATUS_NAME = "hregnet_ros: registration_node"
+STATUS_SUFFIX = ": odometry"
+# what the node reports of its Registrar and FrameGapOdometry, read back from the objects
+REGISTRAR_SETTINGS = ("num_points", "voxel_size", "min_range", "max_range", "matcher_precision",
+                      "feature_precision", "refinement")
+ODOMETRY_SETTINGS = ("limits", "verification")  # dataclasses of limits, reported field by field
+
+
+def status_name(node_fully_qualified_name: str) -> str:
+    """The diagnostic_updater convention: the node's name, so that two instances differ."""
+    return node_fully_qualified_name + STATUS_SUFFIX
+
+
+def effective_settings(registrar, odometry) -> dict[str, str]:
+    """The settings the registrar and the odometry run with, as diagnostic values."""
+    values = {name: str(getattr(registrar, name)) for name in REGISTRAR_SETTINGS
+              if hasattr(registrar, name)}
+    values["frame_gap"] = str(odometry.frame_gap)
+    for group in ODOMETRY_SETTINGS:
+        limits = getattr(odometry, group, None)
+        if is_dataclass(limits):
+            values.update((name, str(value)) for name, value in asdict(limits).items())
+    return values
 
 
 def rss_mb() -> float:
@@ -24,20 +47,35 @@ def rss_mb() -> float:
 
 
 class NodeStatus:
-    """Thread-safe counts (see COUNTERS) and the latencies of the last ``window`` scans."""
+    """Thread-safe counts (see COUNTERS), the latencies of the last ``window`` scans, and the
+    health they add up to.
 
-    def __init__(self, device: str, weights: str, window: int = 100):
-        self.device, self.weights = device, weights
+    WARN when no cloud arrived for ``stale_input_s`` (0: never) or scans were skipped or fell
+    back since the last report; ERROR on errors, or once ``error_after_failures`` scans in a
+    row failed (fell back or raised). ``hardware_id`` may be set later (the LiDAR frame,
+    known at the first cloud).
+    """
+
+    def __init__(self, name: str, device: str, weights: str, *, hardware_id: str = "",
+                 stale_input_s: float = 0.0, error_after_failures: int = 0, window: int = 100):
+        self.name, self.device, self.weights, self.hardware_id = name, device, weights, hardware_id
+        self.stale_input_s, self.error_after_failures = stale_input_s, error_after_failures
         self._lock = threading.Lock()
         self.counts = dict.fromkeys(COUNTERS, 0)
         self._reported = dict(self.counts)
         self._latency_ms = deque(maxlen=window)
         self._registration_ms = deque(maxlen=window)
         self.last_fallback = ""
+        self.failures_in_a_row = 0
+        self._last_input_s = time.monotonic()  # from the start: no input at all is stale too
 
     def count(self, name: str) -> None:
         with self._lock:
             self.counts[name] += 1
+            if name == "received":
+                self._last_input_s = time.monotonic()
+            elif name == "errors":
+                self.failures_in_a_row += 1
 
     def processed(self, step, registration_ms: float, latency_ms: float) -> None:
         """A scan was published; ``latency_ms`` from its arrival to its publication."""
@@ -47,10 +85,13 @@ class NodeStatus:
             self._registration_ms.append(registration_ms)
             if step.fallback:
                 self.counts["fallbacks"] += 1
+                self.failures_in_a_row += 1
                 self.last_fallback = f"scan {step.index}: {step.reason}"
+            else:
+                self.failures_in_a_row = 0
 
-    def diagnostics(self, stamp) -> DiagnosticArray:
-        """One DiagnosticStatus; WARN while scans are skipped or fall back, ERROR on errors."""
+    def diagnostics(self, stamp, settings: dict[str, str] | None = None) -> DiagnosticArray:
+        """One DiagnosticStatus: the counts, timings, device and ``settings`` as values."""
         with self._lock:
             new = {k: self.counts[k] - self._reported[k] for k in COUNTERS}
             self._reported = dict(self.counts)
@@ -61,15 +102,27 @@ class NodeStatus:
                     values[f"{name}_mean"] = f"{np.mean(series):.1f}"
                     values[f"{name}_max"] = f"{np.max(series):.1f}"
             values.update(device=self.device, weights=self.weights,
-                          last_fallback=self.last_fallback, rss_mb=f"{rss_mb():.1f}")
-        if new["errors"]:
-            level, message = DiagnosticStatus.ERROR, f"{new['errors']} scans failed with errors"
-        elif new["fallbacks"] or new["bad_clouds"]:
-            level = DiagnosticStatus.WARN
-            message = f"{new['fallbacks']} fallbacks, {new['bad_clouds']} bad clouds"
-        else:
-            level, message = DiagnosticStatus.OK, f"{new['processed']} scans processed"
-        status = DiagnosticStatus(level=level, name=STATUS_NAME, message=message,
-                                  hardware_id=self.device,
+                          last_fallback=self.last_fallback, rss_mb=f"{rss_mb():.1f}",
+                          failures_in_a_row=str(self.failures_in_a_row), **(settings or {}))
+            level, message = self._health(new, time.monotonic() - self._last_input_s)
+        status = DiagnosticStatus(level=level, name=self.name, message=message,
+                                  hardware_id=self.hardware_id,
                                   values=[KeyValue(key=k, value=v) for k, v in values.items()])
         return DiagnosticArray(header=Header(stamp=stamp), status=[status])
+
+    def _health(self, new: dict[str, int], input_age_s: float) -> tuple[bytes, str]:
+        """(level, message) from the counts since the last report and the input's age."""
+        if self.error_after_failures and self.failures_in_a_row >= self.error_after_failures:
+            return DiagnosticStatus.ERROR, (f"{self.failures_in_a_row} scans in a row failed "
+                                            f"(last: {self.last_fallback or 'an error'})")
+        if new["errors"]:
+            return DiagnosticStatus.ERROR, f"{new['errors']} scans failed with errors"
+        if self.stale_input_s and input_age_s > self.stale_input_s:
+            return DiagnosticStatus.WARN, (f"no cloud received for {input_age_s:.1f} s "
+                                           f"(stale_input_s {self.stale_input_s})")
+        skipped = {name: new[name] for name in ("fallbacks", "bad_clouds", "out_of_order",
+                                                "duplicates") if new[name]}
+        if skipped:
+            return DiagnosticStatus.WARN, ", ".join(f"{n} {name.replace('_', ' ')}"
+                                                    for name, n in skipped.items())
+        return DiagnosticStatus.OK, f"{new['processed']} scans processed"

@@ -34,7 +34,7 @@ from hregnet_core.odometry import FrameGapOdometry, OdometryStep, PlausibilityLi
 from hregnet_core.runtime import keep_freed_memory
 from hregnet_ros.config import NodeConfig, declare_parameters, pose_matrix
 from hregnet_ros.dds import use_large_cloud_transport
-from hregnet_ros.node_status import NodeStatus
+from hregnet_ros.node_status import NodeStatus, effective_settings, status_name
 from hregnet_ros.pointcloud2 import cloud_to_xyz
 from hregnet_ros.ros_messages import odometry_message, transform_message
 
@@ -61,8 +61,12 @@ class RegistrationNode(Node):
             raise StartupError(str(exc)) from None
         except RuntimeError as exc:  # e.g. out of device memory
             raise StartupError(f"the network failed its warm-up on {registrar.device}: {exc}") from None
-        self.status = NodeStatus(device=str(registrar.device),
-                                 weights=registrar.weights_description)
+        self.status = NodeStatus(
+            status_name(self.get_fully_qualified_name()), device=str(registrar.device),
+            weights=registrar.weights_description,
+            hardware_id=config.hardware_id or config.lidar_frame,
+            stale_input_s=config.stale_input_s, error_after_failures=config.error_after_failures)
+        self.registrar = registrar
         self._preprocess = getattr(registrar, "preprocess", _finite_points)
         self.odometry = FrameGapOdometry(
             PreprocessedScans(registrar) if hasattr(registrar, "preprocess") else registrar,
@@ -129,7 +133,9 @@ class RegistrationNode(Node):
         return response
 
     def _publish_diagnostics(self) -> None:
-        self.diagnostics_pub.publish(self.status.diagnostics(self.get_clock().now().to_msg()))
+        settings = effective_settings(self.registrar, self.odometry)  # no lock: read-only
+        self.diagnostics_pub.publish(
+            self.status.diagnostics(self.get_clock().now().to_msg(), settings))
 
     # --- worker thread ---------------------------------------------------------------
     def _work(self) -> None:
@@ -179,7 +185,9 @@ class RegistrationNode(Node):
             step = self.odometry.process(points, stamp_s)
             registration_ms = (time.perf_counter() - start) * 1e3
             self._last_stamp_s = stamp_s
-            self._lidar_frame = self._lidar_frame or frame_id
+            if self._lidar_frame is None:
+                self._lidar_frame = frame_id
+                self.status.hardware_id = self.config.hardware_id or frame_id
             self._publish(step, stamp)
         self.status.processed(step, registration_ms=registration_ms,
                               latency_ms=(time.monotonic() - received_s) * 1e3)

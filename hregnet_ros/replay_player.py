@@ -30,7 +30,7 @@ from sensor_msgs.msg import PointCloud2
 from hregnet_core.errors import HRegNetError
 from hregnet_ros import bag_messages as msgs
 from hregnet_ros.dds import use_large_cloud_transport
-from hregnet_ros.node_status import COUNTERS, STATUS_NAME
+from hregnet_ros.node_status import COUNTERS, STATUS_SUFFIX
 
 PARAM_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_.]*$")
 
@@ -162,7 +162,7 @@ class Player:
 
     def _on_diagnostics(self, msg: DiagnosticArray) -> None:
         for status in msg.status:
-            if status.name == STATUS_NAME:
+            if status.name.endswith(STATUS_SUFFIX):
                 counts = {kv.key: int(kv.value) for kv in status.values if kv.key in COUNTERS}
                 with self._arrived:
                     self.node_counts = counts

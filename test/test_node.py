@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import subprocess
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, fields
 from pathlib import Path
 
@@ -26,7 +27,9 @@ START_S = 1000  # stamps of the test drives start here
 # what the shared node gets from its parameter file (non-defaults, checked in the output)
 NODE_PARAMS = dict(frame_gap=3, num_points=1024, odom_frame="odom_test", base_frame="base_test",
                    initial_pose=[5.0, -2.0, 0.5, 0.0, 0.0, 0.3], position_covariance=0.04,
-                   qos="reliable", use_sim_time=True,
+                   qos="reliable", use_sim_time=True, device="cpu", precision="float32",
+                   voxel_size=0.25, min_range=0.5, max_range=90.0, max_speed=45.0,
+                   max_yaw_rate=2.5, min_confidence=0.0001, loop_reset_s=5.0,
                    min_observability=0.0)  # the synthetic street is degenerate along x by design
 
 
@@ -151,7 +154,8 @@ def test_node_publishes_odometry_and_transform_for_each_scan(node):
         assert (t.transform.translation.x, t.transform.translation.y) == (
             m.pose.pose.position.x, m.pose.pose.position.y)
         assert t.transform.rotation == m.pose.pose.orientation
-        assert m.pose.covariance[0] >= NODE_PARAMS["position_covariance"]  # from the YAML file
+        # from the YAML file (turned into the odom axes: equal up to rounding, or more)
+        assert m.pose.covariance[0] >= NODE_PARAMS["position_covariance"] - 1e-12
 
 
 def _malformed_clouds(client, k: int):
@@ -246,12 +250,31 @@ def test_burst_faster_than_processing_drops_stale_clouds_and_processes_the_newes
 
 
 def test_diagnostics_report_device_weights_latency_and_counts(node):
+    node.status_values()
     status = node.diagnostics[-1].status[0]
     values = {kv.key: kv.value for kv in status.values}
-    assert status.name and status.hardware_id == "cpu" == values["device"]
+    assert status.name == "/registration_node: odometry"
+    assert status.hardware_id == "velodyne"  # the LiDAR frame: no hardware_id parameter given
+    assert values["device"] == "cpu"  # pinned by device:=cpu
     assert "parity_kitti_checkpoint.pth" in values["weights"]
     assert float(values["latency_ms_mean"]) > 0 and float(values["registration_ms_max"]) > 0
     assert int(values["processed"]) > 0 and int(values["errors"]) == 0
+
+
+def test_parameters_reach_the_registrar_and_the_odometry(node):
+    """Read back from what the Registrar and FrameGapOdometry report, not from the node."""
+    values = node.status_values()
+    p = NODE_PARAMS
+    assert {name: values[name] for name in ("num_points", "frame_gap", "matcher_precision",
+                                            "feature_precision")} == dict(
+        num_points=str(p["num_points"]), frame_gap=str(p["frame_gap"]),
+        matcher_precision=p["precision"], feature_precision=p["precision"])
+    for reported, parameter in (("voxel_size", "voxel_size"), ("min_range", "min_range"),
+                                ("max_range", "max_range"), ("max_speed_mps", "max_speed"),
+                                ("max_yaw_rate_radps", "max_yaw_rate"),
+                                ("min_confidence", "min_confidence"),
+                                ("min_observability", "min_observability")):
+        assert float(values[reported]) == p[parameter], parameter
 
 
 def test_use_sim_time_makes_the_node_follow_the_clock_topic(node):
@@ -336,27 +359,38 @@ class TruthRegistrar:
 BASE_TO_LIDAR = [1.0, 0.2, 1.8, 0.0, 0.05, 0.1]
 
 
-@pytest.fixture(scope="module")
-def truth_node(rclpy_context):
-    """An in-process RegistrationNode (frame_gap 2) whose registrar returns the true motion
-    (except for scan 5: NaN), driven over DDS by a NodeClient in /truth."""
+@contextmanager
+def in_process_node(namespace: str, registrar, **parameters):
+    """A RegistrationNode in this process with ``parameters``, driven over DDS by a
+    NodeClient in ``/namespace`` -> (node, client)."""
     from rclpy.parameter import Parameter
 
     from hregnet_ros.registration_node import RegistrationNode
 
-    lidar = [true_pose(k) @ pose_matrix(BASE_TO_LIDAR) for k in range(1000)]
-    node = RegistrationNode(
-        registrar=TruthRegistrar(lidar, bad={5}), namespace="truth",
-        parameter_overrides=[Parameter("base_to_lidar", value=BASE_TO_LIDAR),
-                             Parameter("frame_gap", value=2),
-                             Parameter("fallback_covariance_scale", value=50.0)])
-    client = NodeClient("/truth")
+    node = RegistrationNode(registrar=registrar, namespace=namespace, parameter_overrides=[
+        Parameter(name, value=value) for name, value in parameters.items()])
+    client = NodeClient(f"/{namespace}")
     client.executor.add_node(node)
-    client.wait_for_node(10.0)
-    yield node, client
-    client.close()
-    node.stop()
-    node.destroy_node()
+    try:
+        client.wait_for_node(10.0)
+        yield node, client
+    finally:
+        client.close()
+        node.stop()
+        node.destroy_node()
+
+
+def truth_registrar(bad=()) -> TruthRegistrar:
+    return TruthRegistrar([true_pose(k) @ pose_matrix(BASE_TO_LIDAR) for k in range(1000)], bad)
+
+
+@pytest.fixture(scope="module")
+def truth_node(rclpy_context):
+    """An in-process RegistrationNode (frame_gap 2) whose registrar returns the true motion
+    (except for scan 5: NaN), driven over DDS by a NodeClient in /truth."""
+    with in_process_node("truth", truth_registrar(bad={5}), base_to_lidar=BASE_TO_LIDAR,
+                         frame_gap=2, fallback_covariance_scale=50.0) as node_and_client:
+        yield node_and_client
 
 
 def truth_cloud(k: int, t_s: float | None = None):
@@ -376,10 +410,10 @@ def test_node_poses_are_of_the_base_frame_with_twist_and_inflated_fallback_covar
             np.testing.assert_allclose(pose_of(m), true_pose(k), atol=1e-6)
     assert odom[5].pose.covariance[0] == pytest.approx(50 * odom[4].pose.covariance[0])
     assert node.status.counts["fallbacks"] == 1
-    # twist: body-frame velocity between consecutive poses
+    # twist: velocity between consecutive poses, in the later one's frame (REP 105)
     delta = np.linalg.inv(true_pose(2)) @ true_pose(3)
     np.testing.assert_allclose([odom[3].twist.twist.linear.x, odom[3].twist.twist.linear.y],
-                               delta[:2, 3] / DT_S, atol=1e-6)
+                               (delta[:3, :3].T @ delta[:3, 3])[:2] / DT_S, atol=1e-6)
     assert odom[3].twist.twist.angular.z == pytest.approx(0.02 / DT_S, abs=1e-6)
 
 
@@ -441,6 +475,53 @@ def test_a_step_back_of_more_than_loop_reset_s_restarts_at_the_initial_pose(trut
     client.publish(truth_cloud(first + 3, t_s=loop_s))
     np.testing.assert_allclose(pose_of(client.odom[-1]), np.eye(4), atol=1e-6)
     assert client.odom[-1].twist.covariance[0] > 1e5 and node.status.counts["resets"] == resets + 1
+
+
+def _next_report(client, predicate, what: str):
+    """The first diagnostics status of the client's node from now on that meets ``predicate``."""
+    seen = len(client.diagnostics)
+    client.wait(lambda: any(predicate(d.status[0]) for d in client.diagnostics[seen:]), 30.0,
+                what)
+    return next(d.status[0] for d in client.diagnostics[seen:] if predicate(d.status[0]))
+
+
+def test_diagnostics_warn_when_no_cloud_arrives_for_stale_input_s(rclpy_context):
+    from diagnostic_msgs.msg import DiagnosticStatus
+
+    with in_process_node("stale", truth_registrar(), base_to_lidar=BASE_TO_LIDAR,
+                         stale_input_s=0.5, hardware_id="hdl64_front") as (node, client):
+        stale = _next_report(client, lambda s: s.level == DiagnosticStatus.WARN,
+                             "a WARN before any cloud")
+        assert "no cloud received" in stale.message and stale.hardware_id == "hdl64_front"
+        seen = len(client.diagnostics)
+        for k in range(200):  # a steady stream, until a report covers it
+            client.publish(truth_cloud(k))
+            fresh = [d.status[0] for d in client.diagnostics[seen:]
+                     if d.status[0].level == DiagnosticStatus.OK]
+            if fresh:
+                break
+        assert fresh and fresh[0].name == "/stale/registration_node: odometry"
+        stale = _next_report(client, lambda s: s.level == DiagnosticStatus.WARN,
+                             "a WARN once the clouds stopped")
+        assert "no cloud received" in stale.message
+
+
+def test_diagnostics_report_error_after_error_after_failures_failures_in_a_row(rclpy_context):
+    from diagnostic_msgs.msg import DiagnosticStatus
+
+    with in_process_node("failing", truth_registrar(bad={2, 3, 4}), base_to_lidar=BASE_TO_LIDAR,
+                         frame_gap=1, error_after_failures=3, stale_input_s=0.0) as (node, client):
+        for k in range(4):  # scans 2 and 3 fall back: two in a row, not yet an error
+            client.publish(truth_cloud(k))
+        assert node.status.failures_in_a_row == 2
+        warn = _next_report(client, lambda s: True, "a report after two fallbacks")
+        assert warn.level == DiagnosticStatus.WARN
+        client.publish(truth_cloud(4))
+        error = _next_report(client, lambda s: s.level == DiagnosticStatus.ERROR, "an ERROR")
+        assert "3 scans in a row failed" in error.message
+        client.publish(truth_cloud(5))  # registered again
+        ok = _next_report(client, lambda s: s.level != DiagnosticStatus.ERROR, "recovery")
+        assert ok.level == DiagnosticStatus.OK and node.status.failures_in_a_row == 0
 
 
 def _as_message(layout: dict, t_s: float):
