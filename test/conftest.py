@@ -95,31 +95,28 @@ def official_feats(shared_dir) -> Path:
     return shared_dir / "weights" / "official" / "kitti_feats.pth"
 
 
-def yaw_motion(yaw_deg: float, translation_m) -> np.ndarray:
-    """The rigid motion ``[4, 4]``: a rotation of ``yaw_deg`` about z, then ``translation_m``."""
-    c, s = np.cos(np.radians(yaw_deg)), np.sin(np.radians(yaw_deg))
-    motion = np.eye(4)
-    motion[:2, :2] = [[c, -s], [s, c]]
-    motion[:3, 3] = translation_m
+@pytest.fixture(scope="session")
+def real_pair_motion() -> np.ndarray:
+    """The issue's large motion ``[4, 4]`` for the real pair (30 deg yaw, 8 m): its own motion
+    (half a metre, under a degree) is too small for "not registering" to fail a check."""
+    from hregnet_core.training.data import yaw_matrix
+
+    motion = yaw_matrix(30.0)
+    motion[:3, 3] = [8.0, 0.0, 0.0]
     return motion
 
 
-# The issue's large motion for the real pair, whose own motion (0.5 m, 0.7 deg) is too small
-# for "not registering at all" to fail an accuracy check.
-REAL_PAIR_MOTION = yaw_motion(30.0, [8.0, 0.0, 0.0])
-
-
 @pytest.fixture(scope="session")
-def real_pair_moved(shared_dir):
-    """The shared real scan pair with its target moved by REAL_PAIR_MOTION: ``(source [N, 4],
-    target [M, 3], T [4, 4])`` where ``x_target = T x_source``."""
+def real_pair_moved(shared_dir, real_pair_motion):
+    """The shared real scan pair with its target moved by ``real_pair_motion``: ``(source
+    [N, 4], target [M, 3], T [4, 4])`` where ``x_target = T x_source``."""
     from hregnet_core.pointio import read_points
 
     folder = shared_dir / "data" / "real_scans" / "ply_pair"
     source, target = read_points(folder / "source.ply"), read_points(folder / "target.ply")
-    motion = REAL_PAIR_MOTION
-    moved = (target[:, :3] @ motion[:3, :3].T + motion[:3, 3]).astype(np.float32)
-    return source, moved, motion @ np.loadtxt(folder / "T_target_source.txt")
+    rotation, translation = real_pair_motion[:3, :3], real_pair_motion[:3, 3]
+    moved = (target[:, :3] @ rotation.T + translation).astype(np.float32)
+    return source, moved, real_pair_motion @ np.loadtxt(folder / "T_target_source.txt")
 
 
 @pytest.fixture()

@@ -1,4 +1,5 @@
-"""``hregnet register``: every input format, JSON output, clear errors without tracebacks."""
+"""``hregnet register``: the source-into-target transform from every input format, as JSON or
+text, and clear errors without tracebacks."""
 import json
 import subprocess
 import sys
@@ -6,7 +7,9 @@ import sys
 import numpy as np
 import pytest
 
+from hregnet_core.metrics import rte_rre
 from hregnet_core.pointio import read_points, write_points
+from hregnet_core.preprocess import preprocess_scan
 
 
 def hregnet(*args):
@@ -14,19 +17,26 @@ def hregnet(*args):
                           capture_output=True, text=True, timeout=300)
 
 
+def text_transform(stdout: str) -> np.ndarray:
+    """The 4x4 matrix of the plain-text output (after its one '#' line)."""
+    body = [line for line in stdout.splitlines() if not line.startswith("#")]
+    return np.array(" ".join(body).replace("[", " ").replace("]", " ").split(), float).reshape(4, 4)
+
+
+def assert_registers(transform: np.ndarray, expected: np.ndarray) -> None:
+    """The paper's success criterion (RTE < 2 m, RRE < 5 deg). The motions here are larger,
+    so the identity and the inverse (target into source) fail it."""
+    rte_m, rre_deg = rte_rre(transform, expected)
+    assert rte_m < 2.0 and rre_deg < 5.0, (rte_m, rre_deg)
+
+
 @pytest.fixture(scope="module")
-def scan_pair(tmp_path_factory, shared_dir):
-    """The real scan pair, its target moved by a known transform (so T is exact)."""
-    src = read_points(shared_dir / "data" / "real_scans" / "ply_pair" / "source.ply")
-    return src
-
-
-def yaw(deg, t):
-    c, s = np.cos(np.radians(deg)), np.sin(np.radians(deg))
-    mat = np.eye(4)
-    mat[:2, :2] = [[c, -s], [s, c]]
-    mat[:3, 3] = t
-    return mat
+def moved_pair(tmp_path_factory, real_pair_moved):
+    """The real pair, its target moved by 30 deg, 8 m, as files: (source, target, T)."""
+    folder = tmp_path_factory.mktemp("pair")
+    source, target, expected = real_pair_moved
+    return (write_points(folder / "source.npy", source),
+            write_points(folder / "target.pcd", target), expected)
 
 
 @pytest.mark.parametrize("ext", ["bin", "npy", "pcd", "ply"])
@@ -37,28 +47,33 @@ def test_point_formats_round_trip(tmp_path, ext):
         np.testing.assert_allclose(read_points(path), pts, atol=1e-5)
 
 
-def test_register_json_gives_source_into_target_transform(tmp_path, scan_pair, fixture_checkpoint):
-    write_points(tmp_path / "src.npy", scan_pair)
-    result = hregnet("register", str(tmp_path / "src.npy"), str(tmp_path / "src.npy"),
-                     "--weights", str(fixture_checkpoint), "--json")
+def test_register_prints_the_source_into_target_transform(moved_pair, shipped_weights):
+    source, target, expected = moved_pair
+    result = hregnet("register", str(source), str(target), "--json")
     assert result.returncode == 0, result.stderr
     out = json.loads(result.stdout)
     transform = np.array(out["transform"])
-    assert transform.shape == (4, 4) and np.isfinite(transform).all()
-    np.testing.assert_allclose(transform[3], [0, 0, 0, 1])
-    np.testing.assert_allclose(transform[:3, :3] @ transform[:3, :3].T, np.eye(3), atol=1e-5)
+    assert_registers(transform, expected)
+    assert out["weights"] == str(shipped_weights)
+    text = hregnet("register", str(source), str(target))
+    assert text.returncode == 0, text.stderr
+    np.testing.assert_allclose(text_transform(text.stdout), transform, atol=1e-5)
 
 
-def test_register_reads_each_format_and_no_preprocess(tmp_path, fixture_checkpoint):
-    pts = np.random.default_rng(1).uniform(-30, 30, size=(16384, 3)).astype(np.float32)
-    for ext in ("bin", "pcd", "ply"):
-        write_points(tmp_path / f"a.{ext}", pts)
-    result = hregnet("register", str(tmp_path / "a.bin"), str(tmp_path / "a.pcd"),
-                     "--weights", str(fixture_checkpoint), "--no-preprocess", "--json")
-    assert result.returncode == 0, result.stderr
-    result = hregnet("register", str(tmp_path / "a.ply"), str(tmp_path / "a.bin"),
-                     "--weights", str(fixture_checkpoint))
-    assert result.returncode == 0 and result.stdout.count("[") >= 4
+def test_register_without_preprocessing_reads_bin_pcd_and_ply(tmp_path, real_pair_moved,
+                                                            real_pair_motion, shipped_weights):
+    # exactly --num-points points, as the network takes them; the target a rigid copy
+    source = preprocess_scan(real_pair_moved[0], 16384, 0.3, 0.0, 120.0, 1024, seed=0)
+    motion = real_pair_motion
+    target = source @ motion[:3, :3].T + motion[:3, 3]
+    files = {ext: (write_points(tmp_path / f"source.{ext}", source),
+                   write_points(tmp_path / f"target.{ext}", target))
+             for ext in ("bin", "pcd", "ply")}
+    for source_ext, target_ext in (("bin", "pcd"), ("ply", "bin"), ("pcd", "ply")):
+        result = hregnet("register", str(files[source_ext][0]), str(files[target_ext][1]),
+                         "--no-preprocess", "--json")
+        assert result.returncode == 0, result.stderr
+        assert_registers(np.array(json.loads(result.stdout)["transform"]), motion)
 
 
 @pytest.mark.parametrize("case", ["missing", "not_a_checkpoint", "truncated", "wrong_keys"])
@@ -73,7 +88,8 @@ def test_register_bad_checkpoint_is_one_line_and_nonzero(tmp_path, fixture_check
         weights.write_bytes(fixture_checkpoint.read_bytes()[:4096])
     elif case == "wrong_keys":
         torch.save({"some.other.weight": torch.zeros(2)}, weights)
-    result = hregnet("register", str(tmp_path / "a.npy"), str(tmp_path / "a.npy"), "--weights", str(weights))
+    scan = str(tmp_path / "a.npy")
+    result = hregnet("register", scan, scan, "--weights", str(weights))
     assert result.returncode != 0
     assert "Traceback" not in result.stderr
     lines = result.stderr.strip().splitlines()
@@ -84,8 +100,10 @@ def test_register_too_few_points_and_bad_file_are_clear(tmp_path, fixture_checkp
     write_points(tmp_path / "tiny.npy", np.zeros((10, 3)))
     result = hregnet("register", str(tmp_path / "tiny.npy"), str(tmp_path / "tiny.npy"),
                      "--weights", str(fixture_checkpoint))
-    assert result.returncode != 0 and "too few points" in result.stderr and "Traceback" not in result.stderr
+    assert result.returncode != 0 and "too few points" in result.stderr
+    assert "Traceback" not in result.stderr
     (tmp_path / "odd.bin").write_bytes(b"123")
     result = hregnet("register", str(tmp_path / "odd.bin"), str(tmp_path / "tiny.npy"),
                      "--weights", str(fixture_checkpoint))
-    assert result.returncode != 0 and "odd.bin" in result.stderr and "Traceback" not in result.stderr
+    assert result.returncode != 0 and "odd.bin" in result.stderr
+    assert "Traceback" not in result.stderr

@@ -1,6 +1,5 @@
 """The shipped default weights register pairs with a large motion by the paper's success
 criterion, for several sampling seeds, in float32 (the same arithmetic on every CPU)."""
-import inspect
 from types import SimpleNamespace
 
 import numpy as np
@@ -17,11 +16,9 @@ from hregnet_core.registrar import Registrar
 SUCCESS_RTE_M, SUCCESS_RRE_DEG = 2.0, 5.0
 SEEDS = (0, 1, 2)  # Registrar(seed=...): the random sample of each scan's voxels
 FLOAT32 = {"matcher_precision": "float32", "feature_precision": "float32"}
-# The network alone is the paper's method; where the Registrar can refine the network's
-# estimate, the default pipeline (with refinement) is held to the same criterion.
-HAS_REFINEMENT = "refinement" in inspect.signature(Registrar).parameters
-PIPELINES = ({"network alone": {"refinement": "none"}, "default": {}} if HAS_REFINEMENT
-             else {"network alone": {}})
+# The network alone is the paper's method; the default pipeline (the network, then GICP) is
+# held to the same criterion.
+PIPELINES = {"network alone": {"refinement": "none"}, "default": {}}
 
 
 def pair_registered(estimate: np.ndarray, reference: np.ndarray) -> bool:
@@ -88,9 +85,12 @@ def test_registrar_without_arguments_uses_the_shipped_weights(registrar):
 
 def test_warm_up_leaves_no_state(registrar, simulator):
     sim = simulator.Simulator(seed=4243, scene="urban", frames=11)
-    before = registrar.register(sim.scan(0), sim.scan(10)).transform
+    before = registrar.register(sim.scan(0), sim.scan(10))
     registrar.warm_up()
-    np.testing.assert_array_equal(registrar.register(sim.scan(0), sim.scan(10)).transform, before)
+    after = registrar.register(sim.scan(0), sim.scan(10))
+    np.testing.assert_array_equal(after.layers[-1], before.layers[-1])  # the network's answer
+    # a refinement's threads may sum in another order: the same result, to rounding
+    np.testing.assert_allclose(after.transform, before.transform, rtol=0, atol=1e-9)
 
 
 def test_the_cuda_code_path_run_on_cpu_registers_like_the_cpu_path(shipped_weights, simulator,
