@@ -172,7 +172,7 @@ class FrameGapOdometry:
                                                 prior, "prior", rejected)
             gap = self._network_constraint(
                 "frame_gap", features, gap_target, stamp_s,
-                consecutive.pose if consecutive else prior, rejected)
+                consecutive.pose if consecutive else prior, rejected, agrees_with=consecutive)
             consecutive = self._reconcile(consecutive, gap, features, last, stamp_s, rejected)
         chosen = self._combine(consecutive, gap)
         reason = "; ".join(f"{name}: {why}" for name, why in rejected.items())
@@ -191,20 +191,33 @@ class FrameGapOdometry:
         return step, sensor_pose
 
     def _network_constraint(self, name, features, target: _HeldScan, stamp_s, guess_pose,
-                            rejected) -> _Constraint | None:
-        """The network's registration against ``target`` and GICP from it and from
-        ``guess_pose`` (the new scan's sensor pose as predicted); the better fit, verified."""
+                            rejected, agrees_with: _Constraint | None = None):
+        """The network's registration against ``target`` refined by GICP, and GICP from
+        ``guess_pose`` (the new scan's sensor pose as predicted); the better fit, verified.
+
+        When the network's refined pose already agrees with ``agrees_with`` (the consecutive
+        constraint), the second GICP would end in the same optimum and is skipped.
+        """
+        guess = {"prior": np.linalg.inv(target.sensor_pose) @ guess_pose}
         try:
-            result = self.registrar.register(
-                features, target.features,
-                guesses={"prior": np.linalg.inv(target.sensor_pose) @ guess_pose})
+            result = self.registrar.register(features, target.features,
+                                             guesses=None if agrees_with else guess)
         except Exception as exc:  # a failing registration must not end the odometry
             rejected[name] = f"registration raised {type(exc).__name__}: {exc}"
             return None
         constraint = _Constraint(name, target.sensor_pose @ result.transform,
                                  float(result.fitness), result.information, result.candidate,
                                  float(result.confidence))
-        return self._verified(constraint, target, stamp_s, rejected)
+        verified = self._verified(constraint, target, stamp_s, rejected)
+        if agrees_with is None or (verified and self._agree(verified.pose, agrees_with.pose)):
+            return verified
+        from_prior = self._gicp_constraint(name, features, target, stamp_s, guess_pose,
+                                           "prior", {})
+        if from_prior is not None and (verified is None or from_prior.fitness > verified.fitness):
+            rejected.pop(name, None)
+            from_prior.confidence = constraint.confidence
+            return from_prior
+        return verified
 
     def _gicp_constraint(self, name, features, target: _HeldScan, stamp_s, guess_pose,
                          guess_name, rejected) -> _Constraint | None:

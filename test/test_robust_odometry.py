@@ -131,16 +131,16 @@ def test_a_corrupted_registration_is_gated_not_accepted():
 
 
 class BadFitRegistrar(RefiningRegistrar):
-    """Its frame-gap registration of ``bad_source`` ends far off, with few inliers."""
+    """Every registration of ``bad_source`` against ``bad_target`` (network or GICP from
+    any start) ends far off, with few inliers: the scans do not overlap."""
 
-    bad_source = 8
+    bad_source, bad_target = 8, 4
 
-    def register(self, source, target, guesses=None):
-        result = super().register(source, target, guesses)
-        if source == self.bad_source:
-            result.transform = result.transform @ pose(5.0, yaw=math.radians(10))
-            result.fitness = 0.1
-        return result
+    def refine(self, source, target, initial):
+        refined = super().refine(source, target, initial)
+        if (source, target) == (self.bad_source, self.bad_target):
+            return Refined(refined.transform @ pose(5.0, yaw=0.2), 0.1, refined.information, True)
+        return refined
 
 
 def test_a_frame_gap_registration_that_fits_badly_is_gated():

@@ -31,7 +31,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--sequence", default="00")
     parser.add_argument("--compare", action="append", default=[], choices=["naive", "kiss-icp"])
     parser.add_argument("--naive-frames", type=int, default=4, help="scans for the slow naive path")
-    parser.add_argument("--json", action="store_true")
+    parser.add_argument("--refinement", default="gicp", choices=["gicp", "none"],
+                        help="gicp: refined, verified odometry (default); none: the network alone")
+    parser.add_argument("--json", action="store_true", help="print only JSON on stdout")
 
 
 def _percentiles(values_ms: list[float]) -> dict:
@@ -58,8 +60,10 @@ def _drive(args, tmp):
     root = args.root
     if root is None:
         root = tmp
+        # the simulator's report goes to stderr: stdout is the benchmark's result (--json)
         subprocess.run([sys.executable, "-m", "hregnet_core.cli", "simulate", root, "--sequence",
-                        args.sequence, "--frames", str(args.frames), "--seed", str(args.seed)], check=True)
+                        args.sequence, "--frames", str(args.frames), "--seed", str(args.seed)],
+                       check=True, stdout=sys.stderr)
     seq = KittiSequence(root, args.sequence)
     frames = min(args.frames, len(seq))
     return [seq.scan(i) for i in range(frames)], seq.poses_lidar[:frames], seq.times[:frames]
@@ -71,12 +75,12 @@ def _stream(registrar, scans, times, frame_gap, warmup):
     import numpy as np
 
     from hregnet_core.odometry import FrameGapOdometry
-
-    from tqdm import tqdm
+    from hregnet_core.progress import progress
 
     odometry = FrameGapOdometry(registrar, frame_gap)
     latencies, cpu_ms, poses, fallbacks = [], [], [], 0
-    for i, (scan, stamp) in enumerate(tqdm(list(zip(scans, times)), desc="streaming", unit="scan")):
+    for i, (scan, stamp) in enumerate(progress(list(zip(scans, times)), desc="streaming",
+                                               unit="scan")):
         start, start_cpu = time.perf_counter(), time.process_time()
         step = odometry.process(scan, float(stamp))
         if i >= warmup:
@@ -122,12 +126,12 @@ def run(args: argparse.Namespace) -> int:
         scans, gt, times = _drive(args, tmp)
     registrar = Registrar(args.weights, device=args.device, num_points=args.num_points,
                           fps_backend=args.fps_backend, matcher_precision=args.matcher_precision,
-                          feature_precision=args.feature_precision)
+                          feature_precision=args.feature_precision, refinement=args.refinement)
     latencies, cpu_ms, poses, fallbacks = _stream(registrar, scans, times, args.frame_gap, args.warmup)
     gt_rel = np.linalg.inv(gt[0]) @ gt
     report = {"device": registrar.device.type, "weights": str(registrar.weights_path),
               "frames": len(scans), "num_points": args.num_points, "fps_backend": args.fps_backend,
-              "matcher_precision": registrar.matcher_precision,
+              "matcher_precision": registrar.matcher_precision, "refinement": args.refinement,
               "feature_precision": registrar.feature_precision,
               **_percentiles(latencies), "cpu_ms_per_scan_p50": float(np.median(cpu_ms)),
               "peak_rss_mb": _peak_rss_mb(), "fallbacks": fallbacks,
@@ -152,15 +156,20 @@ def _print_table(r: dict) -> None:
     def fmt(value, unit=""):
         return "-" if value is None else f"{value:.2f}{unit}"
 
-    rows = [("HRegNet (this)", r["p50_ms"], r["p95_ms"], r["hregnet"]["t_err_pct"], r["hregnet"]["ate_m"])]
+    def accuracy(summary):
+        return [summary[k] for k in ("t_err_pct", "ate_m", "rpe_trans_rmse_m", "rpe1_trans_rmse_m",
+                                     "rpe1_trans_max_m")]
+
+    rows = [("HRegNet (this)", r["p50_ms"], r["p95_ms"], *accuracy(r["hregnet"]))]
     if "naive_p50_ms" in r:
-        rows.append(("naive port", r["naive_p50_ms"], r["naive_p95_ms"], None, None))
+        rows.append(("naive port", r["naive_p50_ms"], r["naive_p95_ms"], *[None] * 5))
     if "kiss_icp_p50_ms" in r:
-        rows.append(("KISS-ICP", r["kiss_icp_p50_ms"], r["kiss_icp_p95_ms"], r["kiss_icp"]["t_err_pct"], r["kiss_icp"]["ate_m"]))
+        rows.append(("KISS-ICP", r["kiss_icp_p50_ms"], r["kiss_icp_p95_ms"], *accuracy(r["kiss_icp"])))
     print(f"device {r['device']}, {r['frames']} scans, {r['num_points']} points, peak RSS {r['peak_rss_mb']:.0f} MB, "
           f"{r['cpu_ms_per_scan_p50']:.0f} ms CPU time per scan (p50), {r['scans_per_s']:.1f} scans/s")
-    print(f"{'method':<16}{'p50 ms':>10}{'p95 ms':>10}{'drift %':>10}{'ATE m':>10}")
-    for name, p50, p95, drift, ate in rows:
-        print(f"{name:<16}{fmt(p50):>10}{fmt(p95):>10}{fmt(drift):>10}{fmt(ate):>10}")
+    heads = ["p50 ms", "p95 ms", "drift %", "ATE m", "RPE@gap m", "RPE@1 m", "worst 1-frame m"]
+    print(f"{'method':<16}" + "".join(f"{h:>16}" for h in heads))
+    for name, *values in rows:
+        print(f"{name:<16}" + "".join(f"{fmt(v):>16}" for v in values))
     if "speedup_vs_naive" in r:
         print(f"speed-up over the naive port: {r['speedup_vs_naive']:.1f}x")
