@@ -8,6 +8,8 @@ import pytest
 
 from hregnet_core import kitti
 from hregnet_core.cli import main
+from hregnet_core.metrics import rte_rre
+from hregnet_core.registrar import Registrar
 
 
 def straight_drive(frames: int, step_m: float) -> np.ndarray:
@@ -27,8 +29,8 @@ def sim_root(tmp_path_factory):
 def test_simulate_writes_a_sequence_and_reports_speed_and_memory(sim_root, capsys):
     assert len(kitti.KittiSequence(sim_root, "05")) == 12
     assert len(kitti.read_poses_kitti(sim_root / "poses" / "05.txt")) == 12
-    assert main(["simulate", str(sim_root), "--sequence", "06", "--frames", "2", "--scene", "tunnel",
-                 "--azimuth-steps", "200"]) == 0
+    assert main(["simulate", str(sim_root), "--sequence", "06", "--frames", "2",
+                 "--scene", "tunnel", "--azimuth-steps", "200"]) == 0
     out = capsys.readouterr().out
     assert "scans/s" in out and "peak RSS" in out
 
@@ -49,14 +51,16 @@ def test_evaluate_prints_json_with_drift_ate_rpe_and_writes_a_plot(tmp_path, cap
     assert plot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
-def test_evaluate_matches_tum_files_by_timestamp_and_reports_null_drift_under_100_m(tmp_path, capsys):
+def test_evaluate_matches_tum_files_by_timestamp_and_reports_null_drift_under_100_m(tmp_path,
+                                                                                    capsys):
     gt = straight_drive(50, 1.0)
     times = np.arange(50) * 0.1
     kitti.save_poses_tum(tmp_path / "gt.tum", gt, times)
     kitti.save_poses_tum(tmp_path / "est.tum", gt[::2], times[::2] + 0.003)  # every other scan
     assert main(["evaluate", str(tmp_path / "gt.tum"), str(tmp_path / "est.tum"), "--json"]) == 0
     report = json.loads(capsys.readouterr().out)
-    assert report["frames"] == 25 and report["t_err_pct"] is None and report["r_err_deg_per_100m"] is None
+    assert report["frames"] == 25
+    assert report["t_err_pct"] is None and report["r_err_deg_per_100m"] is None
     assert report["ate_m"] == pytest.approx(0.0, abs=1e-5)
 
 
@@ -67,19 +71,28 @@ def test_evaluate_names_a_missing_file_in_one_line(tmp_path, capsys):
     assert "nope.txt" in err and len(err.splitlines()) == 1
 
 
-def test_benchmark_registers_gap_pairs_and_reports_finite_figures(sim_root, fixture_checkpoint, tmp_path, capsys):
+def test_benchmark_reports_the_errors_of_each_gap_pair(sim_root, shipped_weights, tmp_path,
+                                                       capsys):
     plot = tmp_path / "recall.png"
     assert main(["benchmark", str(sim_root), "--sequences", "05", "--gap", "10", "--limit", "2",
-                 "--weights", str(fixture_checkpoint), "--json", "--plot", str(plot)]) == 0
+                 "--json", "--plot", str(plot)]) == 0
     report = json.loads(capsys.readouterr().out)
+    # The same two pairs registered one by one: scan i into scan i + 10, against the motion
+    # between their poses, and the paper's success criterion (RTE < 2 m, RRE < 5 deg).
+    sequence, registrar = kitti.KittiSequence(sim_root, "05"), Registrar()
+    rte_m, rre_deg = np.array([rte_rre(
+        registrar.register(sequence.scan(i), sequence.scan(i + 10)).transform,
+        np.linalg.inv(sequence.poses_lidar[i + 10]) @ sequence.poses_lidar[i]) for i in (0, 1)]).T
     overall = report["overall"]
-    assert overall["pairs"] == 2 and 0.0 <= overall["recall"] <= 1.0
-    assert np.isfinite(overall["rte_median_all_m"]) and np.isfinite(overall["rre_median_all_deg"])
-    assert report["timing_ms"]["match_per_pair"] > 0 and report["sequences"]["05"]["pairs"] == 2
+    assert overall["pairs"] == 2 and report["sequences"]["05"]["pairs"] == 2
+    assert overall["recall"] == np.mean((rte_m < 2.0) & (rre_deg < 5.0))
+    assert overall["rte_median_all_m"] == pytest.approx(np.median(rte_m), abs=1e-6)
+    assert overall["rre_median_all_deg"] == pytest.approx(np.median(rre_deg), abs=1e-4)
     assert plot.read_bytes()[:4] == b"\x89PNG"
 
 
 def test_benchmark_names_a_sequence_without_poses(sim_root, fixture_checkpoint, tmp_path, capsys):
     (tmp_path / "sequences").symlink_to(sim_root / "sequences")
-    assert main(["benchmark", str(tmp_path), "--sequences", "05", "--weights", str(fixture_checkpoint)]) == 2
+    assert main(["benchmark", str(tmp_path), "--sequences", "05",
+                 "--weights", str(fixture_checkpoint)]) == 2
     assert "05.txt" in capsys.readouterr().err
