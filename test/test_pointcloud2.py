@@ -63,17 +63,42 @@ def layouts(draw):
                 row_step=row_step, is_bigendian=draw(st.booleans()))
 
 
+def malformation(fields, data, width, height, point_step, row_step, is_bigendian):
+    """Why a layout cannot give points, from the message definition alone; None if it can."""
+    by_name = {}
+    for f in fields:
+        by_name.setdefault(f.name, f)  # the first field of a name is the one that counts
+    if any(name not in by_name for name in ("x", "y", "z")):
+        return "no x, y or z field"
+    for name in ("x", "y", "z"):
+        f = by_name[name]
+        if f.datatype not in STRUCT_CODES:
+            return f"'{name}' has no PointField datatype"
+        if f.offset + struct.calcsize(STRUCT_CODES[f.datatype]) > point_step:
+            return f"'{name}' ends beyond point_step"
+    if width * height == 0:
+        return "no points"
+    if row_step < width * point_step:
+        return "rows overlap"
+    if len(data) < row_step * height:
+        return "fewer bytes than rows"
+    if not len(reference_decode(fields, data, width, height, point_step, row_step, is_bigendian)):
+        return "no finite point"
+    return None
+
+
 @settings(max_examples=400, deadline=None)
 @given(layouts())
-def test_decoding_equals_per_point_decoding_or_raises_value_error(layout):
-    try:
-        points = decode_xyz(**layout)
-    except ValueError as exc:
-        assert str(exc) and "\n" not in str(exc)
+def test_valid_layouts_decode_as_per_point_and_only_malformed_ones_raise(layout):
+    reason = malformation(**layout)
+    if reason is not None:
+        with pytest.raises(ValueError) as info:
+            decode_xyz(**layout)
+        assert str(info.value) and "\n" not in str(info.value), reason
         return
-    expected = reference_decode(**layout)
+    points = decode_xyz(**layout)  # any integer datatype, any height, padding: no error
     assert points.dtype == np.float32 and points.shape[1] == 3
-    np.testing.assert_array_equal(points, expected)
+    np.testing.assert_array_equal(points, reference_decode(**layout))
 
 
 @settings(max_examples=100, deadline=None)
