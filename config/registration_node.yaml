@@ -1,42 +1,43 @@
 # registration_node parameters with their defaults: a mirror of hregnet_ros/config.py
-# (test_node.py keeps the two from drifting). Use: ros2 run hregnet_ros registration_node
+# (test_node_config.py keeps the two from drifting). '/**' matches the node under any
+# name or namespace. Use: ros2 run hregnet_ros registration_node
 #   --ros-args --params-file config/registration_node.yaml
-registration_node:
+/**:
   ros__parameters:
-    # Scan k is registered against scan k - frame_gap (HRegNet's KITTI protocol: 10)
+    # Scan k is registered against scan k - frame_gap (HRegNet's KITTI protocol: 10) (read-only)
     frame_gap: 10
-    # Checkpoint: an official HRegNet .pth or a project .safetensors; empty = the shipped
-    # default weights
+    # Checkpoint: an official HRegNet .pth or a project .safetensors; empty = the shipped default
+    # weights (read-only)
     weights: ""
-    # auto (CUDA when available, else CPU) | cpu | cuda
+    # auto (CUDA when available, else CPU) | cpu | cuda (read-only)
     device: "auto"
-    # Network MLPs: auto (bfloat16 where the CPU or GPU runs it natively, else float32) |
-    # float32 (exact) | bfloat16
+    # Network MLPs: auto (bfloat16 where the CPU or GPU runs it natively, else float32) | float32
+    # (exact) | bfloat16 (read-only)
     precision: "auto"
-    # Points fed to the network per scan, after voxelisation
+    # Points fed to the network per scan, after voxelisation (read-only)
     num_points: 16384
-    # Voxel grid before sampling, m
+    # Voxel grid before sampling, m (read-only)
     voxel_size: 0.3
-    # Points closer to the LiDAR are ignored, m
+    # Points closer to the LiDAR are ignored, m (read-only)
     min_range: 0.0
-    # Points farther from the LiDAR are ignored, m
+    # Points farther from the LiDAR are ignored, m (read-only)
     max_range: 120.0
-    # Frame of the published poses (REP 105)
+    # Frame of the published poses (REP 105) (read-only)
     odom_frame: "odom"
-    # Frame whose pose is published (child frame)
+    # Frame whose pose is published (child frame) (read-only)
     base_frame: "base_link"
-    # Expected header.frame_id of the clouds; empty = the first cloud's frame_id. Clouds
-    # from another frame are skipped
+    # Expected header.frame_id of the clouds; empty = the first cloud's frame_id. Clouds from
+    # another frame are skipped (read-only)
     lidar_frame: ""
-    # Pose of the LiDAR in base_frame: x y z (m) roll pitch yaw (rad); the node does no TF
-    # lookups
+    # Pose of the LiDAR in base_frame: x y z (m) roll pitch yaw (rad); the node does no TF lookups
+    # (read-only)
     base_to_lidar: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
-    # Pose of base_frame in odom_frame at the first scan: x y z (m) roll pitch yaw (rad)
+    # Pose of base_frame in odom_frame at the first scan: x y z (m) roll pitch yaw (rad) (read-only)
     initial_pose: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
-    # Broadcast odom_frame -> base_frame on /tf (needs tf2_msgs)
+    # Broadcast odom_frame -> base_frame on /tf (needs tf2_msgs) (read-only)
     publish_tf: true
-    # Broadcast base_frame -> odom_frame instead (when odom_frame already has a parent); the
-    # odom topic is unchanged
+    # Broadcast base_frame -> odom_frame instead (when odom_frame already has a parent); the odom
+    # topic is unchanged
     invert_tf: false
     # Variance of x, y, z of an accepted pose, m^2
     position_covariance: 0.01
@@ -44,16 +45,18 @@ registration_node:
     orientation_covariance: 0.001
     # Covariance multiplier for poses from the constant-velocity fallback
     fallback_covariance_scale: 100.0
-    # Subscription QoS: sensor_data (best effort, drivers) | reliable (bag playback)
+    # Subscription QoS: sensor_data (best effort, keep last 5: matches every publisher, e.g. drivers
+    # and ros2 bag play of their recordings, which offers the QoS in the bag's metadata) | reliable
+    # (no loss, but matches only reliable publishers) (read-only)
     qos: "sensor_data"
-    # A cloud stamped more than this before the last scan restarts the odometry (a looping
-    # bag), s; one stamped less before it (out of order) is dropped
+    # A cloud stamped more than this before the last scan restarts the odometry (a looping bag), s;
+    # one stamped less before it (out of order) is dropped
     loop_reset_s: 3.0
     # Diagnostics WARN when no cloud arrived for this long, s; 0 = never
     stale_input_s: 2.0
     # Diagnostics ERROR once this many scans in a row fell back or failed; 0 = never
     error_after_failures: 5
-    # hardware_id of the diagnostics; empty = the LiDAR frame
+    # hardware_id of the diagnostics; empty = the LiDAR frame (read-only)
     hardware_id: ""
     # Registrations implying a faster motion are rejected, m/s
     max_speed: 50.0
@@ -61,6 +64,6 @@ registration_node:
     max_yaw_rate: 3.0
     # Registrations with a lower mean matching confidence (0..1) are rejected
     min_confidence: 0.0
-    # Scans whose surface normals constrain translation less (lambda_min / lambda_max, 0..1;
-    # a tunnel or an empty field: ~0) are not registered; 0 = never
+    # Scans whose surface normals constrain translation less (lambda_min / lambda_max, 0..1; a
+    # tunnel or an empty field: ~0) are not registered; 0 = never
     min_observability: 0.025

@@ -1,27 +1,35 @@
 """The registration node's parameters: one typed dataclass, the single source of truth.
 
-Every field is a ROS parameter of the same name, declared with its default and
-description; ``config/registration_node.yaml`` mirrors the defaults (a test keeps the two
-from drifting). Units follow REP 103: metres, radians, seconds.
+Every field is a ROS parameter of the same name, declared with its default, description
+and range; ``config/registration_node.yaml`` mirrors the defaults (a test keeps the two
+from drifting). A parameter the node can apply while it runs is marked ``runtime``; every
+other one is read-only, since the registrar, the odometry and the topics are built from it
+at start-up. Units follow REP 103: metres, radians, seconds.
 """
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 
-from hregnet_core.degeneracy import DEFAULT_MIN_OBSERVABILITY
+from hregnet_core.odometry import PlausibilityLimits
 
 DEVICES = ("auto", "cpu", "cuda")
 PRECISIONS = ("auto", "float32", "bfloat16")
 QOS_PROFILES = ("sensor_data", "reliable")
 
 
-def _param(default, description: str):
+LIMITS = PlausibilityLimits()  # the odometry's defaults, the node's too
+HUGE = 1e9  # the upper end of a range that only needs a lower one
+
+
+def _param(default, description: str, *, range_: tuple | None = None, runtime: bool = False):
+    """A field with its parameter's description, range (from, to) and run-time changeability."""
+    metadata = {"description": description, "range": range_, "runtime": runtime}
     if isinstance(default, list):
-        return field(default_factory=lambda: list(default), metadata={"description": description})
-    return field(default=default, metadata={"description": description})
+        return field(default_factory=lambda: list(default), metadata=metadata)
+    return field(default=default, metadata=metadata)
 
 
 @dataclass
@@ -29,16 +37,19 @@ class NodeConfig:
     """Parameters of ``registration_node`` with their defaults."""
 
     frame_gap: int = _param(10, "Scan k is registered against scan k - frame_gap (HRegNet's "
-                                "KITTI protocol: 10)")
+                                "KITTI protocol: 10)", range_=(1, 1000))
     weights: str = _param("", "Checkpoint: an official HRegNet .pth or a project "
                               ".safetensors; empty = the shipped default weights")
     device: str = _param("auto", "auto (CUDA when available, else CPU) | cpu | cuda")
     precision: str = _param("auto", "Network MLPs: auto (bfloat16 where the CPU or GPU runs it "
                                     "natively, else float32) | float32 (exact) | bfloat16")
-    num_points: int = _param(16384, "Points fed to the network per scan, after voxelisation")
-    voxel_size: float = _param(0.3, "Voxel grid before sampling, m")
-    min_range: float = _param(0.0, "Points closer to the LiDAR are ignored, m")
-    max_range: float = _param(120.0, "Points farther from the LiDAR are ignored, m")
+    num_points: int = _param(16384, "Points fed to the network per scan, after voxelisation",
+                             range_=(1, 1 << 20))
+    voxel_size: float = _param(0.3, "Voxel grid before sampling, m", range_=(0.0, 100.0))
+    min_range: float = _param(0.0, "Points closer to the LiDAR are ignored, m",
+                              range_=(0.0, HUGE))
+    max_range: float = _param(120.0, "Points farther from the LiDAR are ignored, m",
+                              range_=(0.0, HUGE))
     odom_frame: str = _param("odom", "Frame of the published poses (REP 105)")
     base_frame: str = _param("base_link", "Frame whose pose is published (child frame)")
     lidar_frame: str = _param("", "Expected header.frame_id of the clouds; empty = the first "
@@ -49,31 +60,44 @@ class NodeConfig:
                                            "x y z (m) roll pitch yaw (rad)")
     publish_tf: bool = _param(True, "Broadcast odom_frame -> base_frame on /tf (needs tf2_msgs)")
     invert_tf: bool = _param(False, "Broadcast base_frame -> odom_frame instead (when odom_frame "
-                                    "already has a parent); the odom topic is unchanged")
-    position_covariance: float = _param(0.01, "Variance of x, y, z of an accepted pose, m^2")
+                                    "already has a parent); the odom topic is unchanged",
+                             runtime=True)
+    position_covariance: float = _param(0.01, "Variance of x, y, z of an accepted pose, m^2",
+                                        range_=(0.0, HUGE), runtime=True)
     orientation_covariance: float = _param(0.001, "Variance of roll, pitch, yaw of an accepted "
-                                                  "pose, rad^2")
+                                                  "pose, rad^2", range_=(0.0, HUGE), runtime=True)
     fallback_covariance_scale: float = _param(100.0, "Covariance multiplier for poses from the "
-                                                     "constant-velocity fallback")
-    qos: str = _param("sensor_data", "Subscription QoS: sensor_data (best effort, drivers) | "
-                                     "reliable (bag playback)")
+                                                     "constant-velocity fallback",
+                                              range_=(1.0, HUGE), runtime=True)
+    qos: str = _param("sensor_data", "Subscription QoS: sensor_data (best effort, keep last 5: "
+                                     "matches every publisher, e.g. drivers and ros2 bag play of "
+                                     "their recordings, which offers the QoS in the bag's "
+                                     "metadata) | reliable (no loss, but matches only reliable "
+                                     "publishers)")
     loop_reset_s: float = _param(3.0, "A cloud stamped more than this before the last scan "
                                       "restarts the odometry (a looping bag), s; one stamped "
-                                      "less before it (out of order) is dropped")
+                                      "less before it (out of order) is dropped",
+                                 range_=(0.0, HUGE), runtime=True)
     stale_input_s: float = _param(2.0, "Diagnostics WARN when no cloud arrived for this long, s; "
-                                       "0 = never")
+                                       "0 = never", range_=(0.0, HUGE), runtime=True)
     error_after_failures: int = _param(5, "Diagnostics ERROR once this many scans in a row fell "
-                                          "back or failed; 0 = never")
+                                          "back or failed; 0 = never", range_=(0, 1 << 30),
+                                       runtime=True)
     hardware_id: str = _param("", "hardware_id of the diagnostics; empty = the LiDAR frame")
-    max_speed: float = _param(50.0, "Registrations implying a faster motion are rejected, m/s")
-    max_yaw_rate: float = _param(3.0, "Registrations implying a faster rotation are rejected, "
-                                      "rad/s")
-    min_confidence: float = _param(0.0, "Registrations with a lower mean matching confidence "
-                                        "(0..1) are rejected")
-    min_observability: float = _param(DEFAULT_MIN_OBSERVABILITY, "Scans whose surface normals "
+    max_speed: float = _param(LIMITS.max_speed_mps, "Registrations implying a faster motion are "
+                                                    "rejected, m/s", range_=(0.0, HUGE),
+                              runtime=True)
+    max_yaw_rate: float = _param(LIMITS.max_yaw_rate_radps, "Registrations implying a faster "
+                                                            "rotation are rejected, rad/s",
+                                 range_=(0.0, HUGE), runtime=True)
+    min_confidence: float = _param(LIMITS.min_confidence, "Registrations with a lower mean "
+                                                          "matching confidence (0..1) are "
+                                                          "rejected", range_=(0.0, 1.0),
+                                   runtime=True)
+    min_observability: float = _param(LIMITS.min_observability, "Scans whose surface normals "
                                       "constrain translation less (lambda_min / lambda_max, 0..1; "
                                       "a tunnel or an empty field: ~0) are not registered; "
-                                      "0 = never")
+                                      "0 = never", range_=(0.0, 1.0), runtime=True)
 
     @staticmethod
     def descriptions() -> dict[str, str]:
@@ -119,24 +143,61 @@ def pose_matrix(xyz_rpy) -> np.ndarray:
     return matrix
 
 
+def plausibility_limits(config: NodeConfig) -> PlausibilityLimits:
+    """The odometry's plausibility limits from the node's parameters."""
+    return PlausibilityLimits(min_confidence=config.min_confidence,
+                              max_speed_mps=config.max_speed,
+                              max_yaw_rate_radps=config.max_yaw_rate,
+                              min_observability=config.min_observability)
+
+
+def parameter_descriptor(f):
+    """The ParameterDescriptor of a NodeConfig field: description, range, read-only."""
+    from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+
+    descriptor = ParameterDescriptor(description=f.metadata["description"],
+                                     read_only=not f.metadata["runtime"])
+    if f.metadata["range"] is not None:
+        low, high = f.metadata["range"]
+        if f.type == "int":
+            descriptor.integer_range = [IntegerRange(from_value=low, to_value=high, step=1)]
+        else:
+            descriptor.floating_point_range = [FloatingPointRange(from_value=low, to_value=high)]
+    return descriptor
+
+
 def declare_parameters(node) -> NodeConfig:
     """Declare every NodeConfig field on an rclpy node -> the values it was given.
 
-    Raises ValueError (one line) for a value of the wrong type or an impossible value.
+    Raises ValueError (one line) for a value of the wrong type, outside its range, or
+    impossible.
     """
-    from rcl_interfaces.msg import ParameterDescriptor
-    from rclpy.exceptions import InvalidParameterTypeException
+    from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
 
     values = {}
     for f in fields(NodeConfig):
         default = getattr(NodeConfig(), f.name)
         try:
-            param = node.declare_parameter(
-                f.name, default, ParameterDescriptor(description=f.metadata["description"]))
+            param = node.declare_parameter(f.name, default, parameter_descriptor(f))
         except InvalidParameterTypeException:
             raise ValueError(f"parameter '{f.name}' has the wrong type: expected a value like "
                              f"{default!r}") from None
+        except InvalidParameterValueException:
+            low, high = f.metadata["range"]
+            raise ValueError(f"parameter '{f.name}' is outside its range {low}..{high}") from None
         values[f.name] = list(param.value) if isinstance(default, list) else param.value
     config = NodeConfig(**values)
     config.validate()
     return config
+
+
+def updated(config: NodeConfig, parameters) -> NodeConfig:
+    """``config`` with rclpy ``parameters`` of its fields applied (others ignored), validated.
+
+    Raises ValueError (one line) when the result is impossible.
+    """
+    names = {f.name for f in fields(NodeConfig)}
+    changes = {p.name: p.value for p in parameters if p.name in names}
+    new = replace(config, **changes)
+    new.validate()
+    return new

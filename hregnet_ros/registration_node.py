@@ -22,6 +22,7 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import TransformStamped
 from nav_msgs.msg import Odometry
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock, ClockType
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
@@ -30,9 +31,10 @@ from sensor_msgs.msg import PointCloud2
 from std_srvs.srv import Trigger
 
 from hregnet_core.errors import HRegNetError
-from hregnet_core.odometry import FrameGapOdometry, OdometryStep, PlausibilityLimits
+from hregnet_core.odometry import FrameGapOdometry, OdometryStep
 from hregnet_core.runtime import keep_freed_memory
-from hregnet_ros.config import NodeConfig, declare_parameters, pose_matrix
+from hregnet_ros.config import (NodeConfig, declare_parameters, plausibility_limits, pose_matrix,
+                                updated)
 from hregnet_ros.dds import use_large_cloud_transport
 from hregnet_ros.node_status import NodeStatus, effective_settings, status_name
 from hregnet_ros.pointcloud2 import cloud_to_xyz
@@ -72,8 +74,7 @@ class RegistrationNode(Node):
             PreprocessedScans(registrar) if hasattr(registrar, "preprocess") else registrar,
             config.frame_gap, initial_pose=pose_matrix(config.initial_pose),
             base_to_sensor=pose_matrix(config.base_to_lidar),
-            limits=PlausibilityLimits(config.min_confidence, config.max_speed,
-                                      config.max_yaw_rate, config.min_observability))
+            limits=plausibility_limits(config))
         self._lidar_frame = config.lidar_frame or None
         self._last_stamp_s: float | None = None
         self._previous: OdometryStep | None = None
@@ -92,6 +93,7 @@ class RegistrationNode(Node):
         self.create_service(Trigger, "~/reset", self._on_reset)
         self.create_timer(1.0, self._publish_diagnostics,
                           clock=Clock(clock_type=ClockType.STEADY_TIME))
+        self.add_on_set_parameters_callback(self._on_set_parameters)
         self.subscription = self.create_subscription(PointCloud2, "points", self._on_cloud, qos)
         self._worker = threading.Thread(target=self._work, name="registration", daemon=True)
         self._worker.start()
@@ -131,6 +133,22 @@ class RegistrationNode(Node):
         self.get_logger().info("reset: state cleared; the next scan starts at initial_pose")
         response.success, response.message = True, "state cleared"
         return response
+
+    def _on_set_parameters(self, parameters) -> SetParametersResult:
+        """Apply a change of run-time parameters, or refuse it with the reason.
+
+        Read-only parameters never get here: rclpy refuses a change to them first.
+        """
+        try:
+            config = updated(self.config, parameters)
+        except ValueError as exc:
+            return SetParametersResult(successful=False, reason=str(exc))
+        # attribute swaps: the worker reads each whole, no lock (which would stall the executor)
+        self.odometry.limits = plausibility_limits(config)
+        self.status.stale_input_s = config.stale_input_s
+        self.status.error_after_failures = config.error_after_failures
+        self.config = config
+        return SetParametersResult(successful=True)
 
     def _publish_diagnostics(self) -> None:
         settings = effective_settings(self.registrar, self.odometry)  # no lock: read-only

@@ -5,7 +5,7 @@ from __future__ import annotations
 import subprocess
 import time
 from contextlib import contextmanager
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -31,26 +31,6 @@ NODE_PARAMS = dict(frame_gap=3, num_points=1024, odom_frame="odom_test", base_fr
                    voxel_size=0.25, min_range=0.5, max_range=90.0, max_speed=45.0,
                    max_yaw_rate=2.5, min_confidence=0.0001, loop_reset_s=5.0,
                    min_observability=0.0)  # the synthetic street is degenerate along x by design
-
-
-# --- the configuration's single source of truth ---------------------------------------
-def test_yaml_mirrors_the_config_dataclass():
-    params = yaml.safe_load(YAML.read_text())["registration_node"]["ros__parameters"]
-    defaults = NodeConfig()
-    assert list(params) == [f.name for f in fields(NodeConfig)]
-    for name, value in params.items():
-        default = getattr(defaults, name)
-        assert value == default and type(value) is type(default), name
-        if isinstance(default, list):
-            assert all(type(v) is float for v in value), f"{name}: write floats (0.0, not 0)"
-
-
-def test_config_rejects_impossible_values_with_one_line():
-    for bad in (dict(frame_gap=0), dict(device="tpu"), dict(base_to_lidar=[0.0] * 5),
-                dict(min_range=10.0, max_range=5.0), dict(qos="fast")):
-        with pytest.raises(ValueError) as exc:
-            NodeConfig(**bad).validate()
-        assert "\n" not in str(exc.value) and next(iter(bad)) in str(exc.value)
 
 
 # --- helpers ------------------------------------------------------------------------
@@ -94,8 +74,7 @@ def node(rclpy_context, fixture_checkpoint, tmp_path_factory):
     if not EXECUTABLE.is_file():
         pytest.skip(f"{EXECUTABLE} is not installed (pip install -e .)")
     config = yaml.safe_load(YAML.read_text())
-    config["registration_node"]["ros__parameters"].update(NODE_PARAMS,
-                                                          weights=str(fixture_checkpoint))
+    config["/**"]["ros__parameters"].update(NODE_PARAMS, weights=str(fixture_checkpoint))
     params_file = tmp_path_factory.mktemp("node") / "params.yaml"
     params_file.write_text(yaml.safe_dump(config))
     log = (params_file.parent / "node.log").open("w+")
@@ -316,7 +295,7 @@ def test_node_exits_when_cuda_is_asked_for_but_absent(fixture_checkpoint, ros_en
     assert result.returncode == 2 and "CUDA is not available" in result.stderr
 
 
-@pytest.mark.parametrize("param", ["voxel_size:=fine", "precision:=half"])
+@pytest.mark.parametrize("param", ["voxel_size:=fine", "precision:=half", "frame_gap:=0"])
 def test_node_exits_on_a_parameter_of_the_wrong_type_or_value(fixture_checkpoint, ros_env, param):
     result = _run_node(["-p", f"weights:={fixture_checkpoint}", "-p", param], ros_env)
     assert result.returncode == 2 and param.split(":=")[0] in result.stderr
@@ -360,16 +339,18 @@ BASE_TO_LIDAR = [1.0, 0.2, 1.8, 0.0, 0.05, 0.1]
 
 
 @contextmanager
-def in_process_node(namespace: str, registrar, **parameters):
-    """A RegistrationNode in this process with ``parameters``, driven over DDS by a
-    NodeClient in ``/namespace`` -> (node, client)."""
+def in_process_node(namespace: str, registrar, cli_args=None, node_name="registration_node",
+                    **parameters):
+    """A RegistrationNode in this process with ``parameters`` (and ROS ``cli_args``), driven
+    over DDS by a NodeClient in ``/namespace`` -> (node, client)."""
     from rclpy.parameter import Parameter
 
     from hregnet_ros.registration_node import RegistrationNode
 
-    node = RegistrationNode(registrar=registrar, namespace=namespace, parameter_overrides=[
-        Parameter(name, value=value) for name, value in parameters.items()])
-    client = NodeClient(f"/{namespace}")
+    node = RegistrationNode(registrar=registrar, namespace=namespace, cli_args=cli_args,
+                            parameter_overrides=[Parameter(name, value=value)
+                                                 for name, value in parameters.items()])
+    client = NodeClient(f"/{namespace}", node_name)
     client.executor.add_node(node)
     try:
         client.wait_for_node(10.0)
