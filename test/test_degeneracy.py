@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -11,8 +10,6 @@ from hregnet_core.degeneracy import DEFAULT_MIN_OBSERVABILITY, Observability, ob
 from hregnet_core.odometry import FrameGapOdometry, PlausibilityLimits
 from hregnet_core.preprocess import preprocess_scan
 from hregnet_core.simulator import Simulator
-
-WEIGHTS = Path(__file__).resolve().parents[1] / "hregnet_core" / "weights" / "hregnet_sim.safetensors"
 
 
 def network_input(points: np.ndarray, num_points: int = 16384) -> np.ndarray:
@@ -120,11 +117,10 @@ def test_without_the_check_the_tunnel_drags_the_pose_back(tunnel):
     assert np.linalg.norm(positions[-1] - truth[-1][:3, 3]) > 0.5 * travelled_m
 
 
-@pytest.mark.skipif(not WEIGHTS.is_file(), reason="no trained default weights")
-def test_registrar_measures_the_observability_of_its_input(tunnel):
+def test_registrar_measures_the_observability_of_its_input(tunnel, shipped_weights):
     from hregnet_core.registrar import Registrar
 
-    registrar = Registrar(WEIGHTS, device="cpu", num_points=8192)
+    registrar = Registrar(shipped_weights, device="cpu", num_points=8192)
     town = Simulator(seed=2, scene="urban", frames=1)
     assert registrar.extract(town.scan(0)).observability.ratio > DEFAULT_MIN_OBSERVABILITY
     odometry = FrameGapOdometry(registrar, frame_gap=1)

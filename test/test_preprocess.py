@@ -16,7 +16,7 @@ def test_voxel_centroids_of_a_hand_made_cloud():
 
 
 @pytest.mark.parametrize("voxel", [0.3, 0.1, 1.0])
-def test_compiled_voxel_grid_matches_numpy_exactly(voxel):
+def test_compiled_voxel_grid_matches_numpy_exactly(voxel, numba_installed):
     rng = np.random.default_rng(int(voxel * 10))
     pts = (rng.standard_normal((40000, 3)) * [30, 30, 2]).astype(np.float32)
     pts[:5000] = pts[5000:10000]  # duplicates share voxels and sums
@@ -37,7 +37,7 @@ def test_preprocess_crops_and_samples_repeatably():
         P.preprocess_scan(pts[:500], 4096, 0.3, 0.0, 120.0, 1024, seed=0)
 
 
-def test_compiled_clean_and_crop_matches_the_numpy_steps():
+def test_compiled_clean_and_crop_matches_the_numpy_steps(numba_installed):
     rng = np.random.default_rng(5)
     scan = (rng.standard_normal((20000, 4)) * 40).astype(np.float32)
     scan[::97, 1] = np.inf

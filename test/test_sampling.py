@@ -18,7 +18,7 @@ def test_kdtree_and_matrix_knn_find_the_same_neighbours():
     assert same > 0.999
 
 
-def test_compiled_and_tensor_fps_agree_on_batches_with_weights():
+def test_compiled_and_tensor_fps_agree_on_batches_with_weights(numba_installed):
     gen = torch.Generator().manual_seed(1)
     points = torch.randn(2, 2000, 3, generator=gen) * 20
     weights = torch.rand(2, 2000, generator=gen) + 0.5
@@ -29,7 +29,7 @@ def test_compiled_and_tensor_fps_agree_on_batches_with_weights():
         assert a[0, 0] == 0 and len(set(a[0].tolist())) == 256
 
 
-def test_compiled_fps_prunes_exactly_on_duplicates_and_clusters():
+def test_compiled_fps_prunes_exactly_on_duplicates_and_clusters(numba_installed):
     # The compiled kernel skips blocks of points far from each new sample; on a cloud with
     # exact duplicates (ties) and tight clusters next to a sparse field, its indices must
     # still be the tensor loop's, including the lowest-index choice among equal distances.
