@@ -5,6 +5,8 @@ Topics (stamps = a fixed start epoch + ``times.txt``, so the same input gives th
 - ``/kitti/ground_truth`` nav_msgs/Odometry, the LiDAR's ground-truth pose (``inv(Tr) P Tr``)
   of ``velodyne`` in ``world``;
 - ``/tf_static`` ``base_link -> velodyne`` (identity: KITTI odometry has no vehicle frame).
+Each topic records the QoS that ``ros2 bag play`` offers it with: the clouds best effort
+(as drivers offer them), the ground truth reliable, ``/tf_static`` reliable and transient-local.
 The bag is written under a temporary name and renamed when complete.
 """
 from __future__ import annotations
@@ -78,9 +80,11 @@ def convert(kitti_root: Path, sequence: str, out: Path, *, storage: str = "mcap"
     plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
     with atomic_output(out) as partial, \
             Writer(partial, version=Writer.VERSION_LATEST, storage_plugin=plugin) as writer:
-        clouds = writer.add_connection(CLOUD_TOPIC, msgs.CLOUD_TYPE, typestore=store)
+        clouds = writer.add_connection(CLOUD_TOPIC, msgs.CLOUD_TYPE, typestore=store,
+                                       offered_qos_profiles=[sensor_data_qos()])
         truth = None if poses_lidar is None else writer.add_connection(
-            GROUND_TRUTH_TOPIC, msgs.ODOMETRY_TYPE, typestore=store)
+            GROUND_TRUTH_TOPIC, msgs.ODOMETRY_TYPE, typestore=store,
+            offered_qos_profiles=[_qos(depth=10, reliable=True)])
         tf_static = writer.add_connection(TF_STATIC_TOPIC, msgs.TF_TYPE, typestore=store,
                                           offered_qos_profiles=[_latched_qos()])
         first = int(stamps[start])
@@ -106,13 +110,26 @@ def _ground_truth(kitti) -> np.ndarray | None:
     return kitti.poses_lidar
 
 
+def sensor_data_qos():
+    """Best effort, volatile, keep-last-5: how LiDAR drivers offer their clouds (ROS 2's
+    sensor data profile), so that ``ros2 bag play`` offers the bag's clouds the same way."""
+    return _qos(depth=5, reliable=False)
+
+
 def _latched_qos():
     """Reliable, transient-local, keep-last-1: how ``/tf_static`` is offered in ROS 2."""
+    return _qos(depth=1, reliable=True, transient_local=True)
+
+
+def _qos(depth: int, reliable: bool, transient_local: bool = False):
+    """A rosbag2 offered QoS profile (keep last ``depth``, default deadlines and liveliness)."""
     from rosbags.interfaces import (Qos, QosDurability, QosHistory, QosLiveliness,
                                     QosReliability, QosTime)
 
     never = QosTime(sec=0, nsec=0)
-    return Qos(history=QosHistory.KEEP_LAST, depth=1, reliability=QosReliability.RELIABLE,
-               durability=QosDurability.TRANSIENT_LOCAL, deadline=never, lifespan=never,
-               liveliness=QosLiveliness.AUTOMATIC, liveliness_lease_duration=never,
-               avoid_ros_namespace_conventions=False)
+    return Qos(history=QosHistory.KEEP_LAST, depth=depth,
+               reliability=QosReliability.RELIABLE if reliable else QosReliability.BEST_EFFORT,
+               durability=(QosDurability.TRANSIENT_LOCAL if transient_local
+                           else QosDurability.VOLATILE),
+               deadline=never, lifespan=never, liveliness=QosLiveliness.AUTOMATIC,
+               liveliness_lease_duration=never, avoid_ros_namespace_conventions=False)
