@@ -72,3 +72,14 @@ def test_corrupt_safetensors_is_named(tmp_path):
     bad.write_bytes(b"\x10\x00\x00\x00\x00\x00\x00\x00{not json")
     with pytest.raises(CheckpointError, match="bad.safetensors"):
         read_state_dict(bad)
+
+
+def test_a_state_dict_wrapped_in_a_training_checkpoint_loads(tmp_path):
+    # Training scripts save {"state_dict": ..., "epoch": ...}; the tensors are the model.
+    trained = HRegNet()
+    wrapped = tmp_path / "checkpoint.pth"
+    torch.save({"state_dict": trained.state_dict(), "epoch": 3}, wrapped)
+    fresh = HRegNet()
+    assert load_weights(fresh, wrapped)["kind"] == "full"
+    for key, value in trained.state_dict().items():
+        assert torch.equal(fresh.state_dict()[key], value), key
