@@ -8,6 +8,7 @@ the cut, as ``ros2 bag`` would need ``reindex`` for; a damaged SQLite bag cannot
 """
 from __future__ import annotations
 
+import sys
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -95,7 +96,7 @@ class BagSource:
                 poses[msgs.stamp_ns(odom.header)] = msgs.odometry_pose(odom)
         except Exception as exc:  # the replay goes on with the poses read before the break
             print(f"hregnet replay: warning: ground truth in {self.path} stops after "
-                  f"{len(poses)} poses: {_one_line(exc)}")
+                  f"{len(poses)} poses: {_one_line(exc)}", file=sys.stderr)
         return poses
 
     def _default_topic(self) -> str:
@@ -123,7 +124,7 @@ def _open_cut_mcap(path: Path, error: Exception):
     except Exception:
         raise DataError(f"cannot open bag {path}: {_one_line(error)}") from None
     print(f"hregnet replay: warning: bag {path} is truncated ({_one_line(error)}); "
-          f"reading the messages before the cut")
+          f"reading the messages before the cut", file=sys.stderr)
     return reader
 
 

@@ -12,6 +12,7 @@ The bag is written under a temporary name and renamed when complete.
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -58,9 +59,9 @@ def convert(kitti_root: Path, sequence: str, out: Path, *, storage: str = "mcap"
     11-21) the bag has no ground truth topic.
     """
     from rosbags.rosbag2 import StoragePlugin, Writer
-    from tqdm import tqdm
 
     from hregnet_core.kitti import KittiSequence
+    from hregnet_core.progress import progress as stage
     from hregnet_ros import bag_messages as msgs
     from hregnet_ros.atomic import atomic_output
 
@@ -90,8 +91,8 @@ def convert(kitti_root: Path, sequence: str, out: Path, *, storage: str = "mcap"
         first = int(stamps[start])
         tf = msgs.static_transform(np.eye(4), first, BASE_FRAME, LIDAR_FRAME)
         writer.write(tf_static, first, store.serialize_cdr(tf, msgs.TF_TYPE))
-        for i in tqdm(range(start, end), desc=f"kitti2bag {sequence}", unit="scan",
-                      disable=not progress):
+        for i in stage(range(start, end), desc=f"kitti2bag {sequence}", unit="scan",
+                       enabled=progress):
             stamp = int(stamps[i])
             cloud = msgs.point_cloud(kitti.scan(i), stamp, LIDAR_FRAME)
             writer.write(clouds, stamp, store.serialize_cdr(cloud, msgs.CLOUD_TYPE))
@@ -105,7 +106,8 @@ def _ground_truth(kitti) -> np.ndarray | None:
     """LiDAR-frame poses [F, 4, 4], or None for a sequence without a poses file (11-21)."""
     poses_file = kitti.root / "poses" / f"{kitti.name}.txt"
     if not poses_file.exists():
-        print(f"kitti2bag: note: no {poses_file}; the bag has no {GROUND_TRUTH_TOPIC}")
+        print(f"kitti2bag: note: no {poses_file}; the bag has no {GROUND_TRUTH_TOPIC}",
+              file=sys.stderr)
         return None
     return kitti.poses_lidar
 

@@ -127,9 +127,9 @@ def replay(bag: Path, out: Path, *, topic: str | None = None, odom_topic: str = 
 def _play(source, player, node, played, rate: float | None, timeout_s: float,
           progress: bool) -> None:
     """Publish every cloud (lockstep or at ``rate``) and wait for the last odometry."""
-    from tqdm import tqdm
+    from hregnet_core.progress import progress as stage
 
-    bar = tqdm(total=source.num_clouds, desc="replay", unit="scan", disable=not progress)
+    bar = stage(total=source.num_clouds, desc="replay", unit="scan", enabled=progress)
     first_stamp = first_wall = None
     try:
         for stamp, raw in source.clouds():

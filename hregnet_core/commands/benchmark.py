@@ -54,10 +54,10 @@ def register_sequence(registrar, sequence, pairs, progress):
 
 def run(args: argparse.Namespace) -> int:
     import numpy as np
-    from tqdm import tqdm
 
     from hregnet_core.kitti import KittiSequence, gap_pairs
     from hregnet_core.metrics import SUCCESS_RRE_DEG, SUCCESS_RTE_M, recall_curve, registration_summary
+    from hregnet_core.progress import progress
     from hregnet_core.registrar import Registrar
 
     if args.gap < 1 or (args.limit is not None and args.limit < 1):
@@ -69,7 +69,7 @@ def run(args: argparse.Namespace) -> int:
               "device": registrar.device.type, "sequences": {}}
     all_rte, all_rre, all_extract, all_match = [], [], [], []
     for sequence in sequences:
-        rte, rre, extract_ms, match_ms = register_sequence(registrar, sequence, pairs[sequence.name], tqdm)
+        rte, rre, extract_ms, match_ms = register_sequence(registrar, sequence, pairs[sequence.name], progress)
         report["sequences"][sequence.name] = registration_summary(rte, rre)
         all_rte.append(rte)
         all_rre.append(rre)
