@@ -24,7 +24,7 @@ REFINEMENTS = ("gicp", "none")
 class GicpSettings:
     """small_gicp's GICP as the refinement uses it."""
 
-    voxel_size_m: float = 0.5         # downsampling of the network input before GICP
+    voxel_size_m: float = 0.0  # GICP's voxel grid; 0: adaptive (see ``adaptive_voxel_m``)
     neighbours: int = 10              # points per local covariance
     max_correspondence_m: float = 1.0  # farther pairs are outliers (and not inliers)
     max_iterations: int = 20
@@ -62,11 +62,31 @@ def _small_gicp():
     return small_gicp
 
 
+ADAPTIVE_VOXEL_RANGE_FRACTION = 1 / 20
+ADAPTIVE_VOXEL_LIMITS_M = (0.1, 0.5)
+
+
+def adaptive_voxel_m(xyz: np.ndarray) -> float:
+    """GICP's voxel for a scan [N, 3]: a twentieth of its median extent, within 0.1-0.5 m.
+
+    The extent is the median distance of the points from their median point, which for a
+    LiDAR scan is about its median range, but does not change when the scan is moved.
+    An outdoor scan (KITTI's median range is about 10 m) gets 0.5 m; a close-range scan
+    gets a finer grid, so that it keeps enough structure to constrain its rotation.
+    """
+    sample = xyz[::16]
+    if not len(sample):
+        return ADAPTIVE_VOXEL_LIMITS_M[1]
+    median = float(np.median(np.linalg.norm(sample - np.median(sample, axis=0), axis=1)))
+    return float(np.clip(median * ADAPTIVE_VOXEL_RANGE_FRACTION, *ADAPTIVE_VOXEL_LIMITS_M))
+
+
 def prepare(points: np.ndarray, settings: GicpSettings) -> RefineInput:
-    """Points [N, 3] -> the scan's cached GICP input."""
+    """Points [N, 3] (range-cropped, before the network's sampling) -> the scan's GICP input."""
     small_gicp = _small_gicp()
     xyz = np.ascontiguousarray(points[:, :3], dtype=np.float64)
-    cloud, tree = small_gicp.preprocess_points(xyz, settings.voxel_size_m, settings.neighbours,
+    voxel_m = settings.voxel_size_m or adaptive_voxel_m(xyz)
+    cloud, tree = small_gicp.preprocess_points(xyz, voxel_m, settings.neighbours,
                                                settings.threads)
     return RefineInput(cloud, tree)
 

@@ -24,7 +24,7 @@ from hregnet_core.checkpoint import default_weights_path, load_weights
 from hregnet_core.degeneracy import Observability, observability
 from hregnet_core.errors import HRegNetError
 from hregnet_core.network import LAYERS, HRegNet, fold_batchnorm
-from hregnet_core.preprocess import preprocess_scan
+from hregnet_core.preprocess import clean_and_crop, preprocess_scan
 from hregnet_core.refinement import REFINEMENTS, GicpSettings, Refined, RefineInput, prepare, refine
 from hregnet_core.runtime import keep_freed_memory
 
@@ -192,18 +192,22 @@ class Registrar:
         """Compute a scan's feature pyramid once; ``preprocess=False`` takes exactly num_points."""
         start = time.perf_counter()
         if preprocess:
-            xyz = self.preprocess(points)
+            # GICP refines on the whole cropped scan; the network sees its voxelised sample
+            cropped = clean_and_crop(points, self.min_range, self.max_range)
+            xyz = self.preprocess(cropped)
         else:
             xyz = np.asarray(points, dtype=np.float32)[:, :3]
             if xyz.shape[0] != self.num_points or not np.isfinite(xyz).all():
                 raise ValueError(f"without preprocessing the scan must hold exactly "
                                  f"{self.num_points} finite points, got {xyz.shape[0]}")
+            cropped = xyz
         # Beside the network (numpy/scipy release the GIL): the KD-tree of the points, which
         # layer 1's kNN and the degeneracy check share, then the degeneracy check. They fill
         # the second core while the network's sequential FPS holds one.
         tree = self._side.submit(cKDTree, xyz) if self._share_tree else None
         pending = self._side.submit(lambda: observability(xyz, tree=tree and tree.result()))
-        gicp_input = self._side.submit(prepare, xyz, self.gicp) if self.refinement == "gicp" else None
+        gicp_input = (self._side.submit(prepare, cropped, self.gicp)
+                      if self.refinement == "gicp" else None)
         tensor = torch.from_numpy(np.ascontiguousarray(xyz)).to(self.device).unsqueeze(0)
         pyramid = self.model.feature_extraction(tensor, tree)
         pyramid["nb_desc_3"] = self.model.coarse_corres.neighbour_aware(pyramid["xyz_3"], pyramid["desc_3"])
