@@ -97,8 +97,8 @@ def official_feats(shared_dir) -> Path:
 
 @pytest.fixture(scope="session")
 def real_pair_motion() -> np.ndarray:
-    """The issue's large motion ``[4, 4]`` for the real pair (30 deg yaw, 8 m): its own motion
-    (half a metre, under a degree) is too small for "not registering" to fail a check."""
+    """The issue's large motion ``[4, 4]`` for the real pair (30 deg yaw, 8 m): the pair's own
+    motion is too small for "not registering" to fail a check."""
     from hregnet_core.training.data import yaw_matrix
 
     motion = yaw_matrix(30.0)
