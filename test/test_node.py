@@ -3,6 +3,7 @@ pose arithmetic in-process with a registrar that knows the truth."""
 from __future__ import annotations
 
 import subprocess
+import threading
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -208,26 +209,6 @@ def test_reset_service_starts_again_at_the_initial_pose(node):
     assert node.odom[-1].twist.covariance[0] > 1e5
 
 
-def test_burst_faster_than_processing_drops_stale_clouds_and_processes_the_newest(node):
-    reset(node)
-    node.publish(drive_cloud(node, 0))
-    before = node.status_values()
-    clouds = [drive_cloud(node, k) for k in range(1, 41)]
-    for cloud in clouds:  # back to back: far faster than the node can register them
-        node.publish(cloud, wait_for_odom_s=None)
-    node.wait(lambda: stamp_s(node.odom[-1]) == stamp_s(clouds[-1]), 60.0,
-              "odometry of the newest cloud of the burst")
-    after = node.status_values()
-    received = int(after["received"]) - int(before["received"])
-    processed = int(after["processed"]) - int(before["processed"])
-    dropped = int(after["dropped"]) - int(before["dropped"])
-    assert dropped > 0 and processed < len(clouds)
-    assert processed + dropped == received  # every cloud that arrived is accounted for
-    assert float(after["rss_mb"]) - float(before["rss_mb"]) < 100.0
-    stamps = [stamp_s(m) for m in node.odom]
-    assert stamps[-processed:] == sorted(stamps[-processed:])
-
-
 def test_diagnostics_report_device_weights_latency_and_counts(node):
     node.status_values()
     status = node.diagnostics[-1].status[0]
@@ -374,9 +355,9 @@ def truth_node(rclpy_context):
         yield node_and_client
 
 
-def truth_cloud(k: int, t_s: float | None = None):
+def truth_cloud(k: int, t_s: float | None = None, frame_id: str = "velodyne"):
     """Scan k for the TruthRegistrar: its id in every coordinate."""
-    return xyz_to_cloud(np.full((10, 3), float(k)), frame_id="velodyne",
+    return xyz_to_cloud(np.full((10, 3), float(k)), frame_id=frame_id,
                         stamp=to_time(START_S + k * DT_S if t_s is None else t_s))
 
 
@@ -456,6 +437,68 @@ def test_a_step_back_of_more_than_loop_reset_s_restarts_at_the_initial_pose(trut
     client.publish(truth_cloud(first + 3, t_s=loop_s))
     np.testing.assert_allclose(pose_of(client.odom[-1]), np.eye(4), atol=1e-6)
     assert client.odom[-1].twist.covariance[0] > 1e5 and node.status.counts["resets"] == resets + 1
+
+
+class SlowRegistrar(TruthRegistrar):
+    """A TruthRegistrar whose feature extraction waits until ``gate`` is set: a node slower
+    than any publisher, whatever the host."""
+
+    def __init__(self, sensor_poses):
+        super().__init__(sensor_poses)
+        self.gate, self.entered = threading.Event(), threading.Event()
+
+    def extract(self, points, preprocess=True):
+        self.entered.set()
+        self.gate.wait()
+        return super().extract(points, preprocess)
+
+
+def test_burst_faster_than_processing_drops_stale_clouds_and_processes_the_newest(
+        rclpy_context):
+    registrar = SlowRegistrar(truth_registrar().sensor_poses)
+    with in_process_node("burst", registrar, base_to_lidar=BASE_TO_LIDAR,
+                         qos="reliable") as (node, client):
+        try:
+            client.publish(truth_cloud(0), wait_for_odom_s=None)
+            client.wait(registrar.entered.is_set, 10.0, "the worker to take the first cloud")
+            burst = [truth_cloud(k) for k in range(1, 21)]
+            for received, cloud in enumerate(burst, start=2):  # all while the worker is busy
+                client.publish(cloud, wait_for_odom_s=None)
+                client.wait(lambda: node.status.counts["received"] == received, 10.0,
+                            "the node to receive the cloud")
+        finally:
+            registrar.gate.set()
+        client.wait(lambda: client.odom and stamp_s(client.odom[-1]) == stamp_s(burst[-1]),
+                    10.0, "odometry of the newest cloud of the burst")
+        counts = node.status.counts
+        # the one-cloud slot kept only the newest: every other cloud of the burst was dropped
+        assert counts["dropped"] == len(burst) - 1 and counts["processed"] == 2
+        assert [stamp_s(m) for m in client.odom] == [stamp_s(truth_cloud(0)), stamp_s(burst[-1])]
+
+
+def test_an_explicit_lidar_frame_skips_clouds_of_any_other_frame_even_after_reset(
+        rclpy_context):
+    with in_process_node("framed", truth_registrar(), base_to_lidar=BASE_TO_LIDAR,
+                         lidar_frame="os_sensor") as (node, client):
+        for k in (0, 2):
+            counted = _counts_after(node, client, truth_cloud(k), "bad_clouds")  # velodyne
+            assert counted["processed"] == 0
+            client.publish(truth_cloud(k + 1, frame_id="os_sensor"))
+            reset(client, "/framed/registration_node/reset")
+        assert node.status.counts["processed"] == 2 and node.status.hardware_id == "os_sensor"
+
+
+def test_a_new_lidar_frame_is_accepted_after_reset(truth_node):
+    node, client = truth_node
+    reset(client, "/truth/registration_node/reset")
+    client.publish(truth_cloud(60))
+    counted = _counts_after(node, client, truth_cloud(61, frame_id="lidar_b"), "bad_clouds")
+    assert counted["processed"] == 0
+    reset(client, "/truth/registration_node/reset")
+    client.publish(truth_cloud(62, frame_id="lidar_b"))  # the first cloud sets the frame anew
+    np.testing.assert_allclose(pose_of(client.odom[-1]), np.eye(4), atol=1e-6)
+    counted = _counts_after(node, client, truth_cloud(63), "bad_clouds")  # velodyne, now
+    assert counted["processed"] == 0 and node.status.hardware_id == "lidar_b"
 
 
 def _next_report(client, predicate, what: str):
@@ -551,25 +594,22 @@ def test_node_fed_fuzzed_malformed_clouds_keeps_its_state(truth_node):
     assert len(scans) > 10 and node.status.counts["errors"] == 0
 
 
-# --- accuracy: only meaningful with trained weights ---------------------------------------
-TRAINED = sorted((REPO / "hregnet_core" / "weights").glob("*.safetensors"))
+# --- accuracy against the ground truth, with the shipped weights --------------------------
+SUCCESS_RTE_M, SUCCESS_RRE_DEG = 2.0, 5.0  # the paper's success criterion of a registration
 
 
-@pytest.mark.skipif(not TRAINED, reason="no trained default weights in hregnet_core/weights yet")
-def test_node_odometry_follows_the_ground_truth_as_closely_as_the_weights_allow(rclpy_context,
-                                                                                tmp_path):
-    """The node publishes what FrameGapOdometry computes offline with the same weights."""
-    simulator = pytest.importorskip("hregnet_core.simulator")
-    from hregnet_core.odometry import FrameGapOdometry
-    from hregnet_core.registrar import Registrar
+def test_node_odometry_follows_the_ground_truth_of_a_simulated_drive(rclpy_context, tmp_path,
+                                                                   simulator, shipped_weights):
+    """Every published pose within the paper's 2 m / 5 deg of the true one (identity mount,
+    so the base pose is the LiDAR's). Doing nothing misses it: the drive goes farther."""
+    from hregnet_core.metrics import rte_rre
 
     drive = simulator.Simulator(seed=7, frames=13)
     scans = [points for points, _ in drive.drive()]
-    offline = FrameGapOdometry(Registrar(num_points=8192), frame_gap=10)
-    offline_poses = [offline.process(points, t).pose for points, t in zip(scans, drive.times)]
     log = (tmp_path / "node.log").open("w")
-    proc = start_node(["-p", "qos:=reliable", "-p", "num_points:=8192", "-r", "__ns:=/accuracy"],
-                      log)
+    proc = start_node(["-p", "qos:=reliable", "-p", "num_points:=8192", "-p", "device:=cpu",
+                       "-p", "precision:=float32", "-p", f"weights:={shipped_weights}",
+                       "-r", "__ns:=/accuracy"], log)
     client = NodeClient("/accuracy")
     try:
         client.wait_for_node()
@@ -581,10 +621,9 @@ def test_node_odometry_follows_the_ground_truth_as_closely_as_the_weights_allow(
         proc.terminate()
         proc.wait(timeout=20)
         log.close()
-    node_poses = [pose_of(m) for m in client.odom]
-    for node_pose, offline_pose in zip(node_poses, offline_poses, strict=True):
-        np.testing.assert_allclose(node_pose[:3, 3], offline_pose[:3, 3], atol=0.02)
-    true = np.linalg.inv(drive.poses_lidar[0]) @ drive.poses_lidar[-1]
-    node_error_m = np.linalg.norm(node_poses[-1][:3, 3] - true[:3, 3])
-    offline_error_m = np.linalg.norm(offline_poses[-1][:3, 3] - true[:3, 3])
-    assert node_error_m <= offline_error_m + 0.02
+    truth = np.linalg.inv(drive.poses_lidar[0]) @ drive.poses_lidar
+    assert np.linalg.norm(truth[-1][:3, 3]) > 4 * SUCCESS_RTE_M  # the identity would fail
+    assert len(client.odom) == len(scans)
+    for k, m in enumerate(client.odom):
+        rte_m, rre_deg = rte_rre(pose_of(m), truth[k])
+        assert rte_m < SUCCESS_RTE_M and rre_deg < SUCCESS_RRE_DEG, (k, rte_m, rre_deg)
