@@ -62,7 +62,8 @@ class RegistrationNode(Node):
         except (ValueError, HRegNetError) as exc:
             raise StartupError(str(exc)) from None
         except RuntimeError as exc:  # e.g. out of device memory
-            raise StartupError(f"the network failed its warm-up on {registrar.device}: {exc}") from None
+            raise StartupError(f"the network failed its warm-up on {registrar.device}: "
+                               f"{exc}") from None
         self.status = NodeStatus(
             status_name(self.get_fully_qualified_name()), device=str(registrar.device),
             weights=registrar.weights_description,

@@ -14,7 +14,8 @@ def _offered(bag) -> dict:
         return {c.topic: c.ext.offered_qos_profiles for c in reader.connections}
 
 
-def test_kitti2bag_records_an_explicit_offered_qos_for_every_topic(kitti_root, tmp_path):  # noqa: F811
+def test_kitti2bag_records_an_explicit_offered_qos_for_every_topic(
+        kitti_root, tmp_path):  # noqa: F811
     offered = _offered(convert(kitti_root, "04", tmp_path / "bag", progress=False))
     (clouds,), (truth,), (tf_static,) = (offered[t] for t in (CLOUD_TOPIC, GROUND_TRUTH_TOPIC,
                                                               TF_STATIC_TOPIC))
