@@ -72,8 +72,7 @@ class RegistrationNode(Node):
         self.registrar = registrar
         self._preprocess = getattr(registrar, "preprocess", _finite_points)
         self.odometry = FrameGapOdometry(
-            PreprocessedScans(registrar) if hasattr(registrar, "preprocess") else registrar,
-            config.frame_gap, initial_pose=pose_matrix(config.initial_pose),
+            registrar, config.frame_gap, initial_pose=pose_matrix(config.initial_pose),
             base_to_sensor=pose_matrix(config.base_to_lidar),
             limits=plausibility_limits(config))
         self._lidar_frame = config.lidar_frame or None
@@ -189,7 +188,10 @@ class RegistrationNode(Node):
             self._drop_stamp(stamp_s, step_back_s)
             return
         try:
-            points = self._preprocess(cloud_to_xyz(msg))
+            points = cloud_to_xyz(msg)
+            # the registrar's own preprocessing, for its verdict only: the odometry is given
+            # the whole scan (its refinement uses more than the network's sample)
+            self._preprocess(points)
         except ValueError as exc:
             self._bad_cloud(f"cloud skipped: {exc}")
             return
@@ -278,23 +280,6 @@ class RegistrationNode(Node):
             self._stopping = True
             self._slot.notify()
         self._worker.join()
-
-
-class PreprocessedScans:
-    """A registrar fed scans that the node has already preprocessed (to validate them).
-
-    ``extract`` takes the preprocessed ``[num_points, 3]`` as they are, so that no scan is
-    preprocessed twice; everything else is the registrar's own.
-    """
-
-    def __init__(self, registrar):
-        self.registrar = registrar
-
-    def extract(self, points):
-        return self.registrar.extract(points, preprocess=False)
-
-    def __getattr__(self, name):
-        return getattr(self.registrar, name)
 
 
 def _finite_points(points: np.ndarray) -> np.ndarray:
