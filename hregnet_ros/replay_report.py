@@ -22,7 +22,8 @@ from hregnet_ros.kitti2bag import GROUND_TRUTH_TOPIC, LIDAR_FRAME
 
 DEFAULT_FRAME_GAP = 10
 ACCURACY_KEYS = ("length_m", "t_err_pct", "r_err_deg_per_100m", "ate_m", "ate_max_m",
-                 "rpe_trans_rmse_m", "rpe_rot_mean_deg")
+                 "rpe_trans_rmse_m", "rpe_rot_mean_deg", "rpe1_trans_rmse_m", "rpe1_trans_max_m",
+                 "jumps_over_0p5_m")
 
 
 @dataclass
@@ -140,6 +141,9 @@ def format_summary(summary: dict, out: Path, **extra_rows: str) -> str:
         f"RPE @{summary.get('rpe_gap_frames')} frames":
             f"{fmt(summary.get('rpe_trans_rmse_m'), ' m', 3)}, "
             f"{fmt(summary.get('rpe_rot_mean_deg'), ' deg', 3)}",
+        "RPE @1 frame": (f"{fmt(summary.get('rpe1_trans_rmse_m'), ' m', 3)} RMSE, worst "
+                         f"{fmt(summary.get('rpe1_trans_max_m'), ' m', 3)}, "
+                         f"{summary.get('jumps_over_0p5_m', 'n/a')} jumps over 0.5 m"),
         "latency": f"p50 {fmt(latency['p50'], ' ms', 0)}, p95 {fmt(latency['p95'], ' ms', 0)}, "
                    f"max {fmt(latency['max'], ' ms', 0)}",
         "node": ("no diagnostics" if not summary.get("node") else
