@@ -39,9 +39,10 @@
     # Broadcast base_frame -> odom_frame instead (when odom_frame already has a parent); the odom
     # topic is unchanged
     invert_tf: false
-    # Variance of x, y, z of an accepted pose, m^2
+    # Variance of x, y, z added to a refined registration's own covariance (the whole variance
+    # without refinement), m^2
     position_covariance: 0.01
-    # Variance of roll, pitch, yaw of an accepted pose, rad^2
+    # The same for roll, pitch, yaw, rad^2
     orientation_covariance: 0.001
     # Covariance multiplier for poses from the constant-velocity fallback
     fallback_covariance_scale: 100.0
@@ -67,3 +68,14 @@
     # Scans whose surface normals constrain translation less (lambda_min / lambda_max, 0..1; a
     # tunnel or an empty field: ~0) are not registered; 0 = never
     min_observability: 0.025
+    # gicp: every registration refined by GICP from the network's pose and a constant-velocity
+    # prior, verified, and linked to the previous scan | none: the network alone (the paper),
+    # chained at frame_gap (read-only)
+    refinement: "gicp"
+    # Refined registrations whose GICP inlier share (0..1) is lower are gated
+    min_fitness: 0.35
+    # The consecutive and the frame-gap estimate of a pose agree (and are fused) within this
+    # distance, m
+    max_disagreement_m: 0.3
+    # ... and within this rotation, rad
+    max_disagreement_rad: 0.02

@@ -137,10 +137,13 @@ class FrameGapOdometry:
         Raises ValueError (state unchanged) when the scan has too few points or its stamp
         is not after the last one.
         """
-        if self.last_stamp_s is not None and not stamp_s > self.last_stamp_s:
-            raise ValueError(f"scan stamp {stamp_s:.6f} s is not after the last one "
-                             f"({self.last_stamp_s:.6f} s)")
-        features = self.registrar.extract(points)
+        self._check_stamp(stamp_s)
+        return self.process_extracted(self.registrar.extract(points), stamp_s)
+
+    def process_extracted(self, features, stamp_s: float) -> OdometryStep:
+        """The same for a scan already extracted by the registrar (whose extraction is the
+        validation of a cloud: the node extracts before it touches the odometry's state)."""
+        self._check_stamp(stamp_s)
         index = self._next_index
         if not self._held:
             sensor_pose = self.initial_pose @ self.base_to_sensor
@@ -154,6 +157,11 @@ class FrameGapOdometry:
         self._recent.append(scan)
         self._next_index += 1
         return step
+
+    def _check_stamp(self, stamp_s: float) -> None:
+        if self.last_stamp_s is not None and not stamp_s > self.last_stamp_s:
+            raise ValueError(f"scan stamp {stamp_s:.6f} s is not after the last one "
+                             f"({self.last_stamp_s:.6f} s)")
 
     # --- the refined, verified odometry ----------------------------------------------
     def _robust_step(self, features, index: int, stamp_s: float):

@@ -13,7 +13,8 @@ from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 
-from hregnet_core.odometry import PlausibilityLimits
+from hregnet_core.odometry import PlausibilityLimits, VerificationLimits
+from hregnet_core.refinement import REFINEMENTS
 
 DEVICES = ("auto", "cpu", "cuda")
 PRECISIONS = ("auto", "float32", "bfloat16")
@@ -21,6 +22,7 @@ QOS_PROFILES = ("sensor_data", "reliable")
 
 
 LIMITS = PlausibilityLimits()  # the odometry's defaults, the node's too
+VERIFICATION = VerificationLimits()
 HUGE = 1e9  # the upper end of a range that only needs a lower one
 
 
@@ -62,10 +64,12 @@ class NodeConfig:
     invert_tf: bool = _param(False, "Broadcast base_frame -> odom_frame instead (when odom_frame "
                                     "already has a parent); the odom topic is unchanged",
                              runtime=True)
-    position_covariance: float = _param(0.01, "Variance of x, y, z of an accepted pose, m^2",
+    position_covariance: float = _param(0.01, "Variance of x, y, z added to a refined "
+                                              "registration's own covariance (the whole "
+                                              "variance without refinement), m^2",
                                         range_=(0.0, HUGE), runtime=True)
-    orientation_covariance: float = _param(0.001, "Variance of roll, pitch, yaw of an accepted "
-                                                  "pose, rad^2", range_=(0.0, HUGE), runtime=True)
+    orientation_covariance: float = _param(0.001, "The same for roll, pitch, yaw, rad^2",
+                                           range_=(0.0, HUGE), runtime=True)
     fallback_covariance_scale: float = _param(100.0, "Covariance multiplier for poses from the "
                                                      "constant-velocity fallback",
                                               range_=(1.0, HUGE), runtime=True)
@@ -99,9 +103,21 @@ class NodeConfig:
                                       "a tunnel or an empty field: ~0) are not registered; "
                                       "0 = never", range_=(0.0, 1.0), runtime=True)
 
-    @staticmethod
-    def descriptions() -> dict[str, str]:
-        return {f.name: f.metadata["description"] for f in fields(NodeConfig)}
+    refinement: str = _param("gicp", "gicp: every registration refined by GICP from the "
+                                     "network's pose and a constant-velocity prior, verified, "
+                                     "and linked to the previous scan | none: the network alone "
+                                     "(the paper), chained at frame_gap")
+    min_fitness: float = _param(VERIFICATION.min_fitness, "Refined registrations whose GICP "
+                                                          "inlier share (0..1) is lower are "
+                                                          "gated", range_=(0.0, 1.0),
+                                runtime=True)
+    max_disagreement_m: float = _param(VERIFICATION.max_disagreement_m, "The consecutive and "
+                                       "the frame-gap estimate of a pose agree (and are fused) "
+                                       "within this distance, m", range_=(0.0, HUGE),
+                                       runtime=True)
+    max_disagreement_rad: float = _param(VERIFICATION.max_disagreement_rad, "... and within "
+                                         "this rotation, rad", range_=(0.0, math.pi),
+                                         runtime=True)
 
     def validate(self) -> None:
         """Raise ValueError (one line) naming the first parameter with an impossible value."""
@@ -109,6 +125,8 @@ class NodeConfig:
             (self.frame_gap >= 1, "frame_gap must be at least 1"),
             (self.device in DEVICES, f"device must be one of {', '.join(DEVICES)}"),
             (self.precision in PRECISIONS, f"precision must be one of {', '.join(PRECISIONS)}"),
+            (self.refinement in REFINEMENTS,
+             f"refinement must be one of {', '.join(REFINEMENTS)}"),
             (self.qos in QOS_PROFILES, f"qos must be one of {', '.join(QOS_PROFILES)}"),
             (0 <= self.min_range < self.max_range, "need 0 <= min_range < max_range"),
             (self.voxel_size >= 0, "voxel_size must not be negative"),
@@ -149,6 +167,13 @@ def plausibility_limits(config: NodeConfig) -> PlausibilityLimits:
                               max_speed_mps=config.max_speed,
                               max_yaw_rate_radps=config.max_yaw_rate,
                               min_observability=config.min_observability)
+
+
+def verification_limits(config: NodeConfig) -> VerificationLimits:
+    """The odometry's verification limits from the node's parameters."""
+    return replace(VERIFICATION, min_fitness=config.min_fitness,
+                   max_disagreement_m=config.max_disagreement_m,
+                   max_disagreement_rad=config.max_disagreement_rad)
 
 
 def parameter_descriptor(f):

@@ -62,6 +62,7 @@ class NodeStatus:
         self.stale_input_s, self.error_after_failures = stale_input_s, error_after_failures
         self._lock = threading.Lock()
         self.counts = dict.fromkeys(COUNTERS, 0)
+        self.constraints: dict[str, int] = {}  # published_*, won_*_*, gated_* (odometry steps)
         self._reported = dict(self.counts)
         self._latency_ms = deque(maxlen=window)
         self._registration_ms = deque(maxlen=window)
@@ -83,6 +84,11 @@ class NodeStatus:
             self.counts["processed"] += 1
             self._latency_ms.append(latency_ms)
             self._registration_ms.append(registration_ms)
+            # how the published pose was made, which guess won each constraint, what was gated
+            for key in (f"published_{step.source}",
+                        *(f"won_{name}_{guess}" for name, guess in step.candidates.items()),
+                        *(f"gated_{name}" for name in step.gated)):
+                self.constraints[key] = self.constraints.get(key, 0) + 1
             if step.fallback:
                 self.counts["fallbacks"] += 1
                 self.failures_in_a_row += 1
@@ -95,7 +101,8 @@ class NodeStatus:
         with self._lock:
             new = {k: self.counts[k] - self._reported[k] for k in COUNTERS}
             self._reported = dict(self.counts)
-            values = {name: str(n) for name, n in self.counts.items()}
+            values = {name: str(n) for name, n in (*self.counts.items(),
+                                                    *sorted(self.constraints.items()))}
             for name, series in (("latency_ms", self._latency_ms),
                                  ("registration_ms", self._registration_ms)):
                 if series:

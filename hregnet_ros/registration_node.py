@@ -34,7 +34,7 @@ from hregnet_core.errors import HRegNetError
 from hregnet_core.odometry import FrameGapOdometry, OdometryStep
 from hregnet_core.runtime import keep_freed_memory
 from hregnet_ros.config import (NodeConfig, declare_parameters, plausibility_limits, pose_matrix,
-                                updated)
+                                updated, verification_limits)
 from hregnet_ros.dds import use_large_cloud_transport
 from hregnet_ros.node_status import NodeStatus, effective_settings, status_name
 from hregnet_ros.pointcloud2 import cloud_to_xyz
@@ -70,11 +70,10 @@ class RegistrationNode(Node):
             hardware_id=config.hardware_id or config.lidar_frame,
             stale_input_s=config.stale_input_s, error_after_failures=config.error_after_failures)
         self.registrar = registrar
-        self._preprocess = getattr(registrar, "preprocess", _finite_points)
         self.odometry = FrameGapOdometry(
             registrar, config.frame_gap, initial_pose=pose_matrix(config.initial_pose),
             base_to_sensor=pose_matrix(config.base_to_lidar),
-            limits=plausibility_limits(config))
+            limits=plausibility_limits(config), verification=verification_limits(config))
         self._lidar_frame = config.lidar_frame or None
         self._last_stamp_s: float | None = None
         self._previous: OdometryStep | None = None
@@ -145,6 +144,7 @@ class RegistrationNode(Node):
             return SetParametersResult(successful=False, reason=str(exc))
         # attribute swaps: the worker reads each whole, no lock (which would stall the executor)
         self.odometry.limits = plausibility_limits(config)
+        self.odometry.verification = verification_limits(config)
         self.status.stale_input_s = config.stale_input_s
         self.status.error_after_failures = config.error_after_failures
         self.config = config
@@ -187,11 +187,11 @@ class RegistrationNode(Node):
         if step_back_s is not None and step_back_s <= self.config.loop_reset_s:
             self._drop_stamp(stamp_s, step_back_s)
             return
+        start = time.perf_counter()  # registration time: the extraction and the odometry
         try:
-            points = cloud_to_xyz(msg)
-            # the registrar's own preprocessing, for its verdict only: the odometry is given
-            # the whole scan (its refinement uses more than the network's sample)
-            self._preprocess(points)
+            # the registrar's extraction is the last check: a scan too sparse after its
+            # preprocessing raises here, before any state is touched
+            features = self.registrar.extract(cloud_to_xyz(msg))
         except ValueError as exc:
             self._bad_cloud(f"cloud skipped: {exc}")
             return
@@ -202,8 +202,7 @@ class RegistrationNode(Node):
                     f"(more than loop_reset_s {self.config.loop_reset_s} s), as when a bag "
                     f"loops: state reset")
                 self._reset_state()
-            start = time.perf_counter()
-            step = self.odometry.process(points, stamp_s)
+            step = self.odometry.process_extracted(features, stamp_s)
             registration_ms = (time.perf_counter() - start) * 1e3
             self._last_stamp_s = stamp_s
             if self._lidar_frame is None:
@@ -282,18 +281,14 @@ class RegistrationNode(Node):
         self._worker.join()
 
 
-def _finite_points(points: np.ndarray) -> np.ndarray:
-    """The validation of a registrar without ``preprocess``: decoding kept finite points."""
-    return points
-
-
 def _make_registrar(config: NodeConfig):
     from hregnet_core.registrar import Registrar
 
     return Registrar(weights=config.weights or None, device=config.device,
                      num_points=config.num_points, voxel_size=config.voxel_size,
                      min_range=config.min_range, max_range=config.max_range,
-                     matcher_precision=config.precision, feature_precision=config.precision)
+                     matcher_precision=config.precision, feature_precision=config.precision,
+                     refinement=config.refinement)
 
 
 def main(args=None) -> int:

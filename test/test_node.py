@@ -31,6 +31,7 @@ NODE_PARAMS = dict(frame_gap=3, num_points=1024, odom_frame="odom_test", base_fr
                    qos="reliable", use_sim_time=True, device="cpu", precision="float32",
                    voxel_size=0.25, min_range=0.5, max_range=90.0, max_speed=45.0,
                    max_yaw_rate=2.5, min_confidence=0.0001, loop_reset_s=5.0,
+                   min_fitness=0.3, max_disagreement_m=0.4, max_disagreement_rad=0.03,
                    min_observability=0.0)  # the synthetic street is degenerate along x by design
 
 
@@ -233,8 +234,12 @@ def test_parameters_reach_the_registrar_and_the_odometry(node):
                                 ("max_range", "max_range"), ("max_speed_mps", "max_speed"),
                                 ("max_yaw_rate_radps", "max_yaw_rate"),
                                 ("min_confidence", "min_confidence"),
-                                ("min_observability", "min_observability")):
+                                ("min_observability", "min_observability"),
+                                ("min_fitness", "min_fitness"),
+                                ("max_disagreement_m", "max_disagreement_m"),
+                                ("max_disagreement_rad", "max_disagreement_rad")):
         assert float(values[reported]) == p[parameter], parameter
+    assert values["refinement"] == "gicp"  # the default: refined, verified odometry
 
 
 def test_use_sim_time_makes_the_node_follow_the_clock_topic(node):
