@@ -156,8 +156,8 @@ def simulate_drive(out_root: str | Path, sequence: str = "00", frames: int | Non
                            kitti.lidar_to_camera(sim.poses_lidar, tr))
     scans = sim.drive()
     if progress:
-        from tqdm import tqdm
-        scans = tqdm(scans, total=len(sim), desc=f"simulating {sequence}", unit="scan")
+        from hregnet_core.progress import progress as show_progress
+        scans = show_progress(scans, total=len(sim), desc=f"simulating {sequence}", unit="scan")
     for index, (points, _) in enumerate(scans):
         write_points(folder / "velodyne" / f"{index:06d}.bin", points)
     return folder

@@ -79,14 +79,13 @@ def refine_ground_truth(pairs: list[PairSpec], cache_path: Path, write: bool = T
     (then the given pose stays). Results are kept in ``cache_path`` (JSON), so a resumed or
     repeated run reuses them; a summary is printed.
     """
-    from tqdm import tqdm
-
     from hregnet_core.metrics import rte_rre
+    from hregnet_core.progress import progress
     from hregnet_core.training.icp import icp_refine
 
     cache = json.loads(cache_path.read_text()) if cache_path.is_file() else {}
     refined, kept, changes = [], 0, []
-    for pair in tqdm(pairs, desc="ICP-refining ground truth", unit="pair", disable=not write):
+    for pair in progress(pairs, desc="ICP-refining ground truth", unit="pair", enabled=write):
         given = pair.transform @ yaw_matrix(pair.source_yaw_deg)  # the unturned scans' pose
         key = f"{Path(pair.root).resolve()}|{pair.sequence}|{pair.source}|{pair.target}"
         if key not in cache:

@@ -188,19 +188,20 @@ class Trainer:
         """Compute every cached pyramid up front (its own progress bar); returns the count."""
         if self.cache is None:
             return 0
-        from tqdm import tqdm
+        from hregnet_core.progress import progress as show_progress
 
         keys = sorted({(p.root, p.sequence, p.source, p.source_yaw_deg) for p in self.train_pairs + self.val_pairs}
                       | {(p.root, p.sequence, p.target, 0.0) for p in self.train_pairs + self.val_pairs})
         keys = keys[self.rank::self.world]
-        for key in tqdm(keys, desc="caching features", unit="scan", disable=not progress or self.rank):
+        for key in show_progress(keys, desc="caching features", unit="scan",
+                                 enabled=progress and not self.rank):
             self.cache.get(*key)
         if self.world > 1:
             torch.distributed.barrier()
         return len(keys)
 
     def run(self, progress: bool = True) -> list[dict]:
-        from tqdm import tqdm
+        from hregnet_core.progress import progress as show_progress
 
         self.warm_cache(progress)
         rng = np.random.default_rng(self.cfg.seed + self.epoch)
@@ -209,8 +210,8 @@ class Trainer:
             batches = [order[i:i + self.cfg.batch_size] for i in range(0, len(order), self.cfg.batch_size)]
             _set_modes(self.model, self.cfg.stage, training=True)
             losses, start = [], time.perf_counter()
-            bar = tqdm(batches, desc=f"epoch {epoch + 1}/{self.cfg.epochs}", unit="it",
-                       disable=not progress or self.rank)
+            bar = show_progress(batches, desc=f"epoch {epoch + 1}/{self.cfg.epochs}", unit="it",
+                                enabled=progress and not self.rank)
             for batch in bar:
                 loss = self.step_module(*self._batch([self.train_pairs[i] for i in batch]))
                 self.optimizer.zero_grad(set_to_none=True)
