@@ -4,6 +4,8 @@ PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
+TF2_STAMP := $(VENV)/.tf2_msgs
+TF2_BUILD := build/tf2_msgs
 HREGNET_SHARED ?= $(abspath ../shared)
 
 # DDS must not multicast on the machine's network: keep discovery on loopback.
@@ -21,7 +23,7 @@ ROS_DEPS := ros-jazzy-rclpy ros-jazzy-sensor-msgs ros-jazzy-geometry-msgs ros-ja
 
 .PHONY: venv test demo weights bench clean
 
-venv: $(STAMP)
+venv: $(STAMP) $(TF2_STAMP)
 
 $(STAMP): setup.py setup.cfg package.xml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -32,16 +34,23 @@ $(STAMP): setup.py setup.cfg package.xml
 	$(BIN)/pip install -q --no-deps -e .
 	touch $@
 
-test: $(STAMP)
+# tf2_msgs (for /tf) is not on PyPI: with no ROS 2 sourced and none importable, generate its
+# TFMessage from interfaces/tf2_msgs with the rosidl wheels and install it into .venv.
+$(TF2_STAMP): $(STAMP) $(wildcard interfaces/build_tf2_msgs.sh interfaces/tf2_msgs/*.* \
+                                  interfaces/tf2_msgs/msg/*)
+	interfaces/build_tf2_msgs.sh $(VENV) $(TF2_BUILD)
+	touch $@
+
+test: venv
 	$(BIN)/python -m pytest -q test
 
-demo: $(STAMP)
+demo: venv
 	$(BIN)/python -m hregnet_ros.demo --out demo_out
 
-weights: $(STAMP)
+weights: venv
 	$(BIN)/python -m hregnet_core.training.recipe
 
-bench: $(STAMP)
+bench: venv
 	$(BIN)/hregnet bench --compare naive --compare kiss-icp
 
 clean:
