@@ -29,13 +29,21 @@
     # Expected header.frame_id of the clouds; empty = the first cloud's frame_id. Clouds from
     # another frame are skipped (read-only)
     lidar_frame: ""
-    # Pose of the LiDAR in base_frame: x y z (m) roll pitch yaw (rad); the node does no TF lookups
-    # (read-only)
+    # Pose of the LiDAR in base_frame: x y z (m) roll pitch yaw (rad). All zero: taken from /tf_static
+    # (base_frame -> the clouds' frame_id) at the first scan, identity where TF has none; any other
+    # value overrides TF (read-only)
     base_to_lidar: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
     # Pose of base_frame in odom_frame at the first scan: x y z (m) roll pitch yaw (rad) (read-only)
     initial_pose: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
     # Broadcast odom_frame -> base_frame on /tf (needs tf2_msgs) (read-only)
     publish_tf: true
+    # Publish ~/keypoints (PointCloud2 in the LiDAR frame): the network's layer-1 keypoints of each
+    # scan, with each one's sigma (detector uncertainty; lower is more salient); built only while
+    # subscribed (read-only)
+    publish_keypoints: true
+    # Publish ~/registered_scan (PointCloud2 in odom_frame): the scan as registered (GICP's voxelised
+    # cloud, or the network input), moved by its pose; built only while subscribed (read-only)
+    publish_registered_scan: true
     # Broadcast base_frame -> odom_frame instead (when odom_frame already has a parent); the odom
     # topic is unchanged
     invert_tf: false

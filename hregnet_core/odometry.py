@@ -131,6 +131,18 @@ class FrameGapOdometry:
     def last_stamp_s(self) -> float | None:
         return self._recent[-1].stamp_s if self._recent else None
 
+    def set_base_to_sensor(self, base_to_sensor: np.ndarray) -> None:
+        """Set the sensor's pose [4, 4] in the base frame (e.g. once it is known from TF).
+
+        Only before the first scan (or after ``reset``): the held scans' poses were made with
+        the old one. Raises ValueError otherwise.
+        """
+        if self._recent:
+            raise ValueError("base_to_sensor can only change before the first scan (or after "
+                             "a reset)")
+        self.base_to_sensor = np.asarray(base_to_sensor, float)
+        self._sensor_to_base = np.linalg.inv(self.base_to_sensor)
+
     def process(self, points: np.ndarray, stamp_s: float) -> OdometryStep:
         """Points [N, 3] of one scan at ``stamp_s`` -> its OdometryStep.
 

@@ -57,10 +57,22 @@ class NodeConfig:
     lidar_frame: str = _param("", "Expected header.frame_id of the clouds; empty = the first "
                                   "cloud's frame_id. Clouds from another frame are skipped")
     base_to_lidar: list = _param([0.0] * 6, "Pose of the LiDAR in base_frame: x y z (m) roll "
-                                            "pitch yaw (rad); the node does no TF lookups")
+                                            "pitch yaw (rad). All zero: taken from /tf_static "
+                                            "(base_frame -> the clouds' frame_id) at the first "
+                                            "scan, identity where TF has none; any other value "
+                                            "overrides TF")
     initial_pose: list = _param([0.0] * 6, "Pose of base_frame in odom_frame at the first scan: "
                                            "x y z (m) roll pitch yaw (rad)")
     publish_tf: bool = _param(True, "Broadcast odom_frame -> base_frame on /tf (needs tf2_msgs)")
+    publish_keypoints: bool = _param(True, "Publish ~/keypoints (PointCloud2 in the LiDAR "
+                                           "frame): the network's layer-1 keypoints of each "
+                                           "scan, with each one's sigma (detector uncertainty; "
+                                           "lower is more salient); built only while subscribed")
+    publish_registered_scan: bool = _param(True, "Publish ~/registered_scan (PointCloud2 in "
+                                                 "odom_frame): the scan as registered (GICP's "
+                                                 "voxelised cloud, or the network input), "
+                                                 "moved by its pose; built only while "
+                                                 "subscribed")
     invert_tf: bool = _param(False, "Broadcast base_frame -> odom_frame instead (when odom_frame "
                                     "already has a parent); the odom topic is unchanged",
                              runtime=True)

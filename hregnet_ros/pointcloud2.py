@@ -106,24 +106,33 @@ def xyz_to_cloud(points: np.ndarray, *, frame_id: str, stamp=None, height: int =
     ``stamp`` is a builtin_interfaces/Time (zero when None); ``height > 1`` makes an
     organised cloud of ``N / height`` columns. For tests and tools.
     """
+    points = np.asarray(points)
+    if points.ndim != 2 or points.shape[1] not in (3, 4):
+        raise ValueError(f"points must be [N, 3] or [N, 4], got {points.shape}")
+    return float32_cloud(points, ("x", "y", "z", "intensity")[: points.shape[1]],
+                         frame_id=frame_id, stamp=stamp, height=height)
+
+
+def float32_cloud(columns: np.ndarray, names: Sequence[str], *, frame_id: str, stamp=None,
+                  height: int = 1):
+    """[N, F] values -> sensor_msgs/PointCloud2 with F float32 fields named ``names``."""
     from sensor_msgs.msg import PointCloud2, PointField
 
-    points = np.ascontiguousarray(points, dtype=np.float32)
-    if points.ndim != 2 or points.shape[1] not in (3, 4) or len(points) % height:
-        raise ValueError(f"points must be [N, 3] or [N, 4] with N divisible by height "
-                         f"{height}, got {points.shape}")
-    names = ("x", "y", "z", "intensity")[: points.shape[1]]
+    columns = np.ascontiguousarray(columns, dtype="<f4")
+    if columns.ndim != 2 or columns.shape[1] != len(names) or len(columns) % height:
+        raise ValueError(f"values must be [N, {len(names)}] with N divisible by height "
+                         f"{height}, got {columns.shape}")
     msg = PointCloud2()
     msg.header.frame_id = frame_id
     if stamp is not None:
         msg.header.stamp = stamp
     msg.height = height
-    msg.width = len(points) // height
+    msg.width = len(columns) // height
     msg.fields = [PointField(name=n, offset=4 * i, datatype=FLOAT32, count=1)
                   for i, n in enumerate(names)]
     msg.is_bigendian = False
     msg.point_step = 4 * len(names)
     msg.row_step = msg.point_step * msg.width
-    msg.is_dense = bool(np.isfinite(points).all())
-    msg.data = points.tobytes()
+    msg.is_dense = bool(np.isfinite(columns).all())
+    msg.data = columns.tobytes()
     return msg

@@ -1,14 +1,16 @@
 """``registration_node``: PointCloud2 in, HRegNet frame-gap odometry out.
 
     points (sensor_msgs/PointCloud2) -> worker: decode -> FrameGapOdometry -> publish
-        odom (nav_msgs/Odometry), transform (geometry_msgs/TransformStamped), /tf
+        odom (nav_msgs/Odometry), transform (geometry_msgs/TransformStamped), /tf,
+        ~/keypoints and ~/registered_scan (sensor_msgs/PointCloud2, for RViz and Foxglove)
 
 The subscription callback only parks the newest cloud in a one-cloud slot (a cloud still
 waiting there when a newer one arrives is dropped and counted); one worker thread does
 the registration. Bad clouds are skipped with a throttled warning, implausible
 registrations replaced by a constant-velocity prediction with inflated covariance, and
 nothing non-finite is ever published. ``~/reset`` clears the state; ``/diagnostics``
-reports about once a second.
+reports about once a second. The LiDAR's mount in the base frame is read from ``/tf_static``
+before the first scan (after a reset: anew), unless ``base_to_lidar`` overrides it.
 """
 from __future__ import annotations
 
@@ -38,7 +40,9 @@ from hregnet_ros.config import (NodeConfig, declare_parameters, plausibility_lim
 from hregnet_ros.dds import use_large_cloud_transport
 from hregnet_ros.node_status import NodeStatus, effective_settings, status_name
 from hregnet_ros.pointcloud2 import cloud_to_xyz
-from hregnet_ros.ros_messages import odometry_message, transform_message
+from hregnet_ros.ros_messages import (keypoints_message, odometry_message,
+                                      registered_scan_message, transform_message)
+from hregnet_ros.static_tf import StaticTransforms, same_mount, tf_static_qos
 
 NODE_NAME = "registration_node"
 WARN_PERIOD_S = 5.0
@@ -82,12 +86,28 @@ class RegistrationNode(Node):
         self._pending: tuple[PointCloud2, float] | None = None
         self._stopping = False
         self._last_warned: dict[str, float] = {}
+        self._warned_once: set[str] = set()
+        self.static_tf = StaticTransforms()
+        self.mount_source = ""  # where the current mount came from: base_to_lidar | tf | none
 
         qos = qos_profile_sensor_data if config.qos == "sensor_data" else QoSProfile(
             depth=10, reliability=ReliabilityPolicy.RELIABLE)
         self.odom_pub = self.create_publisher(Odometry, "odom", 10)
         self.transform_pub = self.create_publisher(TransformStamped, "transform", 10)
-        self.tf_pub = self._make_tf_publisher() if config.publish_tf else None
+        tf_message = _tf_message_type()
+        if tf_message is None:
+            self.get_logger().warn("tf2_msgs is not importable: no /tf, and the LiDAR mount "
+                                   "comes from base_to_lidar alone; odom and transform are "
+                                   "still published")
+        self.tf_pub = (self.create_publisher(tf_message, "/tf", 100)
+                       if config.publish_tf and tf_message else None)
+        if tf_message is not None:
+            self.create_subscription(tf_message, "/tf_static", self.static_tf.add,
+                                     tf_static_qos())
+        self.keypoints_pub = (self.create_publisher(PointCloud2, "~/keypoints", 5)
+                              if config.publish_keypoints else None)
+        self.registered_scan_pub = (self.create_publisher(PointCloud2, "~/registered_scan", 5)
+                                    if config.publish_registered_scan else None)
         self.diagnostics_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self.create_service(Trigger, "~/reset", self._on_reset)
         self.create_timer(1.0, self._publish_diagnostics,
@@ -102,15 +122,6 @@ class RegistrationNode(Node):
             f"{', /tf' if self.tf_pub else ''}; frame_gap {config.frame_gap}, "
             f"device {self.status.device}, weights {self.status.weights}; "
             f"warmed up in {warm_up_s:.1f} s")
-
-    def _make_tf_publisher(self):
-        try:
-            from tf2_msgs.msg import TFMessage
-        except ImportError:
-            self.get_logger().warn("tf2_msgs is not importable: TF publishing is unavailable; "
-                                   "odom and transform are still published")
-            return None
-        return self.create_publisher(TFMessage, "/tf", 100)
 
     # --- executor thread -------------------------------------------------------------
     def _on_cloud(self, msg: PointCloud2) -> None:
@@ -191,7 +202,8 @@ class RegistrationNode(Node):
         try:
             # the registrar's extraction is the last check: a scan too sparse after its
             # preprocessing raises here, before any state is touched
-            features = self.registrar.extract(cloud_to_xyz(msg))
+            points = cloud_to_xyz(msg)
+            features = self.registrar.extract(points)
         except ValueError as exc:
             self._bad_cloud(f"cloud skipped: {exc}")
             return
@@ -202,6 +214,8 @@ class RegistrationNode(Node):
                     f"(more than loop_reset_s {self.config.loop_reset_s} s), as when a bag "
                     f"loops: state reset")
                 self._reset_state()
+            if self.odometry.last_stamp_s is None:  # the first scan: the mount may change
+                self._set_mount(frame_id)
             step = self.odometry.process_extracted(features, stamp_s)
             registration_ms = (time.perf_counter() - start) * 1e3
             self._last_stamp_s = stamp_s
@@ -209,6 +223,7 @@ class RegistrationNode(Node):
                 self._lidar_frame = frame_id
                 self.status.hardware_id = self.config.hardware_id or frame_id
             self._publish(step, stamp)
+        self._publish_views(features, points, step, msg.header)
         self.status.processed(step, registration_ms=registration_ms,
                               latency_ms=(time.monotonic() - received_s) * 1e3)
         if step.fallback:
@@ -253,6 +268,45 @@ class RegistrationNode(Node):
               if cfg.invert_tf else transform_message(pose, stamp, cfg.odom_frame, cfg.base_frame))
         self.tf_pub.publish(TFMessage(transforms=[tf]))
 
+    def _publish_views(self, features, points: np.ndarray, step: OdometryStep, header) -> None:
+        """~/keypoints and ~/registered_scan, each built only while someone subscribes."""
+        if self.keypoints_pub is not None and self.keypoints_pub.get_subscription_count():
+            keypoints = keypoints_message(features, header)
+            if keypoints is not None:
+                self.keypoints_pub.publish(keypoints)
+        scan_pub = self.registered_scan_pub
+        if scan_pub is not None and scan_pub.get_subscription_count() and not step.fallback:
+            refine_input = getattr(features, "refine_input", None)
+            registered = (np.asarray(refine_input.cloud.points()) if refine_input is not None
+                          else self.registrar.preprocess(points))  # GICP's cloud, or the net's
+            sensor_pose = step.pose @ self.odometry.base_to_sensor
+            scan_pub.publish(registered_scan_message(registered, sensor_pose, header.stamp,
+                                                     self.config.odom_frame))
+
+    def _set_mount(self, lidar_frame: str) -> None:
+        """Before the first scan: the LiDAR's pose in base_frame, from base_to_lidar when it
+        is set, else from /tf_static, else the identity. Caller holds the state lock."""
+        cfg = self.config
+        from_tf = self.static_tf.lookup(cfg.base_frame, lidar_frame)
+        chain = f"{cfg.base_frame} -> {lidar_frame}"
+        if any(cfg.base_to_lidar):
+            mount, self.mount_source = pose_matrix(cfg.base_to_lidar), "base_to_lidar"
+            if from_tf is not None and not same_mount(mount, from_tf):
+                self._warn_once("mount disagrees", (
+                    f"base_to_lidar {cfg.base_to_lidar} disagrees with /tf_static's {chain} "
+                    f"(xyz {np.round(from_tf[:3, 3], 3).tolist()}): base_to_lidar is used"))
+        elif from_tf is not None:
+            mount, self.mount_source = from_tf, "tf"
+            self.get_logger().info(f"LiDAR mount from /tf_static: {chain}")
+        else:
+            mount, self.mount_source = np.eye(4), "none"
+            if lidar_frame != cfg.base_frame:
+                self._warn_once("no mount", (
+                    f"no {chain} on /tf_static and base_to_lidar is not set: the LiDAR's "
+                    f"motion is published as {cfg.base_frame}'s (publish the mount on "
+                    f"/tf_static, set base_to_lidar, or set base_frame to '{lidar_frame}')"))
+        self.odometry.set_base_to_sensor(mount)
+
     def _reset_state(self) -> None:
         """Caller holds the state lock."""
         self.odometry.reset()
@@ -264,6 +318,12 @@ class RegistrationNode(Node):
     def _bad_cloud(self, message: str) -> None:
         self.status.count("bad_clouds")
         self._warn(message)
+
+    def _warn_once(self, key: str, message: str) -> None:
+        """A warning given once in the node's life for each ``key``."""
+        if key not in self._warned_once:
+            self._warned_once.add(key)
+            self.get_logger().warn(message)
 
     def _warn(self, message: str) -> None:
         """A warning at most every WARN_PERIOD_S per kind of problem (the text, less numbers)."""
@@ -279,6 +339,15 @@ class RegistrationNode(Node):
             self._stopping = True
             self._slot.notify()
         self._worker.join()
+
+
+def _tf_message_type():
+    """tf2_msgs/TFMessage, or None where tf2_msgs is not installed."""
+    try:
+        from tf2_msgs.msg import TFMessage
+    except ImportError:
+        return None
+    return TFMessage
 
 
 def _make_registrar(config: NodeConfig):

@@ -1,4 +1,5 @@
-"""OdometryStep -> nav_msgs/Odometry and geometry_msgs/TransformStamped (REP 105 frames)."""
+"""OdometryStep -> nav_msgs/Odometry and geometry_msgs/TransformStamped (REP 105 frames), and
+the point clouds shown beside them (keypoints, the registered scan)."""
 from __future__ import annotations
 
 import numpy as np
@@ -26,6 +27,17 @@ def transform_message(pose: np.ndarray, stamp, parent: str, child: str) -> Trans
     msg.transform.translation = Vector3(x=x, y=y, z=z)
     msg.transform.rotation = quaternion(pose[:3, :3])
     return msg
+
+
+def transform_matrix(transform) -> np.ndarray:
+    """geometry_msgs/Transform -> [4, 4] (the inverse of :func:`transform_message`'s)."""
+    from scipy.spatial.transform import Rotation
+
+    t, q = transform.translation, transform.rotation
+    matrix = np.eye(4)
+    matrix[:3, :3] = Rotation.from_quat([q.x, q.y, q.z, q.w]).as_matrix()
+    matrix[:3, 3] = t.x, t.y, t.z
+    return matrix
 
 
 def step_covariance(step: OdometryStep, config) -> np.ndarray:
@@ -68,3 +80,33 @@ def odometry_message(step: OdometryStep, previous: OdometryStep | None, stamp, c
     msg.twist.twist.angular = Vector3(**dict(zip("xyz", map(float, angular))))
     msg.twist.covariance = (body_cov / dt_s ** 2).ravel().tolist()
     return msg
+
+
+KEYPOINT_FIELDS = ("x", "y", "z", "sigma")
+
+
+def keypoints_message(features, header):
+    """The network's layer-1 keypoints of a scan -> PointCloud2 (x y z sigma) in its frame.
+
+    ``features`` is the scan's ScanFeatures (``pyramid["xyz_1"] [1, M, 3]`` and
+    ``pyramid["sigmas_1"] [1, M]``, the detector's uncertainty); None for a registrar
+    without a feature pyramid.
+    """
+    from hregnet_ros.pointcloud2 import float32_cloud
+
+    pyramid = getattr(features, "pyramid", None)
+    if pyramid is None:
+        return None
+    xyz = pyramid["xyz_1"][0].float().cpu().numpy()
+    sigma = pyramid["sigmas_1"][0].float().cpu().numpy()
+    return float32_cloud(np.c_[xyz, sigma], KEYPOINT_FIELDS, frame_id=header.frame_id,
+                         stamp=header.stamp)
+
+
+def registered_scan_message(points: np.ndarray, sensor_pose: np.ndarray, stamp, odom_frame: str):
+    """Points [N, 3] of the sensor frame moved by ``sensor_pose`` [4, 4] -> PointCloud2 in
+    ``odom_frame``."""
+    from hregnet_ros.pointcloud2 import xyz_to_cloud
+
+    moved = points[:, :3] @ sensor_pose[:3, :3].T + sensor_pose[:3, 3]
+    return xyz_to_cloud(moved, frame_id=odom_frame, stamp=stamp)
