@@ -10,8 +10,9 @@ from hregnet_core import kitti
 from hregnet_core.errors import DataError
 from hregnet_core.pointio import write_points
 from hregnet_core.simulator.scanner import Scanner, ScannerConfig
-from hregnet_core.simulator.scenes import build_world
-from hregnet_core.simulator.trajectory import (FRAME_PERIOD_S, add_yaw_shake,
+from hregnet_core.simulator.scenes import TownStyle, build_world
+from hregnet_core.simulator.traffic import Traffic
+from hregnet_core.simulator.trajectory import (FRAME_PERIOD_S, DrivingStyle, add_yaw_shake,
                                                procedural_trajectory)
 
 
@@ -32,21 +33,35 @@ def kitti_typical_calibration() -> tuple[dict[str, np.ndarray], np.ndarray]:
     return projections, tr
 
 
+def _mount_tilt(roll_deg: float, pitch_deg: float) -> np.ndarray:
+    """``[4, 4]`` rotation of the sensor against the car: roll about x, then pitch about y."""
+    from scipy.spatial.transform import Rotation
+
+    tilt = np.eye(4)
+    tilt[:3, :3] = Rotation.from_euler("xy", [roll_deg, pitch_deg], degrees=True).as_matrix()
+    return tilt
+
+
 class Simulator:
     """A seeded drive: ``poses_lidar [F, 4, 4]`` (world = the first scan's LiDAR frame), ``times [F]``.
 
-    ``trajectory`` is ``None`` (procedural for ``scene``) or LiDAR poses ``[F, 4, 4]``;
-    ``scan(i)`` gives scan i as float32 ``[N, 4]`` in the sensor frame. ``shake`` =
-    ``(amplitude_deg, frequency_hz)`` adds a yaw oscillation to the trajectory.
+    ``trajectory`` is ``None`` (procedural for ``scene``, driven as ``driving`` says) or LiDAR
+    poses ``[F, 4, 4]``; ``scan(i)`` gives scan i as float32 ``[N, 4]`` in the sensor frame.
+    ``shake`` = ``(amplitude_deg, frequency_hz)`` adds a yaw oscillation to the trajectory;
+    ``town`` varies the urban town and ``traffic`` adds objects that move between scans (posed
+    at each scan's time; ``poses_lidar`` stays the sensor's). A ``scanner.mount_tilt_deg``
+    tilts the sensor on the car: the road is built under the car, the poses are the sensor's.
     """
 
     def __init__(self, seed: int = 0, scene: str = "urban", frames: int = 100,
                  trajectory: np.ndarray | None = None, scanner: ScannerConfig = ScannerConfig(),
-                 shake: tuple[float, float] | None = None):
+                 shake: tuple[float, float] | None = None, driving: DrivingStyle = DrivingStyle(),
+                 town: TownStyle = TownStyle(), traffic: Traffic = Traffic()):
         self.seed, self.scene = seed, scene
         self.scanner = Scanner(scanner)
         if trajectory is None:
-            self.poses_lidar, self.times = procedural_trajectory(frames, seed, scene, scanner.mount_height_m)
+            self.poses_lidar, self.times = procedural_trajectory(frames, seed, scene,
+                                                                 scanner.mount_height_m, driving)
         else:
             if len(trajectory) < frames:
                 raise ValueError(f"the trajectory has {len(trajectory)} poses, {frames} frames asked")
@@ -55,7 +70,13 @@ class Simulator:
             self.times = np.arange(frames) * FRAME_PERIOD_S
         if shake is not None and shake[0] != 0.0:  # both kinds of trajectory
             self.poses_lidar = add_yaw_shake(self.poses_lidar, self.times, *shake)
-        self.world = build_world(self.poses_lidar, seed, scene, scanner.mount_height_m, scanner.max_range_m)
+        self.world = build_world(self.poses_lidar, seed, scene, scanner.mount_height_m,
+                                 scanner.max_range_m, town, traffic)
+        self._world_from_first = None  # the first scan's sensor frame in the world, if tilted
+        if any(scanner.mount_tilt_deg):
+            sensor = self.poses_lidar @ _mount_tilt(*scanner.mount_tilt_deg)
+            self._world_from_first = sensor[0]
+            self.poses_lidar = np.linalg.inv(sensor[0]) @ sensor
 
     def __len__(self) -> int:
         return len(self.poses_lidar)
@@ -67,7 +88,10 @@ class Simulator:
         if self.scanner.config.motion_distortion and len(self) > 1:
             after = min(index + 1, len(self) - 1)  # the last scan keeps the previous motion
             motion = np.linalg.inv(self.poses_lidar[after - 1]) @ self.poses_lidar[after]
-        return self.scanner.scan(self.world, self.poses_lidar[index], rng, motion)
+        pose = self.poses_lidar[index]
+        if self._world_from_first is not None:
+            pose = self._world_from_first @ pose
+        return self.scanner.scan(self.world.at(self.times[index]), pose, rng, motion)
 
     def drive(self, frames: int | None = None) -> Iterator[tuple[np.ndarray, np.ndarray]]:
         """Yield ``(points [N, 4] float32, pose_lidar [4, 4])`` for the first ``frames`` scans."""
@@ -106,7 +130,9 @@ def implausible_motion(poses_camera: np.ndarray, window: int = 10) -> str:
 def simulate_drive(out_root: str | Path, sequence: str = "00", frames: int | None = 100, seed: int = 0,
                    trajectory: str | Path | None = None, scene: str = "urban", progress: bool = True,
                    calib: str | Path | None = None, scanner: ScannerConfig = ScannerConfig(),
-                   start: int = 0, shake: tuple[float, float] | None = None) -> Path:
+                   start: int = 0, shake: tuple[float, float] | None = None,
+                   driving: DrivingStyle = DrivingStyle(), town: TownStyle = TownStyle(),
+                   traffic: Traffic = Traffic()) -> Path:
     """Write a drive in KITTI's odometry layout under ``out_root``; returns the sequence folder.
 
     An existing sequence of the same name is replaced.
@@ -117,6 +143,7 @@ def simulate_drive(out_root: str | Path, sequence: str = "00", frames: int | Non
     poses (the drive's first scan is then the origin of its poses).
 
     ``shake``: ``(amplitude_deg, frequency_hz)`` of a yaw oscillation added to the trajectory.
+    ``driving``, ``town``, ``traffic``: as for :class:`Simulator` (defaults: the shipped drive).
 
     A trajectory window that is not a drivable motion (``implausible_motion``) is refused.
     """
@@ -143,7 +170,7 @@ def simulate_drive(out_root: str | Path, sequence: str = "00", frames: int | Non
         poses = kitti.camera_to_lidar(camera, tr)
     elif frames is None:
         raise ValueError("frames is needed for a procedural trajectory")
-    sim = Simulator(seed, scene, frames, poses, scanner, shake)
+    sim = Simulator(seed, scene, frames, poses, scanner, shake, driving, town, traffic)
 
     folder = Path(out_root) / "sequences" / sequence
     (folder / "velodyne").mkdir(parents=True, exist_ok=True)

@@ -24,6 +24,7 @@ MATERIALS = {
     "foliage":   (0.40, 0.12, 0.65, 0.25),
     "curb":      (0.60, 0.03, 1.0, 0.00),
     "tunnel":    (0.45, 0.03, 1.0, 0.00),
+    "person":    (0.38, 0.15, 1.0, 0.02),
 }
 NAMES = list(MATERIALS)
 INDEX = {name: i for i, name in enumerate(NAMES)}

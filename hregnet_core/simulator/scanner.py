@@ -1,4 +1,5 @@
-"""A Velodyne HDL-64E-like scanner: 64 beams in two blocks, one revolution per scan.
+"""A Velodyne HDL-64E-like scanner: 64 beams in two blocks, one revolution per scan (or
+any other set of beam elevations, e.g. 32 or 128 evenly spaced beams).
 
 Rays are a ``[beams, azimuth_steps]`` grid in the sensor frame (x forward, y left, z up).
 For each primitive only the rays inside its window are tested (the beams whose elevation
@@ -21,6 +22,11 @@ def hdl64_elevations_deg() -> np.ndarray:
     return np.concatenate([np.linspace(2.0, -8.33, 32), np.linspace(-8.83, -24.9, 32)])
 
 
+def even_elevations_deg(beams: int, upper_deg: float, lower_deg: float) -> tuple[float, ...]:
+    """``beams`` elevations evenly spaced from ``upper_deg`` down to ``lower_deg``."""
+    return tuple(float(e) for e in np.linspace(upper_deg, lower_deg, beams))
+
+
 @dataclass(frozen=True)
 class ScannerConfig:
     """Scanner parameters; the defaults are KITTI's HDL-64E."""
@@ -33,6 +39,8 @@ class ScannerConfig:
     dropout: float = 0.01
     ego_roof_m: tuple = (-1.2, 0.4, 0.7, -0.35)  # x from, x to, half width, top z: hides low beams
     motion_distortion: bool = False  # record each azimuth from where the sensor was (as KITTI)
+    elevations_deg: tuple | None = None  # beam elevations, highest first; None: the HDL-64E's
+    mount_tilt_deg: tuple = (0.0, 0.0)  # roll, pitch of the sensor against the car (Simulator)
 
 
 class Scanner:
@@ -40,7 +48,12 @@ class Scanner:
 
     def __init__(self, config: ScannerConfig = ScannerConfig()):
         self.config = config
-        self.elevations = np.radians(hdl64_elevations_deg())
+        elevations = config.elevations_deg
+        if elevations is None:
+            elevations = hdl64_elevations_deg()
+        self.elevations = np.radians(np.asarray(elevations, np.float64))
+        if np.any(np.diff(self.elevations) >= 0):
+            raise ValueError("ScannerConfig.elevations_deg must go from the highest beam down")
         steps = config.azimuth_steps
         self.azimuth_step = 2 * np.pi / steps
         azimuths = np.pi - (np.arange(steps) + 0.5) * self.azimuth_step  # from behind, clockwise

@@ -5,16 +5,36 @@ rows of trees, open ground, cross-street gaps), parked cars, poles with signs an
 curbs; the building density rises and falls along the drive so some stretches are open.
 ``tunnel``: a straight tunnel of constant section, nothing else (degenerate along the axis).
 ``flat``: an empty flat field (degenerate in x, y and yaw).
+
+``TownStyle`` varies the town (how built-up, how open, how wide the road); ``Traffic`` adds
+moving cars and pedestrians (urban only).
 """
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 
 from hregnet_core.simulator.materials import INDEX
+from hregnet_core.simulator.traffic import Traffic, place_traffic
 from hregnet_core.simulator.world import Primitives, RoadPath, World, build_ground
 
 SCENES = ("urban", "tunnel", "flat")
 LOT_KINDS = ("facade", "wall", "fence", "trees", "open", "gap")
+
+
+@dataclass(frozen=True)
+class TownStyle:
+    """The urban scene's town; the defaults are the shipped town.
+
+    ``density`` scales how built-up each stretch is (1: as shipped, 0: no buildings along the
+    road); ``open_stretch`` adds that share of open lots (fields, parks);
+    ``road_half_width_m`` is the range the road's half width is drawn from.
+    """
+
+    density: float = 1.0
+    open_stretch: float = 0.0
+    road_half_width_m: tuple = (4.0, 6.0)
 
 
 class _Placer:
@@ -138,7 +158,7 @@ def _pole(p: _Placer, rng, s, side, road_m):
         p.box(s, side, road_m - 0.5, 0.15, 1.8, height - 0.2, height, "pole", road_m - 1.5)
 
 
-def _urban(p: _Placer, rng, road_m, sidewalk_m):
+def _urban(p: _Placer, rng, road_m, sidewalk_m, town: TownStyle = TownStyle()):
     length = p.path.length_m
     start, end = -60.0, length + 60.0
     wave_m, phase = rng.uniform(250, 500), rng.uniform(0, 2 * np.pi)
@@ -146,8 +166,10 @@ def _urban(p: _Placer, rng, road_m, sidewalk_m):
         s = start + rng.uniform(0, 10)
         while s < end:
             lot_m = rng.uniform(8, 30)
-            density = 0.5 + 0.5 * np.sin(2 * np.pi * s / wave_m + phase)  # town <-> open stretch
-            weights = np.array([0.55 * density + 0.05, 0.1, 0.1, 0.15, 0.35 * (1 - density) + 0.05, 0.1])
+            wave = 0.5 + 0.5 * np.sin(2 * np.pi * s / wave_m + phase)  # town <-> open stretch
+            density = wave * town.density
+            weights = np.array([0.55 * density + 0.05, 0.1, 0.1, 0.15,
+                                0.35 * (1 - density) + 0.05 + town.open_stretch, 0.1])
             kind = rng.choice(LOT_KINDS, p=weights / weights.sum())
             _lot(p, rng, kind, s, s + lot_m, side, road_m, sidewalk_m)
             if kind != "gap":
@@ -188,13 +210,16 @@ def _tunnel(p: _Placer, half_width_m=5.0, height_m=6.0, piece_m=20.0):
 
 
 def build_world(poses_lidar: np.ndarray, seed: int, scene: str = "urban",
-                mount_height_m: float = 1.73, max_range_m: float = 120.0) -> World:
+                mount_height_m: float = 1.73, max_range_m: float = 120.0,
+                town: TownStyle = TownStyle(), traffic: Traffic = Traffic()) -> World:
     """The world of one drive: ``poses_lidar [F, 4, 4]`` (the sensor, world = first scan's frame)."""
     if scene not in SCENES:
         raise ValueError(f"unknown scene {scene!r}: choose one of {', '.join(SCENES)}")
+    if scene != "urban" and (traffic.cars or traffic.pedestrians):
+        raise ValueError(f"moving objects need the urban scene (scene {scene!r} has no street)")
     rng = np.random.default_rng(seed)
     path = RoadPath(poses_lidar, mount_height_m)
-    road_m, sidewalk_m = rng.uniform(4.0, 6.0), rng.uniform(2.0, 3.5)
+    road_m, sidewalk_m = rng.uniform(*town.road_half_width_m), rng.uniform(2.0, 3.5)
     if scene == "urban":
         ground = build_ground(path, rng, max_range_m + 10, road_m, sidewalk_m, 0.6, "grass")
     elif scene == "tunnel":
@@ -203,8 +228,10 @@ def build_world(poses_lidar: np.ndarray, seed: int, scene: str = "urban",
         ground = build_ground(path, rng, max_range_m + 10, 0.0, 0.0, 0.0, "grass")
     prims = Primitives()
     placer = _Placer(path, ground, prims)
+    movers = []
     if scene == "urban":
-        _urban(placer, rng, road_m, sidewalk_m)
+        _urban(placer, rng, road_m, sidewalk_m, town)
+        movers = place_traffic(path, ground, prims, traffic, seed, road_m, sidewalk_m)
     elif scene == "tunnel":
         _tunnel(placer)
-    return World(ground, prims)
+    return World(ground, prims, movers)

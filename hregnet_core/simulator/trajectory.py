@@ -5,6 +5,8 @@ pose is the identity), with timestamps ``[F]`` in seconds.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 FRAME_PERIOD_S = 0.1
@@ -14,37 +16,57 @@ ACCEL_MPS2, DECEL_MPS2 = 1.5, 2.5
 STEP_M = 0.25
 
 
-def _road_layout(rng, length_m: float, scene: str) -> np.ndarray:
+@dataclass(frozen=True)
+class DrivingStyle:
+    """How the procedural car drives; the defaults are the shipped town driving.
+
+    ``lateral_accel_mps2`` bounds the speed in bends, so it sets the turn rate at speed.
+    ``highway``: long straights and wide bends, no corner turns and no stops.
+    """
+
+    max_speed_mps: float = MAX_SPEED_MPS
+    lateral_accel_mps2: float = LATERAL_ACCEL_MPS2
+    highway: bool = False
+
+
+def _road_layout(rng, length_m: float, scene: str, highway: bool = False) -> np.ndarray:
     """Curvature (1/m) every ``STEP_M`` along the road: straights, bends and corner turns."""
     if scene != "urban":
         return np.zeros(int(length_m / STEP_M) + 2)
     pieces = []
     total = 0.0
     while total < length_m:
-        straight = rng.uniform(30, 150)
+        if highway:  # long straights, wide bends
+            straight, angle = rng.uniform(150, 600), rng.uniform(0.05, 0.4) * rng.choice([-1, 1])
+            radius = rng.uniform(300, 1000)
+        else:
+            straight = rng.uniform(30, 150)
+            angle = rng.choice([np.pi / 2, rng.uniform(0.2, 0.8)]) * rng.choice([-1, 1])
+            radius = rng.uniform(10, 20) if abs(angle) > 1 else rng.uniform(40, 120)
         pieces.append(np.zeros(int(straight / STEP_M)))
-        angle = rng.choice([np.pi / 2, rng.uniform(0.2, 0.8)]) * rng.choice([-1, 1])
-        radius = rng.uniform(10, 20) if abs(angle) > 1 else rng.uniform(40, 120)
         pieces.append(np.full(int(abs(angle) * radius / STEP_M), np.sign(angle) / radius))
         total += straight + abs(angle) * radius
     return np.concatenate(pieces)
 
 
-def _speed_profile(rng, curvature: np.ndarray, scene: str) -> tuple[np.ndarray, list[int]]:
+def _speed_profile(rng, curvature: np.ndarray, scene: str,
+                   style: DrivingStyle = DrivingStyle()) -> tuple[np.ndarray, list[int]]:
     """Speed limit (m/s) at each road step, and the steps where the car stops."""
     n = len(curvature)
-    cruise = np.full(n, rng.uniform(11, MAX_SPEED_MPS) if scene != "urban" else 0.0)
+    top = style.max_speed_mps
+    cruise = np.full(n, rng.uniform(11, top) if scene != "urban" else 0.0)
     stops = []
     if scene == "urban":
         step = 0
+        slowest = 0.7 * top if style.highway else 7.0
         while step < n:  # each block has its own cruising speed
             block = int(rng.uniform(60, 200) / STEP_M)
-            cruise[step:step + block] = rng.uniform(7, MAX_SPEED_MPS)
+            cruise[step:step + block] = rng.uniform(slowest, top)
             step += block
-            if step < n and rng.random() < 0.35:
+            if step < n and rng.random() < 0.35 and not style.highway:
                 stops.append(step)
     with np.errstate(divide="ignore"):
-        limit = np.minimum(cruise, np.sqrt(LATERAL_ACCEL_MPS2 / np.abs(curvature)))
+        limit = np.minimum(cruise, np.sqrt(style.lateral_accel_mps2 / np.abs(curvature)))
     limit[stops] = 0.0
     limit[0] = min(limit[0], cruise[0] * 0.6)
     for i in range(1, n):  # acceleration limit, then braking limit
@@ -75,12 +97,13 @@ def _drive(speed: np.ndarray, stops: list[int], frames: int, rng) -> np.ndarray:
 
 
 def procedural_trajectory(frames: int, seed: int, scene: str = "urban",
-                          mount_height_m: float = 1.73) -> tuple[np.ndarray, np.ndarray]:
+                          mount_height_m: float = 1.73, style: DrivingStyle = DrivingStyle()
+                          ) -> tuple[np.ndarray, np.ndarray]:
     """Poses ``[F, 4, 4]`` and times ``[F]`` of a car driving a seeded road at 10 Hz."""
     rng = np.random.default_rng([seed, 7])
-    length_m = frames * FRAME_PERIOD_S * MAX_SPEED_MPS + 50.0
-    curvature = _road_layout(rng, length_m, scene)
-    speed, stops = _speed_profile(rng, curvature, scene)
+    length_m = frames * FRAME_PERIOD_S * style.max_speed_mps + 50.0
+    curvature = _road_layout(rng, length_m, scene, style.highway)
+    speed, stops = _speed_profile(rng, curvature, scene, style)
     heading_road = np.concatenate([[0.0], np.cumsum(curvature[:-1] * STEP_M)])
     xy_road = np.concatenate([[[0.0, 0.0]], np.cumsum(
         STEP_M * np.column_stack([np.cos(heading_road[:-1]), np.sin(heading_road[:-1])]), axis=0)])

@@ -1,4 +1,5 @@
-"""The simulated world: a height-field ground and boxes, vertical cylinders and spheres.
+"""The simulated world: a height-field ground and boxes, vertical cylinders and spheres, and
+the objects that move between scans (``simulator.traffic``).
 
 The world frame is the LiDAR frame of the drive's first scan (z up). The road follows the
 trajectory: its surface is ``mount_height_m`` below the sensor along the sensor's up axis,
@@ -100,10 +101,13 @@ class Primitives:
 
 
 class World:
-    """Ground plus primitive arrays: boxes, vertical cylinders, spheres (``z_ranges`` of each)."""
+    """Ground plus primitive arrays: boxes, vertical cylinders, spheres (``z_ranges`` of each).
 
-    def __init__(self, ground: HeightField, primitives: Primitives):
-        self.ground = ground
+    ``movers``: objects that move (``traffic.Mover``); ``at(time_s)`` places them.
+    """
+
+    def __init__(self, ground: HeightField, primitives: Primitives, movers=()):
+        self.ground, self.primitives, self.movers = ground, primitives, tuple(movers)
         a = primitives.arrays()
         self.__dict__.update(a)
         half = a["box_half_sizes"]
@@ -113,6 +117,16 @@ class World:
 
     def __len__(self) -> int:
         return sum(len(z) for z in self.z_ranges.values())
+
+    def at(self, time_s: float) -> World:
+        """The world as scanned at ``time_s``: the static one with every mover where it is then."""
+        if not self.movers:
+            return self
+        prims = Primitives(list(self.primitives.boxes), list(self.primitives.cylinders),
+                           list(self.primitives.spheres))
+        for mover in self.movers:
+            mover.place(prims, time_s)
+        return World(self.ground, prims)
 
     def windows(self, kind: str, origin_xy: np.ndarray):
         """Horizontal windows of one kind of primitive seen from ``origin_xy`` (for culling):
