@@ -96,6 +96,28 @@ def attend_sum(attention: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
     return torch.matmul(attention.unsqueeze(-2), values).squeeze(-2)
 
 
+class MixedPrecision:
+    """A module whose 1x1-convolution MLPs may run in bfloat16: a faster, approximate
+    inference. ``mlp_dtype`` None is exact float32; ``precision_stacks`` are the stacks
+    that run in ``mlp_dtype``."""
+
+    mlp_dtype: torch.dtype | None = None
+
+    def precision_stacks(self) -> list[nn.Sequential]:
+        raise NotImplementedError
+
+    def set_mlp_dtype(self, dtype: torch.dtype | None, cast_weights: bool) -> None:
+        """Run the MLPs in ``dtype``; ``cast_weights`` keeps the weights in it too (folded
+        weights only: an unfolded BatchNorm stays float32), instead of a cast per call."""
+        self.mlp_dtype = dtype
+        if dtype is None or not cast_weights:
+            return
+        for stack in self.precision_stacks():
+            for conv in stack:
+                if isinstance(conv, (nn.Conv1d, nn.Conv2d)):
+                    conv.to(dtype)
+
+
 class ScalarHead(nn.Module):
     """The 1-D head C -> C -> C -> 1 used for saliency uncertainty and match confidence."""
 
@@ -112,7 +134,7 @@ class ScalarHead(nn.Module):
         return feature.squeeze(-1)
 
 
-class KeypointDetector(ScalarHead):
+class KeypointDetector(ScalarHead, MixedPrecision):
     """Samples candidates, refines them by attention over their neighbours, scores them.
 
     Inputs: ``xyz [B, N, 3]``, ``features [B, C_in, N]`` or None, optional FPS weights
@@ -128,7 +150,9 @@ class KeypointDetector(ScalarHead):
         self.num_keypoints, self.k = num_keypoints, k
         self.knn_backend, self.fps_backend = knn_backend, fps_backend
         self.convs = conv2d_stack([in_channels + 4, *widths])
-        self.mlp_dtype: torch.dtype | None = None  # bfloat16: a faster, approximate inference
+
+    def precision_stacks(self) -> list[nn.Sequential]:
+        return [self.convs]
 
     def forward(self, xyz, features=None, fps_weights=None, tree=None):
         fps_idx = farthest_point_sample(xyz.detach(), self.num_keypoints, fps_weights, self.fps_backend)
@@ -151,7 +175,7 @@ class KeypointDetector(ScalarHead):
                 "grouped": grouped, "mlp_out": mlp_out, "attention": attention, "fps_idx": fps_idx}
 
 
-class DescriptorExtractor(nn.Module):
+class DescriptorExtractor(nn.Module, MixedPrecision):
     """Descriptor of each keypoint from its grouped neighbourhood and attentive map.
 
     ``grouped [B, M, k, C_in + 4]``, detector ``mlp_out [B, M, k, C]`` and ``attention
@@ -164,7 +188,9 @@ class DescriptorExtractor(nn.Module):
         self.convs = conv2d_stack([in_channels + 4, *widths])
         self.mlp1 = conv2d_stack([3 * c, widths[-2]])
         self.mlp2 = conv2d_stack([widths[-2], desc_dim])
-        self.mlp_dtype: torch.dtype | None = None  # bfloat16: a faster, approximate inference
+
+    def precision_stacks(self) -> list[nn.Sequential]:
+        return [self.convs, self.mlp1, self.mlp2]
 
     def forward(self, grouped, mlp_out, attention):
         dtype = self.mlp_dtype
@@ -231,7 +257,7 @@ def normalised_similarities(sim: torch.Tensor, cand_idx: torch.Tensor) -> list[t
     return [torch.gather(s, 2, cand_idx).unsqueeze(-1) for s in (forward, backward)]
 
 
-class _Matcher(ScalarHead):
+class _Matcher(ScalarHead, MixedPrecision):
     """Shared part of the coarse and fine matchers: candidate features -> point + confidence.
 
     The first 1x1 convolution sees, per source point and candidate, the concatenation
@@ -246,7 +272,9 @@ class _Matcher(ScalarHead):
     def __init__(self, in_channels: int, width: int):
         super().__init__(width)
         self.convs_1 = conv2d_stack([in_channels, width, width, width])
-        self.mlp_dtype: torch.dtype | None = None  # bfloat16: a faster, approximate inference
+
+    def precision_stacks(self) -> list[nn.Sequential]:
+        return [self.convs_1]
 
     @staticmethod
     def candidate_geometry(src_xyz, dst_xyz, src_sigmas, dst_sigmas, cand_idx):
@@ -299,6 +327,9 @@ class CoarseMatcher(_Matcher):
     def __init__(self, desc_dim: int = 256, width: int = 512):
         super().__init__(2 * desc_dim + 12 + 4, width)
         self.convs_2 = conv2d_stack([desc_dim + 4, desc_dim, desc_dim, desc_dim])
+
+    def precision_stacks(self) -> list[nn.Sequential]:
+        return [self.convs_1, self.convs_2]
 
     def neighbour_aware(self, xyz: torch.Tensor, desc: torch.Tensor) -> torch.Tensor:
         """Descriptor attended over the 8 nearest keypoints: ``[B, M, 3], [B, D, M] -> [B, M, D]``."""
@@ -363,8 +394,29 @@ class HRegNet(nn.Module):
         self.fine_corres_2 = FineMatcher(LAYERS[2][4], knn_backend)
         self.fine_corres_1 = FineMatcher(LAYERS[1][4], knn_backend)
 
+    def extract(self, points: torch.Tensor, tree=None) -> dict:
+        """One scan's feature pyramid ``[1, N, 3]`` -> ``FeatureExtraction``'s dict plus the
+        coarse layer's neighbour-aware descriptors ``nb_desc_3``: all that ``match`` reads
+        of a scan, so that a scan's pyramid is computed once and serves every pair.
+        ``tree``: a KD-tree of ``points`` for layer 1's kNN (the kdtree backend)."""
+        pyramid = self.feature_extraction(points, tree)
+        pyramid["nb_desc_3"] = self.coarse_corres.neighbour_aware(pyramid["xyz_3"],
+                                                                 pyramid["desc_3"])
+        return pyramid
+
+    def set_precision(self, features: torch.dtype | None, matchers: torch.dtype | None,
+                      cast_weights: bool = True) -> None:
+        """The dtype of the feature extractor's and of the matchers' MLPs (None: exact
+        float32; bfloat16 where the hardware runs it natively is faster and approximate)."""
+        for matcher in (self.coarse_corres, self.fine_corres_2, self.fine_corres_1):
+            matcher.set_mlp_dtype(matchers, cast_weights)
+        for layer in LAYERS:
+            for part in ("detector", "desc_extractor"):
+                getattr(self.feature_extraction, f"{part}_{layer}").set_mlp_dtype(features,
+                                                                                   cast_weights)
+
     def match(self, src: dict, dst: dict) -> dict:
-        """Coarse-to-fine registration of two feature pyramids (see ``FeatureExtraction``)."""
+        """Coarse-to-fine registration of two feature pyramids (see ``extract``)."""
         corres, weights = self.coarse_corres(
             src["xyz_3"], src["desc_3"], dst["xyz_3"], dst["desc_3"], src["sigmas_3"],
             dst["sigmas_3"], src.get("nb_desc_3"), dst.get("nb_desc_3"))

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import time
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -21,15 +21,14 @@ import torch
 from scipy.spatial import cKDTree
 
 from hregnet_core.checkpoint import default_weights_path, load_weights
+from hregnet_core.config import RegistrarConfig
 from hregnet_core.degeneracy import Observability, observability
-from hregnet_core.errors import HRegNetError
 from hregnet_core.network import LAYERS, HRegNet, fold_batchnorm
 from hregnet_core.preprocess import clean_and_crop, preprocess_scan
-from hregnet_core.refinement import REFINEMENTS, GicpSettings, Refined, RefineInput, prepare, refine
-from hregnet_core.runtime import keep_freed_memory
+from hregnet_core.refinement import Refined, RefineInput, prepare, refine
+from hregnet_core.runtime import keep_freed_memory, native_bf16, resolve_device
 
-
-MATCHER_PRECISIONS = {"float32": None, "bfloat16": torch.bfloat16}
+PRECISIONS = {"float32": None, "bfloat16": torch.bfloat16}  # name -> the MLPs' dtype
 
 
 @dataclass
@@ -61,34 +60,6 @@ class Registration:
         return self.layers[-1]
 
 
-def resolve_device(device: str) -> torch.device:
-    """``auto`` -> CUDA when available else CPU; ``cuda`` without CUDA is an error."""
-    if device == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if device.startswith("cuda") and not torch.cuda.is_available():
-        raise HRegNetError(f"device '{device}' requested but CUDA is not available in this "
-                           f"PyTorch ({torch.__version__}); use device 'cpu' or 'auto'")
-    if device != "cpu" and not device.startswith("cuda"):
-        raise HRegNetError(f"unknown device '{device}' (expected auto, cpu or cuda)")
-    return torch.device(device)
-
-
-def native_bf16(device: torch.device) -> bool:
-    """Whether bfloat16 matrix products run natively (faster than float32) on ``device``."""
-    if device.type == "cuda":
-        return torch.cuda.is_bf16_supported()
-    # oneDNN also "supports" bf16 on plain AVX-512 by emulation, which is slower than float32:
-    # ask for the instructions themselves.
-    check = getattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", None)
-    if check is None or not torch.backends.mkldnn.is_available() or not check():
-        return False
-    try:
-        flags = Path("/proc/cpuinfo").read_text().split()
-    except OSError:
-        return False
-    return "amx_bf16" in flags or "avx512_bf16" in flags
-
-
 def _to_matrix(rot: torch.Tensor, trans: torch.Tensor) -> np.ndarray:
     mat = np.eye(4)
     mat[:3, :3] = rot[0].double().cpu().numpy()
@@ -99,88 +70,51 @@ def _to_matrix(rot: torch.Tensor, trans: torch.Tensor) -> np.ndarray:
 class Registrar:
     """HRegNet registration of LiDAR scans, with per-scan feature caching.
 
-    Args:
-        weights: checkpoint path; None uses the shipped default.
-        device: ``"auto"``, ``"cpu"`` or ``"cuda"``.
-        num_points: points fed to the network per scan (the paper: 16384).
-        voxel_size: voxel grid in metres before sampling (the paper: 0.3).
-        min_range, max_range: range crop in metres.
-        seed: seed of the random sample, so that a run is repeatable.
-        knn_backend: ``"auto"`` (KD-tree on CPU, matrix on CUDA), ``"kdtree"`` or ``"torch"``.
-        fps_backend: ``"auto"`` (compiled exact FPS on CPU), ``"torch"`` or ``"bucket"``.
-        fuse: fold BatchNorm into the convolutions (same function, faster).
-        refinement: ``"gicp"`` refines every registration with GICP (small_gicp) from the
-            network's pose and from the caller's guesses, keeping the best fit; ``"none"``
-            returns the network's pose, as in the paper.
-        gicp: the GICP settings (``hregnet_core.refinement.GicpSettings``).
-        feature_precision: the same choice for the feature extractor's neighbourhood MLPs.
-            On the held-out drives bf16 features (with bf16 matchers) changed recall by
-            -0.5 points (one pair of 200) and mean RTE/RRE by -5.6 % / -1.4 % (lower).
-        matcher_precision: ``"float32"`` (exact), ``"bfloat16"`` for the matchers' MLPs, or
-            ``"auto"``: bfloat16 on CUDA and on CPUs with native bf16 matrix units
-            (AMX/AVX-512 BF16), else float32. On the held-out drives bf16 matchers alone
-            changed recall by 0 and mean RTE/RRE by < 0.1 % (MODEL_CARD.md).
+    ``Registrar(config, **overrides)``: a :class:`RegistrarConfig` (default: the paper's
+    settings, refined by GICP) with any of its fields replaced, e.g.
+    ``Registrar(device="cpu", refinement="none")``. Raises ValueError for an impossible
+    setting and HRegNetError for unusable weights or device.
     """
 
-    def __init__(self, weights: str | Path | None = None, device: str = "auto",
-                 num_points: int = 16384, voxel_size: float = 0.3, min_range: float = 0.0,
-                 max_range: float = 120.0, seed: int = 0, knn_backend: str = "auto",
-                 fps_backend: str = "auto", fuse: bool = True, matcher_precision: str = "auto",
-                 feature_precision: str = "auto", refinement: str = "gicp",
-                 gicp: GicpSettings = GicpSettings()):
-        min_needed = LAYERS[1][0]
-        if num_points < min_needed:
-            raise ValueError(f"num_points must be at least {min_needed} (layer-1 keypoints), got {num_points}")
-        if not 0 <= min_range < max_range:
-            raise ValueError(f"need 0 <= min_range < max_range, got {min_range}, {max_range}")
-        for name, value in (("matcher_precision", matcher_precision), ("feature_precision", feature_precision)):
-            if value not in (*MATCHER_PRECISIONS, "auto"):
-                raise ValueError(f"{name} must be auto, float32 or bfloat16, got '{value}'")
-        if refinement not in REFINEMENTS:
-            raise ValueError(f"refinement must be one of {', '.join(REFINEMENTS)}, got '{refinement}'")
-        self.refinement, self.gicp = refinement, gicp
-        self.device = resolve_device(device)
-        if "auto" in (matcher_precision, feature_precision):
-            auto = "bfloat16" if native_bf16(self.device) else "float32"
-            matcher_precision, feature_precision = (
-                auto if p == "auto" else p for p in (matcher_precision, feature_precision))
+    def __init__(self, config: RegistrarConfig | None = None, **overrides):
+        if overrides.get("weights") is None:
+            overrides.pop("weights", None)
+        self.config = config = replace(config or RegistrarConfig(), **{
+            k: str(v) if k == "weights" else v for k, v in overrides.items()})
+        config.validate()
+        if config.num_points < LAYERS[1][0]:
+            raise ValueError(f"num_points must be at least {LAYERS[1][0]} (layer-1 keypoints), "
+                             f"got {config.num_points}")
+        self.device = resolve_device(config.device)
         if self.device.type == "cpu":
             keep_freed_memory()
-        self.num_points, self.voxel_size, self.seed = num_points, voxel_size, seed
-        self.min_range, self.max_range = min_range, max_range
-        self.min_points = min_needed
-        if knn_backend == "auto":
-            knn_backend = "kdtree" if self.device.type == "cpu" else "torch"
-        self.weights_path = Path(weights) if weights is not None else default_weights_path()
-        self.model = HRegNet(knn_backend=knn_backend, fps_backend=fps_backend)
+        self.num_points, self.voxel_size, self.seed = config.num_points, config.voxel_size, config.seed
+        self.min_range, self.max_range = config.min_range, config.max_range
+        self.refinement, self.gicp = config.refinement, config.gicp
+        self.min_points = LAYERS[1][0]
+        auto = "bfloat16" if "auto" in (config.matcher_precision, config.feature_precision) \
+            and native_bf16(self.device) else "float32"
+        self.matcher_precision, self.feature_precision = (
+            auto if p == "auto" else p for p in (config.matcher_precision, config.feature_precision))
+        knn = config.knn_backend
+        if knn == "auto":
+            knn = "kdtree" if self.device.type == "cpu" else "torch"
+        self.weights_path = Path(config.weights) if config.weights else default_weights_path()
+        self.model = HRegNet(knn_backend=knn, fps_backend=config.fps_backend)
         self.metadata = load_weights(self.model, self.weights_path)
         self.model.eval().to(self.device)
-        if fuse:
+        if config.fuse:
             fold_batchnorm(self.model)
+        self.model.set_precision(PRECISIONS[self.feature_precision],
+                                 PRECISIONS[self.matcher_precision], cast_weights=config.fuse)
         self._side = ThreadPoolExecutor(max_workers=1, thread_name_prefix="hregnet-side")
-        self._share_tree = knn_backend == "kdtree" and self.device.type == "cpu"
-        self.matcher_precision, self.feature_precision = matcher_precision, feature_precision
-        fe, model = self.model.feature_extraction, self.model
-        feature_dtype = MATCHER_PRECISIONS[feature_precision]
-        matcher_dtype = MATCHER_PRECISIONS[matcher_precision]
-        # (precision, module, its convolution stacks that run in that precision)
-        plan = [(matcher_dtype, m, [m.convs_1, getattr(m, "convs_2", ())])
-                for m in (model.coarse_corres, model.fine_corres_2, model.fine_corres_1)]
-        for layer in LAYERS:
-            detector, describe = getattr(fe, f"detector_{layer}"), getattr(fe, f"desc_extractor_{layer}")
-            plan += [(feature_dtype, detector, [detector.convs]),
-                     (feature_dtype, describe, [describe.convs, describe.mlp1, describe.mlp2])]
-        for dtype, module, module_stacks in plan:
-            module.mlp_dtype = dtype
-            if dtype is not None and fuse:  # keep the reduced-precision weights, not a copy per call
-                for stack in module_stacks:
-                    for conv in stack:
-                        if isinstance(conv, (torch.nn.Conv1d, torch.nn.Conv2d)):
-                            conv.to(dtype)
+        self._share_tree = knn == "kdtree" and self.device.type == "cpu"
 
     @property
     def weights_description(self) -> str:
-        return f"{self.weights_path.name} ({self.metadata.get('trained_on', self.metadata.get('kind', 'unknown'))})"
+        """The weights file and what it was trained on, for logs and diagnostics."""
+        trained_on = self.metadata.get("trained_on", self.metadata.get("kind", "unknown"))
+        return f"{self.weights_path.name} ({trained_on})"
 
     def preprocess(self, points) -> np.ndarray:
         """Raw scan ``[N, 3|4]`` -> network input ``[num_points, 3]`` (ValueError if too sparse)."""
@@ -209,8 +143,7 @@ class Registrar:
         gicp_input = (self._side.submit(prepare, cropped, self.gicp)
                       if self.refinement == "gicp" else None)
         tensor = torch.from_numpy(np.ascontiguousarray(xyz)).to(self.device).unsqueeze(0)
-        pyramid = self.model.feature_extraction(tensor, tree)
-        pyramid["nb_desc_3"] = self.model.coarse_corres.neighbour_aware(pyramid["xyz_3"], pyramid["desc_3"])
+        pyramid = self.model.extract(tensor, tree)
         self._sync()
         return ScanFeatures(pyramid, len(xyz), (time.perf_counter() - start) * 1e3, pending.result(),
                             gicp_input.result() if gicp_input is not None else None)

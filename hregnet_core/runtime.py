@@ -1,4 +1,5 @@
-"""Process-wide settings that make CPU inference faster.
+"""Where and how the network runs: the device, native bf16, and process-wide settings that
+make CPU inference faster.
 
 Each layer-1 feature map is 8-16 MB. glibc serves blocks that large with ``mmap`` and
 returns them to the kernel on free, so every layer pays for fresh zeroed pages (about
@@ -36,3 +37,41 @@ def keep_freed_memory() -> bool:
             ok = False
     _DONE.append(ok)
     return ok
+
+
+def resolve_device(device: str):
+    """``auto`` -> CUDA when available else CPU; ``cuda`` without CUDA is an error.
+
+    Returns a ``torch.device``; raises HRegNetError (one line) for an unusable choice.
+    """
+    import torch
+
+    from hregnet_core.errors import HRegNetError
+
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise HRegNetError(f"device '{device}' requested but CUDA is not available in this "
+                           f"PyTorch ({torch.__version__}); use device 'cpu' or 'auto'")
+    if device != "cpu" and not device.startswith("cuda"):
+        raise HRegNetError(f"unknown device '{device}' (expected auto, cpu or cuda)")
+    return torch.device(device)
+
+
+def native_bf16(device) -> bool:
+    """Whether bfloat16 matrix products run natively (faster than float32) on ``device``."""
+    import torch
+
+    if device.type == "cuda":
+        return torch.cuda.is_bf16_supported()
+    # oneDNN also "supports" bf16 on plain AVX-512 by emulation, which is slower than float32:
+    # ask for the instructions themselves.
+    check = getattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", None)
+    if check is None or not torch.backends.mkldnn.is_available() or not check():
+        return False
+    try:
+        with open("/proc/cpuinfo") as cpuinfo:
+            flags = cpuinfo.read().split()
+    except OSError:
+        return False
+    return "amx_bf16" in flags or "avx512_bf16" in flags

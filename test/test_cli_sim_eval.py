@@ -78,8 +78,10 @@ def test_benchmark_reports_the_errors_of_each_gap_pair(sim_root, shipped_weights
                  "--json", "--plot", str(plot)]) == 0
     report = json.loads(capsys.readouterr().out)
     # The same two pairs registered one by one: scan i into scan i + 10, against the motion
-    # between their poses, and the paper's success criterion (RTE < 2 m, RRE < 5 deg).
-    sequence, registrar = kitti.KittiSequence(sim_root, "05"), Registrar()
+    # between their poses, and the paper's success criterion (RTE < 2 m, RRE < 5 deg). The
+    # benchmark is the paper's protocol: the network alone, unrefined, by default.
+    assert report["refinement"] == "none"
+    sequence, registrar = kitti.KittiSequence(sim_root, "05"), Registrar(refinement="none")
     rte_m, rre_deg = np.array([rte_rre(
         registrar.register(sequence.scan(i), sequence.scan(i + 10)).transform,
         np.linalg.inv(sequence.poses_lidar[i + 10]) @ sequence.poses_lidar[i]) for i in (0, 1)]).T

@@ -120,7 +120,7 @@ def test_without_the_check_the_tunnel_drags_the_pose_back(tunnel):
 def test_registrar_measures_the_observability_of_its_input(tunnel, shipped_weights):
     from hregnet_core.registrar import Registrar
 
-    registrar = Registrar(shipped_weights, device="cpu", num_points=8192)
+    registrar = Registrar(weights=shipped_weights, device="cpu", num_points=8192)
     town = Simulator(seed=2, scene="urban", frames=1)
     assert registrar.extract(town.scan(0)).observability.ratio > DEFAULT_MIN_OBSERVABILITY
     odometry = FrameGapOdometry(registrar, frame_gap=1)

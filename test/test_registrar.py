@@ -23,7 +23,7 @@ def scans(simulator):
 
 @pytest.fixture(scope="module")
 def registrar(shipped_weights):
-    return Registrar(shipped_weights)
+    return Registrar(weights=shipped_weights)
 
 
 def test_registering_extracted_features_equals_registering_the_scans(registrar, scans):
@@ -43,7 +43,7 @@ def test_registering_extracted_features_equals_registering_the_scans(registrar, 
 def test_voxel_size_sets_the_grid_of_the_network_input(shipped_weights, scans, voxel_size_m):
     raw = scans[0][:, :3].astype(np.float64)
     raw = raw[np.isfinite(raw).all(axis=1) & (np.linalg.norm(raw, axis=1) < 100.0)]  # no crop
-    registrar = Registrar(shipped_weights, voxel_size=voxel_size_m, num_points=4096)
+    registrar = Registrar(weights=shipped_weights, voxel_size=voxel_size_m, num_points=4096)
     network_input = registrar.preprocess(raw.astype(np.float32))
     # every point fed to the network is the centroid of one cell of that grid (a point on a
     # cell's border may round into its neighbour: count points, allow a few)

@@ -42,7 +42,7 @@ def test_tiny_registration_run_lowers_loss_and_writes_loadable_checkpoint(tiny_r
     best = tmp_path / "run" / "best.safetensors"
     _, meta = read_state_dict(best)
     assert meta["stage"] == "registration" and json.loads(meta["num_points"]) == 4096
-    registrar = Registrar(best, num_points=4096)
+    registrar = Registrar(weights=best, num_points=4096)
     assert registrar.metadata["kind"] == "full"
 
 

@@ -11,28 +11,24 @@ from __future__ import annotations
 import argparse
 import json
 
+from hregnet_core.config import RegistrarConfig, add_arguments as add_config_arguments
+from hregnet_core.config import from_arguments
+
 HELP = "benchmark streaming latency (p50/p95/max, scans/s, peak RSS) against naive and KISS-ICP"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--device", default="auto", help="auto, cpu or cuda")
-    parser.add_argument("--weights", help="checkpoint (default: the shipped weights)")
+    add_config_arguments(parser, RegistrarConfig, ["weights", "device", "num_points",
+                                                   "fps_backend", "matcher_precision",
+                                                   "feature_precision", "refinement"])
     parser.add_argument("--frames", type=int, default=60, help="scans streamed (default 60)")
     parser.add_argument("--warmup", type=int, default=3, help="scans not counted (default 3)")
     parser.add_argument("--frame-gap", type=int, default=10)
-    parser.add_argument("--num-points", type=int, default=16384)
-    parser.add_argument("--fps-backend", default="auto", help="auto (exact, compiled), torch or bucket")
-    parser.add_argument("--matcher-precision", default="auto",
-                        help="auto (bf16 where the hardware has it), float32 (exact) or bfloat16")
-    parser.add_argument("--feature-precision", default="auto",
-                        help="auto (bf16 where the hardware has it), float32 (exact) or bfloat16")
     parser.add_argument("--seed", type=int, default=7, help="simulated drive seed")
     parser.add_argument("--root", help="stream a KITTI-format root instead of simulating")
     parser.add_argument("--sequence", default="00")
     parser.add_argument("--compare", action="append", default=[], choices=["naive", "kiss-icp"])
     parser.add_argument("--naive-frames", type=int, default=4, help="scans for the slow naive path")
-    parser.add_argument("--refinement", default="gicp", choices=["gicp", "none"],
-                        help="gicp: refined, verified odometry (default); none: the network alone")
     parser.add_argument("--json", action="store_true", help="print only JSON on stdout")
 
 
@@ -96,9 +92,9 @@ def _naive(args, scans):
 
     from hregnet_core.registrar import Registrar
 
-    naive = Registrar(args.weights, device=args.device, num_points=args.num_points,
-                      knn_backend="torch", fps_backend="torch", fuse=False,
-                      matcher_precision="float32", feature_precision="float32")
+    naive = Registrar(from_arguments(RegistrarConfig, args), knn_backend="torch",
+                      fps_backend="torch", fuse=False, matcher_precision="float32",
+                      feature_precision="float32", refinement="none")
     latencies = []
     for k in range(1, min(len(scans), args.naive_frames + 2)):
         start = time.perf_counter()
@@ -124,9 +120,7 @@ def run(args: argparse.Namespace) -> int:
 
     with tempfile.TemporaryDirectory() as tmp:
         scans, gt, times = _drive(args, tmp)
-    registrar = Registrar(args.weights, device=args.device, num_points=args.num_points,
-                          fps_backend=args.fps_backend, matcher_precision=args.matcher_precision,
-                          feature_precision=args.feature_precision, refinement=args.refinement)
+    registrar = Registrar(from_arguments(RegistrarConfig, args))
     latencies, cpu_ms, poses, fallbacks = _stream(registrar, scans, times, args.frame_gap, args.warmup)
     gt_rel = np.linalg.inv(gt[0]) @ gt
     report = {"device": registrar.device.type, "weights": str(registrar.weights_path),

@@ -9,6 +9,9 @@ from __future__ import annotations
 import argparse
 import json
 
+from hregnet_core.config import RegistrarConfig, add_arguments as add_config_arguments
+from hregnet_core.config import from_arguments
+
 HELP = "RTE / RRE / recall of pair registration (i, i+gap) on KITTI-format sequences"
 
 
@@ -17,8 +20,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--sequences", nargs="+", default=["08", "09", "10"],
                         help="sequences to evaluate (default: the paper's test split 08 09 10)")
     parser.add_argument("--gap", type=int, default=10, help="frame gap of a pair (default 10)")
-    parser.add_argument("--weights", help="checkpoint (default: the shipped weights)")
-    parser.add_argument("--device", default="auto", help="auto, cpu or cuda (default auto)")
+    add_config_arguments(parser, RegistrarConfig, ["weights", "device", "matcher_precision",
+                                                   "feature_precision"])
+    parser.add_argument("--refinement", default="none", choices=["none", "gicp"],
+                        help="none: the network alone, the paper's protocol (default) | gicp: "
+                             "refined by GICP from the network's pose")
     parser.add_argument("--limit", type=int, default=None, help="at most N pairs per sequence")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.add_argument("--plot", metavar="OUT.png", help="write the recall curves")
@@ -64,8 +70,9 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError("--gap and --limit must be at least 1")
     sequences = [KittiSequence(args.root, name) for name in args.sequences]
     pairs = {seq.name: gap_pairs(seq.poses_lidar, args.gap)[:args.limit] for seq in sequences}
-    registrar = Registrar(args.weights, device=args.device)
+    registrar = Registrar(from_arguments(RegistrarConfig, args))
     report = {"root": args.root, "gap": args.gap, "weights": registrar.weights_description,
+              "refinement": registrar.refinement,
               "device": registrar.device.type, "sequences": {}}
     all_rte, all_rre, all_extract, all_match = [], [], [], []
     for sequence in sequences:

@@ -12,6 +12,9 @@ import json
 import sys
 from pathlib import Path
 
+from hregnet_core.config import RegistrarConfig, add_arguments as add_config_arguments
+from hregnet_core.config import from_arguments
+
 HELP = "run the odometry over a KITTI-format sequence (no ROS) and evaluate it"
 
 FIGURES = ("t_err_pct", "r_err_deg_per_100m", "ate_m", "rpe1_trans_rmse_m", "rpe1_trans_max_m",
@@ -27,13 +30,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--frame-gap", type=int, default=10,
                         help="scan k is registered against scan k - G of those kept (default 10)")
     parser.add_argument("--frames", type=int, help="stop after this many scans kept")
-    parser.add_argument("--refinement", default="gicp", choices=["gicp", "none"],
-                        help="gicp: refined and verified odometry (default); none: the network "
-                             "alone, chained at the frame gap")
-    parser.add_argument("--device", default="auto", help="auto, cpu or cuda")
-    parser.add_argument("--weights", help="checkpoint (default: the shipped weights)")
-    parser.add_argument("--precision", default="auto", choices=["auto", "float32", "bfloat16"],
-                        help="network MLPs (default auto: bf16 where the hardware runs it)")
+    add_config_arguments(parser, RegistrarConfig, ["weights", "device", "num_points",
+                                                   "matcher_precision", "feature_precision",
+                                                   "refinement"])
     parser.add_argument("--compare", action="append", default=[], choices=["kiss-icp"],
                         help="also run KISS-ICP (defaults) on the same scans")
     parser.add_argument("--json", action="store_true", help="print only JSON on stdout")
@@ -51,8 +50,7 @@ def run(args: argparse.Namespace) -> int:
     seq = kitti.KittiSequence(args.root, args.sequence)
     kept = list(range(0, len(seq), args.stride))[:args.frames]
     times = _times(seq, kept)
-    registrar = Registrar(args.weights, device=args.device, refinement=args.refinement,
-                          matcher_precision=args.precision, feature_precision=args.precision)
+    registrar = Registrar(from_arguments(RegistrarConfig, args))
     registrar.warm_up()
     ours = _run_ours(registrar, seq, kept, times, args.frame_gap)
     args.out.mkdir(parents=True, exist_ok=True)

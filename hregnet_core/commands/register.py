@@ -4,16 +4,17 @@ from __future__ import annotations
 import argparse
 import json
 
+from hregnet_core.config import RegistrarConfig, add_arguments as add_config_arguments
+from hregnet_core.config import from_arguments
+
 HELP = "register a source scan into a target scan's frame and print the 4x4 transform"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("source", help="source scan (.bin KITTI, .npy, .pcd, .ply)")
     parser.add_argument("target", help="target scan (same formats)")
-    parser.add_argument("--weights", help="checkpoint (default: the shipped weights)")
-    parser.add_argument("--device", default="auto", help="auto, cpu or cuda (default auto)")
-    parser.add_argument("--num-points", type=int, default=16384)
-    parser.add_argument("--voxel-size", type=float, default=0.3, help="voxel grid in metres")
+    add_config_arguments(parser, RegistrarConfig, ["weights", "device", "num_points",
+                                                   "voxel_size", "refinement"])
     parser.add_argument("--no-preprocess", action="store_true",
                         help="feed the points as given (exactly --num-points of them)")
     parser.add_argument("--json", action="store_true", help="print a JSON object")
@@ -27,8 +28,7 @@ def run(args: argparse.Namespace) -> int:
     from hregnet_core.registrar import Registrar
 
     source, target = read_points(args.source), read_points(args.target)
-    registrar = Registrar(args.weights, device=args.device, num_points=args.num_points,
-                          voxel_size=args.voxel_size)
+    registrar = Registrar(from_arguments(RegistrarConfig, args))
     try:
         feats = [registrar.extract(p, preprocess=not args.no_preprocess) for p in (source, target)]
     except ValueError as exc:

@@ -82,7 +82,7 @@ def main(argv: list[str] | None = None) -> int:
     shared = Path(os.environ.get("HREGNET_SHARED", "../shared"))
     report = {}
     for name, options in VARIANTS.items() if args.variants else list(VARIANTS.items())[:1]:
-        registrar = Registrar(args.weights, **options)
+        registrar = Registrar(weights=args.weights, refinement="none", **options)  # the network
         report[name] = {"held_out": held_out(registrar, args.held_out, args.sequences),
                         "real_pair": real_pair_errors(registrar, shared)}
         print(name, json.dumps(report[name]), flush=True)

@@ -20,7 +20,7 @@ from __future__ import annotations
 import json
 import os
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -30,48 +30,12 @@ from torch import nn
 from hregnet_core.checkpoint import load_weights, save_checkpoint
 from hregnet_core.errors import HRegNetError
 from hregnet_core.network import HRegNet
-from hregnet_core.registrar import resolve_device
+from hregnet_core.runtime import resolve_device
+from hregnet_core.training.config import HEADS, STAGES, TrainConfig
 from hregnet_core.training.data import (FeatureCache, PairSpec, collate, list_pairs, network_input,
                                         refine_ground_truth)
 from hregnet_core.training.losses import (descriptor_matching_loss, probabilistic_chamfer_loss,
                                           transformation_loss)
-
-STAGES = ("detector", "descriptor", "registration")
-HEADS = {"coarse": "coarse_corres", "fine2": "fine_corres_2", "fine1": "fine_corres_1"}
-
-
-@dataclass
-class TrainConfig:
-    """Everything a run depends on; saved next to its checkpoints."""
-
-    roots: list[str]
-    out_dir: str
-    train_sequences: list[str] = field(default_factory=lambda: ["00", "01", "02", "03", "04", "05"])
-    val_sequences: list[str] = field(default_factory=lambda: ["06", "07"])
-    stage: str = "registration"
-    init_features: str | None = None
-    init_weights: str | None = None
-    epochs: int = 10
-    batch_size: int = 4
-    lr: float = 1e-3
-    lr_halve_every: int = 10
-    alpha: float = 1.8
-    gap: int = 10
-    gap_jitter: int = 0
-    rotation_aug_deg: float = 0.0
-    reverse_fraction: float = 0.0
-    stride: int = 1
-    max_pairs: int | None = None
-    num_points: int = 16384
-    voxel_size: float = 0.3
-    seed: int = 0
-    device: str = "auto"
-    cache_dir: str | None = None
-    resume: bool = False
-    refine_gt_icp: bool = False
-    feature_layers: list[int] = field(default_factory=lambda: [1, 2, 3])
-    heads: list[str] = field(default_factory=lambda: list(HEADS))
-
 
 class _Objective(nn.Module):
     """The trainable computation of a stage, as one module so DDP can wrap it."""

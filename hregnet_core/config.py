@@ -1,0 +1,141 @@
+"""``RegistrarConfig``: every setting of a registration, in one typed place.
+
+The Registrar takes it; the ROS node's parameters and every command's options take their
+defaults, help and choices from it (``add_arguments`` / ``from_arguments`` below), the way
+KISS-ICP's node declares each parameter with its config struct's value. Importing this
+module needs no torch.
+"""
+from __future__ import annotations
+
+import argparse
+from dataclasses import MISSING, dataclass, field, fields, replace
+
+from hregnet_core.refinement import REFINEMENTS, GicpSettings
+
+DEVICES = ("auto", "cpu", "cuda")
+PRECISIONS = ("auto", "float32", "bfloat16")
+
+
+def setting(default, help_: str, choices: tuple | None = None):
+    """A dataclass field with the one-line help and the choices its options show."""
+    return field(default=default, metadata={"help": help_, "choices": choices})
+
+
+@dataclass(frozen=True)
+class RegistrarConfig:
+    """What a Registrar runs with: the network input, the device and precision, the
+    samplers and the refinement. Defaults are the paper's KITTI settings, refined by GICP."""
+
+    weights: str = setting("", "checkpoint: an official HRegNet .pth or a project .safetensors; "
+                               "empty = the shipped default weights")
+    device: str = setting("auto", "auto (CUDA when available, else CPU) | cpu | cuda", DEVICES)
+    num_points: int = setting(16384, "points fed to the network per scan, after voxelisation "
+                                     "(the paper: 16384)")
+    voxel_size: float = setting(0.3, "voxel grid before sampling, m (the paper: 0.3)")
+    min_range: float = setting(0.0, "points closer to the LiDAR are ignored, m")
+    max_range: float = setting(120.0, "points farther from the LiDAR are ignored, m")
+    seed: int = setting(0, "seed of the network input's random sample (a run is repeatable)")
+    knn_backend: str = setting("auto", "auto (KD-tree on CPU, matrix on CUDA) | kdtree | torch",
+                               ("auto", "kdtree", "torch"))
+    fps_backend: str = setting("auto", "auto (compiled exact FPS on CPU) | torch | bucket",
+                               ("auto", "torch", "numba", "bucket"))
+    fuse: bool = setting(True, "fold BatchNorm into the convolutions (same function, faster)")
+    matcher_precision: str = setting("auto", "the matchers' MLPs: auto (bfloat16 where the "
+                                             "hardware runs it natively) | float32 (exact) | "
+                                             "bfloat16", PRECISIONS)
+    feature_precision: str = setting("auto", "the feature extractor's MLPs, the same choices",
+                                     PRECISIONS)
+    refinement: str = setting("gicp", "gicp: GICP from the network's pose and any prior, the "
+                                      "best fit kept | none: the network alone (the paper)",
+                              REFINEMENTS)
+    gicp: GicpSettings = field(default_factory=GicpSettings,
+                               metadata={"help": "", "choices": None, "cli": False})
+
+    def validate(self) -> None:
+        """Raise ValueError (one line) naming the first impossible setting."""
+        for f in fields(self):
+            choices = f.metadata.get("choices")
+            if choices and getattr(self, f.name) not in choices:
+                raise ValueError(f"{f.name} must be one of {', '.join(choices)}, "
+                                 f"got '{getattr(self, f.name)}'")
+        if not 0 <= self.min_range < self.max_range:
+            raise ValueError(f"need 0 <= min_range < max_range, got {self.min_range}, "
+                             f"{self.max_range}")
+        if self.voxel_size < 0:
+            raise ValueError(f"voxel_size must not be negative, got {self.voxel_size}")
+
+
+def add_arguments(parser: argparse.ArgumentParser, cls, names: list[str] | None = None,
+                  positional: tuple[str, ...] = (), required: tuple[str, ...] = ()) -> None:
+    """Declare options ``--field-name`` for the fields ``names`` (default: all) of the
+    dataclass ``cls``, with its defaults, help and choices.
+
+    A bool field that defaults to False becomes a flag; one that defaults to True gets a
+    ``--no-field-name`` flag. List fields take several values. ``positional`` fields become
+    positional arguments; ``required`` ones required options.
+    """
+    chosen = [f for f in fields(cls) if f.metadata.get("cli", True)
+              and (names is None or f.name in names)]
+    for f in chosen:
+        default = _default(f)
+        meta = f.metadata
+        help_ = meta.get("help", "")
+        kwargs: dict = {"help": help_}
+        if f.name in positional:
+            kwargs.update(nargs="+" if isinstance(default, list) else None)
+            parser.add_argument(f.name, **{k: v for k, v in kwargs.items() if v is not None})
+            continue
+        flag = meta.get("flag") or "--" + f.name.replace("_", "-")
+        if isinstance(default, bool):
+            if default:
+                parser.add_argument("--no-" + flag[2:], dest=f.name, action="store_false",
+                                    help=f"do not: {help_}")
+            else:
+                parser.add_argument(flag, dest=f.name, action="store_true", help=help_)
+            continue
+        kind = meta.get("type") or _scalar_type(f, default)
+        if isinstance(default, list):
+            kwargs.update(nargs="*", type=kind)
+        elif kind is not None:
+            kwargs["type"] = kind
+        if meta.get("choices"):
+            kwargs["choices"] = meta["choices"]
+        if f.name in required:
+            kwargs["required"] = True
+        else:
+            kwargs["default"] = default
+            if default not in (None, "", []):
+                kwargs["help"] = f"{help_} (default {default})" if help_ else f"default {default}"
+        parser.add_argument(flag, dest=f.name, **kwargs)
+
+
+def from_arguments(cls, args: argparse.Namespace, base=None, **overrides):
+    """The ``cls`` (or ``base`` with them replaced) that the parsed options describe:
+    every field present on ``args`` is taken from it, then ``overrides``."""
+    values = {f.name: getattr(args, f.name) for f in fields(cls) if hasattr(args, f.name)}
+    values.update(overrides)
+    if base is not None:
+        return replace(base, **values)
+    return cls(**values)
+
+
+def _default(f):
+    if f.default is not MISSING:
+        return f.default
+    if f.default_factory is not MISSING:
+        return f.default_factory()
+    return None
+
+
+def _scalar_type(f, default):
+    """The argparse type of a field: from its default, else from its annotation."""
+    sample = default[0] if isinstance(default, list) and default else default
+    if isinstance(sample, bool):
+        return None
+    if isinstance(sample, (int, float, str)):
+        return type(sample)
+    annotation = str(f.type)
+    for name, kind in (("int", int), ("float", float), ("str", str)):
+        if annotation.startswith(name) or f"[{name}]" in annotation:
+            return kind
+    return str

@@ -1,0 +1,65 @@
+"""``TrainConfig``: everything a training run depends on, saved next to its checkpoints.
+
+``hregnet train`` takes its options from these fields (defaults, help and choices), so a
+default exists once. Importing this module needs no torch.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+STAGES = ("detector", "descriptor", "registration")
+HEADS = {"coarse": "coarse_corres", "fine2": "fine_corres_2", "fine1": "fine_corres_1"}
+
+
+def option(default, help_: str, choices: tuple | None = None, *, flag: str | None = None,
+           factory=None):
+    """A field with its option's help, choices and flag (default ``--field-name``)."""
+    metadata = {"help": help_, "choices": choices, "flag": flag}
+    if factory is not None:
+        return field(default_factory=factory, metadata=metadata)
+    return field(default=default, metadata=metadata)
+
+
+@dataclass
+class TrainConfig:
+    """A training run: data, stage, optimiser, pairs, network input, device, resumption."""
+
+    roots: list[str] = option(None, "KITTI-format roots (real KITTI or `hregnet simulate` "
+                                    "output)", factory=list)
+    out_dir: str = option("", "run folder: checkpoints, state, feature cache", flag="--out")
+    train_sequences: list[str] = option(None, "sequences to train on",
+                                        factory=lambda: ["00", "01", "02", "03", "04", "05"])
+    val_sequences: list[str] = option(None, "sequences to validate on (the best checkpoint is "
+                                            "chosen on them)", factory=lambda: ["06", "07"])
+    stage: str = option("registration", "what trains: the detector, the descriptor (detector "
+                                        "frozen) or the registration heads (features frozen)",
+                        STAGES)
+    init_features: str | None = option(None, "feature weights to start from (e.g. the "
+                                             "official kitti_feats.pth)")
+    init_weights: str | None = option(None, "full checkpoint to start from (e.g. an earlier "
+                                            "stage)")
+    epochs: int = option(10, "epochs")
+    batch_size: int = option(4, "pairs per step")
+    lr: float = option(1e-3, "Adam's learning rate")
+    lr_halve_every: int = option(10, "epochs between lr halvings")
+    alpha: float = option(1.8, "rotation weight of the loss")
+    gap: int = option(10, "frame gap of a pair")
+    gap_jitter: int = option(0, "random gap in gap +- jitter")
+    rotation_aug_deg: float = option(0.0, "random source yaw in +- deg")
+    reverse_fraction: float = option(0.0, "share of pairs registered backwards (later scan into "
+                                          "earlier), as odometry does")
+    stride: int = option(1, "take every n-th source frame")
+    max_pairs: int | None = option(None, "cap the number of pairs per split")
+    num_points: int = option(16384, "points fed to the network per scan")
+    voxel_size: float = option(0.3, "voxel grid before sampling, m")
+    seed: int = option(0, "seed of the pair order and augmentation")
+    device: str = option("auto", "auto, cpu or cuda", ("auto", "cpu", "cuda"))
+    cache_dir: str | None = option(None, "feature cache folder (default OUT/feature_cache)")
+    resume: bool = option(False, "continue from OUT/last_state.pt")
+    refine_gt_icp: bool = option(False, "refine each pair's ground truth by point-to-plane ICP "
+                                         "first, as the paper did for KITTI (for real data; "
+                                         "simulated poses are exact)")
+    feature_layers: list[int] = option(None, "layers a detector or descriptor stage trains "
+                                             "(default all three)", factory=lambda: [1, 2, 3])
+    heads: list[str] = option(None, "heads the registration stage trains (default all three)",
+                              tuple(HEADS), factory=lambda: list(HEADS))
