@@ -87,7 +87,7 @@ def convert(kitti_root: Path, sequence: str, out: Path, *, storage: str = "mcap"
             GROUND_TRUTH_TOPIC, msgs.ODOMETRY_TYPE, typestore=store,
             offered_qos_profiles=[_qos(depth=10, reliable=True)])
         tf_static = writer.add_connection(TF_STATIC_TOPIC, msgs.TF_TYPE, typestore=store,
-                                          offered_qos_profiles=[_latched_qos()])
+                                          offered_qos_profiles=[latched_qos()])
         first = int(stamps[start])
         tf = msgs.static_transform(np.eye(4), first, BASE_FRAME, LIDAR_FRAME)
         writer.write(tf_static, first, store.serialize_cdr(tf, msgs.TF_TYPE))
@@ -118,7 +118,7 @@ def sensor_data_qos():
     return _qos(depth=5, reliable=False)
 
 
-def _latched_qos():
+def latched_qos():
     """Reliable, transient-local, keep-last-1: how ``/tf_static`` is offered in ROS 2."""
     return _qos(depth=1, reliable=True, transient_local=True)
 

@@ -222,8 +222,8 @@ class RegistrationNode(Node):
             if self._lidar_frame is None:
                 self._lidar_frame = frame_id
                 self.status.hardware_id = self.config.hardware_id or frame_id
+            self._publish_views(features, points, step, msg.header)  # before its pose
             self._publish(step, stamp)
-        self._publish_views(features, points, step, msg.header)
         self.status.processed(step, registration_ms=registration_ms,
                               latency_ms=(time.monotonic() - received_s) * 1e3)
         if step.fallback:

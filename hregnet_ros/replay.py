@@ -17,6 +17,8 @@ from pathlib import Path
 
 from hregnet_core.errors import DataError, HRegNetError
 
+KEYPOINTS_TOPIC = "/registration_node/keypoints"  # the node's ~/keypoints, under its name
+
 HELP = "replay a bag's clouds through registration_node and evaluate its odometry"
 
 NODE_START_TIMEOUT_S = 120.0
@@ -30,6 +32,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--topic", help="PointCloud2 topic of the bag to play (default: its "
                                         "only one, or /kitti/velodyne_points)")
     parser.add_argument("--odom-topic", default="/odom", help="odometry topic of the node")
+    parser.add_argument("--keypoints-topic", default=KEYPOINTS_TOPIC,
+                        help="the node's keypoints, written into the MCAP (default: "
+                             f"{KEYPOINTS_TOPIC})")
     mode = parser.add_mutually_exclusive_group()
     mode.add_argument("--lockstep", action="store_true",
                       help="wait for each scan's odometry before the next (the default)")
@@ -60,6 +65,7 @@ def run(args: argparse.Namespace) -> int:
         raise HRegNetError("with --attach the running node keeps its own parameters: only "
                            "--param frame_gap=N (for the RPE) is used")
     summary = replay(args.bag, args.out, topic=args.topic, odom_topic=args.odom_topic,
+                     keypoints_topic=args.keypoints_topic,
                      rate=args.rate, timeout_s=args.timeout, params=args.param,
                      attach=args.attach, poses=args.poses, calib=args.calib)
     print(format_summary(summary, args.out))
@@ -67,6 +73,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def replay(bag: Path, out: Path, *, topic: str | None = None, odom_topic: str = "/odom",
+           keypoints_topic: str = KEYPOINTS_TOPIC,
            rate: float | None = None, timeout_s: float = 60.0, params: list[str] = (),
            attach: bool = False, poses: Path | None = None, calib: Path | None = None,
            progress: bool = True) -> dict:
@@ -98,7 +105,7 @@ def replay(bag: Path, out: Path, *, topic: str | None = None, odom_topic: str = 
         node = None if attach else NodeProcess(arguments, out / "node.log")
         player = summary = None
         try:
-            player = Player(source.topic, odom_topic)
+            player = Player(source.topic, odom_topic, keypoints_topic)
             if progress:
                 print(f"replay: waiting for registration_node on {source.topic} "
                       f"({'attached' if attach else 'starting, log in ' + str(node.log_path)})",
@@ -114,6 +121,7 @@ def replay(bag: Path, out: Path, *, topic: str | None = None, odom_topic: str = 
                     played.node_counts = player.wait_for_node_counts(len(player.received),
                                                                      DIAGNOSTICS_WAIT_S)
                 played.received = dict(player.received)
+                played.keypoints = dict(player.keypoints)
                 player.close()
             if node is not None:
                 node.stop()

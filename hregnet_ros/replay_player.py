@@ -3,7 +3,7 @@
 :class:`NodeProcess` starts ``registration_node`` as a subprocess (argument list, no shell;
 discovery kept on loopback unless the user chose otherwise). :class:`Player` publishes
 ``/clock`` and serialized clouds straight from the bag and records the node's odometry,
-keyed by stamp, with the wall time it arrived.
+keyed by stamp, with the wall time it arrived, and its keypoints.
 """
 from __future__ import annotations
 
@@ -31,6 +31,7 @@ from hregnet_core.errors import HRegNetError
 from hregnet_ros import bag_messages as msgs
 from hregnet_ros.dds import use_large_cloud_transport
 from hregnet_ros.node_status import COUNTERS, STATUS_SUFFIX
+from hregnet_ros.replay import KEYPOINTS_TOPIC
 
 PARAM_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_.]*$")
 
@@ -129,14 +130,17 @@ class Received:
 class Player:
     """An rclpy node publishing ``/clock`` and clouds, subscribed to the odometry topic.
 
-    ``received`` maps stamp ns -> :class:`Received`; ``node_counts`` holds the node's
-    counters (see ``node_status.COUNTERS``) from its latest ``/diagnostics``.
+    ``received`` maps stamp ns -> :class:`Received`; ``keypoints`` maps stamp ns -> the
+    serialized keypoints cloud; ``node_counts`` holds the node's counters (see
+    ``node_status.COUNTERS``) from its latest ``/diagnostics``.
     """
 
-    def __init__(self, cloud_topic: str, odom_topic: str):
+    def __init__(self, cloud_topic: str, odom_topic: str,
+                 keypoints_topic: str = KEYPOINTS_TOPIC):
         os.environ.setdefault(DISCOVERY_RANGE, ros_environment()[DISCOVERY_RANGE])
         use_large_cloud_transport()
         self.received: dict[int, Received] = {}
+        self.keypoints: dict[int, bytes] = {}
         self.node_counts: dict[str, int] = {}
         self._arrived = threading.Condition()
         self._context = rclpy.Context()
@@ -147,6 +151,8 @@ class Player:
         self._clouds = self.node.create_publisher(PointCloud2, cloud_topic, reliable)
         self._odom = self.node.create_subscription(
             Odometry, odom_topic, self._on_odometry, QoSProfile(depth=1000), raw=True)
+        self._keypoints = self.node.create_subscription(
+            PointCloud2, keypoints_topic, self._on_keypoints, QoSProfile(depth=100), raw=True)
         self._diagnostics = self.node.create_subscription(
             DiagnosticArray, "/diagnostics", self._on_diagnostics, 10)
         self._executor = SingleThreadedExecutor(context=self._context)
@@ -159,6 +165,11 @@ class Player:
         with self._arrived:
             self.received[msgs.stamp_ns(odom.header)] = Received(time.monotonic(), bytes(raw))
             self._arrived.notify_all()
+
+    def _on_keypoints(self, raw: bytes) -> None:
+        cloud = msgs.typestore().deserialize_cdr(raw, msgs.CLOUD_TYPE)
+        with self._arrived:
+            self.keypoints[msgs.stamp_ns(cloud.header)] = bytes(raw)
 
     def _on_diagnostics(self, msg: DiagnosticArray) -> None:
         for status in msg.status:

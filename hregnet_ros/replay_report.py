@@ -18,7 +18,8 @@ from hregnet_core.kitti import (camera_to_lidar, load_poses, read_calib, save_po
 from hregnet_ros import bag_messages as msgs
 from hregnet_ros.atomic import atomic_output
 from hregnet_ros.config import pose_matrix
-from hregnet_ros.kitti2bag import GROUND_TRUTH_TOPIC, LIDAR_FRAME
+from hregnet_ros.kitti2bag import GROUND_TRUTH_TOPIC, LIDAR_FRAME, latched_qos
+from hregnet_ros.replay import KEYPOINTS_TOPIC
 
 DEFAULT_FRAME_GAP = 10
 ACCURACY_KEYS = ("length_m", "t_err_pct", "r_err_deg_per_100m", "ate_m", "ate_max_m",
@@ -43,6 +44,7 @@ class Replayed:
     ground_truth_source: str | None
     sent: list = field(default_factory=list)
     received: dict = field(default_factory=dict)
+    keypoints: dict = field(default_factory=dict)  # stamp ns -> the node's serialized keypoints
     node_counts: dict = field(default_factory=dict)  # the node's diagnostics counters
     error: str | None = None
 
@@ -95,7 +97,7 @@ def write_results(out: Path, played: Replayed) -> dict:
         save_poses_tum(path, estimate, stamps * 1e-9)
     lidar = estimate @ played.base_to_lidar  # the ground truth is of the LiDAR
     truth = _matched_ground_truth(played, done, lidar)
-    _write_mcap(out / "odometry.mcap", done, truth, odometry)
+    _write_mcap(out / "odometry.mcap", done, truth, odometry, played)
 
     summary = {
         "bag": played.bag, "topic": played.topic,
@@ -184,8 +186,9 @@ def _percentiles(latency_ms: np.ndarray) -> dict:
             "p95": float(np.percentile(latency_ms, 95)), "max": float(latency_ms.max())}
 
 
-def _write_mcap(path: Path, done: list, truth: list, odometry: list) -> None:
-    """The node's odometry (as received) and the ground truth in its frame: one MCAP file."""
+def _write_mcap(path: Path, done: list, truth: list, odometry: list, played: Replayed) -> None:
+    """One MCAP file for Foxglove: the node's odometry (as received) and keypoints, /tf of
+    each pose (odom -> base) and of the mount (base -> LiDAR), and the ground truth."""
     store = msgs.typestore()
     with atomic_output(path) as staged:
         bag = staged.with_suffix("")
@@ -194,12 +197,36 @@ def _write_mcap(path: Path, done: list, truth: list, odometry: list) -> None:
             estimate = writer.add_connection("/odom", msgs.ODOMETRY_TYPE, typestore=store)
             reference = writer.add_connection(GROUND_TRUTH_TOPIC, msgs.ODOMETRY_TYPE,
                                               typestore=store)
+            tf = writer.add_connection("/tf", msgs.TF_TYPE, typestore=store)
+            keypoints = (writer.add_connection(KEYPOINTS_TOPIC, msgs.CLOUD_TYPE, typestore=store)
+                         if played.keypoints else None)
+            if done and played.keypoints:
+                _write_mount(writer, store, done[0][1], odometry[0].child_frame_id,
+                             store.deserialize_cdr(next(iter(played.keypoints.values())),
+                                                   msgs.CLOUD_TYPE).header.frame_id,
+                             played.base_to_lidar)
             for (_, stamp, _, received), pose, odom in zip(done, truth, odometry):
                 writer.write(estimate, stamp, received.raw)
+                base = msgs.static_transform(msgs.odometry_pose(odom), stamp,
+                                             odom.header.frame_id, odom.child_frame_id)
+                writer.write(tf, stamp, store.serialize_cdr(base, msgs.TF_TYPE))
+                if stamp in played.keypoints:
+                    writer.write(keypoints, stamp, played.keypoints[stamp])
                 if pose is not None:
                     gt = msgs.odometry(pose, stamp, odom.header.frame_id, LIDAR_FRAME)
                     writer.write(reference, stamp, store.serialize_cdr(gt, msgs.ODOMETRY_TYPE))
         (bag / f"{bag.name}.mcap").rename(staged)
+
+
+def _write_mount(writer, store, stamp: int, base_frame: str, lidar_frame: str,
+                 base_to_lidar: np.ndarray) -> None:
+    """/tf_static base -> LiDAR (from base_to_lidar), so the keypoints have a place."""
+    if lidar_frame == base_frame:
+        return
+    static = writer.add_connection("/tf_static", msgs.TF_TYPE, typestore=store,
+                                   offered_qos_profiles=[latched_qos()])
+    mount = msgs.static_transform(base_to_lidar, stamp, base_frame, lidar_frame)
+    writer.write(static, stamp, store.serialize_cdr(mount, msgs.TF_TYPE))
 
 
 def _write_plots(out: Path, gt: np.ndarray, estimate: np.ndarray) -> None:

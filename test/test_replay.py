@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 from rosbags.rosbag2 import Reader
 
+from hregnet_core.network import LAYERS
 from hregnet_core.simulator import ScannerConfig, simulate_drive
 from hregnet_ros import bag_messages as msgs
 from hregnet_ros.kitti2bag import convert
@@ -73,6 +74,16 @@ def _check_consistent(out: Path, bag_stamps: list[int]) -> dict:
     np.testing.assert_allclose([msgs.odometry_pose(o)[:3, 3] for o in topics["/odom"]],
                                kitti_rows[:, [3, 7, 11]], atol=1e-6)
     assert len(topics.get("/kitti/ground_truth", [])) == summary["evaluated_frames"]
+    # Foxglove shows the keypoints of every scan, placed by /tf (odom -> base -> LiDAR)
+    odom_stamps = [msgs.stamp_ns(o.header) for o in topics["/odom"]]
+    keypoints = topics.get("/registration_node/keypoints", [])
+    assert [msgs.stamp_ns(k.header) for k in keypoints] == odom_stamps
+    assert all(k.width == LAYERS[1][0] and k.header.frame_id == "velodyne" for k in keypoints)
+    assert [msgs.stamp_ns(t.transforms[0].header) for t in topics["/tf"]] == odom_stamps
+    if keypoints:
+        (mount,) = topics["/tf_static"]
+        assert (mount.transforms[0].header.frame_id,
+                mount.transforms[0].child_frame_id) == ("base_link", "velodyne")
     node = summary["node"]  # the node's own counters agree
     assert node["received"] == summary["frames"] and node["processed"] == summary["published"]
     if summary["published"]:
