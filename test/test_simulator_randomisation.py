@@ -100,3 +100,68 @@ def test_moving_objects_need_a_street():
     with pytest.raises(ValueError, match="urban"):
         Simulator(seed=1, scene="tunnel", frames=3, traffic=Traffic(cars=1),
                   scanner=ScannerConfig(azimuth_steps=100))
+
+
+def test_every_randomisation_is_reproducible_from_its_seed_and_lies_within_its_range():
+    from hregnet_core.simulator.randomisation import BEAMS, RANGES, randomised_drive
+
+    drives = [randomised_drive(seed) for seed in range(300)]
+    assert drives == [randomised_drive(seed) for seed in range(300)]
+    for drive in drives:
+        for name, (low, high) in RANGES.items():
+            assert low <= getattr(drive, name) <= high, (drive.seed, name)
+        assert drive.beams in BEAMS
+        assert drive.shake_deg == 0.0 or drive.shake_deg >= 0.5
+        assert not (drive.highway and drive.pedestrians)
+    # Every choice is taken on some drives and not on others.
+    assert {d.beams for d in drives} == set(BEAMS)
+    for flag in ("highway", "motion_distortion"):
+        assert 0 < sum(getattr(d, flag) for d in drives) < len(drives)
+    assert 0 < sum(d.shake_deg > 0 for d in drives) < len(drives)
+    for name in RANGES:
+        assert len({getattr(d, name) for d in drives}) > 5, name
+
+
+def test_a_randomised_drive_is_simulated_as_drawn():
+    from hregnet_core.simulator.randomisation import randomised_drive
+
+    drives = [randomised_drive(seed) for seed in range(40)]
+    for beams in (32, 128):
+        drive = next(d for d in drives if d.beams == beams)
+        sim = Simulator(seed=drive.seed, frames=3, **drive.simulate_kwargs())
+        assert len(sim.scanner.elevations) == beams
+        assert np.degrees(sim.scanner.elevations[[0, -1]]) == pytest.approx(
+            [drive.upper_fov_deg, drive.lower_fov_deg])
+        assert len(sim.world.movers) == drive.cars + drive.pedestrians
+        again = Simulator(seed=drive.seed, frames=3, **drive.simulate_kwargs())
+        assert sim.scan(2).tobytes() == again.scan(2).tobytes()
+
+
+def test_fast_highway_driving_stays_within_25_mps():
+    from hregnet_core.simulator.trajectory import DrivingStyle, procedural_trajectory
+
+    poses, _ = procedural_trajectory(600, seed=3, style=DrivingStyle(25.0, 2.5, highway=True))
+    speed_mps = np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1) / 0.1
+    assert speed_mps.max() <= 25.0 + 1e-6 and np.percentile(speed_mps, 90) > 17.5
+    assert (speed_mps < 1.0).sum() == 0  # a highway has no stops
+
+
+def _road_height_m(points: np.ndarray, x_m: float) -> float:
+    """Median height of the road points ``[N, 3+]`` about ``x_m`` ahead of the sensor."""
+    band = points[(np.abs(points[:, 0] - x_m) < 1) & (np.abs(points[:, 1]) < 2)]
+    return float(np.median(band[:, 2]))
+
+
+def test_a_tilted_sensor_sees_the_road_tilted_and_its_poses_stay_the_truth():
+    scanner = ScannerConfig(azimuth_steps=1000, range_noise_m=0.0, mount_tilt_deg=(0.0, 3.0))
+    sim = Simulator(seed=21, frames=11, scanner=scanner)
+    level = Simulator(seed=21, frames=11, scanner=ScannerConfig(azimuth_steps=1000))
+    np.testing.assert_allclose(sim.poses_lidar[0], np.eye(4), atol=1e-12)
+    source, target = sim.scan(0)[:, :3], sim.scan(10)[:, :3]
+    rel = np.linalg.inv(sim.poses_lidar[10]) @ sim.poses_lidar[0]
+    near = source[(np.linalg.norm(source, axis=1) < 30) & (source[:, 2] > -1.3)]
+    assert np.median(cKDTree(target).query(near @ rel[:3, :3].T + rel[:3, 3])[0]) < 0.1
+    # The road ahead is higher than the road behind for a sensor pitched down by 3 deg.
+    tilted, flat = sim.scan(0), level.scan(0)
+    drop = [_road_height_m(s, 8.0) - _road_height_m(s, -8.0) for s in (tilted, flat)]
+    assert drop[0] - drop[1] == pytest.approx(16 * np.tan(np.radians(3.0)), abs=0.25)

@@ -8,10 +8,11 @@ Scenes: ``urban`` (a seeded town), ``tunnel`` and ``flat`` (degenerate cases). `
 shipped drive. ``randomised_drive(seed)`` draws all of them, and the sensor, for one drive.
 """
 from hregnet_core.simulator.drive import Simulator, kitti_typical_calibration, simulate_drive
+from hregnet_core.simulator.randomisation import DriveRandomisation, randomised_drive
 from hregnet_core.simulator.scanner import ScannerConfig
 from hregnet_core.simulator.scenes import SCENES, TownStyle
 from hregnet_core.simulator.traffic import Traffic
 from hregnet_core.simulator.trajectory import DrivingStyle
 
-__all__ = ["SCENES", "DrivingStyle", "ScannerConfig", "Simulator", "TownStyle", "Traffic",
-           "kitti_typical_calibration", "simulate_drive"]
+__all__ = ["SCENES", "DriveRandomisation", "DrivingStyle", "ScannerConfig", "Simulator",
+           "TownStyle", "Traffic", "kitti_typical_calibration", "randomised_drive", "simulate_drive"]
