@@ -88,7 +88,8 @@ class Registrar:
         self.device = resolve_device(config.device)
         if self.device.type == "cpu":
             keep_freed_memory()
-        self.num_points, self.voxel_size, self.seed = config.num_points, config.voxel_size, config.seed
+        self.num_points, self.seed = config.num_points, config.seed
+        self.voxel_size = config.voxel_size
         self.min_range, self.max_range = config.min_range, config.max_range
         self.refinement, self.gicp = config.refinement, config.gicp
         self.min_points = LAYERS[1][0]

@@ -83,20 +83,10 @@ Registrar.register = _returning_identity(Registrar.register)
     Mutation("max_speed ignored", replace_once(
         "hregnet_core/odometry.py", r"speed_mps > self\.limits\.max_speed_mps", "False"),
         ("test/test_odometry.py",)),
-    Mutation("voxel_size ignored", append("hregnet_core/registrar.py", '''
-import inspect as _inspect
-
-_init = Registrar.__init__
-
-
-def _ignoring_voxel_size(self, *args, **kwargs):
-    bound = _inspect.signature(_init).bind(self, *args, **kwargs)
-    bound.arguments.pop("voxel_size", None)
-    _init(*bound.args, **bound.kwargs)
-
-
-Registrar.__init__ = _ignoring_voxel_size
-'''), ("test/test_registrar.py",)),
+    Mutation("voxel_size ignored", replace_once(
+        "hregnet_core/registrar.py",
+        r"self\.voxel_size = config\.voxel_size", "self.voxel_size = RegistrarConfig().voxel_size"),
+        ("test/test_registrar.py",)),
     Mutation("shipped weights deleted", delete("hregnet_core/weights/hregnet_sim.safetensors"),
              ("test/test_default_weights.py",)),
 )
