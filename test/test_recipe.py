@@ -1,6 +1,13 @@
-"""The recipe's comparison arm chains the paper's three stages from random weights."""
+"""The recipe: its comparison arm chains the paper's three stages from random weights; its
+three splits of simulated drives are disjoint and simulated in a resumable step."""
 from pathlib import Path
+from types import SimpleNamespace
 
+import numpy as np
+import pytest
+
+from hregnet_core import kitti
+from hregnet_core.simulator import kitti_typical_calibration
 from hregnet_core.training import recipe
 
 
@@ -44,3 +51,147 @@ def test_default_recipe_chains_its_runs_and_installs_the_second(monkeypatch, tmp
     assert benched == ["run_finetune", "run_coarse"]
     [copy] = [c for c in calls if c[0] == "copy"]
     assert Path(copy[1]) == tmp_path / "run_finetune" / "best.safetensors" and copy[2] == installed
+
+
+def _windows(drives):
+    """``{poses file: [(first, last + 1), ...]}`` of the KITTI drives among ``drives``."""
+    windows = {}
+    for drive in drives:
+        if drive.window() is not None:
+            poses, first, end = drive.window()
+            windows.setdefault(poses, []).append((first, end))
+    return windows
+
+
+def _legacy_drives():
+    return [recipe.SplitDrive(seq, frames, seed, poses, start)
+            for seq, frames, seed, poses, start in recipe.TRAIN_DRIVES + recipe.HELD_OUT_DRIVES]
+
+
+def test_splits_are_disjoint_and_kitti_02_04_06_are_only_in_test():
+    splits = recipe.SPLITS
+    assert set(splits) == {"training", "validation", "test"}
+    assert len(splits["training"]) >= 150
+    for name, drives in splits.items():
+        assert any(d.trajectory is None for d in drives) and any(d.trajectory for d in drives), name
+    named = {name: drives for name, drives in splits.items()}
+    # The shipped weights' drives may share trajectories with training, never with the others.
+    named["shipped recipe"] = _legacy_drives()
+    for a in named:
+        for b in named:
+            if a >= b or {a, b} == {"shipped recipe", "training"}:
+                continue
+            assert not {d.seed for d in named[a]} & {d.seed for d in named[b]}, (a, b)
+            if "shipped recipe" not in (a, b):
+                assert not {d.sequence for d in named[a]} & {d.sequence for d in named[b]}, (a, b)
+            wa, wb = _windows(named[a]), _windows(named[b])
+            for poses in set(wa) & set(wb):
+                for first, end in wa[poses]:
+                    assert all(end <= f or e <= first for f, e in wb[poses]), (a, b, poses, first)
+    for name, drives in named.items():
+        used = set(_windows(drives))
+        if name == "test":
+            assert used == set(recipe.TEST_ONLY_TRAJECTORIES)
+        else:
+            assert not used & set(recipe.TEST_ONLY_TRAJECTORIES), name
+    for drives in splits.values():  # no window overlaps another of its own split either
+        for poses, spans in _windows(drives).items():
+            spans = sorted(spans)
+            assert all(e <= f for (_, e), (f, _) in zip(spans, spans[1:])), poses
+
+
+def test_every_kitti_window_of_the_splits_is_a_drivable_motion(shared_dir):
+    from hregnet_core import kitti
+    from hregnet_core.simulator.drive import implausible_motion
+
+    for drives in recipe.SPLITS.values():
+        for drive in drives:
+            if drive.trajectory is None:
+                continue
+            camera = kitti.load_poses(shared_dir / "data" / "kitti_poses" / drive.trajectory)[0]
+            assert drive.start + drive.frames <= len(camera), drive
+            window = camera[drive.start:drive.start + drive.frames]
+            assert implausible_motion(window) == "", drive
+
+
+def test_split_simulation_resumes_without_redoing_finished_drives(monkeypatch, tmp_path):
+    from hregnet_core import simulator
+
+    real, calls = simulator.simulate_drive, []
+
+    def counted(root, sequence, **kwargs):
+        calls.append(sequence)
+        if sequence == "x02" and calls.count("x02") == 1:  # interrupted halfway through
+            real(root, sequence, **{**kwargs, "frames": 1})
+            raise KeyboardInterrupt
+        return real(root, sequence, **kwargs)
+
+    monkeypatch.setattr(simulator, "simulate_drive", counted)
+    drives = [recipe.SplitDrive(f"x{k:02d}", 3, 9000 + k) for k in range(4)]
+    root = tmp_path / "training"
+    with pytest.raises(KeyboardInterrupt):
+        recipe.simulate_split(root, drives, progress=False)
+    assert calls == ["x00", "x01", "x02"]
+    assert recipe.simulate_split(root, drives, progress=False) == 2
+    assert calls[3:] == ["x02", "x03"]  # the interrupted drive again, then the rest
+    for drive in drives:
+        seq = kitti.KittiSequence(root, drive.sequence)
+        assert len(seq) == len(seq.poses_lidar) == 3
+    assert recipe.simulate_split(root, drives, progress=False) == 0 and len(calls) == 5
+    changed = drives[:3] + [recipe.SplitDrive("x03", 4, 9003)]  # a drive's settings changed
+    assert recipe.simulate_split(root, changed, progress=False) == 1 and calls[5:] == ["x03"]
+    assert len(kitti.KittiSequence(root, "x03")) == 4
+
+
+def test_split_simulation_refuses_to_start_without_the_disk_space(monkeypatch, tmp_path):
+    from hregnet_core.errors import DataError
+
+    ten_mb = SimpleNamespace(total=10 * 2 ** 20, used=0, free=10 * 2 ** 20)
+    monkeypatch.setattr(recipe.shutil, "disk_usage", lambda path: ten_mb)
+    with pytest.raises(DataError, match="GB"):
+        recipe.simulate_split(tmp_path / "training", recipe.SPLITS["training"], progress=False)
+    assert not (tmp_path / "training" / "sequences").exists()
+
+
+def _fake_root(root, drives):
+    """A KITTI root with the drives' folders: straight-line poses, empty scans."""
+    _, tr = kitti_typical_calibration()
+    for drive in drives:
+        folder = root / "sequences" / drive.sequence / "velodyne"
+        folder.mkdir(parents=True)
+        for i in range(drive.frames):
+            (folder / f"{i:06d}.bin").touch()
+        kitti.write_calib(folder.parent / "calib.txt", {}, tr)
+        poses = np.tile(np.eye(4), (drive.frames, 1, 1))
+        poses[:, 0, 3] = np.arange(drive.frames)
+        (root / "poses").mkdir(exist_ok=True)
+        kitti.save_poses_kitti(root / "poses" / f"{drive.sequence}.txt",
+                               kitti.lidar_to_camera(poses, tr))
+
+
+def test_split_pairs_take_gap_10_with_jitter_and_every_gap_from_1_to_12(tmp_path):
+    drives = [recipe.SplitDrive(f"p{k}", recipe.SPLIT_FRAMES, k) for k in range(3)]
+    _fake_root(tmp_path, drives)
+    pairs = recipe.split_pairs(tmp_path, drives, training=True)
+    gaps = np.array([abs(p.target - p.source) for p in pairs])
+    assert set(gaps) == set(range(1, 13))
+    per_source = {}
+    for p in pairs:
+        earlier = min(p.source, p.target)
+        per_source.setdefault((p.sequence, earlier), []).append(abs(p.target - p.source))
+    assert sum(any(8 <= g <= 12 for g in v) for v in per_source.values()) >= 3 * 50
+    assert np.mean([len(v) == 2 for v in per_source.values()]) > 0.8  # jittered + small gap
+    assert 0.35 < np.mean([p.source > p.target for p in pairs]) < 0.65  # backwards, as odometry
+    assert max(abs(p.source_yaw_deg) for p in pairs) > 20
+    validation = recipe.split_pairs(tmp_path, drives, training=False)
+    assert all(p.source_yaw_deg == 0.0 for p in validation)
+
+
+def test_simulate_splits_simulates_the_three_splits_and_trains_nothing(monkeypatch, tmp_path):
+    simulated, calls = [], []
+    monkeypatch.setattr(recipe, "simulate_split",
+                        lambda root, drives: simulated.append((root, drives)))
+    monkeypatch.setattr(recipe, "hregnet", lambda *args: calls.append(args))
+    assert recipe.main(["--work", str(tmp_path), "--simulate-splits"]) == 0
+    assert [(root.name, drives) for root, drives in simulated] == list(recipe.SPLITS.items())
+    assert calls == []

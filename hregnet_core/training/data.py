@@ -10,6 +10,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -42,11 +43,13 @@ def yaw_matrix(yaw_deg: float) -> np.ndarray:
 
 def list_pairs(roots: list[str], sequences: list[str], gap: int = 10, gap_jitter: int = 0,
                rotation_aug_deg: float = 0.0, stride: int = 1, seed: int = 0,
-               reverse_fraction: float = 0.0) -> list[PairSpec]:
+               reverse_fraction: float = 0.0, extra_gaps: Sequence[int] = ()) -> list[PairSpec]:
     """All ``(i, i + gap')`` pairs (``gap'`` drawn within ``gap +- gap_jitter``), seeded.
 
     ``reverse_fraction`` of them are registered backwards (source ``i + gap'`` into target
     ``i``), as odometry does: the paper's protocol has only the forward direction.
+    ``extra_gaps``: each source frame also gets a second pair at a gap drawn from these
+    (``range(1, 13)``: the small gaps at which odometry's warm-up registers).
     """
     from hregnet_core.kitti import KittiSequence
 
@@ -58,13 +61,20 @@ def list_pairs(roots: list[str], sequences: list[str], gap: int = 10, gap_jitter
                 continue
             poses = KittiSequence(root, seq).poses_lidar
             for i in range(0, len(poses), stride):
-                j = i + gap + (int(rng.integers(-gap_jitter, gap_jitter + 1)) if gap_jitter else 0)
-                if j >= len(poses) or j <= i:
-                    continue
-                source, target = (j, i) if reverse_fraction and rng.random() < reverse_fraction else (i, j)
-                yaw = float(rng.uniform(-rotation_aug_deg, rotation_aug_deg)) if rotation_aug_deg else 0.0
-                rel = np.linalg.inv(poses[target]) @ poses[source] @ np.linalg.inv(yaw_matrix(yaw))
-                pairs.append(PairSpec(str(root), seq, source, target, rel, yaw))
+                gaps = [gap + (int(rng.integers(-gap_jitter, gap_jitter + 1)) if gap_jitter else 0)]
+                if extra_gaps:
+                    gaps.append(int(rng.choice(extra_gaps)))
+                for j in (i + g for g in gaps):
+                    if j >= len(poses) or j <= i:
+                        continue
+                    reverse = reverse_fraction and rng.random() < reverse_fraction
+                    source, target = (j, i) if reverse else (i, j)
+                    yaw = 0.0
+                    if rotation_aug_deg:
+                        yaw = float(rng.uniform(-rotation_aug_deg, rotation_aug_deg))
+                    rel = np.linalg.inv(poses[target]) @ poses[source]
+                    rel = rel @ np.linalg.inv(yaw_matrix(yaw))
+                    pairs.append(PairSpec(str(root), seq, source, target, rel, yaw))
     return pairs
 
 

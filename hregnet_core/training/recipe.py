@@ -11,6 +11,10 @@ hregnet_core.training.recipe``) rebuilds them from nothing.
 3. Evaluate the paper's pair protocol on the held-out drives, then install the second
    run's best checkpoint as ``hregnet_core/weights/hregnet_sim.safetensors``.
 
+``--simulate-splits`` only simulates issue 14's three splits (``SPLITS``: training,
+validation and test drives, each randomised from its seed) under ``WORK/splits``, in a
+resumable step; ``split_pairs`` lists their pairs (``SPLIT_PAIRS``).
+
 Two comparison arms, measured in MODEL_CARD.md and not installed: ``--scratch-features``
 (the feature extractor trained from random weights instead of the authors') and
 ``--coarse-descriptor`` (the layer-3 descriptor fine-tuned on the simulator, then the coarse
@@ -27,6 +31,7 @@ import os
 import shutil
 import subprocess
 import sys
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from hregnet_core.checkpoint import DEFAULT_WEIGHTS
@@ -63,6 +68,63 @@ COARSE_ARGS = ["--heads", "coarse", "--epochs", "1", *PAIRS, "--stride", "4", "-
 FEATURE_STAGE_ARGS = ["--epochs", "2", *PAIRS, "--stride", "5", "--lr", "1e-3", "--lr-halve-every", "1"]
 
 
+# The three splits of issue 14's data (``--simulate-splits``), each drive randomised from its
+# seed (simulator.randomisation). Training drives train; validation drives make every choice
+# (epochs, arms, thresholds, learning rates); test drives are looked at only to report. The
+# KITTI trajectories 02, 04 and 06 are kept for test drives. 70 scans a drive leave 58 source
+# frames for the largest gap (10 + 2 of jitter); test drives are 100 scans, for the
+# benchmark's 80 pairs at gap 10.
+TEST_ONLY_TRAJECTORIES = ("02.txt", "04.txt", "06.txt")
+SPLIT_FRAMES, TEST_FRAMES = 70, 100
+TRAINING_WINDOWS = {"00.txt": (490, 990, 1490, 1980, 2480, 2980, 3470, 3970),
+                    "01.txt": (250, 510, 770), "03.txt": (180, 360, 540),
+                    "05.txt": (380, 760, 1150, 1530, 1920, 2300),
+                    "08.txt": (500, 1000, 1500, 2000, 2500, 3000, 3500),
+                    "09.txt": (250, 500, 760, 1010, 1260)}
+VALIDATION_WINDOWS = {"07.txt": (250, 510, 770), "10.txt": (280, 560, 840)}
+TEST_WINDOWS = {"02.txt": (1140, 2280, 3420), "04.txt": (0, 150), "06.txt": (330, 660)}
+
+
+@dataclass(frozen=True)
+class SplitDrive:
+    """One drive of a split: ``frames`` scans, its world, noise and randomisation from
+    ``seed``, along the KITTI poses file ``trajectory`` from pose ``start`` (None: procedural)."""
+
+    sequence: str
+    frames: int
+    seed: int
+    trajectory: str | None = None
+    start: int = 0
+
+    def window(self) -> tuple[str, int, int] | None:
+        """``(poses file, first pose, last pose + 1)`` of a KITTI drive, None if procedural."""
+        if self.trajectory is None:
+            return None
+        return self.trajectory, self.start, self.start + self.frames
+
+
+def _split(prefix: str, frames: int, procedural_seeds: range, kitti_seed: int,
+           windows: dict[str, tuple[int, ...]]) -> list[SplitDrive]:
+    drives = [SplitDrive(f"{prefix}{k:03d}", frames, seed)
+              for k, seed in enumerate(procedural_seeds)]
+    starts = [(poses, start) for poses, firsts in windows.items() for start in firsts]
+    for k, (poses, start) in enumerate(starts):
+        drives.append(SplitDrive(f"{prefix}k{k:02d}", frames, kitti_seed + k, poses, start))
+    return drives
+
+
+SPLITS = {
+    "training": _split("tr", SPLIT_FRAMES, range(1000, 1130), 1500, TRAINING_WINDOWS),
+    "validation": _split("va", SPLIT_FRAMES, range(2000, 2016), 2500, VALIDATION_WINDOWS),
+    "test": _split("te", TEST_FRAMES, range(3000, 3010), 3500, TEST_WINDOWS),
+}
+# Pairs of the splits: the paper's gap 10 with jitter, plus one pair at a gap of 1-12 per
+# source frame; yaw augmentation and backward pairs as the shipped recipe (training only).
+SPLIT_PAIRS = {"gap": 10, "gap_jitter": 2, "extra_gaps": tuple(range(1, 13)),
+               "rotation_aug_deg": 30.0, "reverse_fraction": 0.5}
+SCAN_MB = 2.6  # the largest scan on disk (a 128-beam sensor), for the free-space check
+
+
 def shared_dir() -> Path:
     return Path(os.environ.get("HREGNET_SHARED", Path(__file__).resolve().parents[2].parent / "shared"))
 
@@ -79,6 +141,52 @@ def simulate(root: Path, drives) -> None:
         simulate_drive(root, sequence, frames=frames, seed=seed,
                        trajectory=poses_dir / trajectory if trajectory else None, start=start)
         marker.write_text(json.dumps(list(drive)))
+
+
+def simulate_split(root: Path, drives: list[SplitDrive], progress: bool = True) -> int:
+    """Simulate the drives of a split under ``root``, skipping finished ones; returns how many
+    were simulated.
+
+    A drive is finished when its ``drive.json`` (written last, after every scan) records the
+    same drive and randomisation; an interrupted drive has none and is simulated again.
+    """
+    from hregnet_core.errors import DataError
+    from hregnet_core.progress import progress as show_progress
+    from hregnet_core.simulator import randomised_drive, simulate_drive
+
+    def record(drive):
+        return {"drive": asdict(drive), "randomisation": randomised_drive(drive.seed).as_dict()}
+
+    def finished(drive):
+        marker = root / "sequences" / drive.sequence / "drive.json"
+        return marker.is_file() and json.loads(marker.read_text()) == record(drive)
+
+    todo = [d for d in drives if not finished(d)]
+    root.mkdir(parents=True, exist_ok=True)
+    needed_mb = SCAN_MB * sum(d.frames for d in todo)
+    free_mb = shutil.disk_usage(root).free / 2 ** 20
+    if needed_mb > free_mb:
+        raise DataError(f"{len(todo)} drives to simulate need up to {needed_mb / 1024:.1f} GB, "
+                        f"{root} has {free_mb / 1024:.1f} GB free: free some space or use "
+                        f"--work on a larger disk")
+    poses_dir = shared_dir() / "data" / "kitti_poses"
+    bar = show_progress(todo, desc=f"simulating {root.name}", unit="drive", enabled=progress)
+    for drive in bar:
+        trajectory = poses_dir / drive.trajectory if drive.trajectory else None
+        simulate_drive(root, drive.sequence, frames=drive.frames, seed=drive.seed,
+                       trajectory=trajectory, start=drive.start, progress=False,
+                       **randomised_drive(drive.seed).simulate_kwargs())
+        marker = root / "sequences" / drive.sequence / "drive.json"
+        marker.write_text(json.dumps(record(drive)))
+    return len(todo)
+
+
+def split_pairs(root: Path, drives: list[SplitDrive], training: bool, seed: int = 0):
+    """The pairs of a simulated split (``SPLIT_PAIRS``); augmented only for ``training``."""
+    from hregnet_core.training.data import list_pairs
+
+    options = dict(SPLIT_PAIRS) if training else {**SPLIT_PAIRS, "rotation_aug_deg": 0.0}
+    return list_pairs([str(root)], [d.sequence for d in drives], seed=seed, **options)
 
 
 def hregnet(*args: str) -> None:
@@ -125,7 +233,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--coarse-descriptor", action="store_true",
                         help="also train the comparison arm with the layer-3 descriptor fine-tuned and "
                              "the coarse head retrained on it; evaluates it, installs the default")
+    parser.add_argument("--simulate-splits", action="store_true",
+                        help="only simulate issue 14's training, validation and test drives "
+                             "(WORK/splits/NAME; resumable: finished drives are skipped)")
     args = parser.parse_args(argv)
+    if args.simulate_splits:
+        for name, drives in SPLITS.items():
+            simulate_split(args.work / "splits" / name, drives)
+        return 0
     train_root, test_root, run = args.work / "sim_train", args.work / "sim_test", args.work / "run"
     simulate(train_root, TRAIN_DRIVES)
     simulate(test_root, HELD_OUT_DRIVES)
