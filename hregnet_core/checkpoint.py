@@ -17,7 +17,7 @@ from torch import nn
 
 from hregnet_core.errors import CheckpointError
 
-FORMAT = "hregnet_ros/1"
+FORMAT = "hregnet_core/1"  # written into the metadata of the project's checkpoints
 DEFAULT_WEIGHTS = Path(__file__).with_name("weights") / "hregnet_sim.safetensors"
 FEATURE_PREFIX = "feature_extraction."
 

@@ -1,4 +1,5 @@
 """Checkpoints load safely; every bad file gives one clear CheckpointError naming it."""
+import json
 import pickle
 
 import pytest
@@ -62,7 +63,7 @@ def test_project_checkpoint_round_trips_with_metadata(tmp_path, fixture_checkpoi
     path = save_checkpoint(tmp_path / "mine.safetensors", model, {"num_points": 16384, "trained_on": "test"})
     fresh = HRegNet()
     meta = load_weights(fresh, path)
-    assert meta["format"] == "hregnet_ros/1" and meta["trained_on"] == "test" and meta["num_points"] == "16384"
+    assert meta["format"] == "hregnet_core/1" and meta["trained_on"] == "test" and meta["num_points"] == "16384"
     for key, value in model.state_dict().items():
         assert torch.equal(fresh.state_dict()[key], value)
 
@@ -83,3 +84,38 @@ def test_a_state_dict_wrapped_in_a_training_checkpoint_loads(tmp_path):
     assert load_weights(fresh, wrapped)["kind"] == "full"
     for key, value in trained.state_dict().items():
         assert torch.equal(fresh.state_dict()[key], value), key
+
+
+def _strings(value):
+    if isinstance(value, str):
+        try:
+            decoded = json.loads(value)
+        except ValueError:
+            yield value
+            return
+        yield from _strings(decoded) if not isinstance(decoded, str) else [decoded]
+    elif isinstance(value, dict):
+        for item in value.values():
+            yield from _strings(item)
+    elif isinstance(value, list):
+        for item in value:
+            yield from _strings(item)
+
+
+def test_shipped_weights_carry_no_path_of_the_machine_they_were_trained_on(shipped_weights):
+    from hregnet_core.checkpoint import read_state_dict
+
+    _, metadata = read_state_dict(shipped_weights)
+    assert metadata["format"] == "hregnet_core/1"
+    assert not [s for s in _strings(metadata) if "/" in s and s != "hregnet_core/1"]
+
+
+def test_training_metadata_keeps_folder_names_only():
+    from hregnet_core.training.config import TrainConfig
+    from hregnet_core.training.trainer import portable_config
+
+    config = portable_config(TrainConfig(roots=["/data/me/sim_train", "runs/kitti"],
+                                         out_dir="/home/me/runs/heads",
+                                         init_weights="/home/me/w/start.safetensors"))
+    assert config["roots"] == ["sim_train", "kitti"] and config["out_dir"] == "heads"
+    assert config["init_weights"] == "start.safetensors" and config["init_features"] is None

@@ -37,6 +37,26 @@ from hregnet_core.training.data import (FeatureCache, PairSpec, collate, list_pa
 from hregnet_core.training.losses import (descriptor_matching_loss, probabilistic_chamfer_loss,
                                           transformation_loss)
 
+PATH_FIELDS = ("roots", "out_dir", "init_features", "init_weights", "cache_dir")
+
+
+def _names(paths) -> list[str]:
+    return [Path(p).name for p in paths]
+
+
+def portable_config(config: TrainConfig) -> dict:
+    """``config`` as a dict with each path reduced to its last component: a checkpoint
+    shipped to others must not carry the training machine's folders."""
+    values = asdict(config)
+    for name in PATH_FIELDS:
+        value = values[name]
+        if isinstance(value, list):
+            values[name] = _names(value)
+        elif value:
+            values[name] = Path(value).name
+    return values
+
+
 class _Objective(nn.Module):
     """The trainable computation of a stage, as one module so DDP can wrap it."""
 
@@ -233,9 +253,11 @@ class Trainer:
         return result
 
     def _metadata(self, record: dict) -> dict:
+        """What a checkpoint says about its run: folder names, never this machine's paths."""
         return {"num_points": self.cfg.num_points, "voxel_size": self.cfg.voxel_size,
-                "stage": self.cfg.stage, "trained_on": ",".join(map(str, self.cfg.roots)),
-                "config": asdict(self.cfg), "epoch": record["epoch"], "val_loss": record.get("val_loss")}
+                "stage": self.cfg.stage, "trained_on": ",".join(_names(self.cfg.roots)),
+                "config": portable_config(self.cfg), "epoch": record["epoch"],
+                "val_loss": record.get("val_loss")}
 
     def _save(self, record: dict) -> None:
         save_checkpoint(self.out / "last.safetensors", self.model, self._metadata(record))
