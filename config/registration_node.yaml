@@ -1,26 +1,26 @@
-# registration_node parameters with their defaults: a mirror of hregnet_ros/config.py
-# (test_node_config.py keeps the two from drifting). '/**' matches the node under any
+# registration_node parameters with their defaults, written from hregnet_ros/config.py by
+# render_yaml() (test_node_config.py keeps the two equal). '/**' matches the node under any
 # name or namespace. Use: ros2 run hregnet_ros registration_node
 #   --ros-args --params-file config/registration_node.yaml
 /**:
   ros__parameters:
     # Scan k is registered against scan k - frame_gap (HRegNet's KITTI protocol: 10) (read-only)
     frame_gap: 10
-    # Checkpoint: an official HRegNet .pth or a project .safetensors; empty = the shipped default
+    # checkpoint: an official HRegNet .pth or a project .safetensors; empty = the shipped default
     # weights (read-only)
     weights: ""
     # auto (CUDA when available, else CPU) | cpu | cuda (read-only)
     device: "auto"
-    # Network MLPs: auto (bfloat16 where the CPU or GPU runs it natively, else float32) | float32
-    # (exact) | bfloat16 (read-only)
+    # Network MLPs, the feature extractor's and the matchers': auto (bfloat16 where the CPU or GPU
+    # runs it natively, else float32) | float32 (exact) | bfloat16 (read-only)
     precision: "auto"
-    # Points fed to the network per scan, after voxelisation (read-only)
+    # points fed to the network per scan, after voxelisation (the paper: 16384) (read-only)
     num_points: 16384
-    # Voxel grid before sampling, m (read-only)
+    # voxel grid before sampling, m (the paper: 0.3) (read-only)
     voxel_size: 0.3
-    # Points closer to the LiDAR are ignored, m (read-only)
+    # points closer to the LiDAR are ignored, m (read-only)
     min_range: 0.0
-    # Points farther from the LiDAR are ignored, m (read-only)
+    # points farther from the LiDAR are ignored, m (read-only)
     max_range: 120.0
     # Frame of the published poses (REP 105) (read-only)
     odom_frame: "odom"
@@ -29,9 +29,9 @@
     # Expected header.frame_id of the clouds; empty = the first cloud's frame_id. Clouds from
     # another frame are skipped (read-only)
     lidar_frame: ""
-    # Pose of the LiDAR in base_frame: x y z (m) roll pitch yaw (rad). All zero: taken from /tf_static
-    # (base_frame -> the clouds' frame_id) at the first scan, identity where TF has none; any other
-    # value overrides TF (read-only)
+    # Pose of the LiDAR in base_frame: x y z (m) roll pitch yaw (rad). All zero: taken from
+    # /tf_static (base_frame -> the clouds' frame_id) at the first scan, identity where TF has none;
+    # any other value overrides TF (read-only)
     base_to_lidar: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
     # Pose of base_frame in odom_frame at the first scan: x y z (m) roll pitch yaw (rad) (read-only)
     initial_pose: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
@@ -41,8 +41,9 @@
     # scan, with each one's sigma (detector uncertainty; lower is more salient); built only while
     # subscribed (read-only)
     publish_keypoints: true
-    # Publish ~/registered_scan (PointCloud2 in odom_frame): the scan as registered (GICP's voxelised
-    # cloud, or the network input), moved by its pose; built only while subscribed (read-only)
+    # Publish ~/registered_scan (PointCloud2 in odom_frame): the scan as registered (GICP's
+    # voxelised cloud, or the network input), moved by its pose; built only while subscribed
+    # (read-only)
     publish_registered_scan: true
     # Broadcast base_frame -> odom_frame instead (when odom_frame already has a parent); the odom
     # topic is unchanged

@@ -9,19 +9,20 @@ at start-up. Units follow REP 103: metres, radians, seconds.
 from __future__ import annotations
 
 import math
+import textwrap
 from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 
+from hregnet_core.config import DEVICES, PRECISIONS, RegistrarConfig
 from hregnet_core.odometry import PlausibilityLimits, VerificationLimits
 from hregnet_core.refinement import REFINEMENTS
 
-DEVICES = ("auto", "cpu", "cuda")
-PRECISIONS = ("auto", "float32", "bfloat16")
 QOS_PROFILES = ("sensor_data", "reliable")
 
-
-LIMITS = PlausibilityLimits()  # the odometry's defaults, the node's too
+# The core's defaults are the node's too: each is written once, in its dataclass
+REGISTRAR = RegistrarConfig()
+LIMITS = PlausibilityLimits()
 VERIFICATION = VerificationLimits()
 HUGE = 1e9  # the upper end of a range that only needs a lower one
 
@@ -34,24 +35,29 @@ def _param(default, description: str, *, range_: tuple | None = None, runtime: b
     return field(default=default, metadata=metadata)
 
 
+def _registrar_param(name: str, **kwargs):
+    """A parameter that is RegistrarConfig's field ``name``: its default and its help."""
+    help_ = next(f.metadata["help"] for f in fields(RegistrarConfig) if f.name == name)
+    return _param(getattr(REGISTRAR, name), help_, **kwargs)
+
+
 @dataclass
 class NodeConfig:
     """Parameters of ``registration_node`` with their defaults."""
 
     frame_gap: int = _param(10, "Scan k is registered against scan k - frame_gap (HRegNet's "
                                 "KITTI protocol: 10)", range_=(1, 1000))
-    weights: str = _param("", "Checkpoint: an official HRegNet .pth or a project "
-                              ".safetensors; empty = the shipped default weights")
-    device: str = _param("auto", "auto (CUDA when available, else CPU) | cpu | cuda")
-    precision: str = _param("auto", "Network MLPs: auto (bfloat16 where the CPU or GPU runs it "
-                                    "natively, else float32) | float32 (exact) | bfloat16")
-    num_points: int = _param(16384, "Points fed to the network per scan, after voxelisation",
-                             range_=(1, 1 << 20))
-    voxel_size: float = _param(0.3, "Voxel grid before sampling, m", range_=(0.0, 100.0))
-    min_range: float = _param(0.0, "Points closer to the LiDAR are ignored, m",
-                              range_=(0.0, HUGE))
-    max_range: float = _param(120.0, "Points farther from the LiDAR are ignored, m",
-                              range_=(0.0, HUGE))
+    weights: str = _registrar_param("weights")
+    device: str = _registrar_param("device")
+    precision: str = _param(REGISTRAR.matcher_precision, "Network MLPs, the feature "
+                                                         "extractor's and the matchers': auto "
+                                                         "(bfloat16 where the CPU or GPU runs "
+                                                         "it natively, else float32) | float32 "
+                                                         "(exact) | bfloat16")
+    num_points: int = _registrar_param("num_points", range_=(1, 1 << 20))
+    voxel_size: float = _registrar_param("voxel_size", range_=(0.0, 100.0))
+    min_range: float = _registrar_param("min_range", range_=(0.0, HUGE))
+    max_range: float = _registrar_param("max_range", range_=(0.0, HUGE))
     odom_frame: str = _param("odom", "Frame of the published poses (REP 105)")
     base_frame: str = _param("base_link", "Frame whose pose is published (child frame)")
     lidar_frame: str = _param("", "Expected header.frame_id of the clouds; empty = the first "
@@ -115,10 +121,12 @@ class NodeConfig:
                                       "a tunnel or an empty field: ~0) are not registered; "
                                       "0 = never", range_=(0.0, 1.0), runtime=True)
 
-    refinement: str = _param("gicp", "gicp: every registration refined by GICP from the "
-                                     "network's pose and a constant-velocity prior, verified, "
-                                     "and linked to the previous scan | none: the network alone "
-                                     "(the paper), chained at frame_gap")
+    refinement: str = _param(REGISTRAR.refinement, "gicp: every registration refined by GICP "
+                                                   "from the network's pose and a "
+                                                   "constant-velocity prior, verified, and "
+                                                   "linked to the previous scan | none: the "
+                                                   "network alone (the paper), chained at "
+                                                   "frame_gap")
     min_fitness: float = _param(VERIFICATION.min_fitness, "Refined registrations whose GICP "
                                                           "inlier share (0..1) is lower are "
                                                           "gated", range_=(0.0, 1.0),
@@ -238,3 +246,43 @@ def updated(config: NodeConfig, parameters) -> NodeConfig:
     new = replace(config, **changes)
     new.validate()
     return new
+
+
+def registrar_config(config: NodeConfig) -> RegistrarConfig:
+    """The Registrar's settings from the node's parameters."""
+    return replace(REGISTRAR, weights=config.weights, device=config.device,
+                   num_points=config.num_points, voxel_size=config.voxel_size,
+                   min_range=config.min_range, max_range=config.max_range,
+                   matcher_precision=config.precision, feature_precision=config.precision,
+                   refinement=config.refinement)
+
+
+YAML_HEADER = """\
+# registration_node parameters with their defaults, written from hregnet_ros/config.py by
+# render_yaml() (test_node_config.py keeps the two equal). '/**' matches the node under any
+# name or namespace. Use: ros2 run hregnet_ros registration_node
+#   --ros-args --params-file config/registration_node.yaml
+/**:
+  ros__parameters:
+"""
+
+
+def render_yaml() -> str:
+    """``config/registration_node.yaml``: every parameter, its description and default."""
+    def value(v):
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, str):
+            return f'"{v}"'
+        if isinstance(v, list):
+            return "[" + ", ".join(repr(float(x)) for x in v) + "]"
+        return repr(v)
+
+    lines = [YAML_HEADER.rstrip("\n")]
+    defaults = NodeConfig()
+    for f in fields(NodeConfig):
+        comment = f.metadata["description"] + ("" if f.metadata["runtime"] else " (read-only)")
+        lines += textwrap.wrap(comment, 100, initial_indent="    # ", subsequent_indent="    # ",
+                               break_on_hyphens=False)
+        lines.append(f"    {f.name}: {value(getattr(defaults, f.name))}")
+    return "\n".join(lines) + "\n"

@@ -36,7 +36,7 @@ from hregnet_core.errors import HRegNetError
 from hregnet_core.odometry import FrameGapOdometry, OdometryStep
 from hregnet_core.runtime import keep_freed_memory
 from hregnet_ros.config import (NodeConfig, declare_parameters, plausibility_limits, pose_matrix,
-                                updated, verification_limits)
+                                registrar_config, updated, verification_limits)
 from hregnet_ros.dds import use_large_cloud_transport
 from hregnet_ros.node_status import NodeStatus, effective_settings, status_name
 from hregnet_ros.pointcloud2 import cloud_to_xyz
@@ -353,11 +353,7 @@ def _tf_message_type():
 def _make_registrar(config: NodeConfig):
     from hregnet_core.registrar import Registrar
 
-    return Registrar(weights=config.weights or None, device=config.device,
-                     num_points=config.num_points, voxel_size=config.voxel_size,
-                     min_range=config.min_range, max_range=config.max_range,
-                     matcher_precision=config.precision, feature_precision=config.precision,
-                     refinement=config.refinement)
+    return Registrar(registrar_config(config))
 
 
 def main(args=None) -> int:

@@ -79,7 +79,7 @@ def test_the_accuracy_check_accepts_the_truth_and_rejects_its_inverse(pairs):
 
 def test_registrar_without_arguments_uses_the_shipped_weights(registrar):
     assert registrar.weights_path == DEFAULT_WEIGHTS
-    assert registrar.metadata["format"] == "hregnet_ros/1"
+    assert registrar.metadata["format"] == "hregnet_core/1"
     assert registrar.metadata["kind"] == "full"
 
 

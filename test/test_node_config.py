@@ -15,6 +15,21 @@ REPO = Path(__file__).resolve().parents[1]
 YAML = REPO / "config" / "registration_node.yaml"
 
 
+def test_yaml_is_written_from_the_config_dataclass():
+    from hregnet_ros.config import render_yaml
+
+    assert YAML.read_text() == render_yaml(), (
+        "config/registration_node.yaml is stale: python -c 'from hregnet_ros.config import "
+        "render_yaml; print(render_yaml(), end=\"\")' > config/registration_node.yaml")
+
+
+def test_registrar_parameters_are_the_core_s_own():
+    from hregnet_core.config import RegistrarConfig
+    from hregnet_ros.config import registrar_config
+
+    assert registrar_config(NodeConfig()) == RegistrarConfig()  # the same defaults, once
+
+
 def test_yaml_mirrors_the_config_dataclass():
     document = yaml.safe_load(YAML.read_text())
     assert list(document) == ["/**"]  # matches the node under any name and namespace
