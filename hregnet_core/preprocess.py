@@ -141,7 +141,15 @@ def preprocess_scan(points, num_points: int, voxel_size_m: float, min_range_m: f
 
     Raises ValueError when fewer than ``min_points`` distinct voxels remain.
     """
-    xyz = voxel_downsample(clean_and_crop(points, min_range_m, max_range_m), voxel_size_m)
+    return sample_voxels(voxel_downsample(clean_and_crop(points, min_range_m, max_range_m),
+                                          voxel_size_m), num_points, voxel_size_m, min_range_m,
+                         max_range_m, min_points, seed)
+
+
+def sample_voxels(xyz: np.ndarray, num_points: int, voxel_size_m: float, min_range_m: float,
+                  max_range_m: float, min_points: int, seed: int) -> np.ndarray:
+    """The last step of ``preprocess_scan``: the voxel centroids ``xyz`` [V, 3] sampled to
+    ``[num_points, 3]`` (the other settings only name the cause of a ValueError)."""
     if len(xyz) < min_points:
         raise ValueError(f"too few points after preprocessing: {len(xyz)} (need at least "
                          f"{min_points}; range {min_range_m}-{max_range_m} m, voxel {voxel_size_m} m)")

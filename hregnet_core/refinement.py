@@ -28,7 +28,7 @@ class GicpSettings:
     neighbours: int = 10              # points per local covariance
     max_correspondence_m: float = 1.0  # farther pairs are outliers (and not inliers)
     max_iterations: int = 20
-    threads: int = 2
+    threads: int = 2  # small_gicp's threads, for a scan's preprocessing and an alignment
 
 
 @dataclass
@@ -81,11 +81,13 @@ def adaptive_voxel_m(xyz: np.ndarray) -> float:
     return float(np.clip(median * ADAPTIVE_VOXEL_RANGE_FRACTION, *ADAPTIVE_VOXEL_LIMITS_M))
 
 
-def prepare(points: np.ndarray, settings: GicpSettings) -> RefineInput:
-    """Points [N, 3] (range-cropped, before the network's sampling) -> the scan's GICP input."""
+def prepare(points: np.ndarray, settings: GicpSettings,
+            voxel_m: float | None = None) -> RefineInput:
+    """Points [N, 3] (range-cropped, before the network's sampling) -> the scan's GICP input,
+    on a grid of ``voxel_m`` (default: the settings', or adaptive)."""
     small_gicp = _small_gicp()
     xyz = np.ascontiguousarray(points[:, :3], dtype=np.float64)
-    voxel_m = settings.voxel_size_m or adaptive_voxel_m(xyz)
+    voxel_m = voxel_m or settings.voxel_size_m or adaptive_voxel_m(xyz)
     cloud, tree = small_gicp.preprocess_points(xyz, voxel_m, settings.neighbours,
                                                settings.threads)
     return RefineInput(cloud, tree)

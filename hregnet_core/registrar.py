@@ -24,11 +24,12 @@ from hregnet_core.checkpoint import default_weights_path, load_weights
 from hregnet_core.config import RegistrarConfig
 from hregnet_core.degeneracy import Observability, observability
 from hregnet_core.network import LAYERS, HRegNet, fold_batchnorm
-from hregnet_core.preprocess import clean_and_crop, preprocess_scan
-from hregnet_core.refinement import Refined, RefineInput, prepare, refine
+from hregnet_core.preprocess import clean_and_crop, preprocess_scan, sample_voxels, voxel_downsample
+from hregnet_core.refinement import Refined, RefineInput, adaptive_voxel_m, prepare, refine
 from hregnet_core.runtime import keep_freed_memory, native_bf16, resolve_device
 
 PRECISIONS = {"float32": None, "bfloat16": torch.bfloat16}  # name -> the MLPs' dtype
+GICP_FROM_NETWORK_GRID = 1.5  # GICP's voxel / the network's from which GICP starts from its grid
 
 
 @dataclass
@@ -126,28 +127,37 @@ class Registrar:
     def extract(self, points, preprocess: bool = True) -> ScanFeatures:
         """Compute a scan's feature pyramid once; ``preprocess=False`` takes exactly num_points."""
         start = time.perf_counter()
-        if preprocess:
-            # GICP refines on the whole cropped scan; the network sees its voxelised sample
+        if preprocess:  # the network's input: the range-cropped scan's voxels, sampled
             cropped = clean_and_crop(points, self.min_range, self.max_range)
-            xyz = self.preprocess(cropped)
+            voxels = voxel_downsample(cropped, self.voxel_size)
+            xyz = sample_voxels(voxels, self.num_points, self.voxel_size, self.min_range,
+                                self.max_range, self.min_points, self.seed)
         else:
             xyz = np.asarray(points, dtype=np.float32)[:, :3]
             if xyz.shape[0] != self.num_points or not np.isfinite(xyz).all():
                 raise ValueError(f"without preprocessing the scan must hold exactly "
                                  f"{self.num_points} finite points, got {xyz.shape[0]}")
-            cropped = xyz
+            cropped = voxels = xyz
         # Beside the network (numpy/scipy release the GIL): the KD-tree of the points, which
         # layer 1's kNN and the degeneracy check share, then the degeneracy check. They fill
         # the second core while the network's sequential FPS holds one.
         tree = self._side.submit(cKDTree, xyz) if self._share_tree else None
         pending = self._side.submit(lambda: observability(xyz, tree=tree and tree.result()))
-        gicp_input = (self._side.submit(prepare, cropped, self.gicp)
-                      if self.refinement == "gicp" else None)
         tensor = torch.from_numpy(np.ascontiguousarray(xyz)).to(self.device).unsqueeze(0)
         pyramid = self.model.extract(tensor, tree)
         self._sync()
+        # after the network, not beside it: small_gicp holds the GIL, which the network's
+        # Python needs between its operations, and it runs faster on both cores
+        gicp_input = self._gicp_input(cropped, voxels) if self.refinement == "gicp" else None
         return ScanFeatures(pyramid, len(xyz), (time.perf_counter() - start) * 1e3, pending.result(),
-                            gicp_input.result() if gicp_input is not None else None)
+                            gicp_input)
+
+    def _gicp_input(self, cropped: np.ndarray, voxels: np.ndarray) -> RefineInput:
+        """GICP's input from the whole cropped scan [N, 3], or from the network's voxel grid
+        [V, 3] (the same points, fewer: cheaper) where GICP's own grid is much coarser."""
+        voxel_m = self.gicp.voxel_size_m or adaptive_voxel_m(cropped)
+        coarse = voxel_m >= GICP_FROM_NETWORK_GRID * self.voxel_size > 0
+        return prepare(voxels if coarse else cropped, self.gicp, voxel_m)
 
     @torch.inference_mode()
     def register(self, source, target, guesses: dict[str, np.ndarray] | None = None) -> Registration:
