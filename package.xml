@@ -23,6 +23,11 @@
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-scipy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
+  <exec_depend>python3-matplotlib</exec_depend>
+  <exec_depend>python3-tqdm</exec_depend>
+  <!-- No rosdep key: torch (your CPU or CUDA build), numba, safetensors, small-gicp and, for
+       the bag tools, rosbags. `pip install -e .[bags]` in the workspace source installs them
+       (setup.py's install_requires and extras). -->
 
   <test_depend>python3-pytest</test_depend>
   <test_depend>python3-hypothesis</test_depend>

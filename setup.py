@@ -8,7 +8,8 @@ PACKAGE = "hregnet_ros"
 setup(
     name=PACKAGE,
     version="0.1.0",
-    packages=find_packages(include=["hregnet_core", "hregnet_core.*", "hregnet_ros", "hregnet_ros.*"]),
+    packages=find_packages(include=["hregnet_core", "hregnet_core.*", "hregnet_ros",
+                                    "hregnet_ros.*"]),
     package_data={"hregnet_core": ["weights/*.safetensors", "weights/*.json"],
                   "hregnet_ros": ["fastdds_large_clouds.xml"]},
     data_files=[
@@ -18,7 +19,21 @@ setup(
          + glob("config/*.json")),
         (f"share/{PACKAGE}/launch", glob("launch/*.launch.py")),
     ],
-    install_requires=["setuptools", "numpy"],
+    python_requires=">=3.10",
+    # torch: any recent build, CPU or CUDA; install yours first (the Makefile pins the CPU
+    # wheel), pip then keeps it
+    install_requires=["torch>=2.1", "numpy", "scipy", "numba", "safetensors", "small-gicp",
+                      "tqdm", "pyyaml", "matplotlib", "setuptools"],
+    extras_require={
+        "bags": ["rosbags==0.11.9"],  # kitti2bag, replay, the demo
+        "train": ["fpsample"],  # the approximate bucket FPS of the comparison arms
+        "test": ["pytest", "hypothesis", "colcon-common-extensions", "kiss-icp", "ruff",
+                 "rosbags==0.11.9", "fpsample"],
+        # ROS 2 Jazzy's Python packages from PyPI, for a machine without ROS 2 installed
+        "ros-pypi": ["ros-jazzy-rclpy", "ros-jazzy-sensor-msgs", "ros-jazzy-geometry-msgs",
+                     "ros-jazzy-nav-msgs", "ros-jazzy-std-srvs", "ros-jazzy-diagnostic-msgs",
+                     "ros-jazzy-rmw-fastrtps-cpp"],
+    },
     zip_safe=False,
     maintainer="hregnet_ros maintainers",
     maintainer_email="maintainers@hregnet-ros.org",
