@@ -14,8 +14,14 @@ import torch.nn.functional as F
 from torch import nn
 
 from hregnet_core.kabsch import weighted_kabsch
-from hregnet_core.sampling import (farthest_point_sample, fps_weights_from_sigmas,
-                                   gather_points, group_points, knn, square_distance)
+from hregnet_core.sampling import (
+    farthest_point_sample,
+    fps_weights_from_sigmas,
+    gather_points,
+    group_points,
+    knn,
+    square_distance,
+)
 
 # (keypoints M, neighbours k, input feature channels, detector MLP widths, descriptor dim)
 LAYERS = {

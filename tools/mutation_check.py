@@ -59,6 +59,8 @@ def delete(path: str) -> Callable[[Path], None]:
 
 @dataclass(frozen=True)
 class Mutation:
+    """One deliberate break of the code and the tests that must notice it."""
+
     name: str
     apply: Callable[[Path], None]
     tests: tuple[str, ...]  # the test files that specify the mutated behaviour
@@ -114,7 +116,7 @@ def test_env(root: Path) -> dict[str, str]:
 
 
 def run_tests(root: Path, tests: tuple[str, ...]) -> tuple[int, str]:
-    """pytest's exit code and the first failing test (or the last line of its output)."""
+    """Exit code of pytest and the first failing test (or the last line of its output)."""
     env = test_env(root)
     where = subprocess.run(
         [sys.executable, "-c", "import hregnet_core; print(hregnet_core.__file__)"],

@@ -11,8 +11,8 @@ from __future__ import annotations
 import argparse
 import json
 
-from hregnet_core.config import RegistrarConfig, add_arguments as add_config_arguments
-from hregnet_core.config import from_arguments
+from hregnet_core.config import RegistrarConfig, from_arguments
+from hregnet_core.config import add_arguments as add_config_arguments
 
 HELP = "benchmark streaming latency (p50/p95/max, scans/s, peak RSS) against naive and KISS-ICP"
 

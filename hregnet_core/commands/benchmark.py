@@ -9,8 +9,8 @@ from __future__ import annotations
 import argparse
 import json
 
-from hregnet_core.config import RegistrarConfig, add_arguments as add_config_arguments
-from hregnet_core.config import from_arguments
+from hregnet_core.config import RegistrarConfig, from_arguments
+from hregnet_core.config import add_arguments as add_config_arguments
 
 HELP = "RTE / RRE / recall of pair registration (i, i+gap) on KITTI-format sequences"
 
@@ -62,7 +62,12 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
 
     from hregnet_core.kitti import KittiSequence, gap_pairs
-    from hregnet_core.metrics import SUCCESS_RRE_DEG, SUCCESS_RTE_M, recall_curve, registration_summary
+    from hregnet_core.metrics import (
+        SUCCESS_RRE_DEG,
+        SUCCESS_RTE_M,
+        recall_curve,
+        registration_summary,
+    )
     from hregnet_core.progress import progress
     from hregnet_core.registrar import Registrar
 

@@ -12,8 +12,8 @@ import json
 import sys
 from pathlib import Path
 
-from hregnet_core.config import RegistrarConfig, add_arguments as add_config_arguments
-from hregnet_core.config import from_arguments
+from hregnet_core.config import RegistrarConfig, from_arguments
+from hregnet_core.config import add_arguments as add_config_arguments
 
 HELP = "run the odometry over a KITTI-format sequence (no ROS) and evaluate it"
 
@@ -39,8 +39,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import numpy as np
-
     from hregnet_core import kitti
     from hregnet_core.errors import HRegNetError
     from hregnet_core.registrar import Registrar

@@ -4,8 +4,8 @@ from __future__ import annotations
 import argparse
 import json
 
-from hregnet_core.config import RegistrarConfig, add_arguments as add_config_arguments
-from hregnet_core.config import from_arguments
+from hregnet_core.config import RegistrarConfig, from_arguments
+from hregnet_core.config import add_arguments as add_config_arguments
 
 HELP = "register a source scan into a target scan's frame and print the 4x4 transform"
 

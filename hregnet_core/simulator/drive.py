@@ -12,8 +12,12 @@ from hregnet_core.pointio import write_points
 from hregnet_core.simulator.scanner import Scanner, ScannerConfig
 from hregnet_core.simulator.scenes import TownStyle, build_world
 from hregnet_core.simulator.traffic import Traffic
-from hregnet_core.simulator.trajectory import (FRAME_PERIOD_S, DrivingStyle, add_yaw_shake,
-                                               procedural_trajectory)
+from hregnet_core.simulator.trajectory import (
+    FRAME_PERIOD_S,
+    DrivingStyle,
+    add_yaw_shake,
+    procedural_trajectory,
+)
 
 
 def kitti_typical_calibration() -> tuple[dict[str, np.ndarray], np.ndarray]:

@@ -32,10 +32,19 @@ from hregnet_core.errors import HRegNetError
 from hregnet_core.network import HRegNet
 from hregnet_core.runtime import resolve_device
 from hregnet_core.training.config import HEADS, STAGES, TrainConfig
-from hregnet_core.training.data import (FeatureCache, PairSpec, collate, list_pairs, network_input,
-                                        refine_ground_truth)
-from hregnet_core.training.losses import (descriptor_matching_loss, probabilistic_chamfer_loss,
-                                          transformation_loss)
+from hregnet_core.training.data import (
+    FeatureCache,
+    PairSpec,
+    collate,
+    list_pairs,
+    network_input,
+    refine_ground_truth,
+)
+from hregnet_core.training.losses import (
+    descriptor_matching_loss,
+    probabilistic_chamfer_loss,
+    transformation_loss,
+)
 
 PATH_FIELDS = ("roots", "out_dir", "init_features", "init_weights", "cache_dir")
 
