@@ -33,6 +33,7 @@ def _command_modules() -> dict[str, str]:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The ``hregnet`` parser: a subparser per command module (an unavailable one says why)."""
     parser = argparse.ArgumentParser(
         prog="hregnet", description="HRegNet LiDAR registration and odometry tools.")
     sub = parser.add_subparsers(dest="command", metavar="<subcommand>", required=True)
@@ -49,6 +50,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run one subcommand; a project error ends as one line on stderr and exit code 2."""
     parser = build_parser()
     args = parser.parse_args(argv)
     if not hasattr(args, "_run"):

@@ -3,9 +3,10 @@
 Module and parameter names follow the authors' implementation so that their checkpoints
 load with ``strict=True``. The 1x1 convolutions are applied as matrix products on
 channels-last features ``[..., C]`` (``pointwise``): the same function, laid out so that the
-reductions over channels and neighbours run over contiguous memory. Data path, top-down: ``FeatureExtraction`` (three layers of
-``KeypointDetector`` + ``DescriptorExtractor``) on each cloud, then ``CoarseMatcher`` on
-layer 3, weighted Kabsch, ``FineMatcher`` on layer 2 then layer 1, each refining the pose.
+reductions over channels and neighbours run over contiguous memory. Data path, top-down:
+``FeatureExtraction`` (three layers of ``KeypointDetector`` + ``DescriptorExtractor``) on each
+cloud, then ``CoarseMatcher`` on layer 3, weighted Kabsch, ``FineMatcher`` on layer 2 then
+layer 1, each refining the pose.
 """
 from __future__ import annotations
 
@@ -84,7 +85,8 @@ def pointwise(stack: nn.Sequential, x: torch.Tensor, dtype: torch.dtype | None =
             if dtype is not None:
                 weight, bias = weight.to(dtype), None if bias is None else bias.to(dtype)
             skip_relu = fuse and i + 1 < len(layers) and isinstance(layers[i + 1], nn.ReLU)
-            x = _LINEAR_RELU(x, weight, bias, "relu", [], "") if skip_relu else F.linear(x, weight, bias)
+            x = (_LINEAR_RELU(x, weight, bias, "relu", [], "") if skip_relu
+                 else F.linear(x, weight, bias))
         elif isinstance(layer, nn.modules.batchnorm._BatchNorm):
             x = _batch_norm_last(layer, x)  # float32 parameters: back to dtype after
             x = x if dtype is None else x.to(dtype)
@@ -110,6 +112,7 @@ class MixedPrecision:
     mlp_dtype: torch.dtype | None = None
 
     def precision_stacks(self) -> list[nn.Sequential]:
+        """The 1x1-convolution stacks that run in ``mlp_dtype``."""
         raise NotImplementedError
 
     def set_mlp_dtype(self, dtype: torch.dtype | None, cast_weights: bool) -> None:
@@ -158,10 +161,13 @@ class KeypointDetector(ScalarHead, MixedPrecision):
         self.convs = conv2d_stack([in_channels + 4, *widths])
 
     def precision_stacks(self) -> list[nn.Sequential]:
+        """The grouping convolutions."""
         return [self.convs]
 
     def forward(self, xyz, features=None, fps_weights=None, tree=None):
-        fps_idx = farthest_point_sample(xyz.detach(), self.num_keypoints, fps_weights, self.fps_backend)
+        """``xyz [B, N, 3]`` -> the dict above; ``tree``: a KD-tree of ``xyz`` for the kNN."""
+        fps_idx = farthest_point_sample(xyz.detach(), self.num_keypoints, fps_weights,
+                                        self.fps_backend)
         candidates = gather_points(xyz, fps_idx)
         neighbour_idx = knn(candidates.detach(), xyz.detach(), self.k, self.knn_backend, tree)
         neighbours = group_points(xyz, neighbour_idx)
@@ -177,8 +183,9 @@ class KeypointDetector(ScalarHead, MixedPrecision):
         keypoints = attend_sum(attention, neighbours)
         attentive_feature = attend_sum(attention.to(mlp_out.dtype), mlp_out).float()
         sigmas = F.softplus(self.head(attentive_feature)) + 0.001
-        return {"xyz": keypoints, "sigmas": sigmas, "attentive_feature": attentive_feature.transpose(1, 2),
-                "grouped": grouped, "mlp_out": mlp_out, "attention": attention, "fps_idx": fps_idx}
+        return {"xyz": keypoints, "sigmas": sigmas,
+                "attentive_feature": attentive_feature.transpose(1, 2), "grouped": grouped,
+                "mlp_out": mlp_out, "attention": attention, "fps_idx": fps_idx}
 
 
 class DescriptorExtractor(nn.Module, MixedPrecision):
@@ -196,9 +203,12 @@ class DescriptorExtractor(nn.Module, MixedPrecision):
         self.mlp2 = conv2d_stack([widths[-2], desc_dim])
 
     def precision_stacks(self) -> list[nn.Sequential]:
+        """All three stacks."""
         return [self.convs, self.mlp1, self.mlp2]
 
     def forward(self, grouped, mlp_out, attention):
+        """``grouped [B, M, k, C_in + 4]``, ``mlp_out [B, M, k, C]``, ``attention [B, M, k]``
+        -> descriptors ``[B, D, M]``."""
         dtype = self.mlp_dtype
         x = pointwise(self.convs, grouped, dtype, keep=True)
         # mlp1 on [max over k (repeated), x, attentive map]: the 1x1 conv is linear, so apply
@@ -229,7 +239,8 @@ class FeatureExtraction(nn.Module):
     def __init__(self, knn_backend: str = "torch", fps_backend: str = "auto"):
         super().__init__()
         for layer, (m, k, c_in, widths, desc_dim) in LAYERS.items():
-            self.add_module(f"detector_{layer}", KeypointDetector(m, k, c_in, widths, knn_backend, fps_backend))
+            self.add_module(f"detector_{layer}",
+                            KeypointDetector(m, k, c_in, widths, knn_backend, fps_backend))
             self.add_module(f"desc_extractor_{layer}", DescriptorExtractor(c_in, widths, desc_dim))
 
     def forward(self, points, tree=None):
@@ -237,8 +248,10 @@ class FeatureExtraction(nn.Module):
         out: dict[str, torch.Tensor] = {}
         xyz, features, fps_weights = points, None, None
         for layer in LAYERS:
-            det = getattr(self, f"detector_{layer}")(xyz, features, fps_weights, tree if layer == 1 else None)
-            desc = getattr(self, f"desc_extractor_{layer}")(det["grouped"], det["mlp_out"], det["attention"])
+            det = getattr(self, f"detector_{layer}")(xyz, features, fps_weights,
+                                                     tree if layer == 1 else None)
+            desc = getattr(self, f"desc_extractor_{layer}")(det["grouped"], det["mlp_out"],
+                                                            det["attention"])
             out.update({f"xyz_{layer}": det["xyz"], f"sigmas_{layer}": det["sigmas"],
                         f"desc_{layer}": desc, f"fps_idx_{layer}": det["fps_idx"],
                         f"attentive_feature_{layer}": det["attentive_feature"]})
@@ -290,7 +303,8 @@ class _Matcher(ScalarHead, MixedPrecision):
         cand_xyz = group_points(dst_xyz, cand_idx)
         src_xyz_k = src_xyz.unsqueeze(2).expand_as(cand_xyz)
         rel = cand_xyz - src_xyz_k
-        geometry = torch.cat([rel, torch.linalg.norm(rel, dim=-1, keepdim=True), src_xyz_k, cand_xyz], dim=-1)
+        geometry = torch.cat([rel, torch.linalg.norm(rel, dim=-1, keepdim=True), src_xyz_k,
+                              cand_xyz], dim=-1)
         sigmas = torch.cat([src_sigmas[..., None, None].expand(-1, -1, k, 1),
                             group_points(dst_sigmas.unsqueeze(-1), cand_idx)], dim=-1)
         return geometry, sigmas, cand_xyz
@@ -335,10 +349,12 @@ class CoarseMatcher(_Matcher):
         self.convs_2 = conv2d_stack([desc_dim + 4, desc_dim, desc_dim, desc_dim])
 
     def precision_stacks(self) -> list[nn.Sequential]:
+        """The matching and the neighbour-aware stacks."""
         return [self.convs_1, self.convs_2]
 
     def neighbour_aware(self, xyz: torch.Tensor, desc: torch.Tensor) -> torch.Tensor:
-        """Descriptor attended over the 8 nearest keypoints: ``[B, M, 3], [B, D, M] -> [B, M, D]``."""
+        """Descriptor attended over the ``MATCH_K`` nearest keypoints:
+        ``[B, M, 3], [B, D, M] -> [B, M, D]``."""
         idx = knn(xyz.detach(), xyz.detach(), MATCH_K)
         nb_desc = group_points(desc.transpose(1, 2), idx)
         rel = group_points(xyz, idx) - xyz.unsqueeze(2)
@@ -348,16 +364,19 @@ class CoarseMatcher(_Matcher):
 
     def forward(self, src_xyz, src_desc, dst_xyz, dst_desc, src_sigmas, dst_sigmas,
                 src_nb_desc=None, dst_nb_desc=None):
+        """Points and weights (see the class); ``*_nb_desc``: ``neighbour_aware`` precomputed."""
         src_d, dst_d = src_desc.transpose(1, 2), dst_desc.transpose(1, 2)
         cand_idx = torch.topk(square_distance(src_d, dst_d), MATCH_K, dim=-1,
                               largest=False, sorted=True).indices
-        geometry, sigmas, cand_xyz = self.candidate_geometry(src_xyz, dst_xyz, src_sigmas, dst_sigmas, cand_idx)
+        geometry, sigmas, cand_xyz = self.candidate_geometry(src_xyz, dst_xyz, src_sigmas,
+                                                             dst_sigmas, cand_idx)
         if src_nb_desc is None:
             src_nb_desc = self.neighbour_aware(src_xyz, src_desc)
         if dst_nb_desc is None:
             dst_nb_desc = self.neighbour_aware(dst_xyz, dst_desc)
-        similarities = torch.cat(normalised_similarities(cosine_similarity(src_d, dst_d), cand_idx)
-                                 + normalised_similarities(cosine_similarity(src_nb_desc, dst_nb_desc), cand_idx), dim=-1)
+        plain = normalised_similarities(cosine_similarity(src_d, dst_d), cand_idx)
+        aware = normalised_similarities(cosine_similarity(src_nb_desc, dst_nb_desc), cand_idx)
+        similarities = torch.cat(plain + aware, dim=-1)
         first = self.first_layer(geometry, sigmas, similarities, src_desc, dst_desc, cand_idx)
         return self.attend(first, cand_xyz)
 
@@ -373,9 +392,12 @@ class FineMatcher(_Matcher):
         self.knn_backend = knn_backend
 
     def forward(self, src_xyz, src_desc, dst_xyz, dst_desc, src_sigmas, dst_sigmas):
+        """Points ``[B, N, 3]`` and weights ``[B, N]`` from the ``MATCH_K`` nearest targets."""
         cand_idx = knn(src_xyz.detach(), dst_xyz.detach(), MATCH_K, self.knn_backend)
-        geometry, sigmas, cand_xyz = self.candidate_geometry(src_xyz, dst_xyz, src_sigmas, dst_sigmas, cand_idx)
-        return self.attend(self.first_layer(geometry, sigmas, None, src_desc, dst_desc, cand_idx), cand_xyz)
+        geometry, sigmas, cand_xyz = self.candidate_geometry(src_xyz, dst_xyz, src_sigmas,
+                                                             dst_sigmas, cand_idx)
+        first = self.first_layer(geometry, sigmas, None, src_desc, dst_desc, cand_idx)
+        return self.attend(first, cand_xyz)
 
 
 def transform_points(xyz: torch.Tensor, rot: torch.Tensor, trans: torch.Tensor) -> torch.Tensor:
@@ -441,6 +463,7 @@ class HRegNet(nn.Module):
         return out
 
     def forward(self, src, dst):
+        """``src, dst [B, N, 3]`` -> the poses of every layer (see the class)."""
         return self.match(self.feature_extraction(src), self.feature_extraction(dst))
 
 
@@ -454,7 +477,8 @@ def fold_batchnorm(model: nn.Module) -> nn.Module:
     for seq in [m for m in model.modules() if isinstance(m, nn.Sequential)]:
         for i in range(len(seq) - 1):
             conv, bn = seq[i], seq[i + 1]
-            if isinstance(conv, (nn.Conv1d, nn.Conv2d)) and isinstance(bn, (nn.BatchNorm1d, nn.BatchNorm2d)):
+            if (isinstance(conv, (nn.Conv1d, nn.Conv2d))
+                    and isinstance(bn, (nn.BatchNorm1d, nn.BatchNorm2d))):
                 scale = bn.weight / torch.sqrt(bn.running_var + bn.eps)
                 shape = (-1,) + (1,) * (conv.weight.dim() - 1)
                 bias = conv.bias if conv.bias is not None else torch.zeros_like(bn.running_mean)

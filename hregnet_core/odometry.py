@@ -129,6 +129,7 @@ class FrameGapOdometry:
 
     @property
     def last_stamp_s(self) -> float | None:
+        """Time stamp [s] of the latest scan, None before the first."""
         return self._recent[-1].stamp_s if self._recent else None
 
     def set_base_to_sensor(self, base_to_sensor: np.ndarray) -> None:

@@ -47,12 +47,15 @@ class StageLines:
             self.close()
 
     def update(self, n: int = 1) -> None:
+        """Count ``n`` more items (when not iterating)."""
         self.n += n
 
     def set_postfix(self, refresh: bool = True, **values) -> None:
+        """Values for the end line (``refresh``: accepted as tqdm does, unused)."""
         self.postfix.update(values)
 
     def close(self) -> None:
+        """Write the end line, once: the count, the time taken and the postfix values."""
         if self._closed:
             return
         self._closed = True

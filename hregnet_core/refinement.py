@@ -40,6 +40,7 @@ class RefineInput:
 
     @property
     def size(self) -> int:
+        """Number of points in ``cloud``."""
         return int(self.cloud.size())
 
 

@@ -97,6 +97,7 @@ class DriveRandomisation:
                 "shake": (self.shake_deg, self.shake_hz) if self.shake_deg else None}
 
     def as_dict(self) -> dict:
+        """The randomisation as plain values (as recorded in a drive's ``drive.json``)."""
         return asdict(self)
 
 

@@ -90,6 +90,7 @@ class Primitives:
     spheres: list = field(default_factory=list)    # (cx, cy, cz, radius, material)
 
     def arrays(self) -> dict[str, np.ndarray]:
+        """The primitives as the ray caster's arrays: centres, sizes, yaws, radii, materials."""
         box = np.array(self.boxes, np.float64).reshape(-1, 8)
         cyl = np.array(self.cylinders, np.float64).reshape(-1, 6)
         sph = np.array(self.spheres, np.float64).reshape(-1, 5)

@@ -28,6 +28,7 @@ VARIANTS = {"default": {}, "exact float32": EXACT,
 
 
 def large_motion() -> np.ndarray:
+    """``LARGE_MOTION`` as a transform [4, 4]: the yaw rotation, then the translation."""
     from hregnet_core.training.data import yaw_matrix
 
     motion = yaw_matrix(LARGE_MOTION["yaw_deg"])
@@ -71,6 +72,7 @@ def held_out(registrar, root: str, sequences: list[str], gap: int = 10) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Measure ``WEIGHTS`` as the module docstring says; prints one JSON line per variant."""
     from hregnet_core.registrar import Registrar
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)

@@ -35,6 +35,7 @@ class PairSpec:
 
 
 def yaw_matrix(yaw_deg: float) -> np.ndarray:
+    """Rotation by ``yaw_deg`` about z as a transform [4, 4]."""
     c, s = np.cos(np.radians(yaw_deg)), np.sin(np.radians(yaw_deg))
     mat = np.eye(4)
     mat[:2, :2] = [[c, -s], [s, c]]
@@ -163,6 +164,7 @@ class FeatureCache:
         self.fingerprint = digest.hexdigest()[:12]
 
     def path(self, root: str, sequence: str, frame: int, yaw_deg: float) -> Path:
+        """Cache file of one scan's pyramid: named by root, frame, yaw and network fingerprint."""
         tag = hashlib.sha1(str(Path(root).resolve()).encode()).hexdigest()[:8]
         return self.directory / f"{tag}_{sequence}_{frame:06d}_{yaw_deg:+08.3f}_{self.fingerprint}.pt"
 

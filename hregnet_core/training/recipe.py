@@ -126,10 +126,12 @@ SCAN_MB = 2.6  # the largest scan on disk (a 128-beam sensor), for the free-spac
 
 
 def shared_dir() -> Path:
+    """The shared data folder: ``$HREGNET_SHARED``, else ``shared`` beside the repository."""
     return Path(os.environ.get("HREGNET_SHARED", Path(__file__).resolve().parents[2].parent / "shared"))
 
 
 def simulate(root: Path, drives) -> None:
+    """Simulate ``drives`` under ``root``, except those done before with the same settings."""
     from hregnet_core.simulator import simulate_drive
 
     poses_dir = shared_dir() / "data" / "kitti_poses"
@@ -190,6 +192,7 @@ def split_pairs(root: Path, drives: list[SplitDrive], training: bool, seed: int 
 
 
 def hregnet(*args: str) -> None:
+    """Run ``hregnet ARGS`` with this Python; raises CalledProcessError on failure."""
     subprocess.run([sys.executable, "-m", "hregnet_core.cli", *args], check=True)
 
 
@@ -224,6 +227,7 @@ def train_coarse_descriptor(train_root: Path, work: Path, start: Path) -> Path:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """The recipe (see the module docstring), or one of its comparison arms."""
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--work", type=Path, default=Path("runs/recipe"), help="data and run folder")
     parser.add_argument("--no-install", action="store_true", help="do not replace the shipped weights")

@@ -194,6 +194,7 @@ class Trainer:
         return len(keys)
 
     def run(self, progress: bool = True) -> list[dict]:
+        """Train the remaining epochs, validating and checkpointing each; returns the history."""
         from hregnet_core.progress import progress as show_progress
 
         self.warm_cache(progress)
