@@ -44,7 +44,7 @@ test: venv
 	$(BIN)/python -m pytest -q test
 
 demo: venv
-	$(BIN)/python -m hregnet_ros.demo --out demo_out
+	$(BIN)/python -m hregnet_ros.bags.demo --out demo_out
 
 weights: venv
 	$(BIN)/python -m hregnet_core.training.recipe

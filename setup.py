@@ -11,7 +11,7 @@ setup(
     packages=find_packages(include=["hregnet_core", "hregnet_core.*", "hregnet_ros",
                                     "hregnet_ros.*"]),
     package_data={"hregnet_core": ["weights/*.safetensors", "weights/*.json"],
-                  "hregnet_ros": ["fastdds_large_clouds.xml"]},
+                  "hregnet_ros.node": ["fastdds_large_clouds.xml"]},
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
@@ -42,12 +42,12 @@ setup(
     entry_points={
         "console_scripts": [
             "hregnet = hregnet_core.cli:main",
-            "registration_node = hregnet_ros.registration_node:main",
+            "registration_node = hregnet_ros.node.registration_node:main",
         ],
         "hregnet.commands": [
-            "kitti2bag = hregnet_ros.kitti2bag",
-            "replay = hregnet_ros.replay",
-            "bench-node = hregnet_ros.bench_node",
+            "kitti2bag = hregnet_ros.bags.kitti2bag",
+            "replay = hregnet_ros.bags.replay",
+            "bench-node = hregnet_ros.harness.bench_node",
         ],
     },
 )

@@ -1,4 +1,4 @@
-# registration_node parameters with their defaults, written from hregnet_ros/config.py by
+# registration_node parameters with their defaults, written from hregnet_ros/node/config.py by
 # render_yaml() (test_node_config.py keeps the two equal). '/**' matches the node under any
 # name or namespace. Use: ros2 run hregnet_ros registration_node
 #   --ros-args --params-file config/registration_node.yaml

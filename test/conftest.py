@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hregnet_ros.dds import use_large_cloud_transport
+from hregnet_ros.node.dds import use_large_cloud_transport
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("HREGNET_SHARED", REPO.parent / "shared")).resolve()

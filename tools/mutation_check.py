@@ -77,20 +77,24 @@ def _returning_identity(register):
 
 
 Registrar.register = _returning_identity(Registrar.register)
-'''), ("test/test_default_weights.py", "test/test_cli_register.py")),
+'''), ("test/core/test_default_weights.py", "test/core/test_cli_register.py")),
     Mutation("sigma offset removed", replace_once(
         "hregnet_core/network.py",
         r"(sigmas = F\.softplus\(self\.head\(attentive_feature\)\)) \+ 0\.001", r"\1"),
-        ("test/test_network_parity.py",)),
+        ("test/core/test_network_parity.py",)),
     Mutation("max_speed ignored", replace_once(
         "hregnet_core/odometry.py", r"speed_mps > self\.limits\.max_speed_mps", "False"),
-        ("test/test_odometry.py",)),
+        ("test/core/test_odometry.py",)),
     Mutation("voxel_size ignored", replace_once(
         "hregnet_core/registrar.py",
         r"self\.voxel_size = config\.voxel_size", "self.voxel_size = RegistrarConfig().voxel_size"),
-        ("test/test_registrar.py",)),
+        ("test/core/test_registrar.py",)),
+    Mutation("/tf disabled", replace_once(
+        "hregnet_ros/node/registration_node.py",
+        r"self\.tf_pub\.publish\(TFMessage\(transforms=\[tf\]\)\)", "pass"),
+        ("test/ros/test_node_tf.py",)),
     Mutation("shipped weights deleted", delete("hregnet_core/weights/hregnet_sim.safetensors"),
-             ("test/test_default_weights.py",)),
+             ("test/core/test_default_weights.py",)),
 )
 
 

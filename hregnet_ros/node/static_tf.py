@@ -11,7 +11,7 @@ import threading
 
 import numpy as np
 
-from hregnet_ros.ros_messages import transform_matrix
+from hregnet_ros.node.messages import transform_matrix
 
 # what the subscription must offer to receive every static broadcaster's latest message
 TF_STATIC_DEPTH = 100

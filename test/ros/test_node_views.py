@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 pytest.importorskip("rclpy")
-from hregnet_ros.node_client import pose_of, stamp_s  # noqa: E402  (needs rclpy)
-from hregnet_ros.ros_messages import KEYPOINT_FIELDS  # noqa: E402
+from hregnet_ros.harness.client import pose_of, stamp_s  # noqa: E402  (needs rclpy)
+from hregnet_ros.node.messages import KEYPOINT_FIELDS  # noqa: E402
 from test_node import (  # noqa: E402
     TruthRegistrar, drive_cloud, in_process_node, rclpy_context, true_pose, truth_cloud,
     world_points)

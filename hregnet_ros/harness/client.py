@@ -18,7 +18,7 @@ from nav_msgs.msg import Odometry
 from rclpy.executors import SingleThreadedExecutor
 from sensor_msgs.msg import PointCloud2
 
-from hregnet_ros.node_status import status_name
+from hregnet_ros.node.status import status_name
 
 EXECUTABLE = Path(sys.executable).with_name("registration_node")
 

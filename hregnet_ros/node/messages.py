@@ -92,7 +92,7 @@ def keypoints_message(features, header):
     ``pyramid["sigmas_1"] [1, M]``, the detector's uncertainty); None for a registrar
     without a feature pyramid.
     """
-    from hregnet_ros.pointcloud2 import float32_cloud
+    from hregnet_ros.node.pointcloud2 import float32_cloud
 
     pyramid = getattr(features, "pyramid", None)
     if pyramid is None:
@@ -106,7 +106,7 @@ def keypoints_message(features, header):
 def registered_scan_message(points: np.ndarray, sensor_pose: np.ndarray, stamp, odom_frame: str):
     """Points [N, 3] of the sensor frame moved by ``sensor_pose`` [4, 4] -> PointCloud2 in
     ``odom_frame``."""
-    from hregnet_ros.pointcloud2 import xyz_to_cloud
+    from hregnet_ros.node.pointcloud2 import xyz_to_cloud
 
     moved = points[:, :3] @ sensor_pose[:3, :3].T + sensor_pose[:3, 3]
     return xyz_to_cloud(moved, frame_id=odom_frame, stamp=stamp)

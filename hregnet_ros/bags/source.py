@@ -17,8 +17,8 @@ from rosbags.rosbag2 import Reader
 from rosbags.rosbag2.storage_mcap import McapReader, read_sized
 
 from hregnet_core.errors import DataError
-from hregnet_ros import bag_messages as msgs
-from hregnet_ros.kitti2bag import CLOUD_TOPIC, GROUND_TRUTH_TOPIC
+from hregnet_ros.bags import messages as msgs
+from hregnet_ros.bags.kitti2bag import CLOUD_TOPIC, GROUND_TRUTH_TOPIC
 
 
 class BagSource:

@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hregnet_ros.pointcloud2 import Field, cloud_to_xyz, decode_xyz, xyz_to_cloud
+from hregnet_ros.node.pointcloud2 import Field, cloud_to_xyz, decode_xyz, xyz_to_cloud
 
 STRUCT_CODES = {1: "b", 2: "B", 3: "h", 4: "H", 5: "i", 6: "I", 7: "f", 8: "d"}
 

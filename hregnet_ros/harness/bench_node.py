@@ -58,7 +58,7 @@ def run(args) -> int:
 def simulated_clouds(frames: int, num_points: int | None):
     """PointCloud2 of a simulated drive, ``num_points`` each when given (rows repeated)."""
     from hregnet_core.simulator import Simulator
-    from hregnet_ros.pointcloud2 import xyz_to_cloud
+    from hregnet_ros.node.pointcloud2 import xyz_to_cloud
 
     clouds = []
     for points, _ in Simulator(seed=0, frames=frames).drive():
@@ -70,7 +70,7 @@ def simulated_clouds(frames: int, num_points: int | None):
 
 def back_and_forth(clouds, index: int):
     """Scan ``index`` of the drive played forwards, backwards, forwards...: a cloud stamped."""
-    from hregnet_ros.node_client import to_time
+    from hregnet_ros.harness.client import to_time
 
     period = 2 * len(clouds) - 2
     cloud = clouds[min(index % period, period - index % period)]
@@ -113,9 +113,9 @@ def bench_overhead(args, clouds) -> int:
     from rclpy.serialization import deserialize_message, serialize_message
     from sensor_msgs.msg import PointCloud2
 
-    from hregnet_ros.pointcloud2 import cloud_to_xyz
+    from hregnet_ros.node.pointcloud2 import cloud_to_xyz
     from hregnet_core.runtime import keep_freed_memory
-    from hregnet_ros.registration_node import RegistrationNode
+    from hregnet_ros.node.registration_node import RegistrationNode
 
     scans = args.scans or 300
     keep_freed_memory()  # as registration_node's main() does
@@ -154,7 +154,7 @@ def bench_overhead(args, clouds) -> int:
 @contextlib.contextmanager
 def running_node(args):
     """The installed registration_node and a NodeClient talking to it."""
-    from hregnet_ros.node_client import NodeClient, start_node
+    from hregnet_ros.harness.client import NodeClient, start_node
 
     # reliable: Fast DDS's default transports lose best-effort clouds of over ~1 MB between
     # processes (UDP fragments); drivers of big clouds need a tuned transport for sensor_data
@@ -185,7 +185,7 @@ def _closed_loop(client, clouds, first: int, count: int, published: set[float]) 
 
     Adds the stamps published to ``published``.
     """
-    from hregnet_ros.node_client import stamp_s
+    from hregnet_ros.harness.client import stamp_s
 
     round_trips_ms = []
     for i in range(first, first + count):
@@ -198,7 +198,7 @@ def _closed_loop(client, clouds, first: int, count: int, published: set[float]) 
 
 
 def _poses_consistent(client, published_stamps: set[float]) -> tuple[bool, str]:
-    from hregnet_ros.node_client import pose_of, stamp_s
+    from hregnet_ros.harness.client import pose_of, stamp_s
 
     stamps = [stamp_s(m) for m in client.odom]
     finite = all(np.isfinite(pose_of(m)).all() and np.isfinite(m.pose.covariance).all()
@@ -230,7 +230,7 @@ def _usage_verdicts(samples: list[dict[str, float]], before_mb: float) -> list[b
 
 
 def bench_overload(args, clouds) -> int:
-    from hregnet_ros.node_client import process_usage, stamp_s
+    from hregnet_ros.harness.client import process_usage, stamp_s
 
     print(f"registration_node overload: {args.rate_factor:g}x the processing rate for "
           f"{args.duration_s:g} s (num_points {args.num_points}, device {args.device})")
@@ -277,7 +277,7 @@ def bench_overload(args, clouds) -> int:
 
 
 def bench_soak(args, clouds) -> int:
-    from hregnet_ros.node_client import process_usage
+    from hregnet_ros.harness.client import process_usage
 
     scans = args.scans or 3000
     warm_up = min(100, scans // 10)

@@ -28,10 +28,10 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import PointCloud2
 
 from hregnet_core.errors import HRegNetError
-from hregnet_ros import bag_messages as msgs
-from hregnet_ros.dds import use_large_cloud_transport
-from hregnet_ros.node_status import COUNTERS, STATUS_SUFFIX
-from hregnet_ros.replay import KEYPOINTS_TOPIC
+from hregnet_ros.bags import messages as msgs
+from hregnet_ros.node.dds import use_large_cloud_transport
+from hregnet_ros.node.status import COUNTERS, STATUS_SUFFIX
+from hregnet_ros.bags.replay import KEYPOINTS_TOPIC
 
 PARAM_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_.]*$")
 

@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 
 from conftest import require_part
-from hregnet_ros.config import pose_matrix
+from hregnet_ros.node.config import pose_matrix
 
 pytest.importorskip("rclpy")
-from hregnet_ros.node_client import pose_of, stamp_s  # noqa: E402  (needs rclpy)
-from hregnet_ros.ros_messages import transform_matrix, transform_message  # noqa: E402
+from hregnet_ros.harness.client import pose_of, stamp_s  # noqa: E402  (needs rclpy)
+from hregnet_ros.node.messages import transform_matrix, transform_message  # noqa: E402
 from test_node import (  # noqa: E402
     TruthRegistrar, in_process_node, rclpy_context, reset, true_pose, truth_cloud)
 
@@ -46,7 +46,7 @@ class Recorder:
 
 def publish_static_mount(client, tf2_msgs, parent: str, child: str, mount):
     """Latch ``child``'s pose in ``parent`` on /tf_static, as a static broadcaster does."""
-    from hregnet_ros.static_tf import tf_static_qos
+    from hregnet_ros.node.static_tf import tf_static_qos
 
     publisher = client.node.create_publisher(tf2_msgs.TFMessage, "/tf_static", tf_static_qos())
     publisher.publish(tf2_msgs.TFMessage(transforms=[
@@ -98,7 +98,7 @@ def test_the_lidar_mount_is_read_from_tf_static(rclpy_context, tf2_msgs):
 def test_a_chain_of_static_transforms_gives_the_mount():
     from geometry_msgs.msg import TransformStamped
 
-    from hregnet_ros.static_tf import StaticTransforms
+    from hregnet_ros.node.static_tf import StaticTransforms
 
     class Message:
         def __init__(self, *transforms: TransformStamped):

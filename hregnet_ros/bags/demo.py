@@ -1,6 +1,6 @@
 """``make demo``: a simulated drive, as a ROS 2 bag, replayed through ``registration_node``.
 
-    python -m hregnet_ros.demo --out demo_out [--frames 300] [--seed 7] [--num-points N]
+    python -m hregnet_ros.bags.demo --out demo_out [--frames 300] [--seed 7] [--num-points N]
 
 1. Simulate a KITTI-format drive (fixed seed) -> ``OUT/kitti``.
 2. Convert it to a bag -> ``OUT/drive_bag``.
@@ -17,7 +17,7 @@ import time
 from pathlib import Path
 
 from hregnet_core.errors import HRegNetError
-from hregnet_ros.replay_report import format_summary
+from hregnet_ros.bags.report import format_summary
 
 SEQUENCE = "00"
 OUTPUTS = ("kitti", "drive_bag", "replay")
@@ -25,7 +25,7 @@ DEFAULTS = {"frames": 300, "seed": 7, "num_points": 16384}
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m hregnet_ros.demo", description=__doc__,
+    parser = argparse.ArgumentParser(prog="python -m hregnet_ros.bags.demo", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", type=Path, default=Path("demo_out"))
     parser.add_argument("--frames", type=int, default=DEFAULTS["frames"])
@@ -54,8 +54,8 @@ def run_demo(out: Path, frames: int, seed: int, num_points: int,
              weights: str | None = None) -> tuple[dict, dict]:
     """Simulate, convert and replay; -> (replay summary, seconds per step)."""
     from hregnet_core.simulator import simulate_drive
-    from hregnet_ros.kitti2bag import convert
-    from hregnet_ros.replay import replay
+    from hregnet_ros.bags.kitti2bag import convert
+    from hregnet_ros.bags.replay import replay
 
     for own in OUTPUTS:  # only what an earlier demo left: --out may hold other files
         shutil.rmtree(out / own, ignore_errors=True)

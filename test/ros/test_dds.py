@@ -3,7 +3,7 @@ import subprocess
 import sys
 import textwrap
 
-from hregnet_ros.dds import PROFILE, use_large_cloud_transport
+from hregnet_ros.node.dds import PROFILE, use_large_cloud_transport
 
 PUBLISHER = textwrap.dedent("""
     import time, rclpy

@@ -62,8 +62,8 @@ def convert(kitti_root: Path, sequence: str, out: Path, *, storage: str = "mcap"
 
     from hregnet_core.kitti import KittiSequence
     from hregnet_core.progress import progress as stage
-    from hregnet_ros import bag_messages as msgs
-    from hregnet_ros.atomic import atomic_output
+    from hregnet_ros.bags import messages as msgs
+    from hregnet_ros.bags.atomic import atomic_output
 
     out = Path(out)
     if out.exists():

@@ -15,11 +15,11 @@ from rosbags.rosbag2 import StoragePlugin, Writer
 from hregnet_core import metrics, plots
 from hregnet_core.kitti import (camera_to_lidar, load_poses, read_calib, save_poses_kitti,
                                 save_poses_tum)
-from hregnet_ros import bag_messages as msgs
-from hregnet_ros.atomic import atomic_output
-from hregnet_ros.config import pose_matrix
-from hregnet_ros.kitti2bag import GROUND_TRUTH_TOPIC, LIDAR_FRAME, latched_qos
-from hregnet_ros.replay import KEYPOINTS_TOPIC
+from hregnet_ros.bags import messages as msgs
+from hregnet_ros.bags.atomic import atomic_output
+from hregnet_ros.node.config import pose_matrix
+from hregnet_ros.bags.kitti2bag import GROUND_TRUTH_TOPIC, LIDAR_FRAME, latched_qos
+from hregnet_ros.bags.replay import KEYPOINTS_TOPIC
 
 DEFAULT_FRAME_GAP = 10
 ACCURACY_KEYS = ("length_m", "t_err_pct", "r_err_deg_per_100m", "ate_m", "ate_max_m",

@@ -9,23 +9,23 @@ import pytest
 import yaml
 
 from hregnet_core.odometry import PlausibilityLimits
-from hregnet_ros.config import NodeConfig
+from hregnet_ros.node.config import NodeConfig
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 YAML = REPO / "config" / "registration_node.yaml"
 
 
 def test_yaml_is_written_from_the_config_dataclass():
-    from hregnet_ros.config import render_yaml
+    from hregnet_ros.node.config import render_yaml
 
     assert YAML.read_text() == render_yaml(), (
-        "config/registration_node.yaml is stale: python -c 'from hregnet_ros.config import "
+        "config/registration_node.yaml is stale: python -c 'from hregnet_ros.node.config import "
         "render_yaml; print(render_yaml(), end=\"\")' > config/registration_node.yaml")
 
 
 def test_registrar_parameters_are_the_core_s_own():
     from hregnet_core.config import RegistrarConfig
-    from hregnet_ros.config import registrar_config
+    from hregnet_ros.node.config import registrar_config
 
     assert registrar_config(NodeConfig()) == RegistrarConfig()  # the same defaults, once
 

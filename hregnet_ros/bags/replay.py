@@ -56,7 +56,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from hregnet_ros.replay_report import format_summary
+    from hregnet_ros.bags.report import format_summary
 
     signal.signal(signal.SIGTERM, _interrupt)  # stop the node and keep the results, as Ctrl-C
     if args.rate is not None and args.rate <= 0:
@@ -82,10 +82,10 @@ def replay(bag: Path, out: Path, *, topic: str | None = None, odom_topic: str = 
     ``rate`` None plays in lockstep. Raises the bag's DataError after writing the results
     of the scans played, and HRegNetError when the node fails to start or dies.
     """
-    from hregnet_ros.bag_source import BagSource
-    from hregnet_ros.kitti2bag import GROUND_TRUTH_TOPIC
-    from hregnet_ros.replay_player import NodeProcess, Player, node_arguments
-    from hregnet_ros.replay_report import Replayed, ground_truth_from_file, write_results
+    from hregnet_ros.bags.source import BagSource
+    from hregnet_ros.bags.kitti2bag import GROUND_TRUTH_TOPIC
+    from hregnet_ros.bags.player import NodeProcess, Player, node_arguments
+    from hregnet_ros.bags.report import Replayed, ground_truth_from_file, write_results
 
     out = Path(out)
     if out.exists() and any(out.iterdir()):

@@ -131,7 +131,7 @@ def test_registrar_measures_the_observability_of_its_input(tunnel, shipped_weigh
 
 # --- the node's parameter -------------------------------------------------------------------
 def test_node_config_rejects_an_observability_outside_0_to_1():
-    from hregnet_ros.config import NodeConfig
+    from hregnet_ros.node.config import NodeConfig
 
     assert NodeConfig().min_observability == DEFAULT_MIN_OBSERVABILITY
     with pytest.raises(ValueError, match="min_observability"):
@@ -146,7 +146,7 @@ def test_node_passes_min_observability_to_the_odometry():
     rclpy = pytest.importorskip("rclpy")
     from rclpy.parameter import Parameter
 
-    from hregnet_ros.registration_node import RegistrationNode
+    from hregnet_ros.node.registration_node import RegistrationNode
 
     rclpy.init()
     try:

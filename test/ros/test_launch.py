@@ -10,9 +10,9 @@ from pathlib import Path
 
 import yaml
 
-from hregnet_ros.config import NodeConfig
+from hregnet_ros.node.config import NodeConfig
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 LAUNCH = REPO / "launch" / "registration.launch.py"
 VIEW_TOPICS = ("/registration_node/keypoints", "/registration_node/registered_scan", "/odom")
 

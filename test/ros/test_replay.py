@@ -16,8 +16,8 @@ from rosbags.rosbag2 import Reader
 
 from hregnet_core.network import LAYERS
 from hregnet_core.simulator import ScannerConfig, simulate_drive
-from hregnet_ros import bag_messages as msgs
-from hregnet_ros.kitti2bag import convert
+from hregnet_ros.bags import messages as msgs
+from hregnet_ros.bags.kitti2bag import convert
 
 FRAMES = 14
 FRAME_GAP = 5
@@ -126,7 +126,7 @@ def test_rate_replay_accounts_for_every_scan(bag, tmp_path, ros_env, fixture_che
 
 def test_attach_replays_through_a_node_already_running(bag, tmp_path, ros_env,
                                                        fixture_checkpoint):
-    from hregnet_ros.replay_player import find_node_executable, node_arguments
+    from hregnet_ros.bags.player import find_node_executable, node_arguments
 
     node = subprocess.Popen([find_node_executable(), *node_arguments(
                                 "/kitti/velodyne_points", "/odom", _fast_node(fixture_checkpoint))],
@@ -195,11 +195,11 @@ def test_node_that_cannot_start_is_reported_with_its_reason(bag, tmp_path, ros_e
 def _offline_replay(bag: Path, ground_truth: dict, by_frame: bool, drop: int,
                     base_to_lidar: list | None = None, scale: float = 1.05):
     """A Replayed as if a node answered every scan but ``drop``, its translations scaled."""
-    from hregnet_ros.config import pose_matrix
+    from hregnet_ros.node.config import pose_matrix
 
-    from hregnet_ros.bag_source import BagSource
-    from hregnet_ros.replay_player import Received
-    from hregnet_ros.replay_report import Replayed
+    from hregnet_ros.bags.source import BagSource
+    from hregnet_ros.bags.player import Received
+    from hregnet_ros.bags.report import Replayed
 
     with BagSource(bag) as source:
         truth_by_stamp = source.ground_truth()
@@ -221,8 +221,8 @@ def _offline_replay(bag: Path, ground_truth: dict, by_frame: bool, drop: int,
 
 
 def test_camera_poses_with_calib_evaluate_like_the_bags_ground_truth(bag, tmp_path):
-    from hregnet_ros.bag_source import BagSource
-    from hregnet_ros.replay_report import ACCURACY_KEYS, ground_truth_from_file, write_results
+    from hregnet_ros.bags.source import BagSource
+    from hregnet_ros.bags.report import ACCURACY_KEYS, ground_truth_from_file, write_results
 
     kitti = bag.parent / "kitti"
     from_file = ground_truth_from_file(kitti / "poses" / "00.txt",
@@ -241,8 +241,8 @@ def test_camera_poses_with_calib_evaluate_like_the_bags_ground_truth(bag, tmp_pa
 
 
 def test_base_frame_poses_are_compared_as_lidar_poses(bag, tmp_path):
-    from hregnet_ros.bag_source import BagSource
-    from hregnet_ros.replay_report import write_results
+    from hregnet_ros.bags.source import BagSource
+    from hregnet_ros.bags.report import write_results
 
     with BagSource(bag) as source:
         truth = source.ground_truth()
@@ -251,7 +251,7 @@ def test_base_frame_poses_are_compared_as_lidar_poses(bag, tmp_path):
                                                       base_to_lidar=mount, scale=1.0))
     assert summary["ate_m"] < 1e-6 and summary["rpe_trans_rmse_m"] < 1e-6
     assert summary["rpe_rot_mean_deg"] < 1e-3
-    from hregnet_ros.config import pose_matrix
+    from hregnet_ros.node.config import pose_matrix
 
     first_base = np.loadtxt(tmp_path / "trajectory.kitti.txt")[0, [3, 7, 11]]
     lidar_start = next(iter(truth.values()))  # the files keep the node's base-frame poses
@@ -260,7 +260,7 @@ def test_base_frame_poses_are_compared_as_lidar_poses(bag, tmp_path):
 
 
 def test_without_ground_truth_accuracy_is_null_and_the_trajectory_is_kept(bag, tmp_path):
-    from hregnet_ros.replay_report import ACCURACY_KEYS, write_results
+    from hregnet_ros.bags.report import ACCURACY_KEYS, write_results
 
     summary = write_results(tmp_path, _offline_replay(bag, {}, False, drop=0))
     assert all(summary[key] is None for key in ACCURACY_KEYS)
@@ -270,7 +270,7 @@ def test_without_ground_truth_accuracy_is_null_and_the_trajectory_is_kept(bag, t
 
 
 def test_replay_keeps_discovery_on_loopback_unless_the_user_chose(monkeypatch):
-    from hregnet_ros.replay_player import ros_environment
+    from hregnet_ros.bags.player import ros_environment
 
     monkeypatch.delenv("ROS_AUTOMATIC_DISCOVERY_RANGE")
     assert ros_environment()["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "LOCALHOST"
@@ -282,7 +282,7 @@ def test_demo_runs_the_whole_chain_and_prints_where_the_results_are(tmp_path, ro
                                                                      fixture_checkpoint):
     out = tmp_path / "demo_out"
     result = subprocess.run(
-        [sys.executable, "-m", "hregnet_ros.demo", "--out", str(out), "--frames", "12",
+        [sys.executable, "-m", "hregnet_ros.bags.demo", "--out", str(out), "--frames", "12",
          "--num-points", "1024", "--weights", str(fixture_checkpoint)],
         env=ros_env, capture_output=True, text=True, timeout=240)
     assert result.returncode == 0, result.stderr[-2000:]

@@ -13,14 +13,14 @@ import numpy as np
 import pytest
 import yaml
 
-from hregnet_ros.config import NodeConfig, pose_matrix
+from hregnet_ros.node.config import NodeConfig, pose_matrix
 
 pytest.importorskip("rclpy")
-from hregnet_ros.node_client import (  # noqa: E402  (needs rclpy)
+from hregnet_ros.harness.client import (  # noqa: E402  (needs rclpy)
     EXECUTABLE, NodeClient, pose_of, start_node, stamp_s, to_time)
-from hregnet_ros.pointcloud2 import xyz_to_cloud  # noqa: E402
+from hregnet_ros.node.pointcloud2 import xyz_to_cloud  # noqa: E402
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 YAML = REPO / "config" / "registration_node.yaml"
 DT_S = 0.1
 START_S = 1000  # stamps of the test drives start here
@@ -331,7 +331,7 @@ def in_process_node(namespace: str, registrar, cli_args=None, node_name="registr
     over DDS by a NodeClient in ``/namespace`` -> (node, client)."""
     from rclpy.parameter import Parameter
 
-    from hregnet_ros.registration_node import RegistrationNode
+    from hregnet_ros.node.registration_node import RegistrationNode
 
     node = RegistrationNode(registrar=registrar, namespace=namespace, cli_args=cli_args,
                             parameter_overrides=[Parameter(name, value=value)
@@ -569,7 +569,7 @@ def test_node_fed_fuzzed_malformed_clouds_keeps_its_state(truth_node):
     from hypothesis import HealthCheck, assume, given, settings
     from test_pointcloud2 import layouts
 
-    from hregnet_ros.pointcloud2 import decode_xyz
+    from hregnet_ros.node.pointcloud2 import decode_xyz
 
     node, client = truth_node
     reset(client, "/truth/registration_node/reset")

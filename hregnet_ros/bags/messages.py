@@ -36,10 +36,10 @@ def stamp_ns(msg_header) -> int:
 def point_cloud(points: np.ndarray, stamp: int, frame_id: str):
     """sensor_msgs/PointCloud2 of KITTI points [N, 4] (x, y, z, intensity): float32, 16 bytes.
 
-    The rosbags twin of :func:`hregnet_ros.pointcloud2.xyz_to_cloud` (which builds the rclpy
+    The rosbags twin of :func:`hregnet_ros.node.pointcloud2.xyz_to_cloud` (which builds the rclpy
     message), so bags can be written without a ROS install.
     """
-    from hregnet_ros.pointcloud2 import FLOAT32
+    from hregnet_ros.node.pointcloud2 import FLOAT32
 
     types = typestore().types
     points = np.ascontiguousarray(points, dtype="<f4")

@@ -1,0 +1,1 @@
+"""The other side of a running registration_node, and the node benchmarks."""

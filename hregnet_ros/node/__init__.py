@@ -1,0 +1,1 @@
+"""The registration node: parameters, decoding, messages, diagnostics, DDS, TF mount."""
