@@ -32,7 +32,7 @@ def default_weights_path() -> Path:
 
 
 def read_state_dict(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
-    """Read tensors and metadata from ``.safetensors``, ``.pth`` or ``.pt`` without executing code."""
+    """Read tensors and metadata from ``.safetensors``, ``.pth`` or ``.pt``, executing no code."""
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"{path}: no such weights file")
@@ -76,13 +76,15 @@ def _check_compatible(path: Path, module: nn.Module, state: dict[str, torch.Tens
     problems = []
     for label, names in (("missing", missing), ("unexpected", unexpected), ("wrong shape", wrong)):
         if names:
-            problems.append(f"{len(names)} {label} (" + ", ".join(names[:3]) + ("..." if len(names) > 3 else "") + ")")
+            more = "..." if len(names) > 3 else ""
+            problems.append(f"{len(names)} {label} (" + ", ".join(names[:3]) + more + ")")
     if problems:
         raise CheckpointError(f"{path}: not an HRegNet checkpoint of this architecture: "
                               + "; ".join(problems))
 
 
-def load_weights(model: nn.Module, path: str | Path, allow_features_only: bool = False) -> dict[str, str]:
+def load_weights(model: nn.Module, path: str | Path,
+                 allow_features_only: bool = False) -> dict[str, str]:
     """Load a full-model or feature-only checkpoint into an ``HRegNet``; returns metadata.
 
     A feature-only file (the authors' ``kitti_feats.pth``, keys without the
@@ -112,7 +114,8 @@ def save_checkpoint(path: str | Path, model: nn.Module, metadata: dict) -> Path:
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    meta = {"format": FORMAT, **{k: v if isinstance(v, str) else json.dumps(v) for k, v in metadata.items()}}
+    meta = {"format": FORMAT,
+            **{k: v if isinstance(v, str) else json.dumps(v) for k, v in metadata.items()}}
     state = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
     tmp = path.with_name(path.name + ".tmp")
     save_file(state, str(tmp), metadata=meta)

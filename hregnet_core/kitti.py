@@ -26,7 +26,8 @@ def _read_rows(path: Path, what: str) -> list[list[str]]:
     try:
         text = Path(path).read_text()
     except (OSError, UnicodeDecodeError) as exc:
-        raise DataError(f"cannot read {what} {path}: {getattr(exc, 'strerror', None) or exc}") from None
+        reason = getattr(exc, "strerror", None) or exc
+        raise DataError(f"cannot read {what} {path}: {reason}") from None
     return [line.split() for line in text.splitlines()
             if line.strip() and not line.lstrip().startswith("#")]
 
@@ -35,7 +36,8 @@ def _floats(row: list[str], path: Path, line_no: int, what: str) -> list[float]:
     try:
         return [float(v) for v in row]
     except ValueError:
-        raise DataError(f"{what} {path} line {line_no}: not a number in {' '.join(row)[:60]!r}") from None
+        raise DataError(f"{what} {path} line {line_no}: "
+                        f"not a number in {' '.join(row)[:60]!r}") from None
 
 
 def _to_4x4(rows_12: np.ndarray) -> np.ndarray:
@@ -54,7 +56,8 @@ def _table(path: Path, rows: list[list[str]], what: str, layout: str) -> np.ndar
         if len(row) != width:
             raise DataError(f"{what} {path} line {n}: expected {width} number{'s' * (width > 1)} "
                             f"({layout}), found {len(row)}")
-    return np.array([_floats(row, path, n, what) for n, row in enumerate(rows, 1)], dtype=np.float64)
+    return np.array([_floats(row, path, n, what) for n, row in enumerate(rows, 1)],
+                    dtype=np.float64)
 
 
 KITTI_LAYOUT = "r11 r12 r13 tx r21 r22 r23 ty r31 r32 r33 tz"
@@ -68,7 +71,7 @@ def read_poses_kitti(path: str | Path) -> np.ndarray:
 
 
 def read_calib(path: str | Path) -> dict[str, np.ndarray]:
-    """``calib.txt`` -> ``{"P0": [3, 4], ..., "Tr": [4, 4]}``; ``Tr`` maps velodyne into camera 0."""
+    """``calib.txt`` -> ``{"P0": [3, 4], ..., "Tr": [4, 4]}``; ``Tr``: velodyne into camera 0."""
     path = Path(path)
     calib = {}
     for n, row in enumerate(_read_rows(path, "calibration file"), 1):

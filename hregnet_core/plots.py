@@ -34,7 +34,8 @@ def ground_plane_axes(positions: np.ndarray) -> tuple[int, int]:
 
 
 def plot_trajectories(path: str | Path, gt: np.ndarray, est: np.ndarray,
-                      position_error_m: np.ndarray, distance_m: np.ndarray, title: str = "") -> None:
+                      position_error_m: np.ndarray, distance_m: np.ndarray,
+                      title: str = "") -> None:
     """Ground truth and estimate ``[F, 4, 4]`` from above, and position error vs distance."""
     plt = _pyplot()
     a, b = ground_plane_axes(gt[:, :3, 3])
@@ -61,8 +62,9 @@ def plot_recall_curves(path: str | Path, rte_thresholds_m, rte_recall, rre_thres
     """Registration recall against RTE and RRE thresholds (each ``[T]``, recall in [0, 1])."""
     plt = _pyplot()
     fig, (left, right) = plt.subplots(1, 2, figsize=(11, 4.5))
-    for axis, thresholds, recall, label in ((left, rte_thresholds_m, rte_recall, "RTE threshold (m)"),
-                                            (right, rre_thresholds_deg, rre_recall, "RRE threshold (deg)")):
+    panels = ((left, rte_thresholds_m, rte_recall, "RTE threshold (m)"),
+              (right, rre_thresholds_deg, rre_recall, "RRE threshold (deg)"))
+    for axis, thresholds, recall, label in panels:
         axis.plot(thresholds, 100 * np.asarray(recall), "b-")
         axis.set_xlabel(label)
         axis.set_ylabel("pairs below threshold (%)")

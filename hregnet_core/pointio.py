@@ -39,7 +39,8 @@ def read_points(path: str | Path) -> np.ndarray:
 
 def _read_bin(path: Path) -> np.ndarray:
     if path.stat().st_size % 16:
-        raise DataError(f"{path}: size is not a multiple of 16 bytes (KITTI x, y, z, reflectance float32)")
+        raise DataError(f"{path}: size is not a multiple of 16 bytes "
+                        "(KITTI x, y, z, reflectance float32)")
     return np.fromfile(path, dtype="<f4").reshape(-1, 4)
 
 
@@ -149,7 +150,8 @@ def write_points(path: str | Path, points: np.ndarray, binary: bool = True) -> P
     elif suffix == ".npy":
         np.save(path, pts)
     elif suffix == ".pcd":
-        head = (f"# .PCD v0.7\nVERSION 0.7\nFIELDS {' '.join(names)}\nSIZE {' '.join(['4'] * len(names))}\n"
+        head = (f"# .PCD v0.7\nVERSION 0.7\nFIELDS {' '.join(names)}\n"
+                f"SIZE {' '.join(['4'] * len(names))}\n"
                 f"TYPE {' '.join(['F'] * len(names))}\nCOUNT {' '.join(['1'] * len(names))}\n"
                 f"WIDTH {len(pts)}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {len(pts)}\n"
                 f"DATA {'binary' if binary else 'ascii'}\n")

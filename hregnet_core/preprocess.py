@@ -7,7 +7,8 @@ from hregnet_core.compiled import numba_kernel
 
 
 def clean_points(points) -> np.ndarray:
-    """Validate an ``[N, 3]`` or ``[N, 4]`` array (intensity ignored) -> finite ``[N', 3]`` float32."""
+    """Validate an ``[N, 3]`` or ``[N, 4]`` array (intensity ignored) -> finite ``[N', 3]``
+    float32."""
     arr = np.asarray(points)
     if arr.ndim != 2 or arr.shape[1] not in (3, 4):
         raise ValueError(f"points must be an N x 3 or N x 4 array, got shape {arr.shape}")
@@ -96,7 +97,8 @@ def _voxel_kernel(numba):
         for axis in range(3):
             lo[axis] = cells[:, axis].min()
             span[axis] = cells[:, axis].max() - lo[axis] + 1
-        keys = ((cells[:, 0] - lo[0]) * span[1] + (cells[:, 1] - lo[1])) * span[2] + (cells[:, 2] - lo[2])
+        keys = (((cells[:, 0] - lo[0]) * span[1] + (cells[:, 1] - lo[1])) * span[2]
+                + (cells[:, 2] - lo[2]))
         size = 1
         while size < 2 * n:
             size *= 2
@@ -152,5 +154,6 @@ def sample_voxels(xyz: np.ndarray, num_points: int, voxel_size_m: float, min_ran
     ``[num_points, 3]`` (the other settings only name the cause of a ValueError)."""
     if len(xyz) < min_points:
         raise ValueError(f"too few points after preprocessing: {len(xyz)} (need at least "
-                         f"{min_points}; range {min_range_m}-{max_range_m} m, voxel {voxel_size_m} m)")
+                         f"{min_points}; range {min_range_m}-{max_range_m} m, "
+                         f"voxel {voxel_size_m} m)")
     return sample_points(xyz, num_points, np.random.default_rng(seed))

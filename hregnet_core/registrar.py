@@ -97,7 +97,8 @@ class Registrar:
         auto = "bfloat16" if "auto" in (config.matcher_precision, config.feature_precision) \
             and native_bf16(self.device) else "float32"
         self.matcher_precision, self.feature_precision = (
-            auto if p == "auto" else p for p in (config.matcher_precision, config.feature_precision))
+            auto if p == "auto" else p
+            for p in (config.matcher_precision, config.feature_precision))
         knn = config.knn_backend
         if knn == "auto":
             knn = "kdtree" if self.device.type == "cpu" else "torch"
@@ -149,8 +150,8 @@ class Registrar:
         # after the network, not beside it: small_gicp holds the GIL, which the network's
         # Python needs between its operations, and it runs faster on both cores
         gicp_input = self._gicp_input(cropped, voxels) if self.refinement == "gicp" else None
-        return ScanFeatures(pyramid, len(xyz), (time.perf_counter() - start) * 1e3, pending.result(),
-                            gicp_input)
+        return ScanFeatures(pyramid, len(xyz), (time.perf_counter() - start) * 1e3,
+                            pending.result(), gicp_input)
 
     def _gicp_input(self, cropped: np.ndarray, voxels: np.ndarray) -> RefineInput:
         """GICP's input from the whole cropped scan [N, 3], or from the network's voxel grid
@@ -160,7 +161,8 @@ class Registrar:
         return prepare(voxels if coarse else cropped, self.gicp, voxel_m)
 
     @torch.inference_mode()
-    def register(self, source, target, guesses: dict[str, np.ndarray] | None = None) -> Registration:
+    def register(self, source, target,
+                 guesses: dict[str, np.ndarray] | None = None) -> Registration:
         """Register ``source`` into ``target``'s frame; each is an array or ``ScanFeatures``.
 
         With refinement, GICP runs from the network's pose and from each of ``guesses``
@@ -182,9 +184,11 @@ class Registrar:
         if self.refinement == "none":
             return result
         start = time.perf_counter()
-        best, name = self._best_refined(feats[0], feats[1], {"network": layers[-1], **(guesses or {})})
+        best, name = self._best_refined(feats[0], feats[1],
+                                        {"network": layers[-1], **(guesses or {})})
         timings["refine_ms"] = (time.perf_counter() - start) * 1e3
-        result.transform, result.fitness, result.information = best.transform, best.fitness, best.information
+        result.transform, result.fitness = best.transform, best.fitness
+        result.information = best.information
         result.candidate = name
         return result
 

@@ -14,7 +14,8 @@ from hregnet_core.compiled import numba_kernel
 
 
 def farthest_point_sample(points: torch.Tensor, num_samples: int,
-                          weights: torch.Tensor | None = None, backend: str = "auto") -> torch.Tensor:
+                          weights: torch.Tensor | None = None,
+                          backend: str = "auto") -> torch.Tensor:
     """Exact (weighted) farthest point sampling.
 
     Args:
@@ -36,7 +37,8 @@ def farthest_point_sample(points: torch.Tensor, num_samples: int,
     return _fps_torch(points, num_samples, weights)
 
 
-def _fps_torch(points: torch.Tensor, num_samples: int, weights: torch.Tensor | None) -> torch.Tensor:
+def _fps_torch(points: torch.Tensor, num_samples: int,
+               weights: torch.Tensor | None) -> torch.Tensor:
     batch, n, _ = points.shape
     x, y, z = points.unbind(-1)
     min_dist = torch.full((batch, n), 1e10, dtype=points.dtype, device=points.device)
@@ -138,7 +140,8 @@ def _numba_fps(numba):
     return kernel
 
 
-def _fps_numba(points: torch.Tensor, num_samples: int, weights: torch.Tensor | None) -> torch.Tensor:
+def _fps_numba(points: torch.Tensor, num_samples: int,
+               weights: torch.Tensor | None) -> torch.Tensor:
     kernel = _numba_fps()
     pts = points.detach().float().numpy()
     out = []
@@ -154,10 +157,11 @@ def _fps_bucket(points: torch.Tensor, num_samples: int) -> torch.Tensor:
     try:
         import fpsample
     except ImportError:
-        raise ImportError("fps_backend 'bucket' needs the fpsample package (pip install fpsample)") from None
+        raise ImportError("fps_backend 'bucket' needs the fpsample package "
+                          "(pip install fpsample)") from None
     pts = points.detach().float().numpy()
-    return torch.stack([torch.from_numpy(np.asarray(
-        fpsample.bucket_fps_kdline_sampling(p, num_samples, h=7, start_idx=0), dtype=np.int64)) for p in pts])
+    indices = [fpsample.bucket_fps_kdline_sampling(p, num_samples, h=7, start_idx=0) for p in pts]
+    return torch.stack([torch.from_numpy(np.asarray(i, dtype=np.int64)) for i in indices])
 
 
 def fps_weights_from_sigmas(sigmas: torch.Tensor) -> torch.Tensor:

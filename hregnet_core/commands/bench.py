@@ -121,7 +121,8 @@ def run(args: argparse.Namespace) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         scans, gt, times = _drive(args, tmp)
     registrar = Registrar(from_arguments(RegistrarConfig, args))
-    latencies, cpu_ms, poses, fallbacks = _stream(registrar, scans, times, args.frame_gap, args.warmup)
+    latencies, cpu_ms, poses, fallbacks = _stream(registrar, scans, times, args.frame_gap,
+                                                  args.warmup)
     gt_rel = np.linalg.inv(gt[0]) @ gt
     report = {"device": registrar.device.type, "weights": str(registrar.weights_path),
               "frames": len(scans), "num_points": args.num_points, "fps_backend": args.fps_backend,
@@ -158,9 +159,12 @@ def _print_table(r: dict) -> None:
     if "naive_p50_ms" in r:
         rows.append(("naive port", r["naive_p50_ms"], r["naive_p95_ms"], *[None] * 5))
     if "kiss_icp_p50_ms" in r:
-        rows.append(("KISS-ICP", r["kiss_icp_p50_ms"], r["kiss_icp_p95_ms"], *accuracy(r["kiss_icp"])))
-    print(f"device {r['device']}, {r['frames']} scans, {r['num_points']} points, peak RSS {r['peak_rss_mb']:.0f} MB, "
-          f"{r['cpu_ms_per_scan_p50']:.0f} ms CPU time per scan (p50), {r['scans_per_s']:.1f} scans/s")
+        rows.append(("KISS-ICP", r["kiss_icp_p50_ms"], r["kiss_icp_p95_ms"],
+                     *accuracy(r["kiss_icp"])))
+    print(f"device {r['device']}, {r['frames']} scans, {r['num_points']} points, "
+          f"peak RSS {r['peak_rss_mb']:.0f} MB, "
+          f"{r['cpu_ms_per_scan_p50']:.0f} ms CPU time per scan (p50), "
+          f"{r['scans_per_s']:.1f} scans/s")
     heads = ["p50 ms", "p95 ms", "drift %", "ATE m", "RPE@gap m", "RPE@1 m", "worst 1-frame m"]
     print(f"{'method':<16}" + "".join(f"{h:>16}" for h in heads))
     for name, *values in rows:

@@ -81,7 +81,8 @@ def run(args: argparse.Namespace) -> int:
               "device": registrar.device.type, "sequences": {}}
     all_rte, all_rre, all_extract, all_match = [], [], [], []
     for sequence in sequences:
-        rte, rre, extract_ms, match_ms = register_sequence(registrar, sequence, pairs[sequence.name], progress)
+        rte, rre, extract_ms, match_ms = register_sequence(registrar, sequence,
+                                                           pairs[sequence.name], progress)
         report["sequences"][sequence.name] = registration_summary(rte, rre)
         all_rte.append(rte)
         all_rre.append(rre)
@@ -93,15 +94,16 @@ def run(args: argparse.Namespace) -> int:
         "extract_per_scan": float(np.mean(all_extract)) if all_extract else None,
         "match_per_pair": float(np.mean(all_match)) if all_match else None,
         "per_pair_amortised": float((np.sum(all_extract) + np.sum(all_match)) / max(len(rte), 1)),
-        "per_pair_two_extractions": float(2 * np.mean(all_extract) + np.mean(all_match)) if all_match else None,
+        "per_pair_two_extractions": (float(2 * np.mean(all_extract) + np.mean(all_match))
+                                     if all_match else None),
     }
     rte_thresholds = np.linspace(0, SUCCESS_RTE_M, 41)
     rre_thresholds = np.linspace(0, SUCCESS_RRE_DEG, 51)
     if args.plot:
         from hregnet_core.plots import plot_recall_curves
 
-        plot_recall_curves(args.plot, rte_thresholds, recall_curve(rte, rte_thresholds), rre_thresholds,
-                           recall_curve(rre, rre_thresholds),
+        plot_recall_curves(args.plot, rte_thresholds, recall_curve(rte, rte_thresholds),
+                           rre_thresholds, recall_curve(rre, rre_thresholds),
                            title=f"{args.root} {' '.join(args.sequences)}, gap {args.gap}")
         report["plot"] = args.plot
     if args.json:
@@ -112,8 +114,9 @@ def run(args: argparse.Namespace) -> int:
         print(_summary_line(name, summary))
     timing = report["timing_ms"]
     if timing["match_per_pair"] is not None:
-        print(f"time: extract {timing['extract_per_scan']:.1f} ms/scan, match {timing['match_per_pair']:.1f} "
-              f"ms/pair, {timing['per_pair_amortised']:.1f} ms/pair amortised (each scan extracted once), "
+        print(f"time: extract {timing['extract_per_scan']:.1f} ms/scan, "
+              f"match {timing['match_per_pair']:.1f} ms/pair, "
+              f"{timing['per_pair_amortised']:.1f} ms/pair amortised (each scan extracted once), "
               f"{timing['per_pair_two_extractions']:.1f} ms/pair with both scans extracted")
     return 0
 

@@ -15,7 +15,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="TUM files of different lengths are matched by timestamp within "
                              "this many seconds (default 0.02)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
-    parser.add_argument("--plot", metavar="OUT.png", help="write trajectories and error vs distance")
+    parser.add_argument("--plot", metavar="OUT.png",
+                        help="write trajectories and error vs distance")
 
 
 def associate(gt, est, max_dt: float):

@@ -152,7 +152,9 @@ def _plot(out: Path, seq, kept, poses, report) -> None:
 
 def _print_table(report: dict) -> None:
     def fmt(value):
-        return "-" if value is None else (f"{value:.3f}" if isinstance(value, float) else str(value))
+        if value is None:
+            return "-"
+        return f"{value:.3f}" if isinstance(value, float) else str(value)
 
     runs = [("HRegNet", report["hregnet"])]
     if "kiss_icp" in report:

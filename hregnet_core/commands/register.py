@@ -39,8 +39,8 @@ def run(args: argparse.Namespace) -> int:
             "transform": result.transform.tolist(),
             "confidence": result.confidence,
             "layers": {"coarse_3": result.layers[0].tolist(), "fine_2": result.layers[1].tolist()},
-            "timings_ms": {"extract_source": feats[0].extract_ms, "extract_target": feats[1].extract_ms,
-                           **result.timings_ms},
+            "timings_ms": {"extract_source": feats[0].extract_ms,
+                           "extract_target": feats[1].extract_ms, **result.timings_ms},
             "device": registrar.device.type,
             "weights": str(registrar.weights_path),
         }))

@@ -32,7 +32,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="urban town (default), or a degenerate tunnel / flat field")
     default_steps = ScannerConfig.azimuth_steps
     parser.add_argument("--azimuth-steps", type=_positive_int, default=default_steps,
-                        help=f"laser firings per revolution (default {default_steps}, the HDL-64E at 10 Hz)")
+                        help=f"laser firings per revolution (default {default_steps}, "
+                             "the HDL-64E at 10 Hz)")
     parser.add_argument("--motion-distortion", action="store_true",
                         help="record each azimuth from where the moving sensor was, as KITTI's "
                              "uncompensated scans (default: every scan taken at one instant)")
@@ -50,7 +51,8 @@ def run(args: argparse.Namespace) -> int:
     from hregnet_core.simulator import simulate_drive
 
     frames = args.frames if args.frames is not None or args.trajectory else 200
-    scanner = ScannerConfig(azimuth_steps=args.azimuth_steps, motion_distortion=args.motion_distortion)
+    scanner = ScannerConfig(azimuth_steps=args.azimuth_steps,
+                            motion_distortion=args.motion_distortion)
     wall, cpu = time.perf_counter(), time.process_time()
     folder = simulate_drive(args.out, args.sequence, frames, args.seed, args.trajectory,
                             args.scene, progress=True, calib=args.calib, scanner=scanner,

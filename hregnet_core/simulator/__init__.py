@@ -15,4 +15,5 @@ from hregnet_core.simulator.traffic import Traffic
 from hregnet_core.simulator.trajectory import DrivingStyle
 
 __all__ = ["SCENES", "DriveRandomisation", "DrivingStyle", "ScannerConfig", "Simulator",
-           "TownStyle", "Traffic", "kitti_typical_calibration", "randomised_drive", "simulate_drive"]
+           "TownStyle", "Traffic", "kitti_typical_calibration", "randomised_drive",
+           "simulate_drive"]

@@ -47,7 +47,8 @@ def _mount_tilt(roll_deg: float, pitch_deg: float) -> np.ndarray:
 
 
 class Simulator:
-    """A seeded drive: ``poses_lidar [F, 4, 4]`` (world = the first scan's LiDAR frame), ``times [F]``.
+    """A seeded drive: ``poses_lidar [F, 4, 4]`` (world = the first scan's LiDAR frame) and
+    ``times [F]``.
 
     ``trajectory`` is ``None`` (procedural for ``scene``, driven as ``driving`` says) or LiDAR
     poses ``[F, 4, 4]``; ``scan(i)`` gives scan i as float32 ``[N, 4]`` in the sensor frame.
@@ -68,7 +69,8 @@ class Simulator:
                                                                  scanner.mount_height_m, driving)
         else:
             if len(trajectory) < frames:
-                raise ValueError(f"the trajectory has {len(trajectory)} poses, {frames} frames asked")
+                raise ValueError(f"the trajectory has {len(trajectory)} poses, "
+                                 f"{frames} frames asked")
             poses = np.asarray(trajectory[:frames], np.float64)
             self.poses_lidar = np.linalg.inv(poses[0]) @ poses
             self.times = np.arange(frames) * FRAME_PERIOD_S
@@ -131,10 +133,11 @@ def implausible_motion(poses_camera: np.ndarray, window: int = 10) -> str:
             f"{horizontal[i]:.2f} m of road ({len(bad)} such windows)")
 
 
-def simulate_drive(out_root: str | Path, sequence: str = "00", frames: int | None = 100, seed: int = 0,
-                   trajectory: str | Path | None = None, scene: str = "urban", progress: bool = True,
-                   calib: str | Path | None = None, scanner: ScannerConfig = ScannerConfig(),
-                   start: int = 0, shake: tuple[float, float] | None = None,
+def simulate_drive(out_root: str | Path, sequence: str = "00", frames: int | None = 100,
+                   seed: int = 0, trajectory: str | Path | None = None, scene: str = "urban",
+                   progress: bool = True, calib: str | Path | None = None,
+                   scanner: ScannerConfig = ScannerConfig(), start: int = 0,
+                   shake: tuple[float, float] | None = None,
                    driving: DrivingStyle = DrivingStyle(), town: TownStyle = TownStyle(),
                    traffic: Traffic = Traffic()) -> Path:
     """Write a drive in KITTI's odometry layout under ``out_root``; returns the sequence folder.
@@ -169,8 +172,8 @@ def simulate_drive(out_root: str | Path, sequence: str = "00", frames: int | Non
         frames = len(camera) if frames is None else frames
         problem = implausible_motion(camera[:frames])
         if problem:
-            raise DataError(f"poses file {trajectory}, frames {start}-{start + frames - 1}: {problem}; "
-                            f"choose another window (start)")
+            raise DataError(f"poses file {trajectory}, frames {start}-{start + frames - 1}: "
+                            f"{problem}; choose another window (start)")
         poses = kitti.camera_to_lidar(camera, tr)
     elif frames is None:
         raise ValueError("frames is needed for a procedural trajectory")

@@ -74,7 +74,8 @@ def disc_windows(centers_xy, radii, origin_xy):
     offset = centers_xy - origin_xy
     dist = np.hypot(offset[:, 0], offset[:, 1])
     half = np.where(dist > radii, np.arcsin(np.clip(radii / np.maximum(dist, 1e-9), 0, 1)), np.pi)
-    return np.arctan2(offset[:, 1], offset[:, 0]), half, np.maximum(dist - radii, 1e-6), dist + radii
+    return (np.arctan2(offset[:, 1], offset[:, 0]), half, np.maximum(dist - radii, 1e-6),
+            dist + radii)
 
 
 def rectangle_windows(centers_xy, half_xy, yaws, origin_xy):
@@ -86,10 +87,12 @@ def rectangle_windows(centers_xy, half_xy, yaws, origin_xy):
     d_near = np.maximum(np.hypot(outside[:, 0], outside[:, 1]), 1e-6)
     signs = np.array([[1, 1], [1, -1], [-1, 1], [-1, -1]], np.float64)
     u, v = signs[None, :, 0] * half_xy[:, :1], signs[None, :, 1] * half_xy[:, 1:]
-    corners = np.stack([c[:, None] * u - s[:, None] * v, s[:, None] * u + c[:, None] * v], -1) - rel[:, None]
+    rotated = np.stack([c[:, None] * u - s[:, None] * v, s[:, None] * u + c[:, None] * v], -1)
+    corners = rotated - rel[:, None]
     d_far = np.hypot(corners[..., 0], corners[..., 1]).max(1)
     centre_az = np.arctan2(-rel[:, 1], -rel[:, 0])
-    spread = np.angle(np.exp(1j * (np.arctan2(corners[..., 1], corners[..., 0]) - centre_az[:, None])))
+    corner_az = np.arctan2(corners[..., 1], corners[..., 0])
+    spread = np.angle(np.exp(1j * (corner_az - centre_az[:, None])))
     lo, hi = spread.min(1), spread.max(1)
     inside = (local[:, 0] <= half_xy[:, 0]) & (local[:, 1] <= half_xy[:, 1])
     return centre_az + (lo + hi) / 2, np.where(inside, np.pi, (hi - lo) / 2), d_near, d_far
@@ -155,7 +158,8 @@ class HeightField:
             done = np.abs(f) < tolerance_m
             t_final[active[done]] = t[done]
             todo = ~done
-            active, t, f, t_prev, f_prev, d = active[todo], t[todo], f[todo], t_prev[todo], f_prev[todo], d[todo]
+            active, t, f = active[todo], t[todo], f[todo]
+            t_prev, f_prev, d = t_prev[todo], f_prev[todo], d[todo]
             with np.errstate(divide="ignore", invalid="ignore"):
                 slope = (f - f_prev) / (t - t_prev)
             slope = np.where(np.abs(slope) > 1e-6, slope, d[:, 2])

@@ -82,7 +82,8 @@ class Scanner:
         """
         az, half_az, d_near, d_far = windows
         near = np.nonzero(d_near < self.config.max_range_m)[0]
-        az, half_az, d_near, d_far, z_ranges = az[near], half_az[near], d_near[near], d_far[near], z_ranges[near]
+        az, half_az, d_near, d_far = az[near], half_az[near], d_near[near], d_far[near]
+        z_ranges = z_ranges[near]
         tilt = np.arccos(np.clip(rotation[2, 2], -1, 1))
         top, bottom = z_ranges[:, 1] - origin[2], z_ranges[:, 0] - origin[2]
         el_hi = np.arctan2(top, np.where(top > 0, d_near, d_far)) + tilt
@@ -91,7 +92,8 @@ class Scanner:
         b0 = np.searchsorted(ascending, -el_hi, "left")
         b1 = np.searchsorted(ascending, -el_lo, "right")
         # A tilted sensor sees a world azimuth shifted by about tilt * tan(elevation).
-        steepest = np.maximum(np.abs(np.tan(np.clip(el_hi, -1.4, 1.4))), np.abs(np.tan(np.clip(el_lo, -1.4, 1.4))))
+        steepest = np.maximum(np.abs(np.tan(np.clip(el_hi, -1.4, 1.4))),
+                              np.abs(np.tan(np.clip(el_lo, -1.4, 1.4))))
         half_az = half_az + tilt * (steepest + tilt)
         az = az - np.arctan2(rotation[1, 0], rotation[0, 0])
         steps = self.config.azimuth_steps
@@ -128,7 +130,8 @@ class Scanner:
             t, cos = intersect(ray, prim)
             material = getattr(world, f"{kind}_materials")[prim]
             keep = np.isfinite(t)
-            porous = np.nonzero(keep & (OPACITY[material] < 1))[0]  # fences and leaves let some through
+            # fences and leaves let some through
+            porous = np.nonzero(keep & (OPACITY[material] < 1))[0]
             keep[porous] = rng.random(len(porous), np.float32) < OPACITY[material[porous]]
             hits.append((ray[keep], t[keep].astype(np.float32), cos[keep], material[keep]))
         ray, t, cos, material = (np.concatenate(column) for column in zip(*hits))
@@ -178,7 +181,8 @@ class Scanner:
         return points
 
 
-def _seen_from_moved_sensor(xyz: np.ndarray, fraction: np.ndarray, motion: np.ndarray) -> np.ndarray:
+def _seen_from_moved_sensor(xyz: np.ndarray, fraction: np.ndarray,
+                            motion: np.ndarray) -> np.ndarray:
     """Points ``[K, 3]`` re-expressed in the sensor frame after ``fraction [K]`` of ``motion``.
 
     The partial motion is ``exp(fraction * log(motion))``, taken as rotation by ``fraction``
@@ -194,4 +198,5 @@ def _seen_from_moved_sensor(xyz: np.ndarray, fraction: np.ndarray, motion: np.nd
     axis = rotvec / angle
     theta = -fraction * angle  # the inverse rotation, applied by Rodrigues' formula
     cos, sin = np.cos(theta)[:, None], np.sin(theta)[:, None]
-    return (v * cos + np.cross(axis, v) * sin + axis * (v @ axis)[:, None] * (1 - cos)).astype(np.float32)
+    rotated = v * cos + np.cross(axis, v) * sin + axis * (v @ axis)[:, None] * (1 - cos)
+    return rotated.astype(np.float32)

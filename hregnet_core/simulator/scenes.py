@@ -60,7 +60,8 @@ class _Placer:
         pts = xy + np.column_stack([c * uu - s * vv, s * uu + c * vv])
         return self.path.distance(pts)[0].min() >= clearance_m
 
-    def box(self, s, side, across_m, along_m, depth_m, z0, z1, material, clearance_m, yaw_offset=0.0):
+    def box(self, s, side, across_m, along_m, depth_m, z0, z1, material, clearance_m,
+            yaw_offset=0.0):
         xy, heading = self.frame(s, side, across_m)
         heading = heading + yaw_offset
         if not self.clear(xy, heading, along_m, depth_m, clearance_m):
@@ -82,7 +83,8 @@ class _Placer:
         xy, heading = self.frame(s, side, across_m)
         if not self.clear(xy, heading, 2 * radius_m, 2 * radius_m, clearance_m):
             return False
-        self.prims.spheres.append((xy[0], xy[1], self.ground_z(xy) + z_m, radius_m, INDEX[material]))
+        self.prims.spheres.append((xy[0], xy[1], self.ground_z(xy) + z_m, radius_m,
+                                   INDEX[material]))
         return True
 
 
@@ -114,7 +116,8 @@ def _lot(p: _Placer, rng, kind, s0, s1, side, road_m, sidewalk_m):
     if kind == "facade":
         _facade_lot(p, rng, s0, s1, side, road_m, sidewalk_m)
     elif kind in ("wall", "fence"):
-        thick, height = (0.3, rng.uniform(1.2, 2.8)) if kind == "wall" else (0.06, rng.uniform(1.0, 2.0))
+        thick, height = ((0.3, rng.uniform(1.2, 2.8)) if kind == "wall"
+                         else (0.06, rng.uniform(1.0, 2.0)))
         across = road_m + sidewalk_m + rng.uniform(0, 1.5)
         pieces = int(np.ceil(length / 10.0))  # short pieces keep the ray culling tight
         for k in range(pieces):
@@ -126,7 +129,8 @@ def _lot(p: _Placer, rng, kind, s0, s1, side, road_m, sidewalk_m):
     elif kind == "open":
         for s in np.arange(s0, s1, rng.uniform(6, 14)):
             r = rng.uniform(0.4, 1.2)
-            p.sphere(s, side, road_m + sidewalk_m + rng.uniform(1, 15), r, 0.3 * r, "foliage", road_m + 1)
+            p.sphere(s, side, road_m + sidewalk_m + rng.uniform(1, 15), r, 0.3 * r, "foliage",
+                     road_m + 1)
     if kind in ("wall", "fence", "open") and rng.random() < 0.5:  # a building further back
         _facade_lot(p, rng, s0, s1, side, road_m, sidewalk_m + rng.uniform(8, 25))
     if kind == "facade" and rng.random() < 0.7:  # street trees in front of the buildings
@@ -140,7 +144,8 @@ def _car(p: _Placer, rng, s, side, road_m):
     across = road_m - 0.2 - width / 2
     clearance = across - width / 2 - 0.3
     if rng.random() < 0.15:  # a van
-        p.box(s, side, across, length + 0.6, width + 0.1, 0.3, rng.uniform(1.9, 2.5), "car", clearance, yaw)
+        p.box(s, side, across, length + 0.6, width + 0.1, 0.3, rng.uniform(1.9, 2.5), "car",
+              clearance, yaw)
     elif p.box(s, side, across, length, width, 0.3, 1.05, "car", clearance, yaw):
         shift = rng.uniform(-0.25, 0.1) * length
         p.box(s + shift, side, across, 0.5 * length, width - 0.15, 1.05, rng.uniform(1.4, 1.6),
@@ -149,7 +154,8 @@ def _car(p: _Placer, rng, s, side, road_m):
 
 def _pole(p: _Placer, rng, s, side, road_m):
     height = rng.uniform(3.5, 9.0)
-    if not p.cylinder(s, side, road_m + 0.4, rng.uniform(0.06, 0.15), -0.3, height, "pole", road_m + 0.1):
+    if not p.cylinder(s, side, road_m + 0.4, rng.uniform(0.06, 0.15), -0.3, height, "pole",
+                      road_m + 0.1):
         return
     if rng.random() < 0.35:  # a sign facing the traffic
         p.box(s, side, road_m + 0.4, 0.04, rng.uniform(0.5, 0.9), 2.0, 2.0 + rng.uniform(0.5, 0.9),
@@ -174,7 +180,8 @@ def _urban(p: _Placer, rng, road_m, sidewalk_m, town: TownStyle = TownStyle()):
             _lot(p, rng, kind, s, s + lot_m, side, road_m, sidewalk_m)
             if kind != "gap":
                 for piece in np.arange(s, s + lot_m, 2.5):
-                    p.box(piece + 1.25, side, road_m + 0.12, 2.5, 0.25, -0.2, 0.14, "curb", road_m - 0.2)
+                    p.box(piece + 1.25, side, road_m + 0.12, 2.5, 0.25, -0.2, 0.14, "curb",
+                          road_m - 0.2)
                 for slot in np.arange(s + 3, s + lot_m - 3, 6.5):
                     if rng.random() < 0.2 + 0.3 * density:
                         _car(p, rng, slot, side, road_m)
@@ -192,11 +199,12 @@ def _hinterland(p: _Placer, rng, side, start, end, front_m):
     while s < end:
         across = rng.uniform(25, 75)
         if rng.random() < 0.6:
-            p.box(s, side, across, rng.uniform(10, 35), rng.uniform(10, 25), -1.0, rng.uniform(6, 25),
-                  "facade", front_m + 5, rng.uniform(-0.4, 0.4))
+            p.box(s, side, across, rng.uniform(10, 35), rng.uniform(10, 25), -1.0,
+                  rng.uniform(6, 25), "facade", front_m + 5, rng.uniform(-0.4, 0.4))
         else:
             for _ in range(rng.integers(3, 8)):
-                _tree(p, rng, s + rng.uniform(-10, 10), side, across + rng.uniform(-8, 8), front_m + 3)
+                _tree(p, rng, s + rng.uniform(-10, 10), side, across + rng.uniform(-8, 8),
+                      front_m + 3)
         s += rng.uniform(15, 40)
 
 
@@ -212,7 +220,7 @@ def _tunnel(p: _Placer, half_width_m=5.0, height_m=6.0, piece_m=20.0):
 def build_world(poses_lidar: np.ndarray, seed: int, scene: str = "urban",
                 mount_height_m: float = 1.73, max_range_m: float = 120.0,
                 town: TownStyle = TownStyle(), traffic: Traffic = Traffic()) -> World:
-    """The world of one drive: ``poses_lidar [F, 4, 4]`` (the sensor, world = first scan's frame)."""
+    """The world of one drive: ``poses_lidar [F, 4, 4]`` (the sensor in the first scan's frame)."""
     if scene not in SCENES:
         raise ValueError(f"unknown scene {scene!r}: choose one of {', '.join(SCENES)}")
     if scene != "urban" and (traffic.cars or traffic.pedestrians):

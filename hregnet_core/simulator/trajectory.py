@@ -111,8 +111,10 @@ def procedural_trajectory(frames: int, seed: int, scene: str = "urban",
     steps = np.arange(len(curvature)) * STEP_M
     heading = np.interp(s, steps, heading_road)
     x, y = np.interp(s, steps, xy_road[:, 0]), np.interp(s, steps, xy_road[:, 1])
-    grade_m, wave_m, phase = (rng.uniform(0.5, 2.0), rng.uniform(250, 500), rng.uniform(0, 2 * np.pi)) \
-        if scene == "urban" else (0.0, 1.0, 0.0)
+    grade_m, wave_m, phase = 0.0, 1.0, 0.0
+    if scene == "urban":
+        grade_m, wave_m = rng.uniform(0.5, 2.0), rng.uniform(250, 500)
+        phase = rng.uniform(0, 2 * np.pi)
     z = grade_m * np.sin(2 * np.pi * s / wave_m + phase)
     pitch = np.arctan(grade_m * 2 * np.pi / wave_m * np.cos(2 * np.pi * s / wave_m + phase))
     poses = np.tile(np.eye(4), (frames, 1, 1))

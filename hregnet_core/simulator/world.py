@@ -19,12 +19,15 @@ class RoadPath:
     """The road centre line under the sensor, resampled every metre of arc length."""
 
     def __init__(self, poses_lidar: np.ndarray, mount_height_m: float):
-        road = poses_lidar[:, :3, :3] @ np.array([0.0, 0.0, -mount_height_m]) + poses_lidar[:, :3, 3]
-        dist = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(road[:, :2], axis=0), axis=1))])
+        below_sensor = np.array([0.0, 0.0, -mount_height_m])
+        road = poses_lidar[:, :3, :3] @ below_sensor + poses_lidar[:, :3, 3]
+        steps = np.linalg.norm(np.diff(road[:, :2], axis=0), axis=1)
+        dist = np.concatenate([[0.0], np.cumsum(steps)])
         self.length_m = float(dist[-1])
         s = np.arange(0.0, self.length_m + 1e-9, 1.0)
         self.s = s if len(s) > 1 else np.array([0.0])
-        self.xy = np.column_stack([np.interp(self.s, dist, road[:, 0]), np.interp(self.s, dist, road[:, 1])])
+        self.xy = np.column_stack([np.interp(self.s, dist, road[:, 0]),
+                                   np.interp(self.s, dist, road[:, 1])])
         self.z = np.interp(self.s, dist, road[:, 2])
         if len(self.s) > 1:
             step = np.gradient(self.xy, axis=0)
@@ -35,11 +38,13 @@ class RoadPath:
         self._tree = None
 
     def at(self, s):
-        """Centre-line ``xy [.., 2]``, ``z``, ``heading`` at arc length ``s``, extrapolated straight."""
+        """Centre-line ``xy [.., 2]``, ``z``, ``heading`` at arc length ``s``, extrapolated
+        straight."""
         s = np.asarray(s, np.float64)
         heading = np.interp(s, self.s, self.heading)
         inside = np.clip(s, 0.0, self.s[-1])
-        xy = np.stack([np.interp(inside, self.s, self.xy[:, 0]), np.interp(inside, self.s, self.xy[:, 1])], -1)
+        xy = np.stack([np.interp(inside, self.s, self.xy[:, 0]),
+                       np.interp(inside, self.s, self.xy[:, 1])], -1)
         beyond = (s - inside)[..., None]
         xy = xy + beyond * np.stack([np.cos(heading), np.sin(heading)], -1)
         return xy, np.interp(inside, self.s, self.z), heading
@@ -76,9 +81,11 @@ def build_ground(path: RoadPath, rng, margin_m: float, road_half_m: float, sidew
     blend = blend * blend * (3 - 2 * blend)
     heights = path.z[nearest] + blend * relief_m(grid, rng, relief_amplitude_m)
     materials = np.where(dist < road_half_m, INDEX["asphalt"],
-                         np.where(dist < road_half_m + sidewalk_m, INDEX["concrete"], INDEX[off_road]))
+                         np.where(dist < road_half_m + sidewalk_m, INDEX["concrete"],
+                                  INDEX[off_road]))
     shape = (len(ys), len(xs))
-    return HeightField(lo, cell_m, heights.reshape(shape), materials.reshape(shape).astype(np.uint8))
+    return HeightField(lo, cell_m, heights.reshape(shape),
+                       materials.reshape(shape).astype(np.uint8))
 
 
 @dataclass
@@ -98,7 +105,8 @@ class Primitives:
                 "box_materials": box[:, 7].astype(np.int64),
                 "cyl_centers_xy": cyl[:, :2], "cyl_radii": cyl[:, 2], "cyl_z_ranges": cyl[:, 3:5],
                 "cyl_materials": cyl[:, 5].astype(np.int64),
-                "sph_centers": sph[:, :3], "sph_radii": sph[:, 3], "sph_materials": sph[:, 4].astype(np.int64)}
+                "sph_centers": sph[:, :3], "sph_radii": sph[:, 3],
+                "sph_materials": sph[:, 4].astype(np.int64)}
 
 
 class World:
@@ -113,8 +121,8 @@ class World:
         self.__dict__.update(a)
         half = a["box_half_sizes"]
         sph_z = a["sph_centers"][:, 2:3] + np.column_stack([-a["sph_radii"], a["sph_radii"]])
-        self.z_ranges = {"box": a["box_centers"][:, 2:3] + np.column_stack([-half[:, 2], half[:, 2]]),
-                         "cyl": a["cyl_z_ranges"], "sph": sph_z}
+        box_z = a["box_centers"][:, 2:3] + np.column_stack([-half[:, 2], half[:, 2]])
+        self.z_ranges = {"box": box_z, "cyl": a["cyl_z_ranges"], "sph": sph_z}
 
     def __len__(self) -> int:
         return sum(len(z) for z in self.z_ranges.values())

@@ -23,7 +23,8 @@ LARGE_MOTION = {"yaw_deg": 30.0, "translation_m": [8.0, 0.0, 0.0]}
 EXACT = {"feature_precision": "float32", "matcher_precision": "float32"}
 VARIANTS = {"default": {}, "exact float32": EXACT,
             "bf16 matchers only": {**EXACT, "matcher_precision": "bfloat16"},
-            "bf16 features and matchers": {"feature_precision": "bfloat16", "matcher_precision": "bfloat16"},
+            "bf16 features and matchers": {"feature_precision": "bfloat16",
+                                           "matcher_precision": "bfloat16"},
             "bucket FPS (float32)": {**EXACT, "fps_backend": "bucket"}}
 
 
@@ -47,7 +48,8 @@ def real_pair_errors(registrar, shared: Path) -> dict:
     motion = large_motion()
     moved = target[:, :3] @ motion[:3, :3].T + motion[:3, 3]
     out = {}
-    for name, tgt, expected in (("as given", target, reference), ("moved 30 deg, 8 m", moved, motion @ reference)):
+    cases = (("as given", target, reference), ("moved 30 deg, 8 m", moved, motion @ reference))
+    for name, tgt, expected in cases:
         result = registrar.register(source, tgt)
         rte, rre = rte_rre(result.transform, expected)
         out[name] = {"rte_m": float(rte), "rre_deg": float(rre), "confidence": result.confidence}
@@ -63,7 +65,8 @@ def held_out(registrar, root: str, sequences: list[str], gap: int = 10) -> dict:
     rte, rre, times = [], [], []
     for name in sequences:
         seq = KittiSequence(root, name)
-        r, e, extract_ms, match_ms = register_sequence(registrar, seq, gap_pairs(seq.poses_lidar, gap), lambda x, **_: x)
+        pairs = gap_pairs(seq.poses_lidar, gap)
+        r, e, extract_ms, match_ms = register_sequence(registrar, seq, pairs, lambda x, **_: x)
         rte.append(r)
         rre.append(e)
         times.append(np.mean(extract_ms) + np.mean(match_ms))
@@ -75,7 +78,8 @@ def main(argv: list[str] | None = None) -> int:
     """Measure ``WEIGHTS`` as the module docstring says; prints one JSON line per variant."""
     from hregnet_core.registrar import Registrar
 
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("weights")
     parser.add_argument("--held-out", required=True, help="KITTI-format root of held-out drives")
     parser.add_argument("--sequences", nargs="+", default=["08", "09"])

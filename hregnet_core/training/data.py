@@ -100,8 +100,9 @@ def refine_ground_truth(pairs: list[PairSpec], cache_path: Path, write: bool = T
         given = pair.transform @ yaw_matrix(pair.source_yaw_deg)  # the unturned scans' pose
         key = f"{Path(pair.root).resolve()}|{pair.sequence}|{pair.source}|{pair.target}"
         if key not in cache:
-            motion, fitness, converged = icp_refine(load_scan(pair.root, pair.sequence, pair.source),
-                                                    load_scan(pair.root, pair.sequence, pair.target), given)
+            source_scan = load_scan(pair.root, pair.sequence, pair.source)
+            target_scan = load_scan(pair.root, pair.sequence, pair.target)
+            motion, fitness, converged = icp_refine(source_scan, target_scan, given)
             cache[key] = {"transform": motion.tolist(), "fitness": fitness, "converged": converged}
         entry = cache[key]
         motion = np.array(entry["transform"])
@@ -112,7 +113,8 @@ def refine_ground_truth(pairs: list[PairSpec], cache_path: Path, write: bool = T
             refined.append(pair)
             continue
         changes.append((change_m, change_deg))
-        refined.append(replace(pair, transform=motion @ np.linalg.inv(yaw_matrix(pair.source_yaw_deg))))
+        transform = motion @ np.linalg.inv(yaw_matrix(pair.source_yaw_deg))
+        refined.append(replace(pair, transform=transform))
     if write:
         cache_path.parent.mkdir(parents=True, exist_ok=True)
         cache_path.write_text(json.dumps(cache))
@@ -166,10 +168,12 @@ class FeatureCache:
     def path(self, root: str, sequence: str, frame: int, yaw_deg: float) -> Path:
         """Cache file of one scan's pyramid: named by root, frame, yaw and network fingerprint."""
         tag = hashlib.sha1(str(Path(root).resolve()).encode()).hexdigest()[:8]
-        return self.directory / f"{tag}_{sequence}_{frame:06d}_{yaw_deg:+08.3f}_{self.fingerprint}.pt"
+        name = f"{tag}_{sequence}_{frame:06d}_{yaw_deg:+08.3f}_{self.fingerprint}.pt"
+        return self.directory / name
 
     @torch.inference_mode()
-    def get(self, root: str, sequence: str, frame: int, yaw_deg: float = 0.0) -> dict[str, torch.Tensor]:
+    def get(self, root: str, sequence: str, frame: int,
+            yaw_deg: float = 0.0) -> dict[str, torch.Tensor]:
         """The pyramid ``{xyz_l [M, 3], sigmas_l [M], desc_l [D, M]}`` of one scan (CPU)."""
         path = self.path(root, sequence, frame, yaw_deg)
         if path.is_file():
@@ -183,6 +187,7 @@ class FeatureCache:
         return out
 
 
-def collate(pyramids: list[dict[str, torch.Tensor]], device: torch.device) -> dict[str, torch.Tensor]:
+def collate(pyramids: list[dict[str, torch.Tensor]],
+            device: torch.device) -> dict[str, torch.Tensor]:
     """Stack per-scan pyramids into a batch ``[B, ...]`` on ``device``."""
     return {k: torch.stack([p[k] for p in pyramids]).to(device) for k in pyramids[0]}

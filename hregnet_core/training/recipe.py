@@ -43,8 +43,9 @@ TRAIN_DRIVES = [("00", 200, 11, None, 0), ("01", 200, 12, None, 0), ("02", 200, 
                 ("10", 200, 17, None, 0), ("11", 200, 18, "07.txt", 0), ("06", 60, 21, None, 0),
                 # added for the fine-tuning run
                 ("12", 200, 41, None, 0), ("13", 200, 42, None, 0), ("14", 200, 43, None, 0),
-                ("15", 200, 44, None, 0), ("16", 200, 45, "01.txt", 0), ("17", 200, 46, "10.txt", 0),
-                ("18", 200, 47, "09.txt", 0), ("19", 200, 48, "03.txt", 0)]
+                ("15", 200, 44, None, 0), ("16", 200, 45, "01.txt", 0),
+                ("17", 200, 46, "10.txt", 0), ("18", 200, 47, "09.txt", 0),
+                ("19", 200, 48, "03.txt", 0)]
 TRAIN_SEQUENCES, VAL_SEQUENCES = ["00", "01", "02", "03", "04", "05", "10", "11"], ["06"]
 FINETUNE_SEQUENCES = TRAIN_SEQUENCES + ["12", "13", "14", "15", "16", "17", "18", "19"]
 # KITTI 08 from its pose 100: its ground truth climbs 16 m at walking pace in frames 12-65,
@@ -54,7 +55,8 @@ PAIRS = ["--batch-size", "4", "--gap", "10", "--gap-jitter", "2", "--rotation-au
          "--reverse-fraction", "0.5"]
 PAIR_ARGS = [*PAIRS, "--stride", "2"]
 TRAIN_ARGS = ["--epochs", "9", *PAIR_ARGS, "--lr", "1e-3", "--lr-halve-every", "3", "--seed", "0"]
-FINETUNE_ARGS = ["--epochs", "5", *PAIR_ARGS, "--lr", "5e-4", "--lr-halve-every", "2", "--seed", "1"]
+FINETUNE_ARGS = ["--epochs", "5", *PAIR_ARGS, "--lr", "5e-4", "--lr-halve-every", "2",
+                 "--seed", "1"]
 # The comparison arm (--coarse-descriptor): from the default, the coarse layer's descriptor
 # (only it: layers 1-2 keep the authors' weights) with the paper's matching loss, then the
 # coarse head on it (the fine heads stay as trained).
@@ -65,7 +67,8 @@ COARSE_ARGS = ["--heads", "coarse", "--epochs", "1", *PAIRS, "--stride", "4", "-
 # The comparison arm (--scratch-features): the paper's feature stages from random weights on
 # the same eight drives (every fifth source frame, 2 epochs each, about 15 min here), then
 # the first run's heads recipe on those features.
-FEATURE_STAGE_ARGS = ["--epochs", "2", *PAIRS, "--stride", "5", "--lr", "1e-3", "--lr-halve-every", "1"]
+FEATURE_STAGE_ARGS = ["--epochs", "2", *PAIRS, "--stride", "5", "--lr", "1e-3",
+                      "--lr-halve-every", "1"]
 
 
 # The three splits of issue 14's data (``--simulate-splits``), each drive randomised from its
@@ -127,7 +130,8 @@ SCAN_MB = 2.6  # the largest scan on disk (a 128-beam sensor), for the free-spac
 
 def shared_dir() -> Path:
     """The shared data folder: ``$HREGNET_SHARED``, else ``shared`` beside the repository."""
-    return Path(os.environ.get("HREGNET_SHARED", Path(__file__).resolve().parents[2].parent / "shared"))
+    beside_repository = Path(__file__).resolve().parents[2].parent / "shared"
+    return Path(os.environ.get("HREGNET_SHARED", beside_repository))
 
 
 def simulate(root: Path, drives) -> None:
@@ -205,11 +209,13 @@ def evaluate(test_root: Path, weights: Path, plot: Path) -> None:
 def train_scratch_features(train_root: Path, work: Path) -> Path:
     """Detector, then descriptor (detector frozen), then heads, all from random weights."""
     split = ["--train-sequences", *TRAIN_SEQUENCES, "--val-sequences", *VAL_SEQUENCES]
-    detector, descriptor, heads = work / "scratch_detector", work / "scratch_descriptor", work / "scratch_heads"
+    detector, descriptor = work / "scratch_detector", work / "scratch_descriptor"
+    heads = work / "scratch_heads"
     hregnet("train", str(train_root), "--out", str(detector), "--stage", "detector", *split,
             *FEATURE_STAGE_ARGS, "--seed", "2")
     hregnet("train", str(train_root), "--out", str(descriptor), "--stage", "descriptor", *split,
-            "--init-weights", str(detector / "best.safetensors"), *FEATURE_STAGE_ARGS, "--seed", "3")
+            "--init-weights", str(detector / "best.safetensors"), *FEATURE_STAGE_ARGS,
+            "--seed", "3")
     hregnet("train", str(train_root), "--out", str(heads), *split,
             "--init-weights", str(descriptor / "best.safetensors"), *TRAIN_ARGS)
     return heads / "best.safetensors"
@@ -219,8 +225,8 @@ def train_coarse_descriptor(train_root: Path, work: Path, start: Path) -> Path:
     """The layer-3 descriptor fine-tuned from ``start``, then the coarse head retrained on it."""
     split = ["--train-sequences", *FINETUNE_SEQUENCES, "--val-sequences", *VAL_SEQUENCES]
     descriptor3, coarse = work / "run_descriptor3", work / "run_coarse"
-    hregnet("train", str(train_root), "--out", str(descriptor3), *split, "--init-weights", str(start),
-            *DESCRIPTOR3_ARGS)
+    hregnet("train", str(train_root), "--out", str(descriptor3), *split,
+            "--init-weights", str(start), *DESCRIPTOR3_ARGS)
     hregnet("train", str(train_root), "--out", str(coarse), *split,
             "--init-weights", str(descriptor3 / "best.safetensors"), *COARSE_ARGS)
     return coarse / "best.safetensors"
@@ -228,15 +234,20 @@ def train_coarse_descriptor(train_root: Path, work: Path, start: Path) -> Path:
 
 def main(argv: list[str] | None = None) -> int:
     """The recipe (see the module docstring), or one of its comparison arms."""
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--work", type=Path, default=Path("runs/recipe"), help="data and run folder")
-    parser.add_argument("--no-install", action="store_true", help="do not replace the shipped weights")
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--work", type=Path, default=Path("runs/recipe"),
+                        help="data and run folder")
+    parser.add_argument("--no-install", action="store_true",
+                        help="do not replace the shipped weights")
     parser.add_argument("--scratch-features", action="store_true",
-                        help="train the comparison arm instead: features from random weights, not the "
-                             "authors'; evaluates it on the held-out drives and installs nothing")
+                        help="train the comparison arm instead: features from random weights, "
+                             "not the authors'; evaluates it on the held-out drives and installs "
+                             "nothing")
     parser.add_argument("--coarse-descriptor", action="store_true",
-                        help="also train the comparison arm with the layer-3 descriptor fine-tuned and "
-                             "the coarse head retrained on it; evaluates it, installs the default")
+                        help="also train the comparison arm with the layer-3 descriptor "
+                             "fine-tuned and the coarse head retrained on it; evaluates it, "
+                             "installs the default")
     parser.add_argument("--simulate-splits", action="store_true",
                         help="only simulate issue 14's training, validation and test drives "
                              "(WORK/splits/NAME; resumable: finished drives are skipped)")
@@ -256,8 +267,9 @@ def main(argv: list[str] | None = None) -> int:
             "--val-sequences", *VAL_SEQUENCES, "--init-features",
             str(shared_dir() / "weights" / "official" / "kitti_feats.pth"), *TRAIN_ARGS)
     finetune = args.work / "run_finetune"
-    hregnet("train", str(train_root), "--out", str(finetune), "--train-sequences", *FINETUNE_SEQUENCES,
-            "--val-sequences", *VAL_SEQUENCES, "--init-weights", str(run / "best.safetensors"),
+    hregnet("train", str(train_root), "--out", str(finetune),
+            "--train-sequences", *FINETUNE_SEQUENCES, "--val-sequences", *VAL_SEQUENCES,
+            "--init-weights", str(run / "best.safetensors"),
             "--cache-dir", str(run / "feature_cache"), *FINETUNE_ARGS)
     best = finetune / "best.safetensors"
     evaluate(test_root, best, args.work / "recall.png")

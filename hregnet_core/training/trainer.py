@@ -77,8 +77,10 @@ class _Objective(nn.Module):
         if self.stage == "registration":
             return transformation_loss(self.model.match(src, dst), rot_gt, trans_gt, self.alpha)
         src, dst = self.model.feature_extraction(src), self.model.feature_extraction(dst)
-        loss_fn = probabilistic_chamfer_loss if self.stage == "detector" else descriptor_matching_loss
-        return sum(loss_fn(src, dst, rot_gt, trans_gt, layer) for layer in self.layers) / len(self.layers)
+        loss_fn = (probabilistic_chamfer_loss if self.stage == "detector"
+                   else descriptor_matching_loss)
+        return sum(loss_fn(src, dst, rot_gt, trans_gt, layer)
+                   for layer in self.layers) / len(self.layers)
 
 
 def _distributed() -> tuple[int, int]:
@@ -115,7 +117,8 @@ class Trainer:
 
     def __init__(self, config: TrainConfig):
         if config.stage not in STAGES:
-            raise HRegNetError(f"unknown stage '{config.stage}' (expected one of {', '.join(STAGES)})")
+            raise HRegNetError(f"unknown stage '{config.stage}' "
+                               f"(expected one of {', '.join(STAGES)})")
         self.cfg = config
         self.rank, self.world = _distributed()
         self.device = resolve_device(config.device)
@@ -131,7 +134,8 @@ class Trainer:
             load_weights(self.model, config.init_features, allow_features_only=True)
         self.model.to(self.device)
         if not config.feature_layers or set(config.feature_layers) - {1, 2, 3}:
-            raise HRegNetError(f"feature layers must be among 1, 2, 3 (got {config.feature_layers})")
+            raise HRegNetError("feature layers must be among 1, 2, 3 "
+                               f"(got {config.feature_layers})")
         if not config.heads or set(config.heads) - set(HEADS):
             raise HRegNetError(f"heads must be among {', '.join(HEADS)} (got {config.heads})")
         _set_trainable(self.model, config.stage, config.feature_layers, config.heads)
@@ -139,7 +143,8 @@ class Trainer:
         self.step_module: nn.Module = self.objective
         if self.world > 1:
             self.step_module = nn.parallel.DistributedDataParallel(
-                self.objective, device_ids=[self.device.index] if self.device.type == "cuda" else None)
+                self.objective,
+                device_ids=[self.device.index] if self.device.type == "cuda" else None)
         params = [p for p in self.model.parameters() if p.requires_grad]
         self.optimizer = torch.optim.Adam(params, lr=config.lr)
         self.scheduler = torch.optim.lr_scheduler.StepLR(self.optimizer, config.lr_halve_every, 0.5)
@@ -151,7 +156,8 @@ class Trainer:
         self.train_pairs = self._pairs(config.train_sequences, config.rotation_aug_deg, config.seed)
         self.val_pairs = self._pairs(config.val_sequences, 0.0, config.seed + 1)
         if not self.train_pairs:
-            raise HRegNetError(f"no training pairs in {config.roots} for sequences {config.train_sequences}")
+            raise HRegNetError(f"no training pairs in {config.roots} "
+                               f"for sequences {config.train_sequences}")
         self.epoch, self.best_val, self.history = 0, float("inf"), []
         if config.resume:
             self._resume()
@@ -165,15 +171,20 @@ class Trainer:
         return pairs
 
     def _scan_input(self, root, seq, frame, yaw) -> torch.Tensor:
-        return torch.from_numpy(network_input(root, seq, frame, yaw, self.cfg.num_points, self.cfg.voxel_size))
+        return torch.from_numpy(network_input(root, seq, frame, yaw, self.cfg.num_points,
+                                              self.cfg.voxel_size))
 
     def _batch(self, pairs: list[PairSpec]):
         if self.cache is not None:
-            src = collate([self.cache.get(p.root, p.sequence, p.source, p.source_yaw_deg) for p in pairs], self.device)
-            dst = collate([self.cache.get(p.root, p.sequence, p.target) for p in pairs], self.device)
+            src = collate([self.cache.get(p.root, p.sequence, p.source, p.source_yaw_deg)
+                           for p in pairs], self.device)
+            dst = collate([self.cache.get(p.root, p.sequence, p.target) for p in pairs],
+                          self.device)
         else:
-            src = torch.stack([self._scan_input(p.root, p.sequence, p.source, p.source_yaw_deg) for p in pairs]).to(self.device)
-            dst = torch.stack([self._scan_input(p.root, p.sequence, p.target, 0.0) for p in pairs]).to(self.device)
+            src = torch.stack([self._scan_input(p.root, p.sequence, p.source, p.source_yaw_deg)
+                               for p in pairs]).to(self.device)
+            dst = torch.stack([self._scan_input(p.root, p.sequence, p.target, 0.0)
+                               for p in pairs]).to(self.device)
         gt = torch.from_numpy(np.stack([p.transform for p in pairs])).float().to(self.device)
         return src, dst, gt[:, :3, :3], gt[:, :3, 3]
 
@@ -183,8 +194,9 @@ class Trainer:
             return 0
         from hregnet_core.progress import progress as show_progress
 
-        keys = sorted({(p.root, p.sequence, p.source, p.source_yaw_deg) for p in self.train_pairs + self.val_pairs}
-                      | {(p.root, p.sequence, p.target, 0.0) for p in self.train_pairs + self.val_pairs})
+        pairs = self.train_pairs + self.val_pairs
+        keys = sorted({(p.root, p.sequence, p.source, p.source_yaw_deg) for p in pairs}
+                      | {(p.root, p.sequence, p.target, 0.0) for p in pairs})
         keys = keys[self.rank::self.world]
         for key in show_progress(keys, desc="caching features", unit="scan",
                                  enabled=progress and not self.rank):
@@ -201,7 +213,8 @@ class Trainer:
         rng = np.random.default_rng(self.cfg.seed + self.epoch)
         for epoch in range(self.epoch, self.cfg.epochs):
             order = rng.permutation(len(self.train_pairs))[self.rank::self.world]
-            batches = [order[i:i + self.cfg.batch_size] for i in range(0, len(order), self.cfg.batch_size)]
+            batches = [order[i:i + self.cfg.batch_size]
+                       for i in range(0, len(order), self.cfg.batch_size)]
             _set_modes(self.model, self.cfg.stage, training=True)
             losses, start = [], time.perf_counter()
             bar = show_progress(batches, desc=f"epoch {epoch + 1}/{self.cfg.epochs}", unit="it",
@@ -231,9 +244,10 @@ class Trainer:
         grads = [p.grad for p in self.optimizer.param_groups[0]["params"] if p.grad is not None]
         if torch.isfinite(loss) and all(torch.isfinite(g).all() for g in grads):
             return
-        raise HRegNetError(f"non-finite loss or gradient in epoch {epoch + 1}, step {step + 1} of stage "
-                           f"'{self.cfg.stage}' (loss {loss.item():.4g}); the weights were not updated. "
-                           f"Try a lower --lr, or --resume from the last checkpoint")
+        raise HRegNetError(f"non-finite loss or gradient in epoch {epoch + 1}, step {step + 1} "
+                           f"of stage '{self.cfg.stage}' (loss {loss.item():.4g}); "
+                           "the weights were not updated. "
+                           "Try a lower --lr, or --resume from the last checkpoint")
 
     @torch.no_grad()
     def validate(self) -> dict:
@@ -275,8 +289,9 @@ class Trainer:
         if val is None or val < self.best_val:
             self.best_val = val if val is not None else self.best_val
             save_checkpoint(self.out / "best.safetensors", self.model, self._metadata(record))
-        state = {"optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(),
-                 "epoch": self.epoch, "best_val": self.best_val, "history": json.dumps(self.history)}
+        state = {"optimizer": self.optimizer.state_dict(),
+                 "scheduler": self.scheduler.state_dict(), "epoch": self.epoch,
+                 "best_val": self.best_val, "history": json.dumps(self.history)}
         tmp = self.out / "last_state.pt.tmp"
         torch.save(state, tmp)
         tmp.replace(self.out / "last_state.pt")
