@@ -14,8 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-# Measured (16384 and 8192 points): simulated tunnels <= 0.013, flat fields < 0.0001, real
-# KITTI (the parity fixture) >= 0.062, simulated towns >= 0.11
+# Between the scores of degenerate scenes (tunnels, empty fields: near 0) and those of real
+# and simulated streets; the measured scores are in the README (Degenerate scenes)
 DEFAULT_MIN_OBSERVABILITY = 0.025
 
 

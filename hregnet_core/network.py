@@ -285,7 +285,7 @@ class _Matcher(ScalarHead, MixedPrecision):
     source-descriptor term once per source point (not k times), the candidate-descriptor
     term once per target point and then gathered, and one small product over the rest.
     The same function as the reference's concatenation, without its ``[B, N, k, 2D + 12]``
-    tensor and with about 8x fewer multiplications in the coarse matcher.
+    tensor and with far fewer multiplications in the coarse matcher.
     """
 
     def __init__(self, in_channels: int, width: int):

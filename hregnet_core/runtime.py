@@ -2,10 +2,10 @@
 make CPU inference faster.
 
 Each layer-1 feature map is 8-16 MB. glibc serves blocks that large with ``mmap`` and
-returns them to the kernel on free, so every layer pays for fresh zeroed pages (about
-10 ms per scan on the 2-core reference machine). ``keep_freed_memory`` asks glibc to serve
-blocks up to 32 MB from its heap and to keep up to 256 MB of freed heap, so the same pages
-are reused scan after scan; ``hregnet bench`` reports the peak RSS that results.
+returns them to the kernel on free, so every layer pays for fresh zeroed pages.
+``keep_freed_memory`` asks glibc to serve blocks up to 32 MB from its heap and to keep up to
+256 MB of freed heap, so the same pages are reused scan after scan; ``hregnet bench`` reports
+the peak RSS that results.
 
 A fixed threshold also stops glibc's dynamic one, which otherwise rises after the first
 large free and lets per-thread heaps hold freed point clouds: under a 3x overload the node's

@@ -71,8 +71,7 @@ def _numba_fps(numba):
     1e-5 safety margin that covers float32 rounding) than the block's largest running
     distance, no point of the block can change, so the block is skipped. Distances are
     computed with the same float32 operations as the tensor loop and ties go to the lowest
-    original index, so the indices are identical to the reference; about 5x fewer
-    operations on a 16384-point scan.
+    original index, so the indices are identical to the reference, with far fewer operations.
     """
 
     @numba.njit(cache=True, nogil=True, boundscheck=False)
@@ -201,7 +200,7 @@ PARALLEL_QUERY_MIN = 16384  # queries x k from which a KD-tree query is split ov
 
 def _split_query(tree, query: np.ndarray, k: int) -> np.ndarray:
     """``tree.query(query, k)`` indices; large queries are split between this thread and one
-    persistent helper (scipy's ``workers=-1`` starts fresh threads on every call, ~1 ms)."""
+    persistent helper (scipy's ``workers=-1`` starts fresh threads on every call)."""
     if len(query) * k < PARALLEL_QUERY_MIN:
         return tree.query(query, k=k)[1]
     if not _QUERY_POOL:

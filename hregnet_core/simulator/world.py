@@ -58,7 +58,7 @@ class RoadPath:
 
 
 def relief_m(xy: np.ndarray, rng: np.random.Generator, amplitude_m: float) -> np.ndarray:
-    """Gentle rolling terrain: a sum of three seeded plane waves (slopes of about 2 %)."""
+    """Gentle rolling terrain at ``xy [P, 2]`` -> heights ``[P]``: three seeded plane waves."""
     height = np.zeros(len(xy))
     for share, wavelength_m in ((1.0, 190.0), (0.5, 95.0), (0.2, 45.0)):
         angle, phase = rng.uniform(0, 2 * np.pi, 2)

@@ -65,8 +65,8 @@ DESCRIPTOR3_ARGS = ["--stage", "descriptor", "--feature-layers", "3", "--epochs"
 COARSE_ARGS = ["--heads", "coarse", "--epochs", "1", *PAIRS, "--stride", "4", "--lr", "5e-4",
                "--lr-halve-every", "1", "--seed", "5"]
 # The comparison arm (--scratch-features): the paper's feature stages from random weights on
-# the same eight drives (every fifth source frame, 2 epochs each, about 15 min here), then
-# the first run's heads recipe on those features.
+# the same eight drives (every fifth source frame, 2 epochs each), then the first run's heads
+# recipe on those features.
 FEATURE_STAGE_ARGS = ["--epochs", "2", *PAIRS, "--stride", "5", "--lr", "1e-3",
                       "--lr-halve-every", "1"]
 
