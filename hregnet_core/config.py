@@ -8,9 +8,19 @@ module needs no torch.
 from __future__ import annotations
 
 import argparse
+import os
 from dataclasses import MISSING, dataclass, field, fields, replace
+from pathlib import Path
 
 from hregnet_core.refinement import REFINEMENTS, GicpSettings
+
+REPOSITORY = Path(__file__).resolve().parents[1]
+
+
+def shared_folder() -> Path:
+    """The project's read-only shared material (KITTI trajectories, the real scan pair, the
+    authors' feature weights): ``$HREGNET_SHARED``, else ``shared`` beside the repository."""
+    return Path(os.environ.get("HREGNET_SHARED", REPOSITORY.parent / "shared")).resolve()
 
 DEVICES = ("auto", "cpu", "cuda")
 PRECISIONS = ("auto", "float32", "bfloat16")

@@ -148,3 +148,12 @@ def odometry_summary(gt: np.ndarray, est: np.ndarray, gap: int = 10) -> dict:
             "t_err_pct": t_err_pct, "r_err_deg_per_100m": r_err,
             "ate_m": float(np.sqrt(np.mean(ate ** 2))), "ate_max_m": float(ate.max()),
             **rpe(gt, est, gap), **one_frame_errors(gt, est)}
+
+
+def latency_summary(values_ms) -> dict:
+    """p50, p95, max and mean (ms) of per-scan times; None for each without any."""
+    arr = np.asarray(values_ms, dtype=float)
+    if not len(arr):
+        return {"p50": None, "p95": None, "max": None, "mean": None}
+    return {"p50": float(np.percentile(arr, 50)), "p95": float(np.percentile(arr, 95)),
+            "max": float(arr.max()), "mean": float(arr.mean())}

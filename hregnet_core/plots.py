@@ -1,4 +1,5 @@
-"""Figures for ``hregnet evaluate`` and ``hregnet benchmark`` (matplotlib, Agg backend)."""
+"""Figures for ``hregnet evaluate``, ``benchmark``, ``odometry`` and ``replay`` (matplotlib,
+Agg backend)."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -71,3 +72,34 @@ def plot_recall_curves(path: str | Path, rte_thresholds_m, rte_recall, rre_thres
         axis.set_ylim(0, 101)
         axis.grid(True, alpha=0.3)
     _save(plt, fig, path, title)
+
+
+def plot_drift_by_segment(path: str | Path, gt: np.ndarray, estimate: np.ndarray) -> None:
+    """The KITTI devkit's figure: drift (%, deg/100 m) against segment length (m).
+
+    A drive shorter than the first segment (100 m) shows the aligned position error against
+    distance travelled instead.
+    """
+    from hregnet_core import metrics
+
+    plt = _pyplot()
+    segments = np.array(metrics.kitti_segment_errors(gt, estimate)).reshape(-1, 4)
+    fig, axes = plt.subplots(1, 2 if len(segments) else 1, figsize=(11, 4.5), squeeze=False)
+    if len(segments):
+        lengths = np.unique(segments[:, 1])
+        t_err = [100 * segments[segments[:, 1] == n, 2].mean() for n in lengths]
+        r_err = [100 * np.degrees(segments[segments[:, 1] == n, 3].mean()) for n in lengths]
+        for axis, values, label in ((axes[0, 0], t_err, "translation error (%)"),
+                                    (axes[0, 1], r_err, "rotation error (deg/100 m)")):
+            axis.plot(lengths, values, "ro-")
+            axis.set_xlabel("path length (m)")
+            axis.set_ylabel(label)
+            axis.grid(True, alpha=0.3)
+    else:
+        axis = axes[0, 0]
+        axis.plot(metrics.trajectory_distances_m(gt), metrics.ate_errors_m(gt, estimate), "r-")
+        axis.set_xlabel("distance travelled (m)")
+        axis.set_ylabel("position error after SE(3) alignment (m)")
+        axis.set_title("drive shorter than 100 m: no KITTI segments")
+        axis.grid(True, alpha=0.3)
+    _save(plt, fig, path, "")

@@ -15,10 +15,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from hregnet_core.config import shared_folder
 from hregnet_ros.node.dds import use_large_cloud_transport
 
 REPO = Path(__file__).resolve().parents[1]
-SHARED = Path(os.environ.get("HREGNET_SHARED", REPO.parent / "shared")).resolve()
+SHARED = shared_folder()
 SHIPPED_WEIGHTS = REPO / "hregnet_core" / "weights" / "hregnet_sim.safetensors"
 ALLOW_MISSING = "HREGNET_ALLOW_MISSING"
 

@@ -23,6 +23,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
+from hregnet_core.config import shared_folder
+
 REPO = Path(__file__).resolve().parents[1]
 
 
@@ -114,7 +116,7 @@ def test_env(root: Path) -> dict[str, str]:
     env = dict(os.environ)
     env.pop("HREGNET_ALLOW_MISSING", None)
     env["PYTHONPATH"] = os.pathsep.join([str(root), *filter(None, [env.get("PYTHONPATH")])])
-    env["HREGNET_SHARED"] = str(Path(env.get("HREGNET_SHARED", REPO.parent / "shared")).resolve())
+    env["HREGNET_SHARED"] = str(shared_folder())
     env["PYTHONDONTWRITEBYTECODE"] = "1"
     return env
 

@@ -13,11 +13,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import subprocess
 import sys
 from dataclasses import dataclass
 from pathlib import Path
+
+from hregnet_core.config import shared_folder
 
 
 @dataclass(frozen=True)
@@ -111,7 +112,7 @@ def main() -> int:
     parser.add_argument("--split", default="all", choices=["validation", "test", "all"])
     parser.add_argument("--markdown", action="store_true", help="rows of a markdown table")
     args = parser.parse_args()
-    shared = Path(os.environ.get("HREGNET_SHARED", Path(__file__).resolve().parents[2] / "shared"))
+    shared = shared_folder()
     header = ["drive", "split", *[f"{title} (ours / KISS-ICP)" for _, title, _ in COLUMNS]]
     print("| " + " | ".join(header) + " |\n|" + "---|" * len(header) if args.markdown
           else "  ".join(header))

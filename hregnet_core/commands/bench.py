@@ -33,11 +33,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _percentiles(values_ms: list[float]) -> dict:
-    import numpy as np
+    from hregnet_core.metrics import latency_summary
 
-    arr = np.asarray(values_ms)
-    return {"p50_ms": float(np.percentile(arr, 50)), "p95_ms": float(np.percentile(arr, 95)),
-            "max_ms": float(arr.max()), "scans_per_s": float(1e3 / arr.mean())}
+    s = latency_summary(values_ms)
+    return {"p50_ms": s["p50"], "p95_ms": s["p95"], "max_ms": s["max"],
+            "scans_per_s": 1e3 / s["mean"]}
 
 
 def _peak_rss_mb() -> float:

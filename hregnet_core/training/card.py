@@ -13,11 +13,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 from pathlib import Path
 
 import numpy as np
+
+from hregnet_core.config import shared_folder
 
 LARGE_MOTION = {"yaw_deg": 30.0, "translation_m": [8.0, 0.0, 0.0]}
 EXACT = {"feature_precision": "float32", "matcher_precision": "float32"}
@@ -85,7 +86,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--sequences", nargs="+", default=["08", "09"])
     parser.add_argument("--variants", action="store_true", help="also the approximate fast paths")
     args = parser.parse_args(argv)
-    shared = Path(os.environ.get("HREGNET_SHARED", "../shared"))
+    shared = shared_folder()
     report = {}
     for name, options in VARIANTS.items() if args.variants else list(VARIANTS.items())[:1]:
         registrar = Registrar(weights=args.weights, refinement="none", **options)  # the network

@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import shutil
 import subprocess
 import sys
@@ -129,9 +128,10 @@ SCAN_MB = 2.6  # the largest scan on disk (a 128-beam sensor), for the free-spac
 
 
 def shared_dir() -> Path:
-    """The shared data folder: ``$HREGNET_SHARED``, else ``shared`` beside the repository."""
-    beside_repository = Path(__file__).resolve().parents[2].parent / "shared"
-    return Path(os.environ.get("HREGNET_SHARED", beside_repository))
+    """The shared data folder (``hregnet_core.config.shared_folder``)."""
+    from hregnet_core.config import shared_folder
+
+    return shared_folder()
 
 
 def simulate(root: Path, drives) -> None:

@@ -18,17 +18,21 @@ from pathlib import Path
 import numpy as np
 
 from hregnet_core.errors import DataError
+from hregnet_ros.bags.topics import (
+    BASE_FRAME,
+    CLOUD_TOPIC,
+    GROUND_TRUTH_TOPIC,
+    LIDAR_FRAME,
+    START_EPOCH_NS,
+    TF_STATIC_TOPIC,
+    WORLD_FRAME,
+    latched_qos,
+    qos_profile,
+    sensor_data_qos,
+)
 
 HELP = "convert a KITTI odometry sequence to a ROS 2 bag (PointCloud2, ground truth, tf_static)"
 
-CLOUD_TOPIC = "/kitti/velodyne_points"
-GROUND_TRUTH_TOPIC = "/kitti/ground_truth"
-TF_STATIC_TOPIC = "/tf_static"
-LIDAR_FRAME = "velodyne"
-BASE_FRAME = "base_link"
-WORLD_FRAME = "world"
-# 2011-09-30 00:00 UTC, when KITTI was recorded: a fixed epoch keeps bags reproducible.
-START_EPOCH_NS = 1_317_340_800 * 10**9
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -85,7 +89,7 @@ def convert(kitti_root: Path, sequence: str, out: Path, *, storage: str = "mcap"
                                        offered_qos_profiles=[sensor_data_qos()])
         truth = None if poses_lidar is None else writer.add_connection(
             GROUND_TRUTH_TOPIC, msgs.ODOMETRY_TYPE, typestore=store,
-            offered_qos_profiles=[_qos(depth=10, reliable=True)])
+            offered_qos_profiles=[qos_profile(depth=10, reliable=True)])
         tf_static = writer.add_connection(TF_STATIC_TOPIC, msgs.TF_TYPE, typestore=store,
                                           offered_qos_profiles=[latched_qos()])
         first = int(stamps[start])
@@ -110,28 +114,3 @@ def _ground_truth(kitti) -> np.ndarray | None:
               file=sys.stderr)
         return None
     return kitti.poses_lidar
-
-
-def sensor_data_qos():
-    """Best effort, volatile, keep-last-5: how LiDAR drivers offer their clouds (ROS 2's
-    sensor data profile), so that ``ros2 bag play`` offers the bag's clouds the same way."""
-    return _qos(depth=5, reliable=False)
-
-
-def latched_qos():
-    """Reliable, transient-local, keep-last-1: how ``/tf_static`` is offered in ROS 2."""
-    return _qos(depth=1, reliable=True, transient_local=True)
-
-
-def _qos(depth: int, reliable: bool, transient_local: bool = False):
-    """A rosbag2 offered QoS profile (keep last ``depth``, default deadlines and liveliness)."""
-    from rosbags.interfaces import (Qos, QosDurability, QosHistory, QosLiveliness,
-                                    QosReliability, QosTime)
-
-    never = QosTime(sec=0, nsec=0)
-    return Qos(history=QosHistory.KEEP_LAST, depth=depth,
-               reliability=QosReliability.RELIABLE if reliable else QosReliability.BEST_EFFORT,
-               durability=(QosDurability.TRANSIENT_LOCAL if transient_local
-                           else QosDurability.VOLATILE),
-               deadline=never, lifespan=never, liveliness=QosLiveliness.AUTOMATIC,
-               liveliness_lease_duration=never, avoid_ros_namespace_conventions=False)

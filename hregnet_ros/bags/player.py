@@ -1,7 +1,6 @@
 """The ROS 2 side of ``hregnet replay``: the node under test and the player that feeds it.
 
-:class:`NodeProcess` starts ``registration_node`` as a subprocess (argument list, no shell;
-discovery kept on loopback unless the user chose otherwise). :class:`Player` publishes
+The node runs as a ``hregnet_ros.harness.process.NodeProcess``. :class:`Player` publishes
 ``/clock`` and serialized clouds straight from the bag and records the node's odometry,
 keyed by stamp, with the wall time it arrived, and its keypoints.
 """
@@ -9,14 +8,9 @@ from __future__ import annotations
 
 import os
 import re
-import shutil
-import signal
-import subprocess
-import sys
 import threading
 import time
 from dataclasses import dataclass
-from pathlib import Path
 
 import rclpy
 from builtin_interfaces.msg import Time
@@ -29,41 +23,12 @@ from sensor_msgs.msg import PointCloud2
 
 from hregnet_core.errors import HRegNetError
 from hregnet_ros.bags import messages as msgs
+from hregnet_ros.bags.topics import KEYPOINTS_TOPIC
+from hregnet_ros.harness.process import DISCOVERY_RANGE, NodeProcess, ros_environment
 from hregnet_ros.node.dds import use_large_cloud_transport
 from hregnet_ros.node.status import COUNTERS, STATUS_SUFFIX
-from hregnet_ros.bags.replay import KEYPOINTS_TOPIC
 
 PARAM_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_.]*$")
-
-
-DISCOVERY_RANGE = "ROS_AUTOMATIC_DISCOVERY_RANGE"
-NODE_EXECUTABLE = "registration_node"
-
-
-def ros_environment() -> dict[str, str]:
-    """This process's environment with DDS discovery on loopback unless the user set it."""
-    env = dict(os.environ)
-    env.setdefault(DISCOVERY_RANGE, "LOCALHOST")
-    use_large_cloud_transport(env)
-    env["PYTHONUNBUFFERED"] = "1"
-    return env
-
-
-def find_node_executable() -> str:
-    """``registration_node`` beside this Python (venv), in the ament index (colcon), on PATH."""
-    candidates = [Path(sys.executable).parent / NODE_EXECUTABLE]
-    try:
-        from ament_index_python.packages import get_package_prefix
-
-        candidates.append(Path(get_package_prefix("hregnet_ros")) / "lib" / "hregnet_ros"
-                          / NODE_EXECUTABLE)
-    except (ImportError, LookupError, OSError):  # no ament index, or the package not in it
-        pass
-    found = next((str(c) for c in candidates if c.is_file()), None) or shutil.which(NODE_EXECUTABLE)
-    if not found:
-        raise HRegNetError("registration_node not found beside this Python, in the ament index "
-                           "or on PATH; install the package (pip install -e . or colcon build)")
-    return found
 
 
 def node_arguments(cloud_topic: str, odom_topic: str, params: list[str]) -> list[str]:
@@ -75,48 +40,6 @@ def node_arguments(cloud_topic: str, odom_topic: str, params: list[str]) -> list
             raise HRegNetError(f"--param {param!r} is not NAME=VALUE with a ROS parameter name")
         args += ["-p", f"{name}:={value}"]
     return args + ["-r", f"points:={cloud_topic}", "-r", f"odom:={odom_topic}"]
-
-
-class NodeProcess:
-    """``registration_node`` running as a subprocess, its output in ``log_path``."""
-
-    def __init__(self, arguments: list[str], log_path: Path):
-        executable = find_node_executable()
-        self.log_path = log_path
-        self._log = open(log_path, "wb")
-        self.process = subprocess.Popen([executable, *arguments], env=ros_environment(),
-                                        stdout=self._log, stderr=subprocess.STDOUT,
-                                        preexec_fn=_end_with_parent)
-
-    def alive(self) -> bool:
-        return self.process.poll() is None
-
-    def exit_message(self) -> str:
-        """One line: the exit code and the node's last log line."""
-        self._log.flush()
-        lines = [ln for ln in self.log_path.read_text(errors="replace").splitlines() if ln.strip()]
-        last = lines[-1].strip() if lines else "no output"
-        return f"registration_node exited with code {self.process.returncode}: {last}"
-
-    def stop(self) -> None:
-        """SIGINT (a clean ROS shutdown), then SIGTERM and SIGKILL if it does not exit."""
-        for sig, wait_s in ((signal.SIGINT, 10), (signal.SIGTERM, 5), (signal.SIGKILL, 5)):
-            if not self.alive():
-                break
-            self.process.send_signal(sig)
-            try:
-                self.process.wait(wait_s)
-            except subprocess.TimeoutExpired:
-                continue
-        self._log.close()
-
-
-def _end_with_parent() -> None:
-    """In the child before exec: SIGTERM when replay dies, even by SIGKILL (Linux only)."""
-    if sys.platform.startswith("linux"):
-        import ctypes
-
-        ctypes.CDLL(None).prctl(1, signal.SIGTERM)  # 1 = PR_SET_PDEATHSIG
 
 
 @dataclass(frozen=True)

@@ -16,8 +16,7 @@ import time
 from pathlib import Path
 
 from hregnet_core.errors import DataError, HRegNetError
-
-KEYPOINTS_TOPIC = "/registration_node/keypoints"  # the node's ~/keypoints, under its name
+from hregnet_ros.bags.topics import KEYPOINTS_TOPIC
 
 HELP = "replay a bag's clouds through registration_node and evaluate its odometry"
 
@@ -82,10 +81,11 @@ def replay(bag: Path, out: Path, *, topic: str | None = None, odom_topic: str = 
     ``rate`` None plays in lockstep. Raises the bag's DataError after writing the results
     of the scans played, and HRegNetError when the node fails to start or dies.
     """
-    from hregnet_ros.bags.source import BagSource
-    from hregnet_ros.bags.kitti2bag import GROUND_TRUTH_TOPIC
-    from hregnet_ros.bags.player import NodeProcess, Player, node_arguments
+    from hregnet_ros.bags.player import Player, node_arguments
     from hregnet_ros.bags.report import Replayed, ground_truth_from_file, write_results
+    from hregnet_ros.bags.source import BagSource
+    from hregnet_ros.bags.topics import GROUND_TRUTH_TOPIC
+    from hregnet_ros.harness.process import NodeProcess
 
     out = Path(out)
     if out.exists() and any(out.iterdir()):

@@ -13,15 +13,18 @@ import numpy as np
 from rosbags.rosbag2 import StoragePlugin, Writer
 
 from hregnet_core import metrics, plots
-from hregnet_core.kitti import (camera_to_lidar, load_poses, read_calib, save_poses_kitti,
-                                save_poses_tum)
+from hregnet_core.kitti import (
+    camera_to_lidar,
+    load_poses,
+    read_calib,
+    save_poses_kitti,
+    save_poses_tum,
+)
 from hregnet_ros.bags import messages as msgs
 from hregnet_ros.bags.atomic import atomic_output
-from hregnet_ros.node.config import pose_matrix
-from hregnet_ros.bags.kitti2bag import GROUND_TRUTH_TOPIC, LIDAR_FRAME, latched_qos
-from hregnet_ros.bags.replay import KEYPOINTS_TOPIC
+from hregnet_ros.bags.topics import GROUND_TRUTH_TOPIC, KEYPOINTS_TOPIC, LIDAR_FRAME, latched_qos
+from hregnet_ros.node.config import NodeConfig, pose_matrix
 
-DEFAULT_FRAME_GAP = 10
 ACCURACY_KEYS = ("length_m", "t_err_pct", "r_err_deg_per_100m", "ate_m", "ate_max_m",
                  "rpe_trans_rmse_m", "rpe_rot_mean_deg", "rpe1_trans_rmse_m", "rpe1_trans_max_m",
                  "jumps_over_0p5_m")
@@ -62,7 +65,7 @@ class Replayed:
     @property
     def frame_gap(self) -> int:
         gap = self._param("frame_gap")
-        return gap if isinstance(gap, int) and gap > 0 else DEFAULT_FRAME_GAP
+        return gap if isinstance(gap, int) and gap > 0 else NodeConfig().frame_gap
 
     @property
     def base_to_lidar(self) -> np.ndarray:
@@ -105,7 +108,8 @@ def write_results(out: Path, played: Replayed) -> dict:
         "params": played.params,
         "frames": len(played.sent), "published": len(done),
         "dropped": len(played.sent) - len(done),
-        "latency_ms": _percentiles(latency_ms),
+        "latency_ms": {k: v for k, v in metrics.latency_summary(latency_ms).items()
+                       if k != "mean"},
         "node": played.node_counts or None,
         "ground_truth": played.ground_truth_source,
         "evaluated_frames": 0,
@@ -179,11 +183,6 @@ def _matched_ground_truth(played: Replayed, done: list, estimate: np.ndarray) ->
     return [None if pose is None else anchor @ pose for pose in truth]
 
 
-def _percentiles(latency_ms: np.ndarray) -> dict:
-    if not len(latency_ms):
-        return {"p50": None, "p95": None, "max": None}
-    return {"p50": float(np.percentile(latency_ms, 50)),
-            "p95": float(np.percentile(latency_ms, 95)), "max": float(latency_ms.max())}
 
 
 def _write_mcap(path: Path, done: list, truth: list, odometry: list, played: Replayed) -> None:
@@ -235,39 +234,4 @@ def _write_plots(out: Path, gt: np.ndarray, estimate: np.ndarray) -> None:
         plots.plot_trajectories(path, gt, estimate, metrics.ate_errors_m(gt, estimate),
                                 metrics.trajectory_distances_m(gt), title="hregnet replay")
     with atomic_output(out / "errors.png") as path:
-        _plot_errors_vs_distance(path, gt, estimate)
-
-
-def _plot_errors_vs_distance(path: Path, gt: np.ndarray, estimate: np.ndarray) -> None:
-    """The KITTI devkit's figure: drift (%, deg/100 m) against segment length (m).
-
-    A drive shorter than the first segment (100 m) shows the aligned position error against
-    distance travelled instead.
-    """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    segments = np.array(metrics.kitti_segment_errors(gt, estimate)).reshape(-1, 4)
-    fig, axes = plt.subplots(1, 2 if len(segments) else 1, figsize=(11, 4.5), squeeze=False)
-    if len(segments):
-        lengths = np.unique(segments[:, 1])
-        t_err = [100 * segments[segments[:, 1] == n, 2].mean() for n in lengths]
-        r_err = [100 * np.degrees(segments[segments[:, 1] == n, 3].mean()) for n in lengths]
-        for axis, values, label in ((axes[0, 0], t_err, "translation error (%)"),
-                                    (axes[0, 1], r_err, "rotation error (deg/100 m)")):
-            axis.plot(lengths, values, "ro-")
-            axis.set_xlabel("path length (m)")
-            axis.set_ylabel(label)
-            axis.grid(True, alpha=0.3)
-    else:
-        axis = axes[0, 0]
-        axis.plot(metrics.trajectory_distances_m(gt), metrics.ate_errors_m(gt, estimate), "r-")
-        axis.set_xlabel("distance travelled (m)")
-        axis.set_ylabel("position error after SE(3) alignment (m)")
-        axis.set_title("drive shorter than 100 m: no KITTI segments")
-        axis.grid(True, alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+        plots.plot_drift_by_segment(path, gt, estimate)

@@ -18,7 +18,7 @@ from rosbags.rosbag2.storage_mcap import McapReader, read_sized
 
 from hregnet_core.errors import DataError
 from hregnet_ros.bags import messages as msgs
-from hregnet_ros.bags.kitti2bag import CLOUD_TOPIC, GROUND_TRUTH_TOPIC
+from hregnet_ros.bags.topics import CLOUD_TOPIC, GROUND_TRUTH_TOPIC
 
 
 class BagSource:

@@ -84,9 +84,11 @@ def _verdict(name: str, ok: bool, detail: str) -> bool:
 
 
 def _percentiles(values_ms) -> str:
-    v = np.asarray(values_ms)
-    return (f"median {np.median(v):.2f} ms, p95 {np.percentile(v, 95):.2f} ms, "
-            f"max {v.max():.2f} ms")
+    """One line of ``latency_summary``: median, p95 and max."""
+    from hregnet_core.metrics import latency_summary
+
+    s = latency_summary(values_ms)
+    return f"median {s['p50']:.2f} ms, p95 {s['p95']:.2f} ms, max {s['max']:.2f} ms"
 
 
 # --- overhead ------------------------------------------------------------------------------
@@ -113,8 +115,8 @@ def bench_overhead(args, clouds) -> int:
     from rclpy.serialization import deserialize_message, serialize_message
     from sensor_msgs.msg import PointCloud2
 
-    from hregnet_ros.node.pointcloud2 import cloud_to_xyz
     from hregnet_core.runtime import keep_freed_memory
+    from hregnet_ros.node.pointcloud2 import cloud_to_xyz
     from hregnet_ros.node.registration_node import RegistrationNode
 
     scans = args.scans or 300
@@ -198,10 +200,11 @@ def _closed_loop(client, clouds, first: int, count: int, published: set[float]) 
 
 
 def _poses_consistent(client, published_stamps: set[float]) -> tuple[bool, str]:
-    from hregnet_ros.harness.client import pose_of, stamp_s
+    from hregnet_ros.bags.messages import odometry_pose
+    from hregnet_ros.harness.client import stamp_s
 
     stamps = [stamp_s(m) for m in client.odom]
-    finite = all(np.isfinite(pose_of(m)).all() and np.isfinite(m.pose.covariance).all()
+    finite = all(np.isfinite(odometry_pose(m)).all() and np.isfinite(m.pose.covariance).all()
                  for m in client.odom)
     known = set(stamps) <= published_stamps
     ordered = all(a < b for a, b in zip(stamps, stamps[1:]))

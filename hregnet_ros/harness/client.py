@@ -4,12 +4,9 @@ from __future__ import annotations
 
 import os
 import subprocess
-import sys
 import threading
 import time
-from pathlib import Path
 
-import numpy as np
 import rclpy
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray
@@ -18,9 +15,9 @@ from nav_msgs.msg import Odometry
 from rclpy.executors import SingleThreadedExecutor
 from sensor_msgs.msg import PointCloud2
 
+from hregnet_core.runtime import rss_mb
+from hregnet_ros.harness.process import find_node_executable, ros_environment
 from hregnet_ros.node.status import status_name
-
-EXECUTABLE = Path(sys.executable).with_name("registration_node")
 
 
 def to_time(t_s: float) -> Time:
@@ -32,30 +29,18 @@ def stamp_s(msg) -> float:
     return msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
 
 
-def pose_of(odom: Odometry) -> np.ndarray:
-    """nav_msgs/Odometry -> pose [4, 4]."""
-    from scipy.spatial.transform import Rotation
-
-    p, q = odom.pose.pose.position, odom.pose.pose.orientation
-    pose = np.eye(4)
-    pose[:3, :3] = Rotation.from_quat([q.x, q.y, q.z, q.w]).as_matrix()
-    pose[:3, 3] = p.x, p.y, p.z
-    return pose
-
-
 def start_node(ros_args: list[str], log, env: dict[str, str] | None = None) -> subprocess.Popen:
-    """The installed registration_node with ``--ros-args *ros_args``, output to ``log``."""
-    env = dict(os.environ if env is None else env, PYTHONUNBUFFERED="1",
+    """The installed registration_node with ``--ros-args *ros_args``, output to ``log``
+    (``env``: an environment to start from instead of this process's)."""
+    env = dict(ros_environment() if env is None else env, PYTHONUNBUFFERED="1",
                ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
-    return subprocess.Popen([str(EXECUTABLE), "--ros-args", *ros_args], env=env, stdout=log,
-                            stderr=subprocess.STDOUT, text=True)
+    return subprocess.Popen([find_node_executable(), "--ros-args", *ros_args], env=env,
+                            stdout=log, stderr=subprocess.STDOUT, text=True)
 
 
 def process_usage(pid: int) -> dict[str, float]:
     """Resident memory (MB), threads and open file descriptors of a Linux process."""
-    with open(f"/proc/{pid}/statm") as statm:
-        rss_mb = int(statm.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 1e6
-    return {"rss_mb": rss_mb, "threads": len(os.listdir(f"/proc/{pid}/task")),
+    return {"rss_mb": rss_mb(pid), "threads": len(os.listdir(f"/proc/{pid}/task")),
             "fds": len(os.listdir(f"/proc/{pid}/fd"))}
 
 

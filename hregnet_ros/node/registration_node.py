@@ -35,14 +35,25 @@ from std_srvs.srv import Trigger
 from hregnet_core.errors import HRegNetError
 from hregnet_core.odometry import FrameGapOdometry, OdometryStep
 from hregnet_core.runtime import keep_freed_memory
-from hregnet_ros.node.config import (NodeConfig, declare_parameters, plausibility_limits, pose_matrix,
-                                registrar_config, updated, verification_limits)
+from hregnet_ros.node.config import (
+    NodeConfig,
+    declare_parameters,
+    plausibility_limits,
+    pose_matrix,
+    registrar_config,
+    updated,
+    verification_limits,
+)
 from hregnet_ros.node.dds import use_large_cloud_transport
-from hregnet_ros.node.status import NodeStatus, effective_settings, status_name
+from hregnet_ros.node.messages import (
+    keypoints_message,
+    odometry_message,
+    registered_scan_message,
+    transform_message,
+)
 from hregnet_ros.node.pointcloud2 import cloud_to_xyz
-from hregnet_ros.node.messages import (keypoints_message, odometry_message,
-                                      registered_scan_message, transform_message)
 from hregnet_ros.node.static_tf import StaticTransforms, same_mount, tf_static_qos
+from hregnet_ros.node.status import NodeStatus, effective_settings, status_name
 
 NODE_NAME = "registration_node"
 WARN_PERIOD_S = 5.0

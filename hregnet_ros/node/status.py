@@ -1,7 +1,6 @@
 """Counters and timings of the registration node, reported as diagnostic_msgs/DiagnosticArray."""
 from __future__ import annotations
 
-import os
 import threading
 import time
 from collections import deque
@@ -10,6 +9,8 @@ from dataclasses import asdict, is_dataclass
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from std_msgs.msg import Header
+
+from hregnet_core.runtime import rss_mb
 
 COUNTERS = ("received", "processed", "dropped", "bad_clouds", "out_of_order", "duplicates",
             "fallbacks", "errors", "resets")
@@ -35,15 +36,6 @@ def effective_settings(registrar, odometry) -> dict[str, str]:
         if is_dataclass(limits):
             values.update((name, str(value)) for name, value in asdict(limits).items())
     return values
-
-
-def rss_mb() -> float:
-    """Resident memory of this process in MB (Linux /proc; 0 where unavailable)."""
-    try:
-        with open("/proc/self/statm") as statm:
-            return int(statm.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 1e6
-    except (OSError, ValueError):
-        return 0.0
 
 
 class NodeStatus:

@@ -8,7 +8,12 @@ from scipy.spatial.transform import Rotation
 
 from hregnet_core import kitti
 from hregnet_core.pointio import read_points
-from hregnet_core.simulator import ScannerConfig, Simulator, kitti_typical_calibration, simulate_drive
+from hregnet_core.simulator import (
+    ScannerConfig,
+    Simulator,
+    kitti_typical_calibration,
+    simulate_drive,
+)
 from hregnet_core.simulator.trajectory import procedural_trajectory
 
 COARSE = ScannerConfig(azimuth_steps=500)  # a quarter of the firings: same geometry, faster

@@ -6,11 +6,18 @@ import pytest
 from rosbags.rosbag2 import Reader
 
 from hregnet_core import cli
-from hregnet_core.kitti import (camera_to_lidar, read_calib, read_poses_kitti, read_times,
-                                save_poses_kitti, write_calib, write_times)
+from hregnet_core.kitti import (
+    camera_to_lidar,
+    read_calib,
+    read_poses_kitti,
+    read_times,
+    save_poses_kitti,
+    write_calib,
+    write_times,
+)
 from hregnet_core.pointio import read_points, write_points
 from hregnet_ros.bags import messages as msgs
-from hregnet_ros.bags.kitti2bag import START_EPOCH_NS
+from hregnet_ros.bags.topics import START_EPOCH_NS
 
 FRAMES = 6
 

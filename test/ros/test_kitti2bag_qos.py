@@ -6,7 +6,8 @@ from rosbags.interfaces import QosDurability, QosReliability
 from rosbags.rosbag2 import Reader
 from test_kitti2bag import kitti_root  # noqa: F401  (a fixture)
 
-from hregnet_ros.bags.kitti2bag import CLOUD_TOPIC, GROUND_TRUTH_TOPIC, TF_STATIC_TOPIC, convert
+from hregnet_ros.bags.kitti2bag import convert
+from hregnet_ros.bags.topics import CLOUD_TOPIC, GROUND_TRUTH_TOPIC, TF_STATIC_TOPIC
 
 
 def _offered(bag) -> dict:

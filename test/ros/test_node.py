@@ -13,11 +13,12 @@ import numpy as np
 import pytest
 import yaml
 
-from hregnet_ros.node.config import NodeConfig, pose_matrix
+from hregnet_ros.node.config import pose_matrix
 
 pytest.importorskip("rclpy")
-from hregnet_ros.harness.client import (  # noqa: E402  (needs rclpy)
-    EXECUTABLE, NodeClient, pose_of, start_node, stamp_s, to_time)
+from hregnet_ros.bags.messages import odometry_pose  # noqa: E402  (needs rclpy)
+from hregnet_ros.harness.client import NodeClient, stamp_s, start_node, to_time  # noqa: E402  (needs rclpy)
+from hregnet_ros.harness.process import find_node_executable  # noqa: E402
 from hregnet_ros.node.pointcloud2 import xyz_to_cloud  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[2]
@@ -73,8 +74,6 @@ def rclpy_context():
 @pytest.fixture(scope="module")
 def node(rclpy_context, fixture_checkpoint, tmp_path_factory):
     """One registration_node subprocess shared by the DDS tests, configured from YAML."""
-    if not EXECUTABLE.is_file():
-        pytest.skip(f"{EXECUTABLE} is not installed (pip install -e .)")
     config = yaml.safe_load(YAML.read_text())
     config["/**"]["ros__parameters"].update(NODE_PARAMS, weights=str(fixture_checkpoint))
     params_file = tmp_path_factory.mktemp("node") / "params.yaml"
@@ -125,11 +124,11 @@ def test_node_publishes_odometry_and_transform_for_each_scan(node):
     odom = node.odom[first:]
     assert [stamp_s(m) for m in odom] == [stamp_s(c) for c in clouds]
     assert {(m.header.frame_id, m.child_frame_id) for m in odom} == {("odom_test", "base_test")}
-    np.testing.assert_allclose(pose_of(odom[0]), pose_matrix(NODE_PARAMS["initial_pose"]),
+    np.testing.assert_allclose(odometry_pose(odom[0]), pose_matrix(NODE_PARAMS["initial_pose"]),
                                atol=1e-6)
     by_stamp = {stamp_s(t): t for t in node.transforms}
     for m in odom:
-        assert np.isfinite(pose_of(m)).all() and np.isfinite(m.twist.covariance).all()
+        assert np.isfinite(odometry_pose(m)).all() and np.isfinite(m.twist.covariance).all()
         t = by_stamp[stamp_s(m)]
         assert (t.header.frame_id, t.child_frame_id) == ("odom_test", "base_test")
         assert (t.transform.translation.x, t.transform.translation.y) == (
@@ -179,7 +178,7 @@ def test_node_survives_every_malformed_cloud_and_processes_the_next_good_one(nod
     assert int(after["duplicates"]) - int(before["duplicates"]) == 1
     assert int(after["resets"]) == int(before["resets"])  # none of these reset the state
     assert int(after["dropped"]) == int(before["dropped"])
-    assert all(np.isfinite(pose_of(m)).all() for m in node.odom)
+    assert all(np.isfinite(odometry_pose(m)).all() for m in node.odom)
 
 
 MALFORMED_LOG_PHRASES = ("no 'x' field", "is empty", "too few points", "fewer than row_step",
@@ -191,7 +190,7 @@ def test_stamp_going_back_more_than_loop_reset_s_resets_the_state_as_when_a_bag_
     node.publish(drive_cloud(node, 50))
     resets = int(node.status_values()["resets"])
     node.publish(drive_cloud(node, 3, t_s=START_S - 100.0))  # earlier stamp: processed anew
-    np.testing.assert_allclose(pose_of(node.odom[-1]), pose_matrix(NODE_PARAMS["initial_pose"]),
+    np.testing.assert_allclose(odometry_pose(node.odom[-1]), pose_matrix(NODE_PARAMS["initial_pose"]),
                                atol=1e-6)
     assert node.odom[-1].twist.covariance[0] > 1e5  # no velocity known after a restart
     assert int(node.status_values()["resets"]) == resets + 1
@@ -205,7 +204,7 @@ def test_reset_service_starts_again_at_the_initial_pose(node):
     response = reset(node)
     assert response.success and response.message
     node.publish(drive_cloud(node, 62))
-    np.testing.assert_allclose(pose_of(node.odom[-1]), pose_matrix(NODE_PARAMS["initial_pose"]),
+    np.testing.assert_allclose(odometry_pose(node.odom[-1]), pose_matrix(NODE_PARAMS["initial_pose"]),
                                atol=1e-6)
     assert node.odom[-1].twist.covariance[0] > 1e5
 
@@ -258,8 +257,8 @@ def test_use_sim_time_makes_the_node_follow_the_clock_topic(node):
 
 # --- start-up failures: one clear line, non-zero exit -----------------------------------
 def _run_node(args, env, timeout_s=60):
-    return subprocess.run([str(EXECUTABLE), "--ros-args", *args], env=env, capture_output=True,
-                          text=True, timeout=timeout_s)
+    return subprocess.run([find_node_executable(), "--ros-args", *args], env=env,
+                          capture_output=True, text=True, timeout=timeout_s)
 
 
 @pytest.mark.parametrize("content", [None, b"not a checkpoint", b"PK\x03\x04truncated"])
@@ -374,7 +373,7 @@ def test_node_poses_are_of_the_base_frame_with_twist_and_inflated_fallback_covar
     odom = client.odom[-8:]
     for k, m in enumerate(odom):
         if k not in (5, 7):  # 5 was predicted; 7 was registered against it
-            np.testing.assert_allclose(pose_of(m), true_pose(k), atol=1e-6)
+            np.testing.assert_allclose(odometry_pose(m), true_pose(k), atol=1e-6)
     assert odom[5].pose.covariance[0] == pytest.approx(50 * odom[4].pose.covariance[0])
     assert node.status.counts["fallbacks"] == 1
     # twist: velocity between consecutive poses, in the later one's frame (REP 105)
@@ -409,7 +408,7 @@ def test_malformed_cloud_with_an_old_stamp_changes_nothing(truth_node):
         assert counted["resets"] == 0 and counted["processed"] == 0
     client.publish(truth_cloud(first + 4))
     relative = np.linalg.inv(true_pose(first)) @ true_pose(first + 4)
-    np.testing.assert_allclose(pose_of(client.odom[-1]), relative, atol=1e-6)
+    np.testing.assert_allclose(odometry_pose(client.odom[-1]), relative, atol=1e-6)
     assert client.odom[-1].twist.covariance[0] < 1e5  # the velocity survived too
 
 
@@ -428,7 +427,7 @@ def test_out_of_order_and_duplicate_scans_are_dropped(truth_node):
     client.publish(truth_cloud(first + 3))
     assert len(client.odom) == published + 1  # nothing was published for the two dropped
     relative = np.linalg.inv(true_pose(first)) @ true_pose(first + 3)
-    np.testing.assert_allclose(pose_of(client.odom[-1]), relative, atol=1e-6)
+    np.testing.assert_allclose(odometry_pose(client.odom[-1]), relative, atol=1e-6)
 
 
 def test_a_step_back_of_more_than_loop_reset_s_restarts_at_the_initial_pose(truth_node):
@@ -440,7 +439,7 @@ def test_a_step_back_of_more_than_loop_reset_s_restarts_at_the_initial_pose(trut
     resets = node.status.counts["resets"]
     loop_s = START_S + (first + 2) * DT_S - node.config.loop_reset_s - 1.0
     client.publish(truth_cloud(first + 3, t_s=loop_s))
-    np.testing.assert_allclose(pose_of(client.odom[-1]), np.eye(4), atol=1e-6)
+    np.testing.assert_allclose(odometry_pose(client.odom[-1]), np.eye(4), atol=1e-6)
     assert client.odom[-1].twist.covariance[0] > 1e5 and node.status.counts["resets"] == resets + 1
 
 
@@ -501,7 +500,7 @@ def test_a_new_lidar_frame_is_accepted_after_reset(truth_node):
     assert counted["processed"] == 0
     reset(client, "/truth/registration_node/reset")
     client.publish(truth_cloud(62, frame_id="lidar_b"))  # the first cloud sets the frame anew
-    np.testing.assert_allclose(pose_of(client.odom[-1]), np.eye(4), atol=1e-6)
+    np.testing.assert_allclose(odometry_pose(client.odom[-1]), np.eye(4), atol=1e-6)
     counted = _counts_after(node, client, truth_cloud(63), "bad_clouds")  # velodyne, now
     assert counted["processed"] == 0 and node.status.hardware_id == "lidar_b"
 
@@ -593,7 +592,7 @@ def test_node_fed_fuzzed_malformed_clouds_keeps_its_state(truth_node):
         scans.append(scans[-1] + 1)
         client.publish(truth_cloud(scans[-1]))
         relative = np.linalg.inv(true_pose(first)) @ true_pose(scans[-1])
-        np.testing.assert_allclose(pose_of(client.odom[-1]), relative, atol=1e-6)
+        np.testing.assert_allclose(odometry_pose(client.odom[-1]), relative, atol=1e-6)
 
     feed()
     assert len(scans) > 10 and node.status.counts["errors"] == 0
@@ -630,5 +629,5 @@ def test_node_odometry_follows_the_ground_truth_of_a_simulated_drive(rclpy_conte
     assert np.linalg.norm(truth[-1][:3, 3]) > 4 * SUCCESS_RTE_M  # the identity would fail
     assert len(client.odom) == len(scans)
     for k, m in enumerate(client.odom):
-        rte_m, rre_deg = rte_rre(pose_of(m), truth[k])
+        rte_m, rre_deg = rte_rre(odometry_pose(m), truth[k])
         assert rte_m < SUCCESS_RTE_M and rre_deg < SUCCESS_RRE_DEG, (k, rte_m, rre_deg)

@@ -62,8 +62,7 @@ def test_config_rejects_impossible_values_with_one_line():
 
 
 pytest.importorskip("rclpy")
-from test_node import (  # noqa: E402  (needs rclpy)
-    BASE_TO_LIDAR, in_process_node, rclpy_context, truth_cloud, truth_registrar)
+from test_node import BASE_TO_LIDAR, in_process_node, rclpy_context, truth_cloud, truth_registrar  # noqa: E402  (needs rclpy)
 
 __all__ = ["rclpy_context"]  # a fixture of these tests
 

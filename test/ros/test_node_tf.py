@@ -4,15 +4,16 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from conftest import require_part
+
 from hregnet_ros.node.config import pose_matrix
 
 pytest.importorskip("rclpy")
-from hregnet_ros.harness.client import pose_of, stamp_s  # noqa: E402  (needs rclpy)
+from test_node import TruthRegistrar, in_process_node, rclpy_context, reset, true_pose, truth_cloud  # noqa: E402
+
+from hregnet_ros.bags.messages import odometry_pose  # noqa: E402  (needs rclpy)
+from hregnet_ros.harness.client import stamp_s  # noqa: E402  (needs rclpy)
 from hregnet_ros.node.messages import transform_matrix, transform_message  # noqa: E402
-from test_node import (  # noqa: E402
-    TruthRegistrar, in_process_node, rclpy_context, reset, true_pose, truth_cloud)
 
 __all__ = ["rclpy_context"]  # a fixture of these tests
 
@@ -71,15 +72,15 @@ def test_tf_carries_the_odometry_pose_and_invert_tf_its_inverse(rclpy_context, t
         by_stamp = {stamp_s(m.transforms[0]): m.transforms[0] for m in tf.messages}
         for k, odom in enumerate(client.odom[-6:]):
             t = by_stamp[stamp_s(odom)]
-            np.testing.assert_allclose(pose_of(odom), true_pose(k), atol=1e-6)
+            np.testing.assert_allclose(odometry_pose(odom), true_pose(k), atol=1e-6)
             if k < 3:
                 assert (t.header.frame_id, t.child_frame_id) == ("odom_tf", "base_tf")
-                np.testing.assert_allclose(transform_matrix(t.transform), pose_of(odom),
+                np.testing.assert_allclose(transform_matrix(t.transform), odometry_pose(odom),
                                            atol=1e-9)
             else:  # base_frame -> odom_frame: the inverse
                 assert (t.header.frame_id, t.child_frame_id) == ("base_tf", "odom_tf")
                 np.testing.assert_allclose(transform_matrix(t.transform),
-                                           np.linalg.inv(pose_of(odom)), atol=1e-9)
+                                           np.linalg.inv(odometry_pose(odom)), atol=1e-9)
 
 
 def test_the_lidar_mount_is_read_from_tf_static(rclpy_context, tf2_msgs):
@@ -91,7 +92,7 @@ def test_the_lidar_mount_is_read_from_tf_static(rclpy_context, tf2_msgs):
             client.publish(truth_cloud(k))
         assert node.mount_source == "tf"
         for k, odom in enumerate(client.odom[-4:]):  # poses of the base frame, not the LiDAR's
-            np.testing.assert_allclose(pose_of(odom), true_pose(k), atol=1e-6)
+            np.testing.assert_allclose(odometry_pose(odom), true_pose(k), atol=1e-6)
         client.node.destroy_publisher(latch)
 
 
@@ -153,7 +154,7 @@ def test_base_to_lidar_overrides_tf_static_and_a_disagreement_warns_once(rclpy_c
             for odom in client.odom[-3:]:
                 k = round((stamp_s(odom) - stamp_s(truth_cloud(0))) / 0.1)
                 relative = np.linalg.inv(true_pose(start)) @ true_pose(k)
-                np.testing.assert_allclose(pose_of(odom), relative, atol=1e-6)
+                np.testing.assert_allclose(odometry_pose(odom), relative, atol=1e-6)
         assert node.mount_source == "base_to_lidar"
         assert _warnings_until_reset(client, log, 2, "disagrees with /tf_static") == 1
         client.node.destroy_publisher(latch)

@@ -7,11 +7,19 @@ import numpy as np
 import pytest
 
 pytest.importorskip("rclpy")
-from hregnet_ros.harness.client import pose_of, stamp_s  # noqa: E402  (needs rclpy)
-from hregnet_ros.node.messages import KEYPOINT_FIELDS  # noqa: E402
 from test_node import (  # noqa: E402
-    TruthRegistrar, drive_cloud, in_process_node, rclpy_context, true_pose, truth_cloud,
-    world_points)
+    TruthRegistrar,
+    drive_cloud,
+    in_process_node,
+    rclpy_context,
+    true_pose,
+    truth_cloud,
+    world_points,
+)
+
+from hregnet_ros.bags.messages import odometry_pose  # noqa: E402  (needs rclpy)
+from hregnet_ros.harness.client import stamp_s  # noqa: E402  (needs rclpy)
+from hregnet_ros.node.messages import KEYPOINT_FIELDS  # noqa: E402
 
 __all__ = ["rclpy_context"]  # a fixture of these tests
 
@@ -81,7 +89,7 @@ def test_keypoints_are_those_the_registration_used_and_the_scan_is_moved_into_od
                                       expected.astype(np.float32))
         assert (scan.header.frame_id, stamp_s(scan)) == ("odom", stamp_s(cloud))
         gicp_cloud = np.asarray(features.refine_input.cloud.points())[:, :3]
-        sensor_pose = pose_of(odom) @ node.odometry.base_to_sensor
+        sensor_pose = odometry_pose(odom) @ node.odometry.base_to_sensor
         np.testing.assert_allclose(float_columns(scan, "xyz"),
                                    gicp_cloud @ sensor_pose[:3, :3].T + sensor_pose[:3, 3],
                                    atol=1e-4)

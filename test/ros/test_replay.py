@@ -126,7 +126,8 @@ def test_rate_replay_accounts_for_every_scan(bag, tmp_path, ros_env, fixture_che
 
 def test_attach_replays_through_a_node_already_running(bag, tmp_path, ros_env,
                                                        fixture_checkpoint):
-    from hregnet_ros.bags.player import find_node_executable, node_arguments
+    from hregnet_ros.bags.player import node_arguments
+    from hregnet_ros.harness.process import find_node_executable
 
     node = subprocess.Popen([find_node_executable(), *node_arguments(
                                 "/kitti/velodyne_points", "/odom", _fast_node(fixture_checkpoint))],
@@ -195,11 +196,10 @@ def test_node_that_cannot_start_is_reported_with_its_reason(bag, tmp_path, ros_e
 def _offline_replay(bag: Path, ground_truth: dict, by_frame: bool, drop: int,
                     base_to_lidar: list | None = None, scale: float = 1.05):
     """A Replayed as if a node answered every scan but ``drop``, its translations scaled."""
-    from hregnet_ros.node.config import pose_matrix
-
-    from hregnet_ros.bags.source import BagSource
     from hregnet_ros.bags.player import Received
     from hregnet_ros.bags.report import Replayed
+    from hregnet_ros.bags.source import BagSource
+    from hregnet_ros.node.config import pose_matrix
 
     with BagSource(bag) as source:
         truth_by_stamp = source.ground_truth()
@@ -221,8 +221,8 @@ def _offline_replay(bag: Path, ground_truth: dict, by_frame: bool, drop: int,
 
 
 def test_camera_poses_with_calib_evaluate_like_the_bags_ground_truth(bag, tmp_path):
-    from hregnet_ros.bags.source import BagSource
     from hregnet_ros.bags.report import ACCURACY_KEYS, ground_truth_from_file, write_results
+    from hregnet_ros.bags.source import BagSource
 
     kitti = bag.parent / "kitti"
     from_file = ground_truth_from_file(kitti / "poses" / "00.txt",
@@ -241,8 +241,8 @@ def test_camera_poses_with_calib_evaluate_like_the_bags_ground_truth(bag, tmp_pa
 
 
 def test_base_frame_poses_are_compared_as_lidar_poses(bag, tmp_path):
-    from hregnet_ros.bags.source import BagSource
     from hregnet_ros.bags.report import write_results
+    from hregnet_ros.bags.source import BagSource
 
     with BagSource(bag) as source:
         truth = source.ground_truth()
@@ -270,7 +270,7 @@ def test_without_ground_truth_accuracy_is_null_and_the_trajectory_is_kept(bag, t
 
 
 def test_replay_keeps_discovery_on_loopback_unless_the_user_chose(monkeypatch):
-    from hregnet_ros.bags.player import ros_environment
+    from hregnet_ros.harness.process import ros_environment
 
     monkeypatch.delenv("ROS_AUTOMATIC_DISCOVERY_RANGE")
     assert ros_environment()["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "LOCALHOST"
