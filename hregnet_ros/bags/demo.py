@@ -25,6 +25,7 @@ DEFAULTS = {"frames": 300, "seed": 7, "num_points": 16384}
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run the demo from the command line; -> exit status (2 on an error, 130 on Ctrl-C)."""
     parser = argparse.ArgumentParser(prog="python -m hregnet_ros.bags.demo", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", type=Path, default=Path("demo_out"))

@@ -134,6 +134,7 @@ class Player:
             return self.received.get(stamp)
 
     def close(self) -> None:
+        """Stop spinning, destroy the node and shut its ROS context down."""
         self._executor.shutdown()
         self.node.destroy_node()
         rclpy.shutdown(context=self._context)

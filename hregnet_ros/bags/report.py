@@ -64,6 +64,7 @@ class Replayed:
 
     @property
     def frame_gap(self) -> int:
+        """The RPE's frame gap: the ``frame_gap`` parameter given, else the node's default."""
         gap = self._param("frame_gap")
         return gap if isinstance(gap, int) and gap > 0 else NodeConfig().frame_gap
 

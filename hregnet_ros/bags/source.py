@@ -58,6 +58,7 @@ class BagSource:
         return cloud
 
     def close(self) -> None:
+        """Close the bag."""
         self._reader.close()
 
     def __enter__(self) -> BagSource:

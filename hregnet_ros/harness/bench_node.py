@@ -104,9 +104,11 @@ class InstantRegistrar:
     device, weights_description = "cpu", "none (instant registrar)"
 
     def extract(self, points):
+        """No features: None for any points."""
         return None
 
     def register(self, source, target):
+        """The identity [4, 4], whatever the scans."""
         return _Identity(np.eye(4))
 
 
@@ -233,6 +235,7 @@ def _usage_verdicts(samples: list[dict[str, float]], before_mb: float) -> list[b
 
 
 def bench_overload(args, clouds) -> int:
+    """Publish clouds faster than the node processes them; -> 1 if a check fails, else 0."""
     from hregnet_ros.harness.client import process_usage, stamp_s
 
     print(f"registration_node overload: {args.rate_factor:g}x the processing rate for "
@@ -280,6 +283,7 @@ def bench_overload(args, clouds) -> int:
 
 
 def bench_soak(args, clouds) -> int:
+    """Scans one at a time, memory, threads and fds sampled; -> 1 if a check fails, else 0."""
     from hregnet_ros.harness.client import process_usage
 
     scans = args.scans or 3000

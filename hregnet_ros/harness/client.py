@@ -21,11 +21,13 @@ from hregnet_ros.node.status import status_name
 
 
 def to_time(t_s: float) -> Time:
+    """builtin_interfaces/Time of ``t_s`` seconds."""
     sec = int(t_s // 1)
     return Time(sec=sec, nanosec=min(int(round((t_s - sec) * 1e9)), 999_999_999))
 
 
 def stamp_s(msg) -> float:
+    """A message's header stamp in seconds."""
     return msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
 
 
@@ -78,6 +80,7 @@ class NodeClient:
 
     @staticmethod
     def wait(predicate, timeout_s: float, what: str) -> None:
+        """Poll ``predicate`` until true; TimeoutError naming ``what`` after ``timeout_s``."""
         deadline = time.monotonic() + timeout_s
         while not predicate():
             if time.monotonic() > deadline:
@@ -85,6 +88,7 @@ class NodeClient:
             time.sleep(0.005)
 
     def wait_for_node(self, timeout_s: float = 60.0) -> None:
+        """Wait until registration_node subscribes to the clouds."""
         self.wait(lambda: self.points_pub.get_subscription_count() > 0, timeout_s,
                   "registration_node to subscribe")
 
@@ -102,6 +106,7 @@ class NodeClient:
         return {kv.key: kv.value for kv in self.diagnostics[-1].status[0].values}
 
     def close(self) -> None:
+        """Stop the spinning thread and destroy the client's node."""
         self._closing.set()
         self._spinner.join()
         self.executor.shutdown()

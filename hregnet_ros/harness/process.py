@@ -19,7 +19,7 @@ NODE_EXECUTABLE = "registration_node"
 
 
 def ros_environment() -> dict[str, str]:
-    """This process's environment with DDS discovery on loopback unless the user set it."""
+    """The environment of this process with DDS discovery on loopback unless the user set it."""
     env = dict(os.environ)
     env.setdefault(DISCOVERY_RANGE, "LOCALHOST")
     use_large_cloud_transport(env)
@@ -56,6 +56,7 @@ class NodeProcess:
                                         preexec_fn=_end_with_parent)
 
     def alive(self) -> bool:
+        """Whether the node is still running."""
         return self.process.poll() is None
 
     def exit_message(self) -> str:

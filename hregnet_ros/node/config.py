@@ -172,7 +172,7 @@ class NodeConfig:
 
 
 def pose_matrix(xyz_rpy) -> np.ndarray:
-    """x y z (m) roll pitch yaw (rad) -> [4, 4] pose (rotation R = Rz(yaw) Ry(pitch) Rx(roll))."""
+    """Pose [4, 4] of x y z (m) roll pitch yaw (rad) (rotation R = Rz(yaw) Ry(pitch) Rx(roll))."""
     from scipy.spatial.transform import Rotation
 
     matrix = np.eye(4)

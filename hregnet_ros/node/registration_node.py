@@ -346,6 +346,7 @@ class RegistrationNode(Node):
             self.get_logger().warn(message)
 
     def stop(self) -> None:
+        """Stop the worker thread and wait for it to finish."""
         with self._slot:
             self._stopping = True
             self._slot.notify()
@@ -368,6 +369,7 @@ def _make_registrar(config: NodeConfig):
 
 
 def main(args=None) -> int:
+    """Run registration_node until shutdown; -> exit status (2 when it cannot start)."""
     keep_freed_memory()  # before any cloud arrives: one allocator policy for the whole process
     use_large_cloud_transport()
     rclpy.init(args=args)

@@ -63,6 +63,7 @@ class NodeStatus:
         self._last_input_s = time.monotonic()  # from the start: no input at all is stale too
 
     def count(self, name: str) -> None:
+        """Add one to the counter ``name`` (one of COUNTERS)."""
         with self._lock:
             self.counts[name] += 1
             if name == "received":
