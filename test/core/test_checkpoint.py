@@ -60,10 +60,12 @@ def test_features_only_file_needs_explicit_permission(official_feats):
 def test_project_checkpoint_round_trips_with_metadata(tmp_path, fixture_checkpoint):
     model = HRegNet()
     load_weights(model, fixture_checkpoint)
-    path = save_checkpoint(tmp_path / "mine.safetensors", model, {"num_points": 16384, "trained_on": "test"})
+    path = save_checkpoint(tmp_path / "mine.safetensors", model,
+                           {"num_points": 16384, "trained_on": "test"})
     fresh = HRegNet()
     meta = load_weights(fresh, path)
-    assert meta["format"] == "hregnet_core/1" and meta["trained_on"] == "test" and meta["num_points"] == "16384"
+    assert meta["format"] == "hregnet_core/1" and meta["trained_on"] == "test" \
+        and meta["num_points"] == "16384"
     for key, value in model.state_dict().items():
         assert torch.equal(fresh.state_dict()[key], value)
 

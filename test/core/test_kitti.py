@@ -58,7 +58,8 @@ def test_gap_pairs_map_source_scan_into_target_scan():
     for i, j, t_rel in pairs:
         # The same world point, seen from scan i and from scan j.
         world = poses[i] @ point_in_source
-        np.testing.assert_allclose(t_rel @ point_in_source, np.linalg.inv(poses[j]) @ world, atol=1e-9)
+        np.testing.assert_allclose(t_rel @ point_in_source, np.linalg.inv(poses[j]) @ world,
+                                   atol=1e-9)
 
 
 def test_pair_list_round_trip_in_official_format(tmp_path):

@@ -51,7 +51,8 @@ def test_translations_scaled_by_one_percent_give_one_percent_drift_on_a_straight
     est[:, :3, 3] *= 1.01
     t_err_pct, r_err = metrics.kitti_drift(gt, est)
     # A segment spanning n frames is estimated 1.01 n m long: an error of 0.01 n m over L.
-    expected = np.mean([100 * 0.01 * span * 1.0 / length for length, span in constant_speed_segments(901, 1.0)])
+    expected = np.mean([100 * 0.01 * span * 1.0 / length
+                        for length, span in constant_speed_segments(901, 1.0)])
     assert t_err_pct == pytest.approx(expected, rel=1e-6)
     assert t_err_pct == pytest.approx(1.0, abs=0.01)
     assert r_err == pytest.approx(0.0, abs=1e-9)

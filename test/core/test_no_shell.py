@@ -3,7 +3,8 @@ import ast
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[2]
-SHELL_CALLS = {("os", "system"), ("os", "popen"), ("subprocess", "getoutput"), ("subprocess", "getstatusoutput")}
+SHELL_CALLS = {("os", "system"), ("os", "popen"), ("subprocess", "getoutput"),
+               ("subprocess", "getstatusoutput")}
 
 
 def python_sources():
@@ -22,7 +23,8 @@ def test_no_process_is_started_through_a_shell():
                     and (func.value.id, func.attr) in SHELL_CALLS:
                 offenders.append(f"{path.name}:{node.lineno} {func.value.id}.{func.attr}")
             for kw in node.keywords:
-                if kw.arg == "shell" and not (isinstance(kw.value, ast.Constant) and kw.value.value is False):
+                if kw.arg == "shell" and not (isinstance(kw.value, ast.Constant)
+                                              and kw.value.value is False):
                     offenders.append(f"{path.name}:{node.lineno} shell=")
     assert not offenders, offenders
     assert sum(1 for _ in python_sources()) > 20  # the walk really read the packages

@@ -29,13 +29,15 @@ def written(tmp_path_factory):
 def test_drive_is_written_in_kitti_odometry_layout(written):
     root, _ = written
     seq = root / "sequences" / "03"
-    assert sorted(p.name for p in (seq / "velodyne").iterdir()) == [f"{i:06d}.bin" for i in range(12)]
+    assert sorted(p.name for p in (seq / "velodyne").iterdir()) == \
+        [f"{i:06d}.bin" for i in range(12)]
     assert sorted(p.name for p in seq.iterdir()) == ["calib.txt", "times.txt", "velodyne"]
     assert [p.name for p in (root / "poses").iterdir()] == ["03.txt"]
     calib_lines = (seq / "calib.txt").read_text().splitlines()
     assert [line.split(":")[0] for line in calib_lines] == ["P0", "P1", "P2", "P3", "Tr"]
     assert all(len(line.split()) == 13 for line in calib_lines)
-    assert all(len(line.split()) == 12 for line in (root / "poses" / "03.txt").read_text().splitlines())
+    assert all(len(line.split()) == 12
+               for line in (root / "poses" / "03.txt").read_text().splitlines())
     assert (seq / "velodyne" / "000000.bin").stat().st_size % 16 == 0
 
 
@@ -48,12 +50,14 @@ def test_written_drive_reads_back_as_simulated(written):
     _, tr = kitti_typical_calibration()
     np.testing.assert_allclose(seq.tr, tr, atol=1e-12)
     np.testing.assert_allclose(seq.poses_lidar, sim.poses_lidar, atol=1e-6)
-    np.testing.assert_allclose(seq.poses_camera, kitti.lidar_to_camera(sim.poses_lidar, tr), atol=1e-6)
+    np.testing.assert_allclose(seq.poses_camera, kitti.lidar_to_camera(sim.poses_lidar, tr),
+                               atol=1e-6)
     np.testing.assert_allclose(seq.times, sim.times, atol=1e-6)
 
 
 def test_same_seed_gives_the_same_drive_and_another_seed_another():
-    a, b = Simulator(seed=11, frames=3, scanner=COARSE), Simulator(seed=11, frames=3, scanner=COARSE)
+    a, b = (Simulator(seed=11, frames=3, scanner=COARSE),
+            Simulator(seed=11, frames=3, scanner=COARSE))
     c = Simulator(seed=12, frames=3, scanner=COARSE)
     assert a.scan(2).tobytes() == b.scan(2).tobytes()
     np.testing.assert_array_equal(a.poses_lidar, b.poses_lidar)
@@ -63,7 +67,8 @@ def test_same_seed_gives_the_same_drive_and_another_seed_another():
 
 
 def test_ground_truth_moves_a_scan_onto_the_scan_ten_frames_later():
-    sim = Simulator(seed=21, frames=11, scanner=ScannerConfig(azimuth_steps=1000, range_noise_m=0.0))
+    sim = Simulator(seed=21, frames=11,
+                    scanner=ScannerConfig(azimuth_steps=1000, range_noise_m=0.0))
     (_, _, t_rel), = kitti.gap_pairs(sim.poses_lidar[[0, 10]], gap=1)
     assert np.linalg.norm(t_rel[:3, 3]) > 3.0  # the car has moved: the test is not trivial
     # Structure above the ground (facades, cars, poles, trees) within 30 m, where the
@@ -107,7 +112,8 @@ def test_drive_along_a_kitti_trajectory_keeps_its_poses_and_calibration(shared_d
     assert len(read_points(seq.scan_paths[2])) > 5000
 
 
-def test_trajectory_window_starts_at_its_own_origin_and_implausible_climbs_are_refused(shared_dir, tmp_path):
+def test_trajectory_window_starts_at_its_own_origin_and_implausible_climbs_are_refused(
+        shared_dir, tmp_path):
     from hregnet_core.errors import DataError
     from hregnet_core.simulator.drive import implausible_motion
 
@@ -122,7 +128,8 @@ def test_trajectory_window_starts_at_its_own_origin_and_implausible_climbs_are_r
     simulate_drive(tmp_path, "08", frames=3, seed=1, trajectory=poses_file, progress=False,
                    scanner=ScannerConfig(azimuth_steps=200), start=100)
     seq = kitti.KittiSequence(tmp_path, "08")
-    np.testing.assert_allclose(seq.poses_camera, np.linalg.inv(truth[100]) @ truth[100:103], atol=1e-6)
+    np.testing.assert_allclose(seq.poses_camera, np.linalg.inv(truth[100]) @ truth[100:103],
+                               atol=1e-6)
     with pytest.raises(DataError, match="start"):
         simulate_drive(tmp_path, "08", frames=3, seed=1, trajectory=poses_file, progress=False,
                        start=len(truth))
@@ -170,7 +177,8 @@ def test_ray_culling_misses_no_surface_within_range(monkeypatch):
     def nearest_hits(index):
         pose = sim.poses_lidar[index]
         dirs = sim.scanner.cast_directions @ pose[:3, :3].T.astype(np.float32)
-        t = sim.scanner._cast(sim.world, pose[:3, :3], pose[:3, 3], dirs, np.random.default_rng(0))[0]
+        t = sim.scanner._cast(sim.world, pose[:3, :3], pose[:3, 3], dirs,
+                              np.random.default_rng(0))[0]
         return np.where(t < sim.scanner.config.max_range_m, t, np.inf)
 
     for index in (5, 39):
@@ -184,12 +192,14 @@ def test_ray_culling_misses_no_surface_within_range(monkeypatch):
 
 def test_motion_distortion_records_each_azimuth_from_where_the_sensor_was():
     still = Simulator(seed=9, frames=20, scanner=ScannerConfig(azimuth_steps=400))
-    moving = Simulator(seed=9, frames=20, scanner=ScannerConfig(azimuth_steps=400, motion_distortion=True))
+    moving = Simulator(seed=9, frames=20,
+                       scanner=ScannerConfig(azimuth_steps=400, motion_distortion=True))
     instant, distorted = still.scan(10), moving.scan(10)
     motion = np.linalg.inv(still.poses_lidar[10]) @ still.poses_lidar[11]
     # Firing starts behind the car and turns clockwise; the pose is the forward-facing instant.
     fraction = (np.pi - np.arctan2(instant[:, 1], instant[:, 0])) / (2 * np.pi) - 0.5
-    partial = Rotation.from_rotvec(fraction[:, None] * Rotation.from_matrix(motion[:3, :3]).as_rotvec())
+    partial = Rotation.from_rotvec(fraction[:, None]
+                                   * Rotation.from_matrix(motion[:3, :3]).as_rotvec())
     expected = partial.inv().apply(instant[:, :3] - fraction[:, None] * motion[:3, 3])
     np.testing.assert_allclose(distorted[:, :3], expected, atol=2e-3)
     shift_m = np.linalg.norm(distorted[:, :3] - instant[:, :3], axis=1)

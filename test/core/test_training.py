@@ -16,13 +16,15 @@ from hregnet_core.training.trainer import TrainConfig, Trainer
 @pytest.fixture(scope="module")
 def tiny_root(tmp_path_factory):
     root = tmp_path_factory.mktemp("tiny_kitti")
-    simulate_drive(root, "00", frames=9, seed=5, progress=False, scanner=ScannerConfig(azimuth_steps=900))
+    simulate_drive(root, "00", frames=9, seed=5, progress=False,
+                   scanner=ScannerConfig(azimuth_steps=900))
     return root
 
 
 def config(tiny_root, out, official_feats, **kw):
-    base = dict(roots=[str(tiny_root)], out_dir=str(out), train_sequences=["00"], val_sequences=["00"],
-                init_features=str(official_feats), epochs=3, batch_size=2, gap=4, stride=2,
+    base = dict(roots=[str(tiny_root)], out_dir=str(out), train_sequences=["00"],
+                val_sequences=["00"], init_features=str(official_feats), epochs=3, batch_size=2,
+                gap=4, stride=2,
                 max_pairs=2, num_points=4096, lr=2e-3)
     base.update(kw)
     return TrainConfig(**base)
@@ -36,7 +38,8 @@ def changed_by_a_run(trainer, part_of) -> set[str]:
             if v.is_floating_point() and not before[k].equal(v)}
 
 
-def test_tiny_registration_run_lowers_loss_and_writes_loadable_checkpoint(tiny_root, tmp_path, official_feats):
+def test_tiny_registration_run_lowers_loss_and_writes_loadable_checkpoint(tiny_root, tmp_path,
+                                                                          official_feats):
     history = Trainer(config(tiny_root, tmp_path / "run", official_feats)).run(progress=False)
     assert history[-1]["train_loss"] < history[0]["train_loss"]
     best = tmp_path / "run" / "best.safetensors"
@@ -48,7 +51,8 @@ def test_tiny_registration_run_lowers_loss_and_writes_loadable_checkpoint(tiny_r
 
 def test_resume_continues_from_the_last_epoch(tiny_root, tmp_path, official_feats):
     cache = tmp_path / "cache"
-    Trainer(config(tiny_root, tmp_path / "run", official_feats, epochs=1, cache_dir=str(cache))).run(progress=False)
+    Trainer(config(tiny_root, tmp_path / "run", official_feats, epochs=1,
+                   cache_dir=str(cache))).run(progress=False)
     resumed = Trainer(config(tiny_root, tmp_path / "run", official_feats, epochs=2, resume=True,
                              cache_dir=str(cache)))
     assert resumed.epoch == 1 and len(resumed.history) == 1
@@ -69,7 +73,8 @@ def test_torchrun_two_cpu_processes_on_gloo(tiny_root, tmp_path, official_feats)
     out = tmp_path / "ddp"
     cmd = [torchrun, "--nproc_per_node", "2", "--master_port", str(29500 + os.getpid() % 1000),
            "-m", "hregnet_core.cli", "train", str(tiny_root), "--out", str(out),
-           "--train-sequences", "00", "--val-sequences", "00", "--init-features", str(official_feats),
+           "--train-sequences", "00", "--val-sequences", "00",
+           "--init-features", str(official_feats),
            "--epochs", "1", "--batch-size", "1", "--gap", "4", "--stride", "2", "--max-pairs", "2",
            "--num-points", "4096", "--device", "cpu", "--no-progress"]
     result = subprocess.run(cmd, capture_output=True, text=True, timeout=600,
@@ -85,10 +90,12 @@ def test_pairs_backwards_and_yawed_carry_the_matching_ground_truth(tiny_root):
 
     poses = KittiSequence(tiny_root, "00").poses_lidar
     forward = list_pairs([str(tiny_root)], ["00"], gap=4)
-    backward = list_pairs([str(tiny_root)], ["00"], gap=4, reverse_fraction=1.0, rotation_aug_deg=30)
+    backward = list_pairs([str(tiny_root)], ["00"], gap=4, reverse_fraction=1.0,
+                          rotation_aug_deg=30)
     assert all(p.source < p.target for p in forward) and all(p.source > p.target for p in backward)
     for p in backward:
-        expected = np.linalg.inv(poses[p.target]) @ poses[p.source] @ np.linalg.inv(yaw_matrix(p.source_yaw_deg))
+        expected = np.linalg.inv(poses[p.target]) @ poses[p.source] \
+            @ np.linalg.inv(yaw_matrix(p.source_yaw_deg))
         np.testing.assert_allclose(p.transform, expected)
     assert len({round(p.source_yaw_deg, 3) for p in backward}) == len(backward)
 
@@ -107,23 +114,27 @@ def test_chamfer_gradient_stays_finite_where_keypoints_coincide():
     assert torch.isfinite(xyz.grad).all() and torch.isfinite(sigmas.grad).all()
 
 
-def test_detector_from_random_weights_trains_with_finite_weights(tiny_root, tmp_path, official_feats):
+def test_detector_from_random_weights_trains_with_finite_weights(tiny_root, tmp_path,
+                                                                  official_feats):
     import torch
 
     trainer = Trainer(config(tiny_root, tmp_path / "scratch", official_feats, stage="detector",
-                             init_features=None, epochs=2, max_pairs=2, batch_size=1, val_sequences=[]))
+                             init_features=None, epochs=2, max_pairs=2, batch_size=1,
+                             val_sequences=[]))
     history = trainer.run(progress=False)
     assert all(np.isfinite(h["train_loss"]) for h in history)
-    assert all(torch.isfinite(v).all() for v in trainer.model.state_dict().values() if v.is_floating_point())
+    assert all(torch.isfinite(v).all() for v in trainer.model.state_dict().values()
+               if v.is_floating_point())
 
 
-def test_a_non_finite_loss_stops_the_run_before_it_reaches_the_weights(tiny_root, tmp_path, official_feats,
-                                                                       monkeypatch):
+def test_a_non_finite_loss_stops_the_run_before_it_reaches_the_weights(tiny_root, tmp_path,
+                                                                       official_feats, monkeypatch):
     import torch
 
     from hregnet_core.errors import HRegNetError
 
-    trainer = Trainer(config(tiny_root, tmp_path / "nan", official_feats, epochs=1, val_sequences=[]))
+    trainer = Trainer(config(tiny_root, tmp_path / "nan", official_feats, epochs=1,
+                             val_sequences=[]))
     before = {k: v.detach().clone() for k, v in trainer.model.named_parameters()}
     objective = trainer.step_module.forward
     monkeypatch.setattr(trainer.step_module, "forward", lambda *a: objective(*a) * float("nan"))
@@ -158,12 +169,14 @@ def test_icp_refined_ground_truth_undoes_pose_noise(tiny_root, tmp_path, officia
               rotation_aug_deg=30, reverse_fraction=0.5)
     truth = Trainer(config(tiny_root, tmp_path / "truth", official_feats, **kw)).train_pairs
     given = Trainer(config(noisy, tmp_path / "given", official_feats, **kw)).train_pairs
-    refined = Trainer(config(noisy, tmp_path / "icp", official_feats, refine_gt_icp=True, **kw)).train_pairs
+    refined = Trainer(config(noisy, tmp_path / "icp", official_feats, refine_gt_icp=True,
+                             **kw)).train_pairs
     assert [(p.source, p.target, p.source_yaw_deg) for p in refined] == \
         [(p.source, p.target, p.source_yaw_deg) for p in truth]
 
     def errors(pairs):
-        return rte_rre(np.stack([p.transform for p in pairs]), np.stack([p.transform for p in truth]))
+        return rte_rre(np.stack([p.transform for p in pairs]),
+                       np.stack([p.transform for p in truth]))
 
     (given_m, given_deg), (icp_m, icp_deg) = errors(given), errors(refined)
     assert given_m.mean() > 0.2 and given_deg.mean() > 0.5
@@ -183,15 +196,19 @@ def test_icp_keeps_the_given_pose_where_it_cannot_confirm_it(tiny_root, tmp_path
     np.testing.assert_array_equal(kept.transform, far)
 
 
-def test_a_feature_stage_limited_to_layer_3_trains_only_that_layer(tiny_root, tmp_path, official_feats):
-    trainer = Trainer(config(tiny_root, tmp_path / "layer3", official_feats, stage="descriptor", epochs=1,
-                             max_pairs=1, batch_size=1, val_sequences=[], feature_layers=[3]))
+def test_a_feature_stage_limited_to_layer_3_trains_only_that_layer(tiny_root, tmp_path,
+                                                                   official_feats):
+    trainer = Trainer(config(tiny_root, tmp_path / "layer3", official_feats, stage="descriptor",
+                             epochs=1, max_pairs=1, batch_size=1, val_sequences=[],
+                             feature_layers=[3]))
     assert changed_by_a_run(trainer, lambda k: k.split(".")[1]) == {"desc_extractor_3"}
     with pytest.raises(Exception, match="feature layers"):
-        Trainer(config(tiny_root, tmp_path / "bad", official_feats, stage="descriptor", feature_layers=[4]))
+        Trainer(config(tiny_root, tmp_path / "bad", official_feats, stage="descriptor",
+                       feature_layers=[4]))
 
 
-def test_a_registration_stage_limited_to_the_coarse_head_trains_only_it(tiny_root, tmp_path, official_feats):
+def test_a_registration_stage_limited_to_the_coarse_head_trains_only_it(tiny_root, tmp_path,
+                                                                        official_feats):
     trainer = Trainer(config(tiny_root, tmp_path / "coarse", official_feats, epochs=1, max_pairs=1,
                              batch_size=1, val_sequences=[], heads=["coarse"]))
     assert changed_by_a_run(trainer, lambda k: k.split(".")[0]) == {"coarse_corres"}

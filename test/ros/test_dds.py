@@ -29,7 +29,8 @@ def test_profile_is_used_unless_the_user_chose_one():
     env = {"RMW_IMPLEMENTATION": "rmw_fastrtps_cpp"}
     assert use_large_cloud_transport(env) and env["FASTRTPS_DEFAULT_PROFILES_FILE"] == str(PROFILE)
     mine = {"FASTRTPS_DEFAULT_PROFILES_FILE": "/etc/my_profile.xml"}
-    assert not use_large_cloud_transport(mine) and mine["FASTRTPS_DEFAULT_PROFILES_FILE"] == "/etc/my_profile.xml"
+    assert not use_large_cloud_transport(mine) \
+        and mine["FASTRTPS_DEFAULT_PROFILES_FILE"] == "/etc/my_profile.xml"
     assert not use_large_cloud_transport({"RMW_IMPLEMENTATION": "rmw_cyclonedds_cpp"})
     assert PROFILE.is_file()
 
@@ -43,7 +44,8 @@ def test_best_effort_kitti_sized_clouds_arrive_between_processes(ros_env):
     rclpy.init(context=context)
     node = rclpy.create_node("big_cloud_listener", context=context)
     got = []
-    node.create_subscription(PointCloud2, "big_cloud", lambda m: got.append(len(m.data)), qos_profile_sensor_data)
+    node.create_subscription(PointCloud2, "big_cloud", lambda m: got.append(len(m.data)),
+                             qos_profile_sensor_data)
     publisher = subprocess.Popen([sys.executable, "-c", PUBLISHER], env=ros_env)
     try:
         executor = rclpy.executors.SingleThreadedExecutor(context=context)

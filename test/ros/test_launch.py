@@ -18,7 +18,7 @@ VIEW_TOPICS = ("/registration_node/keypoints", "/registration_node/registered_sc
 
 
 def launch_arguments() -> dict[str, str]:
-    """name -> default of the launch file's arguments, by running its ``launch_arguments``
+    """Name -> default of the launch file's arguments, by running its ``launch_arguments``
     alone (the rest needs the launch package)."""
     tree = ast.parse(LAUNCH.read_text())
     wanted = [node for node in tree.body

@@ -170,7 +170,8 @@ def test_node_survives_every_malformed_cloud_and_processes_the_next_good_one(nod
         node.publish(bad, wait_for_odom_s=None)
         # the worker has taken it once it says why it skipped it: a cloud still waiting
         # when the next arrives would be dropped instead
-        node.wait(lambda: phrase in node.log_path.read_text(), 30.0, f"the {name} warning")
+        node.wait(lambda phrase=phrase: phrase in node.log_path.read_text(), 30.0,
+                  f"the {name} warning")
         node.publish(drive_cloud(node, k + 1))  # processed despite the bad cloud before it
         assert node.proc.poll() is None, f"node died after a cloud with {name}"
     after = node.status_values()
@@ -190,8 +191,8 @@ def test_stamp_going_back_more_than_loop_reset_s_resets_the_state_as_when_a_bag_
     node.publish(drive_cloud(node, 50))
     resets = int(node.status_values()["resets"])
     node.publish(drive_cloud(node, 3, t_s=START_S - 100.0))  # earlier stamp: processed anew
-    np.testing.assert_allclose(odometry_pose(node.odom[-1]), pose_matrix(NODE_PARAMS["initial_pose"]),
-                               atol=1e-6)
+    np.testing.assert_allclose(odometry_pose(node.odom[-1]),
+                               pose_matrix(NODE_PARAMS["initial_pose"]), atol=1e-6)
     assert node.odom[-1].twist.covariance[0] > 1e5  # no velocity known after a restart
     assert int(node.status_values()["resets"]) == resets + 1
     assert "as when a bag loops: state reset" in node.log_path.read_text()
@@ -204,8 +205,8 @@ def test_reset_service_starts_again_at_the_initial_pose(node):
     response = reset(node)
     assert response.success and response.message
     node.publish(drive_cloud(node, 62))
-    np.testing.assert_allclose(odometry_pose(node.odom[-1]), pose_matrix(NODE_PARAMS["initial_pose"]),
-                               atol=1e-6)
+    np.testing.assert_allclose(odometry_pose(node.odom[-1]),
+                               pose_matrix(NODE_PARAMS["initial_pose"]), atol=1e-6)
     assert node.odom[-1].twist.covariance[0] > 1e5
 
 
@@ -268,7 +269,7 @@ def test_node_exits_at_start_up_naming_a_bad_weights_file(content, tmp_path, ros
         weights.write_bytes(content)
     result = _run_node(["-p", f"weights:={weights}"], ros_env)
     assert result.returncode == 2
-    lines = [l for l in result.stderr.splitlines() if "error" in l]
+    lines = [line for line in result.stderr.splitlines() if "error" in line]
     assert len(lines) == 1 and str(weights) in lines[0] and "Traceback" not in result.stderr
 
 
@@ -468,8 +469,8 @@ def test_burst_faster_than_processing_drops_stale_clouds_and_processes_the_newes
             burst = [truth_cloud(k) for k in range(1, 21)]
             for received, cloud in enumerate(burst, start=2):  # all while the worker is busy
                 client.publish(cloud, wait_for_odom_s=None)
-                client.wait(lambda: node.status.counts["received"] == received, 10.0,
-                            "the node to receive the cloud")
+                client.wait(lambda received=received: node.status.counts["received"] == received,
+                            10.0, "the node to receive the cloud")
         finally:
             registrar.gate.set()
         client.wait(lambda: client.odom and stamp_s(client.odom[-1]) == stamp_s(burst[-1]),
