@@ -41,7 +41,7 @@ $(TF2_STAMP): $(STAMP) $(wildcard interfaces/build_tf2_msgs.sh interfaces/tf2_ms
 	touch $@
 
 test: venv
-	$(BIN)/python -m pytest -q test
+	$(BIN)/ruff check . && $(BIN)/python -m pytest -q test
 
 demo: venv
 	$(BIN)/python -m hregnet_ros.bags.demo --out demo_out
