@@ -19,7 +19,7 @@ def test_bench_reports_latency_memory_and_both_comparisons(tmp_path, fixture_che
          "--compare", "kiss-icp", "--json"],
         capture_output=True, text=True, timeout=600)
     assert result.returncode == 0, result.stderr[-2000:]
-    report = json.loads(result.stdout.strip().splitlines()[-1])
+    report = json.loads(result.stdout)  # all of stdout: the simulator and progress go to stderr
     for key in ("p50_ms", "p95_ms", "max_ms", "scans_per_s", "peak_rss_mb",
                 "cpu_ms_per_scan_p50", "naive_p50_ms", "speedup_vs_naive", "kiss_icp_p50_ms"):
         assert isinstance(report[key], float) and math.isfinite(report[key]), key
