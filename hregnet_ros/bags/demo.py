@@ -16,12 +16,14 @@ import sys
 import time
 from pathlib import Path
 
+from hregnet_core.config import RegistrarConfig
+from hregnet_core.config import add_arguments as add_config_arguments
 from hregnet_core.errors import HRegNetError
 from hregnet_ros.bags.report import format_summary
 
 SEQUENCE = "00"
 OUTPUTS = ("kitti", "drive_bag", "replay")
-DEFAULTS = {"frames": 300, "seed": 7, "num_points": 16384}
+DEFAULTS = {"frames": 300, "seed": 7}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -31,9 +33,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=Path("demo_out"))
     parser.add_argument("--frames", type=int, default=DEFAULTS["frames"])
     parser.add_argument("--seed", type=int, default=DEFAULTS["seed"])
-    parser.add_argument("--num-points", type=int, default=DEFAULTS["num_points"],
-                        help="points per scan fed to the network (the paper: 16384)")
-    parser.add_argument("--weights", help="checkpoint for the node (default: the shipped one)")
+    add_config_arguments(parser, RegistrarConfig, ["weights", "num_points"])
     args = parser.parse_args(argv)
     try:
         summary, timings_s = run_demo(args.out, args.frames, args.seed, args.num_points,

@@ -28,11 +28,11 @@ FRAME_PERIOD_S = 0.1
 
 def add_arguments(parser) -> None:
     parser.add_argument("mode", choices=MODES)
-    parser.add_argument("--weights", default=None,
-                        help="checkpoint for overload/soak (default: the shipped weights)")
-    parser.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
-    parser.add_argument("--num-points", type=int, default=16384,
-                        help="points the network takes per scan (overload/soak)")
+    from hregnet_core.config import RegistrarConfig
+    from hregnet_core.config import add_arguments as add_config_arguments
+
+    # for overload and soak, which run the real node
+    add_config_arguments(parser, RegistrarConfig, ["weights", "device", "num_points"])
     parser.add_argument("--points", type=int, default=120_000,
                         help="points per published cloud (overhead; default 120000)")
     parser.add_argument("--scans", type=int, default=None,
