@@ -68,17 +68,17 @@ class RegistrationNode(Node):
 
     def __init__(self, registrar=None, **node_kwargs):
         super().__init__(NODE_NAME, **node_kwargs)
+        self._slot = threading.Condition()   # the newest unprocessed cloud
+        self._pending: tuple[PointCloud2, float] | None = None
+        self._stopping = False
         try:
             self.config = config = declare_parameters(self)
-            if registrar is None:
-                registrar = _make_registrar(config)
-            # before subscribing: the first scan must not wait for kernels to compile
-            warm_up_s = registrar.warm_up() if hasattr(registrar, "warm_up") else 0.0
+            registrar, warm_up_s = self._start_worker(registrar)
         except (ValueError, HRegNetError) as exc:
             raise StartupError(str(exc)) from None
         except RuntimeError as exc:  # e.g. out of device memory
-            raise StartupError(f"the network failed its warm-up on {registrar.device}: "
-                               f"{exc}") from None
+            raise StartupError(f"the network failed its warm-up on device "
+                               f"{self.config.device}: {exc}") from None
         self.status = NodeStatus(
             status_name(self.get_fully_qualified_name()), device=str(registrar.device),
             weights=registrar.weights_description,
@@ -93,9 +93,6 @@ class RegistrationNode(Node):
         self._last_stamp_s: float | None = None
         self._previous: OdometryStep | None = None
         self._state_lock = threading.Lock()  # odometry state: worker vs ~/reset
-        self._slot = threading.Condition()   # the newest unprocessed cloud
-        self._pending: tuple[PointCloud2, float] | None = None
-        self._stopping = False
         self._last_warned: dict[str, float] = {}
         self._warned_once: set[str] = set()
         self.static_tf = StaticTransforms()
@@ -125,14 +122,44 @@ class RegistrationNode(Node):
                           clock=Clock(clock_type=ClockType.STEADY_TIME))
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.subscription = self.create_subscription(PointCloud2, "points", self._on_cloud, qos)
-        self._worker = threading.Thread(target=self._work, name="registration", daemon=True)
-        self._worker.start()
+        self._started.set()  # the worker may take clouds now
         self.get_logger().info(
             f"ready: {self.subscription.topic_name} ({config.qos}) -> "
             f"{self.odom_pub.topic_name}, {self.transform_pub.topic_name}"
             f"{', /tf' if self.tf_pub else ''}; frame_gap {config.frame_gap}, "
             f"device {self.status.device}, weights {self.status.weights}; "
             f"warmed up in {warm_up_s:.1f} s")
+
+    def _start_worker(self, registrar):
+        """Start the worker thread, which builds the registrar (unless given) and warms it
+        up before it takes any cloud -> (registrar, warm-up seconds), or the error raised.
+
+        The worker runs every computation of the network: oneDNN's threads belong to the
+        thread that first used them, and calls from another thread run markedly slower.
+        """
+        self._started, ready, outcome = threading.Event(), threading.Event(), {}
+
+        def prepare():
+            try:
+                made = registrar if registrar is not None else _make_registrar(self.config)
+                # before subscribing: the first scan must not wait for kernels to compile
+                outcome["result"] = made, made.warm_up() if hasattr(made, "warm_up") else 0.0
+            except Exception as exc:  # re-raised on the constructing thread
+                outcome["error"] = exc
+            ready.set()
+            return "result" in outcome
+
+        self._worker = threading.Thread(target=self._work, args=(prepare,), name="registration",
+                                        daemon=True)
+        self._worker.start()
+        ready.wait()
+        if "error" in outcome:
+            with self._slot:
+                self._stopping = True
+                self._slot.notify()
+            self._started.set()
+            raise outcome["error"]
+        return outcome["result"]
 
     # --- executor thread -------------------------------------------------------------
     def _on_cloud(self, msg: PointCloud2) -> None:
@@ -178,7 +205,10 @@ class RegistrationNode(Node):
             self.status.diagnostics(self.get_clock().now().to_msg(), settings))
 
     # --- worker thread ---------------------------------------------------------------
-    def _work(self) -> None:
+    def _work(self, prepare) -> None:
+        if not prepare():
+            return
+        self._started.wait()
         while True:
             with self._slot:
                 self._slot.wait_for(lambda: self._pending is not None or self._stopping)
