@@ -45,6 +45,10 @@ class TrainConfig:
     alpha: float = option(1.8, "rotation weight of the loss")
     gap: int = option(10, "frame gap of a pair")
     gap_jitter: int = option(0, "random gap in gap +- jitter")
+    extra_gaps: list[int] = option(None, "each source frame also gets a pair at a gap drawn "
+                                         "from these (e.g. 1 2 ... 12: the gaps odometry's "
+                                         "warm-up registers at); default none",
+                                   factory=list)
     rotation_aug_deg: float = option(0.0, "random source yaw in +- deg")
     reverse_fraction: float = option(0.0, "share of pairs registered backwards (later scan into "
                                           "earlier), as odometry does")

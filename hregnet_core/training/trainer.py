@@ -164,7 +164,8 @@ class Trainer:
 
     def _pairs(self, sequences, rotation_deg, seed) -> list[PairSpec]:
         pairs = list_pairs(self.cfg.roots, sequences, self.cfg.gap, self.cfg.gap_jitter,
-                           rotation_deg, self.cfg.stride, seed, self.cfg.reverse_fraction)
+                           rotation_deg, self.cfg.stride, seed, self.cfg.reverse_fraction,
+                           self.cfg.extra_gaps)
         pairs = pairs[: self.cfg.max_pairs] if self.cfg.max_pairs else pairs
         if self.cfg.refine_gt_icp:
             pairs = refine_ground_truth(pairs, self.out / "gt_icp.json", write=self.rank == 0)

@@ -214,3 +214,13 @@ def test_a_registration_stage_limited_to_the_coarse_head_trains_only_it(tiny_roo
     assert changed_by_a_run(trainer, lambda k: k.split(".")[0]) == {"coarse_corres"}
     with pytest.raises(Exception, match="heads must be"):
         Trainer(config(tiny_root, tmp_path / "bad", official_feats, heads=["fine3"]))
+
+
+def test_extra_gaps_add_a_pair_per_source_frame_at_those_gaps(tiny_root, tmp_path,
+                                                              official_feats):
+    plain = Trainer(config(tiny_root, tmp_path / "a", official_feats, max_pairs=None))
+    extra = Trainer(config(tiny_root, tmp_path / "b", official_feats, max_pairs=None,
+                           extra_gaps=[1]))
+    gaps = sorted({abs(p.target - p.source) for p in extra.train_pairs})
+    assert {abs(p.target - p.source) for p in plain.train_pairs} == {4}
+    assert gaps == [1, 4] and len(extra.train_pairs) > len(plain.train_pairs)
