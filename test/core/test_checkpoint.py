@@ -112,12 +112,13 @@ def test_shipped_weights_carry_no_path_of_the_machine_they_were_trained_on(shipp
     assert not [s for s in _strings(metadata) if "/" in s and s != "hregnet_core/1"]
 
 
-def test_training_metadata_keeps_folder_names_only():
+def test_training_metadata_keeps_folder_names_only(tmp_path):
     from hregnet_core.training.config import TrainConfig
     from hregnet_core.training.trainer import portable_config
 
-    config = portable_config(TrainConfig(roots=["/data/me/sim_train", "runs/kitti"],
-                                         out_dir="/home/me/runs/heads",
-                                         init_weights="/home/me/w/start.safetensors"))
+    config = portable_config(TrainConfig(roots=[str(tmp_path / "data" / "sim_train"),
+                                                "runs/kitti"],
+                                         out_dir=str(tmp_path / "runs" / "heads"),
+                                         init_weights=str(tmp_path / "w" / "start.safetensors")))
     assert config["roots"] == ["sim_train", "kitti"] and config["out_dir"] == "heads"
     assert config["init_weights"] == "start.safetensors" and config["init_features"] is None
