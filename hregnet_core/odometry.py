@@ -34,6 +34,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from hregnet_core.degeneracy import DEFAULT_MIN_OBSERVABILITY
+from hregnet_core.metrics import rte_rre
 from hregnet_core.refinement import covariance
 
 
@@ -255,8 +256,7 @@ class FrameGapOdometry:
 
     def _verified(self, constraint: _Constraint, target: _HeldScan, stamp_s: float,
                   rejected) -> _Constraint | None:
-        sensor_motion = np.linalg.inv(target.sensor_pose) @ constraint.pose
-        motion = self.base_to_sensor @ sensor_motion @ self._sensor_to_base
+        motion = self._base_motion(np.linalg.inv(target.sensor_pose) @ constraint.pose)
         confidence = constraint.confidence if constraint.guess == "network" else None
         reason = self._implausibility(motion, confidence, stamp_s - target.stamp_s)
         if not reason and not constraint.fitness >= self.verification.min_fitness:
@@ -299,15 +299,18 @@ class FrameGapOdometry:
         return "fused", consecutive.pose @ se3_exp(step), total, consecutive.fitness
 
     def _agree(self, a: np.ndarray, b: np.ndarray) -> bool:
-        delta = np.linalg.inv(a) @ b
-        angle = float(np.linalg.norm(rotation_vector(delta[:3, :3])))
-        return bool(np.linalg.norm(delta[:3, 3]) <= self.verification.max_disagreement_m
-                    and angle <= self.verification.max_disagreement_rad)
+        apart_m, apart_deg = rte_rre(a, b)
+        return bool(apart_m <= self.verification.max_disagreement_m
+                    and np.radians(apart_deg) <= self.verification.max_disagreement_rad)
 
     def _fallback(self, index, stamp_s, sensor_pose, target_index, reason, gated=()):
         step = OdometryStep(index, stamp_s, sensor_pose @ self._sensor_to_base, target_index,
                             None, True, reason, "fallback", None, None, {}, gated)
         return step, sensor_pose
+
+    def _base_motion(self, sensor_motion: np.ndarray) -> np.ndarray:
+        """A motion [4, 4] of the sensor -> the same motion of the base frame."""
+        return self.base_to_sensor @ sensor_motion @ self._sensor_to_base
 
     def _to_base(self, sensor_cov: np.ndarray) -> np.ndarray:
         """A covariance [6, 6] of a right perturbation of the sensor pose -> of the base pose."""
@@ -325,8 +328,8 @@ class FrameGapOdometry:
                 result = self.registrar.register(features, target.features)
                 confidence = float(result.confidence)
                 motion = np.asarray(result.transform, float)
-                base_motion = self.base_to_sensor @ motion @ self._sensor_to_base
-                reason = self._implausibility(base_motion, confidence, stamp_s - target.stamp_s)
+                reason = self._implausibility(self._base_motion(motion), confidence,
+                                              stamp_s - target.stamp_s)
             except Exception as exc:  # a failing registration must not end the odometry
                 reason = f"registration raised {type(exc).__name__}: {exc}"
         if reason:

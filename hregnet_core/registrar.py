@@ -23,6 +23,7 @@ from scipy.spatial import cKDTree
 from hregnet_core.checkpoint import default_weights_path, load_weights
 from hregnet_core.config import RegistrarConfig
 from hregnet_core.degeneracy import Observability, observability
+from hregnet_core.metrics import rte_rre
 from hregnet_core.network import LAYERS, HRegNet, fold_batchnorm
 from hregnet_core.preprocess import clean_and_crop, preprocess_scan, sample_voxels, voxel_downsample
 from hregnet_core.refinement import Refined, RefineInput, adaptive_voxel_m, prepare, refine
@@ -232,6 +233,5 @@ SAME_START_M, SAME_START_RAD = 0.05, 0.005
 
 def same_motion(a: np.ndarray, b: np.ndarray) -> bool:
     """Whether two initial guesses [4, 4] are so close that GICP would end in one optimum."""
-    delta = np.linalg.inv(a) @ b
-    angle = np.arccos(np.clip((np.trace(delta[:3, :3]) - 1) / 2, -1.0, 1.0))
-    return bool(np.linalg.norm(delta[:3, 3]) < SAME_START_M and angle < SAME_START_RAD)
+    apart_m, apart_deg = rte_rre(a, b)
+    return bool(apart_m < SAME_START_M and np.radians(apart_deg) < SAME_START_RAD)
