@@ -77,6 +77,13 @@ class OdometryStep:
     candidates: dict[str, str] = field(default_factory=dict)  # constraint -> winning guess
     gated: tuple[str, ...] = ()  # constraints rejected by verification
 
+    def tallies(self) -> list[str]:
+        """What this step counts for: ``published_<source>``, ``won_<constraint>_<guess>``
+        for each constraint's winning initial guess, ``gated_<constraint>``."""
+        return [f"published_{self.source}",
+                *(f"won_{name}_{guess}" for name, guess in self.candidates.items()),
+                *(f"gated_{name}" for name in self.gated)]
+
 
 @dataclass
 class _HeldScan:
@@ -373,6 +380,47 @@ class FrameGapOdometry:
         motion = np.linalg.inv(before.sensor_pose) @ last.sensor_pose
         fraction = (stamp_s - last.stamp_s) / (last.stamp_s - before.stamp_s)
         return last.sensor_pose @ scale_motion(motion, fraction)
+
+
+@dataclass
+class StreamedDrive:
+    """What :func:`stream` gives back: the steps, and each scan's wall and CPU time (ms) of
+    ``process``, reading the scan excluded."""
+
+    steps: list[OdometryStep]
+    latency_ms: list[float]
+    cpu_ms: list[float]
+
+    @property
+    def poses(self) -> np.ndarray:
+        """The base poses ``[F, 4, 4]``."""
+        return np.stack([step.pose for step in self.steps])
+
+    def tallies(self) -> dict[str, int]:
+        """How many steps count for each of ``OdometryStep.tallies``."""
+        counts: dict[str, int] = {}
+        for step in self.steps:
+            for key in step.tallies():
+                counts[key] = counts.get(key, 0) + 1
+        return counts
+
+
+def stream(odometry: FrameGapOdometry, scans, stamps_s, desc: str = "odometry") -> StreamedDrive:
+    """Run ``odometry`` over ``scans`` (an iterable of ``[N, 3|4]``, read lazily if it is a
+    generator) at ``stamps_s``, with progress on stderr, as a stream of scans would."""
+    import time
+
+    from hregnet_core.progress import progress
+
+    stamps_s = list(stamps_s)
+    drive = StreamedDrive([], [], [])
+    for scan, stamp_s in progress(zip(scans, stamps_s), total=len(stamps_s), desc=desc,
+                                  unit="scan"):
+        start, start_cpu = time.perf_counter(), time.process_time()
+        drive.steps.append(odometry.process(scan, float(stamp_s)))
+        drive.latency_ms.append((time.perf_counter() - start) * 1e3)
+        drive.cpu_ms.append((time.process_time() - start_cpu) * 1e3)
+    return drive
 
 
 def rotation_vector(rotation: np.ndarray) -> np.ndarray:

@@ -65,28 +65,6 @@ def _drive(args, tmp):
     return [seq.scan(i) for i in range(frames)], seq.poses_lidar[:frames], seq.times[:frames]
 
 
-def _stream(registrar, scans, times, frame_gap, warmup):
-    import time
-
-    import numpy as np
-
-    from hregnet_core.odometry import FrameGapOdometry
-    from hregnet_core.progress import progress
-
-    odometry = FrameGapOdometry(registrar, frame_gap)
-    latencies, cpu_ms, poses, fallbacks = [], [], [], 0
-    for i, (scan, stamp) in enumerate(progress(list(zip(scans, times)), desc="streaming",
-                                               unit="scan")):
-        start, start_cpu = time.perf_counter(), time.process_time()
-        step = odometry.process(scan, float(stamp))
-        if i >= warmup:
-            latencies.append((time.perf_counter() - start) * 1e3)
-            cpu_ms.append((time.process_time() - start_cpu) * 1e3)
-        poses.append(step.pose)
-        fallbacks += step.fallback
-    return latencies, cpu_ms, np.stack(poses), fallbacks
-
-
 def _naive(args, scans):
     import time
 
@@ -116,13 +94,15 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
 
     from hregnet_core.metrics import odometry_summary
+    from hregnet_core.odometry import FrameGapOdometry, stream
     from hregnet_core.registrar import Registrar
 
     with tempfile.TemporaryDirectory() as tmp:
         scans, gt, times = _drive(args, tmp)
     registrar = Registrar(from_arguments(RegistrarConfig, args))
-    latencies, cpu_ms, poses, fallbacks = _stream(registrar, scans, times, args.frame_gap,
-                                                  args.warmup)
+    drive = stream(FrameGapOdometry(registrar, args.frame_gap), scans, times, "streaming")
+    latencies, cpu_ms = drive.latency_ms[args.warmup:], drive.cpu_ms[args.warmup:]
+    poses, fallbacks = drive.poses, sum(step.fallback for step in drive.steps)
     gt_rel = np.linalg.inv(gt[0]) @ gt
     report = {"device": registrar.device.type, "weights": str(registrar.weights_path),
               "frames": len(scans), "num_points": args.num_points, "fps_backend": args.fps_backend,

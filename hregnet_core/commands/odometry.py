@@ -39,33 +39,44 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    import numpy as np
+
     from hregnet_core import kitti
     from hregnet_core.errors import HRegNetError
+    from hregnet_core.odometry import FrameGapOdometry, stream
     from hregnet_core.registrar import Registrar
 
     if args.stride < 1 or args.frame_gap < 1:
         raise HRegNetError("--stride and --frame-gap must be at least 1")
     seq = kitti.KittiSequence(args.root, args.sequence)
     kept = list(range(0, len(seq), args.stride))[:args.frames]
-    times = _times(seq, kept)
+    gt = _ground_truth(seq, kept)
     registrar = Registrar(from_arguments(RegistrarConfig, args))
     registrar.warm_up()
-    ours = _run_ours(registrar, seq, kept, times, args.frame_gap)
+    drive = stream(FrameGapOdometry(registrar, args.frame_gap), (seq.scan(i) for i in kept),
+                   _times(seq, kept))
+    poses = drive.poses
+    poses = np.linalg.inv(poses[0]) @ poses
     args.out.mkdir(parents=True, exist_ok=True)
-    kitti.save_poses_kitti(args.out / "trajectory.kitti.txt", ours["poses"])
+    kitti.save_poses_kitti(args.out / "trajectory.kitti.txt", poses)
+    ours = _summary(poses, drive.latency_ms[1:], gt, args.frame_gap)
+    ours.update(fallbacks=sum(step.fallback for step in drive.steps), sources=drive.tallies())
     report = {"root": str(args.root), "sequence": seq.name, "scans": len(kept),
               "stride": args.stride, "frame_gap": args.frame_gap, "refinement": args.refinement,
-              "device": registrar.device.type, "hregnet": _summary(ours, seq, kept, args)}
+              "device": registrar.device.type, "hregnet": ours}
     if "kiss-icp" in args.compare:
         from hregnet_core.baselines import kiss_icp_odometry
+        from hregnet_core.progress import progress
 
-        scans = [seq.scan(i) for i in _progress(kept, "KISS-ICP: reading")]
-        latencies, poses = kiss_icp_odometry(scans)
-        kiss_icp = {"poses": poses, "latency_ms": latencies[1:], "fallbacks": None, "sources": {}}
-        report["kiss_icp"] = _summary(kiss_icp, seq, kept, args)
-        kitti.save_poses_kitti(args.out / "kiss_icp.kitti.txt", poses)
+        scans = [seq.scan(i) for i in progress(kept, desc="KISS-ICP: reading", unit="scan")]
+        latencies, kiss_poses = kiss_icp_odometry(scans)
+        report["kiss_icp"] = {**_summary(kiss_poses, latencies[1:], gt, args.frame_gap),
+                              "fallbacks": None, "sources": {}}
+        kitti.save_poses_kitti(args.out / "kiss_icp.kitti.txt", kiss_poses)
     (args.out / "summary.json").write_text(json.dumps(report, indent=2))
-    _plot(args.out, seq, kept, ours["poses"], report)
+    if gt is not None:
+        _plot(args.out / "trajectory.png", gt, poses,
+              f"sequence {seq.name}, stride {args.stride}")
     if args.json:
         print(json.dumps(report))
     else:
@@ -82,38 +93,8 @@ def _times(seq, kept):
         return np.asarray(kept, float) * 0.1
 
 
-def _progress(items, desc):
-    from hregnet_core.progress import progress
-
-    return progress(items, desc=desc, unit="scan")
-
-
-def _run_ours(registrar, seq, kept, times, frame_gap) -> dict:
-    import time
-
-    import numpy as np
-
-    from hregnet_core.odometry import FrameGapOdometry
-
-    odometry = FrameGapOdometry(registrar, frame_gap)
-    poses, latencies, fallbacks, sources = [], [], 0, {}
-    bar = _progress(list(zip(kept, times)), "odometry")
-    for index, stamp in bar:
-        points = seq.scan(index)
-        start = time.perf_counter()
-        step = odometry.process(points, float(stamp))
-        latencies.append((time.perf_counter() - start) * 1e3)
-        poses.append(step.pose)
-        fallbacks += step.fallback
-        sources[step.source] = sources.get(step.source, 0) + 1
-        for name in step.gated:
-            sources[f"gated_{name}"] = sources.get(f"gated_{name}", 0) + 1
-    poses = np.stack(poses)
-    return {"poses": np.linalg.inv(poses[0]) @ poses, "latency_ms": latencies[1:],
-            "fallbacks": fallbacks, "sources": sources}
-
-
 def _ground_truth(seq, kept):
+    """The kept scans' LiDAR poses relative to the first ``[F, 4, 4]``, or None."""
     import numpy as np
 
     try:
@@ -123,31 +104,23 @@ def _ground_truth(seq, kept):
     return np.linalg.inv(gt[0]) @ gt
 
 
-def _summary(run: dict, seq, kept, args) -> dict:
-    import numpy as np
+def _summary(poses, latency_ms, gt, frame_gap: int) -> dict:
+    """Latency p50/p95 and, with ground truth, every accuracy figure of a run."""
+    from hregnet_core.metrics import latency_summary, odometry_summary
 
-    from hregnet_core.metrics import odometry_summary
-
-    lat = np.asarray(run["latency_ms"]) if run["latency_ms"] else np.zeros(1)
-    out = {"latency_p50_ms": float(np.percentile(lat, 50)),
-           "latency_p95_ms": float(np.percentile(lat, 95)),
-           "fallbacks": run["fallbacks"], "sources": run["sources"]}
-    gt = _ground_truth(seq, kept)
+    latency = latency_summary(latency_ms)
+    out = {"latency_p50_ms": latency["p50"], "latency_p95_ms": latency["p95"]}
     if gt is not None:
-        out.update(odometry_summary(gt, run["poses"], args.frame_gap))
+        out.update(odometry_summary(gt, poses, frame_gap))
     return out
 
 
-def _plot(out: Path, seq, kept, poses, report) -> None:
-    gt = _ground_truth(seq, kept)
-    if gt is None:
-        return
+def _plot(path: Path, gt, poses, title: str) -> None:
     from hregnet_core.metrics import ate_errors_m, trajectory_distances_m
     from hregnet_core.plots import plot_trajectories
 
-    plot_trajectories(out / "trajectory.png", gt, poses, ate_errors_m(gt, poses),
-                      trajectory_distances_m(gt),
-                      title=f"sequence {seq.name}, stride {report['stride']}")
+    plot_trajectories(path, gt, poses, ate_errors_m(gt, poses), trajectory_distances_m(gt),
+                      title=title)
 
 
 def _print_table(report: dict) -> None:

@@ -78,9 +78,7 @@ class NodeStatus:
             self._latency_ms.append(latency_ms)
             self._registration_ms.append(registration_ms)
             # how the published pose was made, which guess won each constraint, what was gated
-            for key in (f"published_{step.source}",
-                        *(f"won_{name}_{guess}" for name, guess in step.candidates.items()),
-                        *(f"gated_{name}" for name in step.gated)):
+            for key in step.tallies():
                 self.constraints[key] = self.constraints.get(key, 0) + 1
             if step.fallback:
                 self.counts["fallbacks"] += 1

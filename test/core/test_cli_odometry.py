@@ -52,4 +52,5 @@ def test_stride_keeps_every_sth_scan(tmp_path):
     report = json.loads(result.stdout)
     assert report["scans"] == 5 and report["hregnet"]["frames"] == 5  # scans 0, 3, 6, 9, 12
     assert len(kitti.read_poses_kitti(tmp_path / "out" / "trajectory.kitti.txt")) == 5
-    assert report["hregnet"]["sources"].get("network") == 4  # the network alone, chained
+    # the network alone, chained: every scan after the first published from its registration
+    assert report["hregnet"]["sources"].get("published_network") == 4
