@@ -90,7 +90,6 @@ class RegistrationNode(Node):
             base_to_sensor=pose_matrix(config.base_to_lidar),
             limits=plausibility_limits(config), verification=verification_limits(config))
         self._lidar_frame = config.lidar_frame or None
-        self._last_stamp_s: float | None = None
         self._previous: OdometryStep | None = None
         self._state_lock = threading.Lock()  # odometry state: worker vs ~/reset
         self._last_warned: dict[str, float] = {}
@@ -153,11 +152,7 @@ class RegistrationNode(Node):
                                         daemon=True)
         self._worker.start()
         ready.wait()
-        if "error" in outcome:
-            with self._slot:
-                self._stopping = True
-                self._slot.notify()
-            self._started.set()
+        if "error" in outcome:  # the worker has ended
             raise outcome["error"]
         return outcome["result"]
 
@@ -249,7 +244,7 @@ class RegistrationNode(Node):
             self._bad_cloud(f"cloud skipped: {exc}")
             return
         with self._state_lock:
-            if step_back_s is not None and self._last_stamp_s is not None:
+            if step_back_s is not None and self.odometry.last_stamp_s is not None:
                 self.get_logger().warn(
                     f"cloud stamp {stamp_s:.3f} s is {step_back_s:.1f} s before the last scan's "
                     f"(more than loop_reset_s {self.config.loop_reset_s} s), as when a bag "
@@ -259,7 +254,6 @@ class RegistrationNode(Node):
                 self._set_mount(frame_id)
             step = self.odometry.process_extracted(features, stamp_s)
             registration_ms = (time.perf_counter() - start) * 1e3
-            self._last_stamp_s = stamp_s
             if self._lidar_frame is None:
                 self._lidar_frame = frame_id
                 self.status.hardware_id = self.config.hardware_id or frame_id
@@ -274,7 +268,7 @@ class RegistrationNode(Node):
 
     def _step_back_s(self, stamp_s: float) -> float | None:
         """How far ``stamp_s`` is not after the last scan's stamp (0: the same); None if after."""
-        last_s = self._last_stamp_s
+        last_s = self.odometry.last_stamp_s
         return None if last_s is None or stamp_s > last_s else last_s - stamp_s
 
     def _drop_stamp(self, stamp_s: float, step_back_s: float) -> None:
@@ -351,7 +345,6 @@ class RegistrationNode(Node):
     def _reset_state(self) -> None:
         """Caller holds the state lock."""
         self.odometry.reset()
-        self._last_stamp_s = None
         self._previous = None
         self._lidar_frame = self.config.lidar_frame or None
         self.status.count("resets")
