@@ -393,12 +393,17 @@ def _counts_after(node, client, cloud, counter: str) -> dict[str, int]:
     return {name: n - before[name] for name, n in node.status.counts.items()}
 
 
+def _drive_from_reset(client, first: int, count: int) -> None:
+    """Reset the truth node, then publish scans ``first .. first + count - 1``."""
+    reset(client, "/truth/registration_node/reset")
+    for k in range(first, first + count):
+        client.publish(truth_cloud(k))
+
+
 def test_malformed_cloud_with_an_old_stamp_changes_nothing(truth_node):
     node, client = truth_node
-    reset(client, "/truth/registration_node/reset")
     first = 20
-    for k in range(first, first + 4):
-        client.publish(truth_cloud(k))
+    _drive_from_reset(client, first, 4)
     last_s = START_S + (first + 3) * DT_S
     few = xyz_to_cloud(np.full((TruthRegistrar.MIN_POINTS - 1, 3), 1.0), frame_id="velodyne",
                        stamp=to_time(last_s - 100.0))  # a bag-loop stamp, but no scan
@@ -415,10 +420,8 @@ def test_malformed_cloud_with_an_old_stamp_changes_nothing(truth_node):
 
 def test_out_of_order_and_duplicate_scans_are_dropped(truth_node):
     node, client = truth_node
-    reset(client, "/truth/registration_node/reset")
     first = 30
-    for k in range(first, first + 3):
-        client.publish(truth_cloud(k))
+    _drive_from_reset(client, first, 3)
     published = len(client.odom)
     late = truth_cloud(first + 5, t_s=START_S + (first + 1.5) * DT_S)  # between scans 1 and 2
     counted = _counts_after(node, client, late, "out_of_order")
@@ -433,10 +436,8 @@ def test_out_of_order_and_duplicate_scans_are_dropped(truth_node):
 
 def test_a_step_back_of_more_than_loop_reset_s_restarts_at_the_initial_pose(truth_node):
     node, client = truth_node
-    reset(client, "/truth/registration_node/reset")
     first = 40
-    for k in range(first, first + 3):
-        client.publish(truth_cloud(k))
+    _drive_from_reset(client, first, 3)
     resets = node.status.counts["resets"]
     loop_s = START_S + (first + 2) * DT_S - node.config.loop_reset_s - 1.0
     client.publish(truth_cloud(first + 3, t_s=loop_s))
