@@ -78,13 +78,9 @@ def odometry(pose: np.ndarray, stamp: int, frame_id: str, child_frame_id: str):
 
 def odometry_pose(msg) -> np.ndarray:
     """The pose [4, 4] float64 held by a nav_msgs/Odometry."""
-    from scipy.spatial.transform import Rotation
+    from hregnet_ros.node.config import quaternion_pose
 
-    p, q = msg.pose.pose.position, msg.pose.pose.orientation
-    pose = np.eye(4)
-    pose[:3, :3] = Rotation.from_quat([q.x, q.y, q.z, q.w]).as_matrix()
-    pose[:3, 3] = (p.x, p.y, p.z)
-    return pose
+    return quaternion_pose(msg.pose.pose.position, msg.pose.pose.orientation)
 
 
 def static_transform(pose: np.ndarray, stamp: int, parent: str, child: str):

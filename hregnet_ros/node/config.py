@@ -181,6 +181,18 @@ def pose_matrix(xyz_rpy) -> np.ndarray:
     return matrix
 
 
+def quaternion_pose(position, orientation) -> np.ndarray:
+    """Pose [4, 4] of a message's position/translation (x, y, z) and orientation/rotation
+    quaternion (x, y, z, w): a geometry_msgs Pose or Transform, ROS's or rosbags'."""
+    from scipy.spatial.transform import Rotation
+
+    matrix = np.eye(4)
+    matrix[:3, :3] = Rotation.from_quat([orientation.x, orientation.y, orientation.z,
+                                         orientation.w]).as_matrix()
+    matrix[:3, 3] = position.x, position.y, position.z
+    return matrix
+
+
 def plausibility_limits(config: NodeConfig) -> PlausibilityLimits:
     """The odometry's plausibility limits from the node's parameters."""
     return PlausibilityLimits(min_confidence=config.min_confidence,

@@ -7,6 +7,7 @@ from geometry_msgs.msg import Quaternion, TransformStamped, Vector3
 from nav_msgs.msg import Odometry
 
 from hregnet_core.odometry import OdometryStep, body_twist
+from hregnet_ros.node.config import quaternion_pose
 
 UNKNOWN_VARIANCE = 1e6  # twist of the first scan after a (re)start: no velocity known yet
 
@@ -31,13 +32,7 @@ def transform_message(pose: np.ndarray, stamp, parent: str, child: str) -> Trans
 
 def transform_matrix(transform) -> np.ndarray:
     """geometry_msgs/Transform -> [4, 4] (the inverse of :func:`transform_message`'s)."""
-    from scipy.spatial.transform import Rotation
-
-    t, q = transform.translation, transform.rotation
-    matrix = np.eye(4)
-    matrix[:3, :3] = Rotation.from_quat([q.x, q.y, q.z, q.w]).as_matrix()
-    matrix[:3, 3] = t.x, t.y, t.z
-    return matrix
+    return quaternion_pose(transform.translation, transform.rotation)
 
 
 def step_covariance(step: OdometryStep, config) -> np.ndarray:
