@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import argparse
 import os
-from dataclasses import MISSING, dataclass, field, fields, replace
+from dataclasses import MISSING, dataclass, field, fields
 from pathlib import Path
 
 from hregnet_core.refinement import REFINEMENTS, GicpSettings
@@ -92,8 +92,8 @@ def add_arguments(parser: argparse.ArgumentParser, cls, names: list[str] | None 
         help_ = meta.get("help", "")
         kwargs: dict = {"help": help_}
         if f.name in positional:
-            kwargs.update(nargs="+" if isinstance(default, list) else None)
-            parser.add_argument(f.name, **{k: v for k, v in kwargs.items() if v is not None})
+            parser.add_argument(f.name, help=help_,
+                                **({"nargs": "+"} if isinstance(default, list) else {}))
             continue
         flag = meta.get("flag") or "--" + f.name.replace("_", "-")
         if isinstance(default, bool):
@@ -103,7 +103,7 @@ def add_arguments(parser: argparse.ArgumentParser, cls, names: list[str] | None 
             else:
                 parser.add_argument(flag, dest=f.name, action="store_true", help=help_)
             continue
-        kind = meta.get("type") or _scalar_type(f, default)
+        kind = _scalar_type(f, default)
         if isinstance(default, list):
             kwargs.update(nargs="*", type=kind)
         elif kind is not None:
@@ -119,14 +119,10 @@ def add_arguments(parser: argparse.ArgumentParser, cls, names: list[str] | None 
         parser.add_argument(flag, dest=f.name, **kwargs)
 
 
-def from_arguments(cls, args: argparse.Namespace, base=None, **overrides):
-    """The ``cls`` (or ``base`` with them replaced) that the parsed options describe:
-    every field present on ``args`` is taken from it, then ``overrides``."""
-    values = {f.name: getattr(args, f.name) for f in fields(cls) if hasattr(args, f.name)}
-    values.update(overrides)
-    if base is not None:
-        return replace(base, **values)
-    return cls(**values)
+def from_arguments(cls, args: argparse.Namespace):
+    """The ``cls`` that the parsed options describe: every field present on ``args`` is
+    taken from it, the others keep their defaults."""
+    return cls(**{f.name: getattr(args, f.name) for f in fields(cls) if hasattr(args, f.name)})
 
 
 def _default(f):
