@@ -82,16 +82,18 @@ def adaptive_voxel_m(xyz: np.ndarray) -> float:
     return float(np.clip(median * ADAPTIVE_VOXEL_RANGE_FRACTION, *ADAPTIVE_VOXEL_LIMITS_M))
 
 
-def prepare(points: np.ndarray, settings: GicpSettings,
-            voxel_m: float | None = None) -> RefineInput:
-    """Points [N, 3] (range-cropped, before the network's sampling) -> the scan's GICP input,
-    on a grid of ``voxel_m`` (default: the settings', or adaptive)."""
+def prepare(points: np.ndarray, settings: GicpSettings, voxel_m: float) -> RefineInput:
+    """Points [N, 3] -> the scan's GICP input on a grid of ``voxel_m`` (see ``voxel_for``)."""
     small_gicp = _small_gicp()
     xyz = np.ascontiguousarray(points[:, :3], dtype=np.float64)
-    voxel_m = voxel_m or settings.voxel_size_m or adaptive_voxel_m(xyz)
     cloud, tree = small_gicp.preprocess_points(xyz, voxel_m, settings.neighbours,
                                                settings.threads)
     return RefineInput(cloud, tree)
+
+
+def voxel_for(scan: np.ndarray, settings: GicpSettings) -> float:
+    """GICP's grid for a range-cropped scan [N, 3]: the settings', or adaptive."""
+    return settings.voxel_size_m or adaptive_voxel_m(scan)
 
 
 def refine(source: RefineInput, target: RefineInput, initial: np.ndarray,

@@ -26,7 +26,7 @@ from hregnet_core.degeneracy import Observability, observability
 from hregnet_core.metrics import rte_rre
 from hregnet_core.network import LAYERS, HRegNet, fold_batchnorm
 from hregnet_core.preprocess import clean_and_crop, preprocess_scan, sample_voxels, voxel_downsample
-from hregnet_core.refinement import Refined, RefineInput, adaptive_voxel_m, prepare, refine
+from hregnet_core.refinement import Refined, RefineInput, prepare, refine, voxel_for
 from hregnet_core.runtime import keep_freed_memory, native_bf16, resolve_device
 
 PRECISIONS = {"float32": None, "bfloat16": torch.bfloat16}  # name -> the MLPs' dtype
@@ -157,7 +157,7 @@ class Registrar:
     def _gicp_input(self, cropped: np.ndarray, voxels: np.ndarray) -> RefineInput:
         """GICP's input from the whole cropped scan [N, 3], or from the network's voxel grid
         [V, 3] (the same points, fewer: cheaper) where GICP's own grid is much coarser."""
-        voxel_m = self.gicp.voxel_size_m or adaptive_voxel_m(cropped)
+        voxel_m = voxel_for(cropped, self.gicp)
         coarse = voxel_m >= GICP_FROM_NETWORK_GRID * self.voxel_size > 0
         return prepare(voxels if coarse else cropped, self.gicp, voxel_m)
 
