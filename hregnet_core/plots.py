@@ -74,6 +74,27 @@ def plot_recall_curves(path: str | Path, rte_thresholds_m, rte_recall, rre_thres
     _save(plt, fig, path, title)
 
 
+def plot_recall_breakdown(path: str | Path, by_gap: dict, by_speed: dict,
+                          title: str = "") -> None:
+    """Recall (%) by frame gap and by speed class (``{key: registration_summary}`` each), with
+    the number of pairs over each point."""
+    plt = _pyplot()
+    fig, (left, right) = plt.subplots(1, 2, figsize=(11, 4.5))
+    for axis, summaries, label in ((left, by_gap, "frame gap"), (right, by_speed, "speed (m/s)")):
+        names = list(summaries)
+        recall = [100 * (summaries[k]["recall"] or 0.0) for k in names]
+        axis.plot(range(len(names)), recall, "bo-")
+        for x, (k, r) in enumerate(zip(names, recall)):
+            axis.annotate(str(summaries[k]["pairs"]), (x, r), textcoords="offset points",
+                          xytext=(0, 6), ha="center", fontsize=7)
+        axis.set_xticks(range(len(names)), names)
+        axis.set_xlabel(label)
+        axis.set_ylabel("recall (%), pairs above each point")
+        axis.set_ylim(min(recall + [90.0]) - 2, 101.5)
+        axis.grid(True, alpha=0.3)
+    _save(plt, fig, path, title)
+
+
 def plot_drift_by_segment(path: str | Path, gt: np.ndarray, estimate: np.ndarray) -> None:
     """The KITTI devkit's figure: drift (%, deg/100 m) against segment length (m).
 

@@ -1,8 +1,10 @@
 """``hregnet benchmark KITTI_ROOT``: the paper's pair protocol on a KITTI-format root.
 
-Pairs ``(i, i+gap)`` of each sequence; source scan i is registered into target scan i+gap
-and compared with the ground-truth ``inv(P_{i+gap}) P_i``. Every scan's features are
-extracted once (as target of one pair, then source of the next).
+Pairs ``(i, i+gap)`` of each sequence, for one gap or several (``--gaps 1 2 ... 12``); source
+scan i is registered into target scan i+gap and compared with the ground-truth
+``inv(P_{i+gap}) P_i``. Every scan's features are extracted once, whichever pairs use it.
+The report breaks the pairs down by drive, by gap and by speed (the pair's travel over its
+time span), with the pooled figures over all of them.
 """
 from __future__ import annotations
 
@@ -13,55 +15,121 @@ from hregnet_core.config import RegistrarConfig, from_arguments
 from hregnet_core.config import add_arguments as add_config_arguments
 
 HELP = "RTE / RRE / recall of pair registration (i, i+gap) on KITTI-format sequences"
+SPEED_BIN_MS = 5.0  # width of the speed classes, m/s
+FRAME_PERIOD_S = 0.1  # a pair's time span when the sequence has no times.txt
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("root", help="KITTI odometry root (ROOT/sequences/NN, ROOT/poses/NN.txt)")
     parser.add_argument("--sequences", nargs="+", default=["08", "09", "10"],
-                        help="sequences to evaluate (default: the paper's test split 08 09 10)")
-    parser.add_argument("--gap", type=int, default=10, help="frame gap of a pair (default 10)")
+                        help="sequences to evaluate, or 'all' for every sequence with poses "
+                             "(default: the paper's test split 08 09 10)")
+    parser.add_argument("--gap", "--gaps", dest="gaps", type=int, nargs="+", default=[10],
+                        help="frame gap of a pair, or several (e.g. 1 2 ... 12: recall by gap); "
+                             "default 10")
     add_config_arguments(parser, RegistrarConfig, ["weights", "device", "matcher_precision",
                                                    "feature_precision"])
     parser.add_argument("--refinement", default="none", choices=["none", "gicp"],
                         help="none: the network alone, the paper's protocol (default) | gicp: "
                              "refined by GICP from the network's pose")
-    parser.add_argument("--limit", type=int, default=None, help="at most N pairs per sequence")
+    parser.add_argument("--limit", type=int, default=None,
+                        help="at most N pairs per sequence and gap")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.add_argument("--plot", metavar="OUT.png", help="write the recall curves")
+    parser.add_argument("--plot-breakdown", metavar="OUT.png",
+                        help="write recall by gap and by speed")
+
+
+def sequence_names(root, names: list[str]) -> list[str]:
+    """``names``, or with ``['all']`` every sequence of ``root`` that has a poses file."""
+    from pathlib import Path
+
+    if names != ["all"]:
+        return names
+    found = sorted(p.name for p in (Path(root) / "sequences").glob("*")
+                   if (Path(root) / "poses" / f"{p.name}.txt").is_file())
+    if not found:
+        from hregnet_core.errors import DataError
+
+        raise DataError(f"{root}: no sequence with a poses file under sequences/ and poses/")
+    return found
+
+
+def sequence_pairs(sequence, gaps: list[int], limit: int | None):
+    """``[(i, j, T_rel, gap, speed_m_s)]``: the pairs of every gap (at most ``limit`` each)."""
+    import numpy as np
+
+    from hregnet_core.kitti import gap_pairs
+
+    poses = sequence.poses_lidar
+    try:
+        times = sequence.times
+    except Exception:  # no times.txt: KITTI's 10 Hz
+        times = np.arange(len(poses)) * FRAME_PERIOD_S
+    pairs = []
+    for gap in gaps:
+        for i, j, t_rel in gap_pairs(poses, gap)[:limit]:
+            span_s = max(float(times[j] - times[i]), 1e-6)
+            pairs.append((i, j, t_rel, gap, float(np.linalg.norm(t_rel[:3, 3])) / span_s))
+    return pairs
 
 
 def register_sequence(registrar, sequence, pairs, progress):
-    """RTE ``[P]``, RRE ``[P]`` and the extraction / matching times (ms) of one sequence's pairs."""
+    """RTE ``[P]``, RRE ``[P]`` and the extraction / matching times (ms) of one sequence's
+    pairs; a scan's features are kept from its first use to its last."""
     import numpy as np
 
     from hregnet_core.errors import DataError
     from hregnet_core.metrics import rte_rre
 
+    last_use = {}
+    for k, (i, j, *_) in enumerate(pairs):
+        last_use[i] = last_use[j] = k
     features, rte, rre, extract_ms, match_ms = {}, [], [], [], []
 
     def extract(index):
-        try:
-            feats = registrar.extract(sequence.scan(index))
-        except ValueError as exc:
-            raise DataError(f"{sequence.scan_paths[index]}: {exc}") from None
-        extract_ms.append(feats.extract_ms)
-        return feats
+        if index not in features:
+            try:
+                features[index] = registrar.extract(sequence.scan(index))
+            except ValueError as exc:
+                raise DataError(f"{sequence.scan_paths[index]}: {exc}") from None
+            extract_ms.append(features[index].extract_ms)
+        return features[index]
 
-    for i, j, t_gt in progress(pairs, desc=f"sequence {sequence.name}", unit="pair"):
-        source = features.pop(i) if i in features else extract(i)
-        features[j] = target = features[j] if j in features else extract(j)
-        result = registrar.register(source, target)
+    for k, (i, j, t_gt, *_) in enumerate(progress(pairs, desc=f"sequence {sequence.name}",
+                                                  unit="pair")):
+        result = registrar.register(extract(i), extract(j))
         match_ms.append(result.timings_ms["match_ms"])
         errors = rte_rre(result.transform, t_gt)
         rte.append(float(errors[0]))
         rre.append(float(errors[1]))
+        for frame in (i, j):
+            if last_use[frame] == k:
+                features.pop(frame, None)
     return np.array(rte), np.array(rre), extract_ms, match_ms
+
+
+def speed_class(speed_m_s: float) -> str:
+    """The ``SPEED_BIN_MS``-wide class of a speed, e.g. ``'10-15'`` m/s."""
+    low = int(speed_m_s // SPEED_BIN_MS) * int(SPEED_BIN_MS)
+    return f"{low}-{low + int(SPEED_BIN_MS)}"
+
+
+def breakdown(keys, rte, rre) -> dict:
+    """``{key: registration_summary}`` over the pairs of each key, in the keys' order."""
+    import numpy as np
+
+    from hregnet_core.metrics import registration_summary
+
+    keys = np.asarray(keys)
+    order = sorted(set(keys.tolist()), key=lambda k: (float(str(k).split("-")[0]), str(k)))
+    return {str(k): registration_summary(rte[keys == k], rre[keys == k]) for k in order}
 
 
 def run(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from hregnet_core.kitti import KittiSequence, gap_pairs
+    from hregnet_core.kitti import KittiSequence
     from hregnet_core.metrics import (
         SUCCESS_RRE_DEG,
         SUCCESS_RTE_M,
@@ -71,12 +139,14 @@ def run(args: argparse.Namespace) -> int:
     from hregnet_core.progress import progress
     from hregnet_core.registrar import Registrar
 
-    if args.gap < 1 or (args.limit is not None and args.limit < 1):
+    if min(args.gaps) < 1 or (args.limit is not None and args.limit < 1):
         raise ValueError("--gap and --limit must be at least 1")
-    sequences = [KittiSequence(args.root, name) for name in args.sequences]
-    pairs = {seq.name: gap_pairs(seq.poses_lidar, args.gap)[:args.limit] for seq in sequences}
+    gaps = sorted(set(args.gaps))
+    sequences = [KittiSequence(args.root, name)
+                 for name in sequence_names(args.root, args.sequences)]
+    pairs = {seq.name: sequence_pairs(seq, gaps, args.limit) for seq in sequences}
     registrar = Registrar(from_arguments(RegistrarConfig, args))
-    report = {"root": args.root, "gap": args.gap, "weights": registrar.weights_description,
+    report = {"root": args.root, "gaps": gaps, "weights": registrar.weights_description,
               "refinement": registrar.refinement,
               "device": registrar.device.type, "sequences": {}}
     all_rte, all_rre, all_extract, all_match = [], [], [], []
@@ -89,7 +159,10 @@ def run(args: argparse.Namespace) -> int:
         all_extract += extract_ms
         all_match += match_ms
     rte, rre = np.concatenate(all_rte), np.concatenate(all_rre)
+    every_pair = [p for seq in sequences for p in pairs[seq.name]]
     report["overall"] = registration_summary(rte, rre)
+    report["by_gap"] = breakdown([p[3] for p in every_pair], rte, rre)
+    report["by_speed_m_s"] = breakdown([speed_class(p[4]) for p in every_pair], rte, rre)
     report["timing_ms"] = {
         "extract_per_scan": float(np.mean(all_extract)) if all_extract else None,
         "match_per_pair": float(np.mean(all_match)) if all_match else None,
@@ -97,21 +170,30 @@ def run(args: argparse.Namespace) -> int:
         "per_pair_two_extractions": (float(2 * np.mean(all_extract) + np.mean(all_match))
                                      if all_match else None),
     }
-    rte_thresholds = np.linspace(0, SUCCESS_RTE_M, 41)
-    rre_thresholds = np.linspace(0, SUCCESS_RRE_DEG, 51)
+    title = f"{args.root}, {len(sequences)} sequences, gaps {', '.join(map(str, gaps))}"
     if args.plot:
         from hregnet_core.plots import plot_recall_curves
 
+        rte_thresholds = np.linspace(0, SUCCESS_RTE_M, 41)
+        rre_thresholds = np.linspace(0, SUCCESS_RRE_DEG, 51)
         plot_recall_curves(args.plot, rte_thresholds, recall_curve(rte, rte_thresholds),
-                           rre_thresholds, recall_curve(rre, rre_thresholds),
-                           title=f"{args.root} {' '.join(args.sequences)}, gap {args.gap}")
+                           rre_thresholds, recall_curve(rre, rre_thresholds), title=title)
         report["plot"] = args.plot
+    if args.plot_breakdown:
+        from hregnet_core.plots import plot_recall_breakdown
+
+        plot_recall_breakdown(args.plot_breakdown, report["by_gap"], report["by_speed_m_s"],
+                              title=title)
+        report["plot_breakdown"] = args.plot_breakdown
     if args.json:
         print(json.dumps(report))
         return 0
-    print(f"weights {report['weights']} on {report['device']}, gap {args.gap}")
-    for name, summary in {**report["sequences"], "all": report["overall"]}.items():
-        print(_summary_line(name, summary))
+    print(f"weights {report['weights']} on {report['device']}, "
+          f"gaps {', '.join(map(str, gaps))}, refinement {report['refinement']}")
+    print(format_table("drive", {**report["sequences"], "all": report["overall"]}))
+    if len(gaps) > 1:
+        print(format_table("gap", report["by_gap"]))
+    print(format_table("speed m/s", report["by_speed_m_s"]))
     timing = report["timing_ms"]
     if timing["match_per_pair"] is not None:
         print(f"time: extract {timing['extract_per_scan']:.1f} ms/scan, "
@@ -121,12 +203,19 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _summary_line(name: str, s: dict) -> str:
-    if not s["pairs"]:
-        return f"{name}: no pairs"
-    line = (f"{name}: {s['pairs']} pairs, recall {100 * s['recall']:.2f} %, median RTE "
-            f"{s['rte_median_all_m']:.3f} m, RRE {s['rre_median_all_deg']:.3f} deg (all pairs)")
-    if s["successful"]:
-        line += (f", RTE {s['rte_mean_m']:.3f} +- {s['rte_std_m']:.3f} m, "
-                 f"RRE {s['rre_mean_deg']:.3f} +- {s['rre_std_deg']:.3f} deg (successful pairs)")
-    return line
+def format_table(key: str, summaries: dict) -> str:
+    """A Markdown table, one row per summary: pairs, recall, then RTE and RRE as mean +- std
+    over the successful pairs and the median over all pairs."""
+    def cell(value, fmt):
+        return "-" if value is None else format(value, fmt)
+
+    rows = [f"| {key} | pairs | recall % | RTE m | RRE deg | median RTE m (all) "
+            "| median RRE deg (all) |", "|---|---|---|---|---|---|---|"]
+    for name, s in summaries.items():
+        recall = cell(None if s["recall"] is None else 100 * s["recall"], ".2f")
+        rte = f"{cell(s['rte_mean_m'], '.3f')} +- {cell(s['rte_std_m'], '.3f')}"
+        rre = f"{cell(s['rre_mean_deg'], '.3f')} +- {cell(s['rre_std_deg'], '.3f')}"
+        rows.append(f"| {name} | {s['pairs']} | {recall} | {rte} | {rre} "
+                    f"| {cell(s['rte_median_all_m'], '.3f')} "
+                    f"| {cell(s['rre_median_all_deg'], '.3f')} |")
+    return "\n".join(rows)

@@ -98,3 +98,46 @@ def test_benchmark_names_a_sequence_without_poses(sim_root, fixture_checkpoint, 
     assert main(["benchmark", str(tmp_path), "--sequences", "05",
                  "--weights", str(fixture_checkpoint)]) == 2
     assert "05.txt" in capsys.readouterr().err
+
+
+def test_benchmark_breaks_the_pairs_down_by_drive_gap_and_speed(sim_root, shipped_weights,
+                                                               monkeypatch, capsys):
+    extracted = []
+    real_extract = Registrar.extract
+
+    def counted(self, points):
+        extracted.append(len(points))
+        return real_extract(self, points)
+
+    monkeypatch.setattr(Registrar, "extract", counted)
+    assert main(["benchmark", str(sim_root), "--sequences", "all", "--gaps", "2", "1",
+                 "--limit", "2", "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    names = sorted(p.name for p in (sim_root / "sequences").iterdir())
+    assert report["gaps"] == [1, 2] and list(report["sequences"]) == names
+    # each scan that some pair uses is extracted once, whichever gaps use it
+    frames = {(name, k) for name in names for gap in (1, 2)
+              for i, j, _ in kitti.gap_pairs(kitti.KittiSequence(sim_root, name).poses_lidar,
+                                             gap)[:2] for k in (i, j)}
+    assert len(extracted) == len(frames)
+    assert list(report["by_gap"]) == ["1", "2"]
+    assert report["by_gap"]["2"]["pairs"] == sum(
+        len(kitti.gap_pairs(kitti.KittiSequence(sim_root, name).poses_lidar, 2)[:2])
+        for name in names)
+    assert sum(s["successful"] for s in report["by_gap"].values()) == \
+        report["overall"]["successful"]
+    sequence = kitti.KittiSequence(sim_root, "05")
+    poses, times = sequence.poses_lidar, sequence.times
+    speeds = [np.linalg.norm(poses[j][:3, 3] - poses[i][:3, 3]) / (times[j] - times[i])
+              for i, j in ((0, 1), (1, 2), (0, 2), (1, 3))]
+    classes = {f"{int(v // 5) * 5}-{int(v // 5) * 5 + 5}" for v in speeds}
+    assert classes <= set(report["by_speed_m_s"])
+    assert sum(s["pairs"] for s in report["by_speed_m_s"].values()) == report["overall"]["pairs"]
+
+
+def test_benchmark_prints_one_table_row_per_drive_and_per_gap(sim_root, shipped_weights, capsys):
+    assert main(["benchmark", str(sim_root), "--sequences", "05", "--gaps", "1", "3",
+                 "--limit", "1"]) == 0
+    rows = [line.split("|")[1].strip() for line in capsys.readouterr().out.splitlines()
+            if line.startswith("| ") and "pairs" not in line]
+    assert rows[:2] == ["05", "all"] and rows[2:4] == ["1", "3"]

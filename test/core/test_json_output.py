@@ -75,7 +75,7 @@ def test_benchmark_json_is_pure_json_with_its_progress_as_lines_on_stderr(kitti_
                       "--limit", "2", "--weights", str(fixture_checkpoint), "--device", "cpu",
                       "--json")
     report = json.loads(result.stdout)
-    assert report["gap"] == 1 and list(report["sequences"]) == ["00"]
+    assert report["gaps"] == [1] and list(report["sequences"]) == ["00"]
     assert "\r" not in result.stderr  # stderr is a pipe here: no progress bar frames
     assert "sequence 00: started of 2 pair" in result.stderr
     assert "sequence 00: 2 pair in " in result.stderr
