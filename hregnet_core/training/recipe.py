@@ -124,6 +124,14 @@ SPLITS = {
 # source frame; yaw augmentation and backward pairs as the shipped recipe (training only).
 SPLIT_PAIRS = {"gap": 10, "gap_jitter": 2, "extra_gaps": tuple(range(1, 13)),
                "rotation_aug_deg": 30.0, "reverse_fraction": 0.5}
+# The run on the training split: the shipped recipe's heads (authors' features frozen)
+# trained further on every third source frame of the 162 training drives, with the pairs above.
+SPLIT_RUN_ARGS = ["--epochs", "2", "--batch-size", "4", "--gap", str(SPLIT_PAIRS["gap"]),
+                  "--gap-jitter", str(SPLIT_PAIRS["gap_jitter"]),
+                  "--extra-gaps", *map(str, SPLIT_PAIRS["extra_gaps"]),
+                  "--rotation-aug-deg", str(SPLIT_PAIRS["rotation_aug_deg"]),
+                  "--reverse-fraction", str(SPLIT_PAIRS["reverse_fraction"]), "--stride", "3",
+                  "--lr", "5e-4", "--lr-halve-every", "1", "--seed", "6"]
 SCAN_MB = 2.6  # the largest scan on disk (a 128-beam sensor), for the free-space check
 
 
@@ -200,6 +208,51 @@ def hregnet(*args: str) -> None:
     subprocess.run([sys.executable, "-m", "hregnet_core.cli", *args], check=True)
 
 
+def hregnet_json(*args: str) -> dict:
+    """``hregnet ARGS --json``'s report (its progress goes to this process's stderr)."""
+    done = subprocess.run([sys.executable, "-m", "hregnet_core.cli", *args, "--json"],
+                          check=True, stdout=subprocess.PIPE, text=True)
+    return json.loads(done.stdout)
+
+
+def split_benchmark(work: Path, split: str, weights: Path, gaps=(10,)) -> dict:
+    """The paper's pair protocol on every drive of a split; the report is also kept as
+    ``WORK/benchmark_<split>_<run>.json``."""
+    report = hregnet_json("benchmark", str(work / "splits" / split), "--sequences", "all",
+                          "--gaps", *map(str, gaps), "--weights", str(weights))
+    name = f"benchmark_{split}_{weights.parent.name}.json"
+    (work / name).write_text(json.dumps(report, indent=1))
+    return report
+
+
+def train_on_splits(work: Path, start: Path) -> Path:
+    """Simulate the three splits, then train ``start``'s heads further on the training split,
+    the best epoch chosen on the validation split's loss; returns that checkpoint."""
+    splits = work / "splits"
+    for name, drives in SPLITS.items():
+        simulate_split(splits / name, drives)
+    run = work / "run_splits"
+    hregnet("train", str(splits / "training"), str(splits / "validation"), "--out", str(run),
+            "--train-sequences", *[d.sequence for d in SPLITS["training"]],
+            "--val-sequences", *[d.sequence for d in SPLITS["validation"]],
+            "--init-weights", str(start), *SPLIT_RUN_ARGS)
+    return run / "best.safetensors"
+
+
+def choose_on_validation(work: Path, candidates: list[Path]) -> Path:
+    """The candidate with the highest recall on the validation drives (gap 10, the network
+    alone), then the lowest mean RTE; the test drives play no part."""
+    def score(weights):
+        overall = split_benchmark(work, "validation", weights)["overall"]
+        return overall["recall"], -(overall["rte_mean_m"] or float("inf"))
+
+    scores = {weights: score(weights) for weights in candidates}
+    for weights, (recall, rte) in scores.items():
+        print(f"validation: {weights.parent.name} recall {100 * recall:.2f} %, "
+              f"mean RTE {-rte:.3f} m", flush=True)
+    return max(candidates, key=lambda weights: scores[weights])
+
+
 def evaluate(test_root: Path, weights: Path, plot: Path) -> None:
     """The paper's pair protocol on the held-out drives, with a recall plot."""
     hregnet("benchmark", str(test_root), "--sequences", *[d[0] for d in HELD_OUT_DRIVES],
@@ -248,6 +301,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="also train the comparison arm with the layer-3 descriptor "
                              "fine-tuned and the coarse head retrained on it; evaluates it, "
                              "installs the default")
+    parser.add_argument("--no-splits", action="store_true",
+                        help="stop after the shipped recipe's two runs: no training on issue "
+                             "14's splits")
     parser.add_argument("--simulate-splits", action="store_true",
                         help="only simulate issue 14's training, validation and test drives "
                              "(WORK/splits/NAME; resumable: finished drives are skipped)")
@@ -276,6 +332,12 @@ def main(argv: list[str] | None = None) -> int:
     if args.coarse_descriptor:
         arm = train_coarse_descriptor(train_root, args.work, best)
         evaluate(test_root, arm, args.work / "recall_coarse_descriptor.png")
+    if not args.no_splits:
+        best = choose_on_validation(args.work, [best, train_on_splits(args.work, best)])
+        print(f"chosen on validation: {best}", flush=True)
+        report = split_benchmark(args.work, "test", best)["overall"]
+        print(f"test drives (reported, never chosen on): recall {100 * report['recall']:.2f} %",
+              flush=True)
     if not args.no_install:
         DEFAULT_WEIGHTS.parent.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(best, DEFAULT_WEIGHTS)

@@ -41,7 +41,7 @@ def test_default_recipe_chains_its_runs_and_installs_the_second(monkeypatch, tmp
     monkeypatch.setattr(recipe, "DEFAULT_WEIGHTS", installed)
     monkeypatch.setattr(recipe.shutil, "copyfile",
                         lambda src, dst: calls.append(["copy", src, dst]))
-    assert recipe.main(["--work", str(tmp_path), "--coarse-descriptor"]) == 0
+    assert recipe.main(["--work", str(tmp_path), "--coarse-descriptor", "--no-splits"]) == 0
     trains = [c for c in calls if c[0] == "train"]
     assert [Path(_value(c, "--out")).name for c in trains] == ["run", "run_finetune",
                                                                "run_descriptor3", "run_coarse"]
@@ -200,3 +200,46 @@ def test_simulate_splits_simulates_the_three_splits_and_trains_nothing(monkeypat
     assert recipe.main(["--work", str(tmp_path), "--simulate-splits"]) == 0
     assert [(root.name, drives) for root, drives in simulated] == list(recipe.SPLITS.items())
     assert calls == []
+
+
+def test_splits_run_trains_on_training_chooses_on_validation_and_only_reports_test(monkeypatch,
+                                                                                    tmp_path):
+    calls, simulated, benchmarked = [], [], []
+    monkeypatch.setattr(recipe, "hregnet", lambda *args: calls.append(list(args)))
+    monkeypatch.setattr(recipe, "simulate", lambda root, drives: None)
+    monkeypatch.setattr(recipe, "simulate_split", lambda root, drives: simulated.append(root.name))
+    installed = tmp_path / "installed.safetensors"
+    monkeypatch.setattr(recipe, "DEFAULT_WEIGHTS", installed)
+    monkeypatch.setattr(recipe.shutil, "copyfile",
+                        lambda src, dst: calls.append(["copy", src, dst]))
+    # The shipped recipe's run wins on test, the splits run on validation: validation decides.
+    recall = {("validation", "run_finetune"): 0.95, ("validation", "run_splits"): 0.99,
+              ("test", "run_finetune"): 1.0, ("test", "run_splits"): 0.9}
+
+    def benchmark(*args):
+        root, weights = Path(args[1]), Path(_value(list(args), "--weights"))
+        benchmarked.append((root.name, weights.parent.name))
+        assert list(args[2:4]) == ["--sequences", "all"] and _value(list(args), "--gaps") == "10"
+        return {"overall": {"recall": recall[root.name, weights.parent.name], "rte_mean_m": 0.1}}
+
+    monkeypatch.setattr(recipe, "hregnet_json", benchmark)
+    assert recipe.main(["--work", str(tmp_path)]) == 0
+    assert simulated == ["training", "validation", "test"]
+    [splits_run] = [c for c in calls if c[0] == "train" and Path(_value(c, "--out")).name
+                    == "run_splits"]
+    assert [Path(r).name for r in splits_run[1:3]] == ["training", "validation"]
+    assert Path(_value(splits_run, "--init-weights")) == \
+        tmp_path / "run_finetune" / "best.safetensors"
+    sequences = splits_run[splits_run.index("--train-sequences") + 1:
+                           splits_run.index("--val-sequences")]
+    assert sequences == [d.sequence for d in recipe.SPLITS["training"]]
+    assert _value(splits_run, "--val-sequences") == recipe.SPLITS["validation"][0].sequence
+    extra = splits_run[splits_run.index("--extra-gaps") + 1:][:12]
+    assert extra == [str(g) for g in range(1, 13)]
+    # every candidate on validation first; test once, for the chosen one, after the choice
+    assert benchmarked == [("validation", "run_finetune"), ("validation", "run_splits"),
+                           ("test", "run_splits")]
+    [copy] = [c for c in calls if c[0] == "copy"]
+    assert Path(copy[1]) == tmp_path / "run_splits" / "best.safetensors"
+    assert (tmp_path / "benchmark_test_run_splits.json").is_file()
+    assert not any(c[0] == "train" and any("test" == Path(a).name for a in c) for c in calls)
