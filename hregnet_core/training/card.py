@@ -1,6 +1,6 @@
 """The measurements of MODEL_CARD.md: held-out drives and the real scan pair.
 
-    python -m hregnet_core.training.card WEIGHTS --held-out ROOT [--variants]
+    python -m hregnet_core.training.card WEIGHTS [--held-out ROOT] [--variants]
 
 - The paper's pair protocol (gap 10) on held-out simulated drives (other seeds and
   trajectories than training), for the default inference path (bf16 MLPs where the
@@ -82,7 +82,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("weights")
-    parser.add_argument("--held-out", required=True, help="KITTI-format root of held-out drives")
+    parser.add_argument("--held-out", help="KITTI-format root of held-out drives (without it: "
+                                           "the real pair only)")
     parser.add_argument("--sequences", nargs="+", default=["08", "09"])
     parser.add_argument("--variants", action="store_true", help="also the approximate fast paths")
     args = parser.parse_args(argv)
@@ -90,8 +91,9 @@ def main(argv: list[str] | None = None) -> int:
     report = {}
     for name, options in VARIANTS.items() if args.variants else list(VARIANTS.items())[:1]:
         registrar = Registrar(weights=args.weights, refinement="none", **options)  # the network
-        report[name] = {"held_out": held_out(registrar, args.held_out, args.sequences),
-                        "real_pair": real_pair_errors(registrar, shared)}
+        report[name] = {"real_pair": real_pair_errors(registrar, shared)}
+        if args.held_out:
+            report[name]["held_out"] = held_out(registrar, args.held_out, args.sequences)
         print(name, json.dumps(report[name]), flush=True)
     print(json.dumps(report))
     return 0

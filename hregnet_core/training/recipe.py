@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -208,6 +209,18 @@ def hregnet(*args: str) -> None:
     subprocess.run([sys.executable, "-m", "hregnet_core.cli", *args], check=True)
 
 
+def hregnet_train(*args: str, processes: int = 1) -> None:
+    """``hregnet train ARGS``; with ``processes`` > 1 under torchrun, one thread each (gloo
+    DDP: each process caches its share of the features and trains on its share of the
+    pairs; on this 2-core machine 2 processes cache 1.4 times as fast as one)."""
+    if processes <= 1:
+        hregnet("train", *args)
+        return
+    torchrun = Path(sys.executable).with_name("torchrun")
+    subprocess.run([str(torchrun), "--nproc_per_node", str(processes), "-m", "hregnet_core.cli",
+                    "train", *args], check=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
+
+
 def hregnet_json(*args: str) -> dict:
     """``hregnet ARGS --json``'s report (its progress goes to this process's stderr)."""
     done = subprocess.run([sys.executable, "-m", "hregnet_core.cli", *args, "--json"],
@@ -225,17 +238,17 @@ def split_benchmark(work: Path, split: str, weights: Path, gaps=(10,)) -> dict:
     return report
 
 
-def train_on_splits(work: Path, start: Path) -> Path:
+def train_on_splits(work: Path, start: Path, processes: int = 1) -> Path:
     """Simulate the three splits, then train ``start``'s heads further on the training split,
     the best epoch chosen on the validation split's loss; returns that checkpoint."""
     splits = work / "splits"
     for name, drives in SPLITS.items():
         simulate_split(splits / name, drives)
     run = work / "run_splits"
-    hregnet("train", str(splits / "training"), str(splits / "validation"), "--out", str(run),
-            "--train-sequences", *[d.sequence for d in SPLITS["training"]],
-            "--val-sequences", *[d.sequence for d in SPLITS["validation"]],
-            "--init-weights", str(start), *SPLIT_RUN_ARGS)
+    hregnet_train(str(splits / "training"), str(splits / "validation"), "--out", str(run),
+                  "--train-sequences", *[d.sequence for d in SPLITS["training"]],
+                  "--val-sequences", *[d.sequence for d in SPLITS["validation"]],
+                  "--init-weights", str(start), *SPLIT_RUN_ARGS, processes=processes)
     return run / "best.safetensors"
 
 
@@ -301,6 +314,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="also train the comparison arm with the layer-3 descriptor "
                              "fine-tuned and the coarse head retrained on it; evaluates it, "
                              "installs the default")
+    parser.add_argument("--processes", type=int, default=min(2, os.cpu_count() or 1),
+                        help="training processes of the splits run (torchrun, one thread each; "
+                             "default: 2, or 1 on a 1-core machine)")
     parser.add_argument("--no-splits", action="store_true",
                         help="stop after the shipped recipe's two runs: no training on issue "
                              "14's splits")
@@ -333,7 +349,8 @@ def main(argv: list[str] | None = None) -> int:
         arm = train_coarse_descriptor(train_root, args.work, best)
         evaluate(test_root, arm, args.work / "recall_coarse_descriptor.png")
     if not args.no_splits:
-        best = choose_on_validation(args.work, [best, train_on_splits(args.work, best)])
+        splits_best = train_on_splits(args.work, best, args.processes)
+        best = choose_on_validation(args.work, [best, splits_best])
         print(f"chosen on validation: {best}", flush=True)
         report = split_benchmark(args.work, "test", best)["overall"]
         print(f"test drives (reported, never chosen on): recall {100 * report['recall']:.2f} %",

@@ -223,7 +223,7 @@ def test_splits_run_trains_on_training_chooses_on_validation_and_only_reports_te
         return {"overall": {"recall": recall[root.name, weights.parent.name], "rte_mean_m": 0.1}}
 
     monkeypatch.setattr(recipe, "hregnet_json", benchmark)
-    assert recipe.main(["--work", str(tmp_path)]) == 0
+    assert recipe.main(["--work", str(tmp_path), "--processes", "1"]) == 0
     assert simulated == ["training", "validation", "test"]
     [splits_run] = [c for c in calls if c[0] == "train" and Path(_value(c, "--out")).name
                     == "run_splits"]
