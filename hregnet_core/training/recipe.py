@@ -209,10 +209,31 @@ def hregnet(*args: str) -> None:
     subprocess.run([sys.executable, "-m", "hregnet_core.cli", *args], check=True)
 
 
+def finished_epochs(out: Path) -> int:
+    """How many epochs the training run in ``out`` has checkpointed (0: none)."""
+    state = out / "last_state.pt"
+    if not state.is_file():
+        return 0
+    import torch
+
+    return int(torch.load(state, map_location="cpu", weights_only=True)["epoch"])
+
+
 def hregnet_train(*args: str, processes: int = 1) -> None:
-    """``hregnet train ARGS``; with ``processes`` > 1 under torchrun, one thread each (gloo
-    DDP: each process caches its share of the features and trains on its share of the
-    pairs; on this 2-core machine 2 processes cache 1.4 times as fast as one)."""
+    """``hregnet train ARGS``, resumable: a run whose ``--out`` holds all its ``--epochs`` is
+    skipped, one interrupted after some epochs goes on from its last (``--resume``).
+
+    With ``processes`` > 1 it runs under torchrun, one thread each (gloo DDP: each process
+    caches its share of the features and trains on its share of the pairs; on this 2-core
+    machine 2 processes cache 1.4 times as fast as one)."""
+    args = list(args)
+    out, epochs = Path(args[args.index("--out") + 1]), int(args[args.index("--epochs") + 1])
+    done = finished_epochs(out)
+    if done >= epochs and (out / "best.safetensors").is_file():
+        print(f"{out.name}: its {epochs} epochs were trained before; skipped", flush=True)
+        return
+    if done:
+        args.append("--resume")
     if processes <= 1:
         hregnet("train", *args)
         return
@@ -277,13 +298,13 @@ def train_scratch_features(train_root: Path, work: Path) -> Path:
     split = ["--train-sequences", *TRAIN_SEQUENCES, "--val-sequences", *VAL_SEQUENCES]
     detector, descriptor = work / "scratch_detector", work / "scratch_descriptor"
     heads = work / "scratch_heads"
-    hregnet("train", str(train_root), "--out", str(detector), "--stage", "detector", *split,
-            *FEATURE_STAGE_ARGS, "--seed", "2")
-    hregnet("train", str(train_root), "--out", str(descriptor), "--stage", "descriptor", *split,
-            "--init-weights", str(detector / "best.safetensors"), *FEATURE_STAGE_ARGS,
-            "--seed", "3")
-    hregnet("train", str(train_root), "--out", str(heads), *split,
-            "--init-weights", str(descriptor / "best.safetensors"), *TRAIN_ARGS)
+    hregnet_train(str(train_root), "--out", str(detector), "--stage", "detector", *split,
+                  *FEATURE_STAGE_ARGS, "--seed", "2")
+    hregnet_train(str(train_root), "--out", str(descriptor), "--stage", "descriptor", *split,
+                  "--init-weights", str(detector / "best.safetensors"), *FEATURE_STAGE_ARGS,
+                  "--seed", "3")
+    hregnet_train(str(train_root), "--out", str(heads), *split,
+                  "--init-weights", str(descriptor / "best.safetensors"), *TRAIN_ARGS)
     return heads / "best.safetensors"
 
 
@@ -291,10 +312,10 @@ def train_coarse_descriptor(train_root: Path, work: Path, start: Path) -> Path:
     """The layer-3 descriptor fine-tuned from ``start``, then the coarse head retrained on it."""
     split = ["--train-sequences", *FINETUNE_SEQUENCES, "--val-sequences", *VAL_SEQUENCES]
     descriptor3, coarse = work / "run_descriptor3", work / "run_coarse"
-    hregnet("train", str(train_root), "--out", str(descriptor3), *split,
-            "--init-weights", str(start), *DESCRIPTOR3_ARGS)
-    hregnet("train", str(train_root), "--out", str(coarse), *split,
-            "--init-weights", str(descriptor3 / "best.safetensors"), *COARSE_ARGS)
+    hregnet_train(str(train_root), "--out", str(descriptor3), *split,
+                  "--init-weights", str(start), *DESCRIPTOR3_ARGS)
+    hregnet_train(str(train_root), "--out", str(coarse), *split,
+                  "--init-weights", str(descriptor3 / "best.safetensors"), *COARSE_ARGS)
     return coarse / "best.safetensors"
 
 
@@ -335,14 +356,14 @@ def main(argv: list[str] | None = None) -> int:
         best = train_scratch_features(train_root, args.work)
         evaluate(test_root, best, args.work / "recall_scratch.png")
         return 0
-    hregnet("train", str(train_root), "--out", str(run), "--train-sequences", *TRAIN_SEQUENCES,
-            "--val-sequences", *VAL_SEQUENCES, "--init-features",
-            str(shared_dir() / "weights" / "official" / "kitti_feats.pth"), *TRAIN_ARGS)
+    hregnet_train(str(train_root), "--out", str(run), "--train-sequences", *TRAIN_SEQUENCES,
+                  "--val-sequences", *VAL_SEQUENCES, "--init-features",
+                  str(shared_dir() / "weights" / "official" / "kitti_feats.pth"), *TRAIN_ARGS)
     finetune = args.work / "run_finetune"
-    hregnet("train", str(train_root), "--out", str(finetune),
-            "--train-sequences", *FINETUNE_SEQUENCES, "--val-sequences", *VAL_SEQUENCES,
-            "--init-weights", str(run / "best.safetensors"),
-            "--cache-dir", str(run / "feature_cache"), *FINETUNE_ARGS)
+    hregnet_train(str(train_root), "--out", str(finetune),
+                  "--train-sequences", *FINETUNE_SEQUENCES, "--val-sequences", *VAL_SEQUENCES,
+                  "--init-weights", str(run / "best.safetensors"),
+                  "--cache-dir", str(run / "feature_cache"), *FINETUNE_ARGS)
     best = finetune / "best.safetensors"
     evaluate(test_root, best, args.work / "recall.png")
     if args.coarse_descriptor:

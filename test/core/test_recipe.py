@@ -243,3 +243,19 @@ def test_splits_run_trains_on_training_chooses_on_validation_and_only_reports_te
     assert Path(copy[1]) == tmp_path / "run_splits" / "best.safetensors"
     assert (tmp_path / "benchmark_test_run_splits.json").is_file()
     assert not any(c[0] == "train" and any("test" == Path(a).name for a in c) for c in calls)
+
+
+def test_recipe_resumes_training_without_redoing_finished_runs_or_epochs(monkeypatch, tmp_path):
+    import torch
+
+    calls = []
+    monkeypatch.setattr(recipe, "hregnet", lambda *args: calls.append(list(args)))
+    monkeypatch.setattr(recipe, "simulate", lambda root, drives: None)
+    # the first run finished all 9 epochs; the fine-tuning run was stopped after 2 of 5
+    for name, epoch in (("run", 9), ("run_finetune", 2)):
+        (tmp_path / name).mkdir()
+        torch.save({"epoch": epoch}, tmp_path / name / "last_state.pt")
+        (tmp_path / name / "best.safetensors").touch()
+    assert recipe.main(["--work", str(tmp_path), "--no-splits", "--no-install"]) == 0
+    [train] = [c for c in calls if c[0] == "train"]
+    assert Path(_value(train, "--out")).name == "run_finetune" and train[-1] == "--resume"
