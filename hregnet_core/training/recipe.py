@@ -8,12 +8,18 @@ hregnet_core.training.recipe``) rebuilds them from nothing.
    as the odometry node registers) and +-30 deg source yaw augmentation: 9 epochs on the
    first eight drives, then 5 epochs at half the learning rate on all sixteen, starting
    from the first run's best checkpoint.
-3. Evaluate the paper's pair protocol on the held-out drives, then install the second
-   run's best checkpoint as ``hregnet_core/weights/hregnet_sim.safetensors``.
+3. Evaluate the paper's pair protocol on the held-out drives.
+4. Simulate issue 14's three splits (``SPLITS``: training, validation and test drives, each
+   randomised from its seed) under ``WORK/splits``, and train the second run's heads further
+   on the training split (``SPLIT_RUN_ARGS``: every third source frame, pairs at gap 10 +- 2
+   and at a gap of 1-12, 2 epochs, best epoch by the validation split's loss).
+5. Benchmark both candidates (the second run's best, the splits run's best) on the
+   validation drives and keep the one with the higher recall; benchmark it once on the test
+   drives, to report; install it as ``hregnet_core/weights/hregnet_sim.safetensors``.
 
-``--simulate-splits`` only simulates issue 14's three splits (``SPLITS``: training,
-validation and test drives, each randomised from its seed) under ``WORK/splits``, in a
-resumable step; ``split_pairs`` lists their pairs (``SPLIT_PAIRS``).
+Every step resumes: finished drives and finished training runs are skipped, an interrupted
+run goes on from its last epoch. ``--no-splits`` stops after step 3; ``--simulate-splits``
+only simulates the splits.
 
 Two comparison arms, measured in MODEL_CARD.md and not installed: ``--scratch-features``
 (the feature extractor trained from random weights instead of the authors') and
