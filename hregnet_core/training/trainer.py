@@ -280,9 +280,15 @@ class Trainer:
     def _metadata(self, record: dict) -> dict:
         """What a checkpoint says about its run: folder names, never this machine's paths."""
         return {"num_points": self.cfg.num_points, "voxel_size": self.cfg.voxel_size,
-                "stage": self.cfg.stage, "trained_on": ",".join(_names(self.cfg.roots)),
+                "stage": self.cfg.stage, "trained_on": ",".join(_names(self._training_roots())),
                 "config": portable_config(self.cfg), "epoch": record["epoch"],
                 "val_loss": record.get("val_loss")}
+
+    def _training_roots(self) -> list[str]:
+        """The roots that hold a training sequence (not those that only validate)."""
+        return [root for root in self.cfg.roots
+                if any((Path(root) / "sequences" / seq).is_dir()
+                       for seq in self.cfg.train_sequences)]
 
     def _save(self, record: dict) -> None:
         save_checkpoint(self.out / "last.safetensors", self.model, self._metadata(record))

@@ -60,6 +60,21 @@ def test_resume_continues_from_the_last_epoch(tiny_root, tmp_path, official_feat
     assert [h["epoch"] for h in history] == [1, 2]
 
 
+def test_a_checkpoint_names_the_roots_it_trained_on_not_those_it_only_validated_on(
+        tiny_root, tmp_path, official_feats):
+    validation = tmp_path / "validation"
+    (validation / "sequences").mkdir(parents=True)
+    (validation / "sequences" / "v0").symlink_to(tiny_root / "sequences" / "00")
+    (validation / "poses").mkdir()
+    (validation / "poses" / "v0.txt").symlink_to(tiny_root / "poses" / "00.txt")
+    trainer = Trainer(config(tiny_root, tmp_path / "run", official_feats, epochs=1,
+                             roots=[str(tiny_root), str(validation)], val_sequences=["v0"]))
+    assert trainer.val_pairs and {p.root for p in trainer.val_pairs} == {str(validation)}
+    trainer.run(progress=False)
+    _, meta = read_state_dict(tmp_path / "run" / "best.safetensors")
+    assert meta["trained_on"] == tiny_root.name
+
+
 @pytest.mark.parametrize("stage", ["detector", "descriptor"])
 def test_feature_stages_take_a_step(tiny_root, tmp_path, official_feats, stage):
     trainer = Trainer(config(tiny_root, tmp_path / stage, official_feats, stage=stage, epochs=1,
