@@ -21,6 +21,8 @@ import numpy as np
 from hregnet_core.errors import DataError
 from hregnet_core.pointio import read_points
 
+NOMINAL_PERIOD_S = 0.1  # KITTI's 10 Hz: the scan period where a sequence has no times.txt
+
 
 def _read_rows(path: Path, what: str) -> list[list[str]]:
     try:
@@ -237,6 +239,14 @@ class KittiSequence:
     def poses_lidar(self) -> np.ndarray:
         """``[F, 4, 4]`` ground-truth poses in the LiDAR frame (``inv(Tr) P Tr``)."""
         return camera_to_lidar(self.poses_camera, self.tr)
+
+    def times_or_nominal(self) -> np.ndarray:
+        """``times``, or each scan's index at KITTI's 10 Hz where ``times.txt`` is missing or
+        unreadable."""
+        try:
+            return self.times
+        except DataError:
+            return np.arange(len(self)) * NOMINAL_PERIOD_S
 
     @property
     def times(self) -> np.ndarray:

@@ -16,7 +16,6 @@ from hregnet_core.config import add_arguments as add_config_arguments
 
 HELP = "RTE / RRE / recall of pair registration (i, i+gap) on KITTI-format sequences"
 SPEED_BIN_MS = 5.0  # width of the speed classes, m/s
-FRAME_PERIOD_S = 0.1  # a pair's time span when the sequence has no times.txt
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -61,11 +60,7 @@ def sequence_pairs(sequence, gaps: list[int], limit: int | None):
 
     from hregnet_core.kitti import gap_pairs
 
-    poses = sequence.poses_lidar
-    try:
-        times = sequence.times
-    except Exception:  # no times.txt: KITTI's 10 Hz
-        times = np.arange(len(poses)) * FRAME_PERIOD_S
+    poses, times = sequence.poses_lidar, sequence.times_or_nominal()
     pairs = []
     for gap in gaps:
         for i, j, t_rel in gap_pairs(poses, gap)[:limit]:

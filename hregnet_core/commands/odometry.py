@@ -54,7 +54,7 @@ def run(args: argparse.Namespace) -> int:
     registrar = Registrar(from_arguments(RegistrarConfig, args))
     registrar.warm_up()
     drive = stream(FrameGapOdometry(registrar, args.frame_gap), (seq.scan(i) for i in kept),
-                   _times(seq, kept))
+                   seq.times_or_nominal()[kept])
     poses = drive.poses
     poses = np.linalg.inv(poses[0]) @ poses
     args.out.mkdir(parents=True, exist_ok=True)
@@ -82,15 +82,6 @@ def run(args: argparse.Namespace) -> int:
     else:
         _print_table(report)
     return 0
-
-
-def _times(seq, kept):
-    import numpy as np
-
-    try:
-        return seq.times[kept]
-    except Exception:  # no times.txt: KITTI's 10 Hz
-        return np.asarray(kept, float) * 0.1
 
 
 def _ground_truth(seq, kept):

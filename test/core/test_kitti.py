@@ -50,6 +50,17 @@ def test_sequence_gives_scans_and_poses_in_lidar_and_camera_frames(tmp_path):
     np.testing.assert_allclose(seq.times, [0.0, 0.1, 0.2])
 
 
+def test_a_sequence_without_times_txt_is_timed_at_kittis_10_hz(tmp_path):
+    write_sequence(tmp_path, frames=4)
+    times = tmp_path / "sequences" / "04" / "times.txt"
+    times.write_text("0\n0.5\n1.5\n2\n")
+    np.testing.assert_allclose(kitti.KittiSequence(tmp_path, 4).times_or_nominal(),
+                               [0, 0.5, 1.5, 2])
+    times.unlink()
+    np.testing.assert_allclose(kitti.KittiSequence(tmp_path, 4).times_or_nominal(),
+                               [0, 0.1, 0.2, 0.3])
+
+
 def test_gap_pairs_map_source_scan_into_target_scan():
     poses = random_poses(6)
     pairs = kitti.gap_pairs(poses, gap=2)
