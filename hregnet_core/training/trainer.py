@@ -285,10 +285,9 @@ class Trainer:
                 "val_loss": record.get("val_loss")}
 
     def _training_roots(self) -> list[str]:
-        """The roots that hold a training sequence (not those that only validate)."""
-        return [root for root in self.cfg.roots
-                if any((Path(root) / "sequences" / seq).is_dir()
-                       for seq in self.cfg.train_sequences)]
+        """The roots that the training pairs come from (not those that only validate)."""
+        used = {pair.root for pair in self.train_pairs}
+        return [root for root in self.cfg.roots if str(root) in used]
 
     def _save(self, record: dict) -> None:
         save_checkpoint(self.out / "last.safetensors", self.model, self._metadata(record))
