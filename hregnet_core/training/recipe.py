@@ -12,10 +12,13 @@ hregnet_core.training.recipe``) rebuilds them from nothing.
 4. Simulate issue 14's three splits (``SPLITS``: training, validation and test drives, each
    randomised from its seed) under ``WORK/splits``, and train the second run's heads further
    on the training split (``SPLIT_RUN_ARGS``: every third source frame, pairs at gap 10 +- 2
-   and at a gap of 1-12, 2 epochs, best epoch by the validation split's loss).
-5. Benchmark both candidates (the second run's best, the splits run's best) on the
-   validation drives and keep the one with the higher recall; benchmark it once on the test
-   drives, to report; install it as ``hregnet_core/weights/hregnet_sim.safetensors``.
+   and at a gap of 1-12, 2 epochs, best epoch by the validation split's loss); then, from that
+   run, the arm "descriptors, then heads" (``SPLIT_DESCRIPTOR_ARGS``: the three descriptors
+   fine-tuned on every ninth source frame, then ``SPLIT_DESCRIPTOR_HEADS_ARGS``: the heads on
+   them; ``--no-descriptor-arm`` skips it).
+5. Benchmark the candidates (the second run's best, the splits run's best, the descriptor
+   arm's) on the validation drives and keep the one with the highest recall; benchmark it once
+   on the test drives, to report; install it as ``hregnet_core/weights/hregnet_sim.safetensors``.
 
 Every step resumes: finished drives and finished training runs are skipped, an interrupted
 run goes on from its last epoch. ``--no-splits`` stops after step 3; ``--simulate-splits``
@@ -131,14 +134,29 @@ SPLITS = {
 # source frame; yaw augmentation and backward pairs as the shipped recipe (training only).
 SPLIT_PAIRS = {"gap": 10, "gap_jitter": 2, "extra_gaps": tuple(range(1, 13)),
                "rotation_aug_deg": 30.0, "reverse_fraction": 0.5}
+
+
+def split_run_args(epochs: int, stride: int, lr: str, seed: int) -> list[str]:
+    """``hregnet train`` options of a run on the training split, with ``SPLIT_PAIRS``."""
+    return ["--epochs", str(epochs), "--batch-size", "4", "--gap", str(SPLIT_PAIRS["gap"]),
+            "--gap-jitter", str(SPLIT_PAIRS["gap_jitter"]),
+            "--extra-gaps", *map(str, SPLIT_PAIRS["extra_gaps"]),
+            "--rotation-aug-deg", str(SPLIT_PAIRS["rotation_aug_deg"]),
+            "--reverse-fraction", str(SPLIT_PAIRS["reverse_fraction"]), "--stride", str(stride),
+            "--lr", lr, "--lr-halve-every", "1", "--seed", str(seed)]
+
+
 # The run on the training split: the shipped recipe's heads (authors' features frozen)
 # trained further on every third source frame of the 162 training drives, with the pairs above.
-SPLIT_RUN_ARGS = ["--epochs", "2", "--batch-size", "4", "--gap", str(SPLIT_PAIRS["gap"]),
-                  "--gap-jitter", str(SPLIT_PAIRS["gap_jitter"]),
-                  "--extra-gaps", *map(str, SPLIT_PAIRS["extra_gaps"]),
-                  "--rotation-aug-deg", str(SPLIT_PAIRS["rotation_aug_deg"]),
-                  "--reverse-fraction", str(SPLIT_PAIRS["reverse_fraction"]), "--stride", "3",
-                  "--lr", "5e-4", "--lr-halve-every", "1", "--seed", "6"]
+SPLIT_RUN_ARGS = split_run_args(epochs=2, stride=3, lr="5e-4", seed=6)
+# The arm "descriptors, then heads" on the splits, from the splits run: the three descriptors
+# (detector frozen) with the paper's matching loss on every ninth source frame (the descriptor
+# stage extracts features at every step, 1.4 pairs/s here, so a third of the heads' pairs),
+# then the three heads on those descriptors with the splits run's pairs.
+SPLIT_DESCRIPTOR_ARGS = ["--stage", "descriptor",
+                         *split_run_args(epochs=1, stride=9, lr="2e-4", seed=7)]
+SPLIT_DESCRIPTOR_HEADS_ARGS = split_run_args(epochs=1, stride=3, lr="5e-4", seed=8)
+
 SCAN_MB = 2.6  # the largest scan on disk (a 128-beam sensor), for the free-space check
 
 
@@ -279,6 +297,22 @@ def train_on_splits(work: Path, start: Path, processes: int = 1) -> Path:
     return run / "best.safetensors"
 
 
+def train_descriptor_arm(work: Path, start: Path, processes: int = 1) -> Path:
+    """The arm "descriptors, then heads" on the splits (``SPLIT_DESCRIPTOR_ARGS``, then
+    ``SPLIT_DESCRIPTOR_HEADS_ARGS``), from ``start``; returns its heads' best checkpoint."""
+    splits = work / "splits"
+    split = ["--train-sequences", *[d.sequence for d in SPLITS["training"]],
+             "--val-sequences", *[d.sequence for d in SPLITS["validation"]]]
+    descriptors, heads = work / "run_splits_descriptors", work / "run_splits_descriptor_heads"
+    hregnet_train(str(splits / "training"), str(splits / "validation"), "--out",
+                  str(descriptors), *split, "--init-weights", str(start),
+                  *SPLIT_DESCRIPTOR_ARGS, processes=processes)
+    hregnet_train(str(splits / "training"), str(splits / "validation"), "--out", str(heads),
+                  *split, "--init-weights", str(descriptors / "best.safetensors"),
+                  *SPLIT_DESCRIPTOR_HEADS_ARGS, processes=processes)
+    return heads / "best.safetensors"
+
+
 def choose_on_validation(work: Path, candidates: list[Path]) -> Path:
     """The candidate with the highest recall on the validation drives (gap 10, the network
     alone), then the lowest mean RTE; the test drives play no part."""
@@ -347,6 +381,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-splits", action="store_true",
                         help="stop after the shipped recipe's two runs: no training on issue "
                              "14's splits")
+    parser.add_argument("--no-descriptor-arm", action="store_true",
+                        help="do not train the candidate with the descriptors fine-tuned on the "
+                             "training split (about 65 min on 2 cores)")
     parser.add_argument("--simulate-splits", action="store_true",
                         help="only simulate issue 14's training, validation and test drives "
                              "(WORK/splits/NAME; resumable: finished drives are skipped)")
@@ -377,7 +414,10 @@ def main(argv: list[str] | None = None) -> int:
         evaluate(test_root, arm, args.work / "recall_coarse_descriptor.png")
     if not args.no_splits:
         splits_best = train_on_splits(args.work, best, args.processes)
-        best = choose_on_validation(args.work, [best, splits_best])
+        candidates = [best, splits_best]
+        if not args.no_descriptor_arm:
+            candidates.append(train_descriptor_arm(args.work, splits_best, args.processes))
+        best = choose_on_validation(args.work, candidates)
         print(f"chosen on validation: {best}", flush=True)
         report = split_benchmark(args.work, "test", best)["overall"]
         print(f"test drives (reported, never chosen on): recall {100 * report['recall']:.2f} %",

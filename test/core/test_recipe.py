@@ -214,7 +214,9 @@ def test_splits_run_trains_on_training_chooses_on_validation_and_only_reports_te
                         lambda src, dst: calls.append(["copy", src, dst]))
     # The shipped recipe's run wins on test, the splits run on validation: validation decides.
     recall = {("validation", "run_finetune"): 0.95, ("validation", "run_splits"): 0.99,
-              ("test", "run_finetune"): 1.0, ("test", "run_splits"): 0.9}
+              ("validation", "run_splits_descriptor_heads"): 0.97,
+              ("test", "run_finetune"): 1.0, ("test", "run_splits"): 0.9,
+              ("test", "run_splits_descriptor_heads"): 1.0}
 
     def benchmark(*args):
         root, weights = Path(args[1]), Path(_value(list(args), "--weights"))
@@ -236,9 +238,18 @@ def test_splits_run_trains_on_training_chooses_on_validation_and_only_reports_te
     assert _value(splits_run, "--val-sequences") == recipe.SPLITS["validation"][0].sequence
     extra = splits_run[splits_run.index("--extra-gaps") + 1:][:12]
     assert extra == [str(g) for g in range(1, 13)]
+    # the descriptor arm: descriptors from the splits run, then heads on those descriptors
+    by_out = {Path(_value(c, "--out")).name: c for c in calls if c[0] == "train"}
+    descriptors, heads = by_out["run_splits_descriptors"], by_out["run_splits_descriptor_heads"]
+    assert _value(descriptors, "--stage") == "descriptor" and "--feature-layers" not in descriptors
+    assert Path(_value(descriptors, "--init-weights")) == \
+        tmp_path / "run_splits" / "best.safetensors"
+    assert _value(heads, "--stage") is None and Path(_value(heads, "--init-weights")) == \
+        tmp_path / "run_splits_descriptors" / "best.safetensors"
+    assert [Path(r).name for r in heads[1:3]] == ["training", "validation"]
     # every candidate on validation first; test once, for the chosen one, after the choice
     assert benchmarked == [("validation", "run_finetune"), ("validation", "run_splits"),
-                           ("test", "run_splits")]
+                           ("validation", "run_splits_descriptor_heads"), ("test", "run_splits")]
     [copy] = [c for c in calls if c[0] == "copy"]
     assert Path(copy[1]) == tmp_path / "run_splits" / "best.safetensors"
     assert (tmp_path / "benchmark_test_run_splits.json").is_file()
@@ -259,3 +270,22 @@ def test_recipe_resumes_training_without_redoing_finished_runs_or_epochs(monkeyp
     assert recipe.main(["--work", str(tmp_path), "--no-splits", "--no-install"]) == 0
     [train] = [c for c in calls if c[0] == "train"]
     assert Path(_value(train, "--out")).name == "run_finetune" and train[-1] == "--resume"
+
+
+def test_no_descriptor_arm_leaves_the_two_head_runs_as_the_candidates(monkeypatch, tmp_path):
+    calls, benchmarked = [], []
+    monkeypatch.setattr(recipe, "hregnet", lambda *args: calls.append(list(args)))
+    monkeypatch.setattr(recipe, "simulate", lambda root, drives: None)
+    monkeypatch.setattr(recipe, "simulate_split", lambda root, drives: None)
+
+    def benchmark(*args):
+        benchmarked.append((Path(args[1]).name, Path(_value(list(args), "--weights")).parent.name))
+        return {"overall": {"recall": 0.9, "rte_mean_m": 0.1}}
+
+    monkeypatch.setattr(recipe, "hregnet_json", benchmark)
+    assert recipe.main(["--work", str(tmp_path), "--processes", "1", "--no-descriptor-arm",
+                        "--no-install"]) == 0
+    outs = [Path(_value(c, "--out")).name for c in calls if c[0] == "train"]
+    assert outs == ["run", "run_finetune", "run_splits"]
+    assert [b for b in benchmarked if b[0] == "validation"] == \
+        [("validation", "run_finetune"), ("validation", "run_splits")]
