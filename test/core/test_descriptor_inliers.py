@@ -1,0 +1,35 @@
+"""tools/descriptor_inliers.py: the mutual-nearest-neighbour inlier ratio of descriptors."""
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import torch
+
+_spec = importlib.util.spec_from_file_location(
+    "descriptor_inliers", Path(__file__).parents[2] / "tools" / "descriptor_inliers.py")
+tool = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(tool)
+
+
+def _scene(n=50, seed=0):
+    rng = np.random.default_rng(seed)
+    xyz = torch.from_numpy(rng.uniform(-20, 20, (n, 3))).float()
+    desc = torch.from_numpy(rng.normal(size=(n, 16))).float()
+    return xyz, desc
+
+
+def test_matching_descriptors_under_the_true_motion_are_all_inliers():
+    xyz, desc = _scene()
+    motion = np.eye(4)
+    motion[:3, 3] = [3.0, -1.0, 0.2]
+    moved = xyz + torch.tensor([3.0, -1.0, 0.2])
+    assert tool.mutual_inlier_ratio(xyz, desc, moved, desc, motion, 1.0) == 1.0
+    # the same keypoints under a wrong motion (5 m off) are no inliers
+    assert tool.mutual_inlier_ratio(xyz, desc, xyz + 5.0, desc, motion, 1.0) == 0.0
+
+
+def test_shuffled_descriptors_give_few_inliers():
+    xyz, desc = _scene()
+    shuffled = desc[torch.randperm(len(desc), generator=torch.Generator().manual_seed(1))]
+    ratio = tool.mutual_inlier_ratio(xyz, desc, xyz, shuffled, np.eye(4), 0.5)
+    assert ratio < 0.2

@@ -1,0 +1,98 @@
+"""How well each layer's descriptors match on their own, per checkpoint: a feature diagnostic.
+
+    python tools/descriptor_inliers.py ROOT --weights A.safetensors [B ...] [--every 12] [--json]
+
+For pairs ``(i, i + 10)`` forward (the paper's protocol, no augmentation) of every sequence
+under ``ROOT``, every ``--every``-th source frame, it extracts the feature pyramid of both
+scans with each checkpoint, takes the mutual nearest neighbours in descriptor space (cosine)
+at each layer, and reports the share of them whose keypoints lie within ``--radius`` m of
+each other under the ground-truth motion: the inlier ratio the matching heads start from.
+No heads are used. Prints a Markdown table (``--json``: the figures only, on stdout).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from hregnet_core.checkpoint import load_weights
+from hregnet_core.network import HRegNet, cosine_similarity
+from hregnet_core.progress import progress
+from hregnet_core.training.data import list_pairs, network_input
+
+LAYERS = (1, 2, 3)
+
+
+def mutual_inlier_ratio(src_xyz, src_desc, dst_xyz, dst_desc, transform, radius_m) -> float:
+    """Share of the mutual nearest neighbours (``[N, 3]``/``[N, C]`` against ``[M, 3]``/
+    ``[M, C]``) whose source keypoint, moved by ``transform`` [4, 4], lies within
+    ``radius_m`` of its match; 0 when there are none."""
+    sim = cosine_similarity(src_desc[None], dst_desc[None])[0]
+    forward, backward = sim.argmax(dim=1), sim.argmax(dim=0)
+    mutual = backward[forward] == torch.arange(len(forward))
+    if not bool(mutual.any()):
+        return 0.0
+    rot = torch.as_tensor(transform[:3, :3]).float()
+    trans = torch.as_tensor(transform[:3, 3]).float()
+    moved = src_xyz[mutual] @ rot.T + trans
+    distances = torch.linalg.norm(moved - dst_xyz[forward[mutual]], dim=1)
+    return float((distances < radius_m).float().mean())
+
+
+def _keypoints(pyramid: dict, layer: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """A layer's keypoints ``[N, 3]`` and descriptors ``[N, C]`` of a one-scan pyramid (the
+    network gives descriptors ``[B, C, N]``)."""
+    return pyramid[f"xyz_{layer}"][0], pyramid[f"desc_{layer}"][0].transpose(0, 1)
+
+
+@torch.inference_mode()
+def measure(root: str, weights: list[str], every: int, radius_m: float,
+            show: bool = True) -> dict:
+    """``{checkpoint name: {layer: mean inlier ratio}}`` over the pairs (see module doc)."""
+    sequences = sorted(p.name for p in (Path(root) / "sequences").iterdir() if p.is_dir())
+    pairs = list_pairs([root], sequences, gap=10, stride=every)
+    models = {}
+    for path in weights:
+        model = HRegNet(knn_backend="kdtree").eval()
+        load_weights(model, path)
+        models[Path(path).parent.name + "/" + Path(path).name] = model.feature_extraction
+    ratios = {name: {layer: [] for layer in LAYERS} for name in models}
+    for pair in progress(pairs, desc="descriptor inliers", unit="pair", enabled=show):
+        inputs = [torch.from_numpy(network_input(root, pair.sequence, frame, 0.0, 16384, 0.3))
+                  for frame in (pair.source, pair.target)]
+        for name, features in models.items():
+            src, dst = (features(x[None].float()) for x in inputs)
+            for layer in LAYERS:
+                ratios[name][layer].append(mutual_inlier_ratio(
+                    *_keypoints(src, layer), *_keypoints(dst, layer), pair.transform, radius_m))
+    return {"pairs": len(pairs), "radius_m": radius_m,
+            "ratios": {name: {str(layer): float(np.mean(values)) for layer, values in by.items()}
+                       for name, by in ratios.items()}}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("root", help="KITTI-format root (e.g. runs/recipe/splits/validation)")
+    parser.add_argument("--weights", nargs="+", required=True, help="checkpoints to compare")
+    parser.add_argument("--every", type=int, default=12, help="every n-th source frame")
+    parser.add_argument("--radius", type=float, default=1.0, help="inlier radius, m")
+    parser.add_argument("--json", action="store_true", help="only JSON on stdout")
+    args = parser.parse_args(argv)
+    report = measure(args.root, args.weights, args.every, args.radius)
+    if args.json:
+        print(json.dumps(report, indent=1))
+        return 0
+    print(f"mutual-nearest-neighbour inlier ratio (< {args.radius} m), {report['pairs']} pairs")
+    print("| checkpoint | layer 1 | layer 2 | layer 3 |\n|---|---|---|---|")
+    for name, by in report["ratios"].items():
+        print(f"| {name} | " + " | ".join(f"{by[str(layer)]:.3f}" for layer in LAYERS) + " |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
