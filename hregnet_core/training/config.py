@@ -65,5 +65,9 @@ class TrainConfig:
                                          "simulated poses are exact)")
     feature_layers: list[int] = option(None, "layers a detector or descriptor stage trains "
                                              "(default all three)", factory=lambda: [1, 2, 3])
+    descriptor_loss: str = option("matching", "the descriptor stage's loss: the paper's soft "
+                                              "matching, or contrastive (each keypoint with a "
+                                              "counterpart within 1 m picks it)",
+                                  ("matching", "contrastive"))
     heads: list[str] = option(None, "heads the registration stage trains (default all three)",
                               tuple(HEADS), factory=lambda: list(HEADS))

@@ -1,4 +1,5 @@
-"""The paper's training losses: transformation, probabilistic chamfer, descriptor matching."""
+"""Training losses: the paper's transformation, probabilistic chamfer and descriptor matching
+losses, and a contrastive descriptor loss of this project's (``--descriptor-loss contrastive``)."""
 from __future__ import annotations
 
 import torch
@@ -49,3 +50,28 @@ def descriptor_matching_loss(src: dict, dst: dict, rot_gt, trans_gt, layer: int,
     predicted = torch.matmul(prob, dst[f"xyz_{layer}"])
     target = transform_points(src[f"xyz_{layer}"], rot_gt, trans_gt)
     return torch.linalg.norm(predicted - target, dim=-1).mean()
+
+
+def descriptor_contrastive_loss(src: dict, dst: dict, rot_gt, trans_gt, layer: int,
+                                radius: float = 1.0, temperature: float = 0.1) -> torch.Tensor:
+    """Each keypoint that has a counterpart in the other scan (its nearest keypoint there,
+    after the ground-truth motion, lies within ``radius`` m) should pick that counterpart
+    among all of them: cross-entropy over the cosine similarities at ``temperature``, both
+    ways. Keypoints with no counterpart (out of overlap, not repeated) are left out, which the
+    matching loss cannot do: it pulls every one of them towards a place it cannot match.
+    """
+    src_desc = torch.nn.functional.normalize(src[f"desc_{layer}"], dim=1).transpose(1, 2)
+    dst_desc = torch.nn.functional.normalize(dst[f"desc_{layer}"], dim=1).transpose(1, 2)
+    logits = torch.matmul(src_desc, dst_desc.transpose(1, 2)) / temperature
+    with torch.no_grad():
+        moved = transform_points(src[f"xyz_{layer}"], rot_gt, trans_gt)
+        dist = square_distance(moved, dst[f"xyz_{layer}"]).clamp_min(0).sqrt()
+    terms = []
+    for scores, d in ((logits, dist), (logits.transpose(1, 2), dist.transpose(1, 2))):
+        nearest, idx = d.min(dim=-1)
+        keep = nearest < radius
+        if keep.any():
+            terms.append(torch.nn.functional.cross_entropy(scores[keep], idx[keep]))
+    if not terms:
+        return logits.sum() * 0.0
+    return torch.stack(terms).mean()

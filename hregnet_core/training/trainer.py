@@ -41,10 +41,14 @@ from hregnet_core.training.data import (
     refine_ground_truth,
 )
 from hregnet_core.training.losses import (
+    descriptor_contrastive_loss,
     descriptor_matching_loss,
     probabilistic_chamfer_loss,
     transformation_loss,
 )
+
+DESCRIPTOR_LOSSES = {"matching": descriptor_matching_loss,
+                     "contrastive": descriptor_contrastive_loss}
 
 PATH_FIELDS = ("roots", "out_dir", "init_features", "init_weights", "cache_dir")
 
@@ -69,16 +73,18 @@ def portable_config(config: TrainConfig) -> dict:
 class _Objective(nn.Module):
     """The trainable computation of a stage, as one module so DDP can wrap it."""
 
-    def __init__(self, model: HRegNet, stage: str, alpha: float, layers=(1, 2, 3)):
+    def __init__(self, model: HRegNet, stage: str, alpha: float, layers=(1, 2, 3),
+                 descriptor_loss: str = "matching"):
         super().__init__()
         self.model, self.stage, self.alpha, self.layers = model, stage, alpha, tuple(layers)
+        self.descriptor_loss = DESCRIPTOR_LOSSES[descriptor_loss]
 
     def forward(self, src, dst, rot_gt, trans_gt):
         if self.stage == "registration":
             return transformation_loss(self.model.match(src, dst), rot_gt, trans_gt, self.alpha)
         src, dst = self.model.feature_extraction(src), self.model.feature_extraction(dst)
         loss_fn = (probabilistic_chamfer_loss if self.stage == "detector"
-                   else descriptor_matching_loss)
+                   else self.descriptor_loss)
         return sum(loss_fn(src, dst, rot_gt, trans_gt, layer)
                    for layer in self.layers) / len(self.layers)
 
@@ -139,7 +145,8 @@ class Trainer:
         if not config.heads or set(config.heads) - set(HEADS):
             raise HRegNetError(f"heads must be among {', '.join(HEADS)} (got {config.heads})")
         _set_trainable(self.model, config.stage, config.feature_layers, config.heads)
-        self.objective = _Objective(self.model, config.stage, config.alpha, config.feature_layers)
+        self.objective = _Objective(self.model, config.stage, config.alpha, config.feature_layers,
+                                    config.descriptor_loss)
         self.step_module: nn.Module = self.objective
         if self.world > 1:
             self.step_module = nn.parallel.DistributedDataParallel(

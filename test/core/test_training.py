@@ -75,10 +75,13 @@ def test_a_checkpoint_names_the_roots_it_trained_on_not_those_it_only_validated_
     assert meta["trained_on"] == tiny_root.name
 
 
-@pytest.mark.parametrize("stage", ["detector", "descriptor"])
-def test_feature_stages_take_a_step(tiny_root, tmp_path, official_feats, stage):
+@pytest.mark.parametrize("stage, descriptor_loss", [("detector", "matching"),
+                                                     ("descriptor", "matching"),
+                                                     ("descriptor", "contrastive")])
+def test_feature_stages_take_a_step(tiny_root, tmp_path, official_feats, stage, descriptor_loss):
     trainer = Trainer(config(tiny_root, tmp_path / stage, official_feats, stage=stage, epochs=1,
-                             max_pairs=1, batch_size=1, val_sequences=[]))
+                             max_pairs=1, batch_size=1, val_sequences=[],
+                             descriptor_loss=descriptor_loss))
     changed = changed_by_a_run(trainer, lambda k: k.split(".")[1].rsplit("_", 1)[0])
     assert changed == {"detector" if stage == "detector" else "desc_extractor"}
 
@@ -209,6 +212,47 @@ def test_icp_keeps_the_given_pose_where_it_cannot_confirm_it(tiny_root, tmp_path
     far[:3, 3] += [25.0, 0.0, 0.0]  # no overlap left for ICP to lock on to
     [kept] = refine_ground_truth([replace(pair, transform=far)], tmp_path / "gt_icp.json")
     np.testing.assert_array_equal(kept.transform, far)
+
+
+def _keypoint_pair(n=48, seed=0):
+    """Two clouds of ``n`` keypoints, the second the first moved by a known motion, with
+    random unit descriptors; keypoint i of one is keypoint i of the other."""
+    import torch
+
+    gen = torch.Generator().manual_seed(seed)
+    xyz = torch.rand(1, n, 3, generator=gen) * 40.0
+    angle = torch.tensor(0.3)
+    rot = torch.tensor([[angle.cos(), -angle.sin(), 0.0], [angle.sin(), angle.cos(), 0.0],
+                        [0.0, 0.0, 1.0]])[None]
+    trans = torch.tensor([[2.0, -1.0, 0.1]])
+    moved = xyz @ rot.transpose(1, 2) + trans[:, None]
+    desc = torch.nn.functional.normalize(torch.randn(1, 16, n, generator=gen), dim=1)
+    return xyz, moved, desc, rot, trans
+
+
+def test_contrastive_descriptor_loss_rewards_matching_descriptors_and_needs_a_counterpart():
+    import torch
+
+    from hregnet_core.training.losses import descriptor_contrastive_loss
+
+    xyz, moved, desc, rot, trans = _keypoint_pair()
+
+    def loss(src_desc, dst_desc, dst_xyz=moved):
+        return descriptor_contrastive_loss({"xyz_1": xyz, "desc_1": src_desc},
+                                           {"xyz_1": dst_xyz, "desc_1": dst_desc}, rot, trans, 1)
+
+    order = torch.randperm(desc.shape[2], generator=torch.Generator().manual_seed(1))
+    shuffled = desc[:, :, order]
+    assert loss(desc, desc) < 0.5 * loss(desc, shuffled)
+    # Positions choose only which keypoint is the counterpart, and whether there is one:
+    # moved 0.9 m every keypoint keeps its counterpart (they lie metres apart), moved 1.1 m
+    # none has one, and a pair with no counterparts gives no loss and no gradient.
+    shift = torch.tensor([0.0, 0.0, 1.0])
+    assert torch.allclose(loss(desc, shuffled, moved + 0.9 * shift), loss(desc, shuffled))
+    lonely = desc.clone().requires_grad_(True)
+    empty = loss(lonely, shuffled, moved + 1.1 * shift)
+    empty.backward()
+    assert empty.item() == 0.0 and not lonely.grad.any()
 
 
 def test_a_feature_stage_limited_to_layer_3_trains_only_that_layer(tiny_root, tmp_path,
