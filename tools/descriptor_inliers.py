@@ -6,8 +6,10 @@ For pairs ``(i, i + 10)`` forward (the paper's protocol, no augmentation) of eve
 under ``ROOT``, every ``--every``-th source frame, it extracts the feature pyramid of both
 scans with each checkpoint, takes the mutual nearest neighbours in descriptor space (cosine)
 at each layer, and reports the share of them whose keypoints lie within ``--radius`` m of
-each other under the ground-truth motion: the inlier ratio the matching heads start from.
-No heads are used. Prints a Markdown table (``--json``: the figures only, on stdout).
+each other under the ground-truth motion (the inlier ratio the matching heads start from),
+their number, and the share of the keypoints with a counterpart whose nearest neighbour is
+true (``METRICS``). No heads are used. Prints Markdown tables (``--json``: the figures only,
+on stdout).
 """
 from __future__ import annotations
 
@@ -27,20 +29,38 @@ from hregnet_core.training.data import list_pairs, network_input
 LAYERS = (1, 2, 3)
 
 
-def mutual_inlier_ratio(src_xyz, src_desc, dst_xyz, dst_desc, transform, radius_m) -> float:
-    """Share of the mutual nearest neighbours (``[N, 3]``/``[N, C]`` against ``[M, 3]``/
-    ``[M, C]``) whose source keypoint, moved by ``transform`` [4, 4], lies within
-    ``radius_m`` of its match; 0 when there are none."""
+METRICS = {
+    "ratio": "mutual-nearest-neighbour inlier ratio: share of the mutual nearest neighbours "
+             "that are true (< RADIUS m)",
+    "inliers": "true mutual nearest neighbours per pair (a count)",
+    "recall": "share of the source keypoints with a counterpart (a target keypoint < RADIUS m "
+              "away) whose nearest neighbour in descriptor space is within RADIUS m",
+}
+
+
+def match_statistics(src_xyz, src_desc, dst_xyz, dst_desc, transform, radius_m) -> dict:
+    """``METRICS`` of one layer of one pair (``[N, 3]``/``[N, C]`` against ``[M, 3]``/
+    ``[M, C]``, the source keypoints moved by the true ``transform`` [4, 4]); a ratio or recall
+    with nothing to count is 0."""
     sim = cosine_similarity(src_desc[None], dst_desc[None])[0]
     forward, backward = sim.argmax(dim=1), sim.argmax(dim=0)
     mutual = backward[forward] == torch.arange(len(forward))
-    if not bool(mutual.any()):
-        return 0.0
     rot = torch.as_tensor(transform[:3, :3]).float()
     trans = torch.as_tensor(transform[:3, 3]).float()
-    moved = src_xyz[mutual] @ rot.T + trans
-    distances = torch.linalg.norm(moved - dst_xyz[forward[mutual]], dim=1)
-    return float((distances < radius_m).float().mean())
+    moved = src_xyz @ rot.T + trans
+    true_match = torch.linalg.norm(moved - dst_xyz[forward], dim=1) < radius_m
+    has_counterpart = torch.cdist(moved, dst_xyz).min(dim=1).values < radius_m
+    inliers = int((true_match & mutual).sum())
+    return {"ratio": inliers / int(mutual.sum()) if bool(mutual.any()) else 0.0,
+            "inliers": float(inliers),
+            "recall": (float(true_match[has_counterpart].float().mean())
+                       if bool(has_counterpart.any()) else 0.0)}
+
+
+def mutual_inlier_ratio(src_xyz, src_desc, dst_xyz, dst_desc, transform, radius_m) -> float:
+    """``match_statistics``'s ratio: the share of the mutual nearest neighbours whose source
+    keypoint, moved by ``transform``, lies within ``radius_m`` of its match."""
+    return match_statistics(src_xyz, src_desc, dst_xyz, dst_desc, transform, radius_m)["ratio"]
 
 
 def _keypoints(pyramid: dict, layer: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -60,18 +80,22 @@ def measure(root: str, weights: list[str], every: int, radius_m: float,
         model = HRegNet(knn_backend="kdtree").eval()
         load_weights(model, path)
         models[Path(path).parent.name + "/" + Path(path).name] = model.feature_extraction
-    ratios = {name: {layer: [] for layer in LAYERS} for name in models}
+    values = {name: {metric: {layer: [] for layer in LAYERS} for metric in METRICS}
+              for name in models}
     for pair in progress(pairs, desc="descriptor inliers", unit="pair", enabled=show):
         inputs = [torch.from_numpy(network_input(root, pair.sequence, frame, 0.0, 16384, 0.3))
                   for frame in (pair.source, pair.target)]
         for name, features in models.items():
             src, dst = (features(x[None].float()) for x in inputs)
             for layer in LAYERS:
-                ratios[name][layer].append(mutual_inlier_ratio(
-                    *_keypoints(src, layer), *_keypoints(dst, layer), pair.transform, radius_m))
+                stats = match_statistics(*_keypoints(src, layer), *_keypoints(dst, layer),
+                                         pair.transform, radius_m)
+                for metric, value in stats.items():
+                    values[name][metric][layer].append(value)
     return {"pairs": len(pairs), "radius_m": radius_m,
-            "ratios": {name: {str(layer): float(np.mean(values)) for layer, values in by.items()}
-                       for name, by in ratios.items()}}
+            **{metric: {name: {str(layer): float(np.mean(by[metric][layer])) for layer in LAYERS}
+                        for name, by in values.items()}
+               for metric in METRICS}}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -87,10 +111,12 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         print(json.dumps(report, indent=1))
         return 0
-    print(f"mutual-nearest-neighbour inlier ratio (< {args.radius} m), {report['pairs']} pairs")
-    print("| checkpoint | layer 1 | layer 2 | layer 3 |\n|---|---|---|---|")
-    for name, by in report["ratios"].items():
-        print(f"| {name} | " + " | ".join(f"{by[str(layer)]:.3f}" for layer in LAYERS) + " |")
+    print(f"{report['pairs']} pairs, radius {args.radius} m")
+    for metric, text in METRICS.items():
+        print(f"\n{metric}: {text.replace('RADIUS', str(args.radius))}\n")
+        print("| checkpoint | layer 1 | layer 2 | layer 3 |\n|---|---|---|---|")
+        for name, by in report[metric].items():
+            print(f"| {name} | " + " | ".join(f"{by[str(layer)]:.3f}" for layer in LAYERS) + " |")
     return 0
 
 

@@ -3,6 +3,7 @@ import importlib.util
 from pathlib import Path
 
 import numpy as np
+import pytest
 import torch
 
 _spec = importlib.util.spec_from_file_location(
@@ -33,3 +34,17 @@ def test_shuffled_descriptors_give_few_inliers():
     shuffled = desc[torch.randperm(len(desc), generator=torch.Generator().manual_seed(1))]
     ratio = tool.mutual_inlier_ratio(xyz, desc, xyz, shuffled, np.eye(4), 0.5)
     assert ratio < 0.2
+
+
+def test_recall_counts_only_keypoints_with_a_counterpart():
+    xyz, desc = _scene()
+    # the second scan keeps keypoints 0-29 in place and moves 30-49 40 m away: those have no
+    # counterpart; the descriptors of 0-9 are shuffled among themselves, so 10-29 match
+    far = xyz.clone()
+    far[30:] += 40.0
+    dst_desc = desc.clone()
+    dst_desc[:10] = desc[torch.tensor([1, 2, 3, 4, 5, 6, 7, 8, 9, 0])]
+    stats = tool.match_statistics(xyz, desc, far, dst_desc, np.eye(4), 1.0)
+    assert stats["recall"] == pytest.approx(20 / 30)
+    # all 50 are mutual nearest neighbours (identical descriptors), 20 of them true
+    assert stats["inliers"] == 20.0 and stats["ratio"] == pytest.approx(20 / 50)
