@@ -48,3 +48,18 @@ def test_recall_counts_only_keypoints_with_a_counterpart():
     assert stats["recall"] == pytest.approx(20 / 30)
     # all 50 are mutual nearest neighbours (identical descriptors), 20 of them true
     assert stats["inliers"] == 20.0 and stats["ratio"] == pytest.approx(20 / 50)
+
+
+def test_a_turned_source_is_measured_under_the_turned_ground_truth(tmp_path, official_feats):
+    from hregnet_core.simulator import ScannerConfig, simulate_drive
+
+    simulate_drive(tmp_path, "00", frames=11, seed=5, progress=False,
+                   scanner=ScannerConfig(azimuth_steps=900))
+    report = {yaw: tool.measure(str(tmp_path), [str(official_feats)], 1, 1.0, show=False,
+                                yaw_deg=yaw)
+              for yaw in (0.0, 25.0)}
+    [name] = report[0.0]["ratio"]
+    # the authors' descriptors find true matches on a turned scan too, if the truth is turned;
+    # under the unturned truth a 25 deg turn would put almost every match metres off
+    assert report[0.0]["pairs"] == 1 and report[0.0]["ratio"][name]["3"] > 0.2
+    assert report[25.0]["ratio"][name]["3"] > 0.5 * report[0.0]["ratio"][name]["3"]
