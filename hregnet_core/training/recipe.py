@@ -15,7 +15,8 @@ hregnet_core.training.recipe``) rebuilds them from nothing.
    and at a gap of 1-12, 2 epochs, best epoch by the validation split's loss); then, from that
    run, the arm "descriptors, then heads" (``SPLIT_DESCRIPTOR_ARGS``: the three descriptors
    fine-tuned on every ninth source frame, then ``SPLIT_DESCRIPTOR_HEADS_ARGS``: the heads on
-   them; ``--no-descriptor-arm`` skips it).
+   them; ``--no-descriptor-arm`` skips it, ``--descriptor-arm-loss contrastive`` trains it with
+   the contrastive descriptor loss instead of the paper's matching loss).
 5. Benchmark the candidates (the second run's best, the splits run's best, the descriptor
    arm's) on the validation drives and keep the one with the highest recall; benchmark it once
    on the test drives, to report; install it as ``hregnet_core/weights/hregnet_sim.safetensors``.
@@ -156,6 +157,12 @@ SPLIT_RUN_ARGS = split_run_args(epochs=2, stride=3, lr="5e-4", seed=6)
 SPLIT_DESCRIPTOR_ARGS = ["--stage", "descriptor",
                          *split_run_args(epochs=1, stride=9, lr="2e-4", seed=7)]
 SPLIT_DESCRIPTOR_HEADS_ARGS = split_run_args(epochs=1, stride=3, lr="5e-4", seed=8)
+# The run folders (descriptors, heads) of the arm for each descriptor loss.
+DESCRIPTOR_ARM_RUNS = {
+    "matching": ("run_splits_descriptors", "run_splits_descriptor_heads"),
+    "contrastive": ("run_splits_contrastive_descriptors",
+                    "run_splits_contrastive_descriptor_heads"),
+}
 
 SCAN_MB = 2.6  # the largest scan on disk (a 128-beam sensor), for the free-space check
 
@@ -297,16 +304,18 @@ def train_on_splits(work: Path, start: Path, processes: int = 1) -> Path:
     return run / "best.safetensors"
 
 
-def train_descriptor_arm(work: Path, start: Path, processes: int = 1) -> Path:
-    """The arm "descriptors, then heads" on the splits (``SPLIT_DESCRIPTOR_ARGS``, then
-    ``SPLIT_DESCRIPTOR_HEADS_ARGS``), from ``start``; returns its heads' best checkpoint."""
+def train_descriptor_arm(work: Path, start: Path, processes: int = 1,
+                         loss: str = "matching") -> Path:
+    """The arm "descriptors, then heads" on the splits (``SPLIT_DESCRIPTOR_ARGS`` with the
+    descriptor ``loss``, then ``SPLIT_DESCRIPTOR_HEADS_ARGS``), from ``start``, in the run
+    folders ``DESCRIPTOR_ARM_RUNS[loss]``; returns its heads' best checkpoint."""
     splits = work / "splits"
     split = ["--train-sequences", *[d.sequence for d in SPLITS["training"]],
              "--val-sequences", *[d.sequence for d in SPLITS["validation"]]]
-    descriptors, heads = work / "run_splits_descriptors", work / "run_splits_descriptor_heads"
+    descriptors, heads = (work / name for name in DESCRIPTOR_ARM_RUNS[loss])
     hregnet_train(str(splits / "training"), str(splits / "validation"), "--out",
                   str(descriptors), *split, "--init-weights", str(start),
-                  *SPLIT_DESCRIPTOR_ARGS, processes=processes)
+                  *SPLIT_DESCRIPTOR_ARGS, "--descriptor-loss", loss, processes=processes)
     hregnet_train(str(splits / "training"), str(splits / "validation"), "--out", str(heads),
                   *split, "--init-weights", str(descriptors / "best.safetensors"),
                   *SPLIT_DESCRIPTOR_HEADS_ARGS, processes=processes)
@@ -383,7 +392,12 @@ def main(argv: list[str] | None = None) -> int:
                              "14's splits")
     parser.add_argument("--no-descriptor-arm", action="store_true",
                         help="do not train the candidate with the descriptors fine-tuned on the "
-                             "training split (about 65 min on 2 cores)")
+                             "training split (about 90 min on 2 cores)")
+    parser.add_argument("--descriptor-arm-loss", choices=tuple(DESCRIPTOR_ARM_RUNS),
+                        default="matching",
+                        help="the descriptor stage's loss in that candidate: the paper's "
+                             "matching loss, or contrastive (its own run folders; both measured "
+                             "in MODEL_CARD.md)")
     parser.add_argument("--simulate-splits", action="store_true",
                         help="only simulate issue 14's training, validation and test drives "
                              "(WORK/splits/NAME; resumable: finished drives are skipped)")
@@ -416,7 +430,8 @@ def main(argv: list[str] | None = None) -> int:
         splits_best = train_on_splits(args.work, best, args.processes)
         candidates = [best, splits_best]
         if not args.no_descriptor_arm:
-            candidates.append(train_descriptor_arm(args.work, splits_best, args.processes))
+            candidates.append(train_descriptor_arm(args.work, splits_best, args.processes,
+                                                   args.descriptor_arm_loss))
         best = choose_on_validation(args.work, candidates)
         print(f"chosen on validation: {best}", flush=True)
         report = split_benchmark(args.work, "test", best)["overall"]

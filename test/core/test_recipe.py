@@ -242,6 +242,7 @@ def test_splits_run_trains_on_training_chooses_on_validation_and_only_reports_te
     by_out = {Path(_value(c, "--out")).name: c for c in calls if c[0] == "train"}
     descriptors, heads = by_out["run_splits_descriptors"], by_out["run_splits_descriptor_heads"]
     assert _value(descriptors, "--stage") == "descriptor" and "--feature-layers" not in descriptors
+    assert _value(descriptors, "--descriptor-loss") == "matching"
     assert Path(_value(descriptors, "--init-weights")) == \
         tmp_path / "run_splits" / "best.safetensors"
     assert _value(heads, "--stage") is None and Path(_value(heads, "--init-weights")) == \
@@ -289,3 +290,23 @@ def test_no_descriptor_arm_leaves_the_two_head_runs_as_the_candidates(monkeypatc
     assert outs == ["run", "run_finetune", "run_splits"]
     assert [b for b in benchmarked if b[0] == "validation"] == \
         [("validation", "run_finetune"), ("validation", "run_splits")]
+
+
+def test_the_descriptor_arm_can_use_the_contrastive_loss_in_its_own_run_folders(monkeypatch,
+                                                                               tmp_path):
+    calls = []
+    monkeypatch.setattr(recipe, "hregnet", lambda *args: calls.append(list(args)))
+    monkeypatch.setattr(recipe, "simulate", lambda root, drives: None)
+    monkeypatch.setattr(recipe, "simulate_split", lambda root, drives: None)
+    monkeypatch.setattr(recipe, "hregnet_json",
+                        lambda *args: {"overall": {"recall": 0.9, "rte_mean_m": 0.1}})
+    assert recipe.main(["--work", str(tmp_path), "--processes", "1", "--no-install",
+                        "--descriptor-arm-loss", "contrastive"]) == 0
+    by_out = {Path(_value(c, "--out")).name: c for c in calls if c[0] == "train"}
+    descriptors = by_out["run_splits_contrastive_descriptors"]
+    heads = by_out["run_splits_contrastive_descriptor_heads"]
+    assert _value(descriptors, "--stage") == "descriptor"
+    assert _value(descriptors, "--descriptor-loss") == "contrastive"
+    assert Path(_value(heads, "--init-weights")) == \
+        tmp_path / "run_splits_contrastive_descriptors" / "best.safetensors"
+    assert "run_splits_descriptors" not in by_out
