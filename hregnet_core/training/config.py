@@ -69,5 +69,8 @@ class TrainConfig:
                                               "matching, or contrastive (each keypoint with a "
                                               "counterpart within 1 m picks it)",
                                   ("matching", "contrastive"))
+    freeze_batchnorm: bool = option(False, "keep the BatchNorms of what trains in inference "
+                                           "mode: their running statistics stay those of the "
+                                           "start (e.g. the authors', from real KITTI)")
     heads: list[str] = option(None, "heads the registration stage trains (default all three)",
                               tuple(HEADS), factory=lambda: list(HEADS))

@@ -110,10 +110,15 @@ def _set_trainable(model: HRegNet, stage: str, layers=(1, 2, 3), heads=tuple(HEA
             getattr(model.feature_extraction, f"desc_extractor_{layer}").requires_grad_(True)
 
 
-def _set_modes(model: HRegNet, stage: str, training: bool) -> None:
+def _set_modes(model: HRegNet, stage: str, training: bool,
+               freeze_batchnorm: bool = False) -> None:
+    """Training mode for the modules that train (with ``freeze_batchnorm``, not for their
+    BatchNorms: they keep normalising with, and keeping, their running statistics)."""
     model.eval()
     if training:
         for module in model.modules():
+            if freeze_batchnorm and isinstance(module, nn.modules.batchnorm._BatchNorm):
+                continue
             if any(p.requires_grad for p in module.parameters(recurse=False)):
                 module.train()
 
@@ -223,7 +228,8 @@ class Trainer:
             order = rng.permutation(len(self.train_pairs))[self.rank::self.world]
             batches = [order[i:i + self.cfg.batch_size]
                        for i in range(0, len(order), self.cfg.batch_size)]
-            _set_modes(self.model, self.cfg.stage, training=True)
+            _set_modes(self.model, self.cfg.stage, training=True,
+                       freeze_batchnorm=self.cfg.freeze_batchnorm)
             losses, start = [], time.perf_counter()
             bar = show_progress(batches, desc=f"epoch {epoch + 1}/{self.cfg.epochs}", unit="it",
                                 enabled=progress and not self.rank)

@@ -283,3 +283,14 @@ def test_extra_gaps_add_a_pair_per_source_frame_at_those_gaps(tiny_root, tmp_pat
     gaps = sorted({abs(p.target - p.source) for p in extra.train_pairs})
     assert {abs(p.target - p.source) for p in plain.train_pairs} == {4}
     assert gaps == [1, 4] and len(extra.train_pairs) > len(plain.train_pairs)
+
+
+@pytest.mark.parametrize("freeze", [False, True])
+def test_freeze_batchnorm_keeps_the_running_statistics_while_the_weights_train(
+        tiny_root, tmp_path, official_feats, freeze):
+    trainer = Trainer(config(tiny_root, tmp_path / "bn", official_feats, stage="descriptor",
+                             epochs=1, max_pairs=1, batch_size=1, val_sequences=[],
+                             feature_layers=[3], freeze_batchnorm=freeze))
+    changed = changed_by_a_run(trainer, lambda k: k.rsplit(".", 1)[1])
+    assert "weight" in changed
+    assert ("running_mean" in changed) is not freeze
