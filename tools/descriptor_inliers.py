@@ -47,20 +47,14 @@ def match_statistics(src_xyz, src_desc, dst_xyz, dst_desc, transform, radius_m) 
     mutual = backward[forward] == torch.arange(len(forward))
     rot = torch.as_tensor(transform[:3, :3]).float()
     trans = torch.as_tensor(transform[:3, 3]).float()
-    moved = src_xyz @ rot.T + trans
-    true_match = torch.linalg.norm(moved - dst_xyz[forward], dim=1) < radius_m
-    has_counterpart = torch.cdist(moved, dst_xyz).min(dim=1).values < radius_m
+    distances = torch.cdist(src_xyz @ rot.T + trans, dst_xyz)
+    true_match = distances.gather(1, forward[:, None])[:, 0] < radius_m
+    has_counterpart = distances.min(dim=1).values < radius_m
     inliers = int((true_match & mutual).sum())
     return {"ratio": inliers / int(mutual.sum()) if bool(mutual.any()) else 0.0,
             "inliers": float(inliers),
             "recall": (float(true_match[has_counterpart].float().mean())
                        if bool(has_counterpart.any()) else 0.0)}
-
-
-def mutual_inlier_ratio(src_xyz, src_desc, dst_xyz, dst_desc, transform, radius_m) -> float:
-    """``match_statistics``'s ratio: the share of the mutual nearest neighbours whose source
-    keypoint, moved by ``transform``, lies within ``radius_m`` of its match."""
-    return match_statistics(src_xyz, src_desc, dst_xyz, dst_desc, transform, radius_m)["ratio"]
 
 
 def _keypoints(pyramid: dict, layer: int) -> tuple[torch.Tensor, torch.Tensor]:

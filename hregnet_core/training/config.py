@@ -8,6 +8,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 STAGES = ("detector", "descriptor", "registration")
+DESCRIPTOR_LOSSES = ("matching", "contrastive")
 HEADS = {"coarse": "coarse_corres", "fine2": "fine_corres_2", "fine1": "fine_corres_1"}
 
 
@@ -68,7 +69,7 @@ class TrainConfig:
     descriptor_loss: str = option("matching", "the descriptor stage's loss: the paper's soft "
                                               "matching, or contrastive (each keypoint with a "
                                               "counterpart within 1 m picks it)",
-                                  ("matching", "contrastive"))
+                                  DESCRIPTOR_LOSSES)
     freeze_batchnorm: bool = option(False, "keep the BatchNorms of what trains in inference "
                                            "mode: their running statistics stay those of the "
                                            "start (e.g. the authors', from real KITTI)")

@@ -31,7 +31,7 @@ from hregnet_core.checkpoint import load_weights, save_checkpoint
 from hregnet_core.errors import HRegNetError
 from hregnet_core.network import HRegNet
 from hregnet_core.runtime import resolve_device
-from hregnet_core.training.config import HEADS, STAGES, TrainConfig
+from hregnet_core.training.config import DESCRIPTOR_LOSSES, HEADS, STAGES, TrainConfig
 from hregnet_core.training.data import (
     FeatureCache,
     PairSpec,
@@ -47,8 +47,9 @@ from hregnet_core.training.losses import (
     transformation_loss,
 )
 
-DESCRIPTOR_LOSSES = {"matching": descriptor_matching_loss,
-                     "contrastive": descriptor_contrastive_loss}
+# The functions of the descriptor losses, by their names in config.DESCRIPTOR_LOSSES.
+DESCRIPTOR_LOSS_FUNCTIONS = dict(zip(DESCRIPTOR_LOSSES, (descriptor_matching_loss,
+                                                         descriptor_contrastive_loss)))
 
 PATH_FIELDS = ("roots", "out_dir", "init_features", "init_weights", "cache_dir")
 
@@ -77,7 +78,7 @@ class _Objective(nn.Module):
                  descriptor_loss: str = "matching"):
         super().__init__()
         self.model, self.stage, self.alpha, self.layers = model, stage, alpha, tuple(layers)
-        self.descriptor_loss = DESCRIPTOR_LOSSES[descriptor_loss]
+        self.descriptor_loss = DESCRIPTOR_LOSS_FUNCTIONS[descriptor_loss]
 
     def forward(self, src, dst, rot_gt, trans_gt):
         if self.stage == "registration":

@@ -24,15 +24,15 @@ def test_matching_descriptors_under_the_true_motion_are_all_inliers():
     motion = np.eye(4)
     motion[:3, 3] = [3.0, -1.0, 0.2]
     moved = xyz + torch.tensor([3.0, -1.0, 0.2])
-    assert tool.mutual_inlier_ratio(xyz, desc, moved, desc, motion, 1.0) == 1.0
+    assert tool.match_statistics(xyz, desc, moved, desc, motion, 1.0)["ratio"] == 1.0
     # the same keypoints under a wrong motion (5 m off) are no inliers
-    assert tool.mutual_inlier_ratio(xyz, desc, xyz + 5.0, desc, motion, 1.0) == 0.0
+    assert tool.match_statistics(xyz, desc, xyz + 5.0, desc, motion, 1.0)["ratio"] == 0.0
 
 
 def test_shuffled_descriptors_give_few_inliers():
     xyz, desc = _scene()
     shuffled = desc[torch.randperm(len(desc), generator=torch.Generator().manual_seed(1))]
-    ratio = tool.mutual_inlier_ratio(xyz, desc, xyz, shuffled, np.eye(4), 0.5)
+    ratio = tool.match_statistics(xyz, desc, xyz, shuffled, np.eye(4), 0.5)["ratio"]
     assert ratio < 0.2
 
 
