@@ -74,13 +74,14 @@ def plot_recall_curves(path: str | Path, rte_thresholds_m, rte_recall, rre_thres
     _save(plt, fig, path, title)
 
 
-def plot_recall_breakdown(path: str | Path, by_gap: dict, by_speed: dict,
+def plot_recall_breakdown(path: str | Path, breakdowns: dict[str, dict],
                           title: str = "") -> None:
-    """Recall (%) by frame gap and by speed class (``{key: registration_summary}`` each), with
-    the number of pairs over each point."""
+    """Recall (%) by class, one panel per ``{axis label: {class: registration_summary}}``
+    (e.g. frame gap, speed, turn), with the number of pairs over each point."""
     plt = _pyplot()
-    fig, (left, right) = plt.subplots(1, 2, figsize=(11, 4.5))
-    for axis, summaries, label in ((left, by_gap, "frame gap"), (right, by_speed, "speed (m/s)")):
+    fig, axes = plt.subplots(1, len(breakdowns), figsize=(5.5 * len(breakdowns), 4.5),
+                             squeeze=False)
+    for axis, (label, summaries) in zip(axes[0], breakdowns.items()):
         names = list(summaries)
         recall = [100 * (summaries[k]["recall"] or 0.0) for k in names]
         axis.plot(range(len(names)), recall, "bo-")

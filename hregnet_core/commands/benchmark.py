@@ -3,8 +3,9 @@
 Pairs ``(i, i+gap)`` of each sequence, for one gap or several (``--gaps 1 2 ... 12``); source
 scan i is registered into target scan i+gap and compared with the ground-truth
 ``inv(P_{i+gap}) P_i``. Every scan's features are extracted once, whichever pairs use it.
-The report breaks the pairs down by drive, by gap and by speed (the pair's travel over its
-time span), with the pooled figures over all of them.
+The report breaks the pairs down by drive, by gap, by speed (the pair's travel over its
+time span) and by turn (the angle of the pair's true rotation), with the pooled figures over
+all of them.
 """
 from __future__ import annotations
 
@@ -16,6 +17,7 @@ from hregnet_core.config import add_arguments as add_config_arguments
 
 HELP = "RTE / RRE / recall of pair registration (i, i+gap) on KITTI-format sequences"
 SPEED_BIN_MS = 5.0  # width of the speed classes, m/s
+TURN_BIN_DEG = 10.0  # width of the turn classes, deg
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -36,7 +38,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.add_argument("--plot", metavar="OUT.png", help="write the recall curves")
     parser.add_argument("--plot-breakdown", metavar="OUT.png",
-                        help="write recall by gap and by speed")
+                        help="write recall by gap, by speed and by turn")
 
 
 def sequence_names(root, names: list[str]) -> list[str]:
@@ -55,17 +57,20 @@ def sequence_names(root, names: list[str]) -> list[str]:
 
 
 def sequence_pairs(sequence, gaps: list[int], limit: int | None):
-    """``[(i, j, T_rel, gap, speed_m_s)]``: the pairs of every gap (at most ``limit`` each)."""
+    """``[(i, j, T_rel, gap, speed_m_s, turn_deg)]``: the pairs of every gap (at most
+    ``limit`` each); ``turn_deg`` is the angle of ``T_rel``'s rotation."""
     import numpy as np
 
     from hregnet_core.kitti import gap_pairs
+    from hregnet_core.metrics import rotation_angle_deg
 
     poses, times = sequence.poses_lidar, sequence.times_or_nominal()
     pairs = []
     for gap in gaps:
         for i, j, t_rel in gap_pairs(poses, gap)[:limit]:
             span_s = max(float(times[j] - times[i]), 1e-6)
-            pairs.append((i, j, t_rel, gap, float(np.linalg.norm(t_rel[:3, 3])) / span_s))
+            pairs.append((i, j, t_rel, gap, float(np.linalg.norm(t_rel[:3, 3])) / span_s,
+                          float(rotation_angle_deg(t_rel[:3, :3]))))
     return pairs
 
 
@@ -104,10 +109,10 @@ def register_sequence(registrar, sequence, pairs, progress):
     return np.array(rte), np.array(rre), extract_ms, match_ms
 
 
-def speed_class(speed_m_s: float) -> str:
-    """The ``SPEED_BIN_MS``-wide class of a speed, e.g. ``'10-15'`` m/s."""
-    low = int(speed_m_s // SPEED_BIN_MS) * int(SPEED_BIN_MS)
-    return f"{low}-{low + int(SPEED_BIN_MS)}"
+def value_class(value: float, width: float) -> str:
+    """The ``width``-wide class of a value, e.g. ``'10-15'`` for 12.3 with width 5."""
+    low = int(value // width) * int(width)
+    return f"{low}-{low + int(width)}"
 
 
 def breakdown(keys, rte, rre) -> dict:
@@ -157,7 +162,10 @@ def run(args: argparse.Namespace) -> int:
     every_pair = [p for seq in sequences for p in pairs[seq.name]]
     report["overall"] = registration_summary(rte, rre)
     report["by_gap"] = breakdown([p[3] for p in every_pair], rte, rre)
-    report["by_speed_m_s"] = breakdown([speed_class(p[4]) for p in every_pair], rte, rre)
+    report["by_speed_m_s"] = breakdown([value_class(p[4], SPEED_BIN_MS) for p in every_pair],
+                                       rte, rre)
+    report["by_turn_deg"] = breakdown([value_class(p[5], TURN_BIN_DEG) for p in every_pair],
+                                      rte, rre)
     report["timing_ms"] = {
         "extract_per_scan": float(np.mean(all_extract)) if all_extract else None,
         "match_per_pair": float(np.mean(all_match)) if all_match else None,
@@ -177,7 +185,9 @@ def run(args: argparse.Namespace) -> int:
     if args.plot_breakdown:
         from hregnet_core.plots import plot_recall_breakdown
 
-        plot_recall_breakdown(args.plot_breakdown, report["by_gap"], report["by_speed_m_s"],
+        plot_recall_breakdown(args.plot_breakdown, {"frame gap": report["by_gap"],
+                                                    "speed (m/s)": report["by_speed_m_s"],
+                                                    "turn (deg)": report["by_turn_deg"]},
                               title=title)
         report["plot_breakdown"] = args.plot_breakdown
     if args.json:
@@ -189,6 +199,7 @@ def run(args: argparse.Namespace) -> int:
     if len(gaps) > 1:
         print(format_table("gap", report["by_gap"]))
     print(format_table("speed m/s", report["by_speed_m_s"]))
+    print(format_table("turn deg", report["by_turn_deg"]))
     timing = report["timing_ms"]
     if timing["match_per_pair"] is not None:
         print(f"time: extract {timing['extract_per_scan']:.1f} ms/scan, "

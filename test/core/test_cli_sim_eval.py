@@ -100,8 +100,9 @@ def test_benchmark_names_a_sequence_without_poses(sim_root, fixture_checkpoint, 
     assert "05.txt" in capsys.readouterr().err
 
 
-def test_benchmark_breaks_the_pairs_down_by_drive_gap_and_speed(sim_root, shipped_weights,
-                                                               monkeypatch, capsys):
+def test_benchmark_breaks_the_pairs_down_by_drive_gap_speed_and_turn(sim_root, shipped_weights,
+                                                                    monkeypatch, capsys,
+                                                                    tmp_path):
     extracted = []
     real_extract = Registrar.extract
 
@@ -110,8 +111,9 @@ def test_benchmark_breaks_the_pairs_down_by_drive_gap_and_speed(sim_root, shippe
         return real_extract(self, points)
 
     monkeypatch.setattr(Registrar, "extract", counted)
+    plot = tmp_path / "breakdown.png"
     assert main(["benchmark", str(sim_root), "--sequences", "all", "--gaps", "2", "1",
-                 "--limit", "2", "--json"]) == 0
+                 "--limit", "2", "--json", "--plot-breakdown", str(plot)]) == 0
     report = json.loads(capsys.readouterr().out)
     names = sorted(p.name for p in (sim_root / "sequences").iterdir())
     assert report["gaps"] == [1, 2] and list(report["sequences"]) == names
@@ -133,6 +135,30 @@ def test_benchmark_breaks_the_pairs_down_by_drive_gap_and_speed(sim_root, shippe
     classes = {f"{int(v // 5) * 5}-{int(v // 5) * 5 + 5}" for v in speeds}
     assert classes <= set(report["by_speed_m_s"])
     assert sum(s["pairs"] for s in report["by_speed_m_s"].values()) == report["overall"]["pairs"]
+    assert sum(s["pairs"] for s in report["by_turn_deg"].values()) == report["overall"]["pairs"]
+    import matplotlib.image
+
+    height, width = matplotlib.image.imread(plot).shape[:2]
+    assert width > 3 * height  # three panels side by side: gap, speed, turn
+
+
+def test_benchmark_pairs_carry_the_angle_of_their_true_turn():
+    from types import SimpleNamespace
+
+    from hregnet_core.commands.benchmark import TURN_BIN_DEG, sequence_pairs, value_class
+
+    # a drive that yaws 3.5 deg and moves 1 m per scan, at 10 scans per second
+    yaw = np.radians(3.5) * np.arange(14)
+    poses = np.tile(np.eye(4), (14, 1, 1))
+    poses[:, 0, 0] = poses[:, 2, 2] = np.cos(yaw)
+    poses[:, 0, 2], poses[:, 2, 0] = np.sin(yaw), -np.sin(yaw)
+    poses[:, 2, 3] = np.arange(14)
+    drive = SimpleNamespace(poses_lidar=poses, times_or_nominal=lambda: 0.1 * np.arange(14))
+    pairs = sequence_pairs(drive, [2, 10], None)
+    assert [round(p[5], 6) for p in pairs if p[3] == 10] == [35.0] * 4
+    assert [round(p[5], 6) for p in pairs if p[3] == 2] == [7.0] * 12
+    assert {value_class(p[5], TURN_BIN_DEG) for p in pairs} == {"0-10", "30-40"}
+    assert value_class(9.99, 10.0) == "0-10" and value_class(10.0, 10.0) == "10-20"
 
 
 def test_benchmark_prints_one_table_row_per_drive_and_per_gap(sim_root, shipped_weights, capsys):
