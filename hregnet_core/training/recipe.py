@@ -16,9 +16,11 @@ hregnet_core.training.recipe``) rebuilds them from nothing.
    run, the arm "descriptors, then heads" (``SPLIT_DESCRIPTOR_ARGS``: the three descriptors
    fine-tuned on every ninth source frame, then ``SPLIT_DESCRIPTOR_HEADS_ARGS``: the heads on
    them; ``--no-descriptor-arm`` skips it, ``--descriptor-arm-loss contrastive`` trains it with
-   the contrastive descriptor loss instead of the paper's matching loss).
+   the contrastive descriptor loss instead of the paper's matching loss); and, from the splits
+   run, the arm "wider yaw" (``SPLIT_WIDE_YAW_ARGS``: the heads one epoch further with the
+   source yaw within +-45 deg; ``--no-wide-yaw-arm`` skips it).
 5. Benchmark the candidates (the second run's best, the splits run's best, the descriptor
-   arm's) on the validation drives and keep the one with the highest recall; benchmark it once
+   arm's, the wider yaw's) on the validation drives and keep the one with the highest recall; benchmark it once
    on the test drives, to report; install it as ``hregnet_core/weights/hregnet_sim.safetensors``.
 
 Every step resumes: finished drives and finished training runs are skipped, an interrupted
@@ -137,12 +139,14 @@ SPLIT_PAIRS = {"gap": 10, "gap_jitter": 2, "extra_gaps": tuple(range(1, 13)),
                "rotation_aug_deg": 30.0, "reverse_fraction": 0.5}
 
 
-def split_run_args(epochs: int, stride: int, lr: str, seed: int) -> list[str]:
-    """``hregnet train`` options of a run on the training split, with ``SPLIT_PAIRS``."""
+def split_run_args(epochs: int, stride: int, lr: str, seed: int,
+                   rotation_aug_deg: float = SPLIT_PAIRS["rotation_aug_deg"]) -> list[str]:
+    """``hregnet train`` options of a run on the training split, with ``SPLIT_PAIRS`` (the
+    source yaw augmentation ``rotation_aug_deg`` wide)."""
     return ["--epochs", str(epochs), "--batch-size", "4", "--gap", str(SPLIT_PAIRS["gap"]),
             "--gap-jitter", str(SPLIT_PAIRS["gap_jitter"]),
             "--extra-gaps", *map(str, SPLIT_PAIRS["extra_gaps"]),
-            "--rotation-aug-deg", str(SPLIT_PAIRS["rotation_aug_deg"]),
+            "--rotation-aug-deg", str(rotation_aug_deg),
             "--reverse-fraction", str(SPLIT_PAIRS["reverse_fraction"]), "--stride", str(stride),
             "--lr", lr, "--lr-halve-every", "1", "--seed", str(seed)]
 
@@ -157,6 +161,13 @@ SPLIT_RUN_ARGS = split_run_args(epochs=2, stride=3, lr="5e-4", seed=6)
 SPLIT_DESCRIPTOR_ARGS = ["--stage", "descriptor",
                          *split_run_args(epochs=1, stride=9, lr="2e-4", seed=7)]
 SPLIT_DESCRIPTOR_HEADS_ARGS = split_run_args(epochs=1, stride=3, lr="5e-4", seed=8)
+# The arm "wider yaw", from the splits run: its heads one epoch further with the source yaw
+# drawn within +-45 deg instead of +-30 (the validation drive vak05 fails where the car turns
+# by more than 30 deg in ten scans), at the learning rate the splits run ended on.
+WIDE_YAW_DEG = 45.0
+SPLIT_WIDE_YAW_ARGS = split_run_args(epochs=1, stride=3, lr="2.5e-4", seed=9,
+                                     rotation_aug_deg=WIDE_YAW_DEG)
+WIDE_YAW_RUN = "run_splits_yaw45"
 # The run folders (descriptors, heads) of the arm for each descriptor loss.
 DESCRIPTOR_ARM_RUNS = {
     "matching": ("run_splits_descriptors", "run_splits_descriptor_heads"),
@@ -322,6 +333,17 @@ def train_descriptor_arm(work: Path, start: Path, processes: int = 1,
     return heads / "best.safetensors"
 
 
+def train_wide_yaw_arm(work: Path, start: Path, processes: int = 1) -> Path:
+    """The arm "wider yaw" (``SPLIT_WIDE_YAW_ARGS``) from ``start``, in ``WORK/WIDE_YAW_RUN``;
+    returns its best checkpoint."""
+    splits, run = work / "splits", work / WIDE_YAW_RUN
+    hregnet_train(str(splits / "training"), str(splits / "validation"), "--out", str(run),
+                  "--train-sequences", *[d.sequence for d in SPLITS["training"]],
+                  "--val-sequences", *[d.sequence for d in SPLITS["validation"]],
+                  "--init-weights", str(start), *SPLIT_WIDE_YAW_ARGS, processes=processes)
+    return run / "best.safetensors"
+
+
 def choose_on_validation(work: Path, candidates: list[Path]) -> Path:
     """The candidate with the highest recall on the validation drives (gap 10, the network
     alone), then the lowest mean RTE; the test drives play no part."""
@@ -393,6 +415,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-descriptor-arm", action="store_true",
                         help="do not train the candidate with the descriptors fine-tuned on the "
                              "training split (about 90 min on 2 cores)")
+    parser.add_argument("--no-wide-yaw-arm", action="store_true",
+                        help="do not train the candidate with the splits run's heads one epoch "
+                             f"further at +-{WIDE_YAW_DEG:g} deg of source yaw (about 55 min "
+                             "on 2 cores)")
     parser.add_argument("--descriptor-arm-loss", choices=tuple(DESCRIPTOR_ARM_RUNS),
                         default="matching",
                         help="the descriptor stage's loss in that candidate: the paper's "
@@ -432,6 +458,8 @@ def main(argv: list[str] | None = None) -> int:
         if not args.no_descriptor_arm:
             candidates.append(train_descriptor_arm(args.work, splits_best, args.processes,
                                                    args.descriptor_arm_loss))
+        if not args.no_wide_yaw_arm:
+            candidates.append(train_wide_yaw_arm(args.work, splits_best, args.processes))
         best = choose_on_validation(args.work, candidates)
         print(f"chosen on validation: {best}", flush=True)
         report = split_benchmark(args.work, "test", best)["overall"]

@@ -215,8 +215,9 @@ def test_splits_run_trains_on_training_chooses_on_validation_and_only_reports_te
     # The shipped recipe's run wins on test, the splits run on validation: validation decides.
     recall = {("validation", "run_finetune"): 0.95, ("validation", "run_splits"): 0.99,
               ("validation", "run_splits_descriptor_heads"): 0.97,
+              ("validation", "run_splits_yaw45"): 0.98,
               ("test", "run_finetune"): 1.0, ("test", "run_splits"): 0.9,
-              ("test", "run_splits_descriptor_heads"): 1.0}
+              ("test", "run_splits_descriptor_heads"): 1.0, ("test", "run_splits_yaw45"): 1.0}
 
     def benchmark(*args):
         root, weights = Path(args[1]), Path(_value(list(args), "--weights"))
@@ -248,9 +249,17 @@ def test_splits_run_trains_on_training_chooses_on_validation_and_only_reports_te
     assert _value(heads, "--stage") is None and Path(_value(heads, "--init-weights")) == \
         tmp_path / "run_splits_descriptors" / "best.safetensors"
     assert [Path(r).name for r in heads[1:3]] == ["training", "validation"]
+    # the wider yaw: the splits run's heads further, with the wider source yaw
+    wide = by_out["run_splits_yaw45"]
+    assert Path(_value(wide, "--init-weights")) == tmp_path / "run_splits" / "best.safetensors"
+    assert float(_value(wide, "--rotation-aug-deg")) == recipe.WIDE_YAW_DEG > \
+        float(_value(splits_run, "--rotation-aug-deg"))
+    assert _value(wide, "--stage") is None and [Path(r).name for r in wide[1:3]] == \
+        ["training", "validation"]
     # every candidate on validation first; test once, for the chosen one, after the choice
     assert benchmarked == [("validation", "run_finetune"), ("validation", "run_splits"),
-                           ("validation", "run_splits_descriptor_heads"), ("test", "run_splits")]
+                           ("validation", "run_splits_descriptor_heads"),
+                           ("validation", "run_splits_yaw45"), ("test", "run_splits")]
     [copy] = [c for c in calls if c[0] == "copy"]
     assert Path(copy[1]) == tmp_path / "run_splits" / "best.safetensors"
     assert (tmp_path / "benchmark_test_run_splits.json").is_file()
@@ -273,7 +282,7 @@ def test_recipe_resumes_training_without_redoing_finished_runs_or_epochs(monkeyp
     assert Path(_value(train, "--out")).name == "run_finetune" and train[-1] == "--resume"
 
 
-def test_no_descriptor_arm_leaves_the_two_head_runs_as_the_candidates(monkeypatch, tmp_path):
+def test_without_the_two_arms_the_two_head_runs_are_the_candidates(monkeypatch, tmp_path):
     calls, benchmarked = [], []
     monkeypatch.setattr(recipe, "hregnet", lambda *args: calls.append(list(args)))
     monkeypatch.setattr(recipe, "simulate", lambda root, drives: None)
@@ -285,7 +294,7 @@ def test_no_descriptor_arm_leaves_the_two_head_runs_as_the_candidates(monkeypatc
 
     monkeypatch.setattr(recipe, "hregnet_json", benchmark)
     assert recipe.main(["--work", str(tmp_path), "--processes", "1", "--no-descriptor-arm",
-                        "--no-install"]) == 0
+                        "--no-wide-yaw-arm", "--no-install"]) == 0
     outs = [Path(_value(c, "--out")).name for c in calls if c[0] == "train"]
     assert outs == ["run", "run_finetune", "run_splits"]
     assert [b for b in benchmarked if b[0] == "validation"] == \
