@@ -20,8 +20,9 @@ hregnet_core.training.recipe``) rebuilds them from nothing.
    run, the arm "wider yaw" (``SPLIT_WIDE_YAW_ARGS``: the heads one epoch further with the
    source yaw within +-45 deg; ``--no-wide-yaw-arm`` skips it).
 5. Benchmark the candidates (the second run's best, the splits run's best, the descriptor
-   arm's, the wider yaw's) on the validation drives and keep the one with the highest recall; benchmark it once
-   on the test drives, to report; install it as ``hregnet_core/weights/hregnet_sim.safetensors``.
+   arm's, the wider yaw's) on the validation drives and keep the one with the highest recall;
+   benchmark it once on the test drives, to report; install it as
+   ``hregnet_core/weights/hregnet_sim.safetensors``.
 
 Every step resumes: finished drives and finished training runs are skipped, an interrupted
 run goes on from its last epoch. ``--no-splits`` stops after step 3; ``--simulate-splits``
