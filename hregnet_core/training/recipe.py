@@ -302,6 +302,15 @@ def split_benchmark(work: Path, split: str, weights: Path, gaps=(10,)) -> dict:
     return report
 
 
+def split_data_args(work: Path) -> list[str]:
+    """The data of a run on the splits: ``hregnet train``'s training and validation roots under
+    ``WORK/splits`` and their sequences."""
+    splits = work / "splits"
+    return [str(splits / "training"), str(splits / "validation"),
+            "--train-sequences", *[d.sequence for d in SPLITS["training"]],
+            "--val-sequences", *[d.sequence for d in SPLITS["validation"]]]
+
+
 def train_on_splits(work: Path, start: Path, processes: int = 1) -> Path:
     """Simulate the three splits, then train ``start``'s heads further on the training split,
     the best epoch chosen on the validation split's loss; returns that checkpoint."""
@@ -309,10 +318,8 @@ def train_on_splits(work: Path, start: Path, processes: int = 1) -> Path:
     for name, drives in SPLITS.items():
         simulate_split(splits / name, drives)
     run = work / "run_splits"
-    hregnet_train(str(splits / "training"), str(splits / "validation"), "--out", str(run),
-                  "--train-sequences", *[d.sequence for d in SPLITS["training"]],
-                  "--val-sequences", *[d.sequence for d in SPLITS["validation"]],
-                  "--init-weights", str(start), *SPLIT_RUN_ARGS, processes=processes)
+    hregnet_train(*split_data_args(work), "--out", str(run), "--init-weights", str(start),
+                  *SPLIT_RUN_ARGS, processes=processes)
     return run / "best.safetensors"
 
 
@@ -321,15 +328,12 @@ def train_descriptor_arm(work: Path, start: Path, processes: int = 1,
     """The arm "descriptors, then heads" on the splits (``SPLIT_DESCRIPTOR_ARGS`` with the
     descriptor ``loss``, then ``SPLIT_DESCRIPTOR_HEADS_ARGS``), from ``start``, in the run
     folders ``DESCRIPTOR_ARM_RUNS[loss]``; returns its heads' best checkpoint."""
-    splits = work / "splits"
-    split = ["--train-sequences", *[d.sequence for d in SPLITS["training"]],
-             "--val-sequences", *[d.sequence for d in SPLITS["validation"]]]
     descriptors, heads = (work / name for name in DESCRIPTOR_ARM_RUNS[loss])
-    hregnet_train(str(splits / "training"), str(splits / "validation"), "--out",
-                  str(descriptors), *split, "--init-weights", str(start),
-                  *SPLIT_DESCRIPTOR_ARGS, "--descriptor-loss", loss, processes=processes)
-    hregnet_train(str(splits / "training"), str(splits / "validation"), "--out", str(heads),
-                  *split, "--init-weights", str(descriptors / "best.safetensors"),
+    hregnet_train(*split_data_args(work), "--out", str(descriptors), "--init-weights",
+                  str(start), *SPLIT_DESCRIPTOR_ARGS, "--descriptor-loss", loss,
+                  processes=processes)
+    hregnet_train(*split_data_args(work), "--out", str(heads),
+                  "--init-weights", str(descriptors / "best.safetensors"),
                   *SPLIT_DESCRIPTOR_HEADS_ARGS, processes=processes)
     return heads / "best.safetensors"
 
@@ -337,11 +341,9 @@ def train_descriptor_arm(work: Path, start: Path, processes: int = 1,
 def train_wide_yaw_arm(work: Path, start: Path, processes: int = 1) -> Path:
     """The arm "wider yaw" (``SPLIT_WIDE_YAW_ARGS``) from ``start``, in ``WORK/WIDE_YAW_RUN``;
     returns its best checkpoint."""
-    splits, run = work / "splits", work / WIDE_YAW_RUN
-    hregnet_train(str(splits / "training"), str(splits / "validation"), "--out", str(run),
-                  "--train-sequences", *[d.sequence for d in SPLITS["training"]],
-                  "--val-sequences", *[d.sequence for d in SPLITS["validation"]],
-                  "--init-weights", str(start), *SPLIT_WIDE_YAW_ARGS, processes=processes)
+    run = work / WIDE_YAW_RUN
+    hregnet_train(*split_data_args(work), "--out", str(run), "--init-weights", str(start),
+                  *SPLIT_WIDE_YAW_ARGS, processes=processes)
     return run / "best.safetensors"
 
 
@@ -418,7 +420,7 @@ def main(argv: list[str] | None = None) -> int:
                              "training split (about 90 min on 2 cores)")
     parser.add_argument("--no-wide-yaw-arm", action="store_true",
                         help="do not train the candidate with the splits run's heads one epoch "
-                             f"further at +-{WIDE_YAW_DEG:g} deg of source yaw (about 55 min "
+                             f"further at +-{WIDE_YAW_DEG:g} deg of source yaw (60-90 min "
                              "on 2 cores)")
     parser.add_argument("--descriptor-arm-loss", choices=tuple(DESCRIPTOR_ARM_RUNS),
                         default="matching",
