@@ -459,7 +459,7 @@ class HRegNet(nn.Module):
             rot = torch.matmul(d_rot, rot)
             trans = torch.matmul(d_rot, trans.unsqueeze(-1)).squeeze(-1) + d_trans
             out.update({f"rotation_{layer}": rot, f"translation_{layer}": trans,
-                        f"weights_{layer}": weights})
+                        f"weights_{layer}": weights, f"corres_{layer}": corres})
         return out
 
     def forward(self, src, dst):

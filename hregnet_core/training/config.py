@@ -44,6 +44,11 @@ class TrainConfig:
     lr: float = option(1e-3, "Adam's learning rate")
     lr_halve_every: int = option(10, "epochs between lr halvings")
     alpha: float = option(1.8, "rotation weight of the loss")
+    matcher_loss_weight: float = option(0.0, "weight of a supervised loss on the fine matchers "
+                                             "(this project's, not the paper's): each virtual "
+                                             "point's distance to the truth, and its confidence "
+                                             "against whether it lies within 0.5 m; 0: the "
+                                             "paper's loss only")
     gap: int = option(10, "frame gap of a pair")
     gap_jitter: int = option(0, "random gap in gap +- jitter")
     extra_gaps: list[int] = option(None, "each source frame also gets a pair at a gap drawn "

@@ -7,6 +7,8 @@ import torch
 from hregnet_core.network import transform_points
 from hregnet_core.sampling import square_distance
 
+FINE_INLIER_M = 0.5  # a fine virtual point this close to the truth counts as an inlier
+
 
 def transformation_loss(out: dict, rot_gt: torch.Tensor, trans_gt: torch.Tensor,
                         alpha: float = 1.8) -> torch.Tensor:
@@ -21,6 +23,25 @@ def transformation_loss(out: dict, rot_gt: torch.Tensor, trans_gt: torch.Tensor,
         t_err = torch.linalg.norm(trans - trans_gt, dim=-1)
         r_err = torch.linalg.norm(torch.matmul(rot.transpose(1, 2), rot_gt) - eye, dim=(1, 2))
         losses.append((t_err + alpha * r_err).mean())
+    return torch.stack(losses).mean()
+
+
+def fine_matcher_loss(out: dict, src: dict, rot_gt: torch.Tensor, trans_gt: torch.Tensor,
+                      inlier_m: float = FINE_INLIER_M, cap_m: float = 2.0) -> torch.Tensor:
+    """A supervised loss on the fine matchers' outputs (this project's, not the paper's):
+    mean over layers 2 and 1 of each virtual point's distance to where the ground truth puts
+    its source keypoint (capped at ``cap_m``: a keypoint with no counterpart cannot do
+    better), plus the binary cross-entropy of its confidence against whether that distance is
+    below ``inlier_m``. The paper supervises the matchers only through the pose, which leaves
+    their confidences free to trust keypoints that were not repeated."""
+    losses = []
+    for layer in (2, 1):
+        truth = transform_points(src[f"xyz_{layer}"], rot_gt, trans_gt)
+        error = torch.linalg.norm(out[f"corres_{layer}"].float() - truth, dim=-1)
+        confidence = out[f"weights_{layer}"].float().clamp(1e-6, 1 - 1e-6)
+        inlier = (error < inlier_m).float().detach()
+        losses.append(error.clamp_max(cap_m).mean()
+                      + torch.nn.functional.binary_cross_entropy(confidence, inlier))
     return torch.stack(losses).mean()
 
 

@@ -43,6 +43,7 @@ from hregnet_core.training.data import (
 from hregnet_core.training.losses import (
     descriptor_contrastive_loss,
     descriptor_matching_loss,
+    fine_matcher_loss,
     probabilistic_chamfer_loss,
     transformation_loss,
 )
@@ -75,14 +76,20 @@ class _Objective(nn.Module):
     """The trainable computation of a stage, as one module so DDP can wrap it."""
 
     def __init__(self, model: HRegNet, stage: str, alpha: float, layers=(1, 2, 3),
-                 descriptor_loss: str = "matching"):
+                 descriptor_loss: str = "matching", matcher_loss_weight: float = 0.0):
         super().__init__()
         self.model, self.stage, self.alpha, self.layers = model, stage, alpha, tuple(layers)
         self.descriptor_loss = DESCRIPTOR_LOSS_FUNCTIONS[descriptor_loss]
+        self.matcher_loss_weight = matcher_loss_weight
 
     def forward(self, src, dst, rot_gt, trans_gt):
         if self.stage == "registration":
-            return transformation_loss(self.model.match(src, dst), rot_gt, trans_gt, self.alpha)
+            out = self.model.match(src, dst)
+            loss = transformation_loss(out, rot_gt, trans_gt, self.alpha)
+            if self.matcher_loss_weight:
+                loss = loss + self.matcher_loss_weight * fine_matcher_loss(out, src, rot_gt,
+                                                                           trans_gt)
+            return loss
         src, dst = self.model.feature_extraction(src), self.model.feature_extraction(dst)
         loss_fn = (probabilistic_chamfer_loss if self.stage == "detector"
                    else self.descriptor_loss)
@@ -152,7 +159,7 @@ class Trainer:
             raise HRegNetError(f"heads must be among {', '.join(HEADS)} (got {config.heads})")
         _set_trainable(self.model, config.stage, config.feature_layers, config.heads)
         self.objective = _Objective(self.model, config.stage, config.alpha, config.feature_layers,
-                                    config.descriptor_loss)
+                                    config.descriptor_loss, config.matcher_loss_weight)
         self.step_module: nn.Module = self.objective
         if self.world > 1:
             self.step_module = nn.parallel.DistributedDataParallel(

@@ -294,3 +294,50 @@ def test_freeze_batchnorm_keeps_the_running_statistics_while_the_weights_train(
     changed = changed_by_a_run(trainer, lambda k: k.rsplit(".", 1)[1])
     assert "weight" in changed
     assert ("running_mean" in changed) is not freeze
+
+
+def test_fine_matcher_loss_rewards_points_at_the_truth_and_confidence_in_inliers_only():
+    import torch
+
+    from hregnet_core.training.losses import FINE_INLIER_M, fine_matcher_loss
+
+    xyz, moved, _, rot, trans = _keypoint_pair()
+    n = xyz.shape[1]
+    src = {"xyz_1": xyz, "xyz_2": xyz}
+
+    def loss(offset_m, confidence):
+        offset = torch.zeros(1, n, 3)
+        offset[..., 0] = offset_m
+        out = {f"{name}_{layer}": value for layer in (1, 2)
+               for name, value in (("corres", moved + offset), ("weights", confidence))}
+        return fine_matcher_loss(out, src, rot, trans)
+
+    sure = torch.full((1, n), 0.99)
+    assert loss(torch.zeros(n), sure) < 0.1 < loss(torch.full((n,), 1.0), sure)
+    # The distance is capped: a keypoint with no counterpart pulls no harder at 10 m than at 5.
+    assert torch.allclose(loss(torch.full((n,), 5.0), sure), loss(torch.full((n,), 10.0), sure))
+    # Half the virtual points lie off the truth by more than the inlier distance: the loss
+    # asks for more confidence in the others and less in them.
+    offsets = torch.where(torch.arange(n) % 2 == 0, 0.0, 2 * FINE_INLIER_M)
+    confidence = torch.full((1, n), 0.5, requires_grad=True)
+    loss(offsets, confidence).backward()
+    grad = confidence.grad[0]
+    assert (grad[offsets == 0] < 0).all() and (grad[offsets > 0] > 0).all()
+
+
+def test_matcher_loss_weight_adds_the_fine_matcher_loss_to_the_registration_loss(
+        tiny_root, tmp_path, official_feats):
+    import torch
+
+    from hregnet_core.training.losses import fine_matcher_loss, transformation_loss
+
+    trainer = Trainer(config(tiny_root, tmp_path / "sup", official_feats, epochs=1,
+                             matcher_loss_weight=2.0, heads=["fine2", "fine1"]))
+    batch = trainer._batch(trainer.train_pairs[:1])
+    with torch.no_grad():
+        out = trainer.model.match(batch[0], batch[1])
+        expected = (transformation_loss(out, *batch[2:], trainer.cfg.alpha)
+                    + 2.0 * fine_matcher_loss(out, batch[0], *batch[2:]))
+        assert torch.allclose(trainer.objective(*batch), expected)
+    assert changed_by_a_run(trainer, lambda k: k.split(".")[0]) == {"fine_corres_1",
+                                                                    "fine_corres_2"}
