@@ -18,11 +18,13 @@ hregnet_core.training.recipe``) rebuilds them from nothing.
    them; ``--no-descriptor-arm`` skips it, ``--descriptor-arm-loss contrastive`` trains it with
    the contrastive descriptor loss instead of the paper's matching loss); and, from the splits
    run, the arm "wider yaw" (``SPLIT_WIDE_YAW_ARGS``: the heads one epoch further with the
-   source yaw within +-45 deg; ``--no-wide-yaw-arm`` skips it).
+   source yaw within +-45 deg; ``--no-wide-yaw-arm`` skips it); and the arm "supervised fine
+   matchers" (``SPLIT_FINE_SUPERVISED_ARGS``: the two fine heads one epoch further with a loss
+   on their virtual points and confidences added; ``--no-fine-supervised-arm`` skips it).
 5. Benchmark the candidates (the second run's best, the splits run's best, the descriptor
-   arm's, the wider yaw's) on the validation drives and keep the one with the highest recall;
-   benchmark it once on the test drives, to report; install it as
-   ``hregnet_core/weights/hregnet_sim.safetensors``.
+   arm's, the wider yaw's, the supervised fine matchers') on the validation drives and keep
+   the one with the highest recall; benchmark it once on the test drives, to report; install
+   it as ``hregnet_core/weights/hregnet_sim.safetensors``.
 
 Every step resumes: finished drives and finished training runs are skipped, an interrupted
 run goes on from its last epoch. ``--no-splits`` stops after step 3; ``--simulate-splits``
@@ -169,6 +171,13 @@ WIDE_YAW_DEG = 45.0
 SPLIT_WIDE_YAW_ARGS = split_run_args(epochs=1, stride=3, lr="2.5e-4", seed=9,
                                      rotation_aug_deg=WIDE_YAW_DEG)
 WIDE_YAW_RUN = "run_splits_yaw45"
+# The arm "supervised fine matchers", from the splits run: its two fine heads one epoch with
+# the fine-matcher loss added to the paper's (--matcher-loss-weight; this project's): started
+# from the truth, the fine layers move the pose 0.13-0.22 m away, though their keypoints
+# allow a few cm. The wider-yaw arm's pairs, so the two arms share one feature cache.
+FINE_SUPERVISED_RUN = "run_splits_fine_sup"
+SPLIT_FINE_SUPERVISED_ARGS = [*SPLIT_WIDE_YAW_ARGS, "--heads", "fine2", "fine1",
+                              "--matcher-loss-weight", "1"]
 # The run folders (descriptors, heads) of the arm for each descriptor loss.
 DESCRIPTOR_ARM_RUNS = {
     "matching": ("run_splits_descriptors", "run_splits_descriptor_heads"),
@@ -347,6 +356,17 @@ def train_wide_yaw_arm(work: Path, start: Path, processes: int = 1) -> Path:
     return run / "best.safetensors"
 
 
+def train_fine_supervised_arm(work: Path, start: Path, processes: int = 1) -> Path:
+    """The arm "supervised fine matchers" (``SPLIT_FINE_SUPERVISED_ARGS``) from ``start``, in
+    ``WORK/FINE_SUPERVISED_RUN``, with the wider-yaw arm's feature cache; returns its best
+    checkpoint."""
+    run = work / FINE_SUPERVISED_RUN
+    hregnet_train(*split_data_args(work), "--out", str(run), "--init-weights", str(start),
+                  "--cache-dir", str(work / WIDE_YAW_RUN / "feature_cache"),
+                  *SPLIT_FINE_SUPERVISED_ARGS, processes=processes)
+    return run / "best.safetensors"
+
+
 def choose_on_validation(work: Path, candidates: list[Path]) -> Path:
     """The candidate with the highest recall on the validation drives (gap 10, the network
     alone), then the lowest mean RTE; the test drives play no part."""
@@ -422,6 +442,10 @@ def main(argv: list[str] | None = None) -> int:
                         help="do not train the candidate with the splits run's heads one epoch "
                              f"further at +-{WIDE_YAW_DEG:g} deg of source yaw (60-90 min "
                              "on 2 cores)")
+    parser.add_argument("--no-fine-supervised-arm", action="store_true",
+                        help="do not train the candidate with the splits run's fine heads one "
+                             "epoch further with the supervised fine-matcher loss (about 30 min "
+                             "on 2 cores after the wider-yaw arm, which caches its features)")
     parser.add_argument("--descriptor-arm-loss", choices=tuple(DESCRIPTOR_ARM_RUNS),
                         default="matching",
                         help="the descriptor stage's loss in that candidate: the paper's "
@@ -463,6 +487,8 @@ def main(argv: list[str] | None = None) -> int:
                                                    args.descriptor_arm_loss))
         if not args.no_wide_yaw_arm:
             candidates.append(train_wide_yaw_arm(args.work, splits_best, args.processes))
+        if not args.no_fine_supervised_arm:
+            candidates.append(train_fine_supervised_arm(args.work, splits_best, args.processes))
         best = choose_on_validation(args.work, candidates)
         print(f"chosen on validation: {best}", flush=True)
         report = split_benchmark(args.work, "test", best)["overall"]

@@ -216,8 +216,10 @@ def test_splits_run_trains_on_training_chooses_on_validation_and_only_reports_te
     recall = {("validation", "run_finetune"): 0.95, ("validation", "run_splits"): 0.99,
               ("validation", "run_splits_descriptor_heads"): 0.97,
               ("validation", "run_splits_yaw45"): 0.98,
+              ("validation", "run_splits_fine_sup"): 0.985,
               ("test", "run_finetune"): 1.0, ("test", "run_splits"): 0.9,
-              ("test", "run_splits_descriptor_heads"): 1.0, ("test", "run_splits_yaw45"): 1.0}
+              ("test", "run_splits_descriptor_heads"): 1.0, ("test", "run_splits_yaw45"): 1.0,
+              ("test", "run_splits_fine_sup"): 1.0}
 
     def benchmark(*args):
         root, weights = Path(args[1]), Path(_value(list(args), "--weights"))
@@ -256,10 +258,20 @@ def test_splits_run_trains_on_training_chooses_on_validation_and_only_reports_te
         float(_value(splits_run, "--rotation-aug-deg"))
     assert _value(wide, "--stage") is None and [Path(r).name for r in wide[1:3]] == \
         ["training", "validation"]
+    # the supervised fine matchers: the splits run's fine heads only, with the matcher loss,
+    # on the wider yaw's pairs and its feature cache
+    fine = by_out["run_splits_fine_sup"]
+    assert Path(_value(fine, "--init-weights")) == tmp_path / "run_splits" / "best.safetensors"
+    assert fine[fine.index("--heads") + 1:][:3] == ["fine2", "fine1", "--matcher-loss-weight"]
+    assert float(_value(fine, "--matcher-loss-weight")) > 0 and "--matcher-loss-weight" not in wide
+    assert Path(_value(fine, "--cache-dir")) == tmp_path / "run_splits_yaw45" / "feature_cache"
+    assert _value(fine, "--rotation-aug-deg") == _value(wide, "--rotation-aug-deg")
+    assert [Path(r).name for r in fine[1:3]] == ["training", "validation"]
     # every candidate on validation first; test once, for the chosen one, after the choice
     assert benchmarked == [("validation", "run_finetune"), ("validation", "run_splits"),
                            ("validation", "run_splits_descriptor_heads"),
-                           ("validation", "run_splits_yaw45"), ("test", "run_splits")]
+                           ("validation", "run_splits_yaw45"),
+                           ("validation", "run_splits_fine_sup"), ("test", "run_splits")]
     [copy] = [c for c in calls if c[0] == "copy"]
     assert Path(copy[1]) == tmp_path / "run_splits" / "best.safetensors"
     assert (tmp_path / "benchmark_test_run_splits.json").is_file()
@@ -282,7 +294,7 @@ def test_recipe_resumes_training_without_redoing_finished_runs_or_epochs(monkeyp
     assert Path(_value(train, "--out")).name == "run_finetune" and train[-1] == "--resume"
 
 
-def test_without_the_two_arms_the_two_head_runs_are_the_candidates(monkeypatch, tmp_path):
+def test_without_the_arms_the_two_head_runs_are_the_candidates(monkeypatch, tmp_path):
     calls, benchmarked = [], []
     monkeypatch.setattr(recipe, "hregnet", lambda *args: calls.append(list(args)))
     monkeypatch.setattr(recipe, "simulate", lambda root, drives: None)
@@ -294,7 +306,7 @@ def test_without_the_two_arms_the_two_head_runs_are_the_candidates(monkeypatch, 
 
     monkeypatch.setattr(recipe, "hregnet_json", benchmark)
     assert recipe.main(["--work", str(tmp_path), "--processes", "1", "--no-descriptor-arm",
-                        "--no-wide-yaw-arm", "--no-install"]) == 0
+                        "--no-wide-yaw-arm", "--no-fine-supervised-arm", "--no-install"]) == 0
     outs = [Path(_value(c, "--out")).name for c in calls if c[0] == "train"]
     assert outs == ["run", "run_finetune", "run_splits"]
     assert [b for b in benchmarked if b[0] == "validation"] == \
