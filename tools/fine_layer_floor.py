@@ -1,0 +1,149 @@
+"""Where the network's pose error comes from: the fine layers, started from the truth.
+
+    python tools/fine_layer_floor.py ROOT --weights A.safetensors [B ...] [--every 10] [--json]
+
+For pairs ``(i, i + 10)`` forward (the paper's protocol) of every sequence under ROOT, every
+``--every``-th source frame, it measures RTE (m) and RRE (deg) of five poses (``POSES``):
+the network's own, its fine layers started from the ground truth instead of the coarse
+estimate, and the pose that layer 1's keypoints would give with ideal matching (each
+source keypoint's virtual point from its nearest target keypoints, weighted by their true
+distances). The gap between the last two is what the fine matchers' weighting costs; the
+last is the floor the keypoints themselves set. It also reports the keypoint repeatability
+(the median distance from a layer-1 source keypoint, moved by the truth, to the nearest
+target keypoint). Prints a Markdown table (``--json``: the figures only, on stdout).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from hregnet_core.checkpoint import load_weights
+from hregnet_core.kabsch import weighted_kabsch
+from hregnet_core.metrics import rte_rre
+from hregnet_core.network import MATCH_K, HRegNet, transform_points
+from hregnet_core.progress import progress
+from hregnet_core.training.data import list_pairs, network_input
+
+POSES = {
+    "network": "the network's pose (layer 1 after layers 3 and 2)",
+    "fine_from_truth": "layers 2 then 1 started from the ground truth",
+    "layer1_from_truth": "layer 1 alone started from the ground truth",
+    "ideal_layer1": "layer 1's keypoints, matched with weights from their true distances",
+}
+IDEAL_SIGMA_M = 0.25  # the distance scale of the ideal weights
+
+
+def to_matrix(rot: torch.Tensor, trans: torch.Tensor) -> np.ndarray:
+    """``[1, 3, 3]``, ``[1, 3]`` -> ``[4, 4]`` float64."""
+    out = np.eye(4)
+    out[:3, :3], out[:3, 3] = rot[0].double().numpy(), trans[0].double().numpy()
+    return out
+
+
+def fine_from(model: HRegNet, src: dict, dst: dict, transform: np.ndarray,
+              layers=(2, 1)) -> np.ndarray:
+    """The fine ``layers`` of ``model`` applied in turn from ``transform`` [4, 4]."""
+    pose = torch.as_tensor(transform, dtype=torch.float32)
+    rot, trans = pose[None, :3, :3], pose[None, :3, 3]
+    for layer in layers:
+        matcher = getattr(model, f"fine_corres_{layer}")
+        moved = transform_points(src[f"xyz_{layer}"], rot, trans)
+        corres, weights = matcher(moved, src[f"desc_{layer}"], dst[f"xyz_{layer}"],
+                                  dst[f"desc_{layer}"], src[f"sigmas_{layer}"],
+                                  dst[f"sigmas_{layer}"])
+        d_rot, d_trans = weighted_kabsch(moved, corres.float(), weights.float())
+        rot = d_rot @ rot
+        trans = (d_rot @ trans.unsqueeze(-1)).squeeze(-1) + d_trans
+    return to_matrix(rot, trans)
+
+
+def ideal_pose(src_xyz: torch.Tensor, dst_xyz: torch.Tensor, transform: np.ndarray,
+               sigma_m: float = IDEAL_SIGMA_M) -> tuple[np.ndarray, float]:
+    """The pose from keypoints ``[N, 3]`` into ``[M, 3]`` with matching that knows the truth
+    ``transform``: each virtual point is the softmax(-d^2 / sigma^2) blend of the source
+    keypoint's ``MATCH_K`` nearest target keypoints (d: their distance from where the truth
+    puts it), weighted by exp(-d_min^2 / sigma^2). Also the keypoints' median d_min (m)."""
+    pose = torch.as_tensor(transform, dtype=torch.float32)
+    truth = src_xyz @ pose[:3, :3].T + pose[:3, 3]
+    dist, idx = torch.cdist(truth, dst_xyz).topk(min(MATCH_K, len(dst_xyz)), largest=False)
+    blend = torch.softmax(-dist ** 2 / sigma_m ** 2, dim=1)
+    virtual = (blend.unsqueeze(-1) * dst_xyz[idx]).sum(dim=1)
+    weights = torch.exp(-dist[:, 0] ** 2 / sigma_m ** 2)
+    rot, trans = weighted_kabsch(src_xyz[None], virtual[None], weights[None])
+    return to_matrix(rot, trans), float(dist[:, 0].median())
+
+
+@torch.inference_mode()
+def measure(root: str, weights: list[str], every: int, show: bool = True) -> dict:
+    """{checkpoint name: {pose: {rte/rre mean and median}, "repeatability_m": median,
+    "pairs": count}} over the pairs described in the module docstring."""
+    sequences = sorted(p.name for p in (Path(root) / "sequences").iterdir() if p.is_dir())
+    pairs = list_pairs([root], sequences, gap=10, stride=every)
+    if not pairs:
+        raise SystemExit(f"{root}: no pairs at gap 10")
+    report = {}
+    for path in weights:
+        model = HRegNet(knn_backend="kdtree")
+        load_weights(model, path)
+        model.eval()
+        errors: dict[str, list] = {name: [] for name in POSES}
+        repeatability = []
+        for pair in progress(pairs, desc=Path(path).name, unit="pair", enabled=show):
+            src, dst = (model.extract(torch.from_numpy(
+                network_input(root, pair.sequence, index, 0.0, 16384, 0.3))[None].float())
+                for index in (pair.source, pair.target))
+            out = model.match(src, dst)
+            poses = {"network": to_matrix(out["rotation_1"], out["translation_1"]),
+                     "fine_from_truth": fine_from(model, src, dst, pair.transform),
+                     "layer1_from_truth": fine_from(model, src, dst, pair.transform, (1,))}
+            poses["ideal_layer1"], spread = ideal_pose(src["xyz_1"][0], dst["xyz_1"][0],
+                                                       pair.transform)
+            repeatability.append(spread)
+            for name, pose in poses.items():
+                errors[name].append([float(e) for e in rte_rre(pose, pair.transform)])
+        figures = {}
+        for name, values in errors.items():
+            values = np.array(values)
+            figures[name] = {"rte_mean_m": float(values[:, 0].mean()),
+                             "rte_median_m": float(np.median(values[:, 0])),
+                             "rre_mean_deg": float(values[:, 1].mean()),
+                             "rre_median_deg": float(np.median(values[:, 1]))}
+        report[Path(path).name] = {"poses": figures, "pairs": len(pairs),
+                                   "repeatability_m": float(np.median(repeatability))}
+    return report
+
+
+def table(report: dict) -> str:
+    lines = ["| checkpoint | pose | RTE mean / median (m) | RRE mean / median (deg) |",
+             "|---|---|---|---|"]
+    for name, entry in report.items():
+        for pose, f in entry["poses"].items():
+            lines.append(f"| {name} | {pose} | {f['rte_mean_m']:.3f} / {f['rte_median_m']:.3f} "
+                         f"| {f['rre_mean_deg']:.3f} / {f['rre_median_deg']:.3f} |")
+    lines.append("")
+    lines += [f"{name}: {entry['pairs']} pairs; layer-1 keypoint repeatability (median distance "
+              f"to the nearest target keypoint under the truth) {entry['repeatability_m']:.2f} m"
+              for name, entry in report.items()]
+    lines += [f"- {pose}: {text}" for pose, text in POSES.items()]
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("root", help="a KITTI-format root (e.g. the validation split)")
+    parser.add_argument("--weights", nargs="+", required=True, help="checkpoints to compare")
+    parser.add_argument("--every", type=int, default=10, help="every n-th source frame")
+    parser.add_argument("--json", action="store_true", help="print only JSON on stdout")
+    args = parser.parse_args(argv)
+    report = measure(args.root, args.weights, args.every, show=True)
+    print(json.dumps(report, indent=2) if args.json else table(report))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
