@@ -41,6 +41,7 @@ from hregnet_core.training.data import (
     refine_ground_truth,
 )
 from hregnet_core.training.losses import (
+    FINE_INLIER_M,
     descriptor_contrastive_loss,
     descriptor_matching_loss,
     fine_matcher_loss,
@@ -76,19 +77,20 @@ class _Objective(nn.Module):
     """The trainable computation of a stage, as one module so DDP can wrap it."""
 
     def __init__(self, model: HRegNet, stage: str, alpha: float, layers=(1, 2, 3),
-                 descriptor_loss: str = "matching", matcher_loss_weight: float = 0.0):
+                 descriptor_loss: str = "matching", matcher_loss_weight: float = 0.0,
+                 matcher_inlier_m: float = FINE_INLIER_M):
         super().__init__()
         self.model, self.stage, self.alpha, self.layers = model, stage, alpha, tuple(layers)
         self.descriptor_loss = DESCRIPTOR_LOSS_FUNCTIONS[descriptor_loss]
-        self.matcher_loss_weight = matcher_loss_weight
+        self.matcher_loss_weight, self.matcher_inlier_m = matcher_loss_weight, matcher_inlier_m
 
     def forward(self, src, dst, rot_gt, trans_gt):
         if self.stage == "registration":
             out = self.model.match(src, dst)
             loss = transformation_loss(out, rot_gt, trans_gt, self.alpha)
             if self.matcher_loss_weight:
-                loss = loss + self.matcher_loss_weight * fine_matcher_loss(out, src, rot_gt,
-                                                                           trans_gt)
+                loss = loss + self.matcher_loss_weight * fine_matcher_loss(
+                    out, src, rot_gt, trans_gt, self.matcher_inlier_m)
             return loss
         src, dst = self.model.feature_extraction(src), self.model.feature_extraction(dst)
         loss_fn = (probabilistic_chamfer_loss if self.stage == "detector"
@@ -159,7 +161,8 @@ class Trainer:
             raise HRegNetError(f"heads must be among {', '.join(HEADS)} (got {config.heads})")
         _set_trainable(self.model, config.stage, config.feature_layers, config.heads)
         self.objective = _Objective(self.model, config.stage, config.alpha, config.feature_layers,
-                                    config.descriptor_loss, config.matcher_loss_weight)
+                                    config.descriptor_loss, config.matcher_loss_weight,
+                                    config.matcher_inlier_m)
         self.step_module: nn.Module = self.objective
         if self.world > 1:
             self.step_module = nn.parallel.DistributedDataParallel(

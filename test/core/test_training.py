@@ -332,12 +332,13 @@ def test_matcher_loss_weight_adds_the_fine_matcher_loss_to_the_registration_loss
     from hregnet_core.training.losses import fine_matcher_loss, transformation_loss
 
     trainer = Trainer(config(tiny_root, tmp_path / "sup", official_feats, epochs=1,
-                             matcher_loss_weight=2.0, heads=["fine2", "fine1"]))
+                             matcher_loss_weight=2.0, matcher_inlier_m=0.2,
+                             heads=["fine2", "fine1"]))
     batch = trainer._batch(trainer.train_pairs[:1])
     with torch.no_grad():
         out = trainer.model.match(batch[0], batch[1])
         expected = (transformation_loss(out, *batch[2:], trainer.cfg.alpha)
-                    + 2.0 * fine_matcher_loss(out, batch[0], *batch[2:]))
+                    + 2.0 * fine_matcher_loss(out, batch[0], *batch[2:], inlier_m=0.2))
         assert torch.allclose(trainer.objective(*batch), expected)
     assert changed_by_a_run(trainer, lambda k: k.split(".")[0]) == {"fine_corres_1",
                                                                     "fine_corres_2"}
