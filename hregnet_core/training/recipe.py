@@ -19,7 +19,7 @@ hregnet_core.training.recipe``) rebuilds them from nothing.
    the contrastive descriptor loss instead of the paper's matching loss); and, from the splits
    run, the arm "wider yaw" (``SPLIT_WIDE_YAW_ARGS``: the heads one epoch further with the
    source yaw within +-45 deg; ``--no-wide-yaw-arm`` skips it); and the arm "supervised fine
-   matchers" (``SPLIT_FINE_SUPERVISED_ARGS``: the two fine heads one epoch further with a loss
+   matchers" (``SPLIT_FINE_SUPERVISED_ARGS``: the two fine heads two epochs further with a loss
    on their virtual points and confidences added; ``--no-fine-supervised-arm`` skips it).
 5. Benchmark the candidates (the second run's best, the splits run's best, the descriptor
    arm's, the wider yaw's, the supervised fine matchers') on the validation drives and keep
@@ -171,11 +171,12 @@ WIDE_YAW_DEG = 45.0
 SPLIT_WIDE_YAW_ARGS = split_run_args(epochs=1, stride=3, lr="2.5e-4", seed=9,
                                      rotation_aug_deg=WIDE_YAW_DEG)
 WIDE_YAW_RUN = "run_splits_yaw45"
-# The arm "supervised fine matchers", from the splits run: its two fine heads one epoch with
+# The arm "supervised fine matchers", from the splits run: its two fine heads trained with
 # the fine-matcher loss added to the paper's (--matcher-loss-weight; this project's): started
-# from the truth, the fine layers move the pose 0.13-0.22 m away, though their keypoints
-# allow a few cm. The wider-yaw arm's pairs, so the two arms share one feature cache.
-FINE_SUPERVISED_RUN = "run_splits_fine_sup"
+# from the truth, run 3's fine layers move the pose 0.18 m away, though their keypoints allow
+# 2 cm. Two epochs over the wider-yaw arm's pairs (so the arms share one feature cache), each
+# in its own run: inliers within 0.5 m, then within 0.2 m from the first's best.
+FINE_SUPERVISED_RUNS = {"run_splits_fine_sup": 0.5, "run_splits_fine_sup02": 0.2}  # run: inlier m
 SPLIT_FINE_SUPERVISED_ARGS = [*SPLIT_WIDE_YAW_ARGS, "--heads", "fine2", "fine1",
                               "--matcher-loss-weight", "1"]
 # The run folders (descriptors, heads) of the arm for each descriptor loss.
@@ -357,14 +358,17 @@ def train_wide_yaw_arm(work: Path, start: Path, processes: int = 1) -> Path:
 
 
 def train_fine_supervised_arm(work: Path, start: Path, processes: int = 1) -> Path:
-    """The arm "supervised fine matchers" (``SPLIT_FINE_SUPERVISED_ARGS``) from ``start``, in
-    ``WORK/FINE_SUPERVISED_RUN``, with the wider-yaw arm's feature cache; returns its best
-    checkpoint."""
-    run = work / FINE_SUPERVISED_RUN
-    hregnet_train(*split_data_args(work), "--out", str(run), "--init-weights", str(start),
-                  "--cache-dir", str(work / WIDE_YAW_RUN / "feature_cache"),
-                  *SPLIT_FINE_SUPERVISED_ARGS, processes=processes)
-    return run / "best.safetensors"
+    """The arm "supervised fine matchers" (``SPLIT_FINE_SUPERVISED_ARGS``, the runs of
+    ``FINE_SUPERVISED_RUNS`` in turn) from ``start``, with the wider-yaw arm's feature cache;
+    returns the last run's best checkpoint."""
+    for name, inlier_m in FINE_SUPERVISED_RUNS.items():
+        run = work / name
+        hregnet_train(*split_data_args(work), "--out", str(run), "--init-weights", str(start),
+                      "--cache-dir", str(work / WIDE_YAW_RUN / "feature_cache"),
+                      *SPLIT_FINE_SUPERVISED_ARGS, "--matcher-inlier-m", str(inlier_m),
+                      processes=processes)
+        start = run / "best.safetensors"
+    return start
 
 
 def choose_on_validation(work: Path, candidates: list[Path]) -> Path:
@@ -444,7 +448,7 @@ def main(argv: list[str] | None = None) -> int:
                              "on 2 cores)")
     parser.add_argument("--no-fine-supervised-arm", action="store_true",
                         help="do not train the candidate with the splits run's fine heads one "
-                             "epoch further with the supervised fine-matcher loss (about 30 min "
+                             "epochs further with the supervised fine-matcher loss (about 50 min "
                              "on 2 cores after the wider-yaw arm, which caches its features)")
     parser.add_argument("--descriptor-arm-loss", choices=tuple(DESCRIPTOR_ARM_RUNS),
                         default="matching",

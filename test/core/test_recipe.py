@@ -216,10 +216,10 @@ def test_splits_run_trains_on_training_chooses_on_validation_and_only_reports_te
     recall = {("validation", "run_finetune"): 0.95, ("validation", "run_splits"): 0.99,
               ("validation", "run_splits_descriptor_heads"): 0.97,
               ("validation", "run_splits_yaw45"): 0.98,
-              ("validation", "run_splits_fine_sup"): 0.985,
+              ("validation", "run_splits_fine_sup02"): 0.985,
               ("test", "run_finetune"): 1.0, ("test", "run_splits"): 0.9,
               ("test", "run_splits_descriptor_heads"): 1.0, ("test", "run_splits_yaw45"): 1.0,
-              ("test", "run_splits_fine_sup"): 1.0}
+              ("test", "run_splits_fine_sup02"): 1.0}
 
     def benchmark(*args):
         root, weights = Path(args[1]), Path(_value(list(args), "--weights"))
@@ -259,19 +259,26 @@ def test_splits_run_trains_on_training_chooses_on_validation_and_only_reports_te
     assert _value(wide, "--stage") is None and [Path(r).name for r in wide[1:3]] == \
         ["training", "validation"]
     # the supervised fine matchers: the splits run's fine heads only, with the matcher loss,
-    # on the wider yaw's pairs and its feature cache
-    fine = by_out["run_splits_fine_sup"]
+    # on the wider yaw's pairs and its feature cache; a second run, from the first, at a
+    # tighter inlier distance, is the candidate
+    fine, fine02 = by_out["run_splits_fine_sup"], by_out["run_splits_fine_sup02"]
     assert Path(_value(fine, "--init-weights")) == tmp_path / "run_splits" / "best.safetensors"
-    assert fine[fine.index("--heads") + 1:][:3] == ["fine2", "fine1", "--matcher-loss-weight"]
-    assert float(_value(fine, "--matcher-loss-weight")) > 0 and "--matcher-loss-weight" not in wide
-    assert Path(_value(fine, "--cache-dir")) == tmp_path / "run_splits_yaw45" / "feature_cache"
-    assert _value(fine, "--rotation-aug-deg") == _value(wide, "--rotation-aug-deg")
-    assert [Path(r).name for r in fine[1:3]] == ["training", "validation"]
+    assert Path(_value(fine02, "--init-weights")) == \
+        tmp_path / "run_splits_fine_sup" / "best.safetensors"
+    assert float(_value(fine02, "--matcher-inlier-m")) < float(_value(fine, "--matcher-inlier-m"))
+    for run in (fine, fine02):
+        assert run[run.index("--heads") + 1:][:3] == ["fine2", "fine1", "--matcher-loss-weight"]
+        assert float(_value(run, "--matcher-loss-weight")) > 0
+        assert Path(_value(run, "--cache-dir")) == \
+            tmp_path / "run_splits_yaw45" / "feature_cache"
+        assert _value(run, "--rotation-aug-deg") == _value(wide, "--rotation-aug-deg")
+        assert [Path(r).name for r in run[1:3]] == ["training", "validation"]
+    assert "--matcher-loss-weight" not in wide
     # every candidate on validation first; test once, for the chosen one, after the choice
     assert benchmarked == [("validation", "run_finetune"), ("validation", "run_splits"),
                            ("validation", "run_splits_descriptor_heads"),
                            ("validation", "run_splits_yaw45"),
-                           ("validation", "run_splits_fine_sup"), ("test", "run_splits")]
+                           ("validation", "run_splits_fine_sup02"), ("test", "run_splits")]
     [copy] = [c for c in calls if c[0] == "copy"]
     assert Path(copy[1]) == tmp_path / "run_splits" / "best.safetensors"
     assert (tmp_path / "benchmark_test_run_splits.json").is_file()
