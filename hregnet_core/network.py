@@ -450,7 +450,17 @@ class HRegNet(nn.Module):
             dst["sigmas_3"], src.get("nb_desc_3"), dst.get("nb_desc_3"))
         rot, trans = weighted_kabsch(src["xyz_3"], corres, weights)
         out = {"rotation_3": rot, "translation_3": trans, "weights_3": weights}
-        for layer, matcher in ((2, self.fine_corres_2), (1, self.fine_corres_1)):
+        self.fine_layers(src, dst, rot, trans, (2, 1), out)
+        return out
+
+    def fine_layers(self, src: dict, dst: dict, rot: torch.Tensor, trans: torch.Tensor,
+                    layers=(2, 1), out: dict | None = None):
+        """The fine matchers of ``layers`` in turn, from the pose ``rot [B, 3, 3]``, ``trans
+        [B, 3]`` (``match`` starts them from the coarse layer's): the final pose, with each
+        layer's pose, weights and virtual points ``corres`` written into ``out``."""
+        out = {} if out is None else out
+        for layer in layers:
+            matcher = getattr(self, f"fine_corres_{layer}")
             moved = transform_points(src[f"xyz_{layer}"], rot, trans)
             corres, weights = matcher(moved, src[f"desc_{layer}"], dst[f"xyz_{layer}"],
                                       dst[f"desc_{layer}"], src[f"sigmas_{layer}"],
@@ -460,7 +470,7 @@ class HRegNet(nn.Module):
             trans = torch.matmul(d_rot, trans.unsqueeze(-1)).squeeze(-1) + d_trans
             out.update({f"rotation_{layer}": rot, f"translation_{layer}": trans,
                         f"weights_{layer}": weights, f"corres_{layer}": corres})
-        return out
+        return rot, trans
 
     def forward(self, src, dst):
         """``src, dst [B, N, 3]`` -> the poses of every layer (see the class)."""

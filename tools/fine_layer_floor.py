@@ -25,7 +25,7 @@ import torch
 from hregnet_core.checkpoint import load_weights
 from hregnet_core.kabsch import weighted_kabsch
 from hregnet_core.metrics import rte_rre
-from hregnet_core.network import MATCH_K, HRegNet, transform_points
+from hregnet_core.network import MATCH_K, HRegNet
 from hregnet_core.progress import progress
 from hregnet_core.training.data import list_pairs, network_input
 
@@ -49,17 +49,7 @@ def fine_from(model: HRegNet, src: dict, dst: dict, transform: np.ndarray,
               layers=(2, 1)) -> np.ndarray:
     """The fine ``layers`` of ``model`` applied in turn from ``transform`` [4, 4]."""
     pose = torch.as_tensor(transform, dtype=torch.float32)
-    rot, trans = pose[None, :3, :3], pose[None, :3, 3]
-    for layer in layers:
-        matcher = getattr(model, f"fine_corres_{layer}")
-        moved = transform_points(src[f"xyz_{layer}"], rot, trans)
-        corres, weights = matcher(moved, src[f"desc_{layer}"], dst[f"xyz_{layer}"],
-                                  dst[f"desc_{layer}"], src[f"sigmas_{layer}"],
-                                  dst[f"sigmas_{layer}"])
-        d_rot, d_trans = weighted_kabsch(moved, corres.float(), weights.float())
-        rot = d_rot @ rot
-        trans = (d_rot @ trans.unsqueeze(-1)).squeeze(-1) + d_trans
-    return to_matrix(rot, trans)
+    return to_matrix(*model.fine_layers(src, dst, pose[None, :3, :3], pose[None, :3, 3], layers))
 
 
 def ideal_pose(src_xyz: torch.Tensor, dst_xyz: torch.Tensor, transform: np.ndarray,
