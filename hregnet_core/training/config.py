@@ -47,10 +47,10 @@ class TrainConfig:
     matcher_loss_weight: float = option(0.0, "weight of a supervised loss on the fine matchers "
                                              "(this project's, not the paper's): each virtual "
                                              "point's distance to the truth, and its confidence "
-                                             "against whether it lies within the inlier "
-                                             "distance; 0: the "
-                                             "paper's loss only")
-    matcher_inlier_m: float = option(0.5, "the fine-matcher loss's inlier distance, m")
+                                             "against whether it lies within "
+                                             "--matcher-inlier-m; 0: the paper's loss only")
+    matcher_inlier_m: float = option(0.5, "the fine-matcher loss's inlier distance, m "
+                                          "(training.losses.FINE_INLIER_M)")
     gap: int = option(10, "frame gap of a pair")
     gap_jitter: int = option(0, "random gap in gap +- jitter")
     extra_gaps: list[int] = option(None, "each source frame also gets a pair at a gap drawn "

@@ -9,6 +9,8 @@ count): ``[3]`` fine-tunes only the coarse layer's descriptor, for instance; ``h
 the registration stage to some of its heads (``coarse``, ``fine2``, ``fine1``).
 - ``registration``: transformation loss over the three layers (alpha 1.8), the feature
   extractor frozen; its pyramids are cached on disk so each step costs only the heads.
+  ``matcher_loss_weight`` adds this project's supervised loss on the fine matchers
+  (``losses.fine_matcher_loss``).
 
 Adam, lr 1e-3 halved every ``lr_halve_every`` epochs. A checkpoint every epoch
 (``last.safetensors`` + ``last_state.pt`` for ``resume``) and the best by validation loss
