@@ -19,7 +19,7 @@ hregnet_core.training.recipe``) rebuilds them from nothing.
    the contrastive descriptor loss instead of the paper's matching loss); and, from the splits
    run, the arm "wider yaw" (``SPLIT_WIDE_YAW_ARGS``: the heads one epoch further with the
    source yaw within +-45 deg; ``--no-wide-yaw-arm`` skips it); and the arm "supervised fine
-   matchers" (``SPLIT_FINE_SUPERVISED_ARGS``: the two fine heads two epochs further with a loss
+   matchers" (``SPLIT_FINE_SUPERVISED_ARGS``: the two fine heads three epochs further with a loss
    on their virtual points and confidences added; ``--no-fine-supervised-arm`` skips it).
 5. Benchmark the candidates (the second run's best, the splits run's best, the descriptor
    arm's, the wider yaw's, the supervised fine matchers') on the validation drives and keep
@@ -174,9 +174,10 @@ WIDE_YAW_RUN = "run_splits_yaw45"
 # The arm "supervised fine matchers", from the splits run: its two fine heads trained with
 # the fine-matcher loss added to the paper's (--matcher-loss-weight; this project's): started
 # from the truth, run 3's fine layers move the pose 0.18 m away, though their keypoints allow
-# 2 cm. Two epochs over the wider-yaw arm's pairs (so the arms share one feature cache), each
-# in its own run: inliers within 0.5 m, then within 0.2 m from the first's best.
-FINE_SUPERVISED_RUNS = {"run_splits_fine_sup": 0.5, "run_splits_fine_sup02": 0.2}  # run: inlier m
+# 2 cm. Three epochs over the wider-yaw arm's pairs (so the arms share one feature cache),
+# each in its own run from the one before: inliers within 0.5 m, then 0.2 m, then 0.1 m.
+FINE_SUPERVISED_RUNS = {"run_splits_fine_sup": 0.5, "run_splits_fine_sup02": 0.2,
+                        "run_splits_fine_sup01": 0.1}  # run folder: inlier distance, m
 SPLIT_FINE_SUPERVISED_ARGS = [*SPLIT_WIDE_YAW_ARGS, "--heads", "fine2", "fine1",
                               "--matcher-loss-weight", "1"]
 # The run folders (descriptors, heads) of the arm for each descriptor loss.
@@ -448,7 +449,7 @@ def main(argv: list[str] | None = None) -> int:
                              "on 2 cores)")
     parser.add_argument("--no-fine-supervised-arm", action="store_true",
                         help="do not train the candidate with the splits run's fine heads one "
-                             "epochs further with the supervised fine-matcher loss (about 50 min "
+                             "epochs further with the supervised fine-matcher loss (about 75 min "
                              "on 2 cores after the wider-yaw arm, which caches its features)")
     parser.add_argument("--descriptor-arm-loss", choices=tuple(DESCRIPTOR_ARM_RUNS),
                         default="matching",

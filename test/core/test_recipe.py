@@ -216,10 +216,10 @@ def test_splits_run_trains_on_training_chooses_on_validation_and_only_reports_te
     recall = {("validation", "run_finetune"): 0.95, ("validation", "run_splits"): 0.99,
               ("validation", "run_splits_descriptor_heads"): 0.97,
               ("validation", "run_splits_yaw45"): 0.98,
-              ("validation", "run_splits_fine_sup02"): 0.985,
+              ("validation", "run_splits_fine_sup01"): 0.985,
               ("test", "run_finetune"): 1.0, ("test", "run_splits"): 0.9,
               ("test", "run_splits_descriptor_heads"): 1.0, ("test", "run_splits_yaw45"): 1.0,
-              ("test", "run_splits_fine_sup02"): 1.0}
+              ("test", "run_splits_fine_sup01"): 1.0}
 
     def benchmark(*args):
         root, weights = Path(args[1]), Path(_value(list(args), "--weights"))
@@ -259,14 +259,16 @@ def test_splits_run_trains_on_training_chooses_on_validation_and_only_reports_te
     assert _value(wide, "--stage") is None and [Path(r).name for r in wide[1:3]] == \
         ["training", "validation"]
     # the supervised fine matchers: the splits run's fine heads only, with the matcher loss,
-    # on the wider yaw's pairs and its feature cache; a second run, from the first, at a
-    # tighter inlier distance, is the candidate
-    fine, fine02 = by_out["run_splits_fine_sup"], by_out["run_splits_fine_sup02"]
-    assert Path(_value(fine, "--init-weights")) == tmp_path / "run_splits" / "best.safetensors"
-    assert Path(_value(fine02, "--init-weights")) == \
-        tmp_path / "run_splits_fine_sup" / "best.safetensors"
-    assert float(_value(fine02, "--matcher-inlier-m")) < float(_value(fine, "--matcher-inlier-m"))
-    for run in (fine, fine02):
+    # on the wider yaw's pairs and its feature cache; each run from the one before at a
+    # tighter inlier distance, the last the candidate
+    runs = [by_out[name] for name in ("run_splits_fine_sup", "run_splits_fine_sup02",
+                                      "run_splits_fine_sup01")]
+    starts = [Path(_value(run, "--init-weights")) for run in runs]
+    assert starts == [tmp_path / name / "best.safetensors"
+                      for name in ("run_splits", "run_splits_fine_sup", "run_splits_fine_sup02")]
+    inliers = [float(_value(run, "--matcher-inlier-m")) for run in runs]
+    assert inliers == sorted(inliers, reverse=True) and len(set(inliers)) == 3
+    for run in runs:
         assert run[run.index("--heads") + 1:][:3] == ["fine2", "fine1", "--matcher-loss-weight"]
         assert float(_value(run, "--matcher-loss-weight")) > 0
         assert Path(_value(run, "--cache-dir")) == \
@@ -278,7 +280,7 @@ def test_splits_run_trains_on_training_chooses_on_validation_and_only_reports_te
     assert benchmarked == [("validation", "run_finetune"), ("validation", "run_splits"),
                            ("validation", "run_splits_descriptor_heads"),
                            ("validation", "run_splits_yaw45"),
-                           ("validation", "run_splits_fine_sup02"), ("test", "run_splits")]
+                           ("validation", "run_splits_fine_sup01"), ("test", "run_splits")]
     [copy] = [c for c in calls if c[0] == "copy"]
     assert Path(copy[1]) == tmp_path / "run_splits" / "best.safetensors"
     assert (tmp_path / "benchmark_test_run_splits.json").is_file()
