@@ -19,8 +19,8 @@ hregnet_core.training.recipe``) rebuilds them from nothing.
    the contrastive descriptor loss instead of the paper's matching loss); and, from the splits
    run, the arm "wider yaw" (``SPLIT_WIDE_YAW_ARGS``: the heads one epoch further with the
    source yaw within +-45 deg; ``--no-wide-yaw-arm`` skips it); and the arm "supervised fine
-   matchers" (``SPLIT_FINE_SUPERVISED_ARGS``: the two fine heads three epochs further with a loss
-   on their virtual points and confidences added; ``--no-fine-supervised-arm`` skips it).
+   matchers" (``SPLIT_FINE_SUPERVISED_ARGS``: the two fine heads three epochs further with a
+   loss on their virtual points and confidences added; ``--no-fine-supervised-arm`` skips it).
 5. Benchmark the candidates (the second run's best, the splits run's best, the descriptor
    arm's, the wider yaw's, the supervised fine matchers') on the validation drives and keep
    the one with the highest recall; benchmark it once on the test drives, to report; install
@@ -448,9 +448,10 @@ def main(argv: list[str] | None = None) -> int:
                              f"further at +-{WIDE_YAW_DEG:g} deg of source yaw (60-90 min "
                              "on 2 cores)")
     parser.add_argument("--no-fine-supervised-arm", action="store_true",
-                        help="do not train the candidate with the splits run's fine heads one "
-                             "epochs further with the supervised fine-matcher loss (about 75 min "
-                             "on 2 cores after the wider-yaw arm, which caches its features)")
+                        help="do not train the candidate with the splits run's fine heads "
+                             "three epochs further with the supervised fine-matcher loss (about "
+                             "80 min on 2 cores after the wider-yaw arm, which caches its "
+                             "features)")
     parser.add_argument("--descriptor-arm-loss", choices=tuple(DESCRIPTOR_ARM_RUNS),
                         default="matching",
                         help="the descriptor stage's loss in that candidate: the paper's "
