@@ -75,10 +75,10 @@ class RegistrationNode(Node):
             self.config = config = declare_parameters(self)
             registrar, warm_up_s = self._start_worker(registrar)
         except (ValueError, HRegNetError) as exc:
-            raise StartupError(str(exc)) from None
+            raise self._cannot_start(str(exc)) from None
         except RuntimeError as exc:  # e.g. out of device memory
-            raise StartupError(f"the network failed its warm-up on device "
-                               f"{self.config.device}: {exc}") from None
+            raise self._cannot_start(f"the network failed its warm-up on device "
+                                     f"{self.config.device}: {exc}") from None
         self.status = NodeStatus(
             status_name(self.get_fully_qualified_name()), device=str(registrar.device),
             weights=registrar.weights_description,
@@ -128,6 +128,12 @@ class RegistrationNode(Node):
             f"{', /tf' if self.tf_pub else ''}; frame_gap {config.frame_gap}, "
             f"device {self.status.device}, weights {self.status.weights}; "
             f"warmed up in {warm_up_s:.1f} s")
+
+    def _cannot_start(self, message: str) -> StartupError:
+        """Destroy the half-built node now -> the error to raise. Its DDS entities go before
+        the context shuts down, not at interpreter exit, where their teardown can hang."""
+        self.destroy_node()
+        return StartupError(message)
 
     def _start_worker(self, registrar):
         """Start the worker thread, which builds the registrar (unless given) and warms it
