@@ -62,7 +62,8 @@ class Registration:
         return self.layers[-1]
 
 
-def _to_matrix(rot: torch.Tensor, trans: torch.Tensor) -> np.ndarray:
+def to_matrix(rot: torch.Tensor, trans: torch.Tensor) -> np.ndarray:
+    """The first pose of a batch, ``rot [B, 3, 3]``, ``trans [B, 3]`` -> ``[4, 4]`` float64."""
     mat = np.eye(4)
     mat[:3, :3] = rot[0].double().cpu().numpy()
     mat[:3, 3] = trans[0].double().cpu().numpy()
@@ -180,7 +181,7 @@ class Registrar:
         out = self.model.match(feats[0].pyramid, feats[1].pyramid)
         self._sync()
         timings["match_ms"] = (time.perf_counter() - start) * 1e3
-        layers = [_to_matrix(out[f"rotation_{i}"], out[f"translation_{i}"]) for i in (3, 2, 1)]
+        layers = [to_matrix(out[f"rotation_{i}"], out[f"translation_{i}"]) for i in (3, 2, 1)]
         result = Registration(layers[-1], layers, float(out["weights_1"].float().mean()), timings)
         if self.refinement == "none":
             return result

@@ -3,7 +3,7 @@
     python tools/fine_layer_floor.py ROOT --weights A.safetensors [B ...] [--every 10] [--json]
 
 For pairs ``(i, i + 10)`` forward (the paper's protocol) of every sequence under ROOT, every
-``--every``-th source frame, it measures RTE (m) and RRE (deg) of five poses (``POSES``):
+``--every``-th source frame, it measures RTE (m) and RRE (deg) of four poses (``POSES``):
 the network's own, its fine layers started from the ground truth instead of the coarse
 estimate, and the pose that layer 1's keypoints would give with ideal matching (each
 source keypoint's virtual point from its nearest target keypoints, weighted by their true
@@ -27,6 +27,7 @@ from hregnet_core.kabsch import weighted_kabsch
 from hregnet_core.metrics import rte_rre
 from hregnet_core.network import MATCH_K, HRegNet
 from hregnet_core.progress import progress
+from hregnet_core.registrar import to_matrix
 from hregnet_core.training.data import list_pairs, network_input
 
 POSES = {
@@ -36,13 +37,6 @@ POSES = {
     "ideal_layer1": "layer 1's keypoints, matched with weights from their true distances",
 }
 IDEAL_SIGMA_M = 0.25  # the distance scale of the ideal weights
-
-
-def to_matrix(rot: torch.Tensor, trans: torch.Tensor) -> np.ndarray:
-    """``[1, 3, 3]``, ``[1, 3]`` -> ``[4, 4]`` float64."""
-    out = np.eye(4)
-    out[:3, :3], out[:3, 3] = rot[0].double().numpy(), trans[0].double().numpy()
-    return out
 
 
 def fine_from(model: HRegNet, src: dict, dst: dict, transform: np.ndarray,
