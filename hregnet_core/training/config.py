@@ -51,6 +51,12 @@ class TrainConfig:
                                              "--matcher-inlier-m; 0: the paper's loss only")
     matcher_inlier_m: float = option(0.5, "the fine-matcher loss's inlier distance, m "
                                           "(training.losses.FINE_INLIER_M)")
+    fine_start_noise: list[float] = option(None, "M DEG: the fine layers also run from the "
+                                                 "truth moved by up to M metres and DEG degrees "
+                                                 "(training.losses.perturbed_poses), with the "
+                                                 "paper's loss on their poses (and the fine-"
+                                                 "matcher loss where weighted); this "
+                                                 "project's; default off", factory=list)
     gap: int = option(10, "frame gap of a pair")
     gap_jitter: int = option(0, "random gap in gap +- jitter")
     extra_gaps: list[int] = option(None, "each source frame also gets a pair at a gap drawn "

@@ -11,14 +11,13 @@ FINE_INLIER_M = 0.5  # a fine virtual point this close to the truth counts as an
 
 
 def transformation_loss(out: dict, rot_gt: torch.Tensor, trans_gt: torch.Tensor,
-                        alpha: float = 1.8) -> torch.Tensor:
-    """Mean over the three layers of ``|t - t_gt| + alpha |R^T R_gt - I|_F``, batch-averaged.
-
-    ``rot_gt [B, 3, 3]``, ``trans_gt [B, 3]``.
+                        alpha: float = 1.8, layers=(3, 2, 1)) -> torch.Tensor:
+    """Mean over ``layers`` (the paper: all three) of ``|t - t_gt| + alpha |R^T R_gt - I|_F``,
+    batch-averaged. ``rot_gt [B, 3, 3]``, ``trans_gt [B, 3]``.
     """
     eye = torch.eye(3, dtype=rot_gt.dtype, device=rot_gt.device)
     losses = []
-    for layer in (3, 2, 1):
+    for layer in layers:
         rot, trans = out[f"rotation_{layer}"], out[f"translation_{layer}"]
         t_err = torch.linalg.norm(trans - trans_gt, dim=-1)
         r_err = torch.linalg.norm(torch.matmul(rot.transpose(1, 2), rot_gt) - eye, dim=(1, 2))
@@ -43,6 +42,29 @@ def fine_matcher_loss(out: dict, src: dict, rot_gt: torch.Tensor, trans_gt: torc
         losses.append(error.clamp_max(cap_m).mean()
                       + torch.nn.functional.binary_cross_entropy(confidence, inlier))
     return torch.stack(losses).mean()
+
+
+def perturbed_poses(rot: torch.Tensor, trans: torch.Tensor, max_m: float, max_deg: float,
+                    generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Each pose ``rot [B, 3, 3]``, ``trans [B, 3]`` moved by its own random rigid motion, as a
+    coarse layer might miss it: a rotation by up to ``max_deg`` about an axis near the vertical,
+    then a translation of up to ``max_m`` in a direction near the horizontal (both magnitudes
+    uniform; axis and direction with a third of the spread out of their plane)."""
+    batch, kw = rot.shape[0], {"generator": generator, "dtype": rot.dtype}
+    planar = torch.tensor([1.0, 1.0, 1 / 3], dtype=rot.dtype)
+    vertical = torch.tensor([1 / 3, 1 / 3, 1.0], dtype=rot.dtype)
+
+    def directions(scale):
+        d = torch.randn(batch, 3, **kw) * scale
+        return (d / torch.linalg.norm(d, dim=-1, keepdim=True)).to(rot.device)
+
+    axis = directions(vertical)
+    angle = torch.deg2rad((torch.rand(batch, **kw) * 2 - 1) * max_deg).to(rot.device)
+    skew = torch.zeros(batch, 3, 3, dtype=rot.dtype, device=rot.device)
+    skew[:, 0, 1], skew[:, 0, 2], skew[:, 1, 2] = -axis[:, 2], axis[:, 1], -axis[:, 0]
+    delta = torch.linalg.matrix_exp((skew - skew.transpose(1, 2)) * angle[:, None, None])
+    shift = directions(planar) * (torch.rand(batch, 1, **kw) * max_m).to(rot.device)
+    return delta @ rot, (delta @ trans.unsqueeze(-1)).squeeze(-1) + shift
 
 
 def probabilistic_chamfer_loss(src: dict, dst: dict, rot_gt, trans_gt, layer: int) -> torch.Tensor:

@@ -10,7 +10,10 @@ the registration stage to some of its heads (``coarse``, ``fine2``, ``fine1``).
 - ``registration``: transformation loss over the three layers (alpha 1.8), the feature
   extractor frozen; its pyramids are cached on disk so each step costs only the heads.
   ``matcher_loss_weight`` adds this project's supervised loss on the fine matchers
-  (``losses.fine_matcher_loss``).
+  (``losses.fine_matcher_loss``). ``fine_start_noise`` (M, DEG) also runs the fine layers
+  from the truth moved by up to M m and DEG deg (``losses.perturbed_poses``) and adds the
+  loss of their poses (and the fine-matcher loss where weighted): this project's, so that
+  the fine layers learn to pull a start that the coarse layer missed back to the truth.
 
 Adam, lr 1e-3 halved every ``lr_halve_every`` epochs. A checkpoint every epoch
 (``last.safetensors`` + ``last_state.pt`` for ``resume``) and the best by validation loss
@@ -47,6 +50,7 @@ from hregnet_core.training.losses import (
     descriptor_contrastive_loss,
     descriptor_matching_loss,
     fine_matcher_loss,
+    perturbed_poses,
     probabilistic_chamfer_loss,
     transformation_loss,
 )
@@ -80,19 +84,31 @@ class _Objective(nn.Module):
 
     def __init__(self, model: HRegNet, stage: str, alpha: float, layers=(1, 2, 3),
                  descriptor_loss: str = "matching", matcher_loss_weight: float = 0.0,
-                 matcher_inlier_m: float = FINE_INLIER_M):
+                 matcher_inlier_m: float = FINE_INLIER_M, fine_start_noise=()):
         super().__init__()
         self.model, self.stage, self.alpha, self.layers = model, stage, alpha, tuple(layers)
         self.descriptor_loss = DESCRIPTOR_LOSS_FUNCTIONS[descriptor_loss]
         self.matcher_loss_weight, self.matcher_inlier_m = matcher_loss_weight, matcher_inlier_m
+        self.fine_start_noise = tuple(fine_start_noise)
+        self.start_generator: torch.Generator | None = None  # None: torch's global one
+
+    def _fine_loss(self, out: dict, src: dict, rot_gt, trans_gt, layers) -> torch.Tensor:
+        loss = transformation_loss(out, rot_gt, trans_gt, self.alpha, layers)
+        if self.matcher_loss_weight:
+            loss = loss + self.matcher_loss_weight * fine_matcher_loss(
+                out, src, rot_gt, trans_gt, self.matcher_inlier_m)
+        return loss
 
     def forward(self, src, dst, rot_gt, trans_gt):
         if self.stage == "registration":
             out = self.model.match(src, dst)
-            loss = transformation_loss(out, rot_gt, trans_gt, self.alpha)
-            if self.matcher_loss_weight:
-                loss = loss + self.matcher_loss_weight * fine_matcher_loss(
-                    out, src, rot_gt, trans_gt, self.matcher_inlier_m)
+            loss = self._fine_loss(out, src, rot_gt, trans_gt, (3, 2, 1))
+            if self.fine_start_noise:
+                rot, trans = perturbed_poses(rot_gt, trans_gt, *self.fine_start_noise,
+                                             generator=self.start_generator)
+                started = {}
+                self.model.fine_layers(src, dst, rot, trans, (2, 1), started)
+                loss = loss + self._fine_loss(started, src, rot_gt, trans_gt, (2, 1))
             return loss
         src, dst = self.model.feature_extraction(src), self.model.feature_extraction(dst)
         loss_fn = (probabilistic_chamfer_loss if self.stage == "detector"
@@ -161,10 +177,16 @@ class Trainer:
                                f"(got {config.feature_layers})")
         if not config.heads or set(config.heads) - set(HEADS):
             raise HRegNetError(f"heads must be among {', '.join(HEADS)} (got {config.heads})")
+        if config.fine_start_noise and (len(config.fine_start_noise) != 2
+                                        or config.stage != "registration"
+                                        or min(config.fine_start_noise) < 0):
+            raise HRegNetError("--fine-start-noise takes two values, metres and degrees, not "
+                               "negative, and only for the registration stage (got "
+                               f"{config.fine_start_noise}, stage {config.stage})")
         _set_trainable(self.model, config.stage, config.feature_layers, config.heads)
         self.objective = _Objective(self.model, config.stage, config.alpha, config.feature_layers,
                                     config.descriptor_loss, config.matcher_loss_weight,
-                                    config.matcher_inlier_m)
+                                    config.matcher_inlier_m, config.fine_start_noise)
         self.step_module: nn.Module = self.objective
         if self.world > 1:
             self.step_module = nn.parallel.DistributedDataParallel(
@@ -284,6 +306,8 @@ class Trainer:
         if not self.val_pairs:
             return {"val_loss": None}
         _set_modes(self.model, self.cfg.stage, training=False)
+        # The same perturbed starts at every validation, so that epochs compare.
+        self.objective.start_generator = torch.Generator().manual_seed(self.cfg.seed + 1)
         losses, estimates, truths = [], [], []
         for i in range(0, len(self.val_pairs), self.cfg.batch_size):
             pairs = self.val_pairs[i:i + self.cfg.batch_size]
@@ -296,6 +320,7 @@ class Trainer:
                 est[:, :3, 3] = out["translation_1"].double().cpu().numpy()
                 estimates.append(est)
                 truths.append(np.stack([p.transform for p in pairs]))
+        self.objective.start_generator = None
         result = {"val_loss": float(np.sum(losses) / len(self.val_pairs))}
         if estimates:
             rte, rre = rte_rre(np.concatenate(estimates), np.concatenate(truths))

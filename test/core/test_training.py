@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from hregnet_core.checkpoint import read_state_dict
+from hregnet_core.errors import HRegNetError
 from hregnet_core.registrar import Registrar
 from hregnet_core.simulator import ScannerConfig, simulate_drive
 from hregnet_core.training.trainer import TrainConfig, Trainer
@@ -323,6 +324,81 @@ def test_fine_matcher_loss_rewards_points_at_the_truth_and_confidence_in_inliers
     loss(offsets, confidence).backward()
     grad = confidence.grad[0]
     assert (grad[offsets == 0] < 0).all() and (grad[offsets > 0] > 0).all()
+
+
+def test_perturbed_poses_stay_within_their_ranges_near_yaw_and_repeat_from_their_seed():
+    import torch
+
+    from hregnet_core.training.losses import perturbed_poses
+
+    _, _, _, rot, trans = _keypoint_pair()
+    rot, trans = rot.expand(500, 3, 3), trans.expand(500, 3)
+
+    def draw(seed, max_m=1.0, max_deg=2.0):
+        return perturbed_poses(rot, trans, max_m, max_deg, torch.Generator().manual_seed(seed))
+
+    moved_rot, moved_trans = draw(0)
+    delta = moved_rot @ rot.transpose(1, 2)  # the motion the start adds to the pose
+    assert torch.allclose(delta @ delta.transpose(1, 2), torch.eye(3).expand(500, 3, 3),
+                          atol=1e-5) and (torch.det(delta) > 0.999).all()
+    angle = torch.rad2deg(torch.acos(((delta.diagonal(dim1=1, dim2=2).sum(-1) - 1) / 2)
+                                     .clamp(-1, 1)))
+    assert angle.max() <= 2.0 + 1e-3 and angle.max() > 1.8 and angle.mean() > 0.7
+    shift = moved_trans - (delta @ trans.unsqueeze(-1)).squeeze(-1)
+    length = torch.linalg.norm(shift, dim=-1)
+    assert length.max() <= 1.0 + 1e-5 and length.max() > 0.9
+    # Mostly a yaw about the vertical, mostly a shift along the ground.
+    axis = torch.stack([delta[:, 2, 1] - delta[:, 1, 2], delta[:, 0, 2] - delta[:, 2, 0],
+                        delta[:, 1, 0] - delta[:, 0, 1]], dim=-1)
+    assert axis[:, 2].abs().mean() > 2 * axis[:, :2].abs().mean()
+    assert shift[:, :2].abs().mean() > 2 * shift[:, 2].abs().mean()
+    assert all(torch.equal(a, b) for a, b in zip(draw(0), (moved_rot, moved_trans)))
+    assert not torch.equal(draw(1)[0], moved_rot)
+    # No noise: the truth itself.
+    still_rot, still_trans = draw(0, 0.0, 0.0)
+    assert torch.allclose(still_rot, rot, atol=1e-6) and torch.allclose(still_trans, trans)
+
+
+def test_fine_start_noise_adds_the_fine_layers_from_perturbed_truth_and_trains_them(
+        tiny_root, tmp_path, official_feats):
+    import torch
+
+    from hregnet_core.training.losses import (
+        fine_matcher_loss,
+        perturbed_poses,
+        transformation_loss,
+    )
+
+    trainer = Trainer(config(tiny_root, tmp_path / "start", official_feats, epochs=1,
+                             matcher_loss_weight=1.0, fine_start_noise=[1.0, 2.0],
+                             heads=["fine2", "fine1"]))
+    src, dst, rot_gt, trans_gt = trainer._batch(trainer.train_pairs[:1])
+    with torch.no_grad():
+        out = trainer.model.match(src, dst)
+        base = (transformation_loss(out, rot_gt, trans_gt, trainer.cfg.alpha)
+                + fine_matcher_loss(out, src, rot_gt, trans_gt))
+        rot, trans = perturbed_poses(rot_gt, trans_gt, 1.0, 2.0,
+                                     torch.Generator().manual_seed(5))
+        started = {}
+        trainer.model.fine_layers(src, dst, rot, trans, (2, 1), started)
+        extra = (transformation_loss(started, rot_gt, trans_gt, trainer.cfg.alpha, (2, 1))
+                 + fine_matcher_loss(started, src, rot_gt, trans_gt))
+        trainer.objective.start_generator = torch.Generator().manual_seed(5)
+        assert torch.allclose(trainer.objective(src, dst, rot_gt, trans_gt), base + extra)
+        trainer.objective.start_generator = None
+    # Validation draws the same starts each time, so its loss compares across epochs.
+    assert trainer.validate()["val_loss"] == trainer.validate()["val_loss"]
+    assert changed_by_a_run(trainer, lambda k: k.split(".")[0]) == {"fine_corres_1",
+                                                                    "fine_corres_2"}
+
+
+@pytest.mark.parametrize("noise, stage", [([1.0], "registration"), ([1.0, -2.0], "registration"),
+                                          ([1.0, 2.0], "detector")])
+def test_fine_start_noise_needs_metres_and_degrees_and_the_registration_stage(
+        tiny_root, tmp_path, official_feats, noise, stage):
+    with pytest.raises(HRegNetError, match="--fine-start-noise"):
+        Trainer(config(tiny_root, tmp_path / "bad", official_feats, fine_start_noise=noise,
+                       stage=stage))
 
 
 def test_matcher_loss_weight_adds_the_fine_matcher_loss_to_the_registration_loss(
