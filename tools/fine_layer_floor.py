@@ -3,14 +3,16 @@
     python tools/fine_layer_floor.py ROOT --weights A.safetensors [B ...] [--every 10] [--json]
 
 For pairs ``(i, i + 10)`` forward (the paper's protocol) of every sequence under ROOT, every
-``--every``-th source frame, it measures RTE (m) and RRE (deg) of four poses (``POSES``):
+``--every``-th source frame, it measures RTE (m) and RRE (deg) of five poses (``POSES``):
 the network's own, its fine layers started from the ground truth instead of the coarse
-estimate, and the pose that layer 1's keypoints would give with ideal matching (each
+estimate, the same from the truth moved as a coarse layer might miss it (``MOVED_START``),
+and the pose that layer 1's keypoints would give with ideal matching (each
 source keypoint's virtual point from its nearest target keypoints, weighted by their true
 distances). The gap between the last two is what the fine matchers' weighting costs; the
-last is the floor the keypoints themselves set. It also reports the keypoint repeatability
-(the median distance from a layer-1 source keypoint, moved by the truth, to the nearest
-target keypoint). Prints a Markdown table (``--json``: the figures only, on stdout).
+last is the floor the keypoints themselves set. It also reports each layer's keypoint
+repeatability (the median distance from a source keypoint, moved by the truth, to the
+nearest target keypoint of its layer). Prints a Markdown table (``--json``: the figures
+only, on stdout).
 """
 from __future__ import annotations
 
@@ -29,14 +31,18 @@ from hregnet_core.network import MATCH_K, HRegNet
 from hregnet_core.progress import progress
 from hregnet_core.registrar import to_matrix
 from hregnet_core.training.data import list_pairs, network_input
+from hregnet_core.training.losses import perturbed_poses
 
 POSES = {
     "network": "the network's pose (layer 1 after layers 3 and 2)",
     "fine_from_truth": "layers 2 then 1 started from the ground truth",
+    "fine_from_moved_truth": "layers 2 then 1 started from the truth moved by up to 1 m and "
+                             "2 deg (MOVED_START)",
     "layer1_from_truth": "layer 1 alone started from the ground truth",
     "ideal_layer1": "layer 1's keypoints, matched with weights from their true distances",
 }
 IDEAL_SIGMA_M = 0.25  # the distance scale of the ideal weights
+MOVED_START = (1.0, 2.0)  # m, deg: training.losses.perturbed_poses, seeded alike per checkpoint
 
 
 def fine_from(model: HRegNet, src: dict, dst: dict, transform: np.ndarray,
@@ -44,6 +50,13 @@ def fine_from(model: HRegNet, src: dict, dst: dict, transform: np.ndarray,
     """The fine ``layers`` of ``model`` applied in turn from ``transform`` [4, 4]."""
     pose = torch.as_tensor(transform, dtype=torch.float32)
     return to_matrix(*model.fine_layers(src, dst, pose[None, :3, :3], pose[None, :3, 3], layers))
+
+
+def moved_truth(transform: np.ndarray, generator: torch.Generator) -> np.ndarray:
+    """``transform`` [4, 4] moved by ``MOVED_START``'s random motion (``perturbed_poses``)."""
+    pose = torch.as_tensor(transform, dtype=torch.float32)
+    return to_matrix(*perturbed_poses(pose[None, :3, :3], pose[None, :3, 3], *MOVED_START,
+                                      generator=generator))
 
 
 def ideal_pose(src_xyz: torch.Tensor, dst_xyz: torch.Tensor, transform: np.ndarray,
@@ -64,7 +77,7 @@ def ideal_pose(src_xyz: torch.Tensor, dst_xyz: torch.Tensor, transform: np.ndarr
 
 @torch.inference_mode()
 def measure(root: str, weights: list[str], every: int, show: bool = True) -> dict:
-    """{checkpoint name: {pose: {rte/rre mean and median}, "repeatability_m": median,
+    """{checkpoint name: {pose: {rte/rre mean and median}, "repeatability_m": {layer: median},
     "pairs": count}} over the pairs described in the module docstring."""
     sequences = sorted(p.name for p in (Path(root) / "sequences").iterdir() if p.is_dir())
     pairs = list_pairs([root], sequences, gap=10, stride=every)
@@ -76,7 +89,8 @@ def measure(root: str, weights: list[str], every: int, show: bool = True) -> dic
         load_weights(model, path)
         model.eval()
         errors: dict[str, list] = {name: [] for name in POSES}
-        repeatability = []
+        repeatability: dict[int, list] = {layer: [] for layer in (1, 2, 3)}
+        generator = torch.Generator().manual_seed(0)
         for pair in progress(pairs, desc=Path(path).name, unit="pair", enabled=show):
             src, dst = (model.extract(torch.from_numpy(
                 network_input(root, pair.sequence, index, 0.0, 16384, 0.3))[None].float())
@@ -84,10 +98,14 @@ def measure(root: str, weights: list[str], every: int, show: bool = True) -> dic
             out = model.match(src, dst)
             poses = {"network": to_matrix(out["rotation_1"], out["translation_1"]),
                      "fine_from_truth": fine_from(model, src, dst, pair.transform),
+                     "fine_from_moved_truth": fine_from(model, src, dst,
+                                                        moved_truth(pair.transform, generator)),
                      "layer1_from_truth": fine_from(model, src, dst, pair.transform, (1,))}
-            poses["ideal_layer1"], spread = ideal_pose(src["xyz_1"][0], dst["xyz_1"][0],
-                                                       pair.transform)
-            repeatability.append(spread)
+            poses["ideal_layer1"], _ = ideal_pose(src["xyz_1"][0], dst["xyz_1"][0],
+                                                  pair.transform)
+            for layer, values in repeatability.items():
+                values.append(ideal_pose(src[f"xyz_{layer}"][0], dst[f"xyz_{layer}"][0],
+                                         pair.transform)[1])
             for name, pose in poses.items():
                 errors[name].append([float(e) for e in rte_rre(pose, pair.transform)])
         figures = {}
@@ -98,7 +116,9 @@ def measure(root: str, weights: list[str], every: int, show: bool = True) -> dic
                              "rre_mean_deg": float(values[:, 1].mean()),
                              "rre_median_deg": float(np.median(values[:, 1]))}
         report[Path(path).name] = {"poses": figures, "pairs": len(pairs),
-                                   "repeatability_m": float(np.median(repeatability))}
+                                   "repeatability_m": {layer: float(np.median(values))
+                                                       for layer, values in
+                                                       repeatability.items()}}
     return report
 
 
@@ -110,8 +130,9 @@ def table(report: dict) -> str:
             lines.append(f"| {name} | {pose} | {f['rte_mean_m']:.3f} / {f['rte_median_m']:.3f} "
                          f"| {f['rre_mean_deg']:.3f} / {f['rre_median_deg']:.3f} |")
     lines.append("")
-    lines += [f"{name}: {entry['pairs']} pairs; layer-1 keypoint repeatability (median distance "
-              f"to the nearest target keypoint under the truth) {entry['repeatability_m']:.2f} m"
+    lines += [f"{name}: {entry['pairs']} pairs; keypoint repeatability (median distance to the "
+              "nearest target keypoint under the truth), layers 1 / 2 / 3: "
+              + " / ".join(f"{entry['repeatability_m'][layer]:.2f}" for layer in (1, 2, 3)) + " m"
               for name, entry in report.items()]
     lines += [f"- {pose}: {text}" for pose, text in POSES.items()]
     return "\n".join(lines)

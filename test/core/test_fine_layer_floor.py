@@ -46,10 +46,17 @@ def test_no_fine_layer_keeps_the_start_and_the_report_names_every_pose(tmp_path)
     start = _motion()
     model = tool.HRegNet(knn_backend="kdtree").eval()
     assert np.allclose(tool.fine_from(model, {}, {}, start, layers=()), start, atol=1e-6)
+    # the moved start lies off the truth, within MOVED_START, and repeats from its seed
+    moved = tool.moved_truth(start, torch.Generator().manual_seed(0))
+    rte, rre = (float(e) for e in tool.rte_rre(moved, start))
+    assert 0.01 < rte < tool.MOVED_START[0] + 0.3 and 0.01 < rre <= tool.MOVED_START[1] + 1e-3
+    assert np.array_equal(moved, tool.moved_truth(start, torch.Generator().manual_seed(0)))
     report = tool.measure(str(tmp_path), [str(default_weights_path())], every=1, show=False)
     [entry] = report.values()
     assert entry["pairs"] == 1 and set(entry["poses"]) == set(tool.POSES)
     poses = entry["poses"]
     assert poses["ideal_layer1"]["rte_mean_m"] < 0.1 and poses["network"]["rte_mean_m"] < 2
     assert all(np.isfinite(list(f.values())).all() for f in poses.values())
-    assert "ideal_layer1" in tool.table(report)
+    assert set(entry["repeatability_m"]) == {1, 2, 3}
+    assert all(value > 0 for value in entry["repeatability_m"].values())
+    assert "ideal_layer1" in tool.table(report) and "layers 1 / 2 / 3" in tool.table(report)
