@@ -77,8 +77,8 @@ def ideal_pose(src_xyz: torch.Tensor, dst_xyz: torch.Tensor, transform: np.ndarr
 
 @torch.inference_mode()
 def measure(root: str, weights: list[str], every: int, show: bool = True) -> dict:
-    """{checkpoint name: {pose: {rte/rre mean and median}, "repeatability_m": {layer: median},
-    "pairs": count}} over the pairs described in the module docstring."""
+    """{checkpoint path as given: {pose: {rte/rre mean and median}, "repeatability_m":
+    {layer: median}, "pairs": count}} over the pairs described in the module docstring."""
     sequences = sorted(p.name for p in (Path(root) / "sequences").iterdir() if p.is_dir())
     pairs = list_pairs([root], sequences, gap=10, stride=every)
     if not pairs:
@@ -91,7 +91,7 @@ def measure(root: str, weights: list[str], every: int, show: bool = True) -> dic
         errors: dict[str, list] = {name: [] for name in POSES}
         repeatability: dict[int, list] = {layer: [] for layer in (1, 2, 3)}
         generator = torch.Generator().manual_seed(0)
-        for pair in progress(pairs, desc=Path(path).name, unit="pair", enabled=show):
+        for pair in progress(pairs, desc=path, unit="pair", enabled=show):
             src, dst = (model.extract(torch.from_numpy(
                 network_input(root, pair.sequence, index, 0.0, 16384, 0.3))[None].float())
                 for index in (pair.source, pair.target))
@@ -115,7 +115,7 @@ def measure(root: str, weights: list[str], every: int, show: bool = True) -> dic
                              "rte_median_m": float(np.median(values[:, 0])),
                              "rre_mean_deg": float(values[:, 1].mean()),
                              "rre_median_deg": float(np.median(values[:, 1]))}
-        report[Path(path).name] = {"poses": figures, "pairs": len(pairs),
+        report[path] = {"poses": figures, "pairs": len(pairs),
                                    "repeatability_m": {layer: float(np.median(values))
                                                        for layer, values in
                                                        repeatability.items()}}

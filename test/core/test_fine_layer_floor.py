@@ -1,5 +1,6 @@
 """tools/fine_layer_floor.py: the fine layers started from the truth, and the ideal floor."""
 import importlib.util
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -51,8 +52,15 @@ def test_no_fine_layer_keeps_the_start_and_the_report_names_every_pose(tmp_path)
     rte, rre = (float(e) for e in tool.rte_rre(moved, start))
     assert 0.01 < rte < tool.MOVED_START[0] + 0.3 and 0.01 < rre <= tool.MOVED_START[1] + 1e-3
     assert np.array_equal(moved, tool.moved_truth(start, torch.Generator().manual_seed(0)))
-    report = tool.measure(str(tmp_path), [str(default_weights_path())], every=1, show=False)
-    [entry] = report.values()
+    # two checkpoints of one file name (run folders' best.safetensors) keep their own entries
+    copies = [tmp_path / run / "best.safetensors" for run in ("run_a", "run_b")]
+    for copy in copies:
+        copy.parent.mkdir()
+        shutil.copyfile(default_weights_path(), copy)
+    report = tool.measure(str(tmp_path), [str(copy) for copy in copies], every=1, show=False)
+    assert list(report) == [str(copy) for copy in copies]
+    entry = report[str(copies[0])]
+    assert entry == report[str(copies[1])]
     assert entry["pairs"] == 1 and set(entry["poses"]) == set(tool.POSES)
     poses = entry["poses"]
     assert poses["ideal_layer1"]["rte_mean_m"] < 0.1 and poses["network"]["rte_mean_m"] < 2
