@@ -20,11 +20,14 @@ hregnet_core.training.recipe``) rebuilds them from nothing.
    run, the arm "wider yaw" (``SPLIT_WIDE_YAW_ARGS``: the heads one epoch further with the
    source yaw within +-45 deg; ``--no-wide-yaw-arm`` skips it); and the arm "supervised fine
    matchers" (``SPLIT_FINE_SUPERVISED_ARGS``: the two fine heads three epochs further with a
-   loss on their virtual points and confidences added; ``--no-fine-supervised-arm`` skips it).
+   loss on their virtual points and confidences added; ``--no-fine-supervised-arm`` skips it),
+   and from that arm's last run the arm "fine layers from moved starts"
+   (``SPLIT_FINE_START_ARGS``: one epoch more, the fine layers also run from the truth moved
+   by up to 1 m and 2 deg; ``--no-fine-start-arm`` skips it).
 5. Benchmark the candidates (the second run's best, the splits run's best, the descriptor
-   arm's, the wider yaw's, the supervised fine matchers') on the validation drives and keep
-   the one with the highest recall; benchmark it once on the test drives, to report; install
-   it as ``hregnet_core/weights/hregnet_sim.safetensors``.
+   arm's, the wider yaw's, the supervised fine matchers', the moved starts') on the validation
+   drives and keep the one with the highest recall; benchmark it once on the test drives, to
+   report; install it as ``hregnet_core/weights/hregnet_sim.safetensors``.
 
 Every step resumes: finished drives and finished training runs are skipped, an interrupted
 run goes on from its last epoch. ``--no-splits`` stops after step 3; ``--simulate-splits``
@@ -180,6 +183,25 @@ FINE_SUPERVISED_RUNS = {"run_splits_fine_sup": 0.5, "run_splits_fine_sup02": 0.2
                         "run_splits_fine_sup01": 0.1}  # run folder: inlier distance, m
 SPLIT_FINE_SUPERVISED_ARGS = [*SPLIT_WIDE_YAW_ARGS, "--heads", "fine2", "fine1",
                               "--matcher-loss-weight", "1"]
+# The arm "fine layers from moved starts", from the supervised fine matchers' last run: one
+# epoch more of the two fine heads on the same pairs (inliers within 0.1 m), each pair's fine
+# layers also run from the truth moved by up to FINE_START_NOISE (m, deg) with their own loss
+# (--fine-start-noise; this project's): from the truth moved by 0.5 m, 1 deg, that run's
+# layer 1 alone ends 0.29 m off, so it barely pulls a start back.
+FINE_START_RUN = "run_splits_fine_start"
+FINE_START_NOISE = (1.0, 2.0)
+SPLIT_FINE_START_ARGS = [*SPLIT_FINE_SUPERVISED_ARGS, "--matcher-inlier-m",
+                         str(FINE_SUPERVISED_RUNS["run_splits_fine_sup01"]),
+                         "--fine-start-noise", *map(str, FINE_START_NOISE)]
+# The arm "detector, then heads", from the splits run: the three detectors (descriptors
+# frozen, BatchNorm statistics kept) one epoch with the paper's probabilistic chamfer loss on
+# every 27th source frame (a detector step extracts features, 2 pairs/s here), then the
+# three heads one epoch on every ninth source frame of the new features. Its descriptor
+# stage is left out: the arm "descriptors, then heads" loses (MODEL_CARD.md).
+SPLIT_DETECTOR_ARGS = ["--stage", "detector", "--freeze-batchnorm",
+                       *split_run_args(epochs=1, stride=27, lr="2e-4", seed=10)]
+SPLIT_DETECTOR_HEADS_ARGS = split_run_args(epochs=1, stride=9, lr="2.5e-4", seed=11)
+DETECTOR_ARM_RUNS = ("run_splits_detector", "run_splits_detector_heads")
 # The run folders (descriptors, heads) of the arm for each descriptor loss.
 DESCRIPTOR_ARM_RUNS = {
     "matching": ("run_splits_descriptors", "run_splits_descriptor_heads"),
@@ -349,6 +371,18 @@ def train_descriptor_arm(work: Path, start: Path, processes: int = 1,
     return heads / "best.safetensors"
 
 
+def train_detector_arm(work: Path, start: Path, processes: int = 1) -> Path:
+    """The arm "detector, then heads" (``SPLIT_DETECTOR_ARGS``, then
+    ``SPLIT_DETECTOR_HEADS_ARGS``) from ``start``; returns the heads' best checkpoint."""
+    detector, heads = (work / name for name in DETECTOR_ARM_RUNS)
+    hregnet_train(*split_data_args(work), "--out", str(detector), "--init-weights", str(start),
+                  *SPLIT_DETECTOR_ARGS, processes=processes)
+    hregnet_train(*split_data_args(work), "--out", str(heads),
+                  "--init-weights", str(detector / "best.safetensors"),
+                  *SPLIT_DETECTOR_HEADS_ARGS, processes=processes)
+    return heads / "best.safetensors"
+
+
 def train_wide_yaw_arm(work: Path, start: Path, processes: int = 1) -> Path:
     """The arm "wider yaw" (``SPLIT_WIDE_YAW_ARGS``) from ``start``, in ``WORK/WIDE_YAW_RUN``;
     returns its best checkpoint."""
@@ -370,6 +404,17 @@ def train_fine_supervised_arm(work: Path, start: Path, processes: int = 1) -> Pa
                       processes=processes)
         start = run / "best.safetensors"
     return start
+
+
+def train_fine_start_arm(work: Path, start: Path, processes: int = 1) -> Path:
+    """The arm "fine layers from moved starts" (``SPLIT_FINE_START_ARGS``) from ``start`` (the
+    supervised fine matchers' last checkpoint), with the wider-yaw arm's feature cache, in
+    ``WORK/FINE_START_RUN``; returns its best checkpoint."""
+    run = work / FINE_START_RUN
+    hregnet_train(*split_data_args(work), "--out", str(run), "--init-weights", str(start),
+                  "--cache-dir", str(work / WIDE_YAW_RUN / "feature_cache"),
+                  *SPLIT_FINE_START_ARGS, processes=processes)
+    return run / "best.safetensors"
 
 
 def choose_on_validation(work: Path, candidates: list[Path]) -> Path:
@@ -443,6 +488,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-descriptor-arm", action="store_true",
                         help="do not train the candidate with the descriptors fine-tuned on the "
                              "training split (about 90 min on 2 cores)")
+    parser.add_argument("--no-detector-arm", action="store_true",
+                        help="do not train the candidate with the detectors fine-tuned on the "
+                             "training split, then the heads on them (about 40 min on 2 cores)")
     parser.add_argument("--no-wide-yaw-arm", action="store_true",
                         help="do not train the candidate with the splits run's heads one epoch "
                              f"further at +-{WIDE_YAW_DEG:g} deg of source yaw (60-90 min "
@@ -452,6 +500,10 @@ def main(argv: list[str] | None = None) -> int:
                              "three epochs further with the supervised fine-matcher loss (about "
                              "80 min on 2 cores after the wider-yaw arm, which caches its "
                              "features)")
+    parser.add_argument("--no-fine-start-arm", action="store_true",
+                        help="do not train the candidate with the supervised fine heads one "
+                             "epoch further from moved starts too (about 35 min on 2 cores; "
+                             "--no-fine-supervised-arm skips it as well)")
     parser.add_argument("--descriptor-arm-loss", choices=tuple(DESCRIPTOR_ARM_RUNS),
                         default="matching",
                         help="the descriptor stage's loss in that candidate: the paper's "
@@ -491,10 +543,15 @@ def main(argv: list[str] | None = None) -> int:
         if not args.no_descriptor_arm:
             candidates.append(train_descriptor_arm(args.work, splits_best, args.processes,
                                                    args.descriptor_arm_loss))
+        if not args.no_detector_arm:
+            candidates.append(train_detector_arm(args.work, splits_best, args.processes))
         if not args.no_wide_yaw_arm:
             candidates.append(train_wide_yaw_arm(args.work, splits_best, args.processes))
         if not args.no_fine_supervised_arm:
             candidates.append(train_fine_supervised_arm(args.work, splits_best, args.processes))
+            if not args.no_fine_start_arm:
+                candidates.append(train_fine_start_arm(args.work, candidates[-1],
+                                                       args.processes))
         best = choose_on_validation(args.work, candidates)
         print(f"chosen on validation: {best}", flush=True)
         report = split_benchmark(args.work, "test", best)["overall"]

@@ -217,9 +217,12 @@ def test_splits_run_trains_on_training_chooses_on_validation_and_only_reports_te
               ("validation", "run_splits_descriptor_heads"): 0.97,
               ("validation", "run_splits_yaw45"): 0.98,
               ("validation", "run_splits_fine_sup01"): 0.985,
+              ("validation", "run_splits_fine_start"): 0.98,
+              ("validation", "run_splits_detector_heads"): 0.96,
+              ("test", "run_splits_detector_heads"): 1.0,
               ("test", "run_finetune"): 1.0, ("test", "run_splits"): 0.9,
               ("test", "run_splits_descriptor_heads"): 1.0, ("test", "run_splits_yaw45"): 1.0,
-              ("test", "run_splits_fine_sup01"): 1.0}
+              ("test", "run_splits_fine_sup01"): 1.0, ("test", "run_splits_fine_start"): 1.0}
 
     def benchmark(*args):
         root, weights = Path(args[1]), Path(_value(list(args), "--weights"))
@@ -251,6 +254,17 @@ def test_splits_run_trains_on_training_chooses_on_validation_and_only_reports_te
     assert _value(heads, "--stage") is None and Path(_value(heads, "--init-weights")) == \
         tmp_path / "run_splits_descriptors" / "best.safetensors"
     assert [Path(r).name for r in heads[1:3]] == ["training", "validation"]
+    # the detector arm: the detectors from the splits run (their BatchNorms kept), then all
+    # three heads on those features, in their own cache
+    detector, detector_heads = (by_out[name] for name in recipe.DETECTOR_ARM_RUNS)
+    assert _value(detector, "--stage") == "detector" and "--freeze-batchnorm" in detector
+    assert Path(_value(detector, "--init-weights")) == \
+        tmp_path / "run_splits" / "best.safetensors"
+    assert _value(detector_heads, "--stage") is None and "--heads" not in detector_heads
+    assert Path(_value(detector_heads, "--init-weights")) == \
+        tmp_path / "run_splits_detector" / "best.safetensors"
+    assert "--cache-dir" not in detector_heads
+    assert [Path(r).name for r in detector_heads[1:3]] == ["training", "validation"]
     # the wider yaw: the splits run's heads further, with the wider source yaw
     wide = by_out["run_splits_yaw45"]
     assert Path(_value(wide, "--init-weights")) == tmp_path / "run_splits" / "best.safetensors"
@@ -276,11 +290,25 @@ def test_splits_run_trains_on_training_chooses_on_validation_and_only_reports_te
         assert _value(run, "--rotation-aug-deg") == _value(wide, "--rotation-aug-deg")
         assert [Path(r).name for r in run[1:3]] == ["training", "validation"]
     assert "--matcher-loss-weight" not in wide
+    # the moved starts: one more run of the fine heads, from the supervised arm's last run,
+    # on the same pairs and cache, with the fine layers also started from a moved truth
+    start = by_out["run_splits_fine_start"]
+    assert Path(_value(start, "--init-weights")) == \
+        tmp_path / "run_splits_fine_sup01" / "best.safetensors"
+    noise = start[start.index("--fine-start-noise") + 1:][:2]
+    assert [float(v) for v in noise] == list(recipe.FINE_START_NOISE) and min(
+        recipe.FINE_START_NOISE) > 0
+    assert _value(start, "--cache-dir") == _value(runs[-1], "--cache-dir")
+    assert _value(start, "--matcher-inlier-m") == _value(runs[-1], "--matcher-inlier-m")
+    assert start[start.index("--heads") + 1:][:2] == ["fine2", "fine1"]
+    assert all("--fine-start-noise" not in run for run in runs)
     # every candidate on validation first; test once, for the chosen one, after the choice
     assert benchmarked == [("validation", "run_finetune"), ("validation", "run_splits"),
                            ("validation", "run_splits_descriptor_heads"),
+                           ("validation", "run_splits_detector_heads"),
                            ("validation", "run_splits_yaw45"),
-                           ("validation", "run_splits_fine_sup01"), ("test", "run_splits")]
+                           ("validation", "run_splits_fine_sup01"),
+                           ("validation", "run_splits_fine_start"), ("test", "run_splits")]
     [copy] = [c for c in calls if c[0] == "copy"]
     assert Path(copy[1]) == tmp_path / "run_splits" / "best.safetensors"
     assert (tmp_path / "benchmark_test_run_splits.json").is_file()
@@ -315,11 +343,33 @@ def test_without_the_arms_the_two_head_runs_are_the_candidates(monkeypatch, tmp_
 
     monkeypatch.setattr(recipe, "hregnet_json", benchmark)
     assert recipe.main(["--work", str(tmp_path), "--processes", "1", "--no-descriptor-arm",
-                        "--no-wide-yaw-arm", "--no-fine-supervised-arm", "--no-install"]) == 0
+                        "--no-detector-arm", "--no-wide-yaw-arm", "--no-fine-supervised-arm",
+                        "--no-install"]) == 0
     outs = [Path(_value(c, "--out")).name for c in calls if c[0] == "train"]
     assert outs == ["run", "run_finetune", "run_splits"]
     assert [b for b in benchmarked if b[0] == "validation"] == \
         [("validation", "run_finetune"), ("validation", "run_splits")]
+
+
+def test_no_fine_start_arm_keeps_the_supervised_fine_matchers_as_the_last_candidate(
+        monkeypatch, tmp_path):
+    calls, benchmarked = [], []
+    monkeypatch.setattr(recipe, "hregnet", lambda *args: calls.append(list(args)))
+    monkeypatch.setattr(recipe, "simulate", lambda root, drives: None)
+    monkeypatch.setattr(recipe, "simulate_split", lambda root, drives: None)
+
+    def benchmark(*args):
+        benchmarked.append((Path(args[1]).name, Path(_value(list(args), "--weights")).parent.name))
+        return {"overall": {"recall": 0.9, "rte_mean_m": 0.1}}
+
+    monkeypatch.setattr(recipe, "hregnet_json", benchmark)
+    assert recipe.main(["--work", str(tmp_path), "--processes", "1", "--no-descriptor-arm",
+                        "--no-detector-arm", "--no-wide-yaw-arm", "--no-fine-start-arm",
+                        "--no-install"]) == 0
+    outs = [Path(_value(c, "--out")).name for c in calls if c[0] == "train"]
+    assert outs[-1] == "run_splits_fine_sup01" and recipe.FINE_START_RUN not in outs
+    assert [b for b in benchmarked if b[0] == "validation"][-1] == \
+        ("validation", "run_splits_fine_sup01")
 
 
 def test_the_descriptor_arm_can_use_the_contrastive_loss_in_its_own_run_folders(monkeypatch,
