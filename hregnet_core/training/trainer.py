@@ -117,6 +117,18 @@ class _Objective(nn.Module):
                    for layer in self.layers) / len(self.layers)
 
 
+def epoch_batches(pairs: int, batch_size: int, rank: int, world: int,
+                  rng: np.random.Generator) -> tuple[np.ndarray, list[np.ndarray]]:
+    """One epoch's shuffled pair indices for process ``rank`` of ``world``, and their batches.
+
+    Every process gets as many pairs, hence as many steps: DDP's collectives would wait for
+    ever, or fail, if one process took a step more than another. The last ``pairs % world``
+    pairs of the shuffled order sit that epoch out."""
+    order = rng.permutation(pairs)
+    order = order[:pairs - pairs % world][rank::world]
+    return order, [order[i:i + batch_size] for i in range(0, len(order), batch_size)]
+
+
 def _distributed() -> tuple[int, int]:
     world = int(os.environ.get("WORLD_SIZE", "1"))
     if world > 1 and not torch.distributed.is_initialized():
@@ -260,9 +272,8 @@ class Trainer:
         self.warm_cache(progress)
         rng = np.random.default_rng(self.cfg.seed + self.epoch)
         for epoch in range(self.epoch, self.cfg.epochs):
-            order = rng.permutation(len(self.train_pairs))[self.rank::self.world]
-            batches = [order[i:i + self.cfg.batch_size]
-                       for i in range(0, len(order), self.cfg.batch_size)]
+            order, batches = epoch_batches(len(self.train_pairs), self.cfg.batch_size,
+                                           self.rank, self.world, rng)
             _set_modes(self.model, self.cfg.stage, training=True,
                        freeze_batchnorm=self.cfg.freeze_batchnorm)
             losses, start = [], time.perf_counter()

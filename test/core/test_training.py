@@ -326,6 +326,20 @@ def test_fine_matcher_loss_rewards_points_at_the_truth_and_confidence_in_inliers
     assert (grad[offsets == 0] < 0).all() and (grad[offsets > 0] > 0).all()
 
 
+@pytest.mark.parametrize("pairs", [9, 17, 18, 25])
+def test_every_process_takes_as_many_steps_and_no_pair_twice(pairs):
+    from hregnet_core.training.trainer import epoch_batches
+
+    shares = [epoch_batches(pairs, 4, rank, 2, np.random.default_rng(3)) for rank in (0, 1)]
+    assert len(shares[0][1]) == len(shares[1][1])
+    assert len(shares[0][0]) == len(shares[1][0]) == pairs // 2
+    taken = np.concatenate([order for order, _ in shares])
+    assert len(set(taken.tolist())) == len(taken) == pairs - pairs % 2
+    [(order, batches)] = [epoch_batches(pairs, 4, 0, 1, np.random.default_rng(3))]
+    assert sorted(order.tolist()) == list(range(pairs))  # one process: every pair
+    assert np.array_equal(np.concatenate(batches), order)
+
+
 def test_perturbed_poses_stay_within_their_ranges_near_yaw_and_repeat_from_their_seed():
     import torch
 
