@@ -33,10 +33,12 @@ Every step resumes: finished drives and finished training runs are skipped, an i
 run goes on from its last epoch. ``--no-splits`` stops after step 3; ``--simulate-splits``
 only simulates the splits.
 
-Two comparison arms, measured in MODEL_CARD.md and not installed: ``--scratch-features``
-(the feature extractor trained from random weights instead of the authors') and
+Three comparison arms, measured in MODEL_CARD.md and not installed: ``--scratch-features``
+(the feature extractor trained from random weights instead of the authors'),
 ``--coarse-descriptor`` (the layer-3 descriptor fine-tuned on the simulator, then the coarse
-head retrained on it).
+head retrained on it) and ``--detector-arm`` (on the splits: the detectors fine-tuned with the
+paper's chamfer loss, then the heads on them; it wins the validation drives and fails the real
+scan pair, so it is no candidate).
 
 The authors' feature weights come from ``$HREGNET_SHARED/weights/official/kitti_feats.pth``
 (MIT); real KITTI trajectories for two drives from ``$HREGNET_SHARED/data/kitti_poses``.
@@ -193,11 +195,12 @@ FINE_START_NOISE = (1.0, 2.0)
 SPLIT_FINE_START_ARGS = [*SPLIT_FINE_SUPERVISED_ARGS, "--matcher-inlier-m",
                          str(FINE_SUPERVISED_RUNS["run_splits_fine_sup01"]),
                          "--fine-start-noise", *map(str, FINE_START_NOISE)]
-# The arm "detector, then heads", from the splits run: the three detectors (descriptors
-# frozen, BatchNorm statistics kept) one epoch with the paper's probabilistic chamfer loss on
-# every 27th source frame (a detector step extracts features, 2 pairs/s here), then the
-# three heads one epoch on every ninth source frame of the new features. Its descriptor
-# stage is left out: the arm "descriptors, then heads" loses (MODEL_CARD.md).
+# The comparison arm "detector, then heads" (--detector-arm; not a candidate: it wins the
+# validation drives but fails the real scan pair), from the splits run: the three detectors
+# (descriptors frozen, BatchNorm statistics kept) one epoch with the paper's probabilistic
+# chamfer loss on every 27th source frame (a detector step extracts features, 2 pairs/s
+# here), then the three heads one epoch on every ninth source frame of the new features. Its
+# descriptor stage is left out: the arm "descriptors, then heads" loses (MODEL_CARD.md).
 SPLIT_DETECTOR_ARGS = ["--stage", "detector", "--freeze-batchnorm",
                        *split_run_args(epochs=1, stride=27, lr="2e-4", seed=10)]
 SPLIT_DETECTOR_HEADS_ARGS = split_run_args(epochs=1, stride=9, lr="2.5e-4", seed=11)
@@ -488,9 +491,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-descriptor-arm", action="store_true",
                         help="do not train the candidate with the descriptors fine-tuned on the "
                              "training split (about 90 min on 2 cores)")
-    parser.add_argument("--no-detector-arm", action="store_true",
-                        help="do not train the candidate with the detectors fine-tuned on the "
-                             "training split, then the heads on them (about 40 min on 2 cores)")
+    parser.add_argument("--detector-arm", action="store_true",
+                        help="also train the comparison arm with the detectors fine-tuned on "
+                             "the training split, then the heads on them (about 40 min on 2 "
+                             "cores), and benchmark it on the validation drives; not a "
+                             "candidate: it fails the real scan pair (MODEL_CARD.md)")
     parser.add_argument("--no-wide-yaw-arm", action="store_true",
                         help="do not train the candidate with the splits run's heads one epoch "
                              f"further at +-{WIDE_YAW_DEG:g} deg of source yaw (60-90 min "
@@ -543,8 +548,6 @@ def main(argv: list[str] | None = None) -> int:
         if not args.no_descriptor_arm:
             candidates.append(train_descriptor_arm(args.work, splits_best, args.processes,
                                                    args.descriptor_arm_loss))
-        if not args.no_detector_arm:
-            candidates.append(train_detector_arm(args.work, splits_best, args.processes))
         if not args.no_wide_yaw_arm:
             candidates.append(train_wide_yaw_arm(args.work, splits_best, args.processes))
         if not args.no_fine_supervised_arm:
@@ -552,6 +555,11 @@ def main(argv: list[str] | None = None) -> int:
             if not args.no_fine_start_arm:
                 candidates.append(train_fine_start_arm(args.work, candidates[-1],
                                                        args.processes))
+        if args.detector_arm:
+            arm = train_detector_arm(args.work, splits_best, args.processes)
+            overall = split_benchmark(args.work, "validation", arm)["overall"]
+            print(f"validation: {arm.parent.name} recall {100 * overall['recall']:.2f} % "
+                  "(the detector arm: measured, not a candidate)", flush=True)
         best = choose_on_validation(args.work, candidates)
         print(f"chosen on validation: {best}", flush=True)
         report = split_benchmark(args.work, "test", best)["overall"]

@@ -218,8 +218,6 @@ def test_splits_run_trains_on_training_chooses_on_validation_and_only_reports_te
               ("validation", "run_splits_yaw45"): 0.98,
               ("validation", "run_splits_fine_sup01"): 0.985,
               ("validation", "run_splits_fine_start"): 0.98,
-              ("validation", "run_splits_detector_heads"): 0.96,
-              ("test", "run_splits_detector_heads"): 1.0,
               ("test", "run_finetune"): 1.0, ("test", "run_splits"): 0.9,
               ("test", "run_splits_descriptor_heads"): 1.0, ("test", "run_splits_yaw45"): 1.0,
               ("test", "run_splits_fine_sup01"): 1.0, ("test", "run_splits_fine_start"): 1.0}
@@ -254,17 +252,8 @@ def test_splits_run_trains_on_training_chooses_on_validation_and_only_reports_te
     assert _value(heads, "--stage") is None and Path(_value(heads, "--init-weights")) == \
         tmp_path / "run_splits_descriptors" / "best.safetensors"
     assert [Path(r).name for r in heads[1:3]] == ["training", "validation"]
-    # the detector arm: the detectors from the splits run (their BatchNorms kept), then all
-    # three heads on those features, in their own cache
-    detector, detector_heads = (by_out[name] for name in recipe.DETECTOR_ARM_RUNS)
-    assert _value(detector, "--stage") == "detector" and "--freeze-batchnorm" in detector
-    assert Path(_value(detector, "--init-weights")) == \
-        tmp_path / "run_splits" / "best.safetensors"
-    assert _value(detector_heads, "--stage") is None and "--heads" not in detector_heads
-    assert Path(_value(detector_heads, "--init-weights")) == \
-        tmp_path / "run_splits_detector" / "best.safetensors"
-    assert "--cache-dir" not in detector_heads
-    assert [Path(r).name for r in detector_heads[1:3]] == ["training", "validation"]
+    # the detector arm is a comparison arm, not a candidate: not trained by default
+    assert not set(recipe.DETECTOR_ARM_RUNS) & set(by_out)
     # the wider yaw: the splits run's heads further, with the wider source yaw
     wide = by_out["run_splits_yaw45"]
     assert Path(_value(wide, "--init-weights")) == tmp_path / "run_splits" / "best.safetensors"
@@ -305,7 +294,6 @@ def test_splits_run_trains_on_training_chooses_on_validation_and_only_reports_te
     # every candidate on validation first; test once, for the chosen one, after the choice
     assert benchmarked == [("validation", "run_finetune"), ("validation", "run_splits"),
                            ("validation", "run_splits_descriptor_heads"),
-                           ("validation", "run_splits_detector_heads"),
                            ("validation", "run_splits_yaw45"),
                            ("validation", "run_splits_fine_sup01"),
                            ("validation", "run_splits_fine_start"), ("test", "run_splits")]
@@ -343,8 +331,7 @@ def test_without_the_arms_the_two_head_runs_are_the_candidates(monkeypatch, tmp_
 
     monkeypatch.setattr(recipe, "hregnet_json", benchmark)
     assert recipe.main(["--work", str(tmp_path), "--processes", "1", "--no-descriptor-arm",
-                        "--no-detector-arm", "--no-wide-yaw-arm", "--no-fine-supervised-arm",
-                        "--no-install"]) == 0
+                        "--no-wide-yaw-arm", "--no-fine-supervised-arm", "--no-install"]) == 0
     outs = [Path(_value(c, "--out")).name for c in calls if c[0] == "train"]
     assert outs == ["run", "run_finetune", "run_splits"]
     assert [b for b in benchmarked if b[0] == "validation"] == \
@@ -364,12 +351,50 @@ def test_no_fine_start_arm_keeps_the_supervised_fine_matchers_as_the_last_candid
 
     monkeypatch.setattr(recipe, "hregnet_json", benchmark)
     assert recipe.main(["--work", str(tmp_path), "--processes", "1", "--no-descriptor-arm",
-                        "--no-detector-arm", "--no-wide-yaw-arm", "--no-fine-start-arm",
-                        "--no-install"]) == 0
+                        "--no-wide-yaw-arm", "--no-fine-start-arm", "--no-install"]) == 0
     outs = [Path(_value(c, "--out")).name for c in calls if c[0] == "train"]
     assert outs[-1] == "run_splits_fine_sup01" and recipe.FINE_START_RUN not in outs
     assert [b for b in benchmarked if b[0] == "validation"][-1] == \
         ("validation", "run_splits_fine_sup01")
+
+
+def test_the_detector_arm_trains_detectors_then_heads_and_is_measured_but_never_chosen(
+        monkeypatch, tmp_path):
+    calls, benchmarked = [], []
+    monkeypatch.setattr(recipe, "hregnet", lambda *args: calls.append(list(args)))
+    monkeypatch.setattr(recipe, "simulate", lambda root, drives: None)
+    monkeypatch.setattr(recipe, "simulate_split", lambda root, drives: None)
+    installed = tmp_path / "installed.safetensors"
+    monkeypatch.setattr(recipe, "DEFAULT_WEIGHTS", installed)
+    monkeypatch.setattr(recipe.shutil, "copyfile",
+                        lambda src, dst: calls.append(["copy", src, dst]))
+
+    def benchmark(*args):
+        weights = Path(_value(list(args), "--weights")).parent.name
+        benchmarked.append((Path(args[1]).name, weights))
+        # the arm scores best on validation, as it did (MODEL_CARD.md)
+        return {"overall": {"recall": 1.0 if weights == "run_splits_detector_heads" else 0.9,
+                            "rte_mean_m": 0.1}}
+
+    monkeypatch.setattr(recipe, "hregnet_json", benchmark)
+    assert recipe.main(["--work", str(tmp_path), "--processes", "1", "--no-descriptor-arm",
+                        "--no-wide-yaw-arm", "--no-fine-supervised-arm", "--detector-arm"]) == 0
+    by_out = {Path(_value(c, "--out")).name: c for c in calls if c[0] == "train"}
+    detector, heads = (by_out[name] for name in recipe.DETECTOR_ARM_RUNS)
+    # the detectors from the splits run (their BatchNorms kept), then all three heads on
+    # those features, in their own feature cache
+    assert _value(detector, "--stage") == "detector" and "--freeze-batchnorm" in detector
+    assert Path(_value(detector, "--init-weights")) == tmp_path / "run_splits" / "best.safetensors"
+    assert _value(heads, "--stage") is None and "--heads" not in heads
+    assert "--cache-dir" not in heads
+    assert Path(_value(heads, "--init-weights")) == \
+        tmp_path / "run_splits_detector" / "best.safetensors"
+    assert [Path(r).name for r in heads[1:3]] == ["training", "validation"]
+    # measured on validation, yet neither chosen, installed nor looked at on test
+    assert ("validation", "run_splits_detector_heads") in benchmarked
+    assert ("test", "run_splits_detector_heads") not in benchmarked
+    [copy] = [c for c in calls if c[0] == "copy"]
+    assert Path(copy[1]).parent.name != "run_splits_detector_heads"
 
 
 def test_the_descriptor_arm_can_use_the_contrastive_loss_in_its_own_run_folders(monkeypatch,
