@@ -101,11 +101,12 @@ def measure(root: str, weights: list[str], every: int, show: bool = True) -> dic
                      "fine_from_moved_truth": fine_from(model, src, dst,
                                                         moved_truth(pair.transform, generator)),
                      "layer1_from_truth": fine_from(model, src, dst, pair.transform, (1,))}
-            poses["ideal_layer1"], _ = ideal_pose(src["xyz_1"][0], dst["xyz_1"][0],
-                                                  pair.transform)
-            for layer, values in repeatability.items():
-                values.append(ideal_pose(src[f"xyz_{layer}"][0], dst[f"xyz_{layer}"][0],
-                                         pair.transform)[1])
+            poses["ideal_layer1"], spread = ideal_pose(src["xyz_1"][0], dst["xyz_1"][0],
+                                                       pair.transform)
+            repeatability[1].append(spread)
+            for layer in (2, 3):
+                repeatability[layer].append(ideal_pose(src[f"xyz_{layer}"][0],
+                                                       dst[f"xyz_{layer}"][0], pair.transform)[1])
             for name, pose in poses.items():
                 errors[name].append([float(e) for e in rte_rre(pose, pair.transform)])
         figures = {}
@@ -116,9 +117,8 @@ def measure(root: str, weights: list[str], every: int, show: bool = True) -> dic
                              "rre_mean_deg": float(values[:, 1].mean()),
                              "rre_median_deg": float(np.median(values[:, 1]))}
         report[path] = {"poses": figures, "pairs": len(pairs),
-                                   "repeatability_m": {layer: float(np.median(values))
-                                                       for layer, values in
-                                                       repeatability.items()}}
+                        "repeatability_m": {layer: float(np.median(values))
+                                            for layer, values in repeatability.items()}}
     return report
 
 
