@@ -319,19 +319,29 @@ def test_recipe_resumes_training_without_redoing_finished_runs_or_epochs(monkeyp
     assert Path(_value(train, "--out")).name == "run_finetune" and train[-1] == "--resume"
 
 
-def test_without_the_arms_the_two_head_runs_are_the_candidates(monkeypatch, tmp_path):
+def _stubbed_recipe(monkeypatch, tmp_path, *argv, recall=lambda run: 0.9):
+    """``recipe.main(--work tmp_path --processes 1 *argv)`` with training, simulation and
+    benchmarks stubbed (``recall(run folder)`` scores a benchmark): the ``hregnet`` calls it
+    made and the (root, run folder) of each benchmark, in order."""
     calls, benchmarked = [], []
     monkeypatch.setattr(recipe, "hregnet", lambda *args: calls.append(list(args)))
     monkeypatch.setattr(recipe, "simulate", lambda root, drives: None)
     monkeypatch.setattr(recipe, "simulate_split", lambda root, drives: None)
 
     def benchmark(*args):
-        benchmarked.append((Path(args[1]).name, Path(_value(list(args), "--weights")).parent.name))
-        return {"overall": {"recall": 0.9, "rte_mean_m": 0.1}}
+        run = Path(_value(list(args), "--weights")).parent.name
+        benchmarked.append((Path(args[1]).name, run))
+        return {"overall": {"recall": recall(run), "rte_mean_m": 0.1}}
 
     monkeypatch.setattr(recipe, "hregnet_json", benchmark)
-    assert recipe.main(["--work", str(tmp_path), "--processes", "1", "--no-descriptor-arm",
-                        "--no-wide-yaw-arm", "--no-fine-supervised-arm", "--no-install"]) == 0
+    assert recipe.main(["--work", str(tmp_path), "--processes", "1", *argv]) == 0
+    return calls, benchmarked
+
+
+def test_without_the_arms_the_two_head_runs_are_the_candidates(monkeypatch, tmp_path):
+    calls, benchmarked = _stubbed_recipe(monkeypatch, tmp_path, "--no-descriptor-arm",
+                                         "--no-wide-yaw-arm", "--no-fine-supervised-arm",
+                                         "--no-install")
     outs = [Path(_value(c, "--out")).name for c in calls if c[0] == "train"]
     assert outs == ["run", "run_finetune", "run_splits"]
     assert [b for b in benchmarked if b[0] == "validation"] == \
@@ -340,18 +350,9 @@ def test_without_the_arms_the_two_head_runs_are_the_candidates(monkeypatch, tmp_
 
 def test_no_fine_start_arm_keeps_the_supervised_fine_matchers_as_the_last_candidate(
         monkeypatch, tmp_path):
-    calls, benchmarked = [], []
-    monkeypatch.setattr(recipe, "hregnet", lambda *args: calls.append(list(args)))
-    monkeypatch.setattr(recipe, "simulate", lambda root, drives: None)
-    monkeypatch.setattr(recipe, "simulate_split", lambda root, drives: None)
-
-    def benchmark(*args):
-        benchmarked.append((Path(args[1]).name, Path(_value(list(args), "--weights")).parent.name))
-        return {"overall": {"recall": 0.9, "rte_mean_m": 0.1}}
-
-    monkeypatch.setattr(recipe, "hregnet_json", benchmark)
-    assert recipe.main(["--work", str(tmp_path), "--processes", "1", "--no-descriptor-arm",
-                        "--no-wide-yaw-arm", "--no-fine-start-arm", "--no-install"]) == 0
+    calls, benchmarked = _stubbed_recipe(monkeypatch, tmp_path, "--no-descriptor-arm",
+                                         "--no-wide-yaw-arm", "--no-fine-start-arm",
+                                         "--no-install")
     outs = [Path(_value(c, "--out")).name for c in calls if c[0] == "train"]
     assert outs[-1] == "run_splits_fine_sup01" and recipe.FINE_START_RUN not in outs
     assert [b for b in benchmarked if b[0] == "validation"][-1] == \
@@ -360,25 +361,14 @@ def test_no_fine_start_arm_keeps_the_supervised_fine_matchers_as_the_last_candid
 
 def test_the_detector_arm_trains_detectors_then_heads_and_is_measured_but_never_chosen(
         monkeypatch, tmp_path):
-    calls, benchmarked = [], []
-    monkeypatch.setattr(recipe, "hregnet", lambda *args: calls.append(list(args)))
-    monkeypatch.setattr(recipe, "simulate", lambda root, drives: None)
-    monkeypatch.setattr(recipe, "simulate_split", lambda root, drives: None)
-    installed = tmp_path / "installed.safetensors"
-    monkeypatch.setattr(recipe, "DEFAULT_WEIGHTS", installed)
-    monkeypatch.setattr(recipe.shutil, "copyfile",
-                        lambda src, dst: calls.append(["copy", src, dst]))
-
-    def benchmark(*args):
-        weights = Path(_value(list(args), "--weights")).parent.name
-        benchmarked.append((Path(args[1]).name, weights))
-        # the arm scores best on validation, as it did (MODEL_CARD.md)
-        return {"overall": {"recall": 1.0 if weights == "run_splits_detector_heads" else 0.9,
-                            "rte_mean_m": 0.1}}
-
-    monkeypatch.setattr(recipe, "hregnet_json", benchmark)
-    assert recipe.main(["--work", str(tmp_path), "--processes", "1", "--no-descriptor-arm",
-                        "--no-wide-yaw-arm", "--no-fine-supervised-arm", "--detector-arm"]) == 0
+    monkeypatch.setattr(recipe, "DEFAULT_WEIGHTS", tmp_path / "installed.safetensors")
+    copies = []
+    monkeypatch.setattr(recipe.shutil, "copyfile", lambda src, dst: copies.append(src))
+    # the arm scores best on validation, as it did (MODEL_CARD.md)
+    calls, benchmarked = _stubbed_recipe(
+        monkeypatch, tmp_path, "--no-descriptor-arm", "--no-wide-yaw-arm",
+        "--no-fine-supervised-arm", "--detector-arm",
+        recall=lambda run: 1.0 if run == "run_splits_detector_heads" else 0.9)
     by_out = {Path(_value(c, "--out")).name: c for c in calls if c[0] == "train"}
     detector, heads = (by_out[name] for name in recipe.DETECTOR_ARM_RUNS)
     # the detectors from the splits run (their BatchNorms kept), then all three heads on
@@ -393,20 +383,14 @@ def test_the_detector_arm_trains_detectors_then_heads_and_is_measured_but_never_
     # measured on validation, yet neither chosen, installed nor looked at on test
     assert ("validation", "run_splits_detector_heads") in benchmarked
     assert ("test", "run_splits_detector_heads") not in benchmarked
-    [copy] = [c for c in calls if c[0] == "copy"]
-    assert Path(copy[1]).parent.name != "run_splits_detector_heads"
+    [copy] = copies
+    assert Path(copy).parent.name != "run_splits_detector_heads"
 
 
 def test_the_descriptor_arm_can_use_the_contrastive_loss_in_its_own_run_folders(monkeypatch,
                                                                                tmp_path):
-    calls = []
-    monkeypatch.setattr(recipe, "hregnet", lambda *args: calls.append(list(args)))
-    monkeypatch.setattr(recipe, "simulate", lambda root, drives: None)
-    monkeypatch.setattr(recipe, "simulate_split", lambda root, drives: None)
-    monkeypatch.setattr(recipe, "hregnet_json",
-                        lambda *args: {"overall": {"recall": 0.9, "rte_mean_m": 0.1}})
-    assert recipe.main(["--work", str(tmp_path), "--processes", "1", "--no-install",
-                        "--descriptor-arm-loss", "contrastive"]) == 0
+    calls, _ = _stubbed_recipe(monkeypatch, tmp_path, "--no-install",
+                               "--descriptor-arm-loss", "contrastive")
     by_out = {Path(_value(c, "--out")).name: c for c in calls if c[0] == "train"}
     descriptors = by_out["run_splits_contrastive_descriptors"]
     heads = by_out["run_splits_contrastive_descriptor_heads"]
