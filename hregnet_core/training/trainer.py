@@ -92,7 +92,7 @@ class _Objective(nn.Module):
         self.fine_start_noise = tuple(fine_start_noise)
         self.start_generator: torch.Generator | None = None  # None: torch's global one
 
-    def _fine_loss(self, out: dict, src: dict, rot_gt, trans_gt, layers) -> torch.Tensor:
+    def _registration_loss(self, out: dict, src: dict, rot_gt, trans_gt, layers) -> torch.Tensor:
         loss = transformation_loss(out, rot_gt, trans_gt, self.alpha, layers)
         if self.matcher_loss_weight:
             loss = loss + self.matcher_loss_weight * fine_matcher_loss(
@@ -102,13 +102,13 @@ class _Objective(nn.Module):
     def forward(self, src, dst, rot_gt, trans_gt):
         if self.stage == "registration":
             out = self.model.match(src, dst)
-            loss = self._fine_loss(out, src, rot_gt, trans_gt, (3, 2, 1))
+            loss = self._registration_loss(out, src, rot_gt, trans_gt, (3, 2, 1))
             if self.fine_start_noise:
                 rot, trans = perturbed_poses(rot_gt, trans_gt, *self.fine_start_noise,
                                              generator=self.start_generator)
                 started = {}
                 self.model.fine_layers(src, dst, rot, trans, (2, 1), started)
-                loss = loss + self._fine_loss(started, src, rot_gt, trans_gt, (2, 1))
+                loss = loss + self._registration_loss(started, src, rot_gt, trans_gt, (2, 1))
             return loss
         src, dst = self.model.feature_extraction(src), self.model.feature_extraction(dst)
         loss_fn = (probabilistic_chamfer_loss if self.stage == "detector"
