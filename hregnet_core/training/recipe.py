@@ -38,7 +38,8 @@ Three comparison arms, measured in MODEL_CARD.md and not installed: ``--scratch-
 ``--coarse-descriptor`` (the layer-3 descriptor fine-tuned on the simulator, then the coarse
 head retrained on it) and ``--detector-arm`` (on the splits: the detectors fine-tuned with the
 paper's chamfer loss, then the heads on them; it wins the validation drives and fails the real
-scan pair, so it is no candidate).
+scan pair, so it is no candidate; ``--detector-arm-variant`` trains the coarse detector only,
+or all three at a smaller step, instead).
 
 The authors' feature weights come from ``$HREGNET_SHARED/weights/official/kitti_feats.pth``
 (MIT); real KITTI trajectories for two drives from ``$HREGNET_SHARED/data/kitti_poses``.
@@ -205,6 +206,18 @@ SPLIT_DETECTOR_ARGS = ["--stage", "detector", "--freeze-batchnorm",
                        *split_run_args(epochs=1, stride=27, lr="2e-4", seed=10)]
 SPLIT_DETECTOR_HEADS_ARGS = split_run_args(epochs=1, stride=9, lr="2.5e-4", seed=11)
 DETECTOR_ARM_RUNS = ("run_splits_detector", "run_splits_detector_heads")
+# Two more variants of it, also comparison arms (--detector-arm-variant): "coarse", only the
+# layer-3 detector trains (--feature-layers 3; its validation gain is in the coarse layer);
+# "small-step", all three at a quarter of the learning rate (the detectors stay nearer the
+# authors', which were trained on real KITTI). Each in its own run folders.
+DETECTOR_ARMS = {
+    "all": (DETECTOR_ARM_RUNS, SPLIT_DETECTOR_ARGS),
+    "coarse": (("run_splits_coarse_detector", "run_splits_coarse_detector_heads"),
+               [*SPLIT_DETECTOR_ARGS, "--feature-layers", "3"]),
+    "small-step": (("run_splits_detector_lr5e-5", "run_splits_detector_lr5e-5_heads"),
+                   ["--stage", "detector", "--freeze-batchnorm",
+                    *split_run_args(epochs=1, stride=27, lr="5e-5", seed=10)]),
+}
 # The run folders (descriptors, heads) of the arm for each descriptor loss.
 DESCRIPTOR_ARM_RUNS = {
     "matching": ("run_splits_descriptors", "run_splits_descriptor_heads"),
@@ -374,12 +387,14 @@ def train_descriptor_arm(work: Path, start: Path, processes: int = 1,
     return heads / "best.safetensors"
 
 
-def train_detector_arm(work: Path, start: Path, processes: int = 1) -> Path:
-    """The arm "detector, then heads" (``SPLIT_DETECTOR_ARGS``, then
+def train_detector_arm(work: Path, start: Path, processes: int = 1,
+                       variant: str = "all") -> Path:
+    """The arm "detector, then heads" (``DETECTOR_ARMS[variant]``'s detector stage, then
     ``SPLIT_DETECTOR_HEADS_ARGS``) from ``start``; returns the heads' best checkpoint."""
-    detector, heads = (work / name for name in DETECTOR_ARM_RUNS)
+    runs, detector_args = DETECTOR_ARMS[variant]
+    detector, heads = (work / name for name in runs)
     hregnet_train(*split_data_args(work), "--out", str(detector), "--init-weights", str(start),
-                  *SPLIT_DETECTOR_ARGS, processes=processes)
+                  *detector_args, processes=processes)
     hregnet_train(*split_data_args(work), "--out", str(heads),
                   "--init-weights", str(detector / "best.safetensors"),
                   *SPLIT_DETECTOR_HEADS_ARGS, processes=processes)
@@ -496,6 +511,10 @@ def main(argv: list[str] | None = None) -> int:
                              "the training split, then the heads on them (about 40 min on 2 "
                              "cores), and benchmark it on the validation drives; not a "
                              "candidate: it fails the real scan pair (MODEL_CARD.md)")
+    parser.add_argument("--detector-arm-variant", choices=tuple(DETECTOR_ARMS), default="all",
+                        help="that arm's detector stage (DETECTOR_ARMS): all three detectors, "
+                             "the coarse one only, or all three at a quarter of the step; each "
+                             "in its own run folders")
     parser.add_argument("--no-wide-yaw-arm", action="store_true",
                         help="do not train the candidate with the splits run's heads one epoch "
                              f"further at +-{WIDE_YAW_DEG:g} deg of source yaw (60-90 min "
@@ -556,7 +575,8 @@ def main(argv: list[str] | None = None) -> int:
                 candidates.append(train_fine_start_arm(args.work, candidates[-1],
                                                        args.processes))
         if args.detector_arm:
-            arm = train_detector_arm(args.work, splits_best, args.processes)
+            arm = train_detector_arm(args.work, splits_best, args.processes,
+                                     args.detector_arm_variant)
             overall = split_benchmark(args.work, "validation", arm)["overall"]
             print(f"validation: {arm.parent.name} recall {100 * overall['recall']:.2f} % "
                   "(the detector arm: measured, not a candidate)", flush=True)

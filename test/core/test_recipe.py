@@ -387,6 +387,30 @@ def test_the_detector_arm_trains_detectors_then_heads_and_is_measured_but_never_
     assert Path(copy).parent.name != "run_splits_detector_heads"
 
 
+@pytest.mark.parametrize("variant", ["coarse", "small-step"])
+def test_a_detector_arm_variant_trains_its_own_detector_stage_in_its_own_folders(
+        monkeypatch, tmp_path, variant):
+    calls, benchmarked = _stubbed_recipe(
+        monkeypatch, tmp_path, "--no-descriptor-arm", "--no-wide-yaw-arm",
+        "--no-fine-supervised-arm", "--no-install", "--detector-arm",
+        "--detector-arm-variant", variant)
+    by_out = {Path(_value(c, "--out")).name: c for c in calls if c[0] == "train"}
+    runs, _ = recipe.DETECTOR_ARMS[variant]
+    assert not set(recipe.DETECTOR_ARM_RUNS) & set(by_out)  # the full arm's folders untouched
+    detector, heads = (by_out[name] for name in runs)
+    full = recipe.DETECTOR_ARMS["all"][1]
+    assert _value(detector, "--stage") == "detector" and "--freeze-batchnorm" in detector
+    assert Path(_value(detector, "--init-weights")) == tmp_path / "run_splits" / "best.safetensors"
+    if variant == "coarse":
+        assert detector[detector.index("--feature-layers") + 1:][:1] == ["3"]
+        assert _value(detector, "--lr") == _value(full, "--lr")
+    else:
+        assert "--feature-layers" not in detector
+        assert float(_value(detector, "--lr")) == float(_value(full, "--lr")) / 4
+    assert Path(_value(heads, "--init-weights")) == tmp_path / runs[0] / "best.safetensors"
+    assert ("validation", runs[1]) in benchmarked and ("test", runs[1]) not in benchmarked
+
+
 def test_the_descriptor_arm_can_use_the_contrastive_loss_in_its_own_run_folders(monkeypatch,
                                                                                tmp_path):
     calls, _ = _stubbed_recipe(monkeypatch, tmp_path, "--no-install",
