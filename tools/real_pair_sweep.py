@@ -15,17 +15,14 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from pathlib import Path
 
 import numpy as np
 
 from hregnet_core.config import shared_folder
-from hregnet_core.metrics import rte_rre
-from hregnet_core.pointio import read_points
+from hregnet_core.metrics import SUCCESS_RRE_DEG, SUCCESS_RTE_M, registration_summary, rte_rre
 from hregnet_core.progress import progress
-from hregnet_core.training.data import yaw_matrix
+from hregnet_core.training.card import real_pair, yaw_then_shift
 
-SUCCESS_RTE_M, SUCCESS_RRE_DEG = 2.0, 5.0  # HRegNet, Sec. 4
 YAWS_DEG = (0.0, 10.0, 20.0, 30.0)
 SHIFTS_M = (0.0, 4.0, 8.0)
 MOTIONS = tuple((yaw, shift) for yaw in YAWS_DEG for shift in SHIFTS_M)
@@ -33,16 +30,7 @@ MOTIONS = tuple((yaw, shift) for yaw in YAWS_DEG for shift in SHIFTS_M)
 
 def motion_matrix(yaw_deg: float, shift_m: float) -> np.ndarray:
     """The rigid motion [4, 4]: a yaw of ``yaw_deg``, then ``shift_m`` along x."""
-    motion = yaw_matrix(yaw_deg)
-    motion[:3, 3] = [shift_m, 0.0, 0.0]
-    return motion
-
-
-def real_pair(shared: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The shared real pair: ``(source [N, 4], target [M, 4], T)``, ``x_target = T x_source``."""
-    folder = shared / "data" / "real_scans" / "ply_pair"
-    return (read_points(folder / "source.ply"), read_points(folder / "target.ply"),
-            np.loadtxt(folder / "T_target_source.txt"))
+    return yaw_then_shift(yaw_deg, [shift_m, 0.0, 0.0])
 
 
 def moved_pairs(source, target, truth):
@@ -56,21 +44,23 @@ def moved_pairs(source, target, truth):
 def sweep(make_registrar, pairs: list, seeds: int, desc: str = "") -> dict:
     """Register every pair with ``make_registrar(seed)`` for each seed; the figures."""
     errors, failed = [], []
-    jobs = [(seed, pair) for seed in range(seeds) for pair in pairs]
-    registrars = {}
-    for seed, (motion, source, target, truth) in progress(jobs, desc=desc, unit="pair"):
-        if seed not in registrars:
-            registrars[seed] = make_registrar(seed)
-        registrar = registrars[seed]
-        rte, rre = (float(e) for e in rte_rre(registrar.register(source, target).transform,
-                                              truth))
-        errors.append((rte, rre))
-        if not (rte < SUCCESS_RTE_M and rre < SUCCESS_RRE_DEG):
-            failed.append({"yaw_deg": motion[0], "shift_m": motion[1], "seed": seed,
-                           "rte_m": rte, "rre_deg": rre})
+    bar = progress(total=seeds * len(pairs), desc=desc, unit="pair")
+    for seed in range(seeds):
+        registrar = make_registrar(seed)
+        for motion, source, target, truth in pairs:
+            rte, rre = (float(e) for e in rte_rre(registrar.register(source, target).transform,
+                                                  truth))
+            errors.append((rte, rre))
+            if not (rte < SUCCESS_RTE_M and rre < SUCCESS_RRE_DEG):
+                failed.append({"yaw_deg": motion[0], "shift_m": motion[1], "seed": seed,
+                               "rte_m": rte, "rre_deg": rre})
+            bar.update()
+    bar.close()
     rte, rre = np.array(errors).T
-    return {"registrations": len(errors), "successful": len(errors) - len(failed),
-            "rte_median_m": float(np.median(rte)), "rre_median_deg": float(np.median(rre)),
+    summary = registration_summary(rte, rre)
+    return {"registrations": summary["pairs"], "successful": summary["successful"],
+            "rte_median_m": summary["rte_median_all_m"],
+            "rre_median_deg": summary["rre_median_all_deg"],
             "rte_max_m": float(rte.max()), "rre_max_deg": float(rre.max()), "failed": failed}
 
 

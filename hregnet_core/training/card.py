@@ -29,23 +29,35 @@ VARIANTS = {"default": {}, "exact float32": EXACT,
             "bucket FPS (float32)": {**EXACT, "fps_backend": "bucket"}}
 
 
-def large_motion() -> np.ndarray:
-    """``LARGE_MOTION`` as a transform [4, 4]: the yaw rotation, then the translation."""
+def yaw_then_shift(yaw_deg: float, translation_m) -> np.ndarray:
+    """The rigid motion [4, 4]: a yaw of ``yaw_deg``, then ``translation_m`` [3]."""
     from hregnet_core.training.data import yaw_matrix
 
-    motion = yaw_matrix(LARGE_MOTION["yaw_deg"])
-    motion[:3, 3] = LARGE_MOTION["translation_m"]
+    motion = yaw_matrix(yaw_deg)
+    motion[:3, 3] = translation_m
     return motion
+
+
+def large_motion() -> np.ndarray:
+    """``LARGE_MOTION`` as a transform [4, 4]: the yaw rotation, then the translation."""
+    return yaw_then_shift(LARGE_MOTION["yaw_deg"], LARGE_MOTION["translation_m"])
+
+
+def real_pair(shared: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The shared real pair: ``(source [N, 4], target [M, 4], reference [4, 4])``, where
+    ``x_target = reference x_source``."""
+    from hregnet_core.pointio import read_points
+
+    folder = shared / "data" / "real_scans" / "ply_pair"
+    return (read_points(folder / "source.ply"), read_points(folder / "target.ply"),
+            np.loadtxt(folder / "T_target_source.txt"))
 
 
 def real_pair_errors(registrar, shared: Path) -> dict:
     """RTE/RRE on the real pair, as given and with the target moved by ``large_motion()``."""
     from hregnet_core.metrics import rte_rre
-    from hregnet_core.pointio import read_points
 
-    folder = shared / "data" / "real_scans" / "ply_pair"
-    source, target = read_points(folder / "source.ply"), read_points(folder / "target.ply")
-    reference = np.loadtxt(folder / "T_target_source.txt")
+    source, target, reference = real_pair(shared)
     motion = large_motion()
     moved = target[:, :3] @ motion[:3, :3].T + motion[:3, 3]
     out = {}
