@@ -196,14 +196,21 @@ FINE_START_NOISE = (1.0, 2.0)
 SPLIT_FINE_START_ARGS = [*SPLIT_FINE_SUPERVISED_ARGS, "--matcher-inlier-m",
                          str(FINE_SUPERVISED_RUNS["run_splits_fine_sup01"]),
                          "--fine-start-noise", *map(str, FINE_START_NOISE)]
+
+
+def detector_stage_args(lr: str) -> list[str]:
+    """The detector arm's detector stage at learning rate ``lr``."""
+    return ["--stage", "detector", "--freeze-batchnorm",
+            *split_run_args(epochs=1, stride=27, lr=lr, seed=10)]
+
+
 # The comparison arm "detector, then heads" (--detector-arm; not a candidate: it wins the
 # validation drives but fails the real scan pair), from the splits run: the three detectors
 # (descriptors frozen, BatchNorm statistics kept) one epoch with the paper's probabilistic
 # chamfer loss on every 27th source frame (a detector step extracts features, 2 pairs/s
 # here), then the three heads one epoch on every ninth source frame of the new features. Its
 # descriptor stage is left out: the arm "descriptors, then heads" loses (MODEL_CARD.md).
-SPLIT_DETECTOR_ARGS = ["--stage", "detector", "--freeze-batchnorm",
-                       *split_run_args(epochs=1, stride=27, lr="2e-4", seed=10)]
+SPLIT_DETECTOR_ARGS = detector_stage_args("2e-4")
 SPLIT_DETECTOR_HEADS_ARGS = split_run_args(epochs=1, stride=9, lr="2.5e-4", seed=11)
 DETECTOR_ARM_RUNS = ("run_splits_detector", "run_splits_detector_heads")
 # Two more variants of it, also comparison arms (--detector-arm-variant): "coarse", only the
@@ -215,8 +222,7 @@ DETECTOR_ARMS = {
     "coarse": (("run_splits_coarse_detector", "run_splits_coarse_detector_heads"),
                [*SPLIT_DETECTOR_ARGS, "--feature-layers", "3"]),
     "small-step": (("run_splits_detector_lr5e-5", "run_splits_detector_lr5e-5_heads"),
-                   ["--stage", "detector", "--freeze-batchnorm",
-                    *split_run_args(epochs=1, stride=27, lr="5e-5", seed=10)]),
+                   detector_stage_args("5e-5")),
 }
 # The run folders (descriptors, heads) of the arm for each descriptor loss.
 DESCRIPTOR_ARM_RUNS = {
