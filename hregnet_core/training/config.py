@@ -63,6 +63,10 @@ class TrainConfig:
                                          "from these (e.g. 1 2 ... 12: the gaps odometry's "
                                          "warm-up registers at); default none",
                                    factory=list)
+    turn_deg: float = option(0.0, "training source frames whose motion over --gap turns by "
+                                  "more than this (deg) are taken whatever --stride, "
+                                  "--turn-repeat times each (this project's; 0: off)")
+    turn_repeat: int = option(1, "how many times each such turning frame is taken")
     rotation_aug_deg: float = option(0.0, "random source yaw in +- deg")
     reverse_fraction: float = option(0.0, "share of pairs registered backwards (later scan into "
                                           "earlier), as odometry does")

@@ -44,15 +44,20 @@ def yaw_matrix(yaw_deg: float) -> np.ndarray:
 
 def list_pairs(roots: list[str], sequences: list[str], gap: int = 10, gap_jitter: int = 0,
                rotation_aug_deg: float = 0.0, stride: int = 1, seed: int = 0,
-               reverse_fraction: float = 0.0, extra_gaps: Sequence[int] = ()) -> list[PairSpec]:
+               reverse_fraction: float = 0.0, extra_gaps: Sequence[int] = (),
+               turn_deg: float = 0.0, turn_repeat: int = 1) -> list[PairSpec]:
     """All ``(i, i + gap')`` pairs (``gap'`` drawn within ``gap +- gap_jitter``), seeded.
 
     ``reverse_fraction`` of them are registered backwards (source ``i + gap'`` into target
     ``i``), as odometry does: the paper's protocol has only the forward direction.
     ``extra_gaps``: each source frame also gets a second pair at a gap drawn from these
     (``range(1, 13)``: the small gaps at which odometry's warm-up registers).
+    ``turn_deg``: a source frame whose motion to the frame ``gap`` later turns by more than
+    ``turn_deg`` is taken whatever the stride, ``turn_repeat`` times (each time with its own
+    gaps and yaw), so that sharp turns, rare in a drive, are not rarer still among the pairs.
     """
     from hregnet_core.kitti import KittiSequence
+    from hregnet_core.metrics import rotation_angle_deg
 
     rng = np.random.default_rng(seed)
     pairs = []
@@ -61,21 +66,35 @@ def list_pairs(roots: list[str], sequences: list[str], gap: int = 10, gap_jitter
             if not (Path(root) / "sequences" / seq).is_dir():
                 continue
             poses = KittiSequence(root, seq).poses_lidar
-            for i in range(0, len(poses), stride):
-                gaps = [gap + (int(rng.integers(-gap_jitter, gap_jitter + 1)) if gap_jitter else 0)]
-                if extra_gaps:
-                    gaps.append(int(rng.choice(extra_gaps)))
-                for j in (i + g for g in gaps):
-                    if j >= len(poses) or j <= i:
-                        continue
-                    reverse = reverse_fraction and rng.random() < reverse_fraction
-                    source, target = (j, i) if reverse else (i, j)
-                    yaw = 0.0
-                    if rotation_aug_deg:
-                        yaw = float(rng.uniform(-rotation_aug_deg, rotation_aug_deg))
-                    rel = np.linalg.inv(poses[target]) @ poses[source]
-                    rel = rel @ np.linalg.inv(yaw_matrix(yaw))
-                    pairs.append(PairSpec(str(root), seq, source, target, rel, yaw))
+            for i in range(len(poses)):
+                turning = bool(turn_deg) and i + gap < len(poses) and float(rotation_angle_deg(
+                    (np.linalg.inv(poses[i]) @ poses[i + gap])[:3, :3])) > turn_deg
+                if i % stride and not turning:
+                    continue
+                for _ in range(turn_repeat if turning else 1):
+                    pairs.extend(_frame_pairs(root, seq, poses, i, gap, gap_jitter, extra_gaps,
+                                              rotation_aug_deg, reverse_fraction, rng))
+    return pairs
+
+
+def _frame_pairs(root, seq, poses, i, gap, gap_jitter, extra_gaps, rotation_aug_deg,
+                 reverse_fraction, rng) -> list[PairSpec]:
+    """The pairs of source frame ``i`` (see ``list_pairs``), drawn from ``rng``."""
+    pairs = []
+    gaps = [gap + (int(rng.integers(-gap_jitter, gap_jitter + 1)) if gap_jitter else 0)]
+    if extra_gaps:
+        gaps.append(int(rng.choice(extra_gaps)))
+    for j in (i + g for g in gaps):
+        if j >= len(poses) or j <= i:
+            continue
+        reverse = reverse_fraction and rng.random() < reverse_fraction
+        source, target = (j, i) if reverse else (i, j)
+        yaw = 0.0
+        if rotation_aug_deg:
+            yaw = float(rng.uniform(-rotation_aug_deg, rotation_aug_deg))
+        rel = np.linalg.inv(poses[target]) @ poses[source]
+        rel = rel @ np.linalg.inv(yaw_matrix(yaw))
+        pairs.append(PairSpec(str(root), seq, source, target, rel, yaw))
     return pairs
 
 

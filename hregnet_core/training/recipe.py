@@ -224,6 +224,17 @@ DETECTOR_ARMS = {
     "small-step": (("run_splits_detector_lr5e-5", "run_splits_detector_lr5e-5_heads"),
                    detector_stage_args("5e-5")),
 }
+# The comparison arm "sharp turns" (--turn-arm), from the splits run: its heads one epoch on
+# every ninth source frame, plus every frame whose ten-scan motion turns by more than
+# TURN_ARM_DEG, twice (--turn-deg, --turn-repeat; this project's). Of the training split's
+# gap-10 pairs 22 in 9720 turn by more than 30 deg, of the validation split's 25 in 1320, and
+# those fail most (run 3 registers 9 of them). TURN_CONTROL_RUN: the same run without the
+# oversampling, to tell its effect from that of one more epoch.
+TURN_ARM_DEG, TURN_ARM_REPEAT = 20.0, 2
+SPLIT_TURN_CONTROL_ARGS = split_run_args(epochs=1, stride=9, lr="2.5e-4", seed=12)
+SPLIT_TURN_ARGS = [*SPLIT_TURN_CONTROL_ARGS, "--turn-deg", str(TURN_ARM_DEG),
+                   "--turn-repeat", str(TURN_ARM_REPEAT)]
+TURN_ARM_RUN, TURN_CONTROL_RUN = "run_splits_turns", "run_splits_turns_control"
 # The run folders (descriptors, heads) of the arm for each descriptor loss.
 DESCRIPTOR_ARM_RUNS = {
     "matching": ("run_splits_descriptors", "run_splits_descriptor_heads"),
@@ -407,6 +418,17 @@ def train_detector_arm(work: Path, start: Path, processes: int = 1,
     return heads / "best.safetensors"
 
 
+def train_turn_arm(work: Path, start: Path, processes: int = 1) -> tuple[Path, Path]:
+    """The arm "sharp turns" (``SPLIT_TURN_ARGS``) and its control (``SPLIT_TURN_CONTROL_ARGS``)
+    from ``start``, sharing one feature cache; returns their best checkpoints."""
+    runs = {TURN_ARM_RUN: SPLIT_TURN_ARGS, TURN_CONTROL_RUN: SPLIT_TURN_CONTROL_ARGS}
+    cache = work / TURN_ARM_RUN / "feature_cache"
+    for name, run_args in runs.items():
+        hregnet_train(*split_data_args(work), "--out", str(work / name), "--init-weights",
+                      str(start), "--cache-dir", str(cache), *run_args, processes=processes)
+    return tuple(work / name / "best.safetensors" for name in runs)
+
+
 def train_wide_yaw_arm(work: Path, start: Path, processes: int = 1) -> Path:
     """The arm "wider yaw" (``SPLIT_WIDE_YAW_ARGS``) from ``start``, in ``WORK/WIDE_YAW_RUN``;
     returns its best checkpoint."""
@@ -521,6 +543,10 @@ def main(argv: list[str] | None = None) -> int:
                         help="that arm's detector stage (DETECTOR_ARMS): all three detectors, "
                              "the coarse one only, or all three at a quarter of the step; each "
                              "in its own run folders")
+    parser.add_argument("--turn-arm", action="store_true",
+                        help="also train the arm with the splits run's heads one epoch further "
+                             "on pairs oversampled at sharp turns, and its control without the "
+                             "oversampling (about 35 and 25 min on 2 cores); both candidates")
     parser.add_argument("--no-wide-yaw-arm", action="store_true",
                         help="do not train the candidate with the splits run's heads one epoch "
                              f"further at +-{WIDE_YAW_DEG:g} deg of source yaw (60-90 min "
@@ -580,6 +606,8 @@ def main(argv: list[str] | None = None) -> int:
             if not args.no_fine_start_arm:
                 candidates.append(train_fine_start_arm(args.work, candidates[-1],
                                                        args.processes))
+        if args.turn_arm:
+            candidates.extend(train_turn_arm(args.work, splits_best, args.processes))
         if args.detector_arm:
             arm = train_detector_arm(args.work, splits_best, args.processes,
                                      args.detector_arm_variant)

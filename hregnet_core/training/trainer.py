@@ -212,7 +212,8 @@ class Trainer:
             self.cache = FeatureCache(config.cache_dir or self.out / "feature_cache",
                                       self.model.feature_extraction.eval(), config.num_points,
                                       config.voxel_size, self.device)
-        self.train_pairs = self._pairs(config.train_sequences, config.rotation_aug_deg, config.seed)
+        self.train_pairs = self._pairs(config.train_sequences, config.rotation_aug_deg, config.seed,
+                                       config.turn_deg, config.turn_repeat)
         self.val_pairs = self._pairs(config.val_sequences, 0.0, config.seed + 1)
         if not self.train_pairs:
             raise HRegNetError(f"no training pairs in {config.roots} "
@@ -221,10 +222,10 @@ class Trainer:
         if config.resume:
             self._resume()
 
-    def _pairs(self, sequences, rotation_deg, seed) -> list[PairSpec]:
+    def _pairs(self, sequences, rotation_deg, seed, turn_deg=0.0, turn_repeat=1) -> list[PairSpec]:
         pairs = list_pairs(self.cfg.roots, sequences, self.cfg.gap, self.cfg.gap_jitter,
                            rotation_deg, self.cfg.stride, seed, self.cfg.reverse_fraction,
-                           self.cfg.extra_gaps)
+                           self.cfg.extra_gaps, turn_deg, turn_repeat)
         pairs = pairs[: self.cfg.max_pairs] if self.cfg.max_pairs else pairs
         if self.cfg.refine_gt_icp:
             pairs = refine_ground_truth(pairs, self.out / "gt_icp.json", write=self.rank == 0)

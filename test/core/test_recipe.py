@@ -387,6 +387,31 @@ def test_the_detector_arm_trains_detectors_then_heads_and_is_measured_but_never_
     assert Path(copy).parent.name != "run_splits_detector_heads"
 
 
+def test_the_turn_arm_and_its_control_differ_only_in_the_oversampling_and_are_candidates(
+        monkeypatch, tmp_path):
+    calls, benchmarked = _stubbed_recipe(
+        monkeypatch, tmp_path, "--no-descriptor-arm", "--no-wide-yaw-arm",
+        "--no-fine-supervised-arm", "--no-install", "--turn-arm",
+        recall=lambda run: 1.0 if run == recipe.TURN_ARM_RUN else 0.9)
+    by_out = {Path(_value(c, "--out")).name: c for c in calls if c[0] == "train"}
+    arm, control = by_out[recipe.TURN_ARM_RUN], by_out[recipe.TURN_CONTROL_RUN]
+    for run in arm, control:
+        assert Path(_value(run, "--init-weights")) == tmp_path / "run_splits" / "best.safetensors"
+        assert Path(_value(run, "--cache-dir")) == \
+            tmp_path / recipe.TURN_ARM_RUN / "feature_cache"
+    assert float(_value(arm, "--turn-deg")) == recipe.TURN_ARM_DEG
+    assert int(_value(arm, "--turn-repeat")) == recipe.TURN_ARM_REPEAT
+    assert "--turn-deg" not in control
+    def without(run, *options):  # the run's arguments less these options and their values
+        drop = {i + k for i, a in enumerate(run) if a in options for k in (0, 1)}
+        return [a for i, a in enumerate(run) if i not in drop]
+
+    assert without(arm, "--out", "--turn-deg", "--turn-repeat") == without(control, "--out")
+    validated = [run for split, run in benchmarked if split == "validation"]
+    assert {recipe.TURN_ARM_RUN, recipe.TURN_CONTROL_RUN} <= set(validated)
+    assert ("test", recipe.TURN_ARM_RUN) in benchmarked  # the best on validation goes to test
+
+
 @pytest.mark.parametrize("variant", ["coarse", "small-step"])
 def test_a_detector_arm_variant_trains_its_own_detector_stage_in_its_own_folders(
         monkeypatch, tmp_path, variant):

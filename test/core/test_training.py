@@ -432,3 +432,65 @@ def test_matcher_loss_weight_adds_the_fine_matcher_loss_to_the_registration_loss
         assert torch.allclose(trainer.objective(*batch), expected)
     assert changed_by_a_run(trainer, lambda k: k.split(".")[0]) == {"fine_corres_1",
                                                                     "fine_corres_2"}
+
+
+def _turning_poses(frames: int = 40, turn_from: int = 16, turn_to: int = 24,
+                   deg_per_frame: float = 8.0) -> np.ndarray:
+    """A drive at 1 m a frame that turns by ``deg_per_frame`` on frames [turn_from, turn_to)."""
+    from hregnet_core.training.data import yaw_matrix
+
+    poses, pose = [], np.eye(4)
+    for i in range(frames):
+        poses.append(pose.copy())
+        step = yaw_matrix(deg_per_frame if turn_from <= i < turn_to else 0.0)
+        step[0, 3] = 1.0
+        pose = pose @ step
+    return np.array(poses)
+
+
+def test_turning_frames_are_taken_whatever_the_stride_and_repeated(tmp_path, monkeypatch):
+    import hregnet_core.kitti
+    from hregnet_core.metrics import rotation_angle_deg
+    from hregnet_core.training.data import list_pairs, yaw_matrix
+
+    poses = _turning_poses()
+    (tmp_path / "sequences" / "00").mkdir(parents=True)
+    monkeypatch.setattr(hregnet_core.kitti, "KittiSequence",
+                        lambda root, seq: type("Seq", (), {"poses_lidar": poses})())
+    turning = {i for i in range(len(poses) - 4)
+               if rotation_angle_deg(np.linalg.inv(poses[i])[:3, :3] @ poses[i + 4][:3, :3]) > 20}
+    assert turning and not turning <= set(range(0, 40, 4))  # some lie between the stride's frames
+
+    def pairs(**kw):
+        return list_pairs([str(tmp_path)], ["00"], gap=4, stride=4, rotation_aug_deg=30, **kw)
+
+    plain, oversampled = pairs(), pairs(turn_deg=20, turn_repeat=3)
+    assert [p.source for p in plain] == list(range(0, 36, 4))
+    counts = {i: [p.source for p in oversampled].count(i) for i in range(40)}
+    for i, count in counts.items():
+        assert count == (3 if i in turning else 1 if i % 4 == 0 and i < 36 else 0), i
+    again = [p for p in oversampled if p.source in turning]
+    assert len({round(p.source_yaw_deg, 6) for p in again}) == len(again)  # a yaw each time
+    for p in oversampled:
+        expected = np.linalg.inv(poses[p.target]) @ poses[p.source] \
+            @ np.linalg.inv(yaw_matrix(p.source_yaw_deg))
+        np.testing.assert_allclose(p.transform, expected)
+    # off by default: the same pairs, drawn the same way, as without the option
+    assert [(p.source, p.source_yaw_deg) for p in pairs(turn_deg=0, turn_repeat=3)] == \
+        [(p.source, p.source_yaw_deg) for p in plain]
+
+
+def test_only_training_pairs_are_oversampled_at_turns(tiny_root, tmp_path, official_feats):
+    from hregnet_core.kitti import KittiSequence
+    from hregnet_core.metrics import rotation_angle_deg
+
+    poses = KittiSequence(tiny_root, "00").poses_lidar
+    turns = [float(rotation_angle_deg(np.linalg.inv(poses[i])[:3, :3] @ poses[i + 4][:3, :3]))
+             for i in range(len(poses) - 4)]
+    turn_deg = sorted(turns)[len(turns) // 2] - 1e-6  # half of the frames count as turning
+    kw = dict(max_pairs=None, stride=3)
+    plain = Trainer(config(tiny_root, tmp_path / "a", official_feats, **kw))
+    oversampled = Trainer(config(tiny_root, tmp_path / "b", official_feats, turn_deg=turn_deg,
+                                 turn_repeat=2, **kw))
+    assert len(oversampled.train_pairs) > len(plain.train_pairs)
+    assert [p.source for p in oversampled.val_pairs] == [p.source for p in plain.val_pairs]
