@@ -53,6 +53,63 @@ def real_pair(shared: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
             np.loadtxt(folder / "T_target_source.txt"))
 
 
+# The real-pair sweep (tools/real_pair_sweep.py, and the recipe's gate on candidates): the
+# real pair's target moved by every motion of SWEEP_MOTIONS (a yaw, then a shift along x),
+# each registered with SWEEP_SEEDS voxel samples; the network alone, float32.
+SWEEP_MOTIONS = tuple((yaw, shift) for yaw in (0.0, 10.0, 20.0, 30.0) for shift in (0.0, 4.0, 8.0))
+SWEEP_SEEDS = 6
+
+
+def sweep_motion(yaw_deg: float, shift_m: float) -> np.ndarray:
+    """A motion of the sweep [4, 4]: a yaw of ``yaw_deg``, then ``shift_m`` along x."""
+    return yaw_then_shift(yaw_deg, [shift_m, 0.0, 0.0])
+
+
+def moved_pairs(source, target, truth):
+    """``((yaw, shift), source, moved target [M, 3], moved truth)`` for every sweep motion."""
+    for yaw, shift in SWEEP_MOTIONS:
+        motion = sweep_motion(yaw, shift)
+        moved = (target[:, :3] @ motion[:3, :3].T + motion[:3, 3]).astype(np.float32)
+        yield (yaw, shift), source, moved, motion @ truth
+
+
+def sweep(make_registrar, pairs: list, seeds: int, desc: str = "") -> dict:
+    """Register every pair with ``make_registrar(seed)`` for each seed; the counts by the
+    paper's criterion, the median and worst errors, and the failed tries."""
+    from hregnet_core.metrics import SUCCESS_RRE_DEG, SUCCESS_RTE_M, registration_summary, rte_rre
+    from hregnet_core.progress import progress
+
+    errors, failed = [], []
+    bar = progress(total=seeds * len(pairs), desc=desc, unit="pair")
+    for seed in range(seeds):
+        registrar = make_registrar(seed)
+        for motion, source, target, truth in pairs:
+            rte, rre = (float(e) for e in rte_rre(registrar.register(source, target).transform,
+                                                  truth))
+            errors.append((rte, rre))
+            if not (rte < SUCCESS_RTE_M and rre < SUCCESS_RRE_DEG):
+                failed.append({"yaw_deg": motion[0], "shift_m": motion[1], "seed": seed,
+                               "rte_m": rte, "rre_deg": rre})
+            bar.update()
+    bar.close()
+    rte, rre = np.array(errors).T
+    summary = registration_summary(rte, rre)
+    return {"registrations": summary["pairs"], "successful": summary["successful"],
+            "rte_median_m": summary["rte_median_all_m"],
+            "rre_median_deg": summary["rre_median_all_deg"],
+            "rte_max_m": float(rte.max()), "rre_max_deg": float(rre.max()), "failed": failed}
+
+
+def real_pair_sweep(weights, shared: Path, seeds: int = SWEEP_SEEDS) -> dict:
+    """``sweep`` of the checkpoint ``weights`` over the shared real pair's moved copies."""
+    from hregnet_core.registrar import Registrar
+
+    def make(seed):
+        return Registrar(weights=weights, seed=seed, refinement="none", **EXACT)
+
+    return sweep(make, list(moved_pairs(*real_pair(shared))), seeds, desc=str(weights))
+
+
 def real_pair_errors(registrar, shared: Path) -> dict:
     """RTE/RRE on the real pair, as given and with the target moved by ``large_motion()``."""
     from hregnet_core.metrics import rte_rre

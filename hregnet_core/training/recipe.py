@@ -24,10 +24,13 @@ hregnet_core.training.recipe``) rebuilds them from nothing.
    and from that arm's last run the arm "fine layers from moved starts"
    (``SPLIT_FINE_START_ARGS``: one epoch more, the fine layers also run from the truth moved
    by up to 1 m and 2 deg; ``--no-fine-start-arm`` skips it).
-5. Benchmark the candidates (the second run's best, the splits run's best, the descriptor
-   arm's, the wider yaw's, the supervised fine matchers', the moved starts') on the validation
-   drives and keep the one with the highest recall; benchmark it once on the test drives, to
-   report; install it as ``hregnet_core/weights/hregnet_sim.safetensors``.
+5. Gate the candidates (the second run's best, the splits run's best, the descriptor arm's,
+   the wider yaw's, the supervised fine matchers', the moved starts', with ``--turn-arm`` the
+   sharp turns' and its control's) on the one real scan pair moved by 12 motions
+   (``real_pair_gate``: each must register at least as many of its 72 tries as the splits
+   run); benchmark those left on the validation drives and keep the one with the highest
+   recall; benchmark it once on the test drives, to report; install it as
+   ``hregnet_core/weights/hregnet_sim.safetensors``.
 
 Every step resumes: finished drives and finished training runs are skipped, an interrupted
 run goes on from its last epoch. ``--no-splits`` stops after step 3; ``--simulate-splits``
@@ -463,6 +466,25 @@ def train_fine_start_arm(work: Path, start: Path, processes: int = 1) -> Path:
     return run / "best.safetensors"
 
 
+def real_pair_registered(weights: Path) -> int:
+    """How many of the real-pair sweep's tries ``weights`` registers
+    (``training.card.real_pair_sweep``: the paper's criterion, the network alone)."""
+    from hregnet_core.training.card import real_pair_sweep
+
+    return real_pair_sweep(weights, shared_dir())["successful"]
+
+
+def real_pair_gate(candidates: list[Path], reference: Path) -> list[Path]:
+    """The candidates that register at least as many real-pair sweep tries as ``reference``
+    (the splits run, on the authors' feature weights): a rule fixed before the turn arm was
+    measured, since the simulated drives alone had chosen weights worse on real scans."""
+    counts = {weights: real_pair_registered(weights) for weights in dict.fromkeys(
+        [reference, *candidates])}
+    for weights, count in counts.items():
+        print(f"real-pair sweep: {weights.parent.name} registers {count}", flush=True)
+    return [weights for weights in candidates if counts[weights] >= counts[reference]]
+
+
 def choose_on_validation(work: Path, candidates: list[Path]) -> Path:
     """The candidate with the highest recall on the validation drives (gap 10, the network
     alone), then the lowest mean RTE; the test drives play no part."""
@@ -614,7 +636,7 @@ def main(argv: list[str] | None = None) -> int:
             overall = split_benchmark(args.work, "validation", arm)["overall"]
             print(f"validation: {arm.parent.name} recall {100 * overall['recall']:.2f} % "
                   "(the detector arm: measured, not a candidate)", flush=True)
-        best = choose_on_validation(args.work, candidates)
+        best = choose_on_validation(args.work, real_pair_gate(candidates, splits_best))
         print(f"chosen on validation: {best}", flush=True)
         report = split_benchmark(args.work, "test", best)["overall"]
         print(f"test drives (reported, never chosen on): recall {100 * report['recall']:.2f} %",

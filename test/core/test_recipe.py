@@ -208,6 +208,9 @@ def test_splits_run_trains_on_training_chooses_on_validation_and_only_reports_te
     monkeypatch.setattr(recipe, "hregnet", lambda *args: calls.append(list(args)))
     monkeypatch.setattr(recipe, "simulate", lambda root, drives: None)
     monkeypatch.setattr(recipe, "simulate_split", lambda root, drives: simulated.append(root.name))
+    gated = []  # every candidate registers as many real-pair tries as the splits run
+    monkeypatch.setattr(recipe, "real_pair_registered",
+                        lambda weights: gated.append(Path(weights).parent.name) or 71)
     installed = tmp_path / "installed.safetensors"
     monkeypatch.setattr(recipe, "DEFAULT_WEIGHTS", installed)
     monkeypatch.setattr(recipe.shutil, "copyfile",
@@ -231,6 +234,8 @@ def test_splits_run_trains_on_training_chooses_on_validation_and_only_reports_te
     monkeypatch.setattr(recipe, "hregnet_json", benchmark)
     assert recipe.main(["--work", str(tmp_path), "--processes", "1"]) == 0
     assert simulated == ["training", "validation", "test"]
+    assert gated == ["run_splits", "run_finetune", "run_splits_descriptor_heads",
+                     "run_splits_yaw45", "run_splits_fine_sup01", "run_splits_fine_start"]
     [splits_run] = [c for c in calls if c[0] == "train" and Path(_value(c, "--out")).name
                     == "run_splits"]
     assert [Path(r).name for r in splits_run[1:3]] == ["training", "validation"]
@@ -319,11 +324,15 @@ def test_recipe_resumes_training_without_redoing_finished_runs_or_epochs(monkeyp
     assert Path(_value(train, "--out")).name == "run_finetune" and train[-1] == "--resume"
 
 
-def _stubbed_recipe(monkeypatch, tmp_path, *argv, recall=lambda run: 0.9):
+def _stubbed_recipe(monkeypatch, tmp_path, *argv, recall=lambda run: 0.9,
+                    real_pair=lambda run: 71):
     """``recipe.main(--work tmp_path --processes 1 *argv)`` with training, simulation and
-    benchmarks stubbed (``recall(run folder)`` scores a benchmark): the ``hregnet`` calls it
-    made and the (root, run folder) of each benchmark, in order."""
+    benchmarks stubbed (``recall(run folder)`` scores a benchmark, ``real_pair(run folder)``
+    counts its real-pair sweep): the ``hregnet`` calls it made and the (root, run folder) of
+    each benchmark, in order."""
     calls, benchmarked = [], []
+    monkeypatch.setattr(recipe, "real_pair_registered",
+                        lambda weights: real_pair(Path(weights).parent.name))
     monkeypatch.setattr(recipe, "hregnet", lambda *args: calls.append(list(args)))
     monkeypatch.setattr(recipe, "simulate", lambda root, drives: None)
     monkeypatch.setattr(recipe, "simulate_split", lambda root, drives: None)
@@ -410,6 +419,26 @@ def test_the_turn_arm_and_its_control_differ_only_in_the_oversampling_and_are_ca
     validated = [run for split, run in benchmarked if split == "validation"]
     assert {recipe.TURN_ARM_RUN, recipe.TURN_CONTROL_RUN} <= set(validated)
     assert ("test", recipe.TURN_ARM_RUN) in benchmarked  # the best on validation goes to test
+
+
+def test_a_candidate_that_registers_fewer_real_pair_tries_than_the_splits_run_is_not_chosen(
+        monkeypatch, tmp_path):
+    monkeypatch.setattr(recipe, "DEFAULT_WEIGHTS", tmp_path / "installed.safetensors")
+    copies = []
+    monkeypatch.setattr(recipe.shutil, "copyfile", lambda src, dst: copies.append(Path(src)))
+    recalls = {recipe.TURN_ARM_RUN: 1.0, recipe.TURN_CONTROL_RUN: 0.95}
+    sweeps = {recipe.TURN_ARM_RUN: 70, recipe.TURN_CONTROL_RUN: 71, "run_splits": 71}
+    _, benchmarked = _stubbed_recipe(
+        monkeypatch, tmp_path, "--no-descriptor-arm", "--no-wide-yaw-arm",
+        "--no-fine-supervised-arm", "--turn-arm", recall=lambda run: recalls.get(run, 0.9),
+        real_pair=lambda run: sweeps.get(run, 60))
+    # the turn arm, best on validation, registers one try fewer: out before any benchmark;
+    # the control ties the splits run and wins; run 2 registers fewer too
+    assert (("validation", recipe.TURN_ARM_RUN) not in benchmarked
+            and ("validation", "run_finetune") not in benchmarked)
+    assert [run for split, run in benchmarked] == \
+        ["run_splits", recipe.TURN_CONTROL_RUN, recipe.TURN_CONTROL_RUN]
+    assert copies == [tmp_path / recipe.TURN_CONTROL_RUN / "best.safetensors"]
 
 
 @pytest.mark.parametrize("variant", ["coarse", "small-step"])
