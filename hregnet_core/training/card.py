@@ -8,6 +8,8 @@
   approximate ones (bf16 matchers only, bf16 everywhere, bucket FPS).
 - The real scan pair of ``$HREGNET_SHARED/data/real_scans/ply_pair`` against its reference
   transform, and the same pair with the target rigidly moved by 30 deg yaw and 8 m.
+- ``real_pair_sweep``: that pair moved by 12 motions at 6 sampling seeds (72 tries), for
+  tools/real_pair_sweep.py and the recipe's gate on candidates.
 """
 from __future__ import annotations
 
