@@ -227,12 +227,12 @@ DETECTOR_ARMS = {
     "small-step": (("run_splits_detector_lr5e-5", "run_splits_detector_lr5e-5_heads"),
                    detector_stage_args("5e-5")),
 }
-# The comparison arm "sharp turns" (--turn-arm), from the splits run: its heads one epoch on
-# every ninth source frame, plus every frame whose ten-scan motion turns by more than
-# TURN_ARM_DEG, twice (--turn-deg, --turn-repeat; this project's). Of the training split's
-# gap-10 pairs 22 in 9720 turn by more than 30 deg, of the validation split's 25 in 1320, and
-# those fail most (run 3 registers 9 of them). TURN_CONTROL_RUN: the same run without the
-# oversampling, to tell its effect from that of one more epoch.
+# The arm "sharp turns" (--turn-arm; a candidate, as is its control), from the splits run:
+# its heads one epoch on every ninth source frame, plus every frame whose ten-scan motion
+# turns by more than TURN_ARM_DEG, twice (--turn-deg, --turn-repeat; this project's). Of the
+# training split's gap-10 pairs 22 in 9720 turn by more than 30 deg, of the validation
+# split's 25 in 1320, and those fail most (run 3 registers 9 of them). TURN_CONTROL_RUN: the
+# same run without the oversampling, to tell its effect from that of one more epoch.
 TURN_ARM_DEG, TURN_ARM_REPEAT = 20.0, 2
 SPLIT_TURN_CONTROL_ARGS = split_run_args(epochs=1, stride=9, lr="2.5e-4", seed=12)
 SPLIT_TURN_ARGS = [*SPLIT_TURN_CONTROL_ARGS, "--turn-deg", str(TURN_ARM_DEG),
@@ -568,7 +568,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--turn-arm", action="store_true",
                         help="also train the arm with the splits run's heads one epoch further "
                              "on pairs oversampled at sharp turns, and its control without the "
-                             "oversampling (about 35 and 25 min on 2 cores); both candidates")
+                             "oversampling (about 25 and 15 min on 2 cores); both candidates")
     parser.add_argument("--no-wide-yaw-arm", action="store_true",
                         help="do not train the candidate with the splits run's heads one epoch "
                              f"further at +-{WIDE_YAW_DEG:g} deg of source yaw (60-90 min "
