@@ -195,6 +195,9 @@ class Trainer:
             raise HRegNetError("--fine-start-noise takes two values, metres and degrees, not "
                                "negative, and only for the registration stage (got "
                                f"{config.fine_start_noise}, stage {config.stage})")
+        if config.turn_deg < 0 or config.turn_repeat < 1:
+            raise HRegNetError("--turn-deg takes degrees, not negative, and --turn-repeat at "
+                               f"least 1 (got {config.turn_deg}, {config.turn_repeat})")
         _set_trainable(self.model, config.stage, config.feature_layers, config.heads)
         self.objective = _Objective(self.model, config.stage, config.alpha, config.feature_layers,
                                     config.descriptor_loss, config.matcher_loss_weight,

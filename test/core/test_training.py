@@ -494,3 +494,11 @@ def test_only_training_pairs_are_oversampled_at_turns(tiny_root, tmp_path, offic
                                  turn_repeat=2, **kw))
     assert len(oversampled.train_pairs) > len(plain.train_pairs)
     assert [p.source for p in oversampled.val_pairs] == [p.source for p in plain.val_pairs]
+
+
+@pytest.mark.parametrize("turn_deg, turn_repeat", [(-5.0, 2), (20.0, 0)])
+def test_turn_oversampling_refuses_negative_degrees_and_fewer_than_one_repeat(
+        tiny_root, tmp_path, official_feats, turn_deg, turn_repeat):
+    with pytest.raises(HRegNetError, match="--turn-deg"):
+        Trainer(config(tiny_root, tmp_path / "bad", official_feats, turn_deg=turn_deg,
+                       turn_repeat=turn_repeat))
