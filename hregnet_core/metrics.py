@@ -30,11 +30,17 @@ def rte_rre(estimated: np.ndarray, ground_truth: np.ndarray) -> tuple[np.ndarray
     return rte_m, rotation_angle_deg(relative)
 
 
+def registered(rte_m, rre_deg) -> np.ndarray:
+    """The paper's success criterion, elementwise: RTE < 2 m and RRE < 5 deg."""
+    return ((np.asarray(rte_m, float) < SUCCESS_RTE_M)
+            & (np.asarray(rre_deg, float) < SUCCESS_RRE_DEG))
+
+
 def registration_summary(rte_m: np.ndarray, rre_deg: np.ndarray) -> dict:
     """Recall and mean/std of RTE and RRE over successful pairs (the paper's table), and the
     medians over all pairs."""
     rte_m, rre_deg = np.asarray(rte_m, float), np.asarray(rre_deg, float)
-    ok = (rte_m < SUCCESS_RTE_M) & (rre_deg < SUCCESS_RRE_DEG)
+    ok = registered(rte_m, rre_deg)
 
     def stat(values, fn):
         return float(fn(values[ok])) if ok.any() else None

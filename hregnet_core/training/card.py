@@ -67,34 +67,38 @@ def sweep_motion(yaw_deg: float, shift_m: float) -> np.ndarray:
     return yaw_then_shift(yaw_deg, [shift_m, 0.0, 0.0])
 
 
+def moved_by(motion: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """The xyz of ``points`` [N, >= 3] moved rigidly by ``motion`` [4, 4]."""
+    return points[:, :3] @ motion[:3, :3].T + motion[:3, 3]
+
+
 def moved_pairs(source, target, truth):
     """``((yaw, shift), source, moved target [M, 3], moved truth)`` for every sweep motion."""
     for yaw, shift in SWEEP_MOTIONS:
         motion = sweep_motion(yaw, shift)
-        moved = (target[:, :3] @ motion[:3, :3].T + motion[:3, 3]).astype(np.float32)
-        yield (yaw, shift), source, moved, motion @ truth
+        yield (yaw, shift), source, moved_by(motion, target).astype(np.float32), motion @ truth
 
 
 def sweep(make_registrar, pairs: list, seeds: int, desc: str = "") -> dict:
     """Register every pair with ``make_registrar(seed)`` for each seed; the counts by the
     paper's criterion, the median and worst errors, and the failed tries."""
-    from hregnet_core.metrics import SUCCESS_RRE_DEG, SUCCESS_RTE_M, registration_summary, rte_rre
+    from hregnet_core.metrics import registered, registration_summary, rte_rre
     from hregnet_core.progress import progress
 
-    errors, failed = [], []
+    tries, errors = [], []
     bar = progress(total=seeds * len(pairs), desc=desc, unit="pair")
     for seed in range(seeds):
         registrar = make_registrar(seed)
         for motion, source, target, truth in pairs:
-            rte, rre = (float(e) for e in rte_rre(registrar.register(source, target).transform,
-                                                  truth))
-            errors.append((rte, rre))
-            if not (rte < SUCCESS_RTE_M and rre < SUCCESS_RRE_DEG):
-                failed.append({"yaw_deg": motion[0], "shift_m": motion[1], "seed": seed,
-                               "rte_m": rte, "rre_deg": rre})
+            errors.append([float(e) for e in rte_rre(registrar.register(source, target).transform,
+                                                     truth)])
+            tries.append((motion, seed))
             bar.update()
     bar.close()
     rte, rre = np.array(errors).T
+    failed = [{"yaw_deg": motion[0], "shift_m": motion[1], "seed": seed, "rte_m": float(t),
+               "rre_deg": float(r)}
+              for (motion, seed), t, r, ok in zip(tries, rte, rre, registered(rte, rre)) if not ok]
     summary = registration_summary(rte, rre)
     return {"registrations": summary["pairs"], "successful": summary["successful"],
             "rte_median_m": summary["rte_median_all_m"],
@@ -118,7 +122,7 @@ def real_pair_errors(registrar, shared: Path) -> dict:
 
     source, target, reference = real_pair(shared)
     motion = large_motion()
-    moved = target[:, :3] @ motion[:3, :3].T + motion[:3, 3]
+    moved = moved_by(motion, target)
     out = {}
     cases = (("as given", target, reference), ("moved 30 deg, 8 m", moved, motion @ reference))
     for name, tgt, expected in cases:
