@@ -121,3 +121,34 @@ def save_checkpoint(path: str | Path, model: nn.Module, metadata: dict) -> Path:
     save_file(state, str(tmp), metadata=meta)
     tmp.replace(path)
     return path
+
+
+def blend_checkpoints(start: str | Path, tuned: str | Path, fraction: float,
+                      out: str | Path) -> Path:
+    """Write ``(1 - fraction) * start + fraction * tuned`` to ``out``, tensor by tensor.
+
+    Weight-space interpolation between a checkpoint and one fine-tuned from it (as in
+    Wortsman et al., "Robust fine-tuning of zero-shot models", CVPR 2022): the fine-tuned
+    run's gains are kept in part, and so is the start's behaviour on data unlike the
+    fine-tuning data. Integer tensors (BatchNorm step counters) are ``tuned``'s. The
+    metadata are ``tuned``'s, with ``blend`` naming both files and the fraction.
+    """
+    from safetensors.torch import save_file
+
+    if not 0.0 <= fraction <= 1.0:
+        raise CheckpointError(f"blend fraction {fraction} is outside [0, 1]")
+    (a, _), (b, metadata) = read_state_dict(start), read_state_dict(tuned)
+    if a.keys() != b.keys() or any(a[k].shape != b[k].shape for k in a):
+        raise CheckpointError(f"{tuned}: cannot be blended with {start}: the tensors differ "
+                              "in names or shapes")
+    state = {k: torch.lerp(a[k].double(), b[k].double(), fraction).to(b[k].dtype)
+             if b[k].is_floating_point() else b[k].clone() for k in b}
+    names = [f"{Path(p).parent.name}/{Path(p).name}" for p in (start, tuned)]
+    meta = {**metadata, "format": FORMAT,
+            "blend": json.dumps({"start": names[0], "tuned": names[1], "fraction": fraction})}
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".tmp")
+    save_file({k: v.contiguous() for k, v in state.items()}, str(tmp), metadata=meta)
+    tmp.replace(out)
+    return out

@@ -5,7 +5,8 @@ import pickle
 import pytest
 import torch
 
-from hregnet_core.checkpoint import load_weights, read_state_dict, save_checkpoint
+from hregnet_core.checkpoint import (blend_checkpoints, load_weights, read_state_dict,
+                                     save_checkpoint)
 from hregnet_core.errors import CheckpointError
 from hregnet_core.network import HRegNet
 
@@ -122,3 +123,51 @@ def test_training_metadata_keeps_folder_names_only(tmp_path):
                                          init_weights=str(tmp_path / "w" / "start.safetensors")))
     assert config["roots"] == ["sim_train", "kitti"] and config["out_dir"] == "heads"
     assert config["init_weights"] == "start.safetensors" and config["init_features"] is None
+
+
+def _two_checkpoints(tmp_path):
+    """Two full checkpoints of the architecture: random heads, and the same moved by a step."""
+    torch.manual_seed(0)
+    start = HRegNet()
+    tuned = HRegNet()
+    tuned.load_state_dict(start.state_dict())
+    with torch.no_grad():
+        for tensor in tuned.state_dict().values():
+            if tensor.is_floating_point():
+                tensor.add_(torch.randn_like(tensor))
+            else:
+                tensor.add_(7)
+    return (save_checkpoint(tmp_path / "start" / "best.safetensors", start, {"epoch": 2}),
+            save_checkpoint(tmp_path / "tuned" / "best.safetensors", tuned,
+                            {"epoch": 1, "trained_on": "training"}))
+
+
+def test_a_blend_lies_the_fraction_of_the_way_from_start_to_tuned(tmp_path):
+    start, tuned = _two_checkpoints(tmp_path)
+    out = blend_checkpoints(start, tuned, 0.25, tmp_path / "blend" / "best.safetensors")
+    (a, _), (b, _), (mix, meta) = (read_state_dict(p) for p in (start, tuned, out))
+    floats = [k for k in a if a[k].is_floating_point()]
+    assert floats and len(floats) < len(a)  # BatchNorm counters are integers
+    for key in floats:
+        assert torch.allclose(mix[key], 0.75 * a[key] + 0.25 * b[key], atol=1e-6)
+        assert not torch.equal(mix[key], a[key]) or torch.equal(a[key], b[key])
+    for key in set(a) - set(floats):
+        assert torch.equal(mix[key], b[key]) and mix[key].dtype == b[key].dtype
+    assert json.loads(meta["blend"]) == {"start": "start/best.safetensors",
+                                         "tuned": "tuned/best.safetensors", "fraction": 0.25}
+    assert meta["trained_on"] == "training" and meta["format"] == "hregnet_core/1"
+    load_weights(HRegNet(), out)  # a blend loads like any checkpoint
+    ends = [blend_checkpoints(start, tuned, f, tmp_path / f"end{f}.safetensors") for f in (0, 1)]
+    for end, ref in zip(ends, (a, b)):
+        blended = read_state_dict(end)[0]
+        assert all(torch.equal(blended[k], ref[k]) for k in floats)
+
+
+def test_a_blend_refuses_a_fraction_outside_0_1_and_checkpoints_that_differ(tmp_path,
+                                                                           official_feats):
+    start, tuned = _two_checkpoints(tmp_path)
+    with pytest.raises(CheckpointError, match="outside"):
+        blend_checkpoints(start, tuned, 1.5, tmp_path / "out.safetensors")
+    with pytest.raises(CheckpointError, match="cannot be blended"):
+        blend_checkpoints(official_feats, tuned, 0.5, tmp_path / "out.safetensors")
+    assert not (tmp_path / "out.safetensors").exists()
