@@ -131,7 +131,8 @@ def blend_checkpoints(start: str | Path, tuned: str | Path, fraction: float,
     Wortsman et al., "Robust fine-tuning of zero-shot models", CVPR 2022): the fine-tuned
     run's gains are kept in part, and so is the start's behaviour on data unlike the
     fine-tuning data. Integer tensors (BatchNorm step counters) are ``tuned``'s. The
-    metadata are ``tuned``'s, with ``blend`` naming both files and the fraction.
+    metadata are ``tuned``'s, with ``blend`` naming both files (folder and file name) and the
+    fraction.
     """
     from safetensors.torch import save_file
 
@@ -143,7 +144,7 @@ def blend_checkpoints(start: str | Path, tuned: str | Path, fraction: float,
                               "in names or shapes")
     state = {k: torch.lerp(a[k].double(), b[k].double(), fraction).to(b[k].dtype)
              if b[k].is_floating_point() else b[k].clone() for k in b}
-    names = [f"{Path(p).parent.name}/{Path(p).name}" for p in (start, tuned)]
+    names = [[Path(p).parent.name, Path(p).name] for p in (start, tuned)]  # no machine path
     meta = {**metadata, "format": FORMAT,
             "blend": json.dumps({"start": names[0], "tuned": names[1], "fraction": fraction})}
     out = Path(out)

@@ -153,8 +153,8 @@ def test_a_blend_lies_the_fraction_of_the_way_from_start_to_tuned(tmp_path):
         assert not torch.equal(mix[key], a[key]) or torch.equal(a[key], b[key])
     for key in set(a) - set(floats):
         assert torch.equal(mix[key], b[key]) and mix[key].dtype == b[key].dtype
-    assert json.loads(meta["blend"]) == {"start": "start/best.safetensors",
-                                         "tuned": "tuned/best.safetensors", "fraction": 0.25}
+    assert json.loads(meta["blend"]) == {"start": ["start", "best.safetensors"],
+                                         "tuned": ["tuned", "best.safetensors"], "fraction": 0.25}
     assert meta["trained_on"] == "training" and meta["format"] == "hregnet_core/1"
     load_weights(HRegNet(), out)  # a blend loads like any checkpoint
     ends = [blend_checkpoints(start, tuned, f, tmp_path / f"end{f}.safetensors") for f in (0, 1)]
