@@ -23,26 +23,28 @@ hregnet_core.training.recipe``) rebuilds them from nothing.
    loss on their virtual points and confidences added; ``--no-fine-supervised-arm`` skips it),
    and from that arm's last run the arm "fine layers from moved starts"
    (``SPLIT_FINE_START_ARGS``: one epoch more, the fine layers also run from the truth moved
-   by up to 1 m and 2 deg; ``--no-fine-start-arm`` skips it).
+   by up to 1 m and 2 deg; ``--no-fine-start-arm`` skips it); and, from the splits run, the
+   arm "detector, then heads" (``SPLIT_DETECTOR_ARGS``: the detectors fine-tuned with the
+   paper's chamfer loss, then ``SPLIT_DETECTOR_HEADS_ARGS``: the heads on them;
+   ``--no-detector-arm`` skips it), and its blend with the splits run (``DETECTOR_BLEND`` of
+   the way from the splits run's tensors to the arm's).
 5. Gate the candidates (the second run's best, the splits run's best, the descriptor arm's,
-   the wider yaw's, the supervised fine matchers', the moved starts', with ``--turn-arm`` the
-   sharp turns' and its control's) on the one real scan pair moved by 12 motions
-   (``real_pair_gate``: each must register at least as many of its 72 tries as the splits
-   run); benchmark those left on the validation drives and keep the one with the highest
-   recall; benchmark it once on the test drives, to report; install it as
-   ``hregnet_core/weights/hregnet_sim.safetensors``.
+   the wider yaw's, the supervised fine matchers', the moved starts', the detector arm's and
+   its blend's, with ``--turn-arm`` the sharp turns' and its control's) on the one real scan
+   pair moved by 12 motions (``real_pair_gate``: each must register at least as many of its
+   72 tries as the splits run); benchmark those left on the validation drives and keep the
+   one with the highest recall; benchmark it once on the test drives, to report; install it
+   as ``hregnet_core/weights/hregnet_sim.safetensors``.
 
 Every step resumes: finished drives and finished training runs are skipped, an interrupted
 run goes on from its last epoch. ``--no-splits`` stops after step 3; ``--simulate-splits``
 only simulates the splits.
 
-Three comparison arms, measured in MODEL_CARD.md and not installed: ``--scratch-features``
-(the feature extractor trained from random weights instead of the authors'),
+Two comparison arms, measured in MODEL_CARD.md and not installed: ``--scratch-features``
+(the feature extractor trained from random weights instead of the authors') and
 ``--coarse-descriptor`` (the layer-3 descriptor fine-tuned on the simulator, then the coarse
-head retrained on it) and ``--detector-arm`` (on the splits: the detectors fine-tuned with the
-paper's chamfer loss, then the heads on them; it wins the validation drives and fails the real
-scan pair, so it is no candidate; ``--detector-arm-variant`` trains the coarse detector only,
-or all three at a smaller step, instead).
+head retrained on it). ``--detector-arm-variant`` trains the detector arm with the coarse
+detector only, or all three at a smaller step, in their own run folders.
 
 The authors' feature weights come from ``$HREGNET_SHARED/weights/official/kitti_feats.pth``
 (MIT); real KITTI trajectories for two drives from ``$HREGNET_SHARED/data/kitti_poses``.
@@ -58,7 +60,7 @@ import sys
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from hregnet_core.checkpoint import DEFAULT_WEIGHTS
+from hregnet_core.checkpoint import DEFAULT_WEIGHTS, blend_checkpoints
 
 # (sequence, frames, seed, trajectory poses file or None for procedural urban driving,
 #  first pose of the trajectory)
@@ -207,16 +209,19 @@ def detector_stage_args(lr: str) -> list[str]:
             *split_run_args(epochs=1, stride=27, lr=lr, seed=10)]
 
 
-# The comparison arm "detector, then heads" (--detector-arm; not a candidate: it wins the
-# validation drives but fails the real scan pair), from the splits run: the three detectors
-# (descriptors frozen, BatchNorm statistics kept) one epoch with the paper's probabilistic
-# chamfer loss on every 27th source frame (a detector step extracts features, 2 pairs/s
-# here), then the three heads one epoch on every ninth source frame of the new features. Its
-# descriptor stage is left out: the arm "descriptors, then heads" loses (MODEL_CARD.md).
+# The arm "detector, then heads" (a candidate unless --no-detector-arm), from the splits run:
+# the three detectors (descriptors frozen, BatchNorm statistics kept) one epoch with the
+# paper's probabilistic chamfer loss on every 27th source frame (a detector step extracts
+# features, 2 pairs/s here), then the three heads one epoch on every ninth source frame of the
+# new features. Its descriptor stage is left out: the arm "descriptors, then heads" loses
+# (MODEL_CARD.md). Alone it wins the validation drives and fails the real-pair gate; so the
+# blend of it with the splits run, DETECTOR_BLEND of the way from the splits run's tensors to
+# the arm's (``blend_checkpoints``), is a candidate too, in the heads' folder name + "_blend".
 SPLIT_DETECTOR_ARGS = detector_stage_args("2e-4")
 SPLIT_DETECTOR_HEADS_ARGS = split_run_args(epochs=1, stride=9, lr="2.5e-4", seed=11)
 DETECTOR_ARM_RUNS = ("run_splits_detector", "run_splits_detector_heads")
-# Two more variants of it, also comparison arms (--detector-arm-variant): "coarse", only the
+DETECTOR_BLEND = 0.5
+# Two more variants of it (--detector-arm-variant, in place of "all"): "coarse", only the
 # layer-3 detector trains (--feature-layers 3; its validation gain is in the coarse layer);
 # "small-step", all three at a quarter of the learning rate (the detectors stay nearer the
 # authors', which were trained on real KITTI). Each in its own run folders.
@@ -421,6 +426,15 @@ def train_detector_arm(work: Path, start: Path, processes: int = 1,
     return heads / "best.safetensors"
 
 
+def blend_detector_arm(start: Path, arm: Path) -> Path:
+    """``arm`` blended with ``start``, ``DETECTOR_BLEND`` of the way from ``start``, in the
+    arm's folder name + "_blend" (kept once written); returns its checkpoint."""
+    out = arm.parent.with_name(arm.parent.name + "_blend") / "best.safetensors"
+    if not out.is_file():
+        blend_checkpoints(start, arm, DETECTOR_BLEND, out)
+    return out
+
+
 def train_turn_arm(work: Path, start: Path, processes: int = 1) -> tuple[Path, Path]:
     """The arm "sharp turns" (``SPLIT_TURN_ARGS``) and its control (``SPLIT_TURN_CONTROL_ARGS``)
     from ``start``, sharing one feature cache; returns their best checkpoints."""
@@ -556,11 +570,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-descriptor-arm", action="store_true",
                         help="do not train the candidate with the descriptors fine-tuned on the "
                              "training split (about 90 min on 2 cores)")
-    parser.add_argument("--detector-arm", action="store_true",
-                        help="also train the comparison arm with the detectors fine-tuned on "
-                             "the training split, then the heads on them (about 40 min on 2 "
-                             "cores), and benchmark it on the validation drives; not a "
-                             "candidate: it fails the real scan pair (MODEL_CARD.md)")
+    parser.add_argument("--no-detector-arm", action="store_true",
+                        help="do not train the arm with the detectors fine-tuned on the "
+                             "training split, then the heads on them (about 40 min on 2 "
+                             "cores); it and its blend with the splits run are candidates")
     parser.add_argument("--detector-arm-variant", choices=tuple(DETECTOR_ARMS), default="all",
                         help="that arm's detector stage (DETECTOR_ARMS): all three detectors, "
                              "the coarse one only, or all three at a quarter of the step; each "
@@ -630,12 +643,10 @@ def main(argv: list[str] | None = None) -> int:
                                                        args.processes))
         if args.turn_arm:
             candidates.extend(train_turn_arm(args.work, splits_best, args.processes))
-        if args.detector_arm:
+        if not args.no_detector_arm:
             arm = train_detector_arm(args.work, splits_best, args.processes,
                                      args.detector_arm_variant)
-            overall = split_benchmark(args.work, "validation", arm)["overall"]
-            print(f"validation: {arm.parent.name} recall {100 * overall['recall']:.2f} % "
-                  "(the detector arm: measured, not a candidate)", flush=True)
+            candidates.extend([arm, blend_detector_arm(splits_best, arm)])
         best = choose_on_validation(args.work, real_pair_gate(candidates, splits_best))
         print(f"chosen on validation: {best}", flush=True)
         report = split_benchmark(args.work, "test", best)["overall"]

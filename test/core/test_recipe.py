@@ -215,12 +215,15 @@ def test_splits_run_trains_on_training_chooses_on_validation_and_only_reports_te
     monkeypatch.setattr(recipe, "DEFAULT_WEIGHTS", installed)
     monkeypatch.setattr(recipe.shutil, "copyfile",
                         lambda src, dst: calls.append(["copy", src, dst]))
+    monkeypatch.setattr(recipe, "blend_checkpoints", lambda *args: calls.append(["blend", *args]))
     # The shipped recipe's run wins on test, the splits run on validation: validation decides.
     recall = {("validation", "run_finetune"): 0.95, ("validation", "run_splits"): 0.99,
               ("validation", "run_splits_descriptor_heads"): 0.97,
               ("validation", "run_splits_yaw45"): 0.98,
               ("validation", "run_splits_fine_sup01"): 0.985,
               ("validation", "run_splits_fine_start"): 0.98,
+              ("validation", "run_splits_detector_heads"): 0.985,
+              ("validation", "run_splits_detector_heads_blend"): 0.98,
               ("test", "run_finetune"): 1.0, ("test", "run_splits"): 0.9,
               ("test", "run_splits_descriptor_heads"): 1.0, ("test", "run_splits_yaw45"): 1.0,
               ("test", "run_splits_fine_sup01"): 1.0, ("test", "run_splits_fine_start"): 1.0}
@@ -235,7 +238,8 @@ def test_splits_run_trains_on_training_chooses_on_validation_and_only_reports_te
     assert recipe.main(["--work", str(tmp_path), "--processes", "1"]) == 0
     assert simulated == ["training", "validation", "test"]
     assert gated == ["run_splits", "run_finetune", "run_splits_descriptor_heads",
-                     "run_splits_yaw45", "run_splits_fine_sup01", "run_splits_fine_start"]
+                     "run_splits_yaw45", "run_splits_fine_sup01", "run_splits_fine_start",
+                     "run_splits_detector_heads", "run_splits_detector_heads_blend"]
     [splits_run] = [c for c in calls if c[0] == "train" and Path(_value(c, "--out")).name
                     == "run_splits"]
     assert [Path(r).name for r in splits_run[1:3]] == ["training", "validation"]
@@ -257,8 +261,14 @@ def test_splits_run_trains_on_training_chooses_on_validation_and_only_reports_te
     assert _value(heads, "--stage") is None and Path(_value(heads, "--init-weights")) == \
         tmp_path / "run_splits_descriptors" / "best.safetensors"
     assert [Path(r).name for r in heads[1:3]] == ["training", "validation"]
-    # the detector arm is a comparison arm, not a candidate: not trained by default
-    assert not set(recipe.DETECTOR_ARM_RUNS) & set(by_out)
+    # the detector arm: detectors from the splits run, then heads on them; then its blend
+    detector, detector_heads = (by_out[name] for name in recipe.DETECTOR_ARM_RUNS)
+    assert Path(_value(detector, "--init-weights")) == tmp_path / "run_splits" / "best.safetensors"
+    [blend] = [c for c in calls if c[0] == "blend"]
+    assert blend[1:] == [tmp_path / "run_splits" / "best.safetensors",
+                         tmp_path / "run_splits_detector_heads" / "best.safetensors",
+                         recipe.DETECTOR_BLEND,
+                         tmp_path / "run_splits_detector_heads_blend" / "best.safetensors"]
     # the wider yaw: the splits run's heads further, with the wider source yaw
     wide = by_out["run_splits_yaw45"]
     assert Path(_value(wide, "--init-weights")) == tmp_path / "run_splits" / "best.safetensors"
@@ -301,7 +311,10 @@ def test_splits_run_trains_on_training_chooses_on_validation_and_only_reports_te
                            ("validation", "run_splits_descriptor_heads"),
                            ("validation", "run_splits_yaw45"),
                            ("validation", "run_splits_fine_sup01"),
-                           ("validation", "run_splits_fine_start"), ("test", "run_splits")]
+                           ("validation", "run_splits_fine_start"),
+                           ("validation", "run_splits_detector_heads"),
+                           ("validation", "run_splits_detector_heads_blend"),
+                           ("test", "run_splits")]
     [copy] = [c for c in calls if c[0] == "copy"]
     assert Path(copy[1]) == tmp_path / "run_splits" / "best.safetensors"
     assert (tmp_path / "benchmark_test_run_splits.json").is_file()
@@ -336,6 +349,7 @@ def _stubbed_recipe(monkeypatch, tmp_path, *argv, recall=lambda run: 0.9,
     monkeypatch.setattr(recipe, "hregnet", lambda *args: calls.append(list(args)))
     monkeypatch.setattr(recipe, "simulate", lambda root, drives: None)
     monkeypatch.setattr(recipe, "simulate_split", lambda root, drives: None)
+    monkeypatch.setattr(recipe, "blend_checkpoints", lambda *args: calls.append(["blend", *args]))
 
     def benchmark(*args):
         run = Path(_value(list(args), "--weights")).parent.name
@@ -350,7 +364,7 @@ def _stubbed_recipe(monkeypatch, tmp_path, *argv, recall=lambda run: 0.9,
 def test_without_the_arms_the_two_head_runs_are_the_candidates(monkeypatch, tmp_path):
     calls, benchmarked = _stubbed_recipe(monkeypatch, tmp_path, "--no-descriptor-arm",
                                          "--no-wide-yaw-arm", "--no-fine-supervised-arm",
-                                         "--no-install")
+                                         "--no-detector-arm", "--no-install")
     outs = [Path(_value(c, "--out")).name for c in calls if c[0] == "train"]
     assert outs == ["run", "run_finetune", "run_splits"]
     assert [b for b in benchmarked if b[0] == "validation"] == \
@@ -361,23 +375,26 @@ def test_no_fine_start_arm_keeps_the_supervised_fine_matchers_as_the_last_candid
         monkeypatch, tmp_path):
     calls, benchmarked = _stubbed_recipe(monkeypatch, tmp_path, "--no-descriptor-arm",
                                          "--no-wide-yaw-arm", "--no-fine-start-arm",
-                                         "--no-install")
+                                         "--no-detector-arm", "--no-install")
     outs = [Path(_value(c, "--out")).name for c in calls if c[0] == "train"]
     assert outs[-1] == "run_splits_fine_sup01" and recipe.FINE_START_RUN not in outs
     assert [b for b in benchmarked if b[0] == "validation"][-1] == \
         ("validation", "run_splits_fine_sup01")
 
 
-def test_the_detector_arm_trains_detectors_then_heads_and_is_measured_but_never_chosen(
+def test_the_detector_arm_is_gated_out_and_its_blend_with_the_splits_run_is_chosen(
         monkeypatch, tmp_path):
     monkeypatch.setattr(recipe, "DEFAULT_WEIGHTS", tmp_path / "installed.safetensors")
     copies = []
-    monkeypatch.setattr(recipe.shutil, "copyfile", lambda src, dst: copies.append(src))
-    # the arm scores best on validation, as it did (MODEL_CARD.md)
+    monkeypatch.setattr(recipe.shutil, "copyfile", lambda src, dst: copies.append(Path(src)))
+    # as measured (MODEL_CARD.md): the arm scores best on validation and registers fewer
+    # real-pair tries than the splits run; its blend registers as many and scores next
+    recalls = {"run_splits_detector_heads": 1.0, "run_splits_detector_heads_blend": 0.95}
+    sweeps = {"run_splits_detector_heads": 59, "run_splits_detector_heads_blend": 71}
     calls, benchmarked = _stubbed_recipe(
         monkeypatch, tmp_path, "--no-descriptor-arm", "--no-wide-yaw-arm",
-        "--no-fine-supervised-arm", "--detector-arm",
-        recall=lambda run: 1.0 if run == "run_splits_detector_heads" else 0.9)
+        "--no-fine-supervised-arm", recall=lambda run: recalls.get(run, 0.9),
+        real_pair=lambda run: sweeps.get(run, 71))
     by_out = {Path(_value(c, "--out")).name: c for c in calls if c[0] == "train"}
     detector, heads = (by_out[name] for name in recipe.DETECTOR_ARM_RUNS)
     # the detectors from the splits run (their BatchNorms kept), then all three heads on
@@ -389,11 +406,27 @@ def test_the_detector_arm_trains_detectors_then_heads_and_is_measured_but_never_
     assert Path(_value(heads, "--init-weights")) == \
         tmp_path / "run_splits_detector" / "best.safetensors"
     assert [Path(r).name for r in heads[1:3]] == ["training", "validation"]
-    # measured on validation, yet neither chosen, installed nor looked at on test
-    assert ("validation", "run_splits_detector_heads") in benchmarked
-    assert ("test", "run_splits_detector_heads") not in benchmarked
-    [copy] = copies
-    assert Path(copy).parent.name != "run_splits_detector_heads"
+    # the blend: after the heads, from the splits run towards the arm
+    [blend] = [c for c in calls if c[0] == "blend"]
+    assert calls.index(blend) > calls.index(heads)
+    assert blend[1:3] == [tmp_path / "run_splits" / "best.safetensors",
+                          tmp_path / "run_splits_detector_heads" / "best.safetensors"]
+    assert 0 < blend[3] == recipe.DETECTOR_BLEND < 1
+    # the arm is out at the gate, never benchmarked; the blend wins validation, goes to test
+    # and is installed
+    assert not any(run == "run_splits_detector_heads" for _, run in benchmarked)
+    assert benchmarked[-2:] == [("validation", "run_splits_detector_heads_blend"),
+                                ("test", "run_splits_detector_heads_blend")]
+    assert copies == [tmp_path / "run_splits_detector_heads_blend" / "best.safetensors"]
+
+
+def test_no_detector_arm_trains_neither_the_arm_nor_its_blend(monkeypatch, tmp_path):
+    calls, benchmarked = _stubbed_recipe(monkeypatch, tmp_path, "--no-install",
+                                         "--no-detector-arm")
+    outs = {Path(_value(c, "--out")).name for c in calls if c[0] == "train"}
+    assert not set(recipe.DETECTOR_ARM_RUNS) & outs
+    assert not any(c[0] == "blend" for c in calls)
+    assert not any(run.startswith("run_splits_detector") for _, run in benchmarked)
 
 
 def test_the_turn_arm_and_its_control_differ_only_in_the_oversampling_and_are_candidates(
@@ -446,8 +479,7 @@ def test_a_detector_arm_variant_trains_its_own_detector_stage_in_its_own_folders
         monkeypatch, tmp_path, variant):
     calls, benchmarked = _stubbed_recipe(
         monkeypatch, tmp_path, "--no-descriptor-arm", "--no-wide-yaw-arm",
-        "--no-fine-supervised-arm", "--no-install", "--detector-arm",
-        "--detector-arm-variant", variant)
+        "--no-fine-supervised-arm", "--no-install", "--detector-arm-variant", variant)
     by_out = {Path(_value(c, "--out")).name: c for c in calls if c[0] == "train"}
     runs, _ = recipe.DETECTOR_ARMS[variant]
     assert not set(recipe.DETECTOR_ARM_RUNS) & set(by_out)  # the full arm's folders untouched
@@ -462,6 +494,9 @@ def test_a_detector_arm_variant_trains_its_own_detector_stage_in_its_own_folders
         assert "--feature-layers" not in detector
         assert float(_value(detector, "--lr")) == float(_value(full, "--lr")) / 4
     assert Path(_value(heads, "--init-weights")) == tmp_path / runs[0] / "best.safetensors"
+    [blend] = [c for c in calls if c[0] == "blend"]
+    assert blend[2] == tmp_path / runs[1] / "best.safetensors"
+    assert blend[4] == tmp_path / f"{runs[1]}_blend" / "best.safetensors"
     assert ("validation", runs[1]) in benchmarked and ("test", runs[1]) not in benchmarked
 
 
@@ -477,3 +512,16 @@ def test_the_descriptor_arm_can_use_the_contrastive_loss_in_its_own_run_folders(
     assert Path(_value(heads, "--init-weights")) == \
         tmp_path / "run_splits_contrastive_descriptors" / "best.safetensors"
     assert "run_splits_descriptors" not in by_out
+
+
+def test_a_written_blend_is_kept_on_resume(monkeypatch, tmp_path):
+    blends = []
+    monkeypatch.setattr(recipe, "blend_checkpoints", lambda *args: blends.append(args))
+    arm = tmp_path / "run_splits_detector_heads" / "best.safetensors"
+    out = recipe.blend_detector_arm(tmp_path / "run_splits" / "best.safetensors", arm)
+    assert out == tmp_path / "run_splits_detector_heads_blend" / "best.safetensors"
+    assert len(blends) == 1
+    out.parent.mkdir()
+    out.touch()
+    assert recipe.blend_detector_arm(tmp_path / "run_splits" / "best.safetensors", arm) == out
+    assert len(blends) == 1
