@@ -60,6 +60,10 @@ def _batch_norm_last(bn: nn.modules.batchnorm._BatchNorm, x: torch.Tensor) -> to
 # oneDNN's linear + ReLU in one pass (CPU inference), or None where PyTorch lacks it
 _LINEAR_RELU = (getattr(torch.ops.mkldnn, "_linear_pointwise", None)
                 if torch.backends.mkldnn.is_available() else None)
+# Whether that call takes bfloat16 on this CPU: without AVX-512 (e.g. many AMD EPYCs) oneDNN
+# has no bf16 kernel and the fused call fails, while F.linear still computes in bf16.
+_check_bf16 = getattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", None)
+_ONEDNN_BF16 = bool(_LINEAR_RELU is not None and _check_bf16 is not None and _check_bf16())
 
 
 def pointwise(stack: nn.Sequential, x: torch.Tensor, dtype: torch.dtype | None = None,
@@ -75,7 +79,8 @@ def pointwise(stack: nn.Sequential, x: torch.Tensor, dtype: torch.dtype | None =
     """
     if dtype is not None:
         x = x.to(dtype)
-    fuse = _LINEAR_RELU is not None and x.device.type == "cpu" and not torch.is_grad_enabled()
+    fuse = (_LINEAR_RELU is not None and x.device.type == "cpu" and not torch.is_grad_enabled()
+            and (x.dtype == torch.float32 or _ONEDNN_BF16))
     first = None if own_input and not torch.is_grad_enabled() else x
     layers = [layer for layer in stack if not isinstance(layer, nn.Identity)]
     skip_relu = False

@@ -178,3 +178,31 @@ def test_fused_inference_mlp_is_the_training_mlp():
     with torch.inference_mode():
         fused = pointwise(stack, x)
     assert torch.allclose(fused, trained, atol=1e-5)
+
+
+def test_bf16_inference_without_onednn_bf16_kernels_runs_unfused(monkeypatch):
+    # On a CPU without AVX-512 oneDNN has no bf16 kernel: the fused call fails there, so bf16
+    # inference must take F.linear + ReLU, which computes in bf16 everywhere.
+    import hregnet_core.network as network
+
+    torch.manual_seed(0)
+    stack = network.conv2d_stack([6, 32, 64]).eval()
+    network.fold_batchnorm(stack)
+    x = torch.randn(1, 300, 16, 6)
+    with torch.inference_mode():
+        reference = network.pointwise(stack, x, dtype=torch.bfloat16)
+
+    def no_bf16_kernel(x, *args):
+        if x.dtype == torch.bfloat16:
+            raise RuntimeError("could not create a primitive descriptor")
+        return real(x, *args)
+
+    real = network._LINEAR_RELU or (
+        lambda x, w, b, *rest: torch.relu(torch.nn.functional.linear(x, w, b)))
+    monkeypatch.setattr(network, "_LINEAR_RELU", no_bf16_kernel)
+    monkeypatch.setattr(network, "_ONEDNN_BF16", False)
+    with torch.inference_mode():
+        out = network.pointwise(stack, x, dtype=torch.bfloat16)
+        exact = network.pointwise(stack, x)  # float32 still takes the fused call
+    assert out.dtype == torch.float32 and torch.allclose(out, reference, atol=1e-2, rtol=1e-2)
+    assert torch.allclose(out, exact, atol=0.1, rtol=0.05)
