@@ -220,6 +220,9 @@ def detector_stage_args(lr: str) -> list[str]:
 SPLIT_DETECTOR_ARGS = detector_stage_args("2e-4")
 SPLIT_DETECTOR_HEADS_ARGS = split_run_args(epochs=1, stride=9, lr="2.5e-4", seed=11)
 DETECTOR_ARM_RUNS = ("run_splits_detector", "run_splits_detector_heads")
+# 0.5: of the fractions 0.3-0.7 measured on the validation drives, the one with the most
+# successes among those that pass the real-pair gate (MODEL_CARD.md, "How the default was
+# chosen").
 DETECTOR_BLEND = 0.5
 # Two more variants of it (--detector-arm-variant, in place of "all"): "coarse", only the
 # layer-3 detector trains (--feature-layers 3; its validation gain is in the coarse layer);
