@@ -575,7 +575,7 @@ def main(argv: list[str] | None = None) -> int:
                              "training split (about 90 min on 2 cores)")
     parser.add_argument("--no-detector-arm", action="store_true",
                         help="do not train the arm with the detectors fine-tuned on the "
-                             "training split, then the heads on them (about 40 min on 2 "
+                             "training split, then the heads on them (about 35 min on 2 "
                              "cores); it and its blend with the splits run are candidates")
     parser.add_argument("--detector-arm-variant", choices=tuple(DETECTOR_ARMS), default="all",
                         help="that arm's detector stage (DETECTOR_ARMS): all three detectors, "
