@@ -5,8 +5,12 @@ import pickle
 import pytest
 import torch
 
-from hregnet_core.checkpoint import (blend_checkpoints, load_weights, read_state_dict,
-                                     save_checkpoint)
+from hregnet_core.checkpoint import (
+    blend_checkpoints,
+    load_weights,
+    read_state_dict,
+    save_checkpoint,
+)
 from hregnet_core.errors import CheckpointError
 from hregnet_core.network import HRegNet
 
