@@ -110,13 +110,19 @@ def load_weights(model: nn.Module, path: str | Path,
 
 def save_checkpoint(path: str | Path, model: nn.Module, metadata: dict) -> Path:
     """Write the model's weights as safetensors with JSON-encoded metadata values."""
+    return _write_state(path, model.state_dict(), metadata)
+
+
+def _write_state(path: str | Path, state: dict[str, torch.Tensor], metadata: dict) -> Path:
+    """Write ``state`` to ``path`` (through a temporary file) with ``FORMAT`` and ``metadata``,
+    its non-string values JSON-encoded."""
     from safetensors.torch import save_file
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     meta = {"format": FORMAT,
             **{k: v if isinstance(v, str) else json.dumps(v) for k, v in metadata.items()}}
-    state = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
+    state = {k: v.detach().cpu().contiguous() for k, v in state.items()}
     tmp = path.with_name(path.name + ".tmp")
     save_file(state, str(tmp), metadata=meta)
     tmp.replace(path)
@@ -134,8 +140,6 @@ def blend_checkpoints(start: str | Path, tuned: str | Path, fraction: float,
     metadata are ``tuned``'s, with ``blend`` naming both files (folder and file name) and the
     fraction.
     """
-    from safetensors.torch import save_file
-
     if not 0.0 <= fraction <= 1.0:
         raise CheckpointError(f"blend fraction {fraction} is outside [0, 1]")
     (a, _), (b, metadata) = read_state_dict(start), read_state_dict(tuned)
@@ -145,11 +149,6 @@ def blend_checkpoints(start: str | Path, tuned: str | Path, fraction: float,
     state = {k: torch.lerp(a[k].double(), b[k].double(), fraction).to(b[k].dtype)
              if b[k].is_floating_point() else b[k].clone() for k in b}
     names = [[Path(p).parent.name, Path(p).name] for p in (start, tuned)]  # no machine path
-    meta = {**metadata, "format": FORMAT,
-            "blend": json.dumps({"start": names[0], "tuned": names[1], "fraction": fraction})}
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".tmp")
-    save_file({k: v.contiguous() for k, v in state.items()}, str(tmp), metadata=meta)
-    tmp.replace(out)
-    return out
+    metadata = {k: v for k, v in metadata.items() if k != "format"}
+    return _write_state(out, state, {**metadata, "blend": {"start": names[0], "tuned": names[1],
+                                                           "fraction": fraction}})
