@@ -15,6 +15,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from hregnet_core.kabsch import weighted_kabsch
+from hregnet_core.runtime import onednn_bf16
 from hregnet_core.sampling import (
     farthest_point_sample,
     fps_weights_from_sigmas,
@@ -62,8 +63,7 @@ _LINEAR_RELU = (getattr(torch.ops.mkldnn, "_linear_pointwise", None)
                 if torch.backends.mkldnn.is_available() else None)
 # Whether that call takes bfloat16 on this CPU: without AVX-512 (e.g. many AMD EPYCs) oneDNN
 # has no bf16 kernel and the fused call fails, while F.linear still computes in bf16.
-_check_bf16 = getattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", None)
-_ONEDNN_BF16 = bool(_LINEAR_RELU is not None and _check_bf16 is not None and _check_bf16())
+_ONEDNN_BF16 = _LINEAR_RELU is not None and onednn_bf16()
 
 
 def pointwise(stack: nn.Sequential, x: torch.Tensor, dtype: torch.dtype | None = None,

@@ -59,6 +59,15 @@ def resolve_device(device: str):
     return torch.device(device)
 
 
+def onednn_bf16() -> bool:
+    """Whether oneDNN has bfloat16 kernels on this CPU at all (natively or emulated on
+    AVX-512); without them its fused calls fail on bf16 input."""
+    import torch
+
+    check = getattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", None)
+    return bool(check is not None and torch.backends.mkldnn.is_available() and check())
+
+
 def native_bf16(device) -> bool:
     """Whether bfloat16 matrix products run natively (faster than float32) on ``device``."""
     import torch
@@ -67,8 +76,7 @@ def native_bf16(device) -> bool:
         return torch.cuda.is_bf16_supported()
     # oneDNN also "supports" bf16 on plain AVX-512 by emulation, which is slower than float32:
     # ask for the instructions themselves.
-    check = getattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", None)
-    if check is None or not torch.backends.mkldnn.is_available() or not check():
+    if not onednn_bf16():
         return False
     try:
         with open("/proc/cpuinfo") as cpuinfo:
