@@ -246,6 +246,11 @@ SPLIT_TURN_CONTROL_ARGS = split_run_args(epochs=1, stride=9, lr="2.5e-4", seed=1
 SPLIT_TURN_ARGS = [*SPLIT_TURN_CONTROL_ARGS, "--turn-deg", str(TURN_ARM_DEG),
                    "--turn-repeat", str(TURN_ARM_REPEAT)]
 TURN_ARM_RUN, TURN_CONTROL_RUN = "run_splits_turns", "run_splits_turns_control"
+# The arm "sharp turns from the blend" (--blend-turn-arm; a candidate, as is its blend): the
+# sharp turns' run (SPLIT_TURN_ARGS) from the detector arm's blend instead of the splits run,
+# so its heads train on the blend's detectors (their own feature cache); then that run
+# blended back, TURN_BLEND of the way from the blend's tensors to the run's.
+BLEND_TURN_RUN, TURN_BLEND = "run_splits_blend_turns", 0.5
 # The run folders (descriptors, heads) of the arm for each descriptor loss.
 DESCRIPTOR_ARM_RUNS = {
     "matching": ("run_splits_descriptors", "run_splits_descriptor_heads"),
@@ -429,13 +434,29 @@ def train_detector_arm(work: Path, start: Path, processes: int = 1,
     return heads / "best.safetensors"
 
 
-def blend_detector_arm(start: Path, arm: Path) -> Path:
-    """``arm`` blended with ``start``, ``DETECTOR_BLEND`` of the way from ``start``, in the
-    arm's folder name + "_blend" (kept once written); returns its checkpoint."""
+def blend_arm(start: Path, arm: Path, fraction: float) -> Path:
+    """``arm`` blended with ``start``, ``fraction`` of the way from ``start``, in the arm's
+    folder name + "_blend" (kept once written); returns its checkpoint."""
     out = arm.parent.with_name(arm.parent.name + "_blend") / "best.safetensors"
     if not out.is_file():
-        blend_checkpoints(start, arm, DETECTOR_BLEND, out)
+        blend_checkpoints(start, arm, fraction, out)
     return out
+
+
+def blend_detector_arm(start: Path, arm: Path) -> Path:
+    """``arm`` blended with ``start`` (the splits run), ``DETECTOR_BLEND`` of the way."""
+    return blend_arm(start, arm, DETECTOR_BLEND)
+
+
+def train_blend_turn_arm(work: Path, blend: Path, processes: int = 1) -> tuple[Path, Path]:
+    """The arm "sharp turns from the blend" (``SPLIT_TURN_ARGS`` from ``blend``, in
+    ``WORK/BLEND_TURN_RUN``) and that run blended back with ``blend`` (``TURN_BLEND``);
+    returns both checkpoints."""
+    run = work / BLEND_TURN_RUN
+    hregnet_train(*split_data_args(work), "--out", str(run), "--init-weights", str(blend),
+                  *SPLIT_TURN_ARGS, processes=processes)
+    arm = run / "best.safetensors"
+    return arm, blend_arm(blend, arm, TURN_BLEND)
 
 
 def train_turn_arm(work: Path, start: Path, processes: int = 1) -> tuple[Path, Path]:
@@ -585,6 +606,10 @@ def main(argv: list[str] | None = None) -> int:
                         help="also train the arm with the splits run's heads one epoch further "
                              "on pairs oversampled at sharp turns, and its control without the "
                              "oversampling (about 25 and 15 min on 2 cores); both candidates")
+    parser.add_argument("--blend-turn-arm", action="store_true",
+                        help="also train the sharp turns' run from the detector arm's blend, "
+                             "and blend it back halfway (about 25 min on 2 cores); both "
+                             "candidates (needs the detector arm)")
     parser.add_argument("--no-wide-yaw-arm", action="store_true",
                         help="do not train the candidate with the splits run's heads one epoch "
                              f"further at +-{WIDE_YAW_DEG:g} deg of source yaw (60-90 min "
@@ -607,6 +632,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="only simulate issue 14's training, validation and test drives "
                              "(WORK/splits/NAME; resumable: finished drives are skipped)")
     args = parser.parse_args(argv)
+    if args.blend_turn_arm and args.no_detector_arm:
+        parser.error("--blend-turn-arm starts from the detector arm's blend: drop "
+                     "--no-detector-arm")
     if args.simulate_splits:
         for name, drives in SPLITS.items():
             simulate_split(args.work / "splits" / name, drives)
@@ -650,6 +678,9 @@ def main(argv: list[str] | None = None) -> int:
             arm = train_detector_arm(args.work, splits_best, args.processes,
                                      args.detector_arm_variant)
             candidates.extend([arm, blend_detector_arm(splits_best, arm)])
+            if args.blend_turn_arm:
+                candidates.extend(train_blend_turn_arm(args.work, candidates[-1],
+                                                       args.processes))
         best = choose_on_validation(args.work, real_pair_gate(candidates, splits_best))
         print(f"chosen on validation: {best}", flush=True)
         report = split_benchmark(args.work, "test", best)["overall"]

@@ -454,6 +454,39 @@ def test_the_turn_arm_and_its_control_differ_only_in_the_oversampling_and_are_ca
     assert ("test", recipe.TURN_ARM_RUN) in benchmarked  # the best on validation goes to test
 
 
+def test_the_blend_turn_arm_trains_the_turns_run_from_the_blend_and_blends_it_back(
+        monkeypatch, tmp_path):
+    recalls = {f"{recipe.BLEND_TURN_RUN}_blend": 1.0}
+    calls, benchmarked = _stubbed_recipe(
+        monkeypatch, tmp_path, "--no-descriptor-arm", "--no-wide-yaw-arm",
+        "--no-fine-supervised-arm", "--no-install", "--blend-turn-arm",
+        recall=lambda run: recalls.get(run, 0.9))
+    by_out = {Path(_value(c, "--out")).name: c for c in calls if c[0] == "train"}
+    arm = by_out[recipe.BLEND_TURN_RUN]
+    detector_blend = tmp_path / "run_splits_detector_heads_blend" / "best.safetensors"
+    # from the detector arm's blend, on the sharp turns' pairs, in its own feature cache
+    # (the blend's detectors are not the splits run's)
+    assert Path(_value(arm, "--init-weights")) == detector_blend
+    assert "--cache-dir" not in arm
+    out_at = arm.index("--out")
+    assert arm[out_at + 4:] == recipe.SPLIT_TURN_ARGS
+    # then blended back from the detector arm's blend towards it
+    blends = [c for c in calls if c[0] == "blend"]
+    assert blends[-1][1:] == [detector_blend, tmp_path / recipe.BLEND_TURN_RUN / "best.safetensors",
+                              recipe.TURN_BLEND,
+                              tmp_path / f"{recipe.BLEND_TURN_RUN}_blend" / "best.safetensors"]
+    assert calls.index(blends[-1]) > calls.index(arm)
+    validated = [run for split, run in benchmarked if split == "validation"]
+    assert {recipe.BLEND_TURN_RUN, f"{recipe.BLEND_TURN_RUN}_blend"} <= set(validated)
+    assert benchmarked[-1] == ("test", f"{recipe.BLEND_TURN_RUN}_blend")
+
+
+def test_the_blend_turn_arm_needs_the_detector_arm(monkeypatch, tmp_path):
+    with pytest.raises(SystemExit):
+        _stubbed_recipe(monkeypatch, tmp_path, "--no-install", "--no-detector-arm",
+                        "--blend-turn-arm")
+
+
 def test_a_candidate_that_registers_fewer_real_pair_tries_than_the_splits_run_is_not_chosen(
         monkeypatch, tmp_path):
     monkeypatch.setattr(recipe, "DEFAULT_WEIGHTS", tmp_path / "installed.safetensors")
