@@ -130,25 +130,37 @@ def _write_state(path: str | Path, state: dict[str, torch.Tensor], metadata: dic
 
 
 def blend_checkpoints(start: str | Path, tuned: str | Path, fraction: float,
-                      out: str | Path) -> Path:
+                      out: str | Path, parts: dict[str, float] | None = None) -> Path:
     """Write ``(1 - fraction) * start + fraction * tuned`` to ``out``, tensor by tensor.
 
     Weight-space interpolation between a checkpoint and one fine-tuned from it (as in
     Wortsman et al., "Robust fine-tuning of zero-shot models", CVPR 2022): the fine-tuned
     run's gains are kept in part, and so is the start's behaviour on data unlike the
-    fine-tuning data. Integer tensors (BatchNorm step counters) are ``tuned``'s. The
-    metadata are ``tuned``'s, with ``blend`` naming both files (folder and file name) and the
-    fraction.
+    fine-tuning data. ``parts`` gives some tensors their own fraction, by name prefix (e.g.
+    ``{"feature_extraction.detector_": 1.0}``; the longest matching prefix wins). Integer
+    tensors (BatchNorm step counters) are ``tuned``'s. The metadata are ``tuned``'s, with
+    ``blend`` naming both files (folder and file name), the fraction and any parts.
     """
-    if not 0.0 <= fraction <= 1.0:
-        raise CheckpointError(f"blend fraction {fraction} is outside [0, 1]")
+    parts = dict(parts or {})
+    for share in (fraction, *parts.values()):
+        if not 0.0 <= share <= 1.0:
+            raise CheckpointError(f"blend fraction {share} is outside [0, 1]")
     (a, _), (b, metadata) = read_state_dict(start), read_state_dict(tuned)
     if a.keys() != b.keys() or any(a[k].shape != b[k].shape for k in a):
         raise CheckpointError(f"{tuned}: cannot be blended with {start}: the tensors differ "
                               "in names or shapes")
-    state = {k: torch.lerp(a[k].double(), b[k].double(), fraction).to(b[k].dtype)
+    unmatched = [p for p in parts if not any(k.startswith(p) for k in b)]
+    if unmatched:
+        raise CheckpointError(f"no tensor of {tuned} starts with {', '.join(unmatched)}")
+
+    def share_of(name):
+        prefixes = [p for p in parts if name.startswith(p)]
+        return parts[max(prefixes, key=len)] if prefixes else fraction
+
+    state = {k: torch.lerp(a[k].double(), b[k].double(), share_of(k)).to(b[k].dtype)
              if b[k].is_floating_point() else b[k].clone() for k in b}
     names = [[Path(p).parent.name, Path(p).name] for p in (start, tuned)]  # no machine path
     metadata = {k: v for k, v in metadata.items() if k != "format"}
-    return _write_state(out, state, {**metadata, "blend": {"start": names[0], "tuned": names[1],
-                                                           "fraction": fraction}})
+    blend = {"start": names[0], "tuned": names[1], "fraction": fraction}
+    return _write_state(out, state, {**metadata, "blend": {**blend, **(
+        {"parts": parts} if parts else {})}})

@@ -22,6 +22,7 @@ CORE_COMMANDS = {
     "train": "hregnet_core.commands.train",
     "bench": "hregnet_core.commands.bench",
     "odometry": "hregnet_core.commands.odometry",
+    "blend": "hregnet_core.commands.blend",
 }
 
 

@@ -175,3 +175,58 @@ def test_a_blend_refuses_a_fraction_outside_0_1_and_checkpoints_that_differ(tmp_
     with pytest.raises(CheckpointError, match="cannot be blended"):
         blend_checkpoints(official_feats, tuned, 0.5, tmp_path / "out.safetensors")
     assert not (tmp_path / "out.safetensors").exists()
+
+
+def test_a_blend_gives_named_parts_their_own_fraction_the_longest_prefix_first(tmp_path):
+    start, tuned = _two_checkpoints(tmp_path)
+    parts = {"feature_extraction.": 1.0, "feature_extraction.detector_3.": 0.0}
+    out = blend_checkpoints(start, tuned, 0.5, tmp_path / "parts.safetensors", parts=parts)
+    (a, _), (b, _), (mix, meta) = (read_state_dict(p) for p in (start, tuned, out))
+    floats = [k for k in a if a[k].is_floating_point()]
+    groups = {"detector_3": [], "features": [], "heads": []}
+    for key in floats:
+        if key.startswith("feature_extraction.detector_3."):
+            groups["detector_3"].append(torch.equal(mix[key], a[key]))
+        elif key.startswith("feature_extraction."):
+            groups["features"].append(torch.equal(mix[key], b[key]))
+        else:
+            groups["heads"].append(torch.allclose(mix[key], (a[key] + b[key]) / 2, atol=1e-6))
+    assert all(groups.values()) and all(all(flags) for flags in groups.values())
+    assert json.loads(meta["blend"])["parts"] == parts
+
+
+def test_a_blend_refuses_a_part_that_names_no_tensor_or_a_part_fraction_outside_0_1(tmp_path):
+    start, tuned = _two_checkpoints(tmp_path)
+    with pytest.raises(CheckpointError, match="starts with feature_extractor"):
+        blend_checkpoints(start, tuned, 0.5, tmp_path / "out.safetensors",
+                          parts={"feature_extractor": 1.0})
+    with pytest.raises(CheckpointError, match="outside"):
+        blend_checkpoints(start, tuned, 0.5, tmp_path / "out.safetensors",
+                          parts={"coarse_corres.": -0.1})
+    assert not (tmp_path / "out.safetensors").exists()
+
+
+def test_hregnet_blend_writes_the_blend_and_reports_it_as_json(tmp_path):
+    import subprocess
+    import sys
+
+    start, tuned = _two_checkpoints(tmp_path)
+    out = tmp_path / "cli" / "blend.safetensors"
+    done = subprocess.run([sys.executable, "-m", "hregnet_core.cli", "blend", str(start),
+                           str(tuned), "--out", str(out), "--fraction", "0.25",
+                           "--part", "coarse_corres.=1", "--json"],
+                          capture_output=True, text=True, check=True)
+    report = json.loads(done.stdout)  # stdout holds the JSON only
+    assert report["out"] == str(out) and report["parts"] == {"coarse_corres.": 1.0}
+    expected = blend_checkpoints(start, tuned, 0.25, tmp_path / "api.safetensors",
+                                 parts={"coarse_corres.": 1.0})
+    written, reference = read_state_dict(out)[0], read_state_dict(expected)[0]
+    assert all(torch.equal(written[k], reference[k]) for k in reference)
+    for bad, says in ((["--part", "coarse_corres."], "expected PREFIX=FRACTION"),
+                      (["--fraction", "2"], "must lie in [0, 1]"),
+                      (["--part", "no_such_module=1"], "starts with no_such_module")):
+        failed = subprocess.run([sys.executable, "-m", "hregnet_core.cli", "blend", str(start),
+                                 str(tuned), "--out", str(tmp_path / "bad.safetensors"), *bad],
+                                capture_output=True, text=True)
+        assert failed.returncode == 2 and failed.stdout == "" and says in failed.stderr
+    assert not (tmp_path / "bad.safetensors").exists()
