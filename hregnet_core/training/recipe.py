@@ -246,11 +246,20 @@ SPLIT_TURN_CONTROL_ARGS = split_run_args(epochs=1, stride=9, lr="2.5e-4", seed=1
 SPLIT_TURN_ARGS = [*SPLIT_TURN_CONTROL_ARGS, "--turn-deg", str(TURN_ARM_DEG),
                    "--turn-repeat", str(TURN_ARM_REPEAT)]
 TURN_ARM_RUN, TURN_CONTROL_RUN = "run_splits_turns", "run_splits_turns_control"
-# The arm "sharp turns from the blend" (--blend-turn-arm; a candidate, as is its blend): the
-# sharp turns' run (SPLIT_TURN_ARGS) from the detector arm's blend instead of the splits run,
-# so its heads train on the blend's detectors (their own feature cache); then that run
-# blended back, TURN_BLEND of the way from the blend's tensors to the run's.
-BLEND_TURN_RUN, TURN_BLEND = "run_splits_blend_turns", 0.5
+# The arm "sharp turns from the blend" (--blend-turn-arm; candidates, as are their blends):
+# the sharp turns' run (SPLIT_TURN_ARGS) from the detector arm's blend instead of the splits
+# run, so its heads train on the blend's detectors, at two seeds (one epoch from a start moves
+# validation recall by about a point either way, by seed); the second reads the first's
+# feature cache. Then each run blended back, TURN_BLEND of the way from the blend's tensors to
+# the run's.
+BLEND_TURN_RUNS = {"run_splits_blend_turns": 12, "run_splits_blend_turns_seed13": 13}
+TURN_BLEND = 0.5
+
+
+def with_seed(run_args: list[str], seed: int) -> list[str]:
+    """``run_args`` with its ``--seed`` value replaced by ``seed``."""
+    at = run_args.index("--seed") + 1
+    return [*run_args[:at], str(seed), *run_args[at + 1:]]
 # The run folders (descriptors, heads) of the arm for each descriptor loss.
 DESCRIPTOR_ARM_RUNS = {
     "matching": ("run_splits_descriptors", "run_splits_descriptor_heads"),
@@ -448,15 +457,19 @@ def blend_detector_arm(start: Path, arm: Path) -> Path:
     return blend_arm(start, arm, DETECTOR_BLEND)
 
 
-def train_blend_turn_arm(work: Path, blend: Path, processes: int = 1) -> tuple[Path, Path]:
-    """The arm "sharp turns from the blend" (``SPLIT_TURN_ARGS`` from ``blend``, in
-    ``WORK/BLEND_TURN_RUN``) and that run blended back with ``blend`` (``TURN_BLEND``);
-    returns both checkpoints."""
-    run = work / BLEND_TURN_RUN
-    hregnet_train(*split_data_args(work), "--out", str(run), "--init-weights", str(blend),
-                  *SPLIT_TURN_ARGS, processes=processes)
-    arm = run / "best.safetensors"
-    return arm, blend_arm(blend, arm, TURN_BLEND)
+def train_blend_turn_arm(work: Path, blend: Path, processes: int = 1) -> list[Path]:
+    """The arm "sharp turns from the blend" (``SPLIT_TURN_ARGS`` from ``blend``, at each seed
+    of ``BLEND_TURN_RUNS``, one feature cache) and each run blended back with ``blend``
+    (``TURN_BLEND``); returns the checkpoints, each run's followed by its blend's."""
+    cache = work / next(iter(BLEND_TURN_RUNS)) / "feature_cache"
+    candidates = []
+    for name, seed in BLEND_TURN_RUNS.items():
+        hregnet_train(*split_data_args(work), "--out", str(work / name), "--init-weights",
+                      str(blend), "--cache-dir", str(cache),
+                      *with_seed(SPLIT_TURN_ARGS, seed), processes=processes)
+        arm = work / name / "best.safetensors"
+        candidates.extend([arm, blend_arm(blend, arm, TURN_BLEND)])
+    return candidates
 
 
 def train_turn_arm(work: Path, start: Path, processes: int = 1) -> tuple[Path, Path]:

@@ -454,31 +454,35 @@ def test_the_turn_arm_and_its_control_differ_only_in_the_oversampling_and_are_ca
     assert ("test", recipe.TURN_ARM_RUN) in benchmarked  # the best on validation goes to test
 
 
-def test_the_blend_turn_arm_trains_the_turns_run_from_the_blend_and_blends_it_back(
+def test_the_blend_turn_arm_trains_the_turns_run_from_the_blend_at_two_seeds_and_blends_each(
         monkeypatch, tmp_path):
-    recalls = {f"{recipe.BLEND_TURN_RUN}_blend": 1.0}
+    first, second = recipe.BLEND_TURN_RUNS
+    recalls = {f"{second}_blend": 1.0}
     calls, benchmarked = _stubbed_recipe(
         monkeypatch, tmp_path, "--no-descriptor-arm", "--no-wide-yaw-arm",
         "--no-fine-supervised-arm", "--no-install", "--blend-turn-arm",
         recall=lambda run: recalls.get(run, 0.9))
     by_out = {Path(_value(c, "--out")).name: c for c in calls if c[0] == "train"}
-    arm = by_out[recipe.BLEND_TURN_RUN]
     detector_blend = tmp_path / "run_splits_detector_heads_blend" / "best.safetensors"
-    # from the detector arm's blend, on the sharp turns' pairs, in its own feature cache
-    # (the blend's detectors are not the splits run's)
-    assert Path(_value(arm, "--init-weights")) == detector_blend
-    assert "--cache-dir" not in arm
-    out_at = arm.index("--out")
-    assert arm[out_at + 4:] == recipe.SPLIT_TURN_ARGS
-    # then blended back from the detector arm's blend towards it
     blends = [c for c in calls if c[0] == "blend"]
-    assert blends[-1][1:] == [detector_blend, tmp_path / recipe.BLEND_TURN_RUN / "best.safetensors",
-                              recipe.TURN_BLEND,
-                              tmp_path / f"{recipe.BLEND_TURN_RUN}_blend" / "best.safetensors"]
-    assert calls.index(blends[-1]) > calls.index(arm)
+    for name, seed in recipe.BLEND_TURN_RUNS.items():
+        arm = by_out[name]
+        # from the detector arm's blend, on the sharp turns' pairs at its own seed, in the
+        # first run's feature cache (the blend's detectors are not the splits run's)
+        assert Path(_value(arm, "--init-weights")) == detector_blend
+        assert Path(_value(arm, "--cache-dir")) == tmp_path / first / "feature_cache"
+        assert _value(arm, "--seed") == str(seed)
+        rest = arm[arm.index("--cache-dir") + 2:]
+        assert rest == recipe.with_seed(recipe.SPLIT_TURN_ARGS, seed)
+        # then blended back from the detector arm's blend towards it
+        [back] = [b for b in blends if b[2] == tmp_path / name / "best.safetensors"]
+        assert back[1:] == [detector_blend, tmp_path / name / "best.safetensors",
+                            recipe.TURN_BLEND, tmp_path / f"{name}_blend" / "best.safetensors"]
+        assert calls.index(back) > calls.index(arm)
+    assert by_out[first] != by_out[second]
     validated = [run for split, run in benchmarked if split == "validation"]
-    assert {recipe.BLEND_TURN_RUN, f"{recipe.BLEND_TURN_RUN}_blend"} <= set(validated)
-    assert benchmarked[-1] == ("test", f"{recipe.BLEND_TURN_RUN}_blend")
+    assert {first, f"{first}_blend", second, f"{second}_blend"} <= set(validated)
+    assert benchmarked[-1] == ("test", f"{second}_blend")
 
 
 def test_the_blend_turn_arm_needs_the_detector_arm(monkeypatch, tmp_path):
