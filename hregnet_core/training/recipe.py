@@ -27,11 +27,14 @@ hregnet_core.training.recipe``) rebuilds them from nothing.
    arm "detector, then heads" (``SPLIT_DETECTOR_ARGS``: the detectors fine-tuned with the
    paper's chamfer loss, then ``SPLIT_DETECTOR_HEADS_ARGS``: the heads on them;
    ``--no-detector-arm`` skips it), and its blend with the splits run (``DETECTOR_BLEND`` of
-   the way from the splits run's tensors to the arm's).
+   the way from the splits run's tensors to the arm's); with ``--blend-turn-arm``, from that
+   blend, the sharp turns' run at two seeds (``BLEND_TURN_RUNS``), each blended back halfway
+   (``TURN_BLEND``).
 5. Gate the candidates (the second run's best, the splits run's best, the descriptor arm's,
    the wider yaw's, the supervised fine matchers', the moved starts', the detector arm's and
-   its blend's, with ``--turn-arm`` the sharp turns' and its control's) on the one real scan
-   pair moved by 12 motions (``real_pair_gate``: each must register at least as many of its
+   its blend's, with ``--turn-arm`` the sharp turns' and its control's, with
+   ``--blend-turn-arm`` those runs and their blends) on the one real scan pair moved by 12
+   motions (``real_pair_gate``: each must register at least as many of its
    72 tries as the splits run); benchmark those left on the validation drives and keep the
    one with the highest recall; benchmark it once on the test drives, to report; install it
    as ``hregnet_core/weights/hregnet_sim.safetensors``.
@@ -620,9 +623,9 @@ def main(argv: list[str] | None = None) -> int:
                              "on pairs oversampled at sharp turns, and its control without the "
                              "oversampling (about 25 and 15 min on 2 cores); both candidates")
     parser.add_argument("--blend-turn-arm", action="store_true",
-                        help="also train the sharp turns' run from the detector arm's blend, "
-                             "and blend it back halfway (about 25 min on 2 cores); both "
-                             "candidates (needs the detector arm)")
+                        help="also train the sharp turns' run from the detector arm's blend "
+                             "at two seeds, and blend each back halfway (about 45 min on 2 "
+                             "cores); all four candidates (needs the detector arm)")
     parser.add_argument("--no-wide-yaw-arm", action="store_true",
                         help="do not train the candidate with the splits run's heads one epoch "
                              f"further at +-{WIDE_YAW_DEG:g} deg of source yaw (60-90 min "
