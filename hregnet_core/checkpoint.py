@@ -162,5 +162,6 @@ def blend_checkpoints(start: str | Path, tuned: str | Path, fraction: float,
     names = [[Path(p).parent.name, Path(p).name] for p in (start, tuned)]  # no machine path
     metadata = {k: v for k, v in metadata.items() if k != "format"}
     blend = {"start": names[0], "tuned": names[1], "fraction": fraction}
-    return _write_state(out, state, {**metadata, "blend": {**blend, **(
-        {"parts": parts} if parts else {})}})
+    if parts:
+        blend["parts"] = parts
+    return _write_state(out, state, {**metadata, "blend": blend})

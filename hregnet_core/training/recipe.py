@@ -245,9 +245,19 @@ DETECTOR_ARMS = {
 # split's 25 in 1320, and those fail most (run 3 registers 9 of them). TURN_CONTROL_RUN: the
 # same run without the oversampling, to tell its effect from that of one more epoch.
 TURN_ARM_DEG, TURN_ARM_REPEAT = 20.0, 2
-SPLIT_TURN_CONTROL_ARGS = split_run_args(epochs=1, stride=9, lr="2.5e-4", seed=12)
-SPLIT_TURN_ARGS = [*SPLIT_TURN_CONTROL_ARGS, "--turn-deg", str(TURN_ARM_DEG),
-                   "--turn-repeat", str(TURN_ARM_REPEAT)]
+
+
+def split_turn_args(seed: int, oversampled: bool = True) -> list[str]:
+    """``hregnet train`` options of the sharp turns' run at ``seed`` (``split_run_args``), with
+    the oversampling unless it is the control."""
+    control = split_run_args(epochs=1, stride=9, lr="2.5e-4", seed=seed)
+    if not oversampled:
+        return control
+    return [*control, "--turn-deg", str(TURN_ARM_DEG), "--turn-repeat", str(TURN_ARM_REPEAT)]
+
+
+SPLIT_TURN_CONTROL_ARGS = split_turn_args(seed=12, oversampled=False)
+SPLIT_TURN_ARGS = split_turn_args(seed=12)
 TURN_ARM_RUN, TURN_CONTROL_RUN = "run_splits_turns", "run_splits_turns_control"
 # The arm "sharp turns from the blend" (--blend-turn-arm; candidates, as are their blends):
 # the sharp turns' run (SPLIT_TURN_ARGS) from the detector arm's blend instead of the splits
@@ -257,12 +267,6 @@ TURN_ARM_RUN, TURN_CONTROL_RUN = "run_splits_turns", "run_splits_turns_control"
 # the run's.
 BLEND_TURN_RUNS = {"run_splits_blend_turns": 12, "run_splits_blend_turns_seed13": 13}
 TURN_BLEND = 0.5
-
-
-def with_seed(run_args: list[str], seed: int) -> list[str]:
-    """``run_args`` with its ``--seed`` value replaced by ``seed``."""
-    at = run_args.index("--seed") + 1
-    return [*run_args[:at], str(seed), *run_args[at + 1:]]
 # The run folders (descriptors, heads) of the arm for each descriptor loss.
 DESCRIPTOR_ARM_RUNS = {
     "matching": ("run_splits_descriptors", "run_splits_descriptor_heads"),
@@ -461,7 +465,7 @@ def blend_detector_arm(start: Path, arm: Path) -> Path:
 
 
 def train_blend_turn_arm(work: Path, blend: Path, processes: int = 1) -> list[Path]:
-    """The arm "sharp turns from the blend" (``SPLIT_TURN_ARGS`` from ``blend``, at each seed
+    """The arm "sharp turns from the blend" (``split_turn_args`` from ``blend``, at each seed
     of ``BLEND_TURN_RUNS``, one feature cache) and each run blended back with ``blend``
     (``TURN_BLEND``); returns the checkpoints, each run's followed by its blend's."""
     cache = work / next(iter(BLEND_TURN_RUNS)) / "feature_cache"
@@ -469,7 +473,7 @@ def train_blend_turn_arm(work: Path, blend: Path, processes: int = 1) -> list[Pa
     for name, seed in BLEND_TURN_RUNS.items():
         hregnet_train(*split_data_args(work), "--out", str(work / name), "--init-weights",
                       str(blend), "--cache-dir", str(cache),
-                      *with_seed(SPLIT_TURN_ARGS, seed), processes=processes)
+                      *split_turn_args(seed), processes=processes)
         arm = work / name / "best.safetensors"
         candidates.extend([arm, blend_arm(blend, arm, TURN_BLEND)])
     return candidates

@@ -473,7 +473,7 @@ def test_the_blend_turn_arm_trains_the_turns_run_from_the_blend_at_two_seeds_and
         assert Path(_value(arm, "--cache-dir")) == tmp_path / first / "feature_cache"
         assert _value(arm, "--seed") == str(seed)
         rest = arm[arm.index("--cache-dir") + 2:]
-        assert rest == recipe.with_seed(recipe.SPLIT_TURN_ARGS, seed)
+        assert rest == recipe.split_turn_args(seed)
         # then blended back from the detector arm's blend towards it
         [back] = [b for b in blends if b[2] == tmp_path / name / "best.safetensors"]
         assert back[1:] == [detector_blend, tmp_path / name / "best.safetensors",
