@@ -27,13 +27,14 @@ hregnet_core.training.recipe``) rebuilds them from nothing.
    arm "detector, then heads" (``SPLIT_DETECTOR_ARGS``: the detectors fine-tuned with the
    paper's chamfer loss, then ``SPLIT_DETECTOR_HEADS_ARGS``: the heads on them;
    ``--no-detector-arm`` skips it), and its blend with the splits run (``DETECTOR_BLEND`` of
-   the way from the splits run's tensors to the arm's); with ``--blend-turn-arm``, from that
-   blend, the sharp turns' run at two seeds (``BLEND_TURN_RUNS``), each blended back halfway
-   (``TURN_BLEND``).
+   the way from the splits run's tensors to the arm's); and, from that blend, the sharp turns'
+   run at two seeds (``BLEND_TURN_RUNS``), each blended back halfway (``TURN_BLEND``), and the
+   two runs averaged (``SOUP_RUN``), the blend moved towards that average by each of
+   ``SOUP_FRACTIONS`` (``--no-blend-turn-arm`` skips these).
 5. Gate the candidates (the second run's best, the splits run's best, the descriptor arm's,
    the wider yaw's, the supervised fine matchers', the moved starts', the detector arm's and
-   its blend's, with ``--turn-arm`` the sharp turns' and its control's, with
-   ``--blend-turn-arm`` those runs and their blends) on the one real scan pair moved by 12
+   its blend's, with ``--turn-arm`` the sharp turns' and its control's, the sharp turns' runs
+   from the blend, their blends, their average and its blends) on the one real scan pair moved by 12
    motions (``real_pair_gate``: each must register at least as many of its
    72 tries as the splits run); benchmark those left on the validation drives and keep the
    one with the highest recall; benchmark it once on the test drives, to report; install it
@@ -259,14 +260,21 @@ def split_turn_args(seed: int, oversampled: bool = True) -> list[str]:
 SPLIT_TURN_CONTROL_ARGS = split_turn_args(seed=12, oversampled=False)
 SPLIT_TURN_ARGS = split_turn_args(seed=12)
 TURN_ARM_RUN, TURN_CONTROL_RUN = "run_splits_turns", "run_splits_turns_control"
-# The arm "sharp turns from the blend" (--blend-turn-arm; candidates, as are their blends):
-# the sharp turns' run (SPLIT_TURN_ARGS) from the detector arm's blend instead of the splits
-# run, so its heads train on the blend's detectors, at two seeds (one epoch from a start moves
-# validation recall by about a point either way, by seed); the second reads the first's
-# feature cache. Then each run blended back, TURN_BLEND of the way from the blend's tensors to
-# the run's.
+# The arm "sharp turns from the blend" (unless --no-blend-turn-arm; candidates, as are their
+# blends): the sharp turns' run (SPLIT_TURN_ARGS) from the detector arm's blend instead of
+# the splits run, so its heads train on the blend's detectors, at two seeds (one epoch from a
+# start moves validation recall by about a point either way, by seed); the second reads the
+# first's feature cache. Then each run blended back, TURN_BLEND of the way from the blend's
+# tensors to the run's.
 BLEND_TURN_RUNS = {"run_splits_blend_turns": 12, "run_splits_blend_turns_seed13": 13}
 TURN_BLEND = 0.5
+# Then the runs averaged, every tensor (a uniform "model soup": Wortsman et al., ICML 2022;
+# runs fine-tuned from one start at other seeds average in weight space), in SOUP_RUN, and the
+# blend moved towards that average by each of SOUP_FRACTIONS (1: the average itself), in
+# SOUP_RUN + "_0.20" and so on; all candidates. Averaged, the two seeds count for less than
+# either alone; the fractions trade the simulator's gain against the real pair's tries.
+SOUP_RUN = "run_splits_blend_turns_soup"
+SOUP_FRACTIONS = (0.2, 0.3, 0.4, 0.5, 2 / 3, 1.0)
 # The run folders (descriptors, heads) of the arm for each descriptor loss.
 DESCRIPTOR_ARM_RUNS = {
     "matching": ("run_splits_descriptors", "run_splits_descriptor_heads"),
@@ -464,19 +472,46 @@ def blend_detector_arm(start: Path, arm: Path) -> Path:
     return blend_arm(start, arm, DETECTOR_BLEND)
 
 
+def average_runs(runs: list[Path], out: Path) -> Path:
+    """The tensor-by-tensor mean of ``runs`` (checkpoints trained from one start), as a
+    running mean of blends (the k-th run blended in at 1/k), in ``out`` (kept once written)."""
+    if not out.is_file():
+        mean = runs[0]
+        for k, run in enumerate(runs[1:], start=2):
+            blend_checkpoints(mean, run, 1.0 / k, out)
+            mean = out
+    return out
+
+
+def soup_candidates(work: Path, blend: Path, runs: list[Path]) -> list[Path]:
+    """``runs`` averaged (``SOUP_RUN``) and ``blend`` moved towards that average by each of
+    ``SOUP_FRACTIONS``; returns their checkpoints in that order (kept once written)."""
+    soup = average_runs(runs, work / SOUP_RUN / "best.safetensors")
+    candidates = []
+    for fraction in SOUP_FRACTIONS:
+        out = soup
+        if fraction < 1.0:
+            out = work / f"{SOUP_RUN}_{fraction:.2f}" / "best.safetensors"
+            if not out.is_file():
+                blend_checkpoints(blend, soup, fraction, out)
+        candidates.append(out)
+    return candidates
+
+
 def train_blend_turn_arm(work: Path, blend: Path, processes: int = 1) -> list[Path]:
     """The arm "sharp turns from the blend" (``split_turn_args`` from ``blend``, at each seed
-    of ``BLEND_TURN_RUNS``, one feature cache) and each run blended back with ``blend``
-    (``TURN_BLEND``); returns the checkpoints, each run's followed by its blend's."""
+    of ``BLEND_TURN_RUNS``, one feature cache), each run blended back with ``blend``
+    (``TURN_BLEND``), and the runs' average blended with ``blend`` (``soup_candidates``);
+    returns the checkpoints: each run's followed by its blend's, then the soup's."""
     cache = work / next(iter(BLEND_TURN_RUNS)) / "feature_cache"
-    candidates = []
+    candidates, runs = [], []
     for name, seed in BLEND_TURN_RUNS.items():
         hregnet_train(*split_data_args(work), "--out", str(work / name), "--init-weights",
                       str(blend), "--cache-dir", str(cache),
                       *split_turn_args(seed), processes=processes)
-        arm = work / name / "best.safetensors"
-        candidates.extend([arm, blend_arm(blend, arm, TURN_BLEND)])
-    return candidates
+        runs.append(work / name / "best.safetensors")
+        candidates.extend([runs[-1], blend_arm(blend, runs[-1], TURN_BLEND)])
+    return candidates + soup_candidates(work, blend, runs)
 
 
 def train_turn_arm(work: Path, start: Path, processes: int = 1) -> tuple[Path, Path]:
@@ -626,10 +661,12 @@ def main(argv: list[str] | None = None) -> int:
                         help="also train the arm with the splits run's heads one epoch further "
                              "on pairs oversampled at sharp turns, and its control without the "
                              "oversampling (about 25 and 15 min on 2 cores); both candidates")
-    parser.add_argument("--blend-turn-arm", action="store_true",
-                        help="also train the sharp turns' run from the detector arm's blend "
-                             "at two seeds, and blend each back halfway (about 45 min on 2 "
-                             "cores); all four candidates (needs the detector arm)")
+    parser.add_argument("--no-blend-turn-arm", action="store_true",
+                        help="do not train the sharp turns' run from the detector arm's blend "
+                             "at two seeds (about 45 min on 2 cores), nor its blends and the "
+                             "soup of the two, which gives the default; it follows the full "
+                             "detector arm only: --no-detector-arm or another "
+                             "--detector-arm-variant skips it too)")
     parser.add_argument("--no-wide-yaw-arm", action="store_true",
                         help="do not train the candidate with the splits run's heads one epoch "
                              f"further at +-{WIDE_YAW_DEG:g} deg of source yaw (60-90 min "
@@ -652,9 +689,6 @@ def main(argv: list[str] | None = None) -> int:
                         help="only simulate issue 14's training, validation and test drives "
                              "(WORK/splits/NAME; resumable: finished drives are skipped)")
     args = parser.parse_args(argv)
-    if args.blend_turn_arm and args.no_detector_arm:
-        parser.error("--blend-turn-arm starts from the detector arm's blend: drop "
-                     "--no-detector-arm")
     if args.simulate_splits:
         for name, drives in SPLITS.items():
             simulate_split(args.work / "splits" / name, drives)
@@ -698,7 +732,7 @@ def main(argv: list[str] | None = None) -> int:
             arm = train_detector_arm(args.work, splits_best, args.processes,
                                      args.detector_arm_variant)
             candidates.extend([arm, blend_detector_arm(splits_best, arm)])
-            if args.blend_turn_arm:
+            if not args.no_blend_turn_arm and args.detector_arm_variant == "all":
                 candidates.extend(train_blend_turn_arm(args.work, candidates[-1],
                                                        args.processes))
         best = choose_on_validation(args.work, real_pair_gate(candidates, splits_best))

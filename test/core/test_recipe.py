@@ -5,6 +5,7 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+import torch
 
 from hregnet_core import kitti
 from hregnet_core.simulator import kitti_typical_calibration
@@ -232,14 +233,23 @@ def test_splits_run_trains_on_training_chooses_on_validation_and_only_reports_te
         root, weights = Path(args[1]), Path(_value(list(args), "--weights"))
         benchmarked.append((root.name, weights.parent.name))
         assert list(args[2:4]) == ["--sequences", "all"] and _value(list(args), "--gaps") == "10"
-        return {"overall": {"recall": recall[root.name, weights.parent.name], "rte_mean_m": 0.1}}
+        # the sharp turns' runs from the blend and their soup score below the splits run
+        score = recall.get((root.name, weights.parent.name))
+        if score is None and weights.parent.name.startswith("run_splits_blend_turns"):
+            score = 0.9
+        return {"overall": {"recall": score, "rte_mean_m": 0.1}}
 
     monkeypatch.setattr(recipe, "hregnet_json", benchmark)
     assert recipe.main(["--work", str(tmp_path), "--processes", "1"]) == 0
     assert simulated == ["training", "validation", "test"]
+    soup = recipe.SOUP_RUN
     assert gated == ["run_splits", "run_finetune", "run_splits_descriptor_heads",
                      "run_splits_yaw45", "run_splits_fine_sup01", "run_splits_fine_start",
-                     "run_splits_detector_heads", "run_splits_detector_heads_blend"]
+                     "run_splits_detector_heads", "run_splits_detector_heads_blend",
+                     "run_splits_blend_turns", "run_splits_blend_turns_blend",
+                     "run_splits_blend_turns_seed13", "run_splits_blend_turns_seed13_blend",
+                     f"{soup}_0.20", f"{soup}_0.30", f"{soup}_0.40", f"{soup}_0.50",
+                     f"{soup}_0.67", soup]
     [splits_run] = [c for c in calls if c[0] == "train" and Path(_value(c, "--out")).name
                     == "run_splits"]
     assert [Path(r).name for r in splits_run[1:3]] == ["training", "validation"]
@@ -264,7 +274,7 @@ def test_splits_run_trains_on_training_chooses_on_validation_and_only_reports_te
     # the detector arm: detectors from the splits run, then heads on them; then its blend
     detector, detector_heads = (by_out[name] for name in recipe.DETECTOR_ARM_RUNS)
     assert Path(_value(detector, "--init-weights")) == tmp_path / "run_splits" / "best.safetensors"
-    [blend] = [c for c in calls if c[0] == "blend"]
+    blend = next(c for c in calls if c[0] == "blend")
     assert blend[1:] == [tmp_path / "run_splits" / "best.safetensors",
                          tmp_path / "run_splits_detector_heads" / "best.safetensors",
                          recipe.DETECTOR_BLEND,
@@ -313,7 +323,7 @@ def test_splits_run_trains_on_training_chooses_on_validation_and_only_reports_te
                            ("validation", "run_splits_fine_sup01"),
                            ("validation", "run_splits_fine_start"),
                            ("validation", "run_splits_detector_heads"),
-                           ("validation", "run_splits_detector_heads_blend"),
+                           *[("validation", run) for run in gated[7:]],
                            ("test", "run_splits")]
     [copy] = [c for c in calls if c[0] == "copy"]
     assert Path(copy[1]) == tmp_path / "run_splits" / "best.safetensors"
@@ -393,8 +403,8 @@ def test_the_detector_arm_is_gated_out_and_its_blend_with_the_splits_run_is_chos
     sweeps = {"run_splits_detector_heads": 59, "run_splits_detector_heads_blend": 71}
     calls, benchmarked = _stubbed_recipe(
         monkeypatch, tmp_path, "--no-descriptor-arm", "--no-wide-yaw-arm",
-        "--no-fine-supervised-arm", recall=lambda run: recalls.get(run, 0.9),
-        real_pair=lambda run: sweeps.get(run, 71))
+        "--no-fine-supervised-arm", "--no-blend-turn-arm",
+        recall=lambda run: recalls.get(run, 0.9), real_pair=lambda run: sweeps.get(run, 71))
     by_out = {Path(_value(c, "--out")).name: c for c in calls if c[0] == "train"}
     detector, heads = (by_out[name] for name in recipe.DETECTOR_ARM_RUNS)
     # the detectors from the splits run (their BatchNorms kept), then all three heads on
@@ -460,7 +470,7 @@ def test_the_blend_turn_arm_trains_the_turns_run_from_the_blend_at_two_seeds_and
     recalls = {f"{second}_blend": 1.0}
     calls, benchmarked = _stubbed_recipe(
         monkeypatch, tmp_path, "--no-descriptor-arm", "--no-wide-yaw-arm",
-        "--no-fine-supervised-arm", "--no-install", "--blend-turn-arm",
+        "--no-fine-supervised-arm", "--no-install",
         recall=lambda run: recalls.get(run, 0.9))
     by_out = {Path(_value(c, "--out")).name: c for c in calls if c[0] == "train"}
     detector_blend = tmp_path / "run_splits_detector_heads_blend" / "best.safetensors"
@@ -475,20 +485,66 @@ def test_the_blend_turn_arm_trains_the_turns_run_from_the_blend_at_two_seeds_and
         rest = arm[arm.index("--cache-dir") + 2:]
         assert rest == recipe.split_turn_args(seed)
         # then blended back from the detector arm's blend towards it
-        [back] = [b for b in blends if b[2] == tmp_path / name / "best.safetensors"]
+        [back] = [b for b in blends if b[2] == tmp_path / name / "best.safetensors"
+                  and b[1] == detector_blend]
         assert back[1:] == [detector_blend, tmp_path / name / "best.safetensors",
                             recipe.TURN_BLEND, tmp_path / f"{name}_blend" / "best.safetensors"]
         assert calls.index(back) > calls.index(arm)
     assert by_out[first] != by_out[second]
+    # the two runs averaged after both trained, then the blend moved towards the average
+    soup = tmp_path / recipe.SOUP_RUN / "best.safetensors"
+    [average] = [b for b in blends if b[-1] == soup]
+    assert average[1:4] == [tmp_path / first / "best.safetensors",
+                            tmp_path / second / "best.safetensors", 0.5]
+    assert calls.index(average) > calls.index(by_out[second])
+    towards = [b for b in blends if b[2] == soup]
+    assert [b[1] for b in towards] == [detector_blend] * (len(recipe.SOUP_FRACTIONS) - 1)
+    assert [b[3] for b in towards] == list(recipe.SOUP_FRACTIONS[:-1])
+    assert len({b[4] for b in towards} | {soup}) == len(recipe.SOUP_FRACTIONS)
     validated = [run for split, run in benchmarked if split == "validation"]
     assert {first, f"{first}_blend", second, f"{second}_blend"} <= set(validated)
+    assert {Path(b[4]).parent.name for b in towards} | {recipe.SOUP_RUN} <= set(validated)
     assert benchmarked[-1] == ("test", f"{second}_blend")
 
 
-def test_the_blend_turn_arm_needs_the_detector_arm(monkeypatch, tmp_path):
-    with pytest.raises(SystemExit):
-        _stubbed_recipe(monkeypatch, tmp_path, "--no-install", "--no-detector-arm",
-                        "--blend-turn-arm")
+@pytest.mark.parametrize("skip", ["--no-detector-arm", "--no-blend-turn-arm"])
+def test_no_detector_arm_or_no_blend_turn_arm_trains_no_turns_run_from_the_blend(
+        monkeypatch, tmp_path, skip):
+    calls, benchmarked = _stubbed_recipe(monkeypatch, tmp_path, "--no-install", skip)
+    outs = {Path(_value(c, "--out")).name for c in calls if c[0] == "train"}
+    assert not set(recipe.BLEND_TURN_RUNS) & outs
+    assert not any(run.startswith("run_splits_blend_turns") for _, run in benchmarked)
+    assert ("run_splits_detector_heads" in outs) == (skip == "--no-blend-turn-arm")
+
+
+def test_the_soup_is_the_mean_of_the_runs_and_its_candidates_lie_between_it_and_the_blend(
+        tmp_path):
+    from hregnet_core.checkpoint import read_state_dict, save_checkpoint
+    from hregnet_core.network import HRegNet
+
+    torch.manual_seed(0)
+    models = [HRegNet() for _ in range(4)]  # the blend, then three runs
+    paths = [save_checkpoint(tmp_path / f"m{i}" / "best.safetensors", m, {"epoch": i})
+             for i, m in enumerate(models)]
+    blend, runs = paths[0], paths[1:]
+    candidates = recipe.soup_candidates(tmp_path, blend, runs)
+    assert len(candidates) == len(recipe.SOUP_FRACTIONS) == len(set(candidates))
+    states = [read_state_dict(p)[0] for p in paths]
+    soup = read_state_dict(candidates[-1])[0]
+    floats = [k for k in soup if soup[k].is_floating_point()]
+    for k in floats:
+        mean = sum(state[k].double() for state in states[1:]) / len(runs)
+        assert torch.allclose(soup[k].double(), mean, atol=1e-6)
+    for fraction, candidate in zip(recipe.SOUP_FRACTIONS, candidates):
+        state = read_state_dict(candidate)[0]
+        for k in floats:
+            expected = (1 - fraction) * states[0][k].double() + fraction * soup[k].double()
+            assert torch.allclose(state[k].double(), expected, atol=1e-6)
+    assert any(not torch.equal(soup[k], states[1][k]) for k in floats)
+    # kept once written: a second call rewrites nothing
+    stamps = [c.stat().st_mtime_ns for c in candidates]
+    assert recipe.soup_candidates(tmp_path, blend, runs) == candidates
+    assert [c.stat().st_mtime_ns for c in candidates] == stamps
 
 
 def test_a_candidate_that_registers_fewer_real_pair_tries_than_the_splits_run_is_not_chosen(
@@ -531,6 +587,8 @@ def test_a_detector_arm_variant_trains_its_own_detector_stage_in_its_own_folders
         assert "--feature-layers" not in detector
         assert float(_value(detector, "--lr")) == float(_value(full, "--lr")) / 4
     assert Path(_value(heads, "--init-weights")) == tmp_path / runs[0] / "best.safetensors"
+    # only its blend: the sharp turns' runs follow the full arm's blend, not a variant's
+    assert not set(recipe.BLEND_TURN_RUNS) & set(by_out)
     [blend] = [c for c in calls if c[0] == "blend"]
     assert blend[2] == tmp_path / runs[1] / "best.safetensors"
     assert blend[4] == tmp_path / f"{runs[1]}_blend" / "best.safetensors"
