@@ -271,8 +271,8 @@ TURN_BLEND = 0.5
 # Then the runs averaged, every tensor (a uniform "model soup": Wortsman et al., ICML 2022;
 # runs fine-tuned from one start at other seeds average in weight space), in SOUP_RUN, and the
 # blend moved towards that average by each of SOUP_FRACTIONS (1: the average itself), in
-# SOUP_RUN + "_0.20" and so on; all candidates. Averaged, the two seeds count for less than
-# either alone; the fractions trade the simulator's gain against the real pair's tries.
+# SOUP_RUN + "_0.20" and so on; all candidates. The average keeps less of what one seed's
+# epoch does by chance; the fractions trade the simulator's gain against the real pair's tries.
 SOUP_RUN = "run_splits_blend_turns_soup"
 SOUP_FRACTIONS = (0.2, 0.3, 0.4, 0.5, 2 / 3, 1.0)
 # The run folders (descriptors, heads) of the arm for each descriptor loss.
@@ -476,6 +476,8 @@ def average_runs(runs: list[Path], out: Path) -> Path:
     """The tensor-by-tensor mean of ``runs`` (checkpoints trained from one start), as a
     running mean of blends (the k-th run blended in at 1/k), in ``out`` (kept once written)."""
     if not out.is_file():
+        if len(runs) == 1:
+            blend_checkpoints(runs[0], runs[0], 1.0, out)  # a copy, in the blend's format
         mean = runs[0]
         for k, run in enumerate(runs[1:], start=2):
             blend_checkpoints(mean, run, 1.0 / k, out)
@@ -665,8 +667,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="do not train the sharp turns' run from the detector arm's blend "
                              "at two seeds (about 45 min on 2 cores), nor its blends and the "
                              "soup of the two, which gives the default; it follows the full "
-                             "detector arm only: --no-detector-arm or another "
-                             "--detector-arm-variant skips it too)")
+                             "detector arm only, so --no-detector-arm or another "
+                             "--detector-arm-variant skips it too")
     parser.add_argument("--no-wide-yaw-arm", action="store_true",
                         help="do not train the candidate with the splits run's heads one epoch "
                              f"further at +-{WIDE_YAW_DEG:g} deg of source yaw (60-90 min "

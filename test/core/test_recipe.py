@@ -545,6 +545,9 @@ def test_the_soup_is_the_mean_of_the_runs_and_its_candidates_lie_between_it_and_
     stamps = [c.stat().st_mtime_ns for c in candidates]
     assert recipe.soup_candidates(tmp_path, blend, runs) == candidates
     assert [c.stat().st_mtime_ns for c in candidates] == stamps
+    # one run: its average is itself
+    one = read_state_dict(recipe.soup_candidates(tmp_path / "one", blend, runs[:1])[-1])[0]
+    assert all(torch.equal(one[k], states[1][k]) for k in floats)
 
 
 def test_a_candidate_that_registers_fewer_real_pair_tries_than_the_splits_run_is_not_chosen(
