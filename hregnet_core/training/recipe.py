@@ -34,9 +34,9 @@ hregnet_core.training.recipe``) rebuilds them from nothing.
 5. Gate the candidates (the second run's best, the splits run's best, the descriptor arm's,
    the wider yaw's, the supervised fine matchers', the moved starts', the detector arm's and
    its blend's, with ``--turn-arm`` the sharp turns' and its control's, the sharp turns' runs
-   from the blend, their blends, their average and its blends) on the one real scan pair moved by 12
-   motions (``real_pair_gate``: each must register at least as many of its
-   72 tries as the splits run); benchmark those left on the validation drives and keep the
+   from the blend, their blends, their average and its blends) on the one real scan pair
+   moved by 12 motions (``real_pair_gate``: each must register at least as many of its 72
+   tries as the splits run); benchmark those left on the validation drives and keep the
    one with the highest recall; benchmark it once on the test drives, to report; install it
    as ``hregnet_core/weights/hregnet_sim.safetensors``.
 
@@ -458,13 +458,18 @@ def train_detector_arm(work: Path, start: Path, processes: int = 1,
     return heads / "best.safetensors"
 
 
+def blend_once(start: Path, tuned: Path, fraction: float, out: Path) -> Path:
+    """``blend_checkpoints`` into ``out``, unless a finished run of the recipe wrote it."""
+    if not out.is_file():
+        blend_checkpoints(start, tuned, fraction, out)
+    return out
+
+
 def blend_arm(start: Path, arm: Path, fraction: float) -> Path:
     """``arm`` blended with ``start``, ``fraction`` of the way from ``start``, in the arm's
     folder name + "_blend" (kept once written); returns its checkpoint."""
-    out = arm.parent.with_name(arm.parent.name + "_blend") / "best.safetensors"
-    if not out.is_file():
-        blend_checkpoints(start, arm, fraction, out)
-    return out
+    return blend_once(start, arm, fraction,
+                      arm.parent.with_name(arm.parent.name + "_blend") / "best.safetensors")
 
 
 def blend_detector_arm(start: Path, arm: Path) -> Path:
@@ -489,15 +494,9 @@ def soup_candidates(work: Path, blend: Path, runs: list[Path]) -> list[Path]:
     """``runs`` averaged (``SOUP_RUN``) and ``blend`` moved towards that average by each of
     ``SOUP_FRACTIONS``; returns their checkpoints in that order (kept once written)."""
     soup = average_runs(runs, work / SOUP_RUN / "best.safetensors")
-    candidates = []
-    for fraction in SOUP_FRACTIONS:
-        out = soup
-        if fraction < 1.0:
-            out = work / f"{SOUP_RUN}_{fraction:.2f}" / "best.safetensors"
-            if not out.is_file():
-                blend_checkpoints(blend, soup, fraction, out)
-        candidates.append(out)
-    return candidates
+    return [soup if fraction == 1.0 else blend_once(
+        blend, soup, fraction, work / f"{SOUP_RUN}_{fraction:.2f}" / "best.safetensors")
+        for fraction in SOUP_FRACTIONS]
 
 
 def train_blend_turn_arm(work: Path, blend: Path, processes: int = 1) -> list[Path]:
