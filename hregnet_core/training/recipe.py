@@ -30,15 +30,16 @@ hregnet_core.training.recipe``) rebuilds them from nothing.
    the way from the splits run's tensors to the arm's); and, from that blend, the sharp turns'
    run at two seeds (``BLEND_TURN_RUNS``), each blended back halfway (``TURN_BLEND``), and the
    two runs averaged (``SOUP_RUN``), the blend moved towards that average by each of
-   ``SOUP_FRACTIONS`` (``--no-blend-turn-arm`` skips these).
+   ``SOUP_FRACTIONS``, and with its heads apart by each of ``SOUP_HEAD_PARTS``
+   (``--no-blend-turn-arm`` skips these).
 5. Gate the candidates (the second run's best, the splits run's best, the descriptor arm's,
    the wider yaw's, the supervised fine matchers', the moved starts', the detector arm's and
    its blend's, with ``--turn-arm`` the sharp turns' and its control's, the sharp turns' runs
-   from the blend, their blends, their average and its blends) on the one real scan pair
-   moved by 12 motions (``real_pair_gate``: each must register at least as many of its 72
-   tries as the splits run); benchmark those left on the validation drives and keep the
-   one with the highest recall; benchmark it once on the test drives, to report; install it
-   as ``hregnet_core/weights/hregnet_sim.safetensors``.
+   from the blend, their blends, their average and its blends, whole and heads apart) on the
+   one real scan pair moved by 12 motions (``real_pair_gate``: each must register at least
+   as many of its 72 tries as the splits run); benchmark those left on the validation drives
+   and keep the one with the highest recall; benchmark it once on the test drives, to report;
+   install it as ``hregnet_core/weights/hregnet_sim.safetensors``.
 
 Every step resumes: finished drives and finished training runs are skipped, an interrupted
 run goes on from its last epoch. ``--no-splits`` stops after step 3; ``--simulate-splits``
@@ -275,6 +276,14 @@ TURN_BLEND = 0.5
 # epoch does by chance; the fractions trade the simulator's gain against the real pair's tries.
 SOUP_RUN = "run_splits_blend_turns_soup"
 SOUP_FRACTIONS = (0.2, 0.3, 0.4, 0.5, 2 / 3, 1.0)
+# Then the heads apart: the blend moved towards the average with the coarse head
+# (SOUP_COARSE_HEAD) at one fraction and the rest (the fine heads; the feature layers, which
+# the sharp turns' runs do not train) at another, for each (coarse, rest) of SOUP_HEAD_PARTS,
+# in SOUP_RUN + "_coarse1.00_fine0.20" and so on; all candidates. The real pair's lost tries
+# came with the fine heads' move (coarse 0.2 with fine 0.5 or 1 registers fewer), the
+# validation gain with the coarse head's.
+SOUP_COARSE_HEAD = "coarse_corres."
+SOUP_HEAD_PARTS = ((1.0, 0.0), (1.0, 0.2), (1.0, 0.3), (0.2, 0.5), (0.2, 1.0))
 # The run folders (descriptors, heads) of the arm for each descriptor loss.
 DESCRIPTOR_ARM_RUNS = {
     "matching": ("run_splits_descriptors", "run_splits_descriptor_heads"),
@@ -458,10 +467,14 @@ def train_detector_arm(work: Path, start: Path, processes: int = 1,
     return heads / "best.safetensors"
 
 
-def blend_once(start: Path, tuned: Path, fraction: float, out: Path) -> Path:
+def blend_once(start: Path, tuned: Path, fraction: float, out: Path,
+               parts: dict[str, float] | None = None) -> Path:
     """``blend_checkpoints`` into ``out``, unless a finished run of the recipe wrote it."""
     if not out.is_file():
-        blend_checkpoints(start, tuned, fraction, out)
+        if parts:
+            blend_checkpoints(start, tuned, fraction, out, parts)
+        else:
+            blend_checkpoints(start, tuned, fraction, out)
     return out
 
 
@@ -492,11 +505,15 @@ def average_runs(runs: list[Path], out: Path) -> Path:
 
 def soup_candidates(work: Path, blend: Path, runs: list[Path]) -> list[Path]:
     """``runs`` averaged (``SOUP_RUN``) and ``blend`` moved towards that average by each of
-    ``SOUP_FRACTIONS``; returns their checkpoints in that order (kept once written)."""
+    ``SOUP_FRACTIONS``, then by each (coarse head, rest) of ``SOUP_HEAD_PARTS``; returns their
+    checkpoints in that order (kept once written)."""
     soup = average_runs(runs, work / SOUP_RUN / "best.safetensors")
-    return [soup if fraction == 1.0 else blend_once(
+    whole = [soup if fraction == 1.0 else blend_once(
         blend, soup, fraction, work / f"{SOUP_RUN}_{fraction:.2f}" / "best.safetensors")
         for fraction in SOUP_FRACTIONS]
+    return whole + [blend_once(
+        blend, soup, rest, work / f"{SOUP_RUN}_coarse{coarse:.2f}_fine{rest:.2f}"
+        / "best.safetensors", {SOUP_COARSE_HEAD: coarse}) for coarse, rest in SOUP_HEAD_PARTS]
 
 
 def train_blend_turn_arm(work: Path, blend: Path, processes: int = 1) -> list[Path]:

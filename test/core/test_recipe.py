@@ -249,7 +249,9 @@ def test_splits_run_trains_on_training_chooses_on_validation_and_only_reports_te
                      "run_splits_blend_turns", "run_splits_blend_turns_blend",
                      "run_splits_blend_turns_seed13", "run_splits_blend_turns_seed13_blend",
                      f"{soup}_0.20", f"{soup}_0.30", f"{soup}_0.40", f"{soup}_0.50",
-                     f"{soup}_0.67", soup]
+                     f"{soup}_0.67", soup, f"{soup}_coarse1.00_fine0.00",
+                     f"{soup}_coarse1.00_fine0.20", f"{soup}_coarse1.00_fine0.30",
+                     f"{soup}_coarse0.20_fine0.50", f"{soup}_coarse0.20_fine1.00"]
     [splits_run] = [c for c in calls if c[0] == "train" and Path(_value(c, "--out")).name
                     == "run_splits"]
     assert [Path(r).name for r in splits_run[1:3]] == ["training", "validation"]
@@ -498,9 +500,15 @@ def test_the_blend_turn_arm_trains_the_turns_run_from_the_blend_at_two_seeds_and
                             tmp_path / second / "best.safetensors", 0.5]
     assert calls.index(average) > calls.index(by_out[second])
     towards = [b for b in blends if b[2] == soup]
-    assert [b[1] for b in towards] == [detector_blend] * (len(recipe.SOUP_FRACTIONS) - 1)
-    assert [b[3] for b in towards] == list(recipe.SOUP_FRACTIONS[:-1])
-    assert len({b[4] for b in towards} | {soup}) == len(recipe.SOUP_FRACTIONS)
+    whole, apart = (towards[:len(recipe.SOUP_FRACTIONS) - 1],
+                    towards[len(recipe.SOUP_FRACTIONS) - 1:])
+    assert [b[1] for b in towards] == [detector_blend] * len(towards)
+    assert [b[3] for b in whole] == list(recipe.SOUP_FRACTIONS[:-1])
+    assert all(len(b) == 5 for b in whole)
+    # heads apart: the coarse head at its own fraction, the rest at the blend's fraction
+    assert [(b[5], b[3]) for b in apart] == [({recipe.SOUP_COARSE_HEAD: coarse}, rest)
+                                             for coarse, rest in recipe.SOUP_HEAD_PARTS]
+    assert len({b[4] for b in towards} | {soup}) == len(towards) + 1
     validated = [run for split, run in benchmarked if split == "validation"]
     assert {first, f"{first}_blend", second, f"{second}_blend"} <= set(validated)
     assert {Path(b[4]).parent.name for b in towards} | {recipe.SOUP_RUN} <= set(validated)
@@ -528,16 +536,27 @@ def test_the_soup_is_the_mean_of_the_runs_and_its_candidates_lie_between_it_and_
              for i, m in enumerate(models)]
     blend, runs = paths[0], paths[1:]
     candidates = recipe.soup_candidates(tmp_path, blend, runs)
-    assert len(candidates) == len(recipe.SOUP_FRACTIONS) == len(set(candidates))
+    whole = candidates[:len(recipe.SOUP_FRACTIONS)]
+    assert len(candidates) == len(recipe.SOUP_FRACTIONS) + len(recipe.SOUP_HEAD_PARTS) \
+        == len(set(candidates))
     states = [read_state_dict(p)[0] for p in paths]
-    soup = read_state_dict(candidates[-1])[0]
+    soup = read_state_dict(whole[-1])[0]
     floats = [k for k in soup if soup[k].is_floating_point()]
     for k in floats:
         mean = sum(state[k].double() for state in states[1:]) / len(runs)
         assert torch.allclose(soup[k].double(), mean, atol=1e-6)
-    for fraction, candidate in zip(recipe.SOUP_FRACTIONS, candidates):
+    for fraction, candidate in zip(recipe.SOUP_FRACTIONS, whole):
         state = read_state_dict(candidate)[0]
         for k in floats:
+            expected = (1 - fraction) * states[0][k].double() + fraction * soup[k].double()
+            assert torch.allclose(state[k].double(), expected, atol=1e-6)
+    coarse_keys = [k for k in floats if k.startswith(recipe.SOUP_COARSE_HEAD)]
+    assert coarse_keys and len(coarse_keys) < len(floats)
+    for (coarse, rest), candidate in zip(recipe.SOUP_HEAD_PARTS,
+                                         candidates[len(recipe.SOUP_FRACTIONS):]):
+        state = read_state_dict(candidate)[0]
+        for k in floats:
+            fraction = coarse if k in coarse_keys else rest
             expected = (1 - fraction) * states[0][k].double() + fraction * soup[k].double()
             assert torch.allclose(state[k].double(), expected, atol=1e-6)
     assert any(not torch.equal(soup[k], states[1][k]) for k in floats)
@@ -546,7 +565,8 @@ def test_the_soup_is_the_mean_of_the_runs_and_its_candidates_lie_between_it_and_
     assert recipe.soup_candidates(tmp_path, blend, runs) == candidates
     assert [c.stat().st_mtime_ns for c in candidates] == stamps
     # one run: its average is itself
-    one = read_state_dict(recipe.soup_candidates(tmp_path / "one", blend, runs[:1])[-1])[0]
+    one_run = recipe.soup_candidates(tmp_path / "one", blend, runs[:1])
+    one = read_state_dict(one_run[len(recipe.SOUP_FRACTIONS) - 1])[0]
     assert all(torch.equal(one[k], states[1][k]) for k in floats)
 
 
