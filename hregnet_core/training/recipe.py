@@ -147,11 +147,27 @@ def _split(prefix: str, frames: int, procedural_seeds: range, kitti_seed: int,
     return drives
 
 
-SPLITS = {
+BASE_SPLITS = {
     "training": _split("tr", SPLIT_FRAMES, range(1000, 1130), 1500, TRAINING_WINDOWS),
     "validation": _split("va", SPLIT_FRAMES, range(2000, 2016), 2500, VALIDATION_WINDOWS),
     "test": _split("te", TEST_FRAMES, range(3000, 3010), 3500, TEST_WINDOWS),
 }
+# Sharp turns, added to the training and validation splits after the default of 2026-12-19:
+# the base splits held 22 gap-10 pairs turning by 30 deg or more in training and 25 in
+# validation, too few to learn from or to choose on, and those are where the network fails.
+# KITTI windows (outside 02, 04 and 06) with the most such pairs, disjoint from every other
+# window, dealt in turn to validation and training (TURN_MIN_DEG; 114 and 135 such pairs).
+# The runs before the sharp-turns arm train and choose on BASE_SPLITS only, as they did.
+TURN_MIN_DEG = 30.0
+TURN_VALIDATION_WINDOWS = {"00.txt": (405, 570, 920, 1215, 2410, 3665), "08.txt": (3385,),
+                           "09.txt": (1495,)}
+TURN_TRAINING_WINDOWS = {"00.txt": (200, 725, 1110, 1395, 2105, 2680, 3090, 3265, 3375, 3540),
+                         "05.txt": (515,)}
+TURN_SPLITS = {
+    "training": _split("trt", SPLIT_FRAMES, range(0), 1600, TURN_TRAINING_WINDOWS),
+    "validation": _split("vat", SPLIT_FRAMES, range(0), 2600, TURN_VALIDATION_WINDOWS),
+}
+SPLITS = {name: drives + TURN_SPLITS.get(name, []) for name, drives in BASE_SPLITS.items()}
 # Pairs of the splits: the paper's gap 10 with jitter, plus one pair at a gap of 1-12 per
 # source frame; yaw augmentation and backward pairs as the shipped recipe (training only).
 SPLIT_PAIRS = {"gap": 10, "gap_jitter": 2, "extra_gaps": tuple(range(1, 13)),
@@ -284,6 +300,18 @@ SOUP_FRACTIONS = (0.2, 0.3, 0.4, 0.5, 2 / 3, 1.0)
 # validation gain with the coarse head's.
 SOUP_COARSE_HEAD = "coarse_corres."
 SOUP_HEAD_PARTS = ((1.0, 0.0), (1.0, 0.2), (1.0, 0.3), (0.2, 0.5), (0.2, 1.0))
+# The arm "sharp-turn drives" (unless --no-turn-drives-arm), from the base splits' winner:
+# its coarse head only, TURN_DRIVES_EPOCHS epochs on every source frame of the training
+# split's sharp-turn drives (TURN_SPLITS, SPLIT_PAIRS), the best epoch by the loss on the
+# sharp-turn validation drives. Started from the truth turned by 20-30 deg, the default's
+# coarse layer misses on the KITTI 06 window of the test drives, and its fine layers recover
+# only from about 10 deg; the base training split had 22 pairs at 30 deg or more. The arm and
+# its blend with the winner (TURN_BLEND of the way) are then compared with the winner on the
+# whole validation split, sharp-turn drives included, by the same rule.
+TURN_DRIVES_RUN = "run_splits_turn_drives"
+TURN_DRIVES_EPOCHS = 2
+TURN_DRIVES_ARGS = [*split_run_args(epochs=TURN_DRIVES_EPOCHS, stride=1, lr="2.5e-4", seed=14),
+                    "--heads", "coarse"]
 # The run folders (descriptors, heads) of the arm for each descriptor loss.
 DESCRIPTOR_ARM_RUNS = {
     "matching": ("run_splits_descriptors", "run_splits_descriptor_heads"),
@@ -407,23 +435,26 @@ def hregnet_json(*args: str) -> dict:
     return json.loads(done.stdout)
 
 
-def split_benchmark(work: Path, split: str, weights: Path, gaps=(10,)) -> dict:
-    """The paper's pair protocol on every drive of a split; the report is also kept as
-    ``WORK/benchmark_<split>_<run>.json``."""
-    report = hregnet_json("benchmark", str(work / "splits" / split), "--sequences", "all",
+def split_benchmark(work: Path, split: str, weights: Path, gaps=(10,),
+                    splits: dict = BASE_SPLITS) -> dict:
+    """The paper's pair protocol on every drive of ``splits[split]`` (the base splits unless
+    told); the report is also kept as ``WORK/benchmark_<split>[_turns]_<run>.json``."""
+    sequences = [d.sequence for d in splits[split]]
+    report = hregnet_json("benchmark", str(work / "splits" / split), "--sequences", *sequences,
                           "--gaps", *map(str, gaps), "--weights", str(weights))
-    name = f"benchmark_{split}_{weights.parent.name}.json"
+    tag = split if splits is BASE_SPLITS else f"{split}_turns"
+    name = f"benchmark_{tag}_{weights.parent.name}.json"
     (work / name).write_text(json.dumps(report, indent=1))
     return report
 
 
-def split_data_args(work: Path) -> list[str]:
+def split_data_args(work: Path, splits: dict = BASE_SPLITS) -> list[str]:
     """The data of a run on the splits: ``hregnet train``'s training and validation roots under
-    ``WORK/splits`` and their sequences."""
-    splits = work / "splits"
-    return [str(splits / "training"), str(splits / "validation"),
-            "--train-sequences", *[d.sequence for d in SPLITS["training"]],
-            "--val-sequences", *[d.sequence for d in SPLITS["validation"]]]
+    ``WORK/splits`` and the sequences of ``splits`` (the base splits unless told)."""
+    roots = work / "splits"
+    return [str(roots / "training"), str(roots / "validation"),
+            "--train-sequences", *[d.sequence for d in splits["training"]],
+            "--val-sequences", *[d.sequence for d in splits["validation"]]]
 
 
 def train_on_splits(work: Path, start: Path, processes: int = 1) -> Path:
@@ -543,6 +574,18 @@ def train_turn_arm(work: Path, start: Path, processes: int = 1) -> tuple[Path, P
     return tuple(work / name / "best.safetensors" for name in runs)
 
 
+def train_turn_drives_arm(work: Path, start: Path, processes: int = 1) -> list[Path]:
+    """The arm "sharp-turn drives" (``TURN_DRIVES_ARGS`` on ``TURN_SPLITS``) from ``start``, in
+    ``WORK/TURN_DRIVES_RUN``; returns its best checkpoint and its blend with ``start``."""
+    for name, drives in TURN_SPLITS.items():
+        simulate_split(work / "splits" / name, drives)
+    run = work / TURN_DRIVES_RUN
+    hregnet_train(*split_data_args(work, TURN_SPLITS), "--out", str(run), "--init-weights",
+                  str(start), *TURN_DRIVES_ARGS, processes=processes)
+    arm = run / "best.safetensors"
+    return [arm, blend_arm(start, arm, TURN_BLEND)]
+
+
 def train_wide_yaw_arm(work: Path, start: Path, processes: int = 1) -> Path:
     """The arm "wider yaw" (``SPLIT_WIDE_YAW_ARGS``) from ``start``, in ``WORK/WIDE_YAW_RUN``;
     returns its best checkpoint."""
@@ -596,11 +639,11 @@ def real_pair_gate(candidates: list[Path], reference: Path) -> list[Path]:
     return [weights for weights in candidates if counts[weights] >= counts[reference]]
 
 
-def choose_on_validation(work: Path, candidates: list[Path]) -> Path:
-    """The candidate with the highest recall on the validation drives (gap 10, the network
-    alone), then the lowest mean RTE; the test drives play no part."""
+def choose_on_validation(work: Path, candidates: list[Path], splits: dict = BASE_SPLITS) -> Path:
+    """The candidate with the highest recall on the validation drives of ``splits`` (gap 10,
+    the network alone), then the lowest mean RTE; the test drives play no part."""
     def score(weights):
-        overall = split_benchmark(work, "validation", weights)["overall"]
+        overall = split_benchmark(work, "validation", weights, splits=splits)["overall"]
         return overall["recall"], -(overall["rte_mean_m"] or float("inf"))
 
     scores = {weights: score(weights) for weights in candidates}
@@ -685,6 +728,10 @@ def main(argv: list[str] | None = None) -> int:
                              "soup of the two, which gives the default; it follows the full "
                              "detector arm only, so --no-detector-arm or another "
                              "--detector-arm-variant skips it too")
+    parser.add_argument("--no-turn-drives-arm", action="store_true",
+                        help="do not train the coarse head of the validation winner further on "
+                             "the sharp-turn drives (TURN_SPLITS), nor compare it and its blend "
+                             "with the winner on the validation drives with sharp turns")
     parser.add_argument("--no-wide-yaw-arm", action="store_true",
                         help="do not train the candidate with the splits run's heads one epoch "
                              f"further at +-{WIDE_YAW_DEG:g} deg of source yaw (60-90 min "
@@ -755,6 +802,11 @@ def main(argv: list[str] | None = None) -> int:
                                                        args.processes))
         best = choose_on_validation(args.work, real_pair_gate(candidates, splits_best))
         print(f"chosen on validation: {best}", flush=True)
+        if not args.no_turn_drives_arm:
+            arms = train_turn_drives_arm(args.work, best, args.processes)
+            best = choose_on_validation(args.work, [best, *real_pair_gate(arms, splits_best)],
+                                        SPLITS)
+            print(f"chosen on validation with the sharp-turn drives: {best}", flush=True)
         report = split_benchmark(args.work, "test", best)["overall"]
         print(f"test drives (reported, never chosen on): recall {100 * report['recall']:.2f} %",
               flush=True)

@@ -120,6 +120,31 @@ def test_every_kitti_window_of_the_splits_is_a_drivable_motion(shared_dir):
             assert implausible_motion(window) == "", drive
 
 
+def _sharp_pairs(shared_dir, drives, gap=10):
+    """How many gap pairs of the KITTI drives among ``drives`` turn by TURN_MIN_DEG or more."""
+    from hregnet_core.metrics import rotation_angle_deg
+
+    count = 0
+    for drive in drives:
+        if drive.trajectory is None:
+            continue
+        camera = kitti.load_poses(shared_dir / "data" / "kitti_poses" / drive.trajectory)[0]
+        window = camera[drive.start:drive.start + drive.frames]
+        count += sum(rotation_angle_deg((np.linalg.inv(window[i + gap]) @ window[i])[:3, :3])
+                     >= recipe.TURN_MIN_DEG for i in range(len(window) - gap))
+    return count
+
+
+def test_the_sharp_turn_drives_hold_the_turns_the_base_splits_lack(shared_dir):
+    for split in ("training", "validation"):
+        turns, base = recipe.TURN_SPLITS[split], recipe.BASE_SPLITS[split]
+        assert all(d.trajectory for d in turns) and set(turns) <= set(recipe.SPLITS[split])
+        assert recipe.SPLITS[split][:len(base)] == base  # the base drives kept, in order
+        # the base KITTI drives hold a few dozen such pairs, the sharp-turn drives over 100
+        assert _sharp_pairs(shared_dir, base) < 40 < 100 < _sharp_pairs(shared_dir, turns), split
+        assert all(_sharp_pairs(shared_dir, [d]) >= 8 for d in turns), split
+
+
 def test_split_simulation_resumes_without_redoing_finished_drives(monkeypatch, tmp_path):
     from hregnet_core import simulator
 
@@ -229,10 +254,22 @@ def test_splits_run_trains_on_training_chooses_on_validation_and_only_reports_te
               ("test", "run_splits_descriptor_heads"): 1.0, ("test", "run_splits_yaw45"): 1.0,
               ("test", "run_splits_fine_sup01"): 1.0, ("test", "run_splits_fine_start"): 1.0}
 
+    # With the sharp-turn validation drives the sharp-turn drives' arm beats the splits run.
+    turns_recall = {"run_splits": 0.97, recipe.TURN_DRIVES_RUN: 0.98,
+                    f"{recipe.TURN_DRIVES_RUN}_blend": 0.975}
+    sharp = {d.sequence for d in recipe.TURN_SPLITS["validation"]}
+    recall[("test", recipe.TURN_DRIVES_RUN)] = 0.9
+
     def benchmark(*args):
         root, weights = Path(args[1]), Path(_value(list(args), "--weights"))
-        benchmarked.append((root.name, weights.parent.name))
-        assert list(args[2:4]) == ["--sequences", "all"] and _value(list(args), "--gaps") == "10"
+        sequences = list(args[args.index("--sequences") + 1:args.index("--gaps")])
+        assert sequences == [d.sequence for d in recipe.SPLITS[root.name]] or sequences == [
+            d.sequence for d in recipe.BASE_SPLITS[root.name]]
+        assert _value(list(args), "--gaps") == "10"
+        with_turns = bool(sharp & set(sequences))
+        benchmarked.append((root.name + ("+turns" if with_turns else ""), weights.parent.name))
+        if with_turns:
+            return {"overall": {"recall": turns_recall[weights.parent.name], "rte_mean_m": 0.1}}
         # the sharp turns' runs from the blend and their soup score below the splits run
         score = recall.get((root.name, weights.parent.name))
         if score is None and weights.parent.name.startswith("run_splits_blend_turns"):
@@ -241,7 +278,8 @@ def test_splits_run_trains_on_training_chooses_on_validation_and_only_reports_te
 
     monkeypatch.setattr(recipe, "hregnet_json", benchmark)
     assert recipe.main(["--work", str(tmp_path), "--processes", "1"]) == 0
-    assert simulated == ["training", "validation", "test"]
+    # the three splits, then the sharp-turn drives' training and validation drives
+    assert simulated == ["training", "validation", "test", "training", "validation"]
     soup = recipe.SOUP_RUN
     assert gated == ["run_splits", "run_finetune", "run_splits_descriptor_heads",
                      "run_splits_yaw45", "run_splits_fine_sup01", "run_splits_fine_start",
@@ -251,7 +289,8 @@ def test_splits_run_trains_on_training_chooses_on_validation_and_only_reports_te
                      f"{soup}_0.20", f"{soup}_0.30", f"{soup}_0.40", f"{soup}_0.50",
                      f"{soup}_0.67", soup, f"{soup}_coarse1.00_fine0.00",
                      f"{soup}_coarse1.00_fine0.20", f"{soup}_coarse1.00_fine0.30",
-                     f"{soup}_coarse0.20_fine0.50", f"{soup}_coarse0.20_fine1.00"]
+                     f"{soup}_coarse0.20_fine0.50", f"{soup}_coarse0.20_fine1.00",
+                     "run_splits", recipe.TURN_DRIVES_RUN, f"{recipe.TURN_DRIVES_RUN}_blend"]
     [splits_run] = [c for c in calls if c[0] == "train" and Path(_value(c, "--out")).name
                     == "run_splits"]
     assert [Path(r).name for r in splits_run[1:3]] == ["training", "validation"]
@@ -259,8 +298,9 @@ def test_splits_run_trains_on_training_chooses_on_validation_and_only_reports_te
         tmp_path / "run_finetune" / "best.safetensors"
     sequences = splits_run[splits_run.index("--train-sequences") + 1:
                            splits_run.index("--val-sequences")]
-    assert sequences == [d.sequence for d in recipe.SPLITS["training"]]
+    assert sequences == [d.sequence for d in recipe.BASE_SPLITS["training"]]
     assert _value(splits_run, "--val-sequences") == recipe.SPLITS["validation"][0].sequence
+    assert not {d.sequence for d in recipe.TURN_SPLITS["training"]} & set(sequences)
     extra = splits_run[splits_run.index("--extra-gaps") + 1:][:12]
     assert extra == [str(g) for g in range(1, 13)]
     # the descriptor arm: descriptors from the splits run, then heads on those descriptors
@@ -325,11 +365,31 @@ def test_splits_run_trains_on_training_chooses_on_validation_and_only_reports_te
                            ("validation", "run_splits_fine_sup01"),
                            ("validation", "run_splits_fine_start"),
                            ("validation", "run_splits_detector_heads"),
-                           *[("validation", run) for run in gated[7:]],
-                           ("test", "run_splits")]
+                           *[("validation", run) for run in gated[7:-3]],
+                           ("validation+turns", "run_splits"),
+                           ("validation+turns", recipe.TURN_DRIVES_RUN),
+                           ("validation+turns", f"{recipe.TURN_DRIVES_RUN}_blend"),
+                           ("test", recipe.TURN_DRIVES_RUN)]
+    # the sharp-turn drives' arm: the winner's coarse head on the sharp-turn drives only, its
+    # best epoch by the sharp-turn validation drives' loss, then blended with the winner
+    turn_run = by_out[recipe.TURN_DRIVES_RUN]
+    assert Path(_value(turn_run, "--init-weights")) == tmp_path / "run_splits" / "best.safetensors"
+    assert turn_run[turn_run.index("--heads") + 1:] == ["coarse"]
+    trained_on = turn_run[turn_run.index("--train-sequences") + 1:
+                          turn_run.index("--val-sequences")]
+    assert trained_on == [d.sequence for d in recipe.TURN_SPLITS["training"]]
+    assert turn_run[turn_run.index("--val-sequences") + 1:turn_run.index("--out")] == \
+        [d.sequence for d in recipe.TURN_SPLITS["validation"]]
+    assert _value(turn_run, "--stride") == "1"
+    turn_blend = [c for c in calls if c[0] == "blend"][-1]
+    assert turn_blend[1:] == [tmp_path / "run_splits" / "best.safetensors",
+                              tmp_path / recipe.TURN_DRIVES_RUN / "best.safetensors",
+                              recipe.TURN_BLEND,
+                              tmp_path / f"{recipe.TURN_DRIVES_RUN}_blend" / "best.safetensors"]
     [copy] = [c for c in calls if c[0] == "copy"]
-    assert Path(copy[1]) == tmp_path / "run_splits" / "best.safetensors"
-    assert (tmp_path / "benchmark_test_run_splits.json").is_file()
+    assert Path(copy[1]) == tmp_path / recipe.TURN_DRIVES_RUN / "best.safetensors"
+    assert (tmp_path / f"benchmark_test_{recipe.TURN_DRIVES_RUN}.json").is_file()
+    assert (tmp_path / "benchmark_validation_turns_run_splits.json").is_file()
     assert not any(c[0] == "train" and any("test" == Path(a).name for a in c) for c in calls)
 
 
@@ -351,10 +411,11 @@ def test_recipe_resumes_training_without_redoing_finished_runs_or_epochs(monkeyp
 
 def _stubbed_recipe(monkeypatch, tmp_path, *argv, recall=lambda run: 0.9,
                     real_pair=lambda run: 71):
-    """``recipe.main(--work tmp_path --processes 1 *argv)`` with training, simulation and
-    benchmarks stubbed (``recall(run folder)`` scores a benchmark, ``real_pair(run folder)``
-    counts its real-pair sweep): the ``hregnet`` calls it made and the (root, run folder) of
-    each benchmark, in order."""
+    """``recipe.main(--work tmp_path --processes 1 --no-turn-drives-arm *argv)`` (the arms
+    before the sharp-turn drives' one) with training, simulation and benchmarks stubbed
+    (``recall(run folder)`` scores a benchmark, ``real_pair(run folder)`` counts its real-pair
+    sweep): the ``hregnet`` calls it made and the (root, run folder) of each benchmark, in
+    order."""
     calls, benchmarked = [], []
     monkeypatch.setattr(recipe, "real_pair_registered",
                         lambda weights: real_pair(Path(weights).parent.name))
@@ -369,7 +430,8 @@ def _stubbed_recipe(monkeypatch, tmp_path, *argv, recall=lambda run: 0.9,
         return {"overall": {"recall": recall(run), "rte_mean_m": 0.1}}
 
     monkeypatch.setattr(recipe, "hregnet_json", benchmark)
-    assert recipe.main(["--work", str(tmp_path), "--processes", "1", *argv]) == 0
+    assert recipe.main(["--work", str(tmp_path), "--processes", "1", "--no-turn-drives-arm",
+                        *argv]) == 0
     return calls, benchmarked
 
 
