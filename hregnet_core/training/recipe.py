@@ -37,9 +37,14 @@ hregnet_core.training.recipe``) rebuilds them from nothing.
    its blend's, with ``--turn-arm`` the sharp turns' and its control's, the sharp turns' runs
    from the blend, their blends, their average and its blends, whole and heads apart) on the
    one real scan pair moved by 12 motions (``real_pair_gate``: each must register at least
-   as many of its 72 tries as the splits run); benchmark those left on the validation drives
-   and keep the one with the highest recall; benchmark it once on the test drives, to report;
-   install it as ``hregnet_core/weights/hregnet_sim.safetensors``.
+   as many of its 72 tries as the splits run); benchmark those left on the base validation
+   drives (``BASE_SPLITS``) and keep the one with the highest recall.
+6. From that winner, the arm "sharp-turn drives" (``TURN_DRIVES_ARGS``: its coarse head on the
+   sharp-turn training drives of ``TURN_SPLITS``) and its blend with the winner; gate them as
+   in step 5 and keep the highest recall among the winner and those left on the whole
+   validation split, its sharp-turn drives included (``--no-turn-drives-arm`` skips this
+   step). Benchmark the kept one once on the test drives, to report; install it as
+   ``hregnet_core/weights/hregnet_sim.safetensors``.
 
 Every step resumes: finished drives and finished training runs are skipped, an interrupted
 run goes on from its last epoch. ``--no-splits`` stops after step 3; ``--simulate-splits``
