@@ -308,11 +308,12 @@ SOUP_HEAD_PARTS = ((1.0, 0.0), (1.0, 0.2), (1.0, 0.3), (0.2, 0.5), (0.2, 1.0))
 # The arm "sharp-turn drives" (unless --no-turn-drives-arm), from the base splits' winner:
 # its coarse head only, TURN_DRIVES_EPOCHS epochs on every source frame of the training
 # split's sharp-turn drives (TURN_SPLITS, SPLIT_PAIRS), the best epoch by the loss on the
-# sharp-turn validation drives. Started from the truth turned by 20-30 deg, the default's
-# coarse layer misses on the KITTI 06 window of the test drives, and its fine layers recover
-# only from about 10 deg; the base training split had 22 pairs at 30 deg or more. The arm and
-# its blend with the winner (TURN_BLEND of the way) are then compared with the winner on the
-# whole validation split, sharp-turn drives included, by the same rule.
+# sharp-turn validation drives. Why the coarse head: with 20-30 deg of a turn left to it,
+# the winner's coarse layer misses on the KITTI 06 window of the test drives, and its fine
+# layers recover coarse errors under 10 deg only (tools/coarse_turn_probe.py; a probe made on
+# a test drive, as MODEL_CARD.md says); the base training split had 22 pairs at 30 deg or
+# more. The arm and its blend with the winner (TURN_BLEND of the way) are then compared with
+# the winner on the whole validation split, sharp-turn drives included, by the same rule.
 TURN_DRIVES_RUN = "run_splits_turn_drives"
 TURN_DRIVES_EPOCHS = 2
 TURN_DRIVES_ARGS = [*split_run_args(epochs=TURN_DRIVES_EPOCHS, stride=1, lr="2.5e-4", seed=14),
