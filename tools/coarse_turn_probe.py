@@ -32,11 +32,17 @@ def yaw_deg(transform: np.ndarray) -> float:
     return float(np.degrees(np.arctan2(transform[1, 0], transform[0, 0])))
 
 
-def probe_pair(registrar: Registrar, source: np.ndarray, target, truth: np.ndarray,
-               left_deg: float) -> dict:
-    """One pair with ``left_deg`` of its yaw left: coarse and final errors."""
+def turn_removed_deg(truth: np.ndarray, left_deg: float) -> float:
+    """The yaw (deg) to turn the source by so that ``left_deg`` of the true yaw is left; 0
+    (the pair as it is) where the true yaw is smaller."""
     yaw = yaw_deg(truth)
-    turned = yaw_matrix(yaw - np.sign(yaw) * left_deg if abs(yaw) >= left_deg else 0.0)
+    return yaw - np.sign(yaw) * left_deg if abs(yaw) >= left_deg else 0.0
+
+
+def probe_pair(registrar: Registrar, source: np.ndarray, target, truth: np.ndarray,
+               removed_deg: float) -> dict:
+    """One pair with its source turned by ``removed_deg``: coarse and final errors."""
+    turned = yaw_matrix(removed_deg)
     points = source.copy()
     points[:, :3] = source[:, :3] @ turned[:3, :3].T
     features = registrar.extract(points)
@@ -45,8 +51,7 @@ def probe_pair(registrar: Registrar, source: np.ndarray, target, truth: np.ndarr
     goal = truth @ np.linalg.inv(turned)
     _, coarse = rte_rre(to_matrix(out["rotation_3"], out["translation_3"]), goal)
     rte, rre = rte_rre(to_matrix(out["rotation_1"], out["translation_1"]), goal)
-    return {"left_deg": left_deg, "coarse_rre_deg": float(coarse), "rre_deg": float(rre),
-            "rte_m": float(rte)}
+    return {"coarse_rre_deg": float(coarse), "rre_deg": float(rre), "rte_m": float(rte)}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -69,9 +74,13 @@ def main(argv: list[str] | None = None) -> int:
         for i, j, truth, _, _, turn in pairs[::args.every]:
             target = registrar.extract(sequence.scan(j))
             source = sequence.scan(i)
+            probed = {}  # removed yaw -> errors: every R at or above the turn is the pair as is
             for left in args.left:
-                rows.append({"sequence": name, "source": i, "turn_deg": turn,
-                             **probe_pair(registrar, source, target, truth, left)})
+                removed = turn_removed_deg(truth, left)
+                if removed not in probed:
+                    probed[removed] = probe_pair(registrar, source, target, truth, removed)
+                rows.append({"sequence": name, "source": i, "turn_deg": turn, "left_deg": left,
+                             **probed[removed]})
                 print(f"{name} {i}: turn {turn:.1f} deg, {left:g} left: coarse RRE "
                       f"{rows[-1]['coarse_rre_deg']:.1f} deg, final {rows[-1]['rre_deg']:.1f} "
                       f"deg / {rows[-1]['rte_m']:.2f} m", file=sys.stderr, flush=True)
