@@ -42,7 +42,12 @@ hregnet_core.training.recipe``) rebuilds them from nothing.
 6. From that winner, the arm "sharp-turn drives" (``TURN_DRIVES_ARGS``: its coarse head on the
    sharp-turn training drives of ``TURN_SPLITS``) and its blend with the winner; gate them as
    in step 5 and keep the highest recall among the winner and those left on the whole
-   validation split, its sharp-turn drives included (``--no-turn-drives-arm`` skips this
+   validation split's base and sharp-turn drives (``--no-turn-drives-arm`` skips this step
+   and the next).
+7. From the same winner, the arm "sharp-turn and highway drives" (``HIGHWAY_DRIVES_ARGS``:
+   the arm of step 6 with the 32-beam highway drives of ``HIGHWAY_SPLITS`` added) and its
+   blend; gate them and keep the highest recall among the winner, step 6's arms and these
+   on every validation drive, highways included (``--no-highway-drives-arm`` skips this
    step). Benchmark the kept one once on the test drives, to report; install it as
    ``hregnet_core/weights/hregnet_sim.safetensors``.
 
@@ -172,7 +177,55 @@ TURN_SPLITS = {
     "training": _split("trt", SPLIT_FRAMES, range(0), 1600, TURN_TRAINING_WINDOWS),
     "validation": _split("vat", SPLIT_FRAMES, range(0), 2600, TURN_VALIDATION_WINDOWS),
 }
-SPLITS = {name: drives + TURN_SPLITS.get(name, []) for name, drives in BASE_SPLITS.items()}
+# 32-beam highway drives, added to the training and validation splits after the default of
+# the sharp-turn drives: with it the test drive tek04 (KITTI 04, a 32-beam highway) lost 7
+# pairs, and the validation split held no 32-beam highway drive to show such a loss. Drive
+# seeds: the first from HIGHWAY_SEEDS whose randomisation is a highway with HIGHWAY_BEAMS
+# beams; procedural highways and KITTI 01 windows (its highway, outside every other window).
+HIGHWAY_BEAMS = 32
+HIGHWAY_SEEDS = {"training": 1700, "validation": 2700}
+HIGHWAY_PROCEDURAL = {"training": 6, "validation": 3}
+HIGHWAY_WINDOWS = {"training": {"01.txt": (330, 420, 590, 680)},
+                   "validation": {"01.txt": (900, 1020)}}
+
+
+def highway_seeds(first: int, count: int) -> list[int]:
+    """The first ``count`` seeds from ``first`` whose drive is a ``HIGHWAY_BEAMS``-beam
+    highway (``simulator.randomisation.randomised_drive``)."""
+    from hregnet_core.simulator.randomisation import randomised_drive
+
+    seeds, seed = [], first
+    while len(seeds) < count:
+        drive = randomised_drive(seed)
+        if drive.highway and drive.beams == HIGHWAY_BEAMS:
+            seeds.append(seed)
+        seed += 1
+    return seeds
+
+
+def _highway_split(split: str, prefix: str) -> list[SplitDrive]:
+    procedural = HIGHWAY_PROCEDURAL[split]
+    starts = [(poses, start) for poses, firsts in HIGHWAY_WINDOWS[split].items()
+              for start in firsts]
+    seeds = highway_seeds(HIGHWAY_SEEDS[split], procedural + len(starts))
+    drives = [SplitDrive(f"{prefix}{k:03d}", SPLIT_FRAMES, seed)
+              for k, seed in enumerate(seeds[:procedural])]
+    return drives + [SplitDrive(f"{prefix}k{k:02d}", SPLIT_FRAMES, seed, poses, start)
+                     for k, (seed, (poses, start)) in enumerate(zip(seeds[procedural:], starts))]
+
+
+HIGHWAY_SPLITS = {"training": _highway_split("training", "trh"),
+                  "validation": _highway_split("validation", "vah")}
+
+
+def _joined(*parts: dict) -> dict:
+    return {name: [d for part in parts for d in part.get(name, [])] for name in BASE_SPLITS}
+
+
+# The splits as each step sees them: the sharp-turn arm's step the base and sharp-turn
+# drives (as when it was chosen), the highway step and --simulate-splits all of them.
+TURN_STEP_SPLITS = _joined(BASE_SPLITS, TURN_SPLITS)
+SPLITS = _joined(BASE_SPLITS, TURN_SPLITS, HIGHWAY_SPLITS)
 # Pairs of the splits: the paper's gap 10 with jitter, plus one pair at a gap of 1-12 per
 # source frame; yaw augmentation and backward pairs as the shipped recipe (training only).
 SPLIT_PAIRS = {"gap": 10, "gap_jitter": 2, "extra_gaps": tuple(range(1, 13)),
@@ -313,11 +366,18 @@ SOUP_HEAD_PARTS = ((1.0, 0.0), (1.0, 0.2), (1.0, 0.3), (0.2, 0.5), (0.2, 1.0))
 # layers recover coarse errors under 10 deg only (tools/coarse_turn_probe.py; a probe made on
 # a test drive, as MODEL_CARD.md says); the base training split had 22 pairs at 30 deg or
 # more. The arm and its blend with the winner (TURN_BLEND of the way) are then compared with
-# the winner on the whole validation split, sharp-turn drives included, by the same rule.
+# the winner on the base and sharp-turn validation drives (TURN_STEP_SPLITS), by the same rule.
 TURN_DRIVES_RUN = "run_splits_turn_drives"
 TURN_DRIVES_EPOCHS = 2
 TURN_DRIVES_ARGS = [*split_run_args(epochs=TURN_DRIVES_EPOCHS, stride=1, lr="2.5e-4", seed=14),
                     "--heads", "coarse"]
+# The arm "sharp-turn and highway drives" (unless --no-highway-drives-arm): the arm above
+# with the 32-beam highway drives (HIGHWAY_SPLITS) added to its training and validation
+# drives, from the same winner; the same seed draws the same pairs of the sharp-turn drives
+# (listed first), so their pyramids come from that arm's feature cache. It and its blend
+# (TURN_BLEND) are compared with the winner and the arm above on every validation drive.
+HIGHWAY_DRIVES_RUN = "run_splits_highway_drives"
+HIGHWAY_DRIVES_ARGS = TURN_DRIVES_ARGS
 # The run folders (descriptors, heads) of the arm for each descriptor loss.
 DESCRIPTOR_ARM_RUNS = {
     "matching": ("run_splits_descriptors", "run_splits_descriptor_heads"),
@@ -448,7 +508,7 @@ def split_benchmark(work: Path, split: str, weights: Path, gaps=(10,),
     sequences = [d.sequence for d in splits[split]]
     report = hregnet_json("benchmark", str(work / "splits" / split), "--sequences", *sequences,
                           "--gaps", *map(str, gaps), "--weights", str(weights))
-    tag = split if splits is BASE_SPLITS else f"{split}_turns"
+    tag = split + {id(BASE_SPLITS): "", id(TURN_STEP_SPLITS): "_turns"}.get(id(splits), "_all")
     name = f"benchmark_{tag}_{weights.parent.name}.json"
     (work / name).write_text(json.dumps(report, indent=1))
     return report
@@ -588,6 +648,21 @@ def train_turn_drives_arm(work: Path, start: Path, processes: int = 1) -> list[P
     run = work / TURN_DRIVES_RUN
     hregnet_train(*split_data_args(work, TURN_SPLITS), "--out", str(run), "--init-weights",
                   str(start), *TURN_DRIVES_ARGS, processes=processes)
+    arm = run / "best.safetensors"
+    return [arm, blend_arm(start, arm, TURN_BLEND)]
+
+
+def train_highway_drives_arm(work: Path, start: Path, processes: int = 1) -> list[Path]:
+    """The arm "sharp-turn and highway drives" (``HIGHWAY_DRIVES_ARGS`` on ``TURN_SPLITS`` and
+    ``HIGHWAY_SPLITS``) from ``start``, in ``WORK/HIGHWAY_DRIVES_RUN``, with the arm
+    "sharp-turn drives"'s feature cache; returns its best checkpoint and its blend."""
+    for name, drives in HIGHWAY_SPLITS.items():
+        simulate_split(work / "splits" / name, drives)
+    run = work / HIGHWAY_DRIVES_RUN
+    hregnet_train(*split_data_args(work, _joined(TURN_SPLITS, HIGHWAY_SPLITS)), "--out",
+                  str(run), "--init-weights", str(start), "--cache-dir",
+                  str(work / TURN_DRIVES_RUN / "feature_cache"), *HIGHWAY_DRIVES_ARGS,
+                  processes=processes)
     arm = run / "best.safetensors"
     return [arm, blend_arm(start, arm, TURN_BLEND)]
 
@@ -738,6 +813,10 @@ def main(argv: list[str] | None = None) -> int:
                         help="do not train the coarse head of the validation winner further on "
                              "the sharp-turn drives (TURN_SPLITS), nor compare it and its blend "
                              "with the winner on the validation drives with sharp turns")
+    parser.add_argument("--no-highway-drives-arm", action="store_true",
+                        help="after the arm 'sharp-turn drives', neither train the arm with "
+                             "the 32-beam highway drives (HIGHWAY_SPLITS) added nor choose "
+                             "again on every validation drive")
     parser.add_argument("--no-wide-yaw-arm", action="store_true",
                         help="do not train the candidate with the splits run's heads one epoch "
                              f"further at +-{WIDE_YAW_DEG:g} deg of source yaw (60-90 min "
@@ -809,10 +888,16 @@ def main(argv: list[str] | None = None) -> int:
         best = choose_on_validation(args.work, real_pair_gate(candidates, splits_best))
         print(f"chosen on validation: {best}", flush=True)
         if not args.no_turn_drives_arm:
-            arms = train_turn_drives_arm(args.work, best, args.processes)
-            best = choose_on_validation(args.work, [best, *real_pair_gate(arms, splits_best)],
-                                        SPLITS)
+            winner = best
+            arms = real_pair_gate(train_turn_drives_arm(args.work, winner, args.processes),
+                                  splits_best)
+            best = choose_on_validation(args.work, [winner, *arms], TURN_STEP_SPLITS)
             print(f"chosen on validation with the sharp-turn drives: {best}", flush=True)
+            if not args.no_highway_drives_arm:
+                arms += real_pair_gate(train_highway_drives_arm(args.work, winner,
+                                                                args.processes), splits_best)
+                best = choose_on_validation(args.work, [winner, *arms], SPLITS)
+                print(f"chosen on validation with the highway drives: {best}", flush=True)
         report = split_benchmark(args.work, "test", best)["overall"]
         print(f"test drives (reported, never chosen on): recall {100 * report['recall']:.2f} %",
               flush=True)

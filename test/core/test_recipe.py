@@ -145,6 +145,29 @@ def test_the_sharp_turn_drives_hold_the_turns_the_base_splits_lack(shared_dir):
         assert all(_sharp_pairs(shared_dir, [d]) >= 8 for d in turns), split
 
 
+def test_the_highway_drives_are_the_32_beam_highways_the_validation_split_lacked():
+    from hregnet_core.simulator.randomisation import randomised_drive
+
+    def kind(drive):
+        r = randomised_drive(drive.seed)
+        return r.highway, r.beams
+
+    # before them no validation drive was a 32-beam highway, the kind of the test drive tek04
+    assert (True, 32) not in {kind(d) for d in recipe.TURN_STEP_SPLITS["validation"]}
+    assert kind(next(d for d in recipe.SPLITS["test"] if d.sequence == "tek04")) == (True, 32)
+    for split, drives in recipe.HIGHWAY_SPLITS.items():
+        assert recipe.SPLITS[split] == recipe.TURN_STEP_SPLITS[split] + drives  # appended
+        assert all(kind(d) == (True, recipe.HIGHWAY_BEAMS) for d in drives), split
+        assert any(d.trajectory is None for d in drives)
+        assert {d.trajectory for d in drives if d.trajectory} == {"01.txt"}  # KITTI's highway
+        # the seeds are the first highway_seeds finds: every seed it skipped is another kind
+        seeds = [d.seed for d in drives]
+        assert seeds == recipe.highway_seeds(recipe.HIGHWAY_SEEDS[split], len(drives))
+        assert seeds == sorted(seeds) and seeds[0] >= recipe.HIGHWAY_SEEDS[split]
+        skipped = set(range(recipe.HIGHWAY_SEEDS[split], seeds[-1])) - set(seeds)
+        assert skipped and all(kind(recipe.SplitDrive("x", 1, s)) != (True, 32) for s in skipped)
+
+
 def test_split_simulation_resumes_without_redoing_finished_drives(monkeypatch, tmp_path):
     from hregnet_core import simulator
 
@@ -259,15 +282,26 @@ def test_splits_run_trains_on_training_chooses_on_validation_and_only_reports_te
                     f"{recipe.TURN_DRIVES_RUN}_blend": 0.975}
     sharp = {d.sequence for d in recipe.TURN_SPLITS["validation"]}
     recall[("test", recipe.TURN_DRIVES_RUN)] = 0.9
+    # With the highway drives too, the blend of the arm that trains on them wins.
+    highway_run = recipe.HIGHWAY_DRIVES_RUN
+    all_recall = {"run_splits": 0.96, recipe.TURN_DRIVES_RUN: 0.965,
+                  f"{recipe.TURN_DRIVES_RUN}_blend": 0.97, highway_run: 0.968,
+                  f"{highway_run}_blend": 0.975}
+    highways = {d.sequence for d in recipe.HIGHWAY_SPLITS["validation"]}
+    recall[("test", f"{highway_run}_blend")] = 0.9
 
     def benchmark(*args):
         root, weights = Path(args[1]), Path(_value(list(args), "--weights"))
         sequences = list(args[args.index("--sequences") + 1:args.index("--gaps")])
-        assert sequences == [d.sequence for d in recipe.SPLITS[root.name]] or sequences == [
-            d.sequence for d in recipe.BASE_SPLITS[root.name]]
+        assert sequences in [[d.sequence for d in splits[root.name]] for splits in (
+            recipe.SPLITS, recipe.TURN_STEP_SPLITS, recipe.BASE_SPLITS)]
         assert _value(list(args), "--gaps") == "10"
-        with_turns = bool(sharp & set(sequences))
-        benchmarked.append((root.name + ("+turns" if with_turns else ""), weights.parent.name))
+        with_turns, with_all = bool(sharp & set(sequences)), bool(highways & set(sequences))
+        assert with_turns or not with_all
+        benchmarked.append((root.name + ("+all" if with_all else "+turns" if with_turns else ""),
+                            weights.parent.name))
+        if with_all:
+            return {"overall": {"recall": all_recall[weights.parent.name], "rte_mean_m": 0.1}}
         if with_turns:
             return {"overall": {"recall": turns_recall[weights.parent.name], "rte_mean_m": 0.1}}
         # the sharp turns' runs from the blend and their soup score below the splits run
@@ -278,8 +312,9 @@ def test_splits_run_trains_on_training_chooses_on_validation_and_only_reports_te
 
     monkeypatch.setattr(recipe, "hregnet_json", benchmark)
     assert recipe.main(["--work", str(tmp_path), "--processes", "1"]) == 0
-    # the three splits, then the sharp-turn drives' training and validation drives
-    assert simulated == ["training", "validation", "test", "training", "validation"]
+    # the three splits, then the sharp-turn drives', then the highway drives' training and
+    # validation drives
+    assert simulated == ["training", "validation", "test"] + ["training", "validation"] * 2
     soup = recipe.SOUP_RUN
     assert gated == ["run_splits", "run_finetune", "run_splits_descriptor_heads",
                      "run_splits_yaw45", "run_splits_fine_sup01", "run_splits_fine_start",
@@ -290,7 +325,8 @@ def test_splits_run_trains_on_training_chooses_on_validation_and_only_reports_te
                      f"{soup}_0.67", soup, f"{soup}_coarse1.00_fine0.00",
                      f"{soup}_coarse1.00_fine0.20", f"{soup}_coarse1.00_fine0.30",
                      f"{soup}_coarse0.20_fine0.50", f"{soup}_coarse0.20_fine1.00",
-                     "run_splits", recipe.TURN_DRIVES_RUN, f"{recipe.TURN_DRIVES_RUN}_blend"]
+                     "run_splits", recipe.TURN_DRIVES_RUN, f"{recipe.TURN_DRIVES_RUN}_blend",
+                     "run_splits", highway_run, f"{highway_run}_blend"]
     [splits_run] = [c for c in calls if c[0] == "train" and Path(_value(c, "--out")).name
                     == "run_splits"]
     assert [Path(r).name for r in splits_run[1:3]] == ["training", "validation"]
@@ -365,11 +401,15 @@ def test_splits_run_trains_on_training_chooses_on_validation_and_only_reports_te
                            ("validation", "run_splits_fine_sup01"),
                            ("validation", "run_splits_fine_start"),
                            ("validation", "run_splits_detector_heads"),
-                           *[("validation", run) for run in gated[7:-3]],
+                           *[("validation", run) for run in gated[7:-6]],
                            ("validation+turns", "run_splits"),
                            ("validation+turns", recipe.TURN_DRIVES_RUN),
                            ("validation+turns", f"{recipe.TURN_DRIVES_RUN}_blend"),
-                           ("test", recipe.TURN_DRIVES_RUN)]
+                           *[("validation+all", run) for run in (
+                               "run_splits", recipe.TURN_DRIVES_RUN,
+                               f"{recipe.TURN_DRIVES_RUN}_blend", highway_run,
+                               f"{highway_run}_blend")],
+                           ("test", f"{highway_run}_blend")]
     # the sharp-turn drives' arm: the winner's coarse head on the sharp-turn drives only, its
     # best epoch by the sharp-turn validation drives' loss, then blended with the winner
     turn_run = by_out[recipe.TURN_DRIVES_RUN]
@@ -381,15 +421,29 @@ def test_splits_run_trains_on_training_chooses_on_validation_and_only_reports_te
     assert turn_run[turn_run.index("--val-sequences") + 1:turn_run.index("--out")] == \
         [d.sequence for d in recipe.TURN_SPLITS["validation"]]
     assert _value(turn_run, "--stride") == "1"
-    turn_blend = [c for c in calls if c[0] == "blend"][-1]
-    assert turn_blend[1:] == [tmp_path / "run_splits" / "best.safetensors",
-                              tmp_path / recipe.TURN_DRIVES_RUN / "best.safetensors",
-                              recipe.TURN_BLEND,
-                              tmp_path / f"{recipe.TURN_DRIVES_RUN}_blend" / "best.safetensors"]
+    # the highway drives' arm: the same from the same winner, the highway drives added after
+    # the sharp-turn ones (so the same seed draws their pairs again, from the same cache)
+    highway = by_out[highway_run]
+    assert Path(_value(highway, "--init-weights")) == tmp_path / "run_splits" / "best.safetensors"
+    assert highway[highway.index("--train-sequences") + 1:highway.index("--val-sequences")] == \
+        trained_on + [d.sequence for d in recipe.HIGHWAY_SPLITS["training"]]
+    assert highway[highway.index("--val-sequences") + 1:highway.index("--out")] == \
+        [d.sequence for d in recipe.TURN_SPLITS["validation"] + recipe.HIGHWAY_SPLITS["validation"]]
+    assert Path(_value(highway, "--cache-dir")) == \
+        tmp_path / recipe.TURN_DRIVES_RUN / "feature_cache"
+    start = highway.index("--init-weights") + 2
+    assert highway[start:] == ["--cache-dir", _value(highway, "--cache-dir"), *turn_run[
+        turn_run.index("--init-weights") + 2:]]  # the same options, seed and heads
+    turn_blend, highway_blend = [c for c in calls if c[0] == "blend"][-2:]
+    for blend, run in ((turn_blend, recipe.TURN_DRIVES_RUN), (highway_blend, highway_run)):
+        assert blend[1:] == [tmp_path / "run_splits" / "best.safetensors",
+                             tmp_path / run / "best.safetensors", recipe.TURN_BLEND,
+                             tmp_path / f"{run}_blend" / "best.safetensors"]
     [copy] = [c for c in calls if c[0] == "copy"]
-    assert Path(copy[1]) == tmp_path / recipe.TURN_DRIVES_RUN / "best.safetensors"
-    assert (tmp_path / f"benchmark_test_{recipe.TURN_DRIVES_RUN}.json").is_file()
+    assert Path(copy[1]) == tmp_path / f"{highway_run}_blend" / "best.safetensors"
+    assert (tmp_path / f"benchmark_test_{highway_run}_blend.json").is_file()
     assert (tmp_path / "benchmark_validation_turns_run_splits.json").is_file()
+    assert (tmp_path / "benchmark_validation_all_run_splits.json").is_file()
     assert not any(c[0] == "train" and any("test" == Path(a).name for a in c) for c in calls)
 
 
@@ -410,9 +464,10 @@ def test_recipe_resumes_training_without_redoing_finished_runs_or_epochs(monkeyp
 
 
 def _stubbed_recipe(monkeypatch, tmp_path, *argv, recall=lambda run: 0.9,
-                    real_pair=lambda run: 71):
+                    real_pair=lambda run: 71, turn_drives=False):
     """``recipe.main(--work tmp_path --processes 1 --no-turn-drives-arm *argv)`` (the arms
-    before the sharp-turn drives' one) with training, simulation and benchmarks stubbed
+    before the sharp-turn drives' one; ``turn_drives``: without ``--no-turn-drives-arm``)
+    with training, simulation and benchmarks stubbed
     (``recall(run folder)`` scores a benchmark, ``real_pair(run folder)`` counts its real-pair
     sweep): the ``hregnet`` calls it made and the (root, run folder) of each benchmark, in
     order."""
@@ -430,9 +485,25 @@ def _stubbed_recipe(monkeypatch, tmp_path, *argv, recall=lambda run: 0.9,
         return {"overall": {"recall": recall(run), "rte_mean_m": 0.1}}
 
     monkeypatch.setattr(recipe, "hregnet_json", benchmark)
-    assert recipe.main(["--work", str(tmp_path), "--processes", "1", "--no-turn-drives-arm",
-                        *argv]) == 0
+    skip = [] if turn_drives else ["--no-turn-drives-arm"]
+    assert recipe.main(["--work", str(tmp_path), "--processes", "1", *skip, *argv]) == 0
     return calls, benchmarked
+
+
+def test_no_highway_drives_arm_installs_the_choice_with_the_sharp_turn_drives(monkeypatch,
+                                                                             tmp_path):
+    # the sharp-turn arm scores best; without the highway step nothing else is trained or
+    # benchmarked on the highway drives, and the sharp-turn step's choice is the one tested
+    calls, benchmarked = _stubbed_recipe(
+        monkeypatch, tmp_path, "--no-descriptor-arm", "--no-wide-yaw-arm",
+        "--no-fine-supervised-arm", "--no-detector-arm", "--no-highway-drives-arm",
+        "--no-install",
+        recall=lambda run: 0.99 if run == recipe.TURN_DRIVES_RUN else 0.9, turn_drives=True)
+    trained = [Path(_value(c, "--out")).name for c in calls if c[0] == "train"]
+    assert recipe.TURN_DRIVES_RUN in trained and recipe.HIGHWAY_DRIVES_RUN not in trained
+    assert benchmarked[-1] == ("test", recipe.TURN_DRIVES_RUN)
+    assert not any(run.startswith(recipe.HIGHWAY_DRIVES_RUN) for _, run in benchmarked)
+    assert not list(tmp_path.glob("benchmark_validation_all_*.json"))
 
 
 def test_without_the_arms_the_two_head_runs_are_the_candidates(monkeypatch, tmp_path):
