@@ -15,6 +15,7 @@ before the first scan (after a reset: anew), unless ``base_to_lidar`` overrides 
 from __future__ import annotations
 
 import re
+import signal
 import sys
 import threading
 import time
@@ -403,19 +404,26 @@ def main(args=None) -> int:
     use_large_cloud_transport()
     rclpy.init(args=args)
     node = None
-    try:  # one handler from construction on: a Ctrl-C just after "ready:" is a clean stop too
-        node = RegistrationNode()
-        rclpy.spin(node)
-    except StartupError as exc:
-        print(f"{NODE_NAME}: error: {exc}", file=sys.stderr, flush=True)
-        return 2
-    except (KeyboardInterrupt, ExternalShutdownException):
+    try:
+        try:  # one handler from construction on: a Ctrl-C just after "ready:" is a clean stop
+            node = RegistrationNode()
+            rclpy.spin(node)
+        except StartupError as exc:
+            print(f"{NODE_NAME}: error: {exc}", file=sys.stderr, flush=True)
+            return 2
+        except (KeyboardInterrupt, ExternalShutdownException):
+            pass
+        finally:
+            # rclpy's handler shuts the context down, then hands the signal on to Python's,
+            # whose KeyboardInterrupt can land after spin has already returned: from here on
+            # a Ctrl-C no longer interrupts the teardown
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
+            if node is not None:
+                node.stop()
+                node.destroy_node()
+            rclpy.try_shutdown()
+    except KeyboardInterrupt:  # one that landed between the handlers above: a clean stop too
         pass
-    finally:
-        if node is not None:
-            node.stop()
-            node.destroy_node()
-        rclpy.try_shutdown()
     return 0
 
 
