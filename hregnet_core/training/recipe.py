@@ -67,11 +67,13 @@ The authors' feature weights come from ``$HREGNET_SHARED/weights/official/kitti_
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import os
 import shutil
 import subprocess
 import sys
+from collections.abc import Iterable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -147,20 +149,22 @@ class SplitDrive:
         return self.trajectory, self.start, self.start + self.frames
 
 
-def _split(prefix: str, frames: int, procedural_seeds: range, kitti_seed: int,
-           windows: dict[str, tuple[int, ...]]) -> list[SplitDrive]:
+def _split(prefix: str, frames: int, procedural_seeds: Iterable[int],
+           kitti_seeds: Iterable[int], windows: dict[str, tuple[int, ...]]) -> list[SplitDrive]:
     drives = [SplitDrive(f"{prefix}{k:03d}", frames, seed)
               for k, seed in enumerate(procedural_seeds)]
     starts = [(poses, start) for poses, firsts in windows.items() for start in firsts]
-    for k, (poses, start) in enumerate(starts):
-        drives.append(SplitDrive(f"{prefix}k{k:02d}", frames, kitti_seed + k, poses, start))
+    for k, ((poses, start), seed) in enumerate(zip(starts, kitti_seeds)):
+        drives.append(SplitDrive(f"{prefix}k{k:02d}", frames, seed, poses, start))
     return drives
 
 
 BASE_SPLITS = {
-    "training": _split("tr", SPLIT_FRAMES, range(1000, 1130), 1500, TRAINING_WINDOWS),
-    "validation": _split("va", SPLIT_FRAMES, range(2000, 2016), 2500, VALIDATION_WINDOWS),
-    "test": _split("te", TEST_FRAMES, range(3000, 3010), 3500, TEST_WINDOWS),
+    "training": _split("tr", SPLIT_FRAMES, range(1000, 1130), itertools.count(1500),
+                       TRAINING_WINDOWS),
+    "validation": _split("va", SPLIT_FRAMES, range(2000, 2016), itertools.count(2500),
+                         VALIDATION_WINDOWS),
+    "test": _split("te", TEST_FRAMES, range(3000, 3010), itertools.count(3500), TEST_WINDOWS),
 }
 # Sharp turns, added to the training and validation splits after the default of 2026-12-19:
 # the base splits held 22 gap-10 pairs turning by 30 deg or more in training and 25 in
@@ -174,8 +178,10 @@ TURN_VALIDATION_WINDOWS = {"00.txt": (405, 570, 920, 1215, 2410, 3665), "08.txt"
 TURN_TRAINING_WINDOWS = {"00.txt": (200, 725, 1110, 1395, 2105, 2680, 3090, 3265, 3375, 3540),
                          "05.txt": (515,)}
 TURN_SPLITS = {
-    "training": _split("trt", SPLIT_FRAMES, range(0), 1600, TURN_TRAINING_WINDOWS),
-    "validation": _split("vat", SPLIT_FRAMES, range(0), 2600, TURN_VALIDATION_WINDOWS),
+    "training": _split("trt", SPLIT_FRAMES, range(0), itertools.count(1600),
+                       TURN_TRAINING_WINDOWS),
+    "validation": _split("vat", SPLIT_FRAMES, range(0), itertools.count(2600),
+                         TURN_VALIDATION_WINDOWS),
 }
 # 32-beam highway drives, added to the training and validation splits after the default of
 # the sharp-turn drives: with it the test drive tek04 (KITTI 04, a 32-beam highway) lost 7
@@ -204,14 +210,9 @@ def highway_seeds(first: int, count: int) -> list[int]:
 
 
 def _highway_split(split: str, prefix: str) -> list[SplitDrive]:
-    procedural = HIGHWAY_PROCEDURAL[split]
-    starts = [(poses, start) for poses, firsts in HIGHWAY_WINDOWS[split].items()
-              for start in firsts]
-    seeds = highway_seeds(HIGHWAY_SEEDS[split], procedural + len(starts))
-    drives = [SplitDrive(f"{prefix}{k:03d}", SPLIT_FRAMES, seed)
-              for k, seed in enumerate(seeds[:procedural])]
-    return drives + [SplitDrive(f"{prefix}k{k:02d}", SPLIT_FRAMES, seed, poses, start)
-                     for k, (seed, (poses, start)) in enumerate(zip(seeds[procedural:], starts))]
+    procedural, windows = HIGHWAY_PROCEDURAL[split], HIGHWAY_WINDOWS[split]
+    seeds = highway_seeds(HIGHWAY_SEEDS[split], procedural + sum(map(len, windows.values())))
+    return _split(prefix, SPLIT_FRAMES, seeds[:procedural], seeds[procedural:], windows)
 
 
 HIGHWAY_SPLITS = {"training": _highway_split("training", "trh"),
@@ -640,31 +641,34 @@ def train_turn_arm(work: Path, start: Path, processes: int = 1) -> tuple[Path, P
     return tuple(work / name / "best.safetensors" for name in runs)
 
 
+def _train_drives_arm(work: Path, start: Path, run: Path, splits: dict, run_args: list[str],
+                      processes: int, simulated: dict, cache: tuple[str, ...] = ()) -> list[Path]:
+    """A run of ``run_args`` on the drives of ``splits`` from ``start`` in ``run`` (after
+    simulating ``simulated``, the drives it adds); returns its best checkpoint and its blend
+    with ``start`` (``TURN_BLEND`` of the way)."""
+    for name, drives in simulated.items():
+        simulate_split(work / "splits" / name, drives)
+    hregnet_train(*split_data_args(work, splits), "--out", str(run), "--init-weights",
+                  str(start), *cache, *run_args, processes=processes)
+    arm = run / "best.safetensors"
+    return [arm, blend_arm(start, arm, TURN_BLEND)]
+
+
 def train_turn_drives_arm(work: Path, start: Path, processes: int = 1) -> list[Path]:
     """The arm "sharp-turn drives" (``TURN_DRIVES_ARGS`` on ``TURN_SPLITS``) from ``start``, in
     ``WORK/TURN_DRIVES_RUN``; returns its best checkpoint and its blend with ``start``."""
-    for name, drives in TURN_SPLITS.items():
-        simulate_split(work / "splits" / name, drives)
-    run = work / TURN_DRIVES_RUN
-    hregnet_train(*split_data_args(work, TURN_SPLITS), "--out", str(run), "--init-weights",
-                  str(start), *TURN_DRIVES_ARGS, processes=processes)
-    arm = run / "best.safetensors"
-    return [arm, blend_arm(start, arm, TURN_BLEND)]
+    return _train_drives_arm(work, start, work / TURN_DRIVES_RUN, TURN_SPLITS, TURN_DRIVES_ARGS,
+                             processes, TURN_SPLITS)
 
 
 def train_highway_drives_arm(work: Path, start: Path, processes: int = 1) -> list[Path]:
     """The arm "sharp-turn and highway drives" (``HIGHWAY_DRIVES_ARGS`` on ``TURN_SPLITS`` and
     ``HIGHWAY_SPLITS``) from ``start``, in ``WORK/HIGHWAY_DRIVES_RUN``, with the arm
     "sharp-turn drives"'s feature cache; returns its best checkpoint and its blend."""
-    for name, drives in HIGHWAY_SPLITS.items():
-        simulate_split(work / "splits" / name, drives)
-    run = work / HIGHWAY_DRIVES_RUN
-    hregnet_train(*split_data_args(work, _joined(TURN_SPLITS, HIGHWAY_SPLITS)), "--out",
-                  str(run), "--init-weights", str(start), "--cache-dir",
-                  str(work / TURN_DRIVES_RUN / "feature_cache"), *HIGHWAY_DRIVES_ARGS,
-                  processes=processes)
-    arm = run / "best.safetensors"
-    return [arm, blend_arm(start, arm, TURN_BLEND)]
+    cache = ("--cache-dir", str(work / TURN_DRIVES_RUN / "feature_cache"))
+    return _train_drives_arm(work, start, work / HIGHWAY_DRIVES_RUN,
+                             _joined(TURN_SPLITS, HIGHWAY_SPLITS), HIGHWAY_DRIVES_ARGS,
+                             processes, HIGHWAY_SPLITS, cache)
 
 
 def train_wide_yaw_arm(work: Path, start: Path, processes: int = 1) -> Path:
