@@ -24,6 +24,7 @@ from hregnet_core.commands.benchmark import sequence_pairs
 from hregnet_core.kitti import KittiSequence
 from hregnet_core.metrics import rte_rre
 from hregnet_core.registrar import Registrar, to_matrix
+from hregnet_core.training.card import moved_by
 from hregnet_core.training.data import yaw_matrix
 
 
@@ -44,7 +45,7 @@ def probe_pair(registrar: Registrar, source: np.ndarray, target, truth: np.ndarr
     """One pair with its source turned by ``removed_deg``: coarse and final errors."""
     turned = yaw_matrix(removed_deg)
     points = source.copy()
-    points[:, :3] = source[:, :3] @ turned[:3, :3].T
+    points[:, :3] = moved_by(turned, source)
     features = registrar.extract(points)
     with torch.inference_mode():
         out = registrar.model.match(features.pyramid, target.pyramid)
