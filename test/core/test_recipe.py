@@ -282,13 +282,14 @@ def test_splits_run_trains_on_training_chooses_on_validation_and_only_reports_te
                     f"{recipe.TURN_DRIVES_RUN}_blend": 0.975}
     sharp = {d.sequence for d in recipe.TURN_SPLITS["validation"]}
     recall[("test", recipe.TURN_DRIVES_RUN)] = 0.9
-    # With the highway drives too, the blend of the arm that trains on them wins.
-    highway_run = recipe.HIGHWAY_DRIVES_RUN
+    # With the highway drives too, the blend of the arm that trains on them wins; then the
+    # arm trained on every drive together beats it.
+    highway_run, all_run = recipe.HIGHWAY_DRIVES_RUN, recipe.ALL_DRIVES_RUN
     all_recall = {"run_splits": 0.96, recipe.TURN_DRIVES_RUN: 0.965,
                   f"{recipe.TURN_DRIVES_RUN}_blend": 0.97, highway_run: 0.968,
-                  f"{highway_run}_blend": 0.975}
+                  f"{highway_run}_blend": 0.975, all_run: 0.98, f"{all_run}_blend": 0.972}
     highways = {d.sequence for d in recipe.HIGHWAY_SPLITS["validation"]}
-    recall[("test", f"{highway_run}_blend")] = 0.9
+    recall[("test", all_run)] = 0.9
 
     def benchmark(*args):
         root, weights = Path(args[1]), Path(_value(list(args), "--weights"))
@@ -312,9 +313,9 @@ def test_splits_run_trains_on_training_chooses_on_validation_and_only_reports_te
 
     monkeypatch.setattr(recipe, "hregnet_json", benchmark)
     assert recipe.main(["--work", str(tmp_path), "--processes", "1"]) == 0
-    # the three splits, then the sharp-turn drives', then the highway drives' training and
-    # validation drives
-    assert simulated == ["training", "validation", "test"] + ["training", "validation"] * 2
+    # the three splits, then the sharp-turn drives', the highway drives' and every drive's
+    # training and validation drives (simulate_split skips those simulated before)
+    assert simulated == ["training", "validation", "test"] + ["training", "validation"] * 3
     soup = recipe.SOUP_RUN
     assert gated == ["run_splits", "run_finetune", "run_splits_descriptor_heads",
                      "run_splits_yaw45", "run_splits_fine_sup01", "run_splits_fine_start",
@@ -326,7 +327,8 @@ def test_splits_run_trains_on_training_chooses_on_validation_and_only_reports_te
                      f"{soup}_coarse1.00_fine0.20", f"{soup}_coarse1.00_fine0.30",
                      f"{soup}_coarse0.20_fine0.50", f"{soup}_coarse0.20_fine1.00",
                      "run_splits", recipe.TURN_DRIVES_RUN, f"{recipe.TURN_DRIVES_RUN}_blend",
-                     "run_splits", highway_run, f"{highway_run}_blend"]
+                     "run_splits", highway_run, f"{highway_run}_blend",
+                     "run_splits", all_run, f"{all_run}_blend"]
     [splits_run] = [c for c in calls if c[0] == "train" and Path(_value(c, "--out")).name
                     == "run_splits"]
     assert [Path(r).name for r in splits_run[1:3]] == ["training", "validation"]
@@ -401,7 +403,7 @@ def test_splits_run_trains_on_training_chooses_on_validation_and_only_reports_te
                            ("validation", "run_splits_fine_sup01"),
                            ("validation", "run_splits_fine_start"),
                            ("validation", "run_splits_detector_heads"),
-                           *[("validation", run) for run in gated[7:-6]],
+                           *[("validation", run) for run in gated[7:-9]],
                            ("validation+turns", "run_splits"),
                            ("validation+turns", recipe.TURN_DRIVES_RUN),
                            ("validation+turns", f"{recipe.TURN_DRIVES_RUN}_blend"),
@@ -409,7 +411,11 @@ def test_splits_run_trains_on_training_chooses_on_validation_and_only_reports_te
                                "run_splits", recipe.TURN_DRIVES_RUN,
                                f"{recipe.TURN_DRIVES_RUN}_blend", highway_run,
                                f"{highway_run}_blend")],
-                           ("test", f"{highway_run}_blend")]
+                           *[("validation+all", run) for run in (
+                               "run_splits", recipe.TURN_DRIVES_RUN,
+                               f"{recipe.TURN_DRIVES_RUN}_blend", highway_run,
+                               f"{highway_run}_blend", all_run, f"{all_run}_blend")],
+                           ("test", all_run)]
     # the sharp-turn drives' arm: the winner's coarse head on the sharp-turn drives only, its
     # best epoch by the sharp-turn validation drives' loss, then blended with the winner
     turn_run = by_out[recipe.TURN_DRIVES_RUN]
@@ -434,14 +440,34 @@ def test_splits_run_trains_on_training_chooses_on_validation_and_only_reports_te
     start = highway.index("--init-weights") + 2
     assert highway[start:] == ["--cache-dir", _value(highway, "--cache-dir"), *turn_run[
         turn_run.index("--init-weights") + 2:]]  # the same options, seed and heads
-    turn_blend, highway_blend = [c for c in calls if c[0] == "blend"][-2:]
-    for blend, run in ((turn_blend, recipe.TURN_DRIVES_RUN), (highway_blend, highway_run)):
+    # every drive together: the same winner's coarse head on the training drives of all three
+    # kinds, validated on every validation drive, with the sharp-turn arm's cache, every
+    # ALL_DRIVES_STRIDE-th frame plus the sharp turns twice, one epoch
+    together = by_out[all_run]
+    assert Path(_value(together, "--init-weights")) == \
+        tmp_path / "run_splits" / "best.safetensors"
+    assert together[together.index("--train-sequences") + 1:
+                    together.index("--val-sequences")] == \
+        [d.sequence for d in recipe.SPLITS["training"]]
+    assert together[together.index("--val-sequences") + 1:together.index("--out")] == \
+        [d.sequence for d in recipe.SPLITS["validation"]]
+    assert _value(together, "--cache-dir") == _value(highway, "--cache-dir")
+    assert together[together.index("--heads") + 1:] == ["coarse"]
+    assert _value(together, "--epochs") == "1"
+    assert int(_value(together, "--stride")) == recipe.ALL_DRIVES_STRIDE > 1
+    assert float(_value(together, "--turn-deg")) == recipe.TURN_ARM_DEG
+    assert int(_value(together, "--turn-repeat")) == recipe.TURN_ARM_REPEAT > 1
+    assert _value(together, "--seed") not in {_value(turn_run, "--seed"),
+                                              _value(splits_run, "--seed")}
+    turn_blend, highway_blend, all_blend = [c for c in calls if c[0] == "blend"][-3:]
+    for blend, run in ((turn_blend, recipe.TURN_DRIVES_RUN), (highway_blend, highway_run),
+                       (all_blend, all_run)):
         assert blend[1:] == [tmp_path / "run_splits" / "best.safetensors",
                              tmp_path / run / "best.safetensors", recipe.TURN_BLEND,
                              tmp_path / f"{run}_blend" / "best.safetensors"]
     [copy] = [c for c in calls if c[0] == "copy"]
-    assert Path(copy[1]) == tmp_path / f"{highway_run}_blend" / "best.safetensors"
-    assert (tmp_path / f"benchmark_test_{highway_run}_blend.json").is_file()
+    assert Path(copy[1]) == tmp_path / all_run / "best.safetensors"
+    assert (tmp_path / f"benchmark_test_{all_run}.json").is_file()
     assert (tmp_path / "benchmark_validation_turns_run_splits.json").is_file()
     assert (tmp_path / "benchmark_validation_all_run_splits.json").is_file()
     assert not any(c[0] == "train" and any("test" == Path(a).name for a in c) for c in calls)
@@ -492,18 +518,42 @@ def _stubbed_recipe(monkeypatch, tmp_path, *argv, recall=lambda run: 0.9,
 
 def test_no_highway_drives_arm_installs_the_choice_with_the_sharp_turn_drives(monkeypatch,
                                                                              tmp_path):
-    # the sharp-turn arm scores best; without the highway step nothing else is trained or
-    # benchmarked on the highway drives, and the sharp-turn step's choice is the one tested
+    # the sharp-turn arm scores best; without the highway and all-drives steps nothing else is
+    # trained or benchmarked on the highway drives, and the sharp-turn step's choice is tested
     calls, benchmarked = _stubbed_recipe(
         monkeypatch, tmp_path, "--no-descriptor-arm", "--no-wide-yaw-arm",
         "--no-fine-supervised-arm", "--no-detector-arm", "--no-highway-drives-arm",
-        "--no-install",
+        "--no-all-drives-arm", "--no-install",
         recall=lambda run: 0.99 if run == recipe.TURN_DRIVES_RUN else 0.9, turn_drives=True)
     trained = [Path(_value(c, "--out")).name for c in calls if c[0] == "train"]
     assert recipe.TURN_DRIVES_RUN in trained and recipe.HIGHWAY_DRIVES_RUN not in trained
     assert benchmarked[-1] == ("test", recipe.TURN_DRIVES_RUN)
     assert not any(run.startswith(recipe.HIGHWAY_DRIVES_RUN) for _, run in benchmarked)
+    assert recipe.ALL_DRIVES_RUN not in trained
     assert not list(tmp_path.glob("benchmark_validation_all_*.json"))
+
+
+def test_no_highway_drives_arm_still_trains_every_drive_together_and_chooses_on_all(
+        monkeypatch, tmp_path):
+    # without the highway arm, the all-drives arm still trains from the winner and competes
+    # with the winner and the sharp-turn candidates on every validation drive
+    calls, benchmarked = _stubbed_recipe(
+        monkeypatch, tmp_path, "--no-descriptor-arm", "--no-wide-yaw-arm",
+        "--no-fine-supervised-arm", "--no-detector-arm", "--no-highway-drives-arm",
+        "--no-install",
+        recall=lambda run: 0.99 if run == f"{recipe.ALL_DRIVES_RUN}_blend" else 0.9,
+        turn_drives=True)
+    trained = [Path(_value(c, "--out")).name for c in calls if c[0] == "train"]
+    assert recipe.HIGHWAY_DRIVES_RUN not in trained and trained[-1] == recipe.ALL_DRIVES_RUN
+    assert benchmarked[-1] == ("test", f"{recipe.ALL_DRIVES_RUN}_blend")
+    # (the first choice is the shipped recipe's run: with every score equal the first wins)
+    assert [run for _, run in benchmarked[-6:-1]] == [
+        "run_finetune", recipe.TURN_DRIVES_RUN, f"{recipe.TURN_DRIVES_RUN}_blend",
+        recipe.ALL_DRIVES_RUN, f"{recipe.ALL_DRIVES_RUN}_blend"]
+    assert [p.name for p in sorted(tmp_path.glob("benchmark_validation_all_*.json"))] == [
+        f"benchmark_validation_all_{run}.json" for run in sorted([
+            "run_finetune", recipe.TURN_DRIVES_RUN, f"{recipe.TURN_DRIVES_RUN}_blend",
+            recipe.ALL_DRIVES_RUN, f"{recipe.ALL_DRIVES_RUN}_blend"])]
 
 
 def test_without_the_arms_the_two_head_runs_are_the_candidates(monkeypatch, tmp_path):
