@@ -219,6 +219,17 @@ HIGHWAY_SPLITS = {"training": _highway_split("training", "trh"),
                   "validation": _highway_split("validation", "vah")}
 
 
+# Fresh test drives, added after the default of the highway drives: two kinds of validation
+# drive (sharp turns, 32-beam highways) were added after looking at test figures, so the base
+# test drives no longer test a recipe that nothing about them informed. These were fixed
+# before any network ran on them: the next ten procedural seeds (whatever they randomise to)
+# and the windows halfway between and beside the base test windows of KITTI 02 and 06 (04 has
+# no room left); reported apart, never chosen on.
+FRESH_TEST_WINDOWS = {"02.txt": (570, 1710, 2850, 3990), "06.txt": (100, 495, 880)}
+FRESH_TEST_SPLITS = {"test": _split("tf", TEST_FRAMES, range(3100, 3110), itertools.count(3600),
+                                    FRESH_TEST_WINDOWS)}
+
+
 def _joined(*parts: dict) -> dict:
     return {name: [d for part in parts for d in part.get(name, [])] for name in BASE_SPLITS}
 
@@ -226,7 +237,7 @@ def _joined(*parts: dict) -> dict:
 # The splits as each step sees them: the sharp-turn arm's step the base and sharp-turn
 # drives (as when it was chosen), the highway step and --simulate-splits all of them.
 TURN_STEP_SPLITS = _joined(BASE_SPLITS, TURN_SPLITS)
-SPLITS = _joined(BASE_SPLITS, TURN_SPLITS, HIGHWAY_SPLITS)
+SPLITS = _joined(BASE_SPLITS, TURN_SPLITS, HIGHWAY_SPLITS, FRESH_TEST_SPLITS)
 # Pairs of the splits: the paper's gap 10 with jitter, plus one pair at a gap of 1-12 per
 # source frame; yaw augmentation and backward pairs as the shipped recipe (training only).
 SPLIT_PAIRS = {"gap": 10, "gap_jitter": 2, "extra_gaps": tuple(range(1, 13)),
@@ -522,7 +533,8 @@ def split_benchmark(work: Path, split: str, weights: Path, gaps=(10,),
     sequences = [d.sequence for d in splits[split]]
     report = hregnet_json("benchmark", str(work / "splits" / split), "--sequences", *sequences,
                           "--gaps", *map(str, gaps), "--weights", str(weights))
-    tag = split + {id(BASE_SPLITS): "", id(TURN_STEP_SPLITS): "_turns"}.get(id(splits), "_all")
+    tag = split + {id(BASE_SPLITS): "", id(TURN_STEP_SPLITS): "_turns",
+                   id(FRESH_TEST_SPLITS): "_fresh"}.get(id(splits), "_all")
     name = f"benchmark_{tag}_{weights.parent.name}.json"
     (work / name).write_text(json.dumps(report, indent=1))
     return report
@@ -935,9 +947,10 @@ def main(argv: list[str] | None = None) -> int:
                                        splits_best)
                 best = choose_on_validation(args.work, [winner, *arms], SPLITS)
                 print(f"chosen on validation with every drive together: {best}", flush=True)
-        report = split_benchmark(args.work, "test", best)["overall"]
-        print(f"test drives (reported, never chosen on): recall {100 * report['recall']:.2f} %",
-              flush=True)
+        for splits, drives in ((BASE_SPLITS, "test"), (FRESH_TEST_SPLITS, "fresh test")):
+            report = split_benchmark(args.work, "test", best, splits=splits)["overall"]
+            print(f"{drives} drives (reported, never chosen on): recall "
+                  f"{100 * report['recall']:.2f} %", flush=True)
     if not args.no_install:
         DEFAULT_WEIGHTS.parent.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(best, DEFAULT_WEIGHTS)

@@ -1,5 +1,6 @@
 """The recipe: its comparison arm chains the paper's three stages from random weights; its
 three splits of simulated drives are disjoint and simulated in a resumable step."""
+import json
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -168,6 +169,20 @@ def test_the_highway_drives_are_the_32_beam_highways_the_validation_split_lacked
         assert skipped and all(kind(recipe.SplitDrive("x", 1, s)) != (True, 32) for s in skipped)
 
 
+def test_the_fresh_test_drives_share_nothing_with_the_drives_before_them():
+    fresh = recipe.FRESH_TEST_SPLITS["test"]
+    assert recipe.SPLITS["test"][-len(fresh):] == fresh  # appended to the test split
+    before = [d for drives in recipe.SPLITS.values() for d in drives if d not in fresh]
+    before += _legacy_drives()
+    assert not {d.seed for d in fresh} & {d.seed for d in before}
+    assert not {d.sequence for d in fresh} & {d.sequence for d in before}
+    assert {d.trajectory for d in fresh if d.trajectory} == {"02.txt", "06.txt"}
+    assert sum(d.trajectory is None for d in fresh) == 10
+    assert all(d.frames == recipe.TEST_FRAMES for d in fresh)
+    # the base test drives are still the test split the earlier choices were reported on
+    assert recipe.SPLITS["test"][:len(recipe.BASE_SPLITS["test"])] == recipe.BASE_SPLITS["test"]
+
+
 def test_split_simulation_resumes_without_redoing_finished_drives(monkeypatch, tmp_path):
     from hregnet_core import simulator
 
@@ -295,7 +310,8 @@ def test_splits_run_trains_on_training_chooses_on_validation_and_only_reports_te
         root, weights = Path(args[1]), Path(_value(list(args), "--weights"))
         sequences = list(args[args.index("--sequences") + 1:args.index("--gaps")])
         assert sequences in [[d.sequence for d in splits[root.name]] for splits in (
-            recipe.SPLITS, recipe.TURN_STEP_SPLITS, recipe.BASE_SPLITS)]
+            recipe.SPLITS, recipe.TURN_STEP_SPLITS, recipe.BASE_SPLITS,
+            recipe.FRESH_TEST_SPLITS) if root.name in splits]
         assert _value(list(args), "--gaps") == "10"
         with_turns, with_all = bool(sharp & set(sequences)), bool(highways & set(sequences))
         assert with_turns or not with_all
@@ -415,7 +431,7 @@ def test_splits_run_trains_on_training_chooses_on_validation_and_only_reports_te
                                "run_splits", recipe.TURN_DRIVES_RUN,
                                f"{recipe.TURN_DRIVES_RUN}_blend", highway_run,
                                f"{highway_run}_blend", all_run, f"{all_run}_blend")],
-                           ("test", all_run)]
+                           ("test", all_run), ("test", all_run)]
     # the sharp-turn drives' arm: the winner's coarse head on the sharp-turn drives only, its
     # best epoch by the sharp-turn validation drives' loss, then blended with the winner
     turn_run = by_out[recipe.TURN_DRIVES_RUN]
@@ -468,6 +484,9 @@ def test_splits_run_trains_on_training_chooses_on_validation_and_only_reports_te
     [copy] = [c for c in calls if c[0] == "copy"]
     assert Path(copy[1]) == tmp_path / all_run / "best.safetensors"
     assert (tmp_path / f"benchmark_test_{all_run}.json").is_file()
+    # the chosen one is reported on the base test drives, then apart on the fresh ones
+    fresh = json.loads((tmp_path / f"benchmark_test_fresh_{all_run}.json").read_text())
+    assert fresh["overall"]["recall"] == 0.9
     assert (tmp_path / "benchmark_validation_turns_run_splits.json").is_file()
     assert (tmp_path / "benchmark_validation_all_run_splits.json").is_file()
     assert not any(c[0] == "train" and any("test" == Path(a).name for a in c) for c in calls)
@@ -547,7 +566,7 @@ def test_no_highway_drives_arm_still_trains_every_drive_together_and_chooses_on_
     assert recipe.HIGHWAY_DRIVES_RUN not in trained and trained[-1] == recipe.ALL_DRIVES_RUN
     assert benchmarked[-1] == ("test", f"{recipe.ALL_DRIVES_RUN}_blend")
     # (the first choice is the shipped recipe's run: with every score equal the first wins)
-    assert [run for _, run in benchmarked[-6:-1]] == [
+    assert [run for _, run in benchmarked[-7:-2]] == [
         "run_finetune", recipe.TURN_DRIVES_RUN, f"{recipe.TURN_DRIVES_RUN}_blend",
         recipe.ALL_DRIVES_RUN, f"{recipe.ALL_DRIVES_RUN}_blend"]
     assert [p.name for p in sorted(tmp_path.glob("benchmark_validation_all_*.json"))] == [
@@ -610,8 +629,8 @@ def test_the_detector_arm_is_gated_out_and_its_blend_with_the_splits_run_is_chos
     # the arm is out at the gate, never benchmarked; the blend wins validation, goes to test
     # and is installed
     assert not any(run == "run_splits_detector_heads" for _, run in benchmarked)
-    assert benchmarked[-2:] == [("validation", "run_splits_detector_heads_blend"),
-                                ("test", "run_splits_detector_heads_blend")]
+    assert benchmarked[-3:] == [("validation", "run_splits_detector_heads_blend"),
+                                *[("test", "run_splits_detector_heads_blend")] * 2]
     assert copies == [tmp_path / "run_splits_detector_heads_blend" / "best.safetensors"]
 
 
@@ -769,7 +788,7 @@ def test_a_candidate_that_registers_fewer_real_pair_tries_than_the_splits_run_is
     assert (("validation", recipe.TURN_ARM_RUN) not in benchmarked
             and ("validation", "run_finetune") not in benchmarked)
     assert [run for split, run in benchmarked] == \
-        ["run_splits", recipe.TURN_CONTROL_RUN, recipe.TURN_CONTROL_RUN]
+        ["run_splits", recipe.TURN_CONTROL_RUN, *[recipe.TURN_CONTROL_RUN] * 2]
     assert copies == [tmp_path / recipe.TURN_CONTROL_RUN / "best.safetensors"]
 
 
