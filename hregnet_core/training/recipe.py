@@ -224,10 +224,10 @@ HIGHWAY_SPLITS = {"training": _highway_split("training", "trh"),
 # test drives no longer test a recipe that nothing about them informed. These were fixed
 # before any network ran on them: the next ten procedural seeds (whatever they randomise to)
 # and the windows halfway between and beside the base test windows of KITTI 02 and 06 (04 has
-# no room left); reported apart, never chosen on.
+# no room left); in their own folder WORK/splits/fresh_test, reported apart, never chosen on.
 FRESH_TEST_WINDOWS = {"02.txt": (570, 1710, 2850, 3990), "06.txt": (100, 495, 880)}
-FRESH_TEST_SPLITS = {"test": _split("tf", TEST_FRAMES, range(3100, 3110), itertools.count(3600),
-                                    FRESH_TEST_WINDOWS)}
+FRESH_TEST_SPLITS = {"fresh_test": _split("tf", TEST_FRAMES, range(3100, 3110),
+                                          itertools.count(3600), FRESH_TEST_WINDOWS)}
 
 
 def _joined(*parts: dict) -> dict:
@@ -237,7 +237,8 @@ def _joined(*parts: dict) -> dict:
 # The splits as each step sees them: the sharp-turn arm's step the base and sharp-turn
 # drives (as when it was chosen), the highway step and --simulate-splits all of them.
 TURN_STEP_SPLITS = _joined(BASE_SPLITS, TURN_SPLITS)
-SPLITS = _joined(BASE_SPLITS, TURN_SPLITS, HIGHWAY_SPLITS, FRESH_TEST_SPLITS)
+SPLITS = _joined(BASE_SPLITS, TURN_SPLITS, HIGHWAY_SPLITS)
+SIMULATED_SPLITS = {**SPLITS, **FRESH_TEST_SPLITS}  # what --simulate-splits simulates
 # Pairs of the splits: the paper's gap 10 with jitter, plus one pair at a gap of 1-12 per
 # source frame; yaw augmentation and backward pairs as the shipped recipe (training only).
 SPLIT_PAIRS = {"gap": 10, "gap_jitter": 2, "extra_gaps": tuple(range(1, 13)),
@@ -534,7 +535,7 @@ def split_benchmark(work: Path, split: str, weights: Path, gaps=(10,),
     report = hregnet_json("benchmark", str(work / "splits" / split), "--sequences", *sequences,
                           "--gaps", *map(str, gaps), "--weights", str(weights))
     tag = split + {id(BASE_SPLITS): "", id(TURN_STEP_SPLITS): "_turns",
-                   id(FRESH_TEST_SPLITS): "_fresh"}.get(id(splits), "_all")
+                   id(FRESH_TEST_SPLITS): ""}.get(id(splits), "_all")
     name = f"benchmark_{tag}_{weights.parent.name}.json"
     (work / name).write_text(json.dumps(report, indent=1))
     return report
@@ -550,10 +551,11 @@ def split_data_args(work: Path, splits: dict = BASE_SPLITS) -> list[str]:
 
 
 def train_on_splits(work: Path, start: Path, processes: int = 1) -> Path:
-    """Simulate the three splits, then train ``start``'s heads further on the training split,
-    the best epoch chosen on the validation split's loss; returns that checkpoint."""
+    """Simulate the splits and the fresh test drives, then train ``start``'s heads further on
+    the training split, the best epoch chosen on the validation split's loss; returns that
+    checkpoint."""
     splits = work / "splits"
-    for name, drives in SPLITS.items():
+    for name, drives in SIMULATED_SPLITS.items():
         simulate_split(splits / name, drives)
     run = work / "run_splits"
     hregnet_train(*split_data_args(work), "--out", str(run), "--init-weights", str(start),
@@ -881,10 +883,11 @@ def main(argv: list[str] | None = None) -> int:
                              "in MODEL_CARD.md)")
     parser.add_argument("--simulate-splits", action="store_true",
                         help="only simulate issue 14's training, validation and test drives "
-                             "(WORK/splits/NAME; resumable: finished drives are skipped)")
+                             "and the fresh test drives (WORK/splits/NAME; resumable: finished "
+                             "drives are skipped)")
     args = parser.parse_args(argv)
     if args.simulate_splits:
-        for name, drives in SPLITS.items():
+        for name, drives in SIMULATED_SPLITS.items():
             simulate_split(args.work / "splits" / name, drives)
         return 0
     train_root, test_root, run = args.work / "sim_train", args.work / "sim_test", args.work / "run"
@@ -947,9 +950,9 @@ def main(argv: list[str] | None = None) -> int:
                                        splits_best)
                 best = choose_on_validation(args.work, [winner, *arms], SPLITS)
                 print(f"chosen on validation with every drive together: {best}", flush=True)
-        for splits, drives in ((BASE_SPLITS, "test"), (FRESH_TEST_SPLITS, "fresh test")):
-            report = split_benchmark(args.work, "test", best, splits=splits)["overall"]
-            print(f"{drives} drives (reported, never chosen on): recall "
+        for split, splits in (("test", BASE_SPLITS), ("fresh_test", FRESH_TEST_SPLITS)):
+            report = split_benchmark(args.work, split, best, splits=splits)["overall"]
+            print(f"{split} drives (reported, never chosen on): recall "
                   f"{100 * report['recall']:.2f} %", flush=True)
     if not args.no_install:
         DEFAULT_WEIGHTS.parent.mkdir(parents=True, exist_ok=True)

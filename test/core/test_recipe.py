@@ -79,9 +79,9 @@ def test_splits_are_disjoint_and_kitti_02_04_06_are_only_in_test():
     splits = recipe.SPLITS
     assert set(splits) == {"training", "validation", "test"}
     assert len(splits["training"]) >= 150
-    for name, drives in splits.items():
+    named = dict(recipe.SIMULATED_SPLITS)  # the fresh test drives too
+    for name, drives in named.items():
         assert any(d.trajectory is None for d in drives) and any(d.trajectory for d in drives), name
-    named = {name: drives for name, drives in splits.items()}
     # The shipped weights' drives may share trajectories with training, never with the others.
     named["shipped recipe"] = _legacy_drives()
     for a in named:
@@ -99,9 +99,11 @@ def test_splits_are_disjoint_and_kitti_02_04_06_are_only_in_test():
         used = set(_windows(drives))
         if name == "test":
             assert used == set(recipe.TEST_ONLY_TRAJECTORIES)
+        elif name == "fresh_test":
+            assert used <= set(recipe.TEST_ONLY_TRAJECTORIES)
         else:
             assert not used & set(recipe.TEST_ONLY_TRAJECTORIES), name
-    for drives in splits.values():  # no window overlaps another of its own split either
+    for drives in recipe.SIMULATED_SPLITS.values():  # nor one of its own split
         for poses, spans in _windows(drives).items():
             spans = sorted(spans)
             assert all(e <= f for (_, e), (f, _) in zip(spans, spans[1:])), poses
@@ -111,7 +113,7 @@ def test_every_kitti_window_of_the_splits_is_a_drivable_motion(shared_dir):
     from hregnet_core import kitti
     from hregnet_core.simulator.drive import implausible_motion
 
-    for drives in recipe.SPLITS.values():
+    for drives in recipe.SIMULATED_SPLITS.values():
         for drive in drives:
             if drive.trajectory is None:
                 continue
@@ -170,17 +172,16 @@ def test_the_highway_drives_are_the_32_beam_highways_the_validation_split_lacked
 
 
 def test_the_fresh_test_drives_share_nothing_with_the_drives_before_them():
-    fresh = recipe.FRESH_TEST_SPLITS["test"]
-    assert recipe.SPLITS["test"][-len(fresh):] == fresh  # appended to the test split
-    before = [d for drives in recipe.SPLITS.values() for d in drives if d not in fresh]
-    before += _legacy_drives()
+    [fresh] = recipe.FRESH_TEST_SPLITS.values()
+    before = [d for drives in recipe.SPLITS.values() for d in drives] + _legacy_drives()
     assert not {d.seed for d in fresh} & {d.seed for d in before}
     assert not {d.sequence for d in fresh} & {d.sequence for d in before}
     assert {d.trajectory for d in fresh if d.trajectory} == {"02.txt", "06.txt"}
     assert sum(d.trajectory is None for d in fresh) == 10
     assert all(d.frames == recipe.TEST_FRAMES for d in fresh)
-    # the base test drives are still the test split the earlier choices were reported on
-    assert recipe.SPLITS["test"][:len(recipe.BASE_SPLITS["test"])] == recipe.BASE_SPLITS["test"]
+    # the test split is still the one the earlier choices were reported on
+    assert recipe.SPLITS["test"] == recipe.BASE_SPLITS["test"]
+    assert recipe.SIMULATED_SPLITS == {**recipe.SPLITS, "fresh_test": fresh}
 
 
 def test_split_simulation_resumes_without_redoing_finished_drives(monkeypatch, tmp_path):
@@ -262,7 +263,8 @@ def test_simulate_splits_simulates_the_three_splits_and_trains_nothing(monkeypat
                         lambda root, drives: simulated.append((root, drives)))
     monkeypatch.setattr(recipe, "hregnet", lambda *args: calls.append(args))
     assert recipe.main(["--work", str(tmp_path), "--simulate-splits"]) == 0
-    assert [(root.name, drives) for root, drives in simulated] == list(recipe.SPLITS.items())
+    assert [(root.name, drives) for root, drives in simulated] == \
+        list(recipe.SPLITS.items()) + list(recipe.FRESH_TEST_SPLITS.items())
     assert calls == []
 
 
@@ -304,7 +306,7 @@ def test_splits_run_trains_on_training_chooses_on_validation_and_only_reports_te
                   f"{recipe.TURN_DRIVES_RUN}_blend": 0.97, highway_run: 0.968,
                   f"{highway_run}_blend": 0.975, all_run: 0.98, f"{all_run}_blend": 0.972}
     highways = {d.sequence for d in recipe.HIGHWAY_SPLITS["validation"]}
-    recall[("test", all_run)] = 0.9
+    recall[("test", all_run)], recall[("fresh_test", all_run)] = 0.9, 0.8
 
     def benchmark(*args):
         root, weights = Path(args[1]), Path(_value(list(args), "--weights"))
@@ -331,7 +333,8 @@ def test_splits_run_trains_on_training_chooses_on_validation_and_only_reports_te
     assert recipe.main(["--work", str(tmp_path), "--processes", "1"]) == 0
     # the three splits, then the sharp-turn drives', the highway drives' and every drive's
     # training and validation drives (simulate_split skips those simulated before)
-    assert simulated == ["training", "validation", "test"] + ["training", "validation"] * 3
+    assert simulated == ["training", "validation", "test", "fresh_test"] + \
+        ["training", "validation"] * 3
     soup = recipe.SOUP_RUN
     assert gated == ["run_splits", "run_finetune", "run_splits_descriptor_heads",
                      "run_splits_yaw45", "run_splits_fine_sup01", "run_splits_fine_start",
@@ -431,7 +434,7 @@ def test_splits_run_trains_on_training_chooses_on_validation_and_only_reports_te
                                "run_splits", recipe.TURN_DRIVES_RUN,
                                f"{recipe.TURN_DRIVES_RUN}_blend", highway_run,
                                f"{highway_run}_blend", all_run, f"{all_run}_blend")],
-                           ("test", all_run), ("test", all_run)]
+                           ("test", all_run), ("fresh_test", all_run)]
     # the sharp-turn drives' arm: the winner's coarse head on the sharp-turn drives only, its
     # best epoch by the sharp-turn validation drives' loss, then blended with the winner
     turn_run = by_out[recipe.TURN_DRIVES_RUN]
@@ -485,8 +488,8 @@ def test_splits_run_trains_on_training_chooses_on_validation_and_only_reports_te
     assert Path(copy[1]) == tmp_path / all_run / "best.safetensors"
     assert (tmp_path / f"benchmark_test_{all_run}.json").is_file()
     # the chosen one is reported on the base test drives, then apart on the fresh ones
-    fresh = json.loads((tmp_path / f"benchmark_test_fresh_{all_run}.json").read_text())
-    assert fresh["overall"]["recall"] == 0.9
+    fresh = json.loads((tmp_path / f"benchmark_fresh_test_{all_run}.json").read_text())
+    assert fresh["overall"]["recall"] == 0.8
     assert (tmp_path / "benchmark_validation_turns_run_splits.json").is_file()
     assert (tmp_path / "benchmark_validation_all_run_splits.json").is_file()
     assert not any(c[0] == "train" and any("test" == Path(a).name for a in c) for c in calls)
@@ -546,7 +549,7 @@ def test_no_highway_drives_arm_installs_the_choice_with_the_sharp_turn_drives(mo
         recall=lambda run: 0.99 if run == recipe.TURN_DRIVES_RUN else 0.9, turn_drives=True)
     trained = [Path(_value(c, "--out")).name for c in calls if c[0] == "train"]
     assert recipe.TURN_DRIVES_RUN in trained and recipe.HIGHWAY_DRIVES_RUN not in trained
-    assert benchmarked[-1] == ("test", recipe.TURN_DRIVES_RUN)
+    assert benchmarked[-2:] == [("test", recipe.TURN_DRIVES_RUN), ("fresh_test", recipe.TURN_DRIVES_RUN)]
     assert not any(run.startswith(recipe.HIGHWAY_DRIVES_RUN) for _, run in benchmarked)
     assert recipe.ALL_DRIVES_RUN not in trained
     assert not list(tmp_path.glob("benchmark_validation_all_*.json"))
@@ -564,7 +567,8 @@ def test_no_highway_drives_arm_still_trains_every_drive_together_and_chooses_on_
         turn_drives=True)
     trained = [Path(_value(c, "--out")).name for c in calls if c[0] == "train"]
     assert recipe.HIGHWAY_DRIVES_RUN not in trained and trained[-1] == recipe.ALL_DRIVES_RUN
-    assert benchmarked[-1] == ("test", f"{recipe.ALL_DRIVES_RUN}_blend")
+    assert benchmarked[-2:] == [(split, f"{recipe.ALL_DRIVES_RUN}_blend")
+                                for split in ("test", "fresh_test")]
     # (the first choice is the shipped recipe's run: with every score equal the first wins)
     assert [run for _, run in benchmarked[-7:-2]] == [
         "run_finetune", recipe.TURN_DRIVES_RUN, f"{recipe.TURN_DRIVES_RUN}_blend",
@@ -630,7 +634,8 @@ def test_the_detector_arm_is_gated_out_and_its_blend_with_the_splits_run_is_chos
     # and is installed
     assert not any(run == "run_splits_detector_heads" for _, run in benchmarked)
     assert benchmarked[-3:] == [("validation", "run_splits_detector_heads_blend"),
-                                *[("test", "run_splits_detector_heads_blend")] * 2]
+                                ("test", "run_splits_detector_heads_blend"),
+                                ("fresh_test", "run_splits_detector_heads_blend")]
     assert copies == [tmp_path / "run_splits_detector_heads_blend" / "best.safetensors"]
 
 
@@ -714,7 +719,7 @@ def test_the_blend_turn_arm_trains_the_turns_run_from_the_blend_at_two_seeds_and
     validated = [run for split, run in benchmarked if split == "validation"]
     assert {first, f"{first}_blend", second, f"{second}_blend"} <= set(validated)
     assert {Path(b[4]).parent.name for b in towards} | {recipe.SOUP_RUN} <= set(validated)
-    assert benchmarked[-1] == ("test", f"{second}_blend")
+    assert benchmarked[-2:] == [("test", f"{second}_blend"), ("fresh_test", f"{second}_blend")]
 
 
 @pytest.mark.parametrize("skip", ["--no-detector-arm", "--no-blend-turn-arm"])
@@ -788,7 +793,8 @@ def test_a_candidate_that_registers_fewer_real_pair_tries_than_the_splits_run_is
     assert (("validation", recipe.TURN_ARM_RUN) not in benchmarked
             and ("validation", "run_finetune") not in benchmarked)
     assert [run for split, run in benchmarked] == \
-        ["run_splits", recipe.TURN_CONTROL_RUN, *[recipe.TURN_CONTROL_RUN] * 2]
+        ["run_splits", recipe.TURN_CONTROL_RUN, recipe.TURN_CONTROL_RUN,
+         recipe.TURN_CONTROL_RUN]
     assert copies == [tmp_path / recipe.TURN_CONTROL_RUN / "best.safetensors"]
 
 
