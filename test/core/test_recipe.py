@@ -549,7 +549,7 @@ def test_no_highway_drives_arm_installs_the_choice_with_the_sharp_turn_drives(mo
         recall=lambda run: 0.99 if run == recipe.TURN_DRIVES_RUN else 0.9, turn_drives=True)
     trained = [Path(_value(c, "--out")).name for c in calls if c[0] == "train"]
     assert recipe.TURN_DRIVES_RUN in trained and recipe.HIGHWAY_DRIVES_RUN not in trained
-    assert benchmarked[-2:] == [("test", recipe.TURN_DRIVES_RUN), ("fresh_test", recipe.TURN_DRIVES_RUN)]
+    assert benchmarked[-2:] == [(split, recipe.TURN_DRIVES_RUN) for split in ("test", "fresh_test")]
     assert not any(run.startswith(recipe.HIGHWAY_DRIVES_RUN) for _, run in benchmarked)
     assert recipe.ALL_DRIVES_RUN not in trained
     assert not list(tmp_path.glob("benchmark_validation_all_*.json"))
