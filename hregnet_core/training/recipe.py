@@ -391,14 +391,17 @@ TURN_DRIVES_ARGS = [*split_run_args(epochs=TURN_DRIVES_EPOCHS, stride=1, lr="2.5
 # (TURN_BLEND) are compared with the winner and the arm above on every validation drive.
 HIGHWAY_DRIVES_RUN = "run_splits_highway_drives"
 HIGHWAY_DRIVES_ARGS = TURN_DRIVES_ARGS
-# The arm "every drive together" (unless --no-all-drives-arm): the two arms above each
+# The arm "every drive together" (with --all-drives-arm; a comparison arm, measured on the
+# validation drives after the default had been installed, not yet a step of the default's
+# recipe, since its test figures were not yet measured): the two arms above each
 # trained the winner's coarse head on a few special drives and gave back pairs of the other
 # kinds (the highway arm 29 base pairs). This one trains it, from the same winner, on the
 # training drives of all three kinds at once (SPLITS: base, sharp-turn, highway), one epoch
 # on every ALL_DRIVES_STRIDE-th source frame plus every frame turning by more than
 # TURN_ARM_DEG, twice (the sharp turns stay a tenth of the pairs rather than a hundredth),
-# with the sharp-turn arm's feature cache; validated on every validation drive. It and its
-# blend (TURN_BLEND) join the candidates of the step before, chosen on every validation drive.
+# with the sharp-turn arm's feature cache; validated on every validation drive. With the
+# option it and its blend (TURN_BLEND) join the candidates of the step before, chosen on every
+# validation drive.
 ALL_DRIVES_RUN = "run_splits_all_drives"
 ALL_DRIVES_STRIDE = 6
 ALL_DRIVES_ARGS = [*split_run_args(epochs=1, stride=ALL_DRIVES_STRIDE, lr="2.5e-4", seed=15),
@@ -858,11 +861,12 @@ def main(argv: list[str] | None = None) -> int:
                         help="after the arm 'sharp-turn drives', neither train the arm with "
                              "the 32-beam highway drives (HIGHWAY_SPLITS) added nor choose "
                              "again on every validation drive")
-    parser.add_argument("--no-all-drives-arm", action="store_true",
-                        help="after the sharp-turn (and highway) step, do not train the "
-                             "winner's coarse head on the training drives of every kind "
-                             "together (ALL_DRIVES_ARGS) nor choose again on every validation "
-                             "drive")
+    parser.add_argument("--all-drives-arm", action="store_true",
+                        help="after the sharp-turn (and highway) step, also train the winner's "
+                             "coarse head one epoch on the training drives of every kind "
+                             "together (ALL_DRIVES_ARGS; about 70 min on 2 cores) and choose "
+                             "again on every validation drive with it and its blend among the "
+                             "candidates (a comparison arm: see MODEL_CARD.md)")
     parser.add_argument("--no-wide-yaw-arm", action="store_true",
                         help="do not train the candidate with the splits run's heads one epoch "
                              f"further at +-{WIDE_YAW_DEG:g} deg of source yaw (60-90 min "
@@ -945,7 +949,7 @@ def main(argv: list[str] | None = None) -> int:
                                                                 args.processes), splits_best)
                 best = choose_on_validation(args.work, [winner, *arms], SPLITS)
                 print(f"chosen on validation with the highway drives: {best}", flush=True)
-            if not args.no_all_drives_arm:
+            if args.all_drives_arm:
                 arms += real_pair_gate(train_all_drives_arm(args.work, winner, args.processes),
                                        splits_best)
                 best = choose_on_validation(args.work, [winner, *arms], SPLITS)

@@ -330,7 +330,7 @@ def test_splits_run_trains_on_training_chooses_on_validation_and_only_reports_te
         return {"overall": {"recall": score, "rte_mean_m": 0.1}}
 
     monkeypatch.setattr(recipe, "hregnet_json", benchmark)
-    assert recipe.main(["--work", str(tmp_path), "--processes", "1"]) == 0
+    assert recipe.main(["--work", str(tmp_path), "--processes", "1", "--all-drives-arm"]) == 0
     # the three splits, then the sharp-turn drives', the highway drives' and every drive's
     # training and validation drives (simulate_split skips those simulated before)
     assert simulated == ["training", "validation", "test", "fresh_test"] + \
@@ -540,12 +540,13 @@ def _stubbed_recipe(monkeypatch, tmp_path, *argv, recall=lambda run: 0.9,
 
 def test_no_highway_drives_arm_installs_the_choice_with_the_sharp_turn_drives(monkeypatch,
                                                                              tmp_path):
-    # the sharp-turn arm scores best; without the highway and all-drives steps nothing else is
-    # trained or benchmarked on the highway drives, and the sharp-turn step's choice is tested
+    # the sharp-turn arm scores best; without the highway step (and without --all-drives-arm)
+    # nothing else is trained or benchmarked on the highway drives, and the sharp-turn step's
+    # choice is the one tested
     calls, benchmarked = _stubbed_recipe(
         monkeypatch, tmp_path, "--no-descriptor-arm", "--no-wide-yaw-arm",
         "--no-fine-supervised-arm", "--no-detector-arm", "--no-highway-drives-arm",
-        "--no-all-drives-arm", "--no-install",
+        "--no-install",
         recall=lambda run: 0.99 if run == recipe.TURN_DRIVES_RUN else 0.9, turn_drives=True)
     trained = [Path(_value(c, "--out")).name for c in calls if c[0] == "train"]
     assert recipe.TURN_DRIVES_RUN in trained and recipe.HIGHWAY_DRIVES_RUN not in trained
@@ -557,12 +558,12 @@ def test_no_highway_drives_arm_installs_the_choice_with_the_sharp_turn_drives(mo
 
 def test_no_highway_drives_arm_still_trains_every_drive_together_and_chooses_on_all(
         monkeypatch, tmp_path):
-    # without the highway arm, the all-drives arm still trains from the winner and competes
-    # with the winner and the sharp-turn candidates on every validation drive
+    # without the highway arm, the all-drives arm (when asked for) still trains from the
+    # winner and competes with the winner and the sharp-turn candidates on every validation drive
     calls, benchmarked = _stubbed_recipe(
         monkeypatch, tmp_path, "--no-descriptor-arm", "--no-wide-yaw-arm",
         "--no-fine-supervised-arm", "--no-detector-arm", "--no-highway-drives-arm",
-        "--no-install",
+        "--all-drives-arm", "--no-install",
         recall=lambda run: 0.99 if run == f"{recipe.ALL_DRIVES_RUN}_blend" else 0.9,
         turn_drives=True)
     trained = [Path(_value(c, "--out")).name for c in calls if c[0] == "train"]
