@@ -391,9 +391,9 @@ TURN_DRIVES_ARGS = [*split_run_args(epochs=TURN_DRIVES_EPOCHS, stride=1, lr="2.5
 # (TURN_BLEND) are compared with the winner and the arm above on every validation drive.
 HIGHWAY_DRIVES_RUN = "run_splits_highway_drives"
 HIGHWAY_DRIVES_ARGS = TURN_DRIVES_ARGS
-# The arm "every drive together" (with --all-drives-arm; a comparison arm, measured on the
-# validation drives after the default had been installed, not yet a step of the default's
-# recipe, since its test figures were not yet measured): the two arms above each
+# The arm "every drive together" (with --all-drives-arm; a comparison arm: on all 35
+# validation drives it and its blend register fewer pairs than the winner, 1948 and 2001
+# against 2014, so the default recipe leaves it out): the two arms above each
 # trained the winner's coarse head on a few special drives and gave back pairs of the other
 # kinds (the highway arm 29 base pairs). This one trains it, from the same winner, on the
 # training drives of all three kinds at once (SPLITS: base, sharp-turn, highway), one epoch
@@ -866,7 +866,8 @@ def main(argv: list[str] | None = None) -> int:
                              "coarse head one epoch on the training drives of every kind "
                              "together (ALL_DRIVES_ARGS; about 70 min on 2 cores) and choose "
                              "again on every validation drive with it and its blend among the "
-                             "candidates (a comparison arm: see MODEL_CARD.md)")
+                             "candidates (a comparison arm that loses to the winner on "
+                             "validation: see MODEL_CARD.md)")
     parser.add_argument("--no-wide-yaw-arm", action="store_true",
                         help="do not train the candidate with the splits run's heads one epoch "
                              f"further at +-{WIDE_YAW_DEG:g} deg of source yaw (60-90 min "
