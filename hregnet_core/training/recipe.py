@@ -684,6 +684,12 @@ def _train_drives_arm(work: Path, start: Path, run: Path, splits: dict, run_args
     return [arm, blend_arm(start, arm, TURN_BLEND)]
 
 
+def _turn_drives_cache(work: Path) -> tuple[str, str]:
+    """``--cache-dir`` of the arm "sharp-turn drives"'s feature cache, which the later
+    coarse-head arms read too."""
+    return "--cache-dir", str(work / TURN_DRIVES_RUN / "feature_cache")
+
+
 def train_turn_drives_arm(work: Path, start: Path, processes: int = 1) -> list[Path]:
     """The arm "sharp-turn drives" (``TURN_DRIVES_ARGS`` on ``TURN_SPLITS``) from ``start``, in
     ``WORK/TURN_DRIVES_RUN``; returns its best checkpoint and its blend with ``start``."""
@@ -695,20 +701,18 @@ def train_highway_drives_arm(work: Path, start: Path, processes: int = 1) -> lis
     """The arm "sharp-turn and highway drives" (``HIGHWAY_DRIVES_ARGS`` on ``TURN_SPLITS`` and
     ``HIGHWAY_SPLITS``) from ``start``, in ``WORK/HIGHWAY_DRIVES_RUN``, with the arm
     "sharp-turn drives"'s feature cache; returns its best checkpoint and its blend."""
-    cache = ("--cache-dir", str(work / TURN_DRIVES_RUN / "feature_cache"))
     return _train_drives_arm(work, start, work / HIGHWAY_DRIVES_RUN,
                              _joined(TURN_SPLITS, HIGHWAY_SPLITS), HIGHWAY_DRIVES_ARGS,
-                             processes, HIGHWAY_SPLITS, cache)
+                             processes, HIGHWAY_SPLITS, _turn_drives_cache(work))
 
 
 def train_all_drives_arm(work: Path, start: Path, processes: int = 1) -> list[Path]:
     """The arm "every drive together" (``ALL_DRIVES_ARGS`` on every drive of ``SPLITS``) from
     ``start``, in ``WORK/ALL_DRIVES_RUN``, with the arm "sharp-turn drives"'s feature cache;
     returns its best checkpoint and its blend."""
-    cache = ("--cache-dir", str(work / TURN_DRIVES_RUN / "feature_cache"))
     training = {name: SPLITS[name] for name in ("training", "validation")}
     return _train_drives_arm(work, start, work / ALL_DRIVES_RUN, SPLITS, ALL_DRIVES_ARGS,
-                             processes, training, cache)
+                             processes, training, _turn_drives_cache(work))
 
 
 def train_wide_yaw_arm(work: Path, start: Path, processes: int = 1) -> Path:
