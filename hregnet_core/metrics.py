@@ -30,6 +30,33 @@ def rte_rre(estimated: np.ndarray, ground_truth: np.ndarray) -> tuple[np.ndarray
     return rte_m, rotation_angle_deg(relative)
 
 
+ERROR_COMPONENTS = ("along_m", "cross_m", "vertical_m", "yaw_deg", "tilt_deg")
+
+
+def error_components(estimated: np.ndarray, ground_truth: np.ndarray) -> dict:
+    """Where a ``[..., 4, 4]`` estimate misses the truth: its translation error split along the
+    true translation's horizontal direction (``along_m``, signed: negative is too short),
+    across it in the horizontal plane (``cross_m``) and vertically (``vertical_m``, signed);
+    its rotation error split into yaw about the vertical (``yaw_deg``, signed) and what is left,
+    the roll and pitch together (``tilt_deg``). Frames as ``rte_rre``'s: the translation error
+    lies in the target frame."""
+    error = estimated[..., :3, 3] - ground_truth[..., :3, 3]
+    heading = ground_truth[..., :2, 3]
+    length = np.linalg.norm(heading, axis=-1, keepdims=True)
+    # a pair that barely moves has no direction of travel: its x axis stands in for one
+    heading = np.where(length > 1e-6, heading / np.maximum(length, 1e-12), [1.0, 0.0])
+    along = np.sum(error[..., :2] * heading, axis=-1)
+    cross = error[..., 1] * heading[..., 0] - error[..., 0] * heading[..., 1]
+    rotation = estimated[..., :3, :3] @ np.swapaxes(ground_truth[..., :3, :3], -1, -2)
+    yaw = np.arctan2(rotation[..., 1, 0], rotation[..., 0, 0])
+    c, s = np.cos(-yaw), np.sin(-yaw)
+    unyawed = np.zeros(yaw.shape + (3, 3))
+    unyawed[..., 0, 0], unyawed[..., 0, 1], unyawed[..., 1, 0], unyawed[..., 1, 1] = c, -s, s, c
+    unyawed[..., 2, 2] = 1.0
+    return {"along_m": along, "cross_m": cross, "vertical_m": error[..., 2],
+            "yaw_deg": np.degrees(yaw), "tilt_deg": rotation_angle_deg(unyawed @ rotation)}
+
+
 def registered(rte_m, rre_deg) -> np.ndarray:
     """The paper's success criterion, elementwise: RTE < 2 m and RRE < 5 deg."""
     return ((np.asarray(rte_m, float) < SUCCESS_RTE_M)

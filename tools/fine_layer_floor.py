@@ -11,7 +11,9 @@ source keypoint's virtual point from its nearest target keypoints, weighted by t
 distances). The gap between the last two is what the fine matchers' weighting costs; the
 last is the floor the keypoints themselves set. It also reports each layer's keypoint
 repeatability (the median distance from a source keypoint, moved by the truth, to the
-nearest target keypoint of its layer). Prints a Markdown table (``--json``: the figures
+nearest target keypoint of its layer), and where the network's own pose misses on its
+successful pairs (``metrics.error_components``: along the travel, across it, vertically, in
+yaw and in tilt). Prints a Markdown table (``--json``: the figures
 only, on stdout).
 """
 from __future__ import annotations
@@ -26,7 +28,7 @@ import torch
 
 from hregnet_core.checkpoint import load_weights
 from hregnet_core.kabsch import weighted_kabsch
-from hregnet_core.metrics import rte_rre
+from hregnet_core.metrics import ERROR_COMPONENTS, error_components, registered, rte_rre
 from hregnet_core.network import MATCH_K, HRegNet
 from hregnet_core.progress import progress
 from hregnet_core.registrar import to_matrix
@@ -89,6 +91,7 @@ def measure(root: str, weights: list[str], every: int, show: bool = True) -> dic
         load_weights(model, path)
         model.eval()
         errors: dict[str, list] = {name: [] for name in POSES}
+        network_poses, truths = [], []
         repeatability: dict[int, list] = {layer: [] for layer in (1, 2, 3)}
         generator = torch.Generator().manual_seed(0)
         for pair in progress(pairs, desc=path, unit="pair", enabled=show):
@@ -109,6 +112,8 @@ def measure(root: str, weights: list[str], every: int, show: bool = True) -> dic
                                                        dst[f"xyz_{layer}"][0], pair.transform)[1])
             for name, pose in poses.items():
                 errors[name].append([float(e) for e in rte_rre(pose, pair.transform)])
+            network_poses.append(poses["network"])
+            truths.append(pair.transform)
         figures = {}
         for name, values in errors.items():
             values = np.array(values)
@@ -117,9 +122,22 @@ def measure(root: str, weights: list[str], every: int, show: bool = True) -> dic
                              "rre_mean_deg": float(values[:, 1].mean()),
                              "rre_median_deg": float(np.median(values[:, 1]))}
         report[path] = {"poses": figures, "pairs": len(pairs),
+                        "network_error_components": component_figures(
+                            np.array(network_poses), np.array(truths)),
                         "repeatability_m": {layer: float(np.median(values))
                                             for layer, values in repeatability.items()}}
     return report
+
+
+def component_figures(estimated: np.ndarray, truths: np.ndarray) -> dict:
+    """{component of ``error_components``: its mean and mean absolute value} over the pairs
+    ``[N, 4, 4]`` that the estimates register (the paper's success), and their count."""
+    success = registered(*rte_rre(estimated, truths))
+    parts = error_components(estimated[success], truths[success])
+    figures = {name: {"mean": float(parts[name].mean()) if success.any() else float("nan"),
+                      "mean_abs": float(np.abs(parts[name]).mean()) if success.any()
+                      else float("nan")} for name in ERROR_COMPONENTS}
+    return {"successful": int(success.sum()), **figures}
 
 
 def table(report: dict) -> str:
@@ -134,7 +152,18 @@ def table(report: dict) -> str:
               "nearest target keypoint under the truth), layers 1 / 2 / 3: "
               + " / ".join(f"{entry['repeatability_m'][layer]:.2f}" for layer in (1, 2, 3)) + " m"
               for name, entry in report.items()]
+    lines += ["", "The network's pose on its successful pairs, mean |error| (mean signed):",
+              "| checkpoint | along m | across m | vertical m | yaw deg | tilt deg |",
+              "|---|---|---|---|---|---|"]
+    for name, entry in report.items():
+        parts = entry["network_error_components"]
+        cells = [f"{parts[c]['mean_abs']:.3f}"
+                 + ("" if c == "tilt_deg" else f" ({parts[c]['mean']:+.3f})")
+                 for c in ERROR_COMPONENTS]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
     lines += [f"- {pose}: {text}" for pose, text in POSES.items()]
+    lines.append("- along: the translation error along the true horizontal travel (negative: "
+                 "too short); across: beside it; tilt: roll and pitch together (unsigned)")
     return "\n".join(lines)
 
 

@@ -67,4 +67,20 @@ def test_no_fine_layer_keeps_the_start_and_the_report_names_every_pose(tmp_path)
     assert all(np.isfinite(list(f.values())).all() for f in poses.values())
     assert set(entry["repeatability_m"]) == {1, 2, 3}
     assert all(value > 0 for value in entry["repeatability_m"].values())
+    parts = entry["network_error_components"]
+    assert parts["successful"] == 1  # the one pair registers (RTE < 2 m above)
+    assert np.isclose(np.hypot(np.hypot(parts["along_m"]["mean"], parts["cross_m"]["mean"]),
+                               parts["vertical_m"]["mean"]), poses["network"]["rte_mean_m"])
     assert "ideal_layer1" in tool.table(report) and "layers 1 / 2 / 3" in tool.table(report)
+    assert "vertical m" in tool.table(report)
+
+
+def test_error_components_count_only_the_registered_pairs():
+    truth = np.stack([_motion(), _motion()])
+    est = truth.copy()
+    est[0, 2, 3] += 0.3  # 0.3 m too high: registered
+    est[1, 0, 3] += 5.0  # 5 m off: a failure, left out
+    parts = tool.component_figures(est, truth)
+    assert parts["successful"] == 1
+    assert np.isclose(parts["vertical_m"]["mean"], 0.3)
+    assert np.isclose(parts["along_m"]["mean_abs"], 0.0)

@@ -121,3 +121,36 @@ def test_registration_summary_takes_mean_and_std_over_successful_pairs_only():
 def test_recall_curve_counts_pairs_below_each_threshold():
     curve = metrics.recall_curve(np.array([0.1, 0.5, 0.5, 1.9]), np.array([0.0, 0.5, 0.6, 2.0]))
     np.testing.assert_allclose(curve, [0.0, 0.25, 0.75, 1.0])
+
+
+def _pose(yaw_deg=0.0, roll_deg=0.0, shift=(0.0, 0.0, 0.0)):
+    yaw, roll = np.radians(yaw_deg), np.radians(roll_deg)
+    rz = np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]])
+    rx = np.array([[1, 0, 0], [0, np.cos(roll), -np.sin(roll)], [0, np.sin(roll), np.cos(roll)]])
+    pose = np.eye(4)
+    pose[:3, :3] = rz @ rx
+    pose[:3, 3] = shift
+    return pose
+
+
+def test_error_components_split_the_miss_along_across_and_up_and_into_yaw_and_tilt():
+    truth = _pose(yaw_deg=20.0, shift=(6.0, 8.0, 0.1))  # travels along (0.6, 0.8)
+    # 0.5 m too short along the travel, 0.2 m to its left, 0.05 m too high
+    shift = truth[:3, 3] + [-0.5 * 0.6 - 0.2 * 0.8, -0.5 * 0.8 + 0.2 * 0.6, 0.05]
+    est = _pose(yaw_deg=20.0 + 1.5, roll_deg=0.4, shift=shift)
+    parts = metrics.error_components(est, truth)
+    assert set(parts) == set(metrics.ERROR_COMPONENTS)
+    assert np.isclose(parts["along_m"], -0.5) and np.isclose(parts["cross_m"], 0.2)
+    assert np.isclose(parts["vertical_m"], 0.05)
+    assert np.isclose(parts["yaw_deg"], 1.5, atol=0.01)
+    assert np.isclose(parts["tilt_deg"], 0.4, atol=0.01)
+    # the parts of the translation make up the RTE; a pure roll error has no yaw
+    rte, _ = metrics.rte_rre(est, truth)
+    assert np.isclose(np.hypot(np.hypot(parts["along_m"], parts["cross_m"]),
+                               parts["vertical_m"]), rte)
+    rolled = metrics.error_components(_pose(roll_deg=0.7), _pose())
+    assert abs(rolled["yaw_deg"]) < 1e-9 and np.isclose(rolled["tilt_deg"], 0.7)
+    # a batch gives one value per pair; a pair that does not move takes x as its travel
+    batch = metrics.error_components(np.stack([est, _pose(shift=(0.3, 0, 0))]),
+                                     np.stack([truth, _pose()]))
+    assert batch["along_m"].shape == (2,) and np.isclose(batch["along_m"][1], 0.3)
