@@ -48,7 +48,14 @@ hregnet_core.training.recipe``) rebuilds them from nothing.
    the arm of step 6 with the 32-beam highway drives of ``HIGHWAY_SPLITS`` added) and its
    blend; gate them and keep the highest recall among the winner, step 6's arms and these
    on every validation drive, highways included (``--no-highway-drives-arm`` skips this
-   step). Benchmark the kept one once on the test drives, to report; install it as
+   step).
+8. With ``--all-drives-arm`` only (a comparison arm), from the same winner, the arm "every
+   drive together" (``ALL_DRIVES_ARGS``: its coarse head on the training drives of every
+   kind at once) and its blend; gated and chosen as in step 7.
+9. From the same winner, the arm "fine heads on every drive" (``ALL_DRIVES_FINE_ARGS``: step
+   8's pairs, its two fine heads instead) and its blend; gated and chosen as in step 7
+   (``--no-all-drives-fine-arm`` skips this step). Benchmark the kept one once on the test
+   drives, then on the fresh test drives, to report; install it as
    ``hregnet_core/weights/hregnet_sim.safetensors``.
 
 Every step resumes: finished drives and finished training runs are skipped, an interrupted
@@ -404,9 +411,18 @@ HIGHWAY_DRIVES_ARGS = TURN_DRIVES_ARGS
 # validation drive.
 ALL_DRIVES_RUN = "run_splits_all_drives"
 ALL_DRIVES_STRIDE = 6
-ALL_DRIVES_ARGS = [*split_run_args(epochs=1, stride=ALL_DRIVES_STRIDE, lr="2.5e-4", seed=15),
-                   "--turn-deg", str(TURN_ARM_DEG), "--turn-repeat", str(TURN_ARM_REPEAT),
-                   "--heads", "coarse"]
+ALL_DRIVES_PAIRS = [*split_run_args(epochs=1, stride=ALL_DRIVES_STRIDE, lr="2.5e-4", seed=15),
+                    "--turn-deg", str(TURN_ARM_DEG), "--turn-repeat", str(TURN_ARM_REPEAT)]
+ALL_DRIVES_ARGS = [*ALL_DRIVES_PAIRS, "--heads", "coarse"]
+# The arm "fine heads on every drive" (unless --no-all-drives-fine-arm; recipe step 9): the
+# same pairs (seed and all, so the same cached pyramids), but the winner's two fine heads
+# train and its coarse head stays: the fine layers set the RTE and RRE floor of the
+# registered pairs (MODEL_CARD.md, "Where the RTE and RRE floor comes from"), and the coarse
+# head trained on every drive gave back recall. It and its blend (TURN_BLEND) join the
+# candidates of the steps before, chosen on every validation drive; on 2026-12-20 it won
+# there (2020 of 2100 pairs against the winner's 2014) and is the default.
+ALL_DRIVES_FINE_RUN = "run_splits_all_drives_fine"
+ALL_DRIVES_FINE_ARGS = [*ALL_DRIVES_PAIRS, "--heads", "fine2", "fine1"]
 # The run folders (descriptors, heads) of the arm for each descriptor loss.
 DESCRIPTOR_ARM_RUNS = {
     "matching": ("run_splits_descriptors", "run_splits_descriptor_heads"),
@@ -706,13 +722,17 @@ def train_highway_drives_arm(work: Path, start: Path, processes: int = 1) -> lis
                              processes, HIGHWAY_SPLITS, _turn_drives_cache(work))
 
 
-def train_all_drives_arm(work: Path, start: Path, processes: int = 1) -> list[Path]:
+def train_all_drives_arm(work: Path, start: Path, processes: int = 1,
+                         fine: bool = False) -> list[Path]:
     """The arm "every drive together" (``ALL_DRIVES_ARGS`` on every drive of ``SPLITS``) from
     ``start``, in ``WORK/ALL_DRIVES_RUN``, with the arm "sharp-turn drives"'s feature cache;
-    returns its best checkpoint and its blend."""
+    ``fine``: the arm "fine heads on every drive" instead (``ALL_DRIVES_FINE_ARGS``, in
+    ``WORK/ALL_DRIVES_FINE_RUN``). Returns its best checkpoint and its blend."""
     training = {name: SPLITS[name] for name in ("training", "validation")}
-    return _train_drives_arm(work, start, work / ALL_DRIVES_RUN, SPLITS, ALL_DRIVES_ARGS,
-                             processes, training, _turn_drives_cache(work))
+    run, run_args = ((ALL_DRIVES_FINE_RUN, ALL_DRIVES_FINE_ARGS) if fine
+                     else (ALL_DRIVES_RUN, ALL_DRIVES_ARGS))
+    return _train_drives_arm(work, start, work / run, SPLITS, run_args, processes, training,
+                             _turn_drives_cache(work))
 
 
 def train_wide_yaw_arm(work: Path, start: Path, processes: int = 1) -> Path:
@@ -872,6 +892,12 @@ def main(argv: list[str] | None = None) -> int:
                              "again on every validation drive with it and its blend among the "
                              "candidates (a comparison arm that loses to the winner on "
                              "validation: see MODEL_CARD.md)")
+    parser.add_argument("--no-all-drives-fine-arm", action="store_true",
+                        help="after the sharp-turn (and highway) step, do not train the "
+                             "winner's two fine heads one epoch on the training drives of "
+                             "every kind (ALL_DRIVES_FINE_ARGS; about 30 min on 2 cores, its "
+                             "two benchmarks on every validation drive about 20 more), nor "
+                             "choose again with it and its blend among the candidates")
     parser.add_argument("--no-wide-yaw-arm", action="store_true",
                         help="do not train the candidate with the splits run's heads one epoch "
                              f"further at +-{WIDE_YAW_DEG:g} deg of source yaw (60-90 min "
@@ -954,11 +980,16 @@ def main(argv: list[str] | None = None) -> int:
                                                                 args.processes), splits_best)
                 best = choose_on_validation(args.work, [winner, *arms], SPLITS)
                 print(f"chosen on validation with the highway drives: {best}", flush=True)
-            if args.all_drives_arm:
-                arms += real_pair_gate(train_all_drives_arm(args.work, winner, args.processes),
-                                       splits_best)
+            for fine, asked in ((False, args.all_drives_arm),
+                                (True, not args.no_all_drives_fine_arm)):
+                if not asked:
+                    continue
+                arms += real_pair_gate(train_all_drives_arm(args.work, winner, args.processes,
+                                                            fine), splits_best)
                 best = choose_on_validation(args.work, [winner, *arms], SPLITS)
-                print(f"chosen on validation with every drive together: {best}", flush=True)
+                heads = "fine heads" if fine else "coarse head"
+                print(f"chosen on validation with the {heads} on every drive: {best}",
+                      flush=True)
         for split, splits in (("test", BASE_SPLITS), ("fresh_test", FRESH_TEST_SPLITS)):
             report = split_benchmark(args.work, split, best, splits=splits)["overall"]
             print(f"{split} drives (reported, never chosen on): recall "

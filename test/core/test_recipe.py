@@ -300,13 +300,15 @@ def test_splits_run_trains_on_training_chooses_on_validation_and_only_reports_te
     sharp = {d.sequence for d in recipe.TURN_SPLITS["validation"]}
     recall[("test", recipe.TURN_DRIVES_RUN)] = 0.9
     # With the highway drives too, the blend of the arm that trains on them wins; then the
-    # arm trained on every drive together beats it.
+    # arm trained on every drive together beats it, and the fine heads' arm beats that.
     highway_run, all_run = recipe.HIGHWAY_DRIVES_RUN, recipe.ALL_DRIVES_RUN
+    fine_run = recipe.ALL_DRIVES_FINE_RUN
     all_recall = {"run_splits": 0.96, recipe.TURN_DRIVES_RUN: 0.965,
                   f"{recipe.TURN_DRIVES_RUN}_blend": 0.97, highway_run: 0.968,
-                  f"{highway_run}_blend": 0.975, all_run: 0.98, f"{all_run}_blend": 0.972}
+                  f"{highway_run}_blend": 0.975, all_run: 0.98, f"{all_run}_blend": 0.972,
+                  fine_run: 0.985, f"{fine_run}_blend": 0.982}
     highways = {d.sequence for d in recipe.HIGHWAY_SPLITS["validation"]}
-    recall[("test", all_run)], recall[("fresh_test", all_run)] = 0.9, 0.8
+    recall[("test", fine_run)], recall[("fresh_test", fine_run)] = 0.9, 0.8
 
     def benchmark(*args):
         root, weights = Path(args[1]), Path(_value(list(args), "--weights"))
@@ -332,9 +334,10 @@ def test_splits_run_trains_on_training_chooses_on_validation_and_only_reports_te
     monkeypatch.setattr(recipe, "hregnet_json", benchmark)
     assert recipe.main(["--work", str(tmp_path), "--processes", "1", "--all-drives-arm"]) == 0
     # the three splits, then the sharp-turn drives', the highway drives' and every drive's
-    # training and validation drives (simulate_split skips those simulated before)
+    # (twice: both heads' arms) training and validation drives (simulate_split skips those
+    # simulated before)
     assert simulated == ["training", "validation", "test", "fresh_test"] + \
-        ["training", "validation"] * 3
+        ["training", "validation"] * 4
     soup = recipe.SOUP_RUN
     assert gated == ["run_splits", "run_finetune", "run_splits_descriptor_heads",
                      "run_splits_yaw45", "run_splits_fine_sup01", "run_splits_fine_start",
@@ -347,7 +350,8 @@ def test_splits_run_trains_on_training_chooses_on_validation_and_only_reports_te
                      f"{soup}_coarse0.20_fine0.50", f"{soup}_coarse0.20_fine1.00",
                      "run_splits", recipe.TURN_DRIVES_RUN, f"{recipe.TURN_DRIVES_RUN}_blend",
                      "run_splits", highway_run, f"{highway_run}_blend",
-                     "run_splits", all_run, f"{all_run}_blend"]
+                     "run_splits", all_run, f"{all_run}_blend",
+                     "run_splits", fine_run, f"{fine_run}_blend"]
     [splits_run] = [c for c in calls if c[0] == "train" and Path(_value(c, "--out")).name
                     == "run_splits"]
     assert [Path(r).name for r in splits_run[1:3]] == ["training", "validation"]
@@ -422,7 +426,7 @@ def test_splits_run_trains_on_training_chooses_on_validation_and_only_reports_te
                            ("validation", "run_splits_fine_sup01"),
                            ("validation", "run_splits_fine_start"),
                            ("validation", "run_splits_detector_heads"),
-                           *[("validation", run) for run in gated[7:-9]],
+                           *[("validation", run) for run in gated[7:-12]],
                            ("validation+turns", "run_splits"),
                            ("validation+turns", recipe.TURN_DRIVES_RUN),
                            ("validation+turns", f"{recipe.TURN_DRIVES_RUN}_blend"),
@@ -434,7 +438,12 @@ def test_splits_run_trains_on_training_chooses_on_validation_and_only_reports_te
                                "run_splits", recipe.TURN_DRIVES_RUN,
                                f"{recipe.TURN_DRIVES_RUN}_blend", highway_run,
                                f"{highway_run}_blend", all_run, f"{all_run}_blend")],
-                           ("test", all_run), ("fresh_test", all_run)]
+                           *[("validation+all", run) for run in (
+                               "run_splits", recipe.TURN_DRIVES_RUN,
+                               f"{recipe.TURN_DRIVES_RUN}_blend", highway_run,
+                               f"{highway_run}_blend", all_run, f"{all_run}_blend", fine_run,
+                               f"{fine_run}_blend")],
+                           ("test", fine_run), ("fresh_test", fine_run)]
     # the sharp-turn drives' arm: the winner's coarse head on the sharp-turn drives only, its
     # best epoch by the sharp-turn validation drives' loss, then blended with the winner
     turn_run = by_out[recipe.TURN_DRIVES_RUN]
@@ -478,17 +487,24 @@ def test_splits_run_trains_on_training_chooses_on_validation_and_only_reports_te
     assert int(_value(together, "--turn-repeat")) == recipe.TURN_ARM_REPEAT > 1
     assert _value(together, "--seed") not in {_value(turn_run, "--seed"),
                                               _value(splits_run, "--seed")}
-    turn_blend, highway_blend, all_blend = [c for c in calls if c[0] == "blend"][-3:]
+    # the fine heads on every drive: the same from the same winner, its fine heads instead
+    fine = by_out[fine_run]
+    assert fine[fine.index("--heads") + 1:] == ["fine2", "fine1"]
+    assert fine[:fine.index("--out")] == together[:together.index("--out")]
+    assert fine[fine.index("--init-weights"):fine.index("--heads")] == \
+        together[together.index("--init-weights"):together.index("--heads")]
+    turn_blend, highway_blend, all_blend, fine_blend = \
+        [c for c in calls if c[0] == "blend"][-4:]
     for blend, run in ((turn_blend, recipe.TURN_DRIVES_RUN), (highway_blend, highway_run),
-                       (all_blend, all_run)):
+                       (all_blend, all_run), (fine_blend, fine_run)):
         assert blend[1:] == [tmp_path / "run_splits" / "best.safetensors",
                              tmp_path / run / "best.safetensors", recipe.TURN_BLEND,
                              tmp_path / f"{run}_blend" / "best.safetensors"]
     [copy] = [c for c in calls if c[0] == "copy"]
-    assert Path(copy[1]) == tmp_path / all_run / "best.safetensors"
-    assert (tmp_path / f"benchmark_test_{all_run}.json").is_file()
+    assert Path(copy[1]) == tmp_path / fine_run / "best.safetensors"
+    assert (tmp_path / f"benchmark_test_{fine_run}.json").is_file()
     # the chosen one is reported on the base test drives, then apart on the fresh ones
-    fresh = json.loads((tmp_path / f"benchmark_fresh_test_{all_run}.json").read_text())
+    fresh = json.loads((tmp_path / f"benchmark_fresh_test_{fine_run}.json").read_text())
     assert fresh["overall"]["recall"] == 0.8
     assert (tmp_path / "benchmark_validation_turns_run_splits.json").is_file()
     assert (tmp_path / "benchmark_validation_all_run_splits.json").is_file()
@@ -546,7 +562,7 @@ def test_no_highway_drives_arm_installs_the_choice_with_the_sharp_turn_drives(mo
     calls, benchmarked = _stubbed_recipe(
         monkeypatch, tmp_path, "--no-descriptor-arm", "--no-wide-yaw-arm",
         "--no-fine-supervised-arm", "--no-detector-arm", "--no-highway-drives-arm",
-        "--no-install",
+        "--no-all-drives-fine-arm", "--no-install",
         recall=lambda run: 0.99 if run == recipe.TURN_DRIVES_RUN else 0.9, turn_drives=True)
     trained = [Path(_value(c, "--out")).name for c in calls if c[0] == "train"]
     assert recipe.TURN_DRIVES_RUN in trained and recipe.HIGHWAY_DRIVES_RUN not in trained
@@ -563,7 +579,7 @@ def test_no_highway_drives_arm_still_trains_every_drive_together_and_chooses_on_
     calls, benchmarked = _stubbed_recipe(
         monkeypatch, tmp_path, "--no-descriptor-arm", "--no-wide-yaw-arm",
         "--no-fine-supervised-arm", "--no-detector-arm", "--no-highway-drives-arm",
-        "--all-drives-arm", "--no-install",
+        "--all-drives-arm", "--no-all-drives-fine-arm", "--no-install",
         recall=lambda run: 0.99 if run == f"{recipe.ALL_DRIVES_RUN}_blend" else 0.9,
         turn_drives=True)
     trained = [Path(_value(c, "--out")).name for c in calls if c[0] == "train"]
@@ -578,6 +594,40 @@ def test_no_highway_drives_arm_still_trains_every_drive_together_and_chooses_on_
         f"benchmark_validation_all_{run}.json" for run in sorted([
             "run_finetune", recipe.TURN_DRIVES_RUN, f"{recipe.TURN_DRIVES_RUN}_blend",
             recipe.ALL_DRIVES_RUN, f"{recipe.ALL_DRIVES_RUN}_blend"])]
+
+
+def test_the_fine_heads_arm_trains_them_on_the_coarse_arms_pairs_and_chooses_on_all(
+        monkeypatch, tmp_path):
+    # with the coarse head's arm asked for: it, then the fine heads' (the default) on the same
+    # pairs (seed, strides, sharp turns and cache alike) from the same winner; its blend scores
+    # best on every validation drive, so it is installed and reported on test, then fresh test
+    fine_run = recipe.ALL_DRIVES_FINE_RUN
+    calls, benchmarked = _stubbed_recipe(
+        monkeypatch, tmp_path, "--no-descriptor-arm", "--no-wide-yaw-arm",
+        "--no-fine-supervised-arm", "--no-detector-arm", "--no-highway-drives-arm",
+        "--all-drives-arm", "--no-install",
+        recall=lambda run: 0.99 if run == f"{fine_run}_blend" else 0.9, turn_drives=True)
+    runs = {Path(_value(c, "--out")).name: c for c in calls if c[0] == "train"}
+    assert list(runs)[-2:] == [recipe.ALL_DRIVES_RUN, fine_run]
+    coarse, fine = runs[recipe.ALL_DRIVES_RUN], runs[fine_run]
+    assert _value(fine, "--init-weights") == _value(coarse, "--init-weights")
+    assert fine[fine.index("--heads") + 1:] == ["fine2", "fine1"]
+    assert coarse[coarse.index("--heads") + 1:] == ["coarse"]
+    # everything but the run folder and the heads is the coarse arm's
+    strip = [fine_run, recipe.ALL_DRIVES_RUN, "coarse", "fine2", "fine1"]
+    assert [a for a in fine if Path(a).name not in strip] == \
+        [a for a in coarse if Path(a).name not in strip]
+    assert benchmarked[-2:] == [(split, f"{fine_run}_blend") for split in ("test", "fresh_test")]
+    assert [run for _, run in benchmarked[-9:-2]] == [
+        "run_finetune", recipe.TURN_DRIVES_RUN, f"{recipe.TURN_DRIVES_RUN}_blend",
+        recipe.ALL_DRIVES_RUN, f"{recipe.ALL_DRIVES_RUN}_blend", fine_run, f"{fine_run}_blend"]
+    # --no-all-drives-fine-arm leaves it out
+    (tmp_path / "without").mkdir()
+    calls, _ = _stubbed_recipe(
+        monkeypatch, tmp_path / "without", "--no-descriptor-arm", "--no-wide-yaw-arm",
+        "--no-fine-supervised-arm", "--no-detector-arm", "--no-highway-drives-arm",
+        "--all-drives-arm", "--no-all-drives-fine-arm", "--no-install", turn_drives=True)
+    assert fine_run not in [Path(_value(c, "--out")).name for c in calls if c[0] == "train"]
 
 
 def test_without_the_arms_the_two_head_runs_are_the_candidates(monkeypatch, tmp_path):
