@@ -43,7 +43,7 @@ hregnet_core.training.recipe``) rebuilds them from nothing.
    sharp-turn training drives of ``TURN_SPLITS``) and its blend with the winner; gate them as
    in step 5 and keep the highest recall among the winner and those left on the whole
    validation split's base and sharp-turn drives (``--no-turn-drives-arm`` skips this step
-   and the next).
+   and the ones after it).
 7. From the same winner, the arm "sharp-turn and highway drives" (``HIGHWAY_DRIVES_ARGS``:
    the arm of step 6 with the 32-beam highway drives of ``HIGHWAY_SPLITS`` added) and its
    blend; gate them and keep the highest recall among the winner, step 6's arms and these
@@ -895,8 +895,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-all-drives-fine-arm", action="store_true",
                         help="after the sharp-turn (and highway) step, do not train the "
                              "winner's two fine heads one epoch on the training drives of "
-                             "every kind (ALL_DRIVES_FINE_ARGS; about 30 min on 2 cores, its "
-                             "two benchmarks on every validation drive about 20 more), nor "
+                             "every kind (ALL_DRIVES_FINE_ARGS; about 30 min on 2 cores, 36 "
+                             "more to cache its pyramids if no arm did, and about 45 to "
+                             "benchmark every candidate on every validation drive again), nor "
                              "choose again with it and its blend among the candidates")
     parser.add_argument("--no-wide-yaw-arm", action="store_true",
                         help="do not train the candidate with the splits run's heads one epoch "
