@@ -265,9 +265,11 @@ class RegistrationNode(Node):
                 self._lidar_frame = frame_id
                 self.status.hardware_id = self.config.hardware_id or frame_id
             self._publish_views(features, points, step, msg.header)  # before its pose
+            # counted before its pose goes out, so that whoever has the odometry of a scan
+            # finds the scan in the status (and in the next diagnostics report) too
+            self.status.processed(step, registration_ms=registration_ms,
+                                  latency_ms=(time.monotonic() - received_s) * 1e3)
             self._publish(step, stamp)
-        self.status.processed(step, registration_ms=registration_ms,
-                              latency_ms=(time.monotonic() - received_s) * 1e3)
         if step.fallback:
             self._warn(f"registration of scan {step.index} against scan {step.target_index} "
                        f"rejected ({step.reason}): constant-velocity pose published, "

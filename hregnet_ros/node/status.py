@@ -72,7 +72,7 @@ class NodeStatus:
                 self.failures_in_a_row += 1
 
     def processed(self, step, registration_ms: float, latency_ms: float) -> None:
-        """A scan was published; ``latency_ms`` from its arrival to its publication."""
+        """A scan is about to be published; ``latency_ms`` from its arrival to then."""
         with self._lock:
             self.counts["processed"] += 1
             self._latency_ms.append(latency_ms)

@@ -554,6 +554,24 @@ def test_diagnostics_report_error_after_error_after_failures_failures_in_a_row(r
         assert ok.level == DiagnosticStatus.OK and node.status.failures_in_a_row == 0
 
 
+def test_a_scan_is_in_the_status_before_its_odometry_goes_out(rclpy_context):
+    # whoever holds a scan's odometry finds that scan counted: at the moment each pose is
+    # published the status already holds it, its fallbacks included
+    with in_process_node("counted", truth_registrar(bad={2}), base_to_lidar=BASE_TO_LIDAR,
+                         frame_gap=1, stale_input_s=0.0) as (node, client):
+        seen = []
+        publish = node.odom_pub.publish
+
+        def recording(message):
+            seen.append((node.status.counts["processed"], node.status.failures_in_a_row))
+            publish(message)
+
+        node.odom_pub.publish = recording
+        for k in range(4):
+            client.publish(truth_cloud(k))
+        assert seen == [(1, 0), (2, 0), (3, 1), (4, 0)]
+
+
 def _as_message(layout: dict, t_s: float):
     from sensor_msgs.msg import PointCloud2, PointField
 
