@@ -19,7 +19,11 @@ SEGMENT_STEP_FRAMES = 10
 
 def rotation_angle_deg(rotations: np.ndarray) -> np.ndarray:
     """Angle (deg) of rotations ``[..., 3, 3]``, with the arccos argument clipped to [-1, 1]."""
-    trace = np.trace(rotations, axis1=-2, axis2=-1)
+    return angle_from_trace_deg(np.trace(rotations, axis1=-2, axis2=-1))
+
+
+def angle_from_trace_deg(trace: np.ndarray) -> np.ndarray:
+    """Angle (deg) of a rotation whose matrix has ``trace``, the arccos argument clipped."""
     return np.degrees(np.arccos(np.clip((trace - 1.0) / 2.0, -1.0, 1.0)))
 
 
@@ -49,12 +53,12 @@ def error_components(estimated: np.ndarray, ground_truth: np.ndarray) -> dict:
     cross = error[..., 1] * heading[..., 0] - error[..., 0] * heading[..., 1]
     rotation = estimated[..., :3, :3] @ np.swapaxes(ground_truth[..., :3, :3], -1, -2)
     yaw = np.arctan2(rotation[..., 1, 0], rotation[..., 0, 0])
-    c, s = np.cos(-yaw), np.sin(-yaw)
-    unyawed = np.zeros(yaw.shape + (3, 3))
-    unyawed[..., 0, 0], unyawed[..., 0, 1], unyawed[..., 1, 0], unyawed[..., 1, 1] = c, -s, s, c
-    unyawed[..., 2, 2] = 1.0
+    # the angle of Rz(-yaw) @ rotation, from its trace
+    c, s = np.cos(yaw), np.sin(yaw)
+    trace = (c * (rotation[..., 0, 0] + rotation[..., 1, 1])
+             + s * (rotation[..., 1, 0] - rotation[..., 0, 1]) + rotation[..., 2, 2])
     return {"along_m": along, "cross_m": cross, "vertical_m": error[..., 2],
-            "yaw_deg": np.degrees(yaw), "tilt_deg": rotation_angle_deg(unyawed @ rotation)}
+            "yaw_deg": np.degrees(yaw), "tilt_deg": angle_from_trace_deg(trace)}
 
 
 def registered(rte_m, rre_deg) -> np.ndarray:
