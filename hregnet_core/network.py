@@ -334,11 +334,13 @@ class _Matcher(ScalarHead, MixedPrecision):
         y = y + F.linear(src_d, w_src).unsqueeze(2)
         return y + group_points(F.linear(dst_d, w_cand), cand_idx)
 
-    def attend(self, first: torch.Tensor, cand_xyz: torch.Tensor):
+    def attend(self, first: torch.Tensor, cand_xyz: torch.Tensor, sharpness: float = 1.0):
         """First-layer output ``[B, N, k, C]``, candidates ``[B, N, k, 3]`` -> points
-        ``[B, N, 3]``, weights ``[B, N]``."""
+        ``[B, N, 3]``, weights ``[B, N]``. ``sharpness`` multiplies the attention's logits
+        before their softmax (1: the paper's; above 1 leans on the best candidate)."""
         x = pointwise(self.convs_1[1:], first, self.mlp_dtype, own_input=True)
-        attention = F.softmax(x.amax(dim=-1), dim=-1)
+        logits = x.amax(dim=-1)
+        attention = F.softmax(logits if sharpness == 1.0 else logits * sharpness, dim=-1)
         return attend_sum(attention, cand_xyz), torch.sigmoid(self.head(attend_sum(attention, x)))
 
 
@@ -396,13 +398,15 @@ class FineMatcher(_Matcher):
         super().__init__(2 * desc_dim + 12, 2 * desc_dim)
         self.knn_backend = knn_backend
 
-    def forward(self, src_xyz, src_desc, dst_xyz, dst_desc, src_sigmas, dst_sigmas):
-        """Points ``[B, N, 3]`` and weights ``[B, N]`` from the ``MATCH_K`` nearest targets."""
+    def forward(self, src_xyz, src_desc, dst_xyz, dst_desc, src_sigmas, dst_sigmas,
+                sharpness: float = 1.0):
+        """Points ``[B, N, 3]`` and weights ``[B, N]`` from the ``MATCH_K`` nearest targets
+        (``sharpness``: see ``attend``)."""
         cand_idx = knn(src_xyz.detach(), dst_xyz.detach(), MATCH_K, self.knn_backend)
         geometry, sigmas, cand_xyz = self.candidate_geometry(src_xyz, dst_xyz, src_sigmas,
                                                              dst_sigmas, cand_idx)
         first = self.first_layer(geometry, sigmas, None, src_desc, dst_desc, cand_idx)
-        return self.attend(first, cand_xyz)
+        return self.attend(first, cand_xyz, sharpness)
 
 
 def transform_points(xyz: torch.Tensor, rot: torch.Tensor, trans: torch.Tensor) -> torch.Tensor:
@@ -459,18 +463,25 @@ class HRegNet(nn.Module):
         return out
 
     def fine_layers(self, src: dict, dst: dict, rot: torch.Tensor, trans: torch.Tensor,
-                    layers=(2, 1), out: dict | None = None):
+                    layers=(2, 1), out: dict | None = None, sharpness: float = 1.0,
+                    weight_power: float = 1.0):
         """The fine matchers of ``layers`` in turn, from the pose ``rot [B, 3, 3]``, ``trans
         [B, 3]`` (``match`` starts them from the coarse layer's): the final pose, with each
-        layer's pose, weights and virtual points ``corres`` written into ``out``."""
+        layer's pose, weights and virtual points ``corres`` written into ``out``.
+
+        Two inference knobs, the paper's at 1 and used there only by
+        ``tools/fine_weighting_sweep.py``: ``sharpness`` multiplies the matchers' attention
+        logits (``_Matcher.attend``), and each weighted SVD takes the confidences raised to
+        ``weight_power`` (0: all correspondences alike)."""
         out = {} if out is None else out
         for layer in layers:
             matcher = getattr(self, f"fine_corres_{layer}")
             moved = transform_points(src[f"xyz_{layer}"], rot, trans)
             corres, weights = matcher(moved, src[f"desc_{layer}"], dst[f"xyz_{layer}"],
                                       dst[f"desc_{layer}"], src[f"sigmas_{layer}"],
-                                      dst[f"sigmas_{layer}"])
-            d_rot, d_trans = weighted_kabsch(moved, corres, weights)
+                                      dst[f"sigmas_{layer}"], sharpness)
+            used = weights if weight_power == 1.0 else weights ** weight_power
+            d_rot, d_trans = weighted_kabsch(moved, corres, used)
             rot = torch.matmul(d_rot, rot)
             trans = torch.matmul(d_rot, trans.unsqueeze(-1)).squeeze(-1) + d_trans
             out.update({f"rotation_{layer}": rot, f"translation_{layer}": trans,

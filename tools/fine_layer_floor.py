@@ -77,14 +77,29 @@ def ideal_pose(src_xyz: torch.Tensor, dst_xyz: torch.Tensor, transform: np.ndarr
     return to_matrix(rot, trans), float(dist[:, 0].median())
 
 
-@torch.inference_mode()
-def measure(root: str, weights: list[str], every: int, show: bool = True) -> dict:
-    """{checkpoint path as given: {pose: {rte/rre mean and median}, "repeatability_m":
-    {layer: median}, "pairs": count}} over the pairs described in the module docstring."""
+def gap10_pairs(root: str, every: int) -> list:
+    """The pairs ``(i, i + 10)`` forward of every sequence under ``root``, every ``every``-th
+    source frame (``training.data.list_pairs``, no augmentation)."""
     sequences = sorted(p.name for p in (Path(root) / "sequences").iterdir() if p.is_dir())
     pairs = list_pairs([root], sequences, gap=10, stride=every)
     if not pairs:
         raise SystemExit(f"{root}: no pairs at gap 10")
+    return pairs
+
+
+def pair_pyramids(model: HRegNet, root: str, pair) -> tuple[dict, dict]:
+    """The source's and the target's feature pyramids (``HRegNet.extract``) of ``pair``, from
+    the network input the training pipeline makes (16384 points, 0.3 m voxels)."""
+    return tuple(model.extract(torch.from_numpy(
+        network_input(root, pair.sequence, index, 0.0, 16384, 0.3))[None].float())
+        for index in (pair.source, pair.target))
+
+
+@torch.inference_mode()
+def measure(root: str, weights: list[str], every: int, show: bool = True) -> dict:
+    """{checkpoint path as given: {pose: {rte/rre mean and median}, "repeatability_m":
+    {layer: median}, "pairs": count}} over the pairs described in the module docstring."""
+    pairs = gap10_pairs(root, every)
     report = {}
     for path in weights:
         model = HRegNet(knn_backend="kdtree")
@@ -95,9 +110,7 @@ def measure(root: str, weights: list[str], every: int, show: bool = True) -> dic
         repeatability: dict[int, list] = {layer: [] for layer in (1, 2, 3)}
         generator = torch.Generator().manual_seed(0)
         for pair in progress(pairs, desc=path, unit="pair", enabled=show):
-            src, dst = (model.extract(torch.from_numpy(
-                network_input(root, pair.sequence, index, 0.0, 16384, 0.3))[None].float())
-                for index in (pair.source, pair.target))
+            src, dst = pair_pyramids(model, root, pair)
             out = model.match(src, dst)
             poses = {"network": to_matrix(out["rotation_1"], out["translation_1"]),
                      "fine_from_truth": fine_from(model, src, dst, pair.transform),

@@ -1,0 +1,105 @@
+"""Whether the fine layers' weighting is where the network's precision is lost: inference
+knobs on the network's own correspondences.
+
+    python tools/fine_weighting_sweep.py ROOT --weights W [--sharpness 1 1.5 2 3]
+        [--weight-power 1 0.75 0.5 0] [--every 10] [--json]
+
+For pairs ``(i, i + 10)`` forward of every sequence under ROOT, every ``--every``-th source
+frame (as ``tools/fine_layer_floor.py``), the coarse layer runs once, and layers 2 then 1 run
+from its pose once per combination of two knobs of ``HRegNet.fine_layers``: ``sharpness``,
+which multiplies the fine matchers' attention logits (above 1 each virtual point leans on
+its best candidate), and ``weight_power``, which raises the confidences before each
+weighted SVD (above 1 fewer correspondences count, 0 counts all alike). ``1, 1`` is the
+network itself. Per combination: recall (RTE < 2 m, RRE < 5 deg), mean RTE and RRE on the
+successful pairs, and the medians over all pairs. ``--json`` prints the figures only, on
+stdout.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import itertools
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from hregnet_core.checkpoint import load_weights
+from hregnet_core.metrics import registered, rte_rre
+from hregnet_core.network import HRegNet
+from hregnet_core.progress import progress
+from hregnet_core.registrar import to_matrix
+
+_spec = importlib.util.spec_from_file_location("fine_layer_floor",
+                                               Path(__file__).with_name("fine_layer_floor.py"))
+floor = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(floor)
+
+
+def summary(estimated: np.ndarray, truths: np.ndarray) -> dict:
+    """Recall, mean RTE / RRE on the successful pairs, medians over all, of ``[N, 4, 4]``."""
+    rte, rre = rte_rre(estimated, truths)
+    ok = registered(rte, rre)
+    return {"recall": float(ok.mean()), "successful": int(ok.sum()),
+            "rte_mean_m": float(rte[ok].mean()) if ok.any() else float("nan"),
+            "rre_mean_deg": float(rre[ok].mean()) if ok.any() else float("nan"),
+            "rte_median_m": float(np.median(rte)), "rre_median_deg": float(np.median(rre))}
+
+
+@torch.inference_mode()
+def measure(root: str, weights: str, sharpness, weight_power, every: int,
+            show: bool = True) -> dict:
+    """{"pairs": count, "variants": [{"sharpness", "weight_power", **summary}]} over the
+    pairs of the module docstring; the first variant is the first of each list."""
+    pairs = floor.gap10_pairs(root, every)
+    model = HRegNet(knn_backend="kdtree")
+    load_weights(model, weights)
+    model.eval()
+    variants = list(itertools.product(sharpness, weight_power))
+    poses: dict[tuple, list] = {variant: [] for variant in variants}
+    for pair in progress(pairs, desc=weights, unit="pair", enabled=show):
+        src, dst = floor.pair_pyramids(model, root, pair)
+        coarse = model.match(src, dst)
+        for s, p in variants:
+            poses[(s, p)].append(to_matrix(*model.fine_layers(
+                src, dst, coarse["rotation_3"], coarse["translation_3"], (2, 1),
+                sharpness=s, weight_power=p)))
+    truths = np.array([pair.transform for pair in pairs])
+    return {"pairs": len(pairs), "weights": weights,
+            "variants": [{"sharpness": s, "weight_power": p,
+                          **summary(np.array(poses[(s, p)]), truths)} for s, p in variants]}
+
+
+def table(report: dict) -> str:
+    lines = [f"{report['weights']}, {report['pairs']} pairs:", "",
+             "| sharpness | weight power | recall | RTE mean (m) | RRE mean (deg) | "
+             "RTE / RRE median, all pairs |", "|---|---|---|---|---|---|"]
+    for v in report["variants"]:
+        lines.append(f"| {v['sharpness']:g} | {v['weight_power']:g} | {100 * v['recall']:.1f} % "
+                     f"({v['successful']}) | {v['rte_mean_m']:.3f} | {v['rre_mean_deg']:.3f} | "
+                     f"{v['rte_median_m']:.3f} m / {v['rre_median_deg']:.3f} deg |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("root", help="a KITTI-format root (e.g. the validation split)")
+    parser.add_argument("--weights", required=True, help="the checkpoint")
+    parser.add_argument("--sharpness", type=float, nargs="+", default=[1.0, 1.5, 2.0, 3.0],
+                        help="factors on the fine matchers' attention logits")
+    parser.add_argument("--weight-power", type=float, nargs="+",
+                        default=[1.0, 0.75, 0.5, 0.0], help="powers of the confidences")
+    parser.add_argument("--every", type=int, default=10, help="every n-th source frame")
+    parser.add_argument("--json", action="store_true", help="print only JSON on stdout")
+    args = parser.parse_args(argv)
+    if min(args.weight_power) < 0 or min(args.sharpness) <= 0:
+        parser.error("--weight-power must be >= 0 and --sharpness > 0")
+    report = measure(args.root, args.weights, args.sharpness, args.weight_power, args.every)
+    print(json.dumps(report, indent=1) if args.json else table(report))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
