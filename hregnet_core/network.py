@@ -469,10 +469,11 @@ class HRegNet(nn.Module):
         [B, 3]`` (``match`` starts them from the coarse layer's): the final pose, with each
         layer's pose, weights and virtual points ``corres`` written into ``out``.
 
-        Two inference knobs, the paper's at 1 and used there only by
-        ``tools/fine_weighting_sweep.py``: ``sharpness`` multiplies the matchers' attention
-        logits (``_Matcher.attend``), and each weighted SVD takes the confidences raised to
-        ``weight_power`` (0: all correspondences alike)."""
+        Two inference knobs, the paper's network at 1 (only ``tools/fine_weighting_sweep.py``
+        sets others): ``sharpness`` multiplies the matchers' attention logits
+        (``_Matcher.attend``; the attention forms both the virtual points and the
+        confidences), and each weighted SVD takes the confidences raised to ``weight_power``
+        (0: all correspondences alike)."""
         out = {} if out is None else out
         for layer in layers:
             matcher = getattr(self, f"fine_corres_{layer}")
