@@ -84,6 +84,20 @@ def registration_summary(rte_m: np.ndarray, rre_deg: np.ndarray) -> dict:
             "rre_mean_deg": stat(rre_deg, np.mean), "rre_std_deg": stat(rre_deg, np.std)}
 
 
+def layer_attribution(rte_m, rre_deg, coarse_rte_m, coarse_rre_deg) -> dict:
+    """Which layer a pair's failure belongs to, by the paper's success criterion applied to
+    the final pose and to the coarse layer's (layer 3) pose of the same pairs: how many the
+    coarse layer registers, how many fail in the end, of those how many the coarse layer had
+    already missed (``coarse_missed``) and how many it had registered and the fine layers
+    lost (``lost_by_fine``), and how many the fine layers recovered from a coarse miss."""
+    final = registered(rte_m, rre_deg)
+    coarse = registered(coarse_rte_m, coarse_rre_deg)
+    return {"coarse_registered": int(coarse.sum()), "failed": int((~final).sum()),
+            "coarse_missed": int((~final & ~coarse).sum()),
+            "lost_by_fine": int((~final & coarse).sum()),
+            "recovered_by_fine": int((final & ~coarse).sum())}
+
+
 def recall_curve(errors: np.ndarray, thresholds: np.ndarray) -> np.ndarray:
     """Share of pairs whose error is below each threshold: ``[T]`` in [0, 1]."""
     errors = np.asarray(errors, float)

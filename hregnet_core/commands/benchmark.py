@@ -5,15 +5,23 @@ scan i is registered into target scan i+gap and compared with the ground-truth
 ``inv(P_{i+gap}) P_i``. Every scan's features are extracted once, whichever pairs use it.
 The report breaks the pairs down by drive, by gap, by speed (the pair's travel over its
 time span) and by turn (the angle of the pair's true rotation), with the pooled figures over
-all of them.
+all of them. Per drive and pooled it also says which layer the failures belong to
+(``metrics.layer_attribution``): the coarse layer's own pose is judged by the same success
+criterion, so a failed pair is one the coarse layer had already missed or one the fine
+layers lost.
 """
 from __future__ import annotations
 
 import argparse
 import json
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 from hregnet_core.config import RegistrarConfig, from_arguments
 from hregnet_core.config import add_arguments as add_config_arguments
+
+if TYPE_CHECKING:
+    import numpy as np
 
 HELP = "RTE / RRE / recall of pair registration (i, i+gap) on KITTI-format sequences"
 SPEED_BIN_MS = 5.0  # width of the speed classes, m/s
@@ -74,9 +82,22 @@ def sequence_pairs(sequence, gaps: list[int], limit: int | None):
     return pairs
 
 
-def register_sequence(registrar, sequence, pairs, progress):
-    """RTE ``[P]``, RRE ``[P]`` and the extraction / matching times (ms) of one sequence's
-    pairs; a scan's features are kept from its first use to its last."""
+@dataclass
+class SequenceErrors:
+    """One sequence's pairs: RTE (m) and RRE (deg) of the final pose and of the coarse
+    layer's (layer 3), ``[P]`` each, and the extraction / matching times (ms)."""
+
+    rte: np.ndarray
+    rre: np.ndarray
+    coarse_rte: np.ndarray
+    coarse_rre: np.ndarray
+    extract_ms: list[float]
+    match_ms: list[float]
+
+
+def register_sequence(registrar, sequence, pairs, progress) -> SequenceErrors:
+    """The errors and times of one sequence's pairs (``SequenceErrors``); a scan's features
+    are kept from its first use to its last."""
     import numpy as np
 
     from hregnet_core.errors import DataError
@@ -85,7 +106,7 @@ def register_sequence(registrar, sequence, pairs, progress):
     last_use = {}
     for k, (i, j, *_) in enumerate(pairs):
         last_use[i] = last_use[j] = k
-    features, rte, rre, extract_ms, match_ms = {}, [], [], [], []
+    features, errors, coarse, extract_ms, match_ms = {}, [], [], [], []
 
     def extract(index):
         if index not in features:
@@ -100,13 +121,14 @@ def register_sequence(registrar, sequence, pairs, progress):
                                                   unit="pair")):
         result = registrar.register(extract(i), extract(j))
         match_ms.append(result.timings_ms["match_ms"])
-        errors = rte_rre(result.transform, t_gt)
-        rte.append(float(errors[0]))
-        rre.append(float(errors[1]))
+        errors.append([float(e) for e in rte_rre(result.transform, t_gt)])
+        coarse.append([float(e) for e in rte_rre(result.layers[0], t_gt)])
         for frame in (i, j):
             if last_use[frame] == k:
                 features.pop(frame, None)
-    return np.array(rte), np.array(rre), extract_ms, match_ms
+    errors, coarse = np.array(errors).reshape(-1, 2), np.array(coarse).reshape(-1, 2)
+    return SequenceErrors(errors[:, 0], errors[:, 1], coarse[:, 0], coarse[:, 1], extract_ms,
+                          match_ms)
 
 
 def value_class(value: float, width: float) -> str:
@@ -133,6 +155,7 @@ def run(args: argparse.Namespace) -> int:
     from hregnet_core.metrics import (
         SUCCESS_RRE_DEG,
         SUCCESS_RTE_M,
+        layer_attribution,
         recall_curve,
         registration_summary,
     )
@@ -149,18 +172,21 @@ def run(args: argparse.Namespace) -> int:
     report = {"root": args.root, "gaps": gaps, "weights": registrar.weights_description,
               "refinement": registrar.refinement,
               "device": registrar.device.type, "sequences": {}}
-    all_rte, all_rre, all_extract, all_match = [], [], [], []
+    measured = []
     for sequence in sequences:
-        rte, rre, extract_ms, match_ms = register_sequence(registrar, sequence,
-                                                           pairs[sequence.name], progress)
-        report["sequences"][sequence.name] = registration_summary(rte, rre)
-        all_rte.append(rte)
-        all_rre.append(rre)
-        all_extract += extract_ms
-        all_match += match_ms
-    rte, rre = np.concatenate(all_rte), np.concatenate(all_rre)
+        errors = register_sequence(registrar, sequence, pairs[sequence.name], progress)
+        report["sequences"][sequence.name] = {
+            **registration_summary(errors.rte, errors.rre),
+            "layers": layer_attribution(errors.rte, errors.rre, errors.coarse_rte,
+                                        errors.coarse_rre)}
+        measured.append(errors)
+    rte, rre, coarse_rte, coarse_rre = (np.concatenate([getattr(e, name) for e in measured])
+                                        for name in ("rte", "rre", "coarse_rte", "coarse_rre"))
+    all_extract = [ms for e in measured for ms in e.extract_ms]
+    all_match = [ms for e in measured for ms in e.match_ms]
     every_pair = [p for seq in sequences for p in pairs[seq.name]]
-    report["overall"] = registration_summary(rte, rre)
+    report["overall"] = {**registration_summary(rte, rre),
+                         "layers": layer_attribution(rte, rre, coarse_rte, coarse_rre)}
     report["by_gap"] = breakdown([p[3] for p in every_pair], rte, rre)
     report["by_speed_m_s"] = breakdown([value_class(p[4], SPEED_BIN_MS) for p in every_pair],
                                        rte, rre)
@@ -196,6 +222,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"weights {report['weights']} on {report['device']}, "
           f"gaps {', '.join(map(str, gaps))}, refinement {report['refinement']}")
     print(format_table("drive", {**report["sequences"], "all": report["overall"]}))
+    print(attribution_line(report["overall"]["layers"]))
     if len(gaps) > 1:
         print(format_table("gap", report["by_gap"]))
     print(format_table("speed m/s", report["by_speed_m_s"]))
@@ -209,19 +236,31 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+def attribution_line(layers: dict) -> str:
+    """The pooled ``metrics.layer_attribution`` in a sentence."""
+    return (f"failed pairs: {layers['failed']}; the coarse layer had already missed "
+            f"{layers['coarse_missed']} of them and registered {layers['lost_by_fine']} that the "
+            f"fine layers lost; the fine layers recovered {layers['recovered_by_fine']} that the "
+            f"coarse layer missed (it registers {layers['coarse_registered']} alone)")
+
+
 def format_table(key: str, summaries: dict) -> str:
     """A Markdown table, one row per summary: pairs, recall, then RTE and RRE as mean +- std
     over the successful pairs and the median over all pairs."""
     def cell(value, fmt):
         return "-" if value is None else format(value, fmt)
 
+    layers = all("layers" in s for s in summaries.values())
     rows = [f"| {key} | pairs | recall % | RTE m | RRE deg | median RTE m (all) "
-            "| median RRE deg (all) |", "|---|---|---|---|---|---|---|"]
+            "| median RRE deg (all) |" + (" failed: coarse missed / fine lost |" if layers else ""),
+            "|---|---|---|---|---|---|---|" + ("---|" if layers else "")]
     for name, s in summaries.items():
         recall = cell(None if s["recall"] is None else 100 * s["recall"], ".2f")
         rte = f"{cell(s['rte_mean_m'], '.3f')} +- {cell(s['rte_std_m'], '.3f')}"
         rre = f"{cell(s['rre_mean_deg'], '.3f')} +- {cell(s['rre_std_deg'], '.3f')}"
         rows.append(f"| {name} | {s['pairs']} | {recall} | {rte} | {rre} "
                     f"| {cell(s['rte_median_all_m'], '.3f')} "
-                    f"| {cell(s['rre_median_all_deg'], '.3f')} |")
+                    f"| {cell(s['rre_median_all_deg'], '.3f')} |"
+                    + (f" {s['layers']['coarse_missed']} / {s['layers']['lost_by_fine']} |"
+                       if layers else ""))
     return "\n".join(rows)

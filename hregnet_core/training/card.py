@@ -142,10 +142,10 @@ def held_out(registrar, root: str, sequences: list[str], gap: int = 10) -> dict:
     for name in sequences:
         seq = KittiSequence(root, name)
         pairs = gap_pairs(seq.poses_lidar, gap)
-        r, e, extract_ms, match_ms = register_sequence(registrar, seq, pairs, lambda x, **_: x)
-        rte.append(r)
-        rre.append(e)
-        times.append(np.mean(extract_ms) + np.mean(match_ms))
+        errors = register_sequence(registrar, seq, pairs, lambda x, **_: x)
+        rte.append(errors.rte)
+        rre.append(errors.rre)
+        times.append(np.mean(errors.extract_ms) + np.mean(errors.match_ms))
     return {**registration_summary(np.concatenate(rte), np.concatenate(rre)),
             "ms_per_scan_streaming": float(np.mean(times))}
 

@@ -136,10 +136,56 @@ def test_benchmark_breaks_the_pairs_down_by_drive_gap_speed_and_turn(sim_root, s
     assert classes <= set(report["by_speed_m_s"])
     assert sum(s["pairs"] for s in report["by_speed_m_s"].values()) == report["overall"]["pairs"]
     assert sum(s["pairs"] for s in report["by_turn_deg"].values()) == report["overall"]["pairs"]
+    for summary in [*report["sequences"].values(), report["overall"]]:
+        layers = summary["layers"]
+        assert layers["failed"] == summary["pairs"] - summary["successful"]
+        assert layers["coarse_missed"] + layers["lost_by_fine"] == layers["failed"]
+        assert layers["coarse_registered"] == (summary["successful"] - layers["recovered_by_fine"]
+                                               + layers["lost_by_fine"])
+    assert report["overall"]["layers"]["coarse_registered"] == sum(
+        s["layers"]["coarse_registered"] for s in report["sequences"].values())
     import matplotlib.image
 
     height, width = matplotlib.image.imread(plot).shape[:2]
     assert width > 3 * height  # three panels side by side: gap, speed, turn
+
+
+def test_benchmark_judges_the_coarse_layers_pose_of_each_pair_beside_the_final_one():
+    from types import SimpleNamespace
+
+    from hregnet_core.commands.benchmark import register_sequence
+
+    def moved(x_m, yaw_deg=0.0):
+        pose = np.eye(4)
+        c, s = np.cos(np.radians(yaw_deg)), np.sin(np.radians(yaw_deg))
+        pose[:2, :2] = [[c, -s], [s, c]]
+        pose[0, 3] = x_m
+        return pose
+
+    truth = moved(8.0)
+    # (final, coarse) per pair: both right; coarse 3 m off and the final right; coarse right
+    # and the final 6 deg off
+    answers = [(truth, truth), (moved(8.1), moved(11.0)), (moved(8.0, 6.0), moved(8.2))]
+    pairs = [(k, k + 1, truth, 1, 8.0, 0.0) for k in range(len(answers))]
+
+    class FakeRegistrar:
+        calls = iter(answers)
+
+        def extract(self, points):
+            return SimpleNamespace(extract_ms=1.0)
+
+        def register(self, source, target):
+            final, coarse = next(self.calls)
+            return SimpleNamespace(transform=final, layers=[coarse, coarse, final],
+                                   timings_ms={"match_ms": 2.0})
+
+    sequence = SimpleNamespace(name="00", scan=lambda index: np.zeros((5, 3)), scan_paths=[])
+    errors = register_sequence(FakeRegistrar(), sequence, pairs, lambda items, **_: items)
+    assert errors.rte == pytest.approx([0.0, 0.1, 0.0], abs=1e-9)
+    assert errors.rre == pytest.approx([0.0, 0.0, 6.0], abs=1e-6)
+    assert errors.coarse_rte == pytest.approx([0.0, 3.0, 0.2], abs=1e-9)
+    assert errors.coarse_rre == pytest.approx([0.0, 0.0, 0.0], abs=1e-6)
+    assert len(errors.extract_ms) == 4 and errors.match_ms == [2.0] * 3
 
 
 def test_benchmark_pairs_carry_the_angle_of_their_true_turn():
@@ -164,6 +210,20 @@ def test_benchmark_pairs_carry_the_angle_of_their_true_turn():
 def test_benchmark_prints_one_table_row_per_drive_and_per_gap(sim_root, shipped_weights, capsys):
     assert main(["benchmark", str(sim_root), "--sequences", "05", "--gaps", "1", "3",
                  "--limit", "1"]) == 0
-    rows = [line.split("|")[1].strip() for line in capsys.readouterr().out.splitlines()
+    out = capsys.readouterr().out
+    rows = [line.split("|")[1].strip() for line in out.splitlines()
             if line.startswith("| ") and "pairs" not in line]
     assert rows[:2] == ["05", "all"] and rows[2:4] == ["1", "3"]
+    # the drive table says where its failures come from, and a line pools them
+    drive_header = next(line for line in out.splitlines() if line.startswith("| drive"))
+    assert drive_header.endswith("failed: coarse missed / fine lost |")
+    assert "failed pairs: " in out and "the fine layers recovered" in out
+
+
+def test_the_cards_held_out_summary_counts_every_gap_10_pair(sim_root, shipped_weights):
+    from hregnet_core.training.card import held_out
+
+    summary = held_out(Registrar(), str(sim_root), ["05"])
+    assert summary["pairs"] == len(kitti.gap_pairs(kitti.KittiSequence(sim_root, "05").poses_lidar,
+                                                   10))
+    assert summary["successful"] <= summary["pairs"] and summary["ms_per_scan_streaming"] > 0

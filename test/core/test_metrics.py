@@ -118,6 +118,20 @@ def test_registration_summary_takes_mean_and_std_over_successful_pairs_only():
     assert metrics.registration_summary(np.array([3.0]), np.array([1.0]))["rte_mean_m"] is None
 
 
+def test_layer_attribution_tells_coarse_misses_from_pairs_the_fine_layers_lost():
+    # pairs: both fine | coarse off by 3 m, recovered | coarse fine, lost (RRE 6 deg) |
+    # both off | coarse off by 7 deg of RRE, final fine
+    rte, rre = np.array([0.1, 0.2, 0.3, 4.0, 0.1]), np.array([0.5, 0.4, 6.0, 1.0, 0.2])
+    coarse_rte = np.array([0.5, 3.0, 0.6, 5.0, 1.0])
+    coarse_rre = np.array([1.0, 1.0, 2.0, 9.0, 7.0])
+    out = metrics.layer_attribution(rte, rre, coarse_rte, coarse_rre)
+    assert out == {"coarse_registered": 2, "failed": 2, "coarse_missed": 1, "lost_by_fine": 1,
+                   "recovered_by_fine": 2}
+    # the final and the coarse poses are not interchangeable
+    swapped = metrics.layer_attribution(coarse_rte, coarse_rre, rte, rre)
+    assert swapped["failed"] == 3 and swapped["lost_by_fine"] == 2
+
+
 def test_recall_curve_counts_pairs_below_each_threshold():
     curve = metrics.recall_curve(np.array([0.1, 0.5, 0.5, 1.9]), np.array([0.0, 0.5, 0.6, 2.0]))
     np.testing.assert_allclose(curve, [0.0, 0.25, 0.75, 1.0])
