@@ -89,13 +89,25 @@ def layer_attribution(rte_m, rre_deg, coarse_rte_m, coarse_rre_deg) -> dict:
     the final pose and to the coarse layer's (layer 3) pose of the same pairs: how many the
     coarse layer registers, how many fail in the end, of those how many the coarse layer had
     already missed (``coarse_missed``) and how many it had registered and the fine layers
-    lost (``lost_by_fine``), and how many the fine layers recovered from a coarse miss."""
+    lost (``lost_by_fine``), and how many the fine layers recovered from a coarse miss. How
+    far the coarse layer was off on the coarse misses the fine layers recovered and on those
+    they did not: the median and the 90th percentile of its RTE (m) and RRE (deg), None
+    where there is no such pair."""
+    coarse_rte_m, coarse_rre_deg = (np.asarray(a, float) for a in (coarse_rte_m, coarse_rre_deg))
     final = registered(rte_m, rre_deg)
     coarse = registered(coarse_rte_m, coarse_rre_deg)
+
+    def spread(chosen):
+        return {f"coarse_{name}_{label}": (float(np.quantile(values[chosen], q))
+                                            if chosen.any() else None)
+                for name, values in (("rte_m", coarse_rte_m), ("rre_deg", coarse_rre_deg))
+                for label, q in (("median", 0.5), ("p90", 0.9))}
+
     return {"coarse_registered": int(coarse.sum()), "failed": int((~final).sum()),
             "coarse_missed": int((~final & ~coarse).sum()),
             "lost_by_fine": int((~final & coarse).sum()),
-            "recovered_by_fine": int((final & ~coarse).sum())}
+            "recovered_by_fine": int((final & ~coarse).sum()),
+            "recovered": spread(final & ~coarse), "not_recovered": spread(~final & ~coarse)}
 
 
 def recall_curve(errors: np.ndarray, thresholds: np.ndarray) -> np.ndarray:

@@ -125,8 +125,16 @@ def test_layer_attribution_tells_coarse_misses_from_pairs_the_fine_layers_lost()
     coarse_rte = np.array([0.5, 3.0, 0.6, 5.0, 1.0])
     coarse_rre = np.array([1.0, 1.0, 2.0, 9.0, 7.0])
     out = metrics.layer_attribution(rte, rre, coarse_rte, coarse_rre)
-    assert out == {"coarse_registered": 2, "failed": 2, "coarse_missed": 1, "lost_by_fine": 1,
-                   "recovered_by_fine": 2}
+    counts = {k: v for k, v in out.items() if k not in ("recovered", "not_recovered")}
+    assert counts == {"coarse_registered": 2, "failed": 2, "coarse_missed": 1, "lost_by_fine": 1,
+                      "recovered_by_fine": 2}
+    # how far off the coarse layer was: recovered pairs 2 and 5, the unrecovered pair 4
+    assert out["recovered"]["coarse_rte_m_median"] == pytest.approx(2.0)
+    assert out["recovered"]["coarse_rre_deg_p90"] == pytest.approx(1.0 + 0.9 * 6.0)
+    assert out["not_recovered"] == {"coarse_rte_m_median": 5.0, "coarse_rte_m_p90": 5.0,
+                                    "coarse_rre_deg_median": 9.0, "coarse_rre_deg_p90": 9.0}
+    none_missed = metrics.layer_attribution(rte[:1], rre[:1], coarse_rte[:1], coarse_rre[:1])
+    assert set(none_missed["not_recovered"].values()) == {None}
     # the final and the coarse poses are not interchangeable
     swapped = metrics.layer_attribution(coarse_rte, coarse_rre, rte, rre)
     assert swapped["failed"] == 3 and swapped["lost_by_fine"] == 2
