@@ -27,7 +27,7 @@ import numpy as np
 import torch
 
 from hregnet_core.checkpoint import load_weights
-from hregnet_core.metrics import registered, rte_rre
+from hregnet_core.metrics import registration_summary, rte_rre
 from hregnet_core.network import HRegNet
 from hregnet_core.progress import progress
 from hregnet_core.registrar import to_matrix
@@ -38,21 +38,12 @@ floor = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(floor)
 
 
-def summary(estimated: np.ndarray, truths: np.ndarray) -> dict:
-    """Recall, mean RTE / RRE on the successful pairs, medians over all, of ``[N, 4, 4]``."""
-    rte, rre = rte_rre(estimated, truths)
-    ok = registered(rte, rre)
-    return {"recall": float(ok.mean()), "successful": int(ok.sum()),
-            "rte_mean_m": float(rte[ok].mean()) if ok.any() else float("nan"),
-            "rre_mean_deg": float(rre[ok].mean()) if ok.any() else float("nan"),
-            "rte_median_m": float(np.median(rte)), "rre_median_deg": float(np.median(rre))}
-
-
 @torch.inference_mode()
 def measure(root: str, weights: str, sharpness, weight_power, every: int,
             show: bool = True) -> dict:
-    """{"pairs": count, "variants": [{"sharpness", "weight_power", **summary}]} over the
-    pairs of the module docstring; the first variant is the first of each list."""
+    """{"pairs": count, "variants": [{"sharpness", "weight_power",
+    **metrics.registration_summary}]} over the pairs of the module docstring; the first
+    variant is the first of each list."""
     pairs = floor.gap10_pairs(root, every)
     model = HRegNet(knn_backend="kdtree")
     load_weights(model, weights)
@@ -69,17 +60,21 @@ def measure(root: str, weights: str, sharpness, weight_power, every: int,
     truths = np.array([pair.transform for pair in pairs])
     return {"pairs": len(pairs), "weights": weights,
             "variants": [{"sharpness": s, "weight_power": p,
-                          **summary(np.array(poses[(s, p)]), truths)} for s, p in variants]}
+                          **registration_summary(*rte_rre(np.array(poses[(s, p)]), truths))}
+                         for s, p in variants]}
 
 
 def table(report: dict) -> str:
     lines = [f"{report['weights']}, {report['pairs']} pairs:", "",
              "| sharpness | weight power | recall | RTE mean (m) | RRE mean (deg) | "
              "RTE / RRE median, all pairs |", "|---|---|---|---|---|---|"]
+    def cell(value):  # None: no pair registered
+        return "-" if value is None else f"{value:.3f}"
+
     for v in report["variants"]:
         lines.append(f"| {v['sharpness']:g} | {v['weight_power']:g} | {100 * v['recall']:.1f} % "
-                     f"({v['successful']}) | {v['rte_mean_m']:.3f} | {v['rre_mean_deg']:.3f} | "
-                     f"{v['rte_median_m']:.3f} m / {v['rre_median_deg']:.3f} deg |")
+                     f"({v['successful']}) | {cell(v['rte_mean_m'])} | {cell(v['rre_mean_deg'])} "
+                     f"| {v['rte_median_all_m']:.3f} m / {v['rre_median_all_deg']:.3f} deg |")
     return "\n".join(lines)
 
 

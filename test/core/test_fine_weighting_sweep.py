@@ -71,7 +71,6 @@ def test_the_knobs_at_one_are_the_network_and_each_changes_what_it_says(pyramids
 
 def test_the_sweep_reports_every_combination_and_its_first_is_the_networks_pose(drive, pyramids,
                                                                                capsys):
-
     model, _, _, coarse = pyramids
     report = tool.measure(str(drive), str(default_weights_path()), [1.0, 2.0], [1.0, 0.0],
                           every=1, show=False)
@@ -79,15 +78,15 @@ def test_the_sweep_reports_every_combination_and_its_first_is_the_networks_pose(
     assert [(v["sharpness"], v["weight_power"]) for v in report["variants"]] == [
         (1.0, 1.0), (1.0, 0.0), (2.0, 1.0), (2.0, 0.0)]
     pair = tool.floor.gap10_pairs(str(drive), 1)[0]
-    own = tool.summary(to_matrix(coarse["rotation_1"], coarse["translation_1"])[None],
-                       pair.transform[None])
+    own = tool.registration_summary(*tool.rte_rre(
+        to_matrix(coarse["rotation_1"], coarse["translation_1"])[None], pair.transform[None]))
     first = report["variants"][0]
     assert {k: first[k] for k in own} == own
-    assert len({v["rte_median_m"] for v in report["variants"]}) > 1  # the knobs act
+    assert len({v["rte_median_all_m"] for v in report["variants"]}) > 1  # the knobs act
     assert "| 2 | 0 |" in tool.table(report)
     assert tool.main([str(drive), "--weights", str(default_weights_path()), "--sharpness", "1",
                       "--weight-power", "1", "--json"]) == 0
     printed = json.loads(capsys.readouterr().out)
-    assert printed["variants"][0]["rte_median_m"] == first["rte_median_m"]
+    assert printed["variants"][0]["rte_median_all_m"] == first["rte_median_all_m"]
     with pytest.raises(SystemExit):
         tool.main([str(drive), "--weights", "w", "--weight-power", "-1"])
