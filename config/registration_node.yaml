@@ -22,6 +22,9 @@
     min_range: 0.0
     # points farther from the LiDAR are ignored, m (read-only)
     max_range: 120.0
+    # the coarse layer's pose: weighted SVD re-solved with robust (Geman-McClure) weights at this
+    # residual scale, m | 0: one weighted SVD (the paper) (read-only)
+    coarse_robust_m: 0.0
     # Frame of the published poses (REP 105) (read-only)
     odom_frame: "odom"
     # Frame whose pose is published (child frame) (read-only)

@@ -39,3 +39,22 @@ def _kabsch(src, dst, weights):
     rot = torch.matmul(v * diag.unsqueeze(1), u.transpose(1, 2))
     trans = dst_mean.squeeze(1) - torch.matmul(rot, src_mean.transpose(1, 2)).squeeze(-1)
     return rot, trans
+
+
+def robust_kabsch(src: torch.Tensor, dst: torch.Tensor, weights: torch.Tensor, scale_m: float,
+                  iterations: int = 5) -> tuple[torch.Tensor, torch.Tensor]:
+    """``weighted_kabsch``, then solved again ``iterations`` times with each correspondence's
+    weight times the Geman-McClure factor ``(s^2 / (s^2 + r^2))^2`` of its residual ``r``
+    under the pose before (iteratively reweighted least squares; ``s = scale_m``).
+
+    A correspondence ``s`` off keeps a quarter of its weight, one ``3 s`` off a hundredth:
+    a minority of confident outliers no longer pulls the pose, which a single weighted SVD
+    follows. Same shapes as ``weighted_kabsch``.
+    """
+    rot, trans = weighted_kabsch(src, dst, weights)
+    for _ in range(iterations):
+        moved = torch.matmul(src, rot.transpose(1, 2)) + trans.unsqueeze(1)
+        squared = ((moved - dst) ** 2).sum(dim=-1)
+        factor = (scale_m ** 2 / (scale_m ** 2 + squared)) ** 2
+        rot, trans = weighted_kabsch(src, dst, weights * factor)
+    return rot, trans

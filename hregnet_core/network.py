@@ -14,7 +14,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from hregnet_core.kabsch import weighted_kabsch
+from hregnet_core.kabsch import robust_kabsch, weighted_kabsch
 from hregnet_core.runtime import onednn_bf16
 from hregnet_core.sampling import (
     farthest_point_sample,
@@ -419,13 +419,18 @@ class HRegNet(nn.Module):
 
     ``knn_backend`` (``torch``/``kdtree``) and ``fps_backend`` (``auto``/``torch``/``numba``
     exact, ``bucket`` approximate for layer 1) choose implementations, not the architecture.
+    ``coarse_robust_m`` above 0 replaces the coarse layer's single weighted SVD by
+    ``kabsch.robust_kabsch`` at that scale (an inference choice, not the paper's; 0: the
+    paper's, which training uses).
 
     ``forward(src [B, N, 3], dst [B, N, 3])`` returns ``rotation_{1,2,3} [B, 3, 3]`` and
     ``translation_{1,2,3} [B, 3]`` (layer 3 = coarse, layer 1 = final), mapping src into dst.
     """
 
-    def __init__(self, knn_backend: str = "torch", fps_backend: str = "auto"):
+    def __init__(self, knn_backend: str = "torch", fps_backend: str = "auto",
+                 coarse_robust_m: float = 0.0):
         super().__init__()
+        self.coarse_robust_m = coarse_robust_m
         self.feature_extraction = FeatureExtraction(knn_backend, fps_backend)
         self.coarse_corres = CoarseMatcher(LAYERS[3][4])
         self.fine_corres_2 = FineMatcher(LAYERS[2][4], knn_backend)
@@ -457,7 +462,10 @@ class HRegNet(nn.Module):
         corres, weights = self.coarse_corres(
             src["xyz_3"], src["desc_3"], dst["xyz_3"], dst["desc_3"], src["sigmas_3"],
             dst["sigmas_3"], src.get("nb_desc_3"), dst.get("nb_desc_3"))
-        rot, trans = weighted_kabsch(src["xyz_3"], corres, weights)
+        if self.coarse_robust_m > 0:
+            rot, trans = robust_kabsch(src["xyz_3"], corres, weights, self.coarse_robust_m)
+        else:
+            rot, trans = weighted_kabsch(src["xyz_3"], corres, weights)
         out = {"rotation_3": rot, "translation_3": trans, "weights_3": weights}
         self.fine_layers(src, dst, rot, trans, (2, 1), out)
         return out

@@ -37,7 +37,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="frame gap of a pair, or several (e.g. 1 2 ... 12: recall by gap); "
                              "default 10")
     add_config_arguments(parser, RegistrarConfig, ["weights", "device", "matcher_precision",
-                                                   "feature_precision"])
+                                                   "feature_precision", "coarse_robust_m"])
     parser.add_argument("--refinement", default="none", choices=["none", "gicp"],
                         help="none: the network alone, the paper's protocol (default) | gicp: "
                              "refined by GICP from the network's pose")
@@ -171,6 +171,9 @@ def run(args: argparse.Namespace) -> int:
     registrar = Registrar(from_arguments(RegistrarConfig, args))
     report = {"root": args.root, "gaps": gaps, "weights": registrar.weights_description,
               "refinement": registrar.refinement,
+              "coarse_robust_m": registrar.config.coarse_robust_m,
+              "precision": {"features": registrar.feature_precision,
+                            "matchers": registrar.matcher_precision},
               "device": registrar.device.type, "sequences": {}}
     measured = []
     for sequence in sequences:
@@ -220,7 +223,9 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(report))
         return 0
     print(f"weights {report['weights']} on {report['device']}, "
-          f"gaps {', '.join(map(str, gaps))}, refinement {report['refinement']}")
+          f"gaps {', '.join(map(str, gaps))}, refinement {report['refinement']}, "
+          f"coarse solve {coarse_solve(report['coarse_robust_m'])}, "
+          f"precision {report['precision']['features']} / {report['precision']['matchers']}")
     print(format_table("drive", {**report["sequences"], "all": report["overall"]}))
     print(attribution_line(report["overall"]["layers"]))
     if len(gaps) > 1:
@@ -234,6 +239,11 @@ def run(args: argparse.Namespace) -> int:
               f"{timing['per_pair_amortised']:.1f} ms/pair amortised (each scan extracted once), "
               f"{timing['per_pair_two_extractions']:.1f} ms/pair with both scans extracted")
     return 0
+
+
+def coarse_solve(robust_m: float) -> str:
+    """How the coarse layer's pose was solved, in words."""
+    return f"robust at {robust_m:g} m" if robust_m > 0 else "one weighted SVD (the paper)"
 
 
 def attribution_line(layers: dict) -> str:

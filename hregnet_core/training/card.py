@@ -106,12 +106,13 @@ def sweep(make_registrar, pairs: list, seeds: int, desc: str = "") -> dict:
             "rte_max_m": float(rte.max()), "rre_max_deg": float(rre.max()), "failed": failed}
 
 
-def real_pair_sweep(weights, shared: Path, seeds: int = SWEEP_SEEDS) -> dict:
-    """``sweep`` of the checkpoint ``weights`` over the shared real pair's moved copies."""
+def real_pair_sweep(weights, shared: Path, seeds: int = SWEEP_SEEDS, **settings) -> dict:
+    """``sweep`` of the checkpoint ``weights`` over the shared real pair's moved copies
+    (``settings``: other ``RegistrarConfig`` fields, e.g. ``coarse_robust_m``)."""
     from hregnet_core.registrar import Registrar
 
     def make(seed):
-        return Registrar(weights=weights, seed=seed, refinement="none", **EXACT)
+        return Registrar(weights=weights, seed=seed, refinement="none", **EXACT, **settings)
 
     return sweep(make, list(moved_pairs(*real_pair(shared))), seeds, desc=str(weights))
 
@@ -161,11 +162,16 @@ def main(argv: list[str] | None = None) -> int:
                                            "the real pair only)")
     parser.add_argument("--sequences", nargs="+", default=["08", "09"])
     parser.add_argument("--variants", action="store_true", help="also the approximate fast paths")
+    parser.add_argument("--coarse-robust-m", type=float, default=None,
+                        help="the coarse layer's robust scale, m (0: the paper's weighted SVD; "
+                             "default: the Registrar's)")
     args = parser.parse_args(argv)
+    solver = {} if args.coarse_robust_m is None else {"coarse_robust_m": args.coarse_robust_m}
     shared = shared_folder()
     report = {}
     for name, options in VARIANTS.items() if args.variants else list(VARIANTS.items())[:1]:
-        registrar = Registrar(weights=args.weights, refinement="none", **options)  # the network
+        registrar = Registrar(weights=args.weights, refinement="none", **options,
+                              **solver)  # the network
         report[name] = {"real_pair": real_pair_errors(registrar, shared)}
         if args.held_out:
             report[name]["held_out"] = held_out(registrar, args.held_out, args.sequences)

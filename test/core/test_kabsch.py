@@ -3,7 +3,7 @@ import math
 
 import torch
 
-from hregnet_core.kabsch import weighted_kabsch
+from hregnet_core.kabsch import robust_kabsch, weighted_kabsch
 
 
 def random_rotation(gen):
@@ -43,3 +43,41 @@ def test_kabsch_is_finite_on_degenerate_input():
         rot, trans = weighted_kabsch(src, src + 1.0, weights)
         assert torch.isfinite(rot).all() and torch.isfinite(trans).all()
         assert math.isclose(torch.linalg.det(rot[0]).item(), 1.0, abs_tol=1e-5)
+
+
+def _outlier_problem(seed=11, outlier_share=0.3):
+    """Correspondences of a known motion, a share of them confident and metres off in one
+    direction (a coarse layer's wrong matches along a road)."""
+    gen = torch.Generator().manual_seed(seed)
+    src = torch.randn(1, 256, 3, generator=gen, dtype=torch.float64) * 15
+    rot_gt = random_rotation(gen)
+    trans_gt = torch.tensor([9.0, -1.0, 0.2], dtype=torch.float64)
+    dst = src @ rot_gt.T + trans_gt
+    dst = dst + 0.05 * torch.randn(dst.shape, generator=gen, dtype=torch.float64)
+    bad = torch.rand(256, generator=gen) < outlier_share
+    dst[0, bad] += torch.tensor([20.0, 8.0, 0.0], dtype=torch.float64)
+    weights = torch.rand(1, 256, generator=gen, dtype=torch.float64) + 0.5
+    weights[0, bad] *= 2  # the outliers are the more confident ones
+    return src, dst, weights, rot_gt, trans_gt
+
+
+def _errors(rot, trans, rot_gt, trans_gt):
+    cos = ((rot[0].T @ rot_gt).trace() - 1) / 2
+    return (trans[0] - trans_gt).norm().item(), math.degrees(math.acos(min(1.0, cos.item())))
+
+
+def test_robust_kabsch_ignores_confident_outliers_that_pull_one_weighted_svd():
+    src, dst, weights, rot_gt, trans_gt = _outlier_problem()
+    plain_t, _ = _errors(*weighted_kabsch(src, dst, weights), rot_gt, trans_gt)
+    robust_t, robust_r = _errors(*robust_kabsch(src, dst, weights, 6.0), rot_gt, trans_gt)
+    assert plain_t > 8.0  # one weighted SVD follows the outliers' pull
+    assert robust_t < 0.15 and robust_r < 0.1  # from over 8 m
+
+
+def test_robust_kabsch_is_the_weighted_svd_without_iterations_or_outliers():
+    src, dst, weights, rot_gt, trans_gt = _outlier_problem(outlier_share=0.0)
+    robust = robust_kabsch(src, dst, weights, 6.0, iterations=0)
+    plain = weighted_kabsch(src, dst, weights)
+    assert torch.equal(robust[0], plain[0]) and torch.equal(robust[1], plain[1])
+    t_err, r_err = _errors(*robust_kabsch(src, dst, weights, 6.0), rot_gt, trans_gt)
+    assert t_err < 0.02 and r_err < 0.05

@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from hregnet_core.checkpoint import load_weights
-from hregnet_core.kabsch import weighted_kabsch
+from hregnet_core.kabsch import robust_kabsch, weighted_kabsch
 from hregnet_core.network import HRegNet
 from hregnet_core.sampling import farthest_point_sample, fps_weights_from_sigmas
 
@@ -123,6 +123,28 @@ def test_match_chains_coarse_and_fine_stages_as_the_reference_does(fixture, net)
                                    fixture[f"rotation_{layer}"], atol=MATCH_ROTATION_ATOL)
         np.testing.assert_allclose(out[f"translation_{layer}"][0].numpy(),
                                    fixture[f"translation_{layer}"], atol=MATCH_TRANSLATION_ATOL_M)
+
+
+def test_a_robust_coarse_layer_solves_again_and_the_fine_layers_start_from_it(
+        fixture, fixture_checkpoint):
+    """``coarse_robust_m`` changes only the coarse layer's solver: its pose is
+    ``robust_kabsch`` of the same correspondences, and layers 2 and 1 run from it."""
+    robust = HRegNet(coarse_robust_m=6.0)
+    load_weights(robust, fixture_checkpoint)
+    pyramid = {side: {f"{key}_{layer}": t(fixture, f"{side}_{key}_{layer}")
+                      for key in ("xyz", "desc", "sigmas") for layer in (1, 2, 3)}
+               for side in ("src", "dst")}
+    with torch.no_grad():
+        out = robust.eval().match(pyramid["src"], pyramid["dst"])
+        rot, trans = robust_kabsch(t(fixture, "src_xyz_3"), t(fixture, "coarse_corres_xyz_3"),
+                                   t(fixture, "coarse_weights_3"), 6.0)
+        fine = robust.fine_layers(pyramid["src"], pyramid["dst"], out["rotation_3"],
+                                  out["translation_3"])
+    np.testing.assert_allclose(out["rotation_3"][0].numpy(), rot[0].numpy(), atol=1e-5)
+    np.testing.assert_allclose(out["translation_3"][0].numpy(), trans[0].numpy(), atol=1e-4)
+    # on this pair the robust solve moves the coarse pose by most of a metre
+    assert np.linalg.norm(out["translation_3"][0].numpy() - fixture["translation_3"]) > 0.5
+    np.testing.assert_array_equal(out["translation_1"].numpy(), fine[1].numpy())
 
 
 def test_official_feature_weights_load_strict(official_feats):

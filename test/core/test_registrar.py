@@ -50,3 +50,17 @@ def test_voxel_size_sets_the_grid_of_the_network_input(shipped_weights, scans, v
     distance_m, _ = cKDTree(voxel_centroids(raw, voxel_size_m)).query(network_input)
     assert network_input.shape == (4096, 3)
     assert np.mean(distance_m < 1e-4) > 0.99
+
+
+def test_the_coarse_layers_solver_is_a_setting_that_changes_only_the_coarse_solve(
+        shipped_weights, scans):
+    source, target = scans
+    with pytest.raises(ValueError, match="coarse_robust_m"):
+        Registrar(weights=shipped_weights, coarse_robust_m=-1.0)
+    paper = Registrar(weights=shipped_weights, refinement="none", coarse_robust_m=0.0)
+    robust = Registrar(weights=shipped_weights, refinement="none", coarse_robust_m=6.0)
+    features = [paper.extract(source), paper.extract(target)]
+    on_paper, on_robust = paper.register(*features), robust.register(*features)
+    # one scan's features serve both (the solver is not part of the pyramid), and the
+    # coarse poses differ
+    assert not np.array_equal(on_paper.layers[0], on_robust.layers[0])
