@@ -22,9 +22,13 @@
     min_range: 0.0
     # points farther from the LiDAR are ignored, m (read-only)
     max_range: 120.0
-    # the coarse layer's pose: weighted SVD re-solved with robust (Geman-McClure) weights at this
-    # residual scale, m | 0: one weighted SVD (the paper) (read-only)
-    coarse_robust_m: 0.0
+    # the coarse layer's pose solved again from every keypoint's candidates with robust
+    # (Geman-McClure) weights at this residual scale, m | 0: one weighted SVD of the virtual points
+    # (the paper) (read-only)
+    coarse_robust_m: 6.0
+    # the same for each fine layer's pose, at this scale, m | 0: the paper's weighted SVD
+    # (read-only)
+    fine_robust_m: 16.0
     # Frame of the published poses (REP 105) (read-only)
     odom_frame: "odom"
     # Frame whose pose is published (child frame) (read-only)

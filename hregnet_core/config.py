@@ -55,9 +55,12 @@ class RegistrarConfig:
                                              "bfloat16", PRECISIONS)
     feature_precision: str = setting("auto", "the feature extractor's MLPs, the same choices",
                                      PRECISIONS)
-    coarse_robust_m: float = setting(0.0, "the coarse layer's pose: weighted SVD re-solved "
-                                          "with robust (Geman-McClure) weights at this "
-                                          "residual scale, m | 0: one weighted SVD (the paper)")
+    coarse_robust_m: float = setting(6.0, "the coarse layer's pose solved again from every "
+                                          "keypoint's candidates with robust (Geman-McClure) "
+                                          "weights at this residual scale, m | 0: one "
+                                          "weighted SVD of the virtual points (the paper)")
+    fine_robust_m: float = setting(16.0, "the same for each fine layer's pose, at this scale, "
+                                        "m | 0: the paper's weighted SVD")
     refinement: str = setting("gicp", "gicp: GICP from the network's pose and any prior, the "
                                       "best fit kept | none: the network alone (the paper)",
                               REFINEMENTS)
@@ -74,8 +77,9 @@ class RegistrarConfig:
         if not 0 <= self.min_range < self.max_range:
             raise ValueError(f"need 0 <= min_range < max_range, got {self.min_range}, "
                              f"{self.max_range}")
-        if self.coarse_robust_m < 0:
-            raise ValueError(f"coarse_robust_m must not be negative, got {self.coarse_robust_m}")
+        for name in ("coarse_robust_m", "fine_robust_m"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must not be negative, got {getattr(self, name)}")
         if self.voxel_size < 0:
             raise ValueError(f"voxel_size must not be negative, got {self.voxel_size}")
 

@@ -42,16 +42,18 @@ def _kabsch(src, dst, weights):
 
 
 def robust_kabsch(src: torch.Tensor, dst: torch.Tensor, weights: torch.Tensor, scale_m: float,
-                  iterations: int = 5) -> tuple[torch.Tensor, torch.Tensor]:
-    """``weighted_kabsch``, then solved again ``iterations`` times with each correspondence's
-    weight times the Geman-McClure factor ``(s^2 / (s^2 + r^2))^2`` of its residual ``r``
-    under the pose before (iteratively reweighted least squares; ``s = scale_m``).
+                  iterations: int = 5, start: tuple[torch.Tensor, torch.Tensor] | None = None
+                  ) -> tuple[torch.Tensor, torch.Tensor]:
+    """From ``start`` (default: ``weighted_kabsch`` of the same input), the weighted Kabsch
+    solved again ``iterations`` times with each correspondence's weight times the
+    Geman-McClure factor ``(s^2 / (s^2 + r^2))^2`` of its residual ``r`` under the pose
+    before (iteratively reweighted least squares; ``s = scale_m``).
 
     A correspondence ``s`` off keeps a quarter of its weight, one ``3 s`` off a hundredth:
     a minority of confident outliers no longer pulls the pose, which a single weighted SVD
-    follows. Same shapes as ``weighted_kabsch``.
+    follows. Same shapes as ``weighted_kabsch``; ``start``: ``(R [B, 3, 3], t [B, 3])``.
     """
-    rot, trans = weighted_kabsch(src, dst, weights)
+    rot, trans = weighted_kabsch(src, dst, weights) if start is None else start
     for _ in range(iterations):
         moved = torch.matmul(src, rot.transpose(1, 2)) + trans.unsqueeze(1)
         squared = ((moved - dst) ** 2).sum(dim=-1)

@@ -334,14 +334,18 @@ class _Matcher(ScalarHead, MixedPrecision):
         y = y + F.linear(src_d, w_src).unsqueeze(2)
         return y + group_points(F.linear(dst_d, w_cand), cand_idx)
 
-    def attend(self, first: torch.Tensor, cand_xyz: torch.Tensor, sharpness: float = 1.0):
+    def attend(self, first: torch.Tensor, cand_xyz: torch.Tensor, sharpness: float = 1.0,
+               with_attention: bool = False):
         """First-layer output ``[B, N, k, C]``, candidates ``[B, N, k, 3]`` -> points
-        ``[B, N, 3]``, weights ``[B, N]``. ``sharpness`` multiplies the attention's logits
+        ``[B, N, 3]``, weights ``[B, N]`` (and the attention ``[B, N, k]`` over the
+        candidates with ``with_attention``). ``sharpness`` multiplies the attention's logits
         before their softmax (1: the paper's; above 1 leans on the best candidate)."""
         x = pointwise(self.convs_1[1:], first, self.mlp_dtype, own_input=True)
         logits = x.amax(dim=-1)
         attention = F.softmax(logits if sharpness == 1.0 else logits * sharpness, dim=-1)
-        return attend_sum(attention, cand_xyz), torch.sigmoid(self.head(attend_sum(attention, x)))
+        points = attend_sum(attention, cand_xyz)
+        weights = torch.sigmoid(self.head(attend_sum(attention, x)))
+        return (points, weights, attention) if with_attention else (points, weights)
 
 
 class CoarseMatcher(_Matcher):
@@ -370,8 +374,10 @@ class CoarseMatcher(_Matcher):
         return attend_sum(attention, nb_desc)
 
     def forward(self, src_xyz, src_desc, dst_xyz, dst_desc, src_sigmas, dst_sigmas,
-                src_nb_desc=None, dst_nb_desc=None):
-        """Points and weights (see the class); ``*_nb_desc``: ``neighbour_aware`` precomputed."""
+                src_nb_desc=None, dst_nb_desc=None, with_candidates: bool = False):
+        """Points and weights (see the class); ``*_nb_desc``: ``neighbour_aware`` precomputed.
+        ``with_candidates``: also the attention over each point's ``MATCH_K`` candidates
+        ``[B, N, k]`` and the candidates ``[B, N, k, 3]``."""
         src_d, dst_d = src_desc.transpose(1, 2), dst_desc.transpose(1, 2)
         cand_idx = torch.topk(square_distance(src_d, dst_d), MATCH_K, dim=-1,
                               largest=False, sorted=True).indices
@@ -385,6 +391,8 @@ class CoarseMatcher(_Matcher):
         aware = normalised_similarities(cosine_similarity(src_nb_desc, dst_nb_desc), cand_idx)
         similarities = torch.cat(plain + aware, dim=-1)
         first = self.first_layer(geometry, sigmas, similarities, src_desc, dst_desc, cand_idx)
+        if with_candidates:
+            return (*self.attend(first, cand_xyz, with_attention=True), cand_xyz)
         return self.attend(first, cand_xyz)
 
 
@@ -399,14 +407,40 @@ class FineMatcher(_Matcher):
         self.knn_backend = knn_backend
 
     def forward(self, src_xyz, src_desc, dst_xyz, dst_desc, src_sigmas, dst_sigmas,
-                sharpness: float = 1.0):
+                sharpness: float = 1.0, with_candidates: bool = False):
         """Points ``[B, N, 3]`` and weights ``[B, N]`` from the ``MATCH_K`` nearest targets
-        (``sharpness``: see ``attend``)."""
+        (``sharpness``: see ``attend``; ``with_candidates``: as ``CoarseMatcher``'s)."""
         cand_idx = knn(src_xyz.detach(), dst_xyz.detach(), MATCH_K, self.knn_backend)
         geometry, sigmas, cand_xyz = self.candidate_geometry(src_xyz, dst_xyz, src_sigmas,
                                                              dst_sigmas, cand_idx)
         first = self.first_layer(geometry, sigmas, None, src_desc, dst_desc, cand_idx)
+        if with_candidates:
+            return (*self.attend(first, cand_xyz, sharpness, with_attention=True), cand_xyz)
         return self.attend(first, cand_xyz, sharpness)
+
+
+# Reweighting passes of candidate_pose: coarse layer, fine layers (chosen with the scales on
+# the validation drives)
+COARSE_ROBUST_ITERATIONS, FINE_ROBUST_ITERATIONS = 8, 5
+
+
+def candidate_pose(src_xyz, weights, attention, cand_xyz, scale_m: float, start,
+                   iterations: int):
+    """A layer's pose solved again from every candidate rather than from the virtual points.
+
+    The paper solves one weighted SVD over the virtual points ``[B, N, 3]``, each the
+    attention-weighted blend of a keypoint's ``MATCH_K`` candidates ``cand_xyz [B, N, k, 3]``
+    (descriptor-space neighbours in the coarse layer, spatial ones in the fine layers); a
+    blend of a right and a wrong candidate lies between them, right for neither. Here each
+    candidate is a correspondence of its own, weighted by its keypoint's confidence
+    ``weights [B, N]`` times its ``attention [B, N, k]`` (the same total weight per
+    keypoint), solved by ``kabsch.robust_kabsch`` at ``scale_m`` from ``start`` (the paper's
+    pose) for ``iterations`` passes.
+    """
+    points = src_xyz.unsqueeze(2).expand_as(cand_xyz).flatten(1, 2)
+    return robust_kabsch(points, cand_xyz.flatten(1, 2),
+                         (weights.unsqueeze(-1) * attention).flatten(1), scale_m, iterations,
+                         start)
 
 
 def transform_points(xyz: torch.Tensor, rot: torch.Tensor, trans: torch.Tensor) -> torch.Tensor:
@@ -419,18 +453,18 @@ class HRegNet(nn.Module):
 
     ``knn_backend`` (``torch``/``kdtree``) and ``fps_backend`` (``auto``/``torch``/``numba``
     exact, ``bucket`` approximate for layer 1) choose implementations, not the architecture.
-    ``coarse_robust_m`` above 0 replaces the coarse layer's single weighted SVD by
-    ``kabsch.robust_kabsch`` at that scale (an inference choice, not the paper's; 0: the
-    paper's, which training uses).
+    ``coarse_robust_m`` and ``fine_robust_m`` above 0 solve the coarse layer's and each fine
+    layer's pose again from the candidates at that scale (``candidate_pose``: an inference
+    choice, not the paper's; 0: the paper's single weighted SVD, which training uses).
 
     ``forward(src [B, N, 3], dst [B, N, 3])`` returns ``rotation_{1,2,3} [B, 3, 3]`` and
     ``translation_{1,2,3} [B, 3]`` (layer 3 = coarse, layer 1 = final), mapping src into dst.
     """
 
     def __init__(self, knn_backend: str = "torch", fps_backend: str = "auto",
-                 coarse_robust_m: float = 0.0):
+                 coarse_robust_m: float = 0.0, fine_robust_m: float = 0.0):
         super().__init__()
-        self.coarse_robust_m = coarse_robust_m
+        self.coarse_robust_m, self.fine_robust_m = coarse_robust_m, fine_robust_m
         self.feature_extraction = FeatureExtraction(knn_backend, fps_backend)
         self.coarse_corres = CoarseMatcher(LAYERS[3][4])
         self.fine_corres_2 = FineMatcher(LAYERS[2][4], knn_backend)
@@ -459,13 +493,15 @@ class HRegNet(nn.Module):
 
     def match(self, src: dict, dst: dict) -> dict:
         """Coarse-to-fine registration of two feature pyramids (see ``extract``)."""
-        corres, weights = self.coarse_corres(
+        robust = self.coarse_robust_m > 0
+        coarse = self.coarse_corres(
             src["xyz_3"], src["desc_3"], dst["xyz_3"], dst["desc_3"], src["sigmas_3"],
-            dst["sigmas_3"], src.get("nb_desc_3"), dst.get("nb_desc_3"))
-        if self.coarse_robust_m > 0:
-            rot, trans = robust_kabsch(src["xyz_3"], corres, weights, self.coarse_robust_m)
-        else:
-            rot, trans = weighted_kabsch(src["xyz_3"], corres, weights)
+            dst["sigmas_3"], src.get("nb_desc_3"), dst.get("nb_desc_3"), with_candidates=robust)
+        corres, weights = coarse[:2]
+        rot, trans = weighted_kabsch(src["xyz_3"], corres, weights)
+        if robust:
+            rot, trans = candidate_pose(src["xyz_3"], *coarse[1:], self.coarse_robust_m,
+                                        (rot, trans), COARSE_ROBUST_ITERATIONS)
         out = {"rotation_3": rot, "translation_3": trans, "weights_3": weights}
         self.fine_layers(src, dst, rot, trans, (2, 1), out)
         return out
@@ -481,16 +517,22 @@ class HRegNet(nn.Module):
         sets others): ``sharpness`` multiplies the matchers' attention logits
         (``_Matcher.attend``; the attention forms both the virtual points and the
         confidences), and each weighted SVD takes the confidences raised to ``weight_power``
-        (0: all correspondences alike)."""
+        (0: all correspondences alike). With ``fine_robust_m`` each layer's pose is then
+        solved again from its candidates (``candidate_pose``)."""
         out = {} if out is None else out
+        robust = self.fine_robust_m > 0
         for layer in layers:
             matcher = getattr(self, f"fine_corres_{layer}")
             moved = transform_points(src[f"xyz_{layer}"], rot, trans)
-            corres, weights = matcher(moved, src[f"desc_{layer}"], dst[f"xyz_{layer}"],
-                                      dst[f"desc_{layer}"], src[f"sigmas_{layer}"],
-                                      dst[f"sigmas_{layer}"], sharpness)
+            matched = matcher(moved, src[f"desc_{layer}"], dst[f"xyz_{layer}"],
+                              dst[f"desc_{layer}"], src[f"sigmas_{layer}"],
+                              dst[f"sigmas_{layer}"], sharpness, with_candidates=robust)
+            corres, weights = matched[:2]
             used = weights if weight_power == 1.0 else weights ** weight_power
             d_rot, d_trans = weighted_kabsch(moved, corres, used)
+            if robust:
+                d_rot, d_trans = candidate_pose(moved, used, *matched[2:], self.fine_robust_m,
+                                                (d_rot, d_trans), FINE_ROBUST_ITERATIONS)
             rot = torch.matmul(d_rot, rot)
             trans = torch.matmul(d_rot, trans.unsqueeze(-1)).squeeze(-1) + d_trans
             out.update({f"rotation_{layer}": rot, f"translation_{layer}": trans,

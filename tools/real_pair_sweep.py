@@ -30,10 +30,13 @@ def main(argv=None) -> int:
                         default=RegistrarConfig().coarse_robust_m,
                         help="the coarse layer's robust scale, m (0: the paper's weighted SVD; "
                              "default: the Registrar's)")
+    parser.add_argument("--fine-robust-m", type=float, default=RegistrarConfig().fine_robust_m,
+                        help="the same for the fine layers")
     parser.add_argument("--json", action="store_true", help="print only JSON on stdout")
     args = parser.parse_args(argv)
     report = {path: real_pair_sweep(path, shared_folder(), args.seeds,
-                                    coarse_robust_m=args.coarse_robust_m)
+                                    coarse_robust_m=args.coarse_robust_m,
+                                    fine_robust_m=args.fine_robust_m)
               for path in args.weights}
     if args.json:
         print(json.dumps(report, indent=1))

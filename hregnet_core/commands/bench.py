@@ -21,7 +21,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_config_arguments(parser, RegistrarConfig, ["weights", "device", "num_points",
                                                    "fps_backend", "matcher_precision",
                                                    "feature_precision", "refinement",
-                                                   "coarse_robust_m"])
+                                                   "coarse_robust_m", "fine_robust_m"])
     parser.add_argument("--frames", type=int, default=60, help="scans streamed (default 60)")
     parser.add_argument("--warmup", type=int, default=3, help="scans not counted (default 3)")
     parser.add_argument("--frame-gap", type=int, default=10)

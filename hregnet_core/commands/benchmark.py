@@ -37,7 +37,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="frame gap of a pair, or several (e.g. 1 2 ... 12: recall by gap); "
                              "default 10")
     add_config_arguments(parser, RegistrarConfig, ["weights", "device", "matcher_precision",
-                                                   "feature_precision", "coarse_robust_m"])
+                                                   "feature_precision", "coarse_robust_m",
+                                                   "fine_robust_m"])
     parser.add_argument("--refinement", default="none", choices=["none", "gicp"],
                         help="none: the network alone, the paper's protocol (default) | gicp: "
                              "refined by GICP from the network's pose")
@@ -172,6 +173,7 @@ def run(args: argparse.Namespace) -> int:
     report = {"root": args.root, "gaps": gaps, "weights": registrar.weights_description,
               "refinement": registrar.refinement,
               "coarse_robust_m": registrar.config.coarse_robust_m,
+              "fine_robust_m": registrar.config.fine_robust_m,
               "precision": {"features": registrar.feature_precision,
                             "matchers": registrar.matcher_precision},
               "device": registrar.device.type, "sequences": {}}
@@ -224,7 +226,8 @@ def run(args: argparse.Namespace) -> int:
         return 0
     print(f"weights {report['weights']} on {report['device']}, "
           f"gaps {', '.join(map(str, gaps))}, refinement {report['refinement']}, "
-          f"coarse solve {coarse_solve(report['coarse_robust_m'])}, "
+          f"coarse solve {layer_solve(report['coarse_robust_m'])}, "
+          f"fine solve {layer_solve(report['fine_robust_m'])}, "
           f"precision {report['precision']['features']} / {report['precision']['matchers']}")
     print(format_table("drive", {**report["sequences"], "all": report["overall"]}))
     print(attribution_line(report["overall"]["layers"]))
@@ -241,9 +244,10 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def coarse_solve(robust_m: float) -> str:
-    """How the coarse layer's pose was solved, in words."""
-    return f"robust at {robust_m:g} m" if robust_m > 0 else "one weighted SVD (the paper)"
+def layer_solve(robust_m: float) -> str:
+    """How a layer's pose was solved, in words."""
+    return (f"from the candidates, robust at {robust_m:g} m" if robust_m > 0
+            else "one weighted SVD (the paper)")
 
 
 def attribution_line(layers: dict) -> str:

@@ -32,7 +32,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--frames", type=int, help="stop after this many scans kept")
     add_config_arguments(parser, RegistrarConfig, ["weights", "device", "num_points",
                                                    "matcher_precision", "feature_precision",
-                                                   "refinement", "coarse_robust_m"])
+                                                   "refinement", "coarse_robust_m",
+                                                   "fine_robust_m"])
     parser.add_argument("--compare", action="append", default=[], choices=["kiss-icp"],
                         help="also run KISS-ICP (defaults) on the same scans")
     parser.add_argument("--json", action="store_true", help="print only JSON on stdout")

@@ -14,7 +14,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("source", help="source scan (.bin KITTI, .npy, .pcd, .ply)")
     parser.add_argument("target", help="target scan (same formats)")
     add_config_arguments(parser, RegistrarConfig, ["weights", "device", "num_points",
-                                                   "voxel_size", "refinement", "coarse_robust_m"])
+                                                   "voxel_size", "refinement", "coarse_robust_m",
+                                                   "fine_robust_m"])
     parser.add_argument("--no-preprocess", action="store_true",
                         help="feed the points as given (exactly --num-points of them)")
     parser.add_argument("--json", action="store_true", help="print a JSON object")

@@ -59,6 +59,7 @@ class NodeConfig:
     min_range: float = _registrar_param("min_range", range_=(0.0, HUGE))
     max_range: float = _registrar_param("max_range", range_=(0.0, HUGE))
     coarse_robust_m: float = _registrar_param("coarse_robust_m", range_=(0.0, HUGE))
+    fine_robust_m: float = _registrar_param("fine_robust_m", range_=(0.0, HUGE))
     odom_frame: str = _param("odom", "Frame of the published poses (REP 105)")
     base_frame: str = _param("base_link", "Frame whose pose is published (child frame)")
     lidar_frame: str = _param("", "Expected header.frame_id of the clouds; empty = the first "
@@ -267,7 +268,8 @@ def registrar_config(config: NodeConfig) -> RegistrarConfig:
                    num_points=config.num_points, voxel_size=config.voxel_size,
                    min_range=config.min_range, max_range=config.max_range,
                    matcher_precision=config.precision, feature_precision=config.precision,
-                   coarse_robust_m=config.coarse_robust_m, refinement=config.refinement)
+                   coarse_robust_m=config.coarse_robust_m, fine_robust_m=config.fine_robust_m,
+                   refinement=config.refinement)
 
 
 YAML_HEADER = """\

@@ -74,10 +74,37 @@ def test_robust_kabsch_ignores_confident_outliers_that_pull_one_weighted_svd():
     assert robust_t < 0.15 and robust_r < 0.1  # from over 8 m
 
 
-def test_robust_kabsch_is_the_weighted_svd_without_iterations_or_outliers():
+def test_robust_kabsch_starts_where_told_and_is_the_weighted_svd_without_outliers():
     src, dst, weights, rot_gt, trans_gt = _outlier_problem(outlier_share=0.0)
     robust = robust_kabsch(src, dst, weights, 6.0, iterations=0)
     plain = weighted_kabsch(src, dst, weights)
     assert torch.equal(robust[0], plain[0]) and torch.equal(robust[1], plain[1])
+    start = (rot_gt[None], trans_gt[None] + 1.0)
+    assert robust_kabsch(src, dst, weights, 6.0, iterations=0, start=start) == start
     t_err, r_err = _errors(*robust_kabsch(src, dst, weights, 6.0), rot_gt, trans_gt)
     assert t_err < 0.02 and r_err < 0.05
+
+
+def test_the_candidates_pose_finds_the_right_candidate_that_the_blend_averages_away():
+    from hregnet_core.network import candidate_pose
+
+    gen = torch.Generator().manual_seed(2)
+    n, k = 256, 8
+    src = torch.randn(1, n, 3, generator=gen) * 15
+    rot_gt = random_rotation(gen).float()
+    trans_gt = torch.tensor([8.0, 0.5, 0.1])
+    truth = src @ rot_gt.T + trans_gt
+    # each keypoint: its true match among k candidates, the rest anywhere in the scan, and
+    # leaning one way along the road (a repeated structure)
+    cand = torch.randn(1, n, k, 3, generator=gen) * 20 + torch.tensor([15.0, 0.0, 0.0])
+    right = torch.randint(k, (n,), generator=gen)
+    cand[0, torch.arange(n), right] = truth[0] + 0.05 * torch.randn(n, 3, generator=gen)
+    attention = torch.softmax(torch.randn(1, n, k, generator=gen), dim=-1)
+    weights = torch.rand(1, n, generator=gen) * 0.5 + 0.5
+    virtual = (attention.unsqueeze(-1) * cand).sum(dim=2)
+    paper = weighted_kabsch(src, virtual, weights)
+    robust = candidate_pose(src, weights, attention, cand, 6.0, paper, iterations=8)
+    paper_t, _ = _errors(*paper, rot_gt, trans_gt)
+    robust_t, robust_r = _errors(*robust, rot_gt, trans_gt)
+    assert paper_t > 2.0  # the blends are pulled towards the wrong candidates
+    assert robust_t < 0.3 and robust_r < 0.5

@@ -5,7 +5,13 @@ import torch
 
 from hregnet_core.checkpoint import load_weights
 from hregnet_core.kabsch import robust_kabsch, weighted_kabsch
-from hregnet_core.network import HRegNet
+from hregnet_core.network import (
+    COARSE_ROBUST_ITERATIONS,
+    FINE_ROBUST_ITERATIONS,
+    HRegNet,
+    candidate_pose,
+    transform_points,
+)
 from hregnet_core.sampling import farthest_point_sample, fps_weights_from_sigmas
 
 # Teacher-forced detector and descriptor: float32 rounding of a correct implementation stays
@@ -125,26 +131,66 @@ def test_match_chains_coarse_and_fine_stages_as_the_reference_does(fixture, net)
                                    fixture[f"translation_{layer}"], atol=MATCH_TRANSLATION_ATOL_M)
 
 
-def test_a_robust_coarse_layer_solves_again_and_the_fine_layers_start_from_it(
+def test_a_robust_coarse_layer_solves_again_from_the_candidates_and_the_fine_layers_follow(
         fixture, fixture_checkpoint):
-    """``coarse_robust_m`` changes only the coarse layer's solver: its pose is
-    ``robust_kabsch`` of the same correspondences, and layers 2 and 1 run from it."""
+    """``coarse_robust_m`` changes only the coarse layer's solver: from the paper's pose, it
+    solves every keypoint's candidates, weighted by confidence times attention, robustly;
+    layers 2 and 1 run from that pose."""
     robust = HRegNet(coarse_robust_m=6.0)
     load_weights(robust, fixture_checkpoint)
+    robust.eval()
     pyramid = {side: {f"{key}_{layer}": t(fixture, f"{side}_{key}_{layer}")
                       for key in ("xyz", "desc", "sigmas") for layer in (1, 2, 3)}
                for side in ("src", "dst")}
+    src, dst = pyramid["src"], pyramid["dst"]
     with torch.no_grad():
-        out = robust.eval().match(pyramid["src"], pyramid["dst"])
-        rot, trans = robust_kabsch(t(fixture, "src_xyz_3"), t(fixture, "coarse_corres_xyz_3"),
-                                   t(fixture, "coarse_weights_3"), 6.0)
-        fine = robust.fine_layers(pyramid["src"], pyramid["dst"], out["rotation_3"],
-                                  out["translation_3"])
-    np.testing.assert_allclose(out["rotation_3"][0].numpy(), rot[0].numpy(), atol=1e-5)
-    np.testing.assert_allclose(out["translation_3"][0].numpy(), trans[0].numpy(), atol=1e-4)
-    # on this pair the robust solve moves the coarse pose by most of a metre
+        out = robust.match(src, dst)
+        corres, weights, attention, cand = robust.coarse_corres(
+            src["xyz_3"], src["desc_3"], dst["xyz_3"], dst["desc_3"], src["sigmas_3"],
+            dst["sigmas_3"], with_candidates=True)
+        # the virtual points are the attention's blend of the candidates: the paper's input
+        torch.testing.assert_close((attention.unsqueeze(-1) * cand).sum(dim=2), corres)
+        points = src["xyz_3"].unsqueeze(2).expand_as(cand).flatten(1, 2)
+        by_hand = robust_kabsch(points, cand.flatten(1, 2),
+                                (weights.unsqueeze(-1) * attention).flatten(1), 6.0,
+                                COARSE_ROBUST_ITERATIONS,
+                                weighted_kabsch(src["xyz_3"], corres, weights))
+        fine = robust.fine_layers(src, dst, out["rotation_3"], out["translation_3"])
+    np.testing.assert_allclose(out["rotation_3"][0].numpy(), by_hand[0][0].numpy(), atol=1e-5)
+    np.testing.assert_allclose(out["translation_3"][0].numpy(), by_hand[1][0].numpy(),
+                               atol=1e-4)
+    # on this pair the robust solve moves the coarse pose by more than half a metre
     assert np.linalg.norm(out["translation_3"][0].numpy() - fixture["translation_3"]) > 0.5
     np.testing.assert_array_equal(out["translation_1"].numpy(), fine[1].numpy())
+
+
+def test_robust_fine_layers_solve_each_layer_again_from_its_spatial_candidates(
+        fixture, fixture_checkpoint):
+    """``fine_robust_m`` leaves the coarse layer the paper's and re-solves layer 2 (and 1)
+    from the fine matcher's candidates, from the paper's pose of that layer."""
+    robust = HRegNet(fine_robust_m=2.0)
+    load_weights(robust, fixture_checkpoint)
+    robust.eval()
+    src, dst = ({f"{key}_{layer}": t(fixture, f"{side}_{key}_{layer}")
+                 for key in ("xyz", "desc", "sigmas") for layer in (1, 2, 3)}
+                for side in ("src", "dst"))
+    with torch.no_grad():
+        out = robust.match(src, dst)
+        rot3, trans3 = out["rotation_3"], out["translation_3"]
+        moved = transform_points(src["xyz_2"], rot3, trans3)
+        corres, weights, attention, cand = robust.fine_corres_2(
+            moved, src["desc_2"], dst["xyz_2"], dst["desc_2"], src["sigmas_2"],
+            dst["sigmas_2"], with_candidates=True)
+        d_rot, d_trans = candidate_pose(moved, weights, attention, cand, 2.0,
+                                        weighted_kabsch(moved, corres, weights),
+                                        FINE_ROBUST_ITERATIONS)
+    np.testing.assert_allclose(trans3[0].numpy(), fixture["translation_3"],
+                               atol=MATCH_TRANSLATION_ATOL_M)
+    by_hand = (d_rot @ trans3.unsqueeze(-1)).squeeze(-1) + d_trans
+    np.testing.assert_allclose(out["translation_2"].numpy(), by_hand.numpy(), atol=1e-5)
+    np.testing.assert_allclose(out["rotation_2"].numpy(), (d_rot @ rot3).numpy(), atol=1e-5)
+    # the fixture's heads are random: its virtual points are poor, and the solve moves far
+    assert np.abs(out["translation_2"][0].numpy() - fixture["translation_2"]).max() > 0.1
 
 
 def test_official_feature_weights_load_strict(official_feats):

@@ -8,6 +8,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
+from hregnet_core.config import RegistrarConfig
 from hregnet_core.metrics import rte_rre
 from hregnet_core.training import card
 
@@ -81,15 +82,18 @@ _spec.loader.exec_module(tool)
 def test_the_tool_reports_each_checkpoint_and_json_is_json_only(monkeypatch, capsys, as_json):
     calls = []
 
-    def fake(weights, shared, seeds):
-        calls.append((weights, seeds))
+    def fake(weights, shared, seeds, **settings):
+        calls.append((weights, seeds, settings))
         return {"registrations": 12, "successful": 11 if weights == "b" else 12,
                 "rte_median_m": 0.3, "rre_median_deg": 1.0, "rte_max_m": 2.5,
                 "rre_max_deg": 4.0, "failed": []}
 
     monkeypatch.setattr(tool, "real_pair_sweep", fake)
-    assert tool.main(["--weights", "a", "b", "--seeds", "2", *(["--json"] * as_json)]) == 0
-    assert calls == [("a", 2), ("b", 2)]
+    assert tool.main(["--weights", "a", "b", "--seeds", "2", "--coarse-robust-m", "0",
+                      *(["--json"] * as_json)]) == 0
+    # the solver options reach the sweep; unset, a layer's is the Registrar's default
+    solver = {"coarse_robust_m": 0.0, "fine_robust_m": RegistrarConfig().fine_robust_m}
+    assert calls == [("a", 2, solver), ("b", 2, solver)]
     out = capsys.readouterr().out
     if as_json:
         assert {k: v["successful"] for k, v in json.loads(out).items()} == {"a": 12, "b": 11}
