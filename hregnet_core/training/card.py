@@ -165,8 +165,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--coarse-robust-m", type=float, default=None,
                         help="the coarse layer's robust scale, m (0: the paper's weighted SVD; "
                              "default: the Registrar's)")
+    parser.add_argument("--fine-robust-m", type=float, default=None,
+                        help="the same for the fine layers")
     args = parser.parse_args(argv)
-    solver = {} if args.coarse_robust_m is None else {"coarse_robust_m": args.coarse_robust_m}
+    solver = {name: getattr(args, name) for name in ("coarse_robust_m", "fine_robust_m")
+              if getattr(args, name) is not None}
     shared = shared_folder()
     report = {}
     for name, options in VARIANTS.items() if args.variants else list(VARIANTS.items())[:1]:
