@@ -17,7 +17,7 @@ import argparse
 import json
 import sys
 
-from hregnet_core.config import RegistrarConfig, shared_folder
+from hregnet_core.config import RegistrarConfig, add_arguments, shared_folder
 from hregnet_core.training.card import SWEEP_SEEDS, real_pair_sweep
 
 
@@ -26,12 +26,7 @@ def main(argv=None) -> int:
     parser.add_argument("--weights", nargs="+", required=True, help="checkpoints to compare")
     parser.add_argument("--seeds", type=int, default=SWEEP_SEEDS,
                         help="voxel-sampling seeds per pair")
-    parser.add_argument("--coarse-robust-m", type=float,
-                        default=RegistrarConfig().coarse_robust_m,
-                        help="the coarse layer's robust scale, m (0: the paper's weighted SVD; "
-                             "default: the Registrar's)")
-    parser.add_argument("--fine-robust-m", type=float, default=RegistrarConfig().fine_robust_m,
-                        help="the same for the fine layers")
+    add_arguments(parser, RegistrarConfig, ["coarse_robust_m", "fine_robust_m"])
     parser.add_argument("--json", action="store_true", help="print only JSON on stdout")
     args = parser.parse_args(argv)
     report = {path: real_pair_sweep(path, shared_folder(), args.seeds,

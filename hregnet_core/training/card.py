@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hregnet_core.config import shared_folder
+from hregnet_core.config import RegistrarConfig, add_arguments, shared_folder
 
 LARGE_MOTION = {"yaw_deg": 30.0, "translation_m": [8.0, 0.0, 0.0]}
 EXACT = {"feature_precision": "float32", "matcher_precision": "float32"}
@@ -162,14 +162,9 @@ def main(argv: list[str] | None = None) -> int:
                                            "the real pair only)")
     parser.add_argument("--sequences", nargs="+", default=["08", "09"])
     parser.add_argument("--variants", action="store_true", help="also the approximate fast paths")
-    parser.add_argument("--coarse-robust-m", type=float, default=None,
-                        help="the coarse layer's robust scale, m (0: the paper's weighted SVD; "
-                             "default: the Registrar's)")
-    parser.add_argument("--fine-robust-m", type=float, default=None,
-                        help="the same for the fine layers")
+    add_arguments(parser, RegistrarConfig, ["coarse_robust_m", "fine_robust_m"])
     args = parser.parse_args(argv)
-    solver = {name: getattr(args, name) for name in ("coarse_robust_m", "fine_robust_m")
-              if getattr(args, name) is not None}
+    solver = {"coarse_robust_m": args.coarse_robust_m, "fine_robust_m": args.fine_robust_m}
     shared = shared_folder()
     report = {}
     for name, options in VARIANTS.items() if args.variants else list(VARIANTS.items())[:1]:
