@@ -29,6 +29,14 @@
     # the same for each fine layer's pose, at this scale, m | 0: the paper's weighted SVD
     # (read-only)
     fine_robust_m: 16.0
+    # while the network's pose lands fewer than this share of the source's points within 1 m of a
+    # target point, the network runs again from the source turned, then shifted (the retry turns and
+    # shifts), and the pose that lands the most is kept | 0: never retry (read-only)
+    retry_below_overlap: 0.6
+    # The source's turns about z that a retry tries, rad (read-only)
+    retry_turns: [0.3490658503988659, -0.3490658503988659]
+    # then the shifts of the source along x that it tries, m (read-only)
+    retry_shifts_m: [-8.0, 8.0]
     # Frame of the published poses (REP 105) (read-only)
     odom_frame: "odom"
     # Frame whose pose is published (child frame) (read-only)

@@ -23,12 +23,19 @@ def shared_folder() -> Path:
     return Path(os.environ.get("HREGNET_SHARED", REPOSITORY.parent / "shared")).resolve()
 
 DEVICES = ("auto", "cpu", "cuda")
+# How the network's poses are solved and retried: inference choices beside the paper's
+# network, which every command that registers with the network exposes as options
+INFERENCE = ("coarse_robust_m", "fine_robust_m", "retry_below_overlap", "retry_turns_deg",
+             "retry_shifts_m")
 PRECISIONS = ("auto", "float32", "bfloat16")
 
 
 def setting(default, help_: str, choices: tuple | None = None):
     """A dataclass field with the one-line help and the choices its options show."""
-    return field(default=default, metadata={"help": help_, "choices": choices})
+    metadata = {"help": help_, "choices": choices}
+    if isinstance(default, list):
+        return field(default_factory=lambda: list(default), metadata=metadata)
+    return field(default=default, metadata=metadata)
 
 
 @dataclass(frozen=True)
@@ -61,6 +68,16 @@ class RegistrarConfig:
                                           "weighted SVD of the virtual points (the paper)")
     fine_robust_m: float = setting(16.0, "the same for each fine layer's pose, at this scale, "
                                         "m | 0: the paper's weighted SVD")
+    retry_below_overlap: float = setting(0.6, "while the network's pose lands fewer than "
+                                              "this share of the source's points within 1 m "
+                                              "of a target point, the network runs again "
+                                              "from the source turned, then shifted (the "
+                                              "retry turns and shifts), and the pose that "
+                                              "lands the most is kept | 0: never retry")
+    retry_turns_deg: list[float] = setting([20.0, -20.0], "the turns of the source about z "
+                                                          "that a retry tries, in order, deg")
+    retry_shifts_m: list[float] = setting([-8.0, 8.0], "then the shifts of the source along "
+                                                       "x that it tries, m")
     refinement: str = setting("gicp", "gicp: GICP from the network's pose and any prior, the "
                                       "best fit kept | none: the network alone (the paper)",
                               REFINEMENTS)
@@ -80,6 +97,9 @@ class RegistrarConfig:
         for name in ("coarse_robust_m", "fine_robust_m"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must not be negative, got {getattr(self, name)}")
+        if not 0 <= self.retry_below_overlap <= 1:
+            raise ValueError(f"retry_below_overlap must lie in [0, 1], got "
+                             f"{self.retry_below_overlap}")
         if self.voxel_size < 0:
             raise ValueError(f"voxel_size must not be negative, got {self.voxel_size}")
 

@@ -8,6 +8,12 @@ The data path of ``register``: preprocess -> features (cached per scan) -> coars
 fine match x2 (the network, HRegNet) -> GICP from the network's pose and from any motion
 prior given (``refinement="gicp"``) -> the candidate with the most inliers.
 ``refinement="none"`` is the paper's network alone.
+
+Where the network's pose puts fewer than ``retry_below_overlap`` of the source's points
+within ``OVERLAP_M`` of a target point (``Registration.overlap``; a pose that misses lands
+few), the network runs again from the source turned and shifted (``retry_turns_deg``, then
+``retry_shifts_m``), until one lands enough; the pose that lands the most is kept. A moved
+source is a different input to the network, whose misses depend on it.
 """
 from __future__ import annotations
 
@@ -31,6 +37,8 @@ from hregnet_core.runtime import keep_freed_memory, native_bf16, resolve_device
 
 PRECISIONS = {"float32": None, "bfloat16": torch.bfloat16}  # name -> the MLPs' dtype
 GICP_FROM_NETWORK_GRID = 1.5  # GICP's voxel / the network's from which GICP starts from its grid
+OVERLAP_M = 1.0  # a source point lands on the target when a target point lies this close, m
+OVERLAP_STRIDE = 4  # the overlap is measured on every 4th source point (a 2 ms KD-tree query)
 
 
 @dataclass
@@ -42,6 +50,8 @@ class ScanFeatures:
     extract_ms: float
     observability: Observability | None = None  # of the network input; None: not measured
     refine_input: RefineInput | None = None  # GICP's input; None without refinement
+    points: np.ndarray | None = None  # the network input [num_points, 3] float32
+    tree: cKDTree | None = None  # a KD-tree of ``points``, built where first needed
 
 
 @dataclass
@@ -55,6 +65,11 @@ class Registration:
     fitness: float | None = None  # GICP inlier share of the winner; None without refinement
     information: np.ndarray | None = None  # [6, 6] GICP information (hregnet_core.refinement)
     candidate: str = "network"  # which initial guess won: "network" or a key of ``guesses``
+    overlap: float | None = None  # share of the source's points that the network's pose
+    # lands within OVERLAP_M of a target point; None where not measured (retries off)
+    source_move: str = ""  # the move of the source whose network pose was kept, e.g.
+    # "turn 20 deg" or "shift -8 m"; "": the source as given
+    retries: int = 0  # how many moved sources the network ran on (retry_below_overlap)
 
     @property
     def network_transform(self) -> np.ndarray:
@@ -95,6 +110,7 @@ class Registrar:
         self.voxel_size = config.voxel_size
         self.min_range, self.max_range = config.min_range, config.max_range
         self.refinement, self.gicp = config.refinement, config.gicp
+        self.retry_below_overlap = config.retry_below_overlap
         self.min_points = LAYERS[1][0]
         auto = "bfloat16" if "auto" in (config.matcher_precision, config.feature_precision) \
             and native_bf16(self.device) else "float32"
@@ -143,19 +159,27 @@ class Registrar:
                 raise ValueError(f"without preprocessing the scan must hold exactly "
                                  f"{self.num_points} finite points, got {xyz.shape[0]}")
             cropped = voxels = xyz
-        # Beside the network (numpy/scipy release the GIL): the KD-tree of the points, which
-        # layer 1's kNN and the degeneracy check share, then the degeneracy check. They fill
-        # the second core while the network's sequential FPS holds one.
-        tree = self._side.submit(cKDTree, xyz) if self._share_tree else None
-        pending = self._side.submit(lambda: observability(xyz, tree=tree and tree.result()))
-        tensor = torch.from_numpy(np.ascontiguousarray(xyz)).to(self.device).unsqueeze(0)
-        pyramid = self.model.extract(tensor, tree)
-        self._sync()
+        pyramid, tree, pending = self._pyramid(xyz, check_observability=True)
         # after the network, not beside it: small_gicp holds the GIL, which the network's
         # Python needs between its operations, and it runs faster on both cores
         gicp_input = self._gicp_input(cropped, voxels) if self.refinement == "gicp" else None
         return ScanFeatures(pyramid, len(xyz), (time.perf_counter() - start) * 1e3,
-                            pending.result(), gicp_input)
+                            pending.result(), gicp_input, xyz, tree and tree.result())
+
+    def _pyramid(self, xyz: np.ndarray, check_observability: bool = False):
+        """The network's feature pyramid of the input ``xyz [num_points, 3]``, with the
+        futures of its KD-tree (None where layer 1's kNN needs none) and of its degeneracy
+        check (None unless ``check_observability``)."""
+        # Beside the network (numpy/scipy release the GIL): the KD-tree of the points, which
+        # layer 1's kNN and the degeneracy check share, then the degeneracy check. They fill
+        # the second core while the network's sequential FPS holds one.
+        tree = self._side.submit(cKDTree, xyz) if self._share_tree else None
+        pending = self._side.submit(lambda: observability(xyz, tree=tree and tree.result())) \
+            if check_observability else None
+        tensor = torch.from_numpy(np.ascontiguousarray(xyz)).to(self.device).unsqueeze(0)
+        pyramid = self.model.extract(tensor, tree)
+        self._sync()
+        return pyramid, tree, pending
 
     def _gicp_input(self, cropped: np.ndarray, voxels: np.ndarray) -> RefineInput:
         """GICP's input from the whole cropped scan [N, 3], or from the network's voxel grid
@@ -180,20 +204,77 @@ class Registrar:
                 timings[f"extract_{name}_ms"] = scan.extract_ms
             feats.append(scan)
         start = time.perf_counter()
-        out = self.model.match(feats[0].pyramid, feats[1].pyramid)
-        self._sync()
+        result = self._network(feats[0].pyramid, feats[1])
         timings["match_ms"] = (time.perf_counter() - start) * 1e3
-        layers = [to_matrix(out[f"rotation_{i}"], out[f"translation_{i}"]) for i in (3, 2, 1)]
-        result = Registration(layers[-1], layers, float(out["weights_1"].float().mean()), timings)
+        result.timings_ms = timings
+        if self.retry_below_overlap > 0:
+            start = time.perf_counter()
+            result = self._retried(feats[0], feats[1], result)
+            timings["retry_ms"] = (time.perf_counter() - start) * 1e3
         if self.refinement == "none":
             return result
         start = time.perf_counter()
         best, name = self._best_refined(feats[0], feats[1],
-                                        {"network": layers[-1], **(guesses or {})})
+                                        {"network": result.layers[-1], **(guesses or {})})
         timings["refine_ms"] = (time.perf_counter() - start) * 1e3
         result.transform, result.fitness = best.transform, best.fitness
         result.information = best.information
         result.candidate = name
+        return result
+
+    def _network(self, source_pyramid: dict, target: ScanFeatures,
+                 move: np.ndarray | None = None, move_name: str = "") -> Registration:
+        """The network's registration of a pyramid into ``target``; ``move`` [4, 4]: the
+        pyramid is of the source moved by it, which the layers' poses then include."""
+        out = self.model.match(source_pyramid, target.pyramid)
+        self._sync()
+        layers = [to_matrix(out[f"rotation_{i}"], out[f"translation_{i}"]) for i in (3, 2, 1)]
+        if move is not None:
+            layers = [layer @ move for layer in layers]
+        return Registration(layers[-1], layers, float(out["weights_1"].float().mean()),
+                            source_move=move_name)
+
+    def overlap(self, source: ScanFeatures, target: ScanFeatures, transform: np.ndarray
+                ) -> float:
+        """The share of ``source``'s network input (every ``OVERLAP_STRIDE``-th point) that
+        ``transform`` [4, 4] puts within ``OVERLAP_M`` of a point of ``target``'s."""
+        if target.tree is None:
+            target.tree = cKDTree(target.points)
+        moved = source.points[::OVERLAP_STRIDE] @ transform[:3, :3].T + transform[:3, 3]
+        distances, _ = target.tree.query(moved, distance_upper_bound=OVERLAP_M)
+        return float(np.mean(distances < OVERLAP_M))
+
+    def retry_moves(self) -> list[tuple[str, np.ndarray]]:
+        """The source's moves that a retry tries, in order: ``(name, [4, 4])``."""
+        moves = []
+        for deg in self.config.retry_turns_deg:
+            move = np.eye(4)
+            c, s = np.cos(np.radians(deg)), np.sin(np.radians(deg))
+            move[:2, :2] = [[c, -s], [s, c]]
+            moves.append((f"turn {deg:g} deg", move))
+        for shift in self.config.retry_shifts_m:
+            move = np.eye(4)
+            move[0, 3] = shift
+            moves.append((f"shift {shift:g} m", move))
+        return moves
+
+    def _retried(self, source: ScanFeatures, target: ScanFeatures,
+                 result: Registration) -> Registration:
+        """``result`` with its overlap; while that is under ``retry_below_overlap``, the
+        network run again from each of ``retry_moves``; the result that lands the most."""
+        result.overlap = self.overlap(source, target, result.layers[-1])
+        retries = 0
+        for name, move in self.retry_moves():
+            if result.overlap >= self.retry_below_overlap:
+                break
+            moved = (source.points @ move[:3, :3].T + move[:3, 3]).astype(np.float32)
+            again = self._network(self._pyramid(moved)[0], target, move, name)
+            retries += 1
+            again.overlap = self.overlap(source, target, again.layers[-1])
+            if again.overlap > result.overlap:
+                again.timings_ms = result.timings_ms
+                result = again
+        result.retries = retries
         return result
 
     def refine(self, source: ScanFeatures, target: ScanFeatures, initial: np.ndarray) -> Refined:

@@ -17,7 +17,7 @@ import argparse
 import json
 import sys
 
-from hregnet_core.config import RegistrarConfig, add_arguments, shared_folder
+from hregnet_core.config import INFERENCE, RegistrarConfig, add_arguments, shared_folder
 from hregnet_core.training.card import SWEEP_SEEDS, real_pair_sweep
 
 
@@ -26,12 +26,11 @@ def main(argv=None) -> int:
     parser.add_argument("--weights", nargs="+", required=True, help="checkpoints to compare")
     parser.add_argument("--seeds", type=int, default=SWEEP_SEEDS,
                         help="voxel-sampling seeds per pair")
-    add_arguments(parser, RegistrarConfig, ["coarse_robust_m", "fine_robust_m"])
+    add_arguments(parser, RegistrarConfig, list(INFERENCE))
     parser.add_argument("--json", action="store_true", help="print only JSON on stdout")
     args = parser.parse_args(argv)
     report = {path: real_pair_sweep(path, shared_folder(), args.seeds,
-                                    coarse_robust_m=args.coarse_robust_m,
-                                    fine_robust_m=args.fine_robust_m)
+                                    **{name: getattr(args, name) for name in INFERENCE})
               for path in args.weights}
     if args.json:
         print(json.dumps(report, indent=1))

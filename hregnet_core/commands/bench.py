@@ -11,7 +11,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from hregnet_core.config import RegistrarConfig, from_arguments
+from hregnet_core.config import INFERENCE, RegistrarConfig, from_arguments
 from hregnet_core.config import add_arguments as add_config_arguments
 
 HELP = "benchmark streaming latency (p50/p95/max, scans/s, peak RSS) against naive and KISS-ICP"
@@ -21,7 +21,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_config_arguments(parser, RegistrarConfig, ["weights", "device", "num_points",
                                                    "fps_backend", "matcher_precision",
                                                    "feature_precision", "refinement",
-                                                   "coarse_robust_m", "fine_robust_m"])
+                                                   *INFERENCE])
     parser.add_argument("--frames", type=int, default=60, help="scans streamed (default 60)")
     parser.add_argument("--warmup", type=int, default=3, help="scans not counted (default 3)")
     parser.add_argument("--frame-gap", type=int, default=10)

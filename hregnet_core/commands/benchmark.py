@@ -17,7 +17,7 @@ import json
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
-from hregnet_core.config import RegistrarConfig, from_arguments
+from hregnet_core.config import INFERENCE, RegistrarConfig, from_arguments
 from hregnet_core.config import add_arguments as add_config_arguments
 
 if TYPE_CHECKING:
@@ -37,8 +37,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="frame gap of a pair, or several (e.g. 1 2 ... 12: recall by gap); "
                              "default 10")
     add_config_arguments(parser, RegistrarConfig, ["weights", "device", "matcher_precision",
-                                                   "feature_precision", "coarse_robust_m",
-                                                   "fine_robust_m"])
+                                                   "feature_precision", *INFERENCE])
     parser.add_argument("--refinement", default="none", choices=["none", "gicp"],
                         help="none: the network alone, the paper's protocol (default) | gicp: "
                              "refined by GICP from the network's pose")
@@ -86,7 +85,8 @@ def sequence_pairs(sequence, gaps: list[int], limit: int | None):
 @dataclass
 class SequenceErrors:
     """One sequence's pairs: RTE (m) and RRE (deg) of the final pose and of the coarse
-    layer's (layer 3), ``[P]`` each, and the extraction / matching times (ms)."""
+    layer's (layer 3), ``[P]`` each, the extraction / matching times (ms), and how many
+    pairs the network ran on moved sources for (``retried``) and kept one's pose for."""
 
     rte: np.ndarray
     rre: np.ndarray
@@ -94,6 +94,8 @@ class SequenceErrors:
     coarse_rre: np.ndarray
     extract_ms: list[float]
     match_ms: list[float]
+    retried: int = 0
+    kept_moved: int = 0
 
 
 def register_sequence(registrar, sequence, pairs, progress) -> SequenceErrors:
@@ -108,6 +110,7 @@ def register_sequence(registrar, sequence, pairs, progress) -> SequenceErrors:
     for k, (i, j, *_) in enumerate(pairs):
         last_use[i] = last_use[j] = k
     features, errors, coarse, extract_ms, match_ms = {}, [], [], [], []
+    retried = kept_moved = 0
 
     def extract(index):
         if index not in features:
@@ -121,7 +124,9 @@ def register_sequence(registrar, sequence, pairs, progress) -> SequenceErrors:
     for k, (i, j, t_gt, *_) in enumerate(progress(pairs, desc=f"sequence {sequence.name}",
                                                   unit="pair")):
         result = registrar.register(extract(i), extract(j))
-        match_ms.append(result.timings_ms["match_ms"])
+        match_ms.append(result.timings_ms["match_ms"] + result.timings_ms.get("retry_ms", 0.0))
+        retried += result.retries > 0
+        kept_moved += bool(result.source_move)
         errors.append([float(e) for e in rte_rre(result.transform, t_gt)])
         coarse.append([float(e) for e in rte_rre(result.layers[0], t_gt)])
         for frame in (i, j):
@@ -129,7 +134,7 @@ def register_sequence(registrar, sequence, pairs, progress) -> SequenceErrors:
                 features.pop(frame, None)
     errors, coarse = np.array(errors).reshape(-1, 2), np.array(coarse).reshape(-1, 2)
     return SequenceErrors(errors[:, 0], errors[:, 1], coarse[:, 0], coarse[:, 1], extract_ms,
-                          match_ms)
+                          match_ms, retried, kept_moved)
 
 
 def value_class(value: float, width: float) -> str:
@@ -174,6 +179,9 @@ def run(args: argparse.Namespace) -> int:
               "refinement": registrar.refinement,
               "coarse_robust_m": registrar.config.coarse_robust_m,
               "fine_robust_m": registrar.config.fine_robust_m,
+              "retry": {"below_overlap": registrar.config.retry_below_overlap,
+                        "turns_deg": list(registrar.config.retry_turns_deg),
+                        "shifts_m": list(registrar.config.retry_shifts_m)},
               "precision": {"features": registrar.feature_precision,
                             "matchers": registrar.matcher_precision},
               "device": registrar.device.type, "sequences": {}}
@@ -183,7 +191,8 @@ def run(args: argparse.Namespace) -> int:
         report["sequences"][sequence.name] = {
             **registration_summary(errors.rte, errors.rre),
             "layers": layer_attribution(errors.rte, errors.rre, errors.coarse_rte,
-                                        errors.coarse_rre)}
+                                        errors.coarse_rre),
+            "retried": errors.retried, "kept_moved": errors.kept_moved}
         measured.append(errors)
     rte, rre, coarse_rte, coarse_rre = (np.concatenate([getattr(e, name) for e in measured])
                                         for name in ("rte", "rre", "coarse_rte", "coarse_rre"))
@@ -191,7 +200,9 @@ def run(args: argparse.Namespace) -> int:
     all_match = [ms for e in measured for ms in e.match_ms]
     every_pair = [p for seq in sequences for p in pairs[seq.name]]
     report["overall"] = {**registration_summary(rte, rre),
-                         "layers": layer_attribution(rte, rre, coarse_rte, coarse_rre)}
+                         "layers": layer_attribution(rte, rre, coarse_rte, coarse_rre),
+                         "retried": sum(e.retried for e in measured),
+                         "kept_moved": sum(e.kept_moved for e in measured)}
     report["by_gap"] = breakdown([p[3] for p in every_pair], rte, rre)
     report["by_speed_m_s"] = breakdown([value_class(p[4], SPEED_BIN_MS) for p in every_pair],
                                        rte, rre)
@@ -231,6 +242,7 @@ def run(args: argparse.Namespace) -> int:
           f"precision {report['precision']['features']} / {report['precision']['matchers']}")
     print(format_table("drive", {**report["sequences"], "all": report["overall"]}))
     print(attribution_line(report["overall"]["layers"]))
+    print(retry_line(report["retry"], report["overall"]))
     if len(gaps) > 1:
         print(format_table("gap", report["by_gap"]))
     print(format_table("speed m/s", report["by_speed_m_s"]))
@@ -248,6 +260,17 @@ def layer_solve(robust_m: float) -> str:
     """How a layer's pose was solved, in words."""
     return (f"from the candidates, robust at {robust_m:g} m" if robust_m > 0
             else "one weighted SVD (the paper)")
+
+
+def retry_line(retry: dict, overall: dict) -> str:
+    """What the retries did, in a sentence."""
+    if retry["below_overlap"] <= 0:
+        return "retries: off (retry_below_overlap 0)"
+    moves = [f"turn {t:g} deg" for t in retry["turns_deg"]] + \
+        [f"shift {s:g} m" for s in retry["shifts_m"]]
+    return (f"retries below {retry['below_overlap']:g} overlap ({', '.join(moves) or 'no moves'})"
+            f": {overall['retried']} of {overall['pairs']} pairs ran the network again, "
+            f"{overall['kept_moved']} kept a moved source's pose")
 
 
 def attribution_line(layers: dict) -> str:

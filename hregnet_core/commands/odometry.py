@@ -12,7 +12,7 @@ import json
 import sys
 from pathlib import Path
 
-from hregnet_core.config import RegistrarConfig, from_arguments
+from hregnet_core.config import INFERENCE, RegistrarConfig, from_arguments
 from hregnet_core.config import add_arguments as add_config_arguments
 
 HELP = "run the odometry over a KITTI-format sequence (no ROS) and evaluate it"
@@ -32,8 +32,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--frames", type=int, help="stop after this many scans kept")
     add_config_arguments(parser, RegistrarConfig, ["weights", "device", "num_points",
                                                    "matcher_precision", "feature_precision",
-                                                   "refinement", "coarse_robust_m",
-                                                   "fine_robust_m"])
+                                                   "refinement", *INFERENCE])
     parser.add_argument("--compare", action="append", default=[], choices=["kiss-icp"],
                         help="also run KISS-ICP (defaults) on the same scans")
     parser.add_argument("--json", action="store_true", help="print only JSON on stdout")

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hregnet_core.config import RegistrarConfig, add_arguments, shared_folder
+from hregnet_core.config import INFERENCE, RegistrarConfig, add_arguments, shared_folder
 
 LARGE_MOTION = {"yaw_deg": 30.0, "translation_m": [8.0, 0.0, 0.0]}
 EXACT = {"feature_precision": "float32", "matcher_precision": "float32"}
@@ -162,9 +162,9 @@ def main(argv: list[str] | None = None) -> int:
                                            "the real pair only)")
     parser.add_argument("--sequences", nargs="+", default=["08", "09"])
     parser.add_argument("--variants", action="store_true", help="also the approximate fast paths")
-    add_arguments(parser, RegistrarConfig, ["coarse_robust_m", "fine_robust_m"])
+    add_arguments(parser, RegistrarConfig, list(INFERENCE))
     args = parser.parse_args(argv)
-    solver = {"coarse_robust_m": args.coarse_robust_m, "fine_robust_m": args.fine_robust_m}
+    solver = {name: getattr(args, name) for name in INFERENCE}
     shared = shared_folder()
     report = {}
     for name, options in VARIANTS.items() if args.variants else list(VARIANTS.items())[:1]:

@@ -60,6 +60,10 @@ class NodeConfig:
     max_range: float = _registrar_param("max_range", range_=(0.0, HUGE))
     coarse_robust_m: float = _registrar_param("coarse_robust_m", range_=(0.0, HUGE))
     fine_robust_m: float = _registrar_param("fine_robust_m", range_=(0.0, HUGE))
+    retry_below_overlap: float = _registrar_param("retry_below_overlap", range_=(0.0, 1.0))
+    retry_turns: list = _param([math.radians(d) for d in REGISTRAR.retry_turns_deg],
+                               "The source's turns about z that a retry tries, rad")
+    retry_shifts_m: list = _registrar_param("retry_shifts_m")
     odom_frame: str = _param("odom", "Frame of the published poses (REP 105)")
     base_frame: str = _param("base_link", "Frame whose pose is published (child frame)")
     lidar_frame: str = _param("", "Expected header.frame_id of the clouds; empty = the first "
@@ -153,6 +157,8 @@ class NodeConfig:
             (0 <= self.min_range < self.max_range, "need 0 <= min_range < max_range"),
             (self.voxel_size >= 0, "voxel_size must not be negative"),
             (len(self.base_to_lidar) == 6, "base_to_lidar needs 6 numbers: x y z roll pitch yaw"),
+            (all(map(math.isfinite, [*self.retry_turns, *self.retry_shifts_m])),
+             "retry_turns and retry_shifts_m must be finite"),
             (len(self.initial_pose) == 6, "initial_pose needs 6 numbers: x y z roll pitch yaw"),
             (all(map(math.isfinite, [*self.base_to_lidar, *self.initial_pose])),
              "base_to_lidar and initial_pose must be finite"),
@@ -269,6 +275,9 @@ def registrar_config(config: NodeConfig) -> RegistrarConfig:
                    min_range=config.min_range, max_range=config.max_range,
                    matcher_precision=config.precision, feature_precision=config.precision,
                    coarse_robust_m=config.coarse_robust_m, fine_robust_m=config.fine_robust_m,
+                   retry_below_overlap=config.retry_below_overlap,
+                   retry_turns_deg=[math.degrees(r) for r in config.retry_turns],
+                   retry_shifts_m=list(config.retry_shifts_m),
                    refinement=config.refinement)
 
 

@@ -73,11 +73,17 @@ def test_benchmark_json_is_pure_json_with_its_progress_as_lines_on_stderr(kitti_
                                                                           fixture_checkpoint):
     result = _hregnet("benchmark", str(kitti_root), "--sequences", "00", "--gap", "1",
                       "--limit", "2", "--weights", str(fixture_checkpoint), "--device", "cpu",
-                      "--coarse-robust-m", "3.5", "--matcher-precision", "float32", "--json")
+                      "--coarse-robust-m", "3.5", "--matcher-precision", "float32",
+                      "--retry-below-overlap", "1", "--retry-turns-deg", "15",
+                      "--retry-shifts-m", "--json")
     report = json.loads(result.stdout)
     assert report["gaps"] == [1] and list(report["sequences"]) == ["00"]
     # the settings that change the figures are in the report
     assert report["coarse_robust_m"] == 3.5 and report["precision"]["matchers"] == "float32"
+    assert report["retry"] == {"below_overlap": 1.0, "turns_deg": [15.0], "shifts_m": []}
+    # below an overlap of 1 every pair is retried; what was kept is counted
+    assert report["overall"]["retried"] == report["sequences"]["00"]["retried"] == 2
+    assert 0 <= report["overall"]["kept_moved"] <= 2
     assert "\r" not in result.stderr  # stderr is a pipe here: no progress bar frames
     assert "sequence 00: started of 2 pair" in result.stderr
     assert "sequence 00: 2 pair in " in result.stderr

@@ -64,3 +64,75 @@ def test_the_coarse_layers_solver_is_a_setting_that_changes_only_the_coarse_solv
     # one scan's features serve both (the solver is not part of the pyramid), and the
     # coarse poses differ
     assert not np.array_equal(on_paper.layers[0], on_robust.layers[0])
+
+
+def turned(points: np.ndarray, deg: float) -> np.ndarray:
+    """``points [N, 3|4]`` turned about z by ``deg``; any further columns kept."""
+    c, s = np.cos(np.radians(deg)), np.sin(np.radians(deg))
+    out = points.copy()
+    out[:, :2] = points[:, :2] @ np.array([[c, -s], [s, c]]).T
+    return out
+
+
+@pytest.fixture(scope="module")
+def truth(simulator):
+    sim = simulator.Simulator(seed=4245, scene="urban", frames=11)
+    return np.linalg.inv(sim.poses_lidar[10]) @ sim.poses_lidar[0]
+
+
+def test_overlap_is_the_share_of_source_points_landing_on_the_target(shipped_weights, scans,
+                                                                     truth):
+    registrar = Registrar(weights=shipped_weights, refinement="none")
+    source, target = registrar.extract(scans[0]), registrar.extract(scans[1])
+    assert registrar.overlap(target, target, np.eye(4)) == 1.0
+    far = np.eye(4)
+    far[:3, 3] = [500.0, 0.0, 0.0]
+    assert registrar.overlap(source, target, far) == 0.0
+    at_truth = registrar.overlap(source, target, truth)
+    for shift_m in ([3.0, 0.0, 0.0], [0.0, 3.0, 0.0], [0.0, 0.0, 1.0]):  # along, across, up
+        off = truth.copy()
+        off[:3, 3] += shift_m
+        assert at_truth > registrar.overlap(source, target, off) + 0.1
+
+
+def test_a_missed_pair_is_retried_from_a_moved_source_and_the_pose_that_lands_is_kept(
+        shipped_weights, scans, truth):
+    """Turned by 90 deg, far outside the training's turns, the source is missed; a retry that
+    turns it back by 90 deg finds the true pose of the turned source."""
+    from hregnet_core.metrics import rte_rre
+
+    source, target = turned(scans[0], 90.0), scans[1]
+    true_turned = truth @ np.linalg.inv(yaw(90.0))
+    missed = Registrar(weights=shipped_weights, refinement="none", retry_below_overlap=0.0)
+    retried = Registrar(weights=shipped_weights, refinement="none", retry_turns_deg=[-90.0],
+                        retry_shifts_m=[])
+    features = [missed.extract(source), missed.extract(target)]
+    alone, again = missed.register(*features), retried.register(*features)
+    assert alone.overlap is None and alone.retries == 0
+    rte, rre = rte_rre(alone.transform, true_turned)
+    assert rte > 2.0 or rre > 5.0  # the network misses the 90 deg turn
+    assert again.retries == 1 and again.source_move == "turn -90 deg"
+    rte, rre = rte_rre(again.transform, true_turned)
+    assert rte < 0.5 and rre < 1.5
+    assert again.overlap > retried.config.retry_below_overlap
+    for layer in again.layers:  # every layer's pose is of the source as given
+        assert rte_rre(layer, true_turned)[1] < 5.0
+
+
+def test_a_pair_that_lands_is_not_retried_and_the_setting_is_checked(shipped_weights, scans):
+    with pytest.raises(ValueError, match="retry_below_overlap"):
+        Registrar(weights=shipped_weights, retry_below_overlap=1.5)
+    plain = Registrar(weights=shipped_weights, refinement="none", retry_below_overlap=0.0)
+    retrying = Registrar(weights=shipped_weights, refinement="none")
+    features = [plain.extract(scans[0]), plain.extract(scans[1])]
+    alone, checked = plain.register(*features), retrying.register(*features)
+    assert checked.overlap >= retrying.config.retry_below_overlap
+    assert checked.retries == 0 and checked.source_move == ""
+    np.testing.assert_array_equal(checked.transform, alone.transform)
+
+
+def yaw(deg: float) -> np.ndarray:
+    """Rotation by ``deg`` about z, [4, 4]."""
+    mat = np.eye(4)
+    mat[:3, :3] = turned(np.eye(3), deg).T
+    return mat

@@ -2,6 +2,7 @@
 ranges and read-only descriptors, a run-time change applied or refused with its reason."""
 from __future__ import annotations
 
+import math
 from dataclasses import fields
 from pathlib import Path
 
@@ -28,6 +29,9 @@ def test_registrar_parameters_are_the_core_s_own():
     from hregnet_ros.node.config import registrar_config
 
     assert registrar_config(NodeConfig()) == RegistrarConfig()  # the same defaults, once
+    # REP 103: the node takes the retry's turns in radians, the core in degrees
+    turns = registrar_config(NodeConfig(retry_turns=[math.pi / 2, -math.pi / 4])).retry_turns_deg
+    assert turns == pytest.approx([90.0, -45.0])
 
 
 def test_yaml_mirrors_the_config_dataclass():
@@ -55,7 +59,8 @@ def test_plausibility_defaults_are_the_odometry_s_own():
 
 def test_config_rejects_impossible_values_with_one_line():
     for bad in (dict(frame_gap=0), dict(device="tpu"), dict(base_to_lidar=[0.0] * 5),
-                dict(min_range=10.0, max_range=5.0), dict(qos="fast"), dict(loop_reset_s=-1.0)):
+                dict(min_range=10.0, max_range=5.0), dict(qos="fast"), dict(loop_reset_s=-1.0),
+                dict(retry_turns=[math.inf])):
         with pytest.raises(ValueError) as exc:
             NodeConfig(**bad).validate()
         assert "\n" not in str(exc.value) and next(iter(bad)) in str(exc.value)
