@@ -539,6 +539,18 @@ def hregnet_train(*args: str, processes: int = 1) -> None:
                     "train", *args], check=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
 
 
+# The network's inference with which the recipe's choices were made and recorded (the model
+# card): the paper's single weighted SVD per layer and no retries. The Registrar's defaults
+# since (the candidate solve, the retries) came after the weights and would choose otherwise.
+CHOICE_INFERENCE = {"coarse_robust_m": 0.0, "fine_robust_m": 0.0, "retry_below_overlap": 0.0}
+
+
+def choice_inference_options() -> list[str]:
+    """``CHOICE_INFERENCE`` as ``hregnet benchmark`` options."""
+    return [item for name, value in CHOICE_INFERENCE.items()
+            for item in ("--" + name.replace("_", "-"), str(value))]
+
+
 def hregnet_json(*args: str) -> dict:
     """``hregnet ARGS --json``'s report (its progress goes to this process's stderr)."""
     done = subprocess.run([sys.executable, "-m", "hregnet_core.cli", *args, "--json"],
@@ -552,7 +564,8 @@ def split_benchmark(work: Path, split: str, weights: Path, gaps=(10,),
     told); the report is also kept as ``WORK/benchmark_<split>[_turns]_<run>.json``."""
     sequences = [d.sequence for d in splits[split]]
     report = hregnet_json("benchmark", str(work / "splits" / split), "--sequences", *sequences,
-                          "--gaps", *map(str, gaps), "--weights", str(weights))
+                          "--gaps", *map(str, gaps), "--weights", str(weights),
+                          *choice_inference_options())
     tag = split + {id(BASE_SPLITS): "", id(TURN_STEP_SPLITS): "_turns",
                    id(FRESH_TEST_SPLITS): ""}.get(id(splits), "_all")
     name = f"benchmark_{tag}_{weights.parent.name}.json"
@@ -771,10 +784,11 @@ def train_fine_start_arm(work: Path, start: Path, processes: int = 1) -> Path:
 
 def real_pair_registered(weights: Path) -> int:
     """How many of the real-pair sweep's tries ``weights`` registers
-    (``training.card.real_pair_sweep``: the paper's criterion, the network alone)."""
+    (``training.card.real_pair_sweep``: the paper's criterion, the network alone, with the
+    inference the choices were made with, ``CHOICE_INFERENCE``)."""
     from hregnet_core.training.card import real_pair_sweep
 
-    return real_pair_sweep(weights, shared_dir())["successful"]
+    return real_pair_sweep(weights, shared_dir(), **CHOICE_INFERENCE)["successful"]
 
 
 def real_pair_gate(candidates: list[Path], reference: Path) -> list[Path]:
@@ -805,7 +819,7 @@ def choose_on_validation(work: Path, candidates: list[Path], splits: dict = BASE
 def evaluate(test_root: Path, weights: Path, plot: Path) -> None:
     """The paper's pair protocol on the held-out drives, with a recall plot."""
     hregnet("benchmark", str(test_root), "--sequences", *[d[0] for d in HELD_OUT_DRIVES],
-            "--weights", str(weights), "--plot", str(plot))
+            "--weights", str(weights), "--plot", str(plot), *choice_inference_options())
 
 
 def train_scratch_features(train_root: Path, work: Path) -> Path:

@@ -902,3 +902,29 @@ def test_a_written_blend_is_kept_on_resume(monkeypatch, tmp_path):
     out.touch()
     assert recipe.blend_detector_arm(tmp_path / "run_splits" / "best.safetensors", arm) == out
     assert len(blends) == 1
+
+
+def test_the_recipe_chooses_with_the_inference_its_recorded_choices_were_made_with(
+        monkeypatch, tmp_path):
+    """The paper's solve and no retries, whatever the Registrar's defaults are now: the
+    benchmark's options parse to them, and the real-pair gate's sweep gets them."""
+    import argparse
+
+    from hregnet_core.commands import benchmark
+
+    captured = []
+    monkeypatch.setattr(recipe, "hregnet_json",
+                        lambda *args: captured.append(list(args)) or {"overall": {}})
+    recipe.split_benchmark(tmp_path, "validation", tmp_path / "run" / "best.safetensors")
+    parser = argparse.ArgumentParser()
+    benchmark.add_arguments(parser)
+    [args] = captured
+    assert args[0] == "benchmark"
+    parsed = parser.parse_args(args[1:])
+    assert (parsed.coarse_robust_m, parsed.fine_robust_m, parsed.retry_below_overlap) == (0, 0, 0)
+    swept = {}
+    monkeypatch.setattr("hregnet_core.training.card.real_pair_sweep",
+                        lambda weights, shared, **settings: swept.update(settings)
+                        or {"successful": 7})
+    assert recipe.real_pair_registered(tmp_path / "w.safetensors") == 7
+    assert swept == recipe.CHOICE_INFERENCE
