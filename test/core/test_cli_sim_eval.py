@@ -176,8 +176,12 @@ def test_benchmark_judges_the_coarse_layers_pose_of_each_pair_beside_the_final_o
 
         def register(self, source, target):
             final, coarse = next(self.calls)
+            retried = final is answers[1][0]  # the second pair: run again, a moved pose kept
             return SimpleNamespace(transform=final, layers=[coarse, coarse, final],
-                                   timings_ms={"match_ms": 2.0})
+                                   timings_ms={"match_ms": 2.0,
+                                               **({"retry_ms": 3.0} if retried else {})},
+                                   retries=2 if retried else 0,
+                                   source_move="turn 20 deg" if retried else "")
 
     sequence = SimpleNamespace(name="00", scan=lambda index: np.zeros((5, 3)), scan_paths=[])
     errors = register_sequence(FakeRegistrar(), sequence, pairs, lambda items, **_: items)
@@ -185,7 +189,9 @@ def test_benchmark_judges_the_coarse_layers_pose_of_each_pair_beside_the_final_o
     assert errors.rre == pytest.approx([0.0, 0.0, 6.0], abs=1e-6)
     assert errors.coarse_rte == pytest.approx([0.0, 3.0, 0.2], abs=1e-9)
     assert errors.coarse_rre == pytest.approx([0.0, 0.0, 0.0], abs=1e-6)
-    assert len(errors.extract_ms) == 4 and errors.match_ms == [2.0] * 3
+    # a retried pair's time includes its retries, and the retries are counted
+    assert len(errors.extract_ms) == 4 and errors.match_ms == [2.0, 5.0, 2.0]
+    assert (errors.retried, errors.kept_moved) == (1, 1)
 
 
 def test_benchmark_pairs_carry_the_angle_of_their_true_turn():

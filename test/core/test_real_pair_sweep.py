@@ -8,7 +8,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from hregnet_core.config import RegistrarConfig
+from hregnet_core.config import INFERENCE, RegistrarConfig
 from hregnet_core.metrics import rte_rre
 from hregnet_core.training import card
 
@@ -91,8 +91,9 @@ def test_the_tool_reports_each_checkpoint_and_json_is_json_only(monkeypatch, cap
     monkeypatch.setattr(tool, "real_pair_sweep", fake)
     assert tool.main(["--weights", "a", "b", "--seeds", "2", "--coarse-robust-m", "0",
                       *(["--json"] * as_json)]) == 0
-    # the solver options reach the sweep; unset, a layer's is the Registrar's default
-    solver = {"coarse_robust_m": 0.0, "fine_robust_m": RegistrarConfig().fine_robust_m}
+    # the inference options reach the sweep; unset, each is the Registrar's default
+    solver = {name: getattr(RegistrarConfig(), name) for name in INFERENCE}
+    solver["coarse_robust_m"] = 0.0
     assert calls == [("a", 2, solver), ("b", 2, solver)]
     out = capsys.readouterr().out
     if as_json:
