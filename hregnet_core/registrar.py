@@ -34,6 +34,7 @@ from hregnet_core.network import LAYERS, HRegNet, fold_batchnorm
 from hregnet_core.preprocess import clean_and_crop, preprocess_scan, sample_voxels, voxel_downsample
 from hregnet_core.refinement import Refined, RefineInput, prepare, refine, voxel_for
 from hregnet_core.runtime import keep_freed_memory, native_bf16, resolve_device
+from hregnet_core.training.data import yaw_matrix
 
 PRECISIONS = {"float32": None, "bfloat16": torch.bfloat16}  # name -> the MLPs' dtype
 GICP_FROM_NETWORK_GRID = 1.5  # GICP's voxel / the network's from which GICP starts from its grid
@@ -111,6 +112,7 @@ class Registrar:
         self.min_range, self.max_range = config.min_range, config.max_range
         self.refinement, self.gicp = config.refinement, config.gicp
         self.retry_below_overlap = config.retry_below_overlap
+        self.retry_moves = self._moves()  # (name, [4, 4]) in the order a retry tries them
         self.min_points = LAYERS[1][0]
         auto = "bfloat16" if "auto" in (config.matcher_precision, config.feature_precision) \
             and native_bf16(self.device) else "float32"
@@ -244,19 +246,15 @@ class Registrar:
         distances, _ = target.tree.query(moved, distance_upper_bound=OVERLAP_M)
         return float(np.mean(distances < OVERLAP_M))
 
-    def retry_moves(self) -> list[tuple[str, np.ndarray]]:
+    def _moves(self) -> list[tuple[str, np.ndarray]]:
         """The source's moves that a retry tries, in order: ``(name, [4, 4])``."""
-        moves = []
-        for deg in self.config.retry_turns_deg:
-            move = np.eye(4)
-            c, s = np.cos(np.radians(deg)), np.sin(np.radians(deg))
-            move[:2, :2] = [[c, -s], [s, c]]
-            moves.append((f"turn {deg:g} deg", move))
+        turns = [(f"turn {deg:g} deg", yaw_matrix(deg)) for deg in self.config.retry_turns_deg]
+        shifts = []
         for shift in self.config.retry_shifts_m:
             move = np.eye(4)
             move[0, 3] = shift
-            moves.append((f"shift {shift:g} m", move))
-        return moves
+            shifts.append((f"shift {shift:g} m", move))
+        return turns + shifts
 
     def _retried(self, source: ScanFeatures, target: ScanFeatures,
                  result: Registration) -> Registration:
@@ -264,7 +262,7 @@ class Registrar:
         network run again from each of ``retry_moves``; the result that lands the most."""
         result.overlap = self.overlap(source, target, result.layers[-1])
         retries = 0
-        for name, move in self.retry_moves():
+        for name, move in self.retry_moves:
             if result.overlap >= self.retry_below_overlap:
                 break
             moved = (source.points @ move[:3, :3].T + move[:3, 3]).astype(np.float32)
