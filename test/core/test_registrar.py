@@ -4,6 +4,7 @@ import pytest
 from scipy.spatial import cKDTree
 
 from hregnet_core.registrar import Registrar
+from hregnet_core.training.data import yaw_matrix
 
 
 def voxel_centroids(xyz: np.ndarray, voxel_size_m: float) -> np.ndarray:
@@ -68,9 +69,8 @@ def test_the_coarse_layers_solver_is_a_setting_that_changes_only_the_coarse_solv
 
 def turned(points: np.ndarray, deg: float) -> np.ndarray:
     """``points [N, 3|4]`` turned about z by ``deg``; any further columns kept."""
-    c, s = np.cos(np.radians(deg)), np.sin(np.radians(deg))
     out = points.copy()
-    out[:, :2] = points[:, :2] @ np.array([[c, -s], [s, c]]).T
+    out[:, :3] = points[:, :3] @ yaw_matrix(deg)[:3, :3].T
     return out
 
 
@@ -102,7 +102,7 @@ def test_a_missed_pair_is_retried_from_a_moved_source_and_the_pose_that_lands_is
     from hregnet_core.metrics import rte_rre
 
     source, target = turned(scans[0], 90.0), scans[1]
-    true_turned = truth @ np.linalg.inv(yaw(90.0))
+    true_turned = truth @ np.linalg.inv(yaw_matrix(90.0))
     missed = Registrar(weights=shipped_weights, refinement="none", retry_below_overlap=0.0)
     retried = Registrar(weights=shipped_weights, refinement="none", retry_turns_deg=[-90.0],
                         retry_shifts_m=[])
@@ -129,10 +129,3 @@ def test_a_pair_that_lands_is_not_retried_and_the_setting_is_checked(shipped_wei
     assert checked.overlap >= retrying.config.retry_below_overlap
     assert checked.retries == 0 and checked.source_move == ""
     np.testing.assert_array_equal(checked.transform, alone.transform)
-
-
-def yaw(deg: float) -> np.ndarray:
-    """Rotation by ``deg`` about z, [4, 4]."""
-    mat = np.eye(4)
-    mat[:3, :3] = turned(np.eye(3), deg).T
-    return mat
