@@ -261,19 +261,18 @@ class Registrar:
         """``result`` with its overlap; while that is under ``retry_below_overlap``, the
         network run again from each of ``retry_moves``; the result that lands the most."""
         result.overlap = self.overlap(source, target, result.layers[-1])
-        retries = 0
-        for name, move in self.retry_moves:
-            if result.overlap >= self.retry_below_overlap:
-                break
+
+        def again(name: str, move: np.ndarray) -> Registration:
             moved = (source.points @ move[:3, :3].T + move[:3, 3]).astype(np.float32)
-            again = self._network(self._pyramid(moved)[0], target, move, name)
-            retries += 1
-            again.overlap = self.overlap(source, target, again.layers[-1])
-            if again.overlap > result.overlap:
-                again.timings_ms = result.timings_ms
-                result = again
-        result.retries = retries
-        return result
+            other = self._network(self._pyramid(moved)[0], target, move, name)
+            other.overlap = self.overlap(source, target, other.layers[-1])
+            other.timings_ms = result.timings_ms
+            return other
+
+        best, retries = best_landing(result, (again(*m) for m in self.retry_moves),
+                                     self.retry_below_overlap, lambda r: r.overlap)
+        best.retries = retries
+        return best
 
     def refine(self, source: ScanFeatures, target: ScanFeatures, initial: np.ndarray) -> Refined:
         """GICP of one extracted scan into another from ``initial`` [4, 4] (no network)."""
@@ -311,6 +310,22 @@ class Registrar:
 
 
 SAME_START_M, SAME_START_RAD = 0.05, 0.005
+
+
+def best_landing(first, tries, below: float, overlap_of):
+    """The retry policy: from ``first``, take each of ``tries`` (an iterator, drawn lazily:
+    each draw runs the network once) while the best so far lands under ``below``; keep the
+    one with the highest overlap (``overlap_of``), the earlier on a tie. Returns (best,
+    how many were drawn)."""
+    best, drawn, tries = first, 0, iter(tries)
+    while overlap_of(best) < below:
+        candidate = next(tries, None)
+        if candidate is None:
+            break
+        drawn += 1
+        if overlap_of(candidate) > overlap_of(best):
+            best = candidate
+    return best, drawn
 
 
 def same_motion(a: np.ndarray, b: np.ndarray) -> bool:

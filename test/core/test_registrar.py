@@ -129,3 +129,27 @@ def test_a_pair_that_lands_is_not_retried_and_the_setting_is_checked(shipped_wei
     assert checked.overlap >= retrying.config.retry_below_overlap
     assert checked.retries == 0 and checked.source_move == ""
     np.testing.assert_array_equal(checked.transform, alone.transform)
+
+
+def test_the_retry_policy_draws_only_while_under_the_threshold_and_keeps_the_highest():
+    from hregnet_core.registrar import best_landing
+
+    drawn = []
+
+    def tries(overlaps):
+        for value in overlaps:
+            drawn.append(value)
+            yield value
+
+    # lands at once: nothing drawn, nothing run
+    assert best_landing(0.7, tries([0.9]), 0.6, float) == (0.7, 0)
+    assert drawn == []
+    # the second try lands: the third is never drawn
+    assert best_landing(0.2, tries([0.4, 0.65, 0.99]), 0.6, float) == (0.65, 2)
+    assert drawn == [0.4, 0.65]
+    # none lands: every try drawn, the highest kept, the earlier one on a tie
+    drawn.clear()
+    firsts = [(0.3, "a"), (0.5, "b"), (0.5, "c"), (0.1, "d")]
+    assert best_landing((0.2, "given"), tries(firsts), 0.6, lambda r: r[0]) == ((0.5, "b"), 4)
+    # a worse try never replaces the pose it was drawn for
+    assert best_landing(0.4, iter([0.1, 0.3]), 0.6, float) == (0.4, 2)

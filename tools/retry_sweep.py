@@ -1,0 +1,162 @@
+"""Which retries mend which pairs: every doubtful pair registered again from a set of moves.
+
+    python tools/retry_sweep.py ROOT [--gaps 10 11 12] [--turns-deg 20 -20 40 -40]
+        [--shifts-m -8 8 -16 16] [--doubt-below 0.7] --out sweep.json
+    python tools/retry_sweep.py --replay sweep.json --policies "t20,t-20,s-8,s8@0.6" ...
+
+The Registrar retries a pair whose pose lands less than ``retry_below_overlap`` of the
+source (``Registration.overlap``) from the source turned and shifted, in a fixed order, and
+keeps the pose that lands the most. Which moves, in which order and below which overlap is a
+choice to make on validation drives. This tool registers every pair of ROOT (benchmark pairs
+``(i, i+gap)``, network alone, no retries), and every pair that lands under ``--doubt-below``
+again from each move on its own; it writes each pair's errors and overlaps to ``--out``.
+``--replay`` then plays retry policies on those records exactly as ``Registrar._retried``
+would (moves in order, stop at the first pose that lands the threshold, keep the highest
+overlap) and prints, per policy and gap, the pairs registered (the paper's criterion) and
+the pairs retried. A policy is ``move,move,...@threshold``, a move ``tN`` (turn N deg) or
+``sN`` (shift N m along x); every move and threshold must lie within the sweep's.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from dataclasses import fields
+from pathlib import Path
+
+import numpy as np
+
+from hregnet_core.config import INFERENCE, RegistrarConfig, add_arguments, from_arguments
+
+
+def move_matrix(name: str) -> np.ndarray:
+    """``tN``: turn by N deg about z; ``sN``: shift by N m along x; as [4, 4]."""
+    from hregnet_core.training.data import yaw_matrix
+
+    kind, value = name[0], float(name[1:])
+    if kind == "t":
+        return yaw_matrix(value)
+    if kind == "s":
+        move = np.eye(4)
+        move[0, 3] = value
+        return move
+    raise ValueError(f"a move is tN (turn, deg) or sN (shift, m), got {name!r}")
+
+
+def sweep(args: argparse.Namespace) -> dict:
+    """The records of every pair of ``args.root`` (see the module)."""
+    from hregnet_core.commands.benchmark import sequence_names, sequence_pairs
+    from hregnet_core.kitti import KittiSequence
+    from hregnet_core.metrics import rte_rre
+    from hregnet_core.progress import progress
+    from hregnet_core.registrar import Registrar
+
+    registrar = Registrar(from_arguments(RegistrarConfig, args), retry_below_overlap=0.0)
+    moves = [f"t{d:g}" for d in args.turns_deg] + [f"s{m:g}" for m in args.shifts_m]
+    records = []
+    for name in sequence_names(args.root, args.sequences):
+        sequence = KittiSequence(args.root, name)
+        features, moved = {}, {}
+        for i, j, t_gt, gap, speed, turn in progress(sequence_pairs(sequence, args.gaps, None),
+                                                     desc=f"sequence {name}", unit="pair"):
+            for frame in (i, j):
+                if frame not in features:
+                    features[frame] = registrar.extract(sequence.scan(frame))
+            source, target = features[i], features[j]
+            result = registrar.register(source, target)
+            overlap = registrar.overlap(source, target, result.transform)
+            rte, rre = rte_rre(result.transform, t_gt)
+            record = {"drive": name, "i": i, "gap": gap, "turn_deg": turn, "speed_m_s": speed,
+                      "rte": float(rte), "rre": float(rre), "overlap": overlap, "moves": {}}
+            if overlap < args.doubt_below:
+                for move in moves:
+                    matrix = move_matrix(move)
+                    if (i, move) not in moved:
+                        points = (source.points @ matrix[:3, :3].T + matrix[:3, 3])
+                        moved[(i, move)] = registrar.extract(points.astype(np.float32),
+                                                             preprocess=False)
+                    pose = registrar.register(moved[(i, move)], target).transform @ matrix
+                    m_rte, m_rre = rte_rre(pose, t_gt)
+                    record["moves"][move] = [float(m_rte), float(m_rre),
+                                             registrar.overlap(source, target, pose)]
+            records.append(record)
+    return {"root": args.root, "gaps": args.gaps, "moves": moves,
+            "doubt_below": args.doubt_below, "weights": registrar.weights_description,
+            "pairs": records}
+
+
+def play(record: dict, moves: list[str], threshold: float) -> tuple[bool, int]:
+    """(registered, retries) of one pair under a policy (``registrar.best_landing``, as the
+    Registrar plays it)."""
+    from hregnet_core.metrics import SUCCESS_RRE_DEG, SUCCESS_RTE_M
+    from hregnet_core.registrar import best_landing
+
+    best, retries = best_landing((record["rte"], record["rre"], record["overlap"]),
+                                 (record["moves"][m] for m in moves), threshold,
+                                 lambda r: r[2])
+    return best[0] < SUCCESS_RTE_M and best[1] < SUCCESS_RRE_DEG, retries
+
+
+def replay(data: dict, policies: list[str]) -> list[dict]:
+    """Per policy: registered and retried pairs, pooled and by gap."""
+    rows = []
+    for policy in policies:
+        spec, _, threshold = policy.partition("@")
+        moves = [m for m in spec.split(",") if m]
+        threshold = float(threshold or 0.0)
+        unknown = [m for m in moves if m not in data["moves"]]
+        if unknown or threshold > data["doubt_below"]:
+            raise ValueError(f"{policy}: the sweep tried {data['moves']} below "
+                             f"{data['doubt_below']}")
+        row = {"policy": policy, "by_gap": {}}
+        for pair in data["pairs"]:
+            ok, retried = play(pair, moves, threshold)
+            cell = row["by_gap"].setdefault(str(pair["gap"]), [0, 0, 0])
+            cell[0] += 1
+            cell[1] += ok
+            cell[2] += retried > 0
+        row["pairs"], row["registered"], row["retried"] = (
+            sum(c[i] for c in row["by_gap"].values()) for i in range(3))
+        rows.append(row)
+    return rows
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("root", nargs="?", help="KITTI-layout root (sequences/, poses/)")
+    parser.add_argument("--sequences", nargs="+", default=["all"])
+    parser.add_argument("--gaps", type=int, nargs="+", default=[10])
+    parser.add_argument("--turns-deg", type=float, nargs="*", default=[20, -20, 40, -40])
+    parser.add_argument("--shifts-m", type=float, nargs="*", default=[-8, 8, -16, 16])
+    parser.add_argument("--doubt-below", type=float, default=0.7,
+                        help="pairs that land under this overlap are registered from every move")
+    parser.add_argument("--out", type=Path, help="where the sweep's records go (JSON)")
+    parser.add_argument("--replay", type=Path, help="a sweep's records: play --policies on them")
+    parser.add_argument("--policies", nargs="+", default=[])
+    parser.add_argument("--json", action="store_true", help="print only JSON on stdout")
+    add_arguments(parser, RegistrarConfig, [f.name for f in fields(RegistrarConfig)
+                                            if f.name not in INFERENCE[2:]])
+    args = parser.parse_args(argv)
+    if args.replay is None:
+        if args.root is None or args.out is None:
+            parser.error("a sweep needs ROOT and --out (or give --replay)")
+        data = sweep(args)
+        args.out.write_text(json.dumps(data))
+    else:
+        data = json.loads(args.replay.read_text())
+    rows = replay(data, args.policies or ["@0"])
+    if args.json:
+        print(json.dumps(rows, indent=1))
+        return 0
+    gaps = sorted(rows[0]["by_gap"], key=int)
+    print("| policy | " + " | ".join(f"gap {g}" for g in gaps) + " | all | retried |")
+    print("|---" * (len(gaps) + 3) + "|")
+    for row in rows:
+        cells = [f"{row['by_gap'][g][1]}/{row['by_gap'][g][0]}" for g in gaps]
+        print(f"| {row['policy']} | " + " | ".join(cells)
+              + f" | {row['registered']}/{row['pairs']} | {row['retried']} |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
