@@ -7,21 +7,21 @@
 The Registrar retries a pair whose pose lands less than ``retry_below_overlap`` of the
 source (``Registration.overlap``) from the source turned and shifted, in a fixed order, and
 keeps the pose that lands the most. Which moves, in which order and below which overlap is a
-choice to make on validation drives. This tool registers every pair of ROOT (benchmark pairs
-``(i, i+gap)``, network alone, no retries), and every pair that lands under ``--doubt-below``
-again from each move on its own; it writes each pair's errors and overlaps to ``--out``.
-``--replay`` then plays retry policies on those records exactly as ``Registrar._retried``
-would (moves in order, stop at the first pose that lands the threshold, keep the highest
-overlap) and prints, per policy and gap, the pairs registered (the paper's criterion) and
-the pairs retried. A policy is ``move,move,...@threshold``, a move ``tN`` (turn N deg) or
-``sN`` (shift N m along x); every move and threshold must lie within the sweep's.
+choice to make on validation drives. This tool registers every pair of ROOT (the benchmark's
+pairs ``(i, i+gap)``, the network alone as ``hregnet benchmark`` runs it, no retries), and
+every pair that lands under ``--doubt-below`` again from each move on its own; it writes
+each pair's errors and overlaps to ``--out``. ``--replay`` then plays retry policies on
+those records with the Registrar's own policy (``registrar.best_landing``: moves in order,
+stop at the first pose that lands the threshold, keep the highest overlap) and prints, per
+policy and gap, the pairs registered (the paper's criterion) and the pairs retried. A policy
+is ``move,move,...@threshold``, a move ``tN`` (turn N deg) or ``sN`` (shift N m along x);
+every move and threshold must lie within the sweep's.
 """
 from __future__ import annotations
 
 import argparse
 import json
 import sys
-from dataclasses import fields
 from pathlib import Path
 
 import numpy as np
@@ -51,7 +51,8 @@ def sweep(args: argparse.Namespace) -> dict:
     from hregnet_core.progress import progress
     from hregnet_core.registrar import Registrar
 
-    registrar = Registrar(from_arguments(RegistrarConfig, args), retry_below_overlap=0.0)
+    registrar = Registrar(from_arguments(RegistrarConfig, args), refinement="none",
+                          retry_below_overlap=0.0)
     moves = [f"t{d:g}" for d in args.turns_deg] + [f"s{m:g}" for m in args.shifts_m]
     records = []
     for name in sequence_names(args.root, args.sequences):
@@ -134,8 +135,8 @@ def main(argv=None) -> int:
     parser.add_argument("--replay", type=Path, help="a sweep's records: play --policies on them")
     parser.add_argument("--policies", nargs="+", default=[])
     parser.add_argument("--json", action="store_true", help="print only JSON on stdout")
-    add_arguments(parser, RegistrarConfig, [f.name for f in fields(RegistrarConfig)
-                                            if f.name not in INFERENCE[2:]])
+    add_arguments(parser, RegistrarConfig, ["weights", "device", "feature_precision",
+                                            "matcher_precision", *INFERENCE[:2]])
     args = parser.parse_args(argv)
     if args.replay is None:
         if args.root is None or args.out is None:
