@@ -61,3 +61,60 @@ def test_a_move_is_a_turn_about_z_or_a_shift_along_x():
     np.testing.assert_allclose(tool.move_matrix("s-16")[:3, 3], [-16, 0, 0])
     with pytest.raises(ValueError, match="tN"):
         tool.move_matrix("x3")
+
+
+def test_the_sweep_registers_each_pair_alone_and_each_doubtful_one_from_every_move(
+        tmp_path, monkeypatch):
+    """A fake registrar that always answers the identity: each move's pose is then the move
+    itself, and the sweep must record exactly that, for the pairs under --doubt-below."""
+    from types import SimpleNamespace
+
+    from hregnet_core import registrar as registrar_module
+    from hregnet_core.cli import main
+    from hregnet_core.kitti import KittiSequence, gap_pairs
+    from hregnet_core.metrics import rte_rre
+
+    root = tmp_path / "kitti"
+    assert main(["simulate", str(root), "--sequence", "00", "--frames", "14", "--seed", "3",
+                 "--azimuth-steps", "500"]) == 0
+    built, moved_inputs = [], []
+
+    class Fake:
+        def __init__(self, config=None, **overrides):
+            built.append(overrides)
+            self.weights_description = "fake"
+
+        def extract(self, points, preprocess=True):
+            if not preprocess:
+                moved_inputs.append(points)
+            return SimpleNamespace(points=np.asarray(points, dtype=np.float32)[:50, :3])
+
+        def register(self, source, target):
+            return SimpleNamespace(transform=np.eye(4))
+
+        def overlap(self, source, target, transform):
+            return 0.9 if transform[0, 3] == 8.0 else 0.5  # only the shift by 8 m lands
+
+    monkeypatch.setattr(registrar_module, "Registrar", Fake)
+    out = tmp_path / "sweep.json"
+    common = [str(root), "--gaps", "10", "11", "--turns-deg", "20", "--shifts-m", "8",
+              "--out", str(out), "--json"]
+    assert tool.main([*common, "--doubt-below", "0.4"]) == 0
+    assert built[-1] == {"refinement": "none", "retry_below_overlap": 0.0}
+    assert moved_inputs == [] and all(p["moves"] == {} for p in json.loads(out.read_text())[
+        "pairs"])
+    assert tool.main([*common, "--doubt-below", "0.65"]) == 0
+    data = json.loads(out.read_text())
+    poses = KittiSequence(root, "00").poses_lidar
+    truths = [t for gap in (10, 11) for *_, t in gap_pairs(poses, gap)]
+    assert [(p["i"], p["gap"]) for p in data["pairs"]] == [(i, 10) for i in range(4)] + [
+        (i, 11) for i in range(3)]
+    for pair, truth in zip(data["pairs"], truths):
+        assert pair["rte"] == pytest.approx(float(rte_rre(np.eye(4), truth)[0]))
+        for name, (rte, rre, overlap) in pair["moves"].items():
+            expected = rte_rre(tool.move_matrix(name), truth)
+            assert (rte, rre) == pytest.approx([float(e) for e in expected])
+            assert overlap == (0.9 if name == "s8" else 0.5)
+    assert len(moved_inputs) == 4 * 2  # each source moved once per move, whatever its gaps
+    rows = tool.replay(data, ["t20,s8@0.6"])
+    assert rows[0]["retried"] == 7
