@@ -37,6 +37,9 @@
     retry_turns: [0.3490658503988659, -0.3490658503988659]
     # then the shifts of the source along x that it tries, m (read-only)
     retry_shifts_m: [-8.0, 8.0]
+    # the time a registration may spend on retries, ms: a retry starts only while the time spent
+    # retrying plus the longest retry so far fits in it | 0: no limit (read-only)
+    retry_budget_ms: 0.0
     # Frame of the published poses (REP 105) (read-only)
     odom_frame: "odom"
     # Frame whose pose is published (child frame) (read-only)

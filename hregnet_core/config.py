@@ -8,6 +8,7 @@ module needs no torch.
 from __future__ import annotations
 
 import argparse
+import math
 import os
 from dataclasses import MISSING, dataclass, field, fields
 from pathlib import Path
@@ -26,7 +27,7 @@ DEVICES = ("auto", "cpu", "cuda")
 # How the network's poses are solved and retried: inference choices beside the paper's
 # network, which every command that registers with the network exposes as options
 INFERENCE = ("coarse_robust_m", "fine_robust_m", "retry_below_overlap", "retry_turns_deg",
-             "retry_shifts_m")
+             "retry_shifts_m", "retry_budget_ms")
 PRECISIONS = ("auto", "float32", "bfloat16")
 
 
@@ -78,6 +79,10 @@ class RegistrarConfig:
                                                           "that a retry tries, in order, deg")
     retry_shifts_m: list[float] = setting([-8.0, 8.0], "then the shifts of the source along "
                                                        "x that it tries, m")
+    retry_budget_ms: float = setting(0.0, "the time a registration may spend on retries, "
+                                          "ms: a retry starts only while the time spent "
+                                          "retrying plus the longest retry so far fits in it "
+                                          "| 0: no limit")
     refinement: str = setting("gicp", "gicp: GICP from the network's pose and any prior, the "
                                       "best fit kept | none: the network alone (the paper)",
                               REFINEMENTS)
@@ -97,6 +102,9 @@ class RegistrarConfig:
         for name in ("coarse_robust_m", "fine_robust_m"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must not be negative, got {getattr(self, name)}")
+        if not (math.isfinite(self.retry_budget_ms) and self.retry_budget_ms >= 0):
+            raise ValueError(f"retry_budget_ms must be finite and not negative, got "
+                             f"{self.retry_budget_ms}")
         if not 0 <= self.retry_below_overlap <= 1:
             raise ValueError(f"retry_below_overlap must lie in [0, 1], got "
                              f"{self.retry_below_overlap}")

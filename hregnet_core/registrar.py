@@ -113,6 +113,7 @@ class Registrar:
         self.refinement, self.gicp = config.refinement, config.gicp
         self.retry_below_overlap = config.retry_below_overlap
         self.retry_moves = self._moves()  # (name, [4, 4]) in the order a retry tries them
+        self._clock = time.perf_counter  # the retries' budget's clock (s)
         self.min_points = LAYERS[1][0]
         auto = "bfloat16" if "auto" in (config.matcher_precision, config.feature_precision) \
             and native_bf16(self.device) else "float32"
@@ -259,18 +260,26 @@ class Registrar:
     def _retried(self, source: ScanFeatures, target: ScanFeatures,
                  result: Registration) -> Registration:
         """``result`` with its overlap; while that is under ``retry_below_overlap``, the
-        network run again from each of ``retry_moves``; the result that lands the most."""
+        network run again from each of ``retry_moves`` (as long as the next fits in
+        ``retry_budget_ms``); the result that lands the most."""
+        start = self._clock()
         result.overlap = self.overlap(source, target, result.layers[-1])
+        longest = [0.0]
 
         def again(name: str, move: np.ndarray) -> Registration:
+            began = self._clock()
             moved = (source.points @ move[:3, :3].T + move[:3, 3]).astype(np.float32)
             other = self._network(self._pyramid(moved)[0], target, move, name)
             other.overlap = self.overlap(source, target, other.layers[-1])
             other.timings_ms = result.timings_ms
+            longest[0] = max(longest[0], self._clock() - began)
             return other
 
+        budget_s = self.config.retry_budget_ms / 1e3
+        fits = (lambda: self._clock() - start + longest[0] <= budget_s) if budget_s > 0 \
+            else None
         best, retries = best_landing(result, (again(*m) for m in self.retry_moves),
-                                     self.retry_below_overlap, lambda r: r.overlap)
+                                     self.retry_below_overlap, lambda r: r.overlap, fits)
         best.retries = retries
         return best
 
@@ -312,13 +321,13 @@ class Registrar:
 SAME_START_M, SAME_START_RAD = 0.05, 0.005
 
 
-def best_landing(first, tries, below: float, overlap_of):
+def best_landing(first, tries, below: float, overlap_of, may_draw=None):
     """The retry policy: from ``first``, take each of ``tries`` (an iterator, drawn lazily:
-    each draw runs the network once) while the best so far lands under ``below``; keep the
-    one with the highest overlap (``overlap_of``), the earlier on a tie. Returns (best,
-    how many were drawn)."""
+    each draw runs the network once) while the best so far lands under ``below`` (and
+    ``may_draw()``, where given, allows another draw); keep the one with the highest overlap
+    (``overlap_of``), the earlier on a tie. Returns (best, how many were drawn)."""
     best, drawn, tries = first, 0, iter(tries)
-    while overlap_of(best) < below:
+    while overlap_of(best) < below and (may_draw is None or may_draw()):
         candidate = next(tries, None)
         if candidate is None:
             break

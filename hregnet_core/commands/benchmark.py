@@ -181,7 +181,8 @@ def run(args: argparse.Namespace) -> int:
               "fine_robust_m": registrar.config.fine_robust_m,
               "retry": {"below_overlap": registrar.config.retry_below_overlap,
                         "turns_deg": list(registrar.config.retry_turns_deg),
-                        "shifts_m": list(registrar.config.retry_shifts_m)},
+                        "shifts_m": list(registrar.config.retry_shifts_m),
+                        "budget_ms": registrar.config.retry_budget_ms},
               "precision": {"features": registrar.feature_precision,
                             "matchers": registrar.matcher_precision},
               "device": registrar.device.type, "sequences": {}}
@@ -268,8 +269,9 @@ def retry_line(retry: dict, overall: dict) -> str:
         return "retries: off (retry_below_overlap 0)"
     moves = [f"turn {t:g} deg" for t in retry["turns_deg"]] + \
         [f"shift {s:g} m" for s in retry["shifts_m"]]
-    return (f"retries below {retry['below_overlap']:g} overlap ({', '.join(moves) or 'no moves'})"
-            f": {overall['retried']} of {overall['pairs']} pairs ran the network again, "
+    budget = f", at most {retry['budget_ms']:g} ms" if retry.get("budget_ms") else ""
+    return (f"retries below {retry['below_overlap']:g} overlap ({', '.join(moves) or 'no moves'}"
+            f"{budget}): {overall['retried']} of {overall['pairs']} pairs ran the network again, "
             f"{overall['kept_moved']} kept a moved source's pose")
 
 

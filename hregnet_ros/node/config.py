@@ -64,6 +64,7 @@ class NodeConfig:
     retry_turns: list = _param([math.radians(d) for d in REGISTRAR.retry_turns_deg],
                                "The source's turns about z that a retry tries, rad")
     retry_shifts_m: list = _registrar_param("retry_shifts_m")
+    retry_budget_ms: float = _registrar_param("retry_budget_ms", range_=(0.0, HUGE))
     odom_frame: str = _param("odom", "Frame of the published poses (REP 105)")
     base_frame: str = _param("base_link", "Frame whose pose is published (child frame)")
     lidar_frame: str = _param("", "Expected header.frame_id of the clouds; empty = the first "
@@ -159,6 +160,8 @@ class NodeConfig:
             (len(self.base_to_lidar) == 6, "base_to_lidar needs 6 numbers: x y z roll pitch yaw"),
             (all(map(math.isfinite, [*self.retry_turns, *self.retry_shifts_m])),
              "retry_turns and retry_shifts_m must be finite"),
+            (math.isfinite(self.retry_budget_ms) and self.retry_budget_ms >= 0,
+             "retry_budget_ms must be finite and not negative"),
             (len(self.initial_pose) == 6, "initial_pose needs 6 numbers: x y z roll pitch yaw"),
             (all(map(math.isfinite, [*self.base_to_lidar, *self.initial_pose])),
              "base_to_lidar and initial_pose must be finite"),
@@ -278,6 +281,7 @@ def registrar_config(config: NodeConfig) -> RegistrarConfig:
                    retry_below_overlap=config.retry_below_overlap,
                    retry_turns_deg=[math.degrees(r) for r in config.retry_turns],
                    retry_shifts_m=list(config.retry_shifts_m),
+                   retry_budget_ms=config.retry_budget_ms,
                    refinement=config.refinement)
 
 

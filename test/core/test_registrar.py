@@ -153,3 +153,34 @@ def test_the_retry_policy_draws_only_while_under_the_threshold_and_keeps_the_hig
     assert best_landing((0.2, "given"), tries(firsts), 0.6, lambda r: r[0]) == ((0.5, "b"), 4)
     # a worse try never replaces the pose it was drawn for
     assert best_landing(0.4, iter([0.1, 0.3]), 0.6, float) == (0.4, 2)
+
+
+def test_the_retries_stop_before_one_that_would_overrun_their_budget(shipped_weights,
+                                                                      monkeypatch):
+    """A fake network that takes 100 ms of a fake clock and never lands: under a 250 ms
+    budget two retries fit (the third would end at 300 ms); without one, every move runs."""
+    from hregnet_core.registrar import Registration, ScanFeatures
+
+    def retries_under(budget_ms):
+        registrar = Registrar(weights=shipped_weights, refinement="none",
+                              retry_turns_deg=[10.0, 20.0, 30.0], retry_shifts_m=[5.0],
+                              retry_budget_ms=budget_ms)
+        clock = [0.0]
+
+        def network(pyramid, target, move=None, name=""):
+            clock[0] += 0.1
+            pose = np.eye(4) if move is None else move.copy()
+            return Registration(pose, [pose] * 3, 0.5, source_move=name)
+
+        registrar._clock = lambda: clock[0]
+        monkeypatch.setattr(registrar, "_network", network)
+        monkeypatch.setattr(registrar, "_pyramid", lambda xyz, **_: ({}, None, None))
+        monkeypatch.setattr(registrar, "overlap", lambda source, target, transform: 0.1)
+        scan = ScanFeatures({}, 8, 0.0, points=np.zeros((8, 3), np.float32))
+        return registrar.register(scan, scan).retries
+
+    assert retries_under(250.0) == 2
+    assert retries_under(50.0) == 1  # the first retry always fits: none ran before it
+    assert retries_under(0.0) == 4
+    with pytest.raises(ValueError, match="retry_budget_ms"):
+        Registrar(weights=shipped_weights, retry_budget_ms=-1.0)
