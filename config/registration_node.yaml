@@ -33,7 +33,10 @@
     # target point, the network runs again from the source turned, then shifted (the retry turns and
     # shifts), and the pose that lands the most is kept | 0: never retry (read-only)
     retry_below_overlap: 0.6
-    # The source's turns about z that a retry tries, rad (read-only)
+    # first the fine layers alone, from the coarse layer's pose moved by each of these distances
+    # along its own horizontal travel, m (no features computed again: cheap) (read-only)
+    retry_along_m: [8.0]
+    # Then the source's turns about z that a retry tries, rad (read-only)
     retry_turns: [0.3490658503988659, -0.3490658503988659]
     # then the shifts of the source along x that it tries, m (read-only)
     retry_shifts_m: [-8.0, 8.0]

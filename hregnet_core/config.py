@@ -26,8 +26,8 @@ def shared_folder() -> Path:
 DEVICES = ("auto", "cpu", "cuda")
 # How the network's poses are solved and retried: inference choices beside the paper's
 # network, which every command that registers with the network exposes as options
-INFERENCE = ("coarse_robust_m", "fine_robust_m", "retry_below_overlap", "retry_turns_deg",
-             "retry_shifts_m", "retry_budget_ms")
+INFERENCE = ("coarse_robust_m", "fine_robust_m", "retry_below_overlap", "retry_along_m",
+             "retry_turns_deg", "retry_shifts_m", "retry_budget_ms")
 PRECISIONS = ("auto", "float32", "bfloat16")
 
 
@@ -75,8 +75,13 @@ class RegistrarConfig:
                                               "from the source turned, then shifted (the "
                                               "retry turns and shifts), and the pose that "
                                               "lands the most is kept | 0: never retry")
-    retry_turns_deg: list[float] = setting([20.0, -20.0], "the turns of the source about z "
-                                                          "that a retry tries, in order, deg")
+    retry_along_m: list[float] = setting([8.0], "first the fine layers alone, from the coarse "
+                                             "layer's pose moved by each of these distances "
+                                             "along its own horizontal travel, m (no features "
+                                             "computed again: cheap)")
+    retry_turns_deg: list[float] = setting([20.0, -20.0], "then the turns of the source "
+                                                          "about z that a retry tries, in "
+                                                          "order, deg")
     retry_shifts_m: list[float] = setting([-8.0, 8.0], "then the shifts of the source along "
                                                        "x that it tries, m")
     retry_budget_ms: float = setting(0.0, "the time a registration may spend on retries, "

@@ -11,12 +11,15 @@ prior given (``refinement="gicp"``) -> the candidate with the most inliers.
 
 Where the network's pose puts fewer than ``retry_below_overlap`` of the source's points
 within ``OVERLAP_M`` of a target point (``Registration.overlap``; a pose that misses lands
-few), the network runs again from the source turned and shifted (``retry_turns_deg``, then
-``retry_shifts_m``), until one lands enough; the pose that lands the most is kept. A moved
+few), the fine layers run again from the coarse pose moved further along its travel
+(``retry_along_m``: a coarse layer that falls short on a featureless road), then the network
+from the source turned and shifted (``retry_turns_deg``, then ``retry_shifts_m``), until one
+lands enough or ``retry_budget_ms`` is spent; the pose that lands the most is kept. A moved
 source is a different input to the network, whose misses depend on it.
 """
 from __future__ import annotations
 
+import itertools
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
@@ -257,29 +260,57 @@ class Registrar:
             shifts.append((f"shift {shift:g} m", move))
         return turns + shifts
 
+    @torch.inference_mode()
+    def fine_from(self, source: ScanFeatures, target: ScanFeatures, start: np.ndarray,
+                  name: str = "") -> Registration:
+        """The fine layers alone from the pose ``start`` [4, 4] (no features computed again),
+        with the overlap of their pose; ``layers`` are start, layer 2's, layer 1's."""
+        rot, trans = (torch.as_tensor(x, dtype=torch.float32, device=self.device).unsqueeze(0)
+                      for x in (start[:3, :3], start[:3, 3]))
+        out = {}
+        self.model.fine_layers(source.pyramid, target.pyramid, rot, trans, (2, 1), out)
+        self._sync()
+        layers = [start] + [to_matrix(out[f"rotation_{i}"], out[f"translation_{i}"])
+                            for i in (2, 1)]
+        result = Registration(layers[-1], layers, float(out["weights_1"].float().mean()),
+                              source_move=name)
+        result.overlap = self.overlap(source, target, layers[-1])
+        return result
+
     def _retried(self, source: ScanFeatures, target: ScanFeatures,
                  result: Registration) -> Registration:
-        """``result`` with its overlap; while that is under ``retry_below_overlap``, the
-        network run again from each of ``retry_moves`` (as long as the next fits in
+        """``result`` with its overlap; while that is under ``retry_below_overlap``, the fine
+        layers again from the coarse pose moved along its travel (``retry_along_m``), then
+        the network again from each of ``retry_moves`` (as long as the next fits in
         ``retry_budget_ms``); the result that lands the most."""
         start = self._clock()
         result.overlap = self.overlap(source, target, result.layers[-1])
         longest = [0.0]
 
-        def again(name: str, move: np.ndarray) -> Registration:
+        def timed(run):
             began = self._clock()
-            moved = (source.points @ move[:3, :3].T + move[:3, 3]).astype(np.float32)
-            other = self._network(self._pyramid(moved)[0], target, move, name)
-            other.overlap = self.overlap(source, target, other.layers[-1])
+            other = run()
             other.timings_ms = result.timings_ms
             longest[0] = max(longest[0], self._clock() - began)
             return other
 
+        def again(name: str, move: np.ndarray) -> Registration:
+            moved = (source.points @ move[:3, :3].T + move[:3, 3]).astype(np.float32)
+            other = self._network(self._pyramid(moved)[0], target, move, name)
+            other.overlap = self.overlap(source, target, other.layers[-1])
+            return other
+
+        coarse = result.layers[0]
+        tries = itertools.chain(
+            (timed(lambda d=d: self.fine_from(source, target, along_track(coarse, d),
+                                              f"along {d:g} m"))
+             for d in self.config.retry_along_m),
+            (timed(lambda m=m: again(*m)) for m in self.retry_moves))
         budget_s = self.config.retry_budget_ms / 1e3
         fits = (lambda: self._clock() - start + longest[0] <= budget_s) if budget_s > 0 \
             else None
-        best, retries = best_landing(result, (again(*m) for m in self.retry_moves),
-                                     self.retry_below_overlap, lambda r: r.overlap, fits)
+        best, retries = best_landing(result, tries, self.retry_below_overlap,
+                                     lambda r: r.overlap, fits)
         best.retries = retries
         return best
 
@@ -319,6 +350,17 @@ class Registrar:
 
 
 SAME_START_M, SAME_START_RAD = 0.05, 0.005
+
+
+def along_track(pose: np.ndarray, distance_m: float) -> np.ndarray:
+    """``pose`` [4, 4] with its translation moved ``distance_m`` further along its own
+    horizontal direction (along x where it barely moves): where a coarse pose that falls
+    short on a featureless road may have stopped."""
+    moved = pose.copy()
+    horizontal = pose[:2, 3]
+    length = float(np.linalg.norm(horizontal))
+    moved[:2, 3] += distance_m * (horizontal / length if length > 1e-3 else np.array([1.0, 0.0]))
+    return moved
 
 
 def best_landing(first, tries, below: float, overlap_of, may_draw=None):

@@ -14,8 +14,10 @@ each pair's errors and overlaps to ``--out``. ``--replay`` then plays retry poli
 those records with the Registrar's own policy (``registrar.best_landing``: moves in order,
 stop at the first pose that lands the threshold, keep the highest overlap) and prints, per
 policy and gap, the pairs registered (the paper's criterion) and the pairs retried. A policy
-is ``move,move,...@threshold``, a move ``tN`` (turn N deg) or ``sN`` (shift N m along x);
-every move and threshold must lie within the sweep's.
+is ``move,move,...@threshold``, a move ``aN`` (the fine layers alone from the coarse pose
+moved N m along its travel, ``retry_along_m``), ``tN`` (the source turned N deg) or ``sN``
+(shifted N m along x); every move and threshold must lie within the sweep's. ``--extend``
+adds moves to an earlier sweep's doubtful pairs without registering the rest again.
 """
 from __future__ import annotations
 
@@ -40,26 +42,34 @@ def move_matrix(name: str) -> np.ndarray:
         move = np.eye(4)
         move[0, 3] = value
         return move
-    raise ValueError(f"a move is tN (turn, deg) or sN (shift, m), got {name!r}")
+    raise ValueError(f"a move of the source is tN (turn, deg) or sN (shift, m), got {name!r}")
 
 
-def sweep(args: argparse.Namespace) -> dict:
-    """The records of every pair of ``args.root`` (see the module)."""
+def sweep(args: argparse.Namespace, extend: dict | None = None) -> dict:
+    """The records of every pair of ``args.root`` (see the module); with ``extend`` (an
+    earlier sweep's records), only its doubtful pairs, with the moves it lacks added."""
     from hregnet_core.commands.benchmark import sequence_names, sequence_pairs
     from hregnet_core.kitti import KittiSequence
     from hregnet_core.metrics import rte_rre
     from hregnet_core.progress import progress
-    from hregnet_core.registrar import Registrar
+    from hregnet_core.registrar import Registrar, along_track
 
     registrar = Registrar(from_arguments(RegistrarConfig, args), refinement="none",
                           retry_below_overlap=0.0)
-    moves = [f"t{d:g}" for d in args.turns_deg] + [f"s{m:g}" for m in args.shifts_m]
+    moves = [f"a{d:g}" for d in args.along_m] + [f"t{d:g}" for d in args.turns_deg] + [
+        f"s{m:g}" for m in args.shifts_m]
+    earlier = {}
+    if extend is not None:
+        moves = [m for m in moves if m not in extend["moves"]]
+        earlier = {(p["drive"], p["i"], p["gap"]): p for p in extend["pairs"] if p["moves"]}
     records = []
     for name in sequence_names(args.root, args.sequences):
         sequence = KittiSequence(args.root, name)
+        pairs = [p for p in sequence_pairs(sequence, args.gaps, None)
+                 if extend is None or (name, p[0], p[3]) in earlier]
         features, moved = {}, {}
-        for i, j, t_gt, gap, speed, turn in progress(sequence_pairs(sequence, args.gaps, None),
-                                                     desc=f"sequence {name}", unit="pair"):
+        for i, j, t_gt, gap, speed, turn in progress(pairs, desc=f"sequence {name}",
+                                                     unit="pair"):
             for frame in (i, j):
                 if frame not in features:
                     features[frame] = registrar.extract(sequence.scan(frame))
@@ -67,20 +77,29 @@ def sweep(args: argparse.Namespace) -> dict:
             result = registrar.register(source, target)
             overlap = registrar.overlap(source, target, result.transform)
             rte, rre = rte_rre(result.transform, t_gt)
-            record = {"drive": name, "i": i, "gap": gap, "turn_deg": turn, "speed_m_s": speed,
-                      "rte": float(rte), "rre": float(rre), "overlap": overlap, "moves": {}}
-            if overlap < args.doubt_below:
+            record = earlier.get((name, i, gap)) or {
+                "drive": name, "i": i, "gap": gap, "turn_deg": turn, "speed_m_s": speed,
+                "rte": float(rte), "rre": float(rre), "overlap": overlap, "moves": {}}
+            if overlap < args.doubt_below or extend is not None:
                 for move in moves:
-                    matrix = move_matrix(move)
-                    if (i, move) not in moved:
-                        points = (source.points @ matrix[:3, :3].T + matrix[:3, 3])
-                        moved[(i, move)] = registrar.extract(points.astype(np.float32),
-                                                             preprocess=False)
-                    pose = registrar.register(moved[(i, move)], target).transform @ matrix
+                    if move[0] == "a":
+                        pose = registrar.fine_from(source, target,
+                                                   along_track(result.layers[0],
+                                                               float(move[1:]))).transform
+                    else:
+                        matrix = move_matrix(move)
+                        if (i, move) not in moved:
+                            points = (source.points @ matrix[:3, :3].T + matrix[:3, 3])
+                            moved[(i, move)] = registrar.extract(points.astype(np.float32),
+                                                                 preprocess=False)
+                        pose = registrar.register(moved[(i, move)], target).transform @ matrix
                     m_rte, m_rre = rte_rre(pose, t_gt)
                     record["moves"][move] = [float(m_rte), float(m_rre),
                                              registrar.overlap(source, target, pose)]
             records.append(record)
+    if extend is not None:
+        extend["moves"] = extend["moves"] + moves
+        return extend
     return {"root": args.root, "gaps": args.gaps, "moves": moves,
             "doubt_below": args.doubt_below, "weights": registrar.weights_description,
             "pairs": records}
@@ -127,11 +146,17 @@ def main(argv=None) -> int:
     parser.add_argument("root", nargs="?", help="KITTI-layout root (sequences/, poses/)")
     parser.add_argument("--sequences", nargs="+", default=["all"])
     parser.add_argument("--gaps", type=int, nargs="+", default=[10])
+    parser.add_argument("--along-m", type=float, nargs="*", default=[],
+                        help="the fine layers alone from the coarse pose moved this far along "
+                             "its travel (move aN)")
     parser.add_argument("--turns-deg", type=float, nargs="*", default=[20, -20, 40, -40])
     parser.add_argument("--shifts-m", type=float, nargs="*", default=[-8, 8, -16, 16])
     parser.add_argument("--doubt-below", type=float, default=0.7,
                         help="pairs that land under this overlap are registered from every move")
     parser.add_argument("--out", type=Path, help="where the sweep's records go (JSON)")
+    parser.add_argument("--extend", type=Path,
+                        help="an earlier sweep of ROOT: add the moves it lacks to its doubtful "
+                             "pairs (written to --out)")
     parser.add_argument("--replay", type=Path, help="a sweep's records: play --policies on them")
     parser.add_argument("--policies", nargs="+", default=[])
     parser.add_argument("--json", action="store_true", help="print only JSON on stdout")
@@ -141,7 +166,7 @@ def main(argv=None) -> int:
     if args.replay is None:
         if args.root is None or args.out is None:
             parser.error("a sweep needs ROOT and --out (or give --replay)")
-        data = sweep(args)
+        data = sweep(args, json.loads(args.extend.read_text()) if args.extend else None)
         args.out.write_text(json.dumps(data))
     else:
         data = json.loads(args.replay.read_text())

@@ -180,6 +180,7 @@ def run(args: argparse.Namespace) -> int:
               "coarse_robust_m": registrar.config.coarse_robust_m,
               "fine_robust_m": registrar.config.fine_robust_m,
               "retry": {"below_overlap": registrar.config.retry_below_overlap,
+                        "along_m": list(registrar.config.retry_along_m),
                         "turns_deg": list(registrar.config.retry_turns_deg),
                         "shifts_m": list(registrar.config.retry_shifts_m),
                         "budget_ms": registrar.config.retry_budget_ms},
@@ -267,7 +268,8 @@ def retry_line(retry: dict, overall: dict) -> str:
     """What the retries did, in a sentence."""
     if retry["below_overlap"] <= 0:
         return "retries: off (retry_below_overlap 0)"
-    moves = [f"turn {t:g} deg" for t in retry["turns_deg"]] + \
+    moves = [f"fine layers {a:g} m along" for a in retry.get("along_m", [])] + \
+        [f"turn {t:g} deg" for t in retry["turns_deg"]] + \
         [f"shift {s:g} m" for s in retry["shifts_m"]]
     budget = f", at most {retry['budget_ms']:g} ms" if retry.get("budget_ms") else ""
     return (f"retries below {retry['below_overlap']:g} overlap ({', '.join(moves) or 'no moves'}"

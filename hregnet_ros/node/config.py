@@ -61,8 +61,9 @@ class NodeConfig:
     coarse_robust_m: float = _registrar_param("coarse_robust_m", range_=(0.0, HUGE))
     fine_robust_m: float = _registrar_param("fine_robust_m", range_=(0.0, HUGE))
     retry_below_overlap: float = _registrar_param("retry_below_overlap", range_=(0.0, 1.0))
+    retry_along_m: list = _registrar_param("retry_along_m")
     retry_turns: list = _param([math.radians(d) for d in REGISTRAR.retry_turns_deg],
-                               "The source's turns about z that a retry tries, rad")
+                               "Then the source's turns about z that a retry tries, rad")
     retry_shifts_m: list = _registrar_param("retry_shifts_m")
     retry_budget_ms: float = _registrar_param("retry_budget_ms", range_=(0.0, HUGE))
     odom_frame: str = _param("odom", "Frame of the published poses (REP 105)")
@@ -158,8 +159,9 @@ class NodeConfig:
             (0 <= self.min_range < self.max_range, "need 0 <= min_range < max_range"),
             (self.voxel_size >= 0, "voxel_size must not be negative"),
             (len(self.base_to_lidar) == 6, "base_to_lidar needs 6 numbers: x y z roll pitch yaw"),
-            (all(map(math.isfinite, [*self.retry_turns, *self.retry_shifts_m])),
-             "retry_turns and retry_shifts_m must be finite"),
+            (all(map(math.isfinite, [*self.retry_along_m, *self.retry_turns,
+                                     *self.retry_shifts_m])),
+             "retry_along_m, retry_turns and retry_shifts_m must be finite"),
             (math.isfinite(self.retry_budget_ms) and self.retry_budget_ms >= 0,
              "retry_budget_ms must be finite and not negative"),
             (len(self.initial_pose) == 6, "initial_pose needs 6 numbers: x y z roll pitch yaw"),
@@ -279,6 +281,7 @@ def registrar_config(config: NodeConfig) -> RegistrarConfig:
                    matcher_precision=config.precision, feature_precision=config.precision,
                    coarse_robust_m=config.coarse_robust_m, fine_robust_m=config.fine_robust_m,
                    retry_below_overlap=config.retry_below_overlap,
+                   retry_along_m=list(config.retry_along_m),
                    retry_turns_deg=[math.degrees(r) for r in config.retry_turns],
                    retry_shifts_m=list(config.retry_shifts_m),
                    retry_budget_ms=config.retry_budget_ms,

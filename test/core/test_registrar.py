@@ -104,8 +104,8 @@ def test_a_missed_pair_is_retried_from_a_moved_source_and_the_pose_that_lands_is
     source, target = turned(scans[0], 90.0), scans[1]
     true_turned = truth @ np.linalg.inv(yaw_matrix(90.0))
     missed = Registrar(weights=shipped_weights, refinement="none", retry_below_overlap=0.0)
-    retried = Registrar(weights=shipped_weights, refinement="none", retry_turns_deg=[-90.0],
-                        retry_shifts_m=[])
+    retried = Registrar(weights=shipped_weights, refinement="none", retry_along_m=[],
+                        retry_turns_deg=[-90.0], retry_shifts_m=[])
     features = [missed.extract(source), missed.extract(target)]
     alone, again = missed.register(*features), retried.register(*features)
     assert alone.overlap is None and alone.retries == 0
@@ -163,7 +163,8 @@ def test_the_retries_stop_before_one_that_would_overrun_their_budget(shipped_wei
 
     def retries_under(budget_ms):
         registrar = Registrar(weights=shipped_weights, refinement="none",
-                              retry_turns_deg=[10.0, 20.0, 30.0], retry_shifts_m=[5.0],
+                              retry_along_m=[], retry_turns_deg=[10.0, 20.0, 30.0],
+                              retry_shifts_m=[5.0],
                               retry_budget_ms=budget_ms)
         clock = [0.0]
 
@@ -184,3 +185,65 @@ def test_the_retries_stop_before_one_that_would_overrun_their_budget(shipped_wei
     assert retries_under(0.0) == 4
     with pytest.raises(ValueError, match="retry_budget_ms"):
         Registrar(weights=shipped_weights, retry_budget_ms=-1.0)
+
+
+def test_along_track_moves_a_pose_further_along_its_own_horizontal_travel():
+    from hregnet_core.registrar import along_track
+
+    pose = yaw_matrix(30.0)
+    pose[:3, 3] = [3.0, 4.0, 0.5]
+    moved = along_track(pose, 10.0)
+    np.testing.assert_allclose(moved[:3, 3], [9.0, 12.0, 0.5])  # 5 m of travel -> 15 m
+    np.testing.assert_array_equal(moved[:3, :3], pose[:3, :3])
+    np.testing.assert_allclose(along_track(np.eye(4), -4.0)[:3, 3], [-4.0, 0.0, 0.0])
+
+
+def test_the_fine_layers_from_a_start_off_along_the_road_come_back_to_the_truth(
+        shipped_weights, scans, truth):
+    from hregnet_core.metrics import rte_rre
+    from hregnet_core.registrar import along_track
+
+    registrar = Registrar(weights=shipped_weights, refinement="none")
+    source, target = registrar.extract(scans[0]), registrar.extract(scans[1])
+    start = along_track(truth, -3.0)  # fallen 3 m short, as a coarse miss on a road does
+    result = registrar.fine_from(source, target, start, "along 3 m")
+    np.testing.assert_array_equal(result.layers[0], start)
+    assert rte_rre(start, truth)[0] > 2.9
+    rte, rre = rte_rre(result.transform, truth)
+    assert rte < 1.0 and rre < 2.0
+    assert result.overlap > registrar.overlap(source, target, start) + 0.1
+    assert result.source_move == "along 3 m"
+
+
+def test_a_retry_tries_the_fine_layers_along_the_coarse_travel_first(shipped_weights,
+                                                                     monkeypatch):
+    """Fakes: the coarse layer answers 6 m along x and never lands; the fine layers land
+    0.9 from 8 m further on. The along-track starts come before any moved source."""
+    from hregnet_core.registrar import Registration, ScanFeatures
+
+    registrar = Registrar(weights=shipped_weights, refinement="none",
+                          retry_along_m=[4.0, 8.0], retry_turns_deg=[20.0], retry_shifts_m=[])
+    coarse = np.eye(4)
+    coarse[0, 3] = 6.0
+    starts, networks = [], []
+
+    def network(pyramid, target, move=None, name=""):
+        networks.append(name)
+        return Registration(coarse, [coarse] * 3, 0.5, source_move=name)
+
+    def fine_from(source, target, start, name=""):
+        starts.append(start[:3, 3].copy())
+        result = Registration(start, [start] * 3, 0.5, source_move=name)
+        result.overlap = 0.9 if start[0, 3] == 14.0 else 0.2
+        return result
+
+    monkeypatch.setattr(registrar, "_network", network)
+    monkeypatch.setattr(registrar, "_pyramid", lambda xyz, **_: ({}, None, None))
+    monkeypatch.setattr(registrar, "fine_from", fine_from)
+    monkeypatch.setattr(registrar, "overlap", lambda source, target, transform: 0.1)
+    scan = ScanFeatures({}, 8, 0.0, points=np.zeros((8, 3), np.float32))
+    result = registrar.register(scan, scan)
+    np.testing.assert_allclose(starts, [[10.0, 0.0, 0.0], [14.0, 0.0, 0.0]])
+    assert networks == [""]  # the pair itself; the turn never ran
+    assert result.source_move == "along 8 m" and result.retries == 2
+    assert result.transform[0, 3] == 14.0

@@ -90,7 +90,10 @@ def test_the_sweep_registers_each_pair_alone_and_each_doubtful_one_from_every_mo
             return SimpleNamespace(points=np.asarray(points, dtype=np.float32)[:50, :3])
 
         def register(self, source, target):
-            return SimpleNamespace(transform=np.eye(4))
+            return SimpleNamespace(transform=np.eye(4), layers=[np.eye(4)] * 3)
+
+        def fine_from(self, source, target, start, name=""):
+            return SimpleNamespace(transform=start)
 
         def overlap(self, source, target, transform):
             return 0.9 if transform[0, 3] == 8.0 else 0.5  # only the shift by 8 m lands
@@ -118,3 +121,16 @@ def test_the_sweep_registers_each_pair_alone_and_each_doubtful_one_from_every_mo
     assert len(moved_inputs) == 4 * 2  # each source moved once per move, whatever its gaps
     rows = tool.replay(data, ["t20,s8@0.6"])
     assert rows[0]["retried"] == 7
+    # --extend adds the fine layers from the coarse pose 8 m on (here: the identity's, so
+    # the same pose as the shift by 8 m) to every doubtful pair, registering nothing else
+    moved_inputs.clear()
+    extended = tmp_path / "extended.json"
+    assert tool.main([str(root), "--gaps", "10", "11", "--turns-deg", "20", "--shifts-m",
+                      "--along-m", "8", "--extend", str(out), "--out", str(extended),
+                      "--json"]) == 0
+    more = json.loads(extended.read_text())
+    assert more["moves"] == ["t20", "s8", "a8"] and moved_inputs == []
+    for before, after in zip(data["pairs"], more["pairs"]):
+        assert after["moves"]["a8"][:2] == pytest.approx(before["moves"]["s8"][:2])
+        assert {k: v for k, v in after["moves"].items() if k != "a8"} == before["moves"]
+    assert tool.replay(more, ["a8@0.6"])[0]["retried"] == 7

@@ -60,7 +60,8 @@ def test_plausibility_defaults_are_the_odometry_s_own():
 def test_config_rejects_impossible_values_with_one_line():
     for bad in (dict(frame_gap=0), dict(device="tpu"), dict(base_to_lidar=[0.0] * 5),
                 dict(min_range=10.0, max_range=5.0), dict(qos="fast"), dict(loop_reset_s=-1.0),
-                dict(retry_turns=[math.inf]), dict(retry_budget_ms=-5.0),
+                dict(retry_turns=[math.inf]), dict(retry_along_m=[math.nan]),
+                dict(retry_budget_ms=-5.0),
                 dict(retry_budget_ms=math.nan)):
         with pytest.raises(ValueError) as exc:
             NodeConfig(**bad).validate()
