@@ -274,7 +274,7 @@ def retry_line(retry: dict, overall: dict) -> str:
     budget = f", at most {retry['budget_ms']:g} ms" if retry.get("budget_ms") else ""
     return (f"retries below {retry['below_overlap']:g} overlap ({', '.join(moves) or 'no moves'}"
             f"{budget}): {overall['retried']} of {overall['pairs']} pairs ran the network again, "
-            f"{overall['kept_moved']} kept a moved source's pose")
+            f"{overall['kept_moved']} kept a retry's pose")
 
 
 def attribution_line(layers: dict) -> str:
