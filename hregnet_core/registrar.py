@@ -115,7 +115,8 @@ class Registrar:
         self.min_range, self.max_range = config.min_range, config.max_range
         self.refinement, self.gicp = config.refinement, config.gicp
         self.retry_below_overlap = config.retry_below_overlap
-        self.retry_moves = self._moves()  # (name, [4, 4]) in the order a retry tries them
+        # (name, [4, 4]) in the order a retry tries them
+        self.retry_moves = source_moves(config.retry_turns_deg, config.retry_shifts_m)
         self._clock = time.perf_counter  # the retries' budget's clock (s)
         self.min_points = LAYERS[1][0]
         auto = "bfloat16" if "auto" in (config.matcher_precision, config.feature_precision) \
@@ -250,16 +251,6 @@ class Registrar:
         distances, _ = target.tree.query(moved, distance_upper_bound=OVERLAP_M)
         return float(np.mean(distances < OVERLAP_M))
 
-    def _moves(self) -> list[tuple[str, np.ndarray]]:
-        """The source's moves that a retry tries, in order: ``(name, [4, 4])``."""
-        turns = [(f"turn {deg:g} deg", yaw_matrix(deg)) for deg in self.config.retry_turns_deg]
-        shifts = []
-        for shift in self.config.retry_shifts_m:
-            move = np.eye(4)
-            move[0, 3] = shift
-            shifts.append((f"shift {shift:g} m", move))
-        return turns + shifts
-
     @torch.inference_mode()
     def fine_from(self, source: ScanFeatures, target: ScanFeatures, start: np.ndarray,
                   name: str = "") -> Registration:
@@ -350,6 +341,18 @@ class Registrar:
 
 
 SAME_START_M, SAME_START_RAD = 0.05, 0.005
+
+
+def source_moves(turns_deg, shifts_m) -> list[tuple[str, np.ndarray]]:
+    """The moves of the source that a retry tries, in order: ``(name, [4, 4])``, the turns
+    about z (deg), then the shifts along x (m)."""
+    turns = [(f"turn {deg:g} deg", yaw_matrix(deg)) for deg in turns_deg]
+    shifts = []
+    for shift in shifts_m:
+        move = np.eye(4)
+        move[0, 3] = shift
+        shifts.append((f"shift {shift:g} m", move))
+    return turns + shifts
 
 
 def along_track(pose: np.ndarray, distance_m: float) -> np.ndarray:

@@ -32,17 +32,15 @@ from hregnet_core.config import INFERENCE, RegistrarConfig, add_arguments, from_
 
 
 def move_matrix(name: str) -> np.ndarray:
-    """``tN``: turn by N deg about z; ``sN``: shift by N m along x; as [4, 4]."""
-    from hregnet_core.training.data import yaw_matrix
+    """``tN``: turn by N deg about z; ``sN``: shift by N m along x; as [4, 4]
+    (``registrar.source_moves``, the Registrar's own)."""
+    from hregnet_core.registrar import source_moves
 
     kind, value = name[0], float(name[1:])
-    if kind == "t":
-        return yaw_matrix(value)
-    if kind == "s":
-        move = np.eye(4)
-        move[0, 3] = value
-        return move
-    raise ValueError(f"a move of the source is tN (turn, deg) or sN (shift, m), got {name!r}")
+    if kind not in "ts":
+        raise ValueError(f"a move of the source is tN (turn, deg) or sN (shift, m), "
+                         f"got {name!r}")
+    return source_moves([value] if kind == "t" else [], [value] if kind == "s" else [])[0][1]
 
 
 def sweep(args: argparse.Namespace, extend: dict | None = None) -> dict:
@@ -83,9 +81,10 @@ def sweep(args: argparse.Namespace, extend: dict | None = None) -> dict:
             if overlap < args.doubt_below or extend is not None:
                 for move in moves:
                     if move[0] == "a":
-                        pose = registrar.fine_from(source, target,
+                        fine = registrar.fine_from(source, target,
                                                    along_track(result.layers[0],
-                                                               float(move[1:]))).transform
+                                                               float(move[1:])))
+                        pose, landed = fine.transform, fine.overlap
                     else:
                         matrix = move_matrix(move)
                         if (i, move) not in moved:
@@ -93,9 +92,9 @@ def sweep(args: argparse.Namespace, extend: dict | None = None) -> dict:
                             moved[(i, move)] = registrar.extract(points.astype(np.float32),
                                                                  preprocess=False)
                         pose = registrar.register(moved[(i, move)], target).transform @ matrix
+                        landed = registrar.overlap(source, target, pose)
                     m_rte, m_rre = rte_rre(pose, t_gt)
-                    record["moves"][move] = [float(m_rte), float(m_rre),
-                                             registrar.overlap(source, target, pose)]
+                    record["moves"][move] = [float(m_rte), float(m_rre), landed]
             records.append(record)
     if extend is not None:
         extend["moves"] = extend["moves"] + moves

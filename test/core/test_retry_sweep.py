@@ -92,8 +92,8 @@ def test_the_sweep_registers_each_pair_alone_and_each_doubtful_one_from_every_mo
         def register(self, source, target):
             return SimpleNamespace(transform=np.eye(4), layers=[np.eye(4)] * 3)
 
-        def fine_from(self, source, target, start, name=""):
-            return SimpleNamespace(transform=start)
+        def fine_from(self, source, target, start, name=""):  # with its overlap, as the real
+            return SimpleNamespace(transform=start, overlap=self.overlap(source, target, start))
 
         def overlap(self, source, target, transform):
             return 0.9 if transform[0, 3] == 8.0 else 0.5  # only the shift by 8 m lands
