@@ -117,7 +117,10 @@ def play(record: dict, moves: list[str], threshold: float) -> tuple[bool, int]:
 
 
 def replay(data: dict, policies: list[str]) -> list[dict]:
-    """Per policy: registered and retried pairs, pooled and by gap."""
+    """Per policy: registered and retried pairs, pooled and by gap, and the retries' cost:
+    how many times the fine layers ran alone (``fine_layer_runs``, the ``aN`` moves, about
+    41 ms each here) and how many times the whole network ran on a moved source
+    (``moved_source_runs``, about 209 ms each)."""
     rows = []
     for policy in policies:
         spec, _, threshold = policy.partition("@")
@@ -127,13 +130,16 @@ def replay(data: dict, policies: list[str]) -> list[dict]:
         if unknown or threshold > data["doubt_below"]:
             raise ValueError(f"{policy}: the sweep tried {data['moves']} below "
                              f"{data['doubt_below']}")
-        row = {"policy": policy, "by_gap": {}}
+        row = {"policy": policy, "by_gap": {}, "fine_layer_runs": 0, "moved_source_runs": 0}
         for pair in data["pairs"]:
             ok, retried = play(pair, moves, threshold)
             cell = row["by_gap"].setdefault(str(pair["gap"]), [0, 0, 0])
             cell[0] += 1
             cell[1] += ok
             cell[2] += retried > 0
+            along = sum(m.startswith("a") for m in moves[:retried])
+            row["fine_layer_runs"] += along
+            row["moved_source_runs"] += retried - along
         row["pairs"], row["registered"], row["retried"] = (
             sum(c[i] for c in row["by_gap"].values()) for i in range(3))
         rows.append(row)
@@ -174,12 +180,14 @@ def main(argv=None) -> int:
         print(json.dumps(rows, indent=1))
         return 0
     gaps = sorted(rows[0]["by_gap"], key=int)
-    print("| policy | " + " | ".join(f"gap {g}" for g in gaps) + " | all | retried |")
-    print("|---" * (len(gaps) + 3) + "|")
+    print("| policy | " + " | ".join(f"gap {g}" for g in gaps)
+          + " | all | retried | fine-layer runs / moved-source runs |")
+    print("|---" * (len(gaps) + 4) + "|")
     for row in rows:
         cells = [f"{row['by_gap'][g][1]}/{row['by_gap'][g][0]}" for g in gaps]
         print(f"| {row['policy']} | " + " | ".join(cells)
-              + f" | {row['registered']}/{row['pairs']} | {row['retried']} |")
+              + f" | {row['registered']}/{row['pairs']} | {row['retried']} | "
+              f"{row['fine_layer_runs']} / {row['moved_source_runs']} |")
     return 0
 
 

@@ -202,18 +202,23 @@ HIGHWAY_WINDOWS = {"training": {"01.txt": (330, 420, 590, 680)},
                    "validation": {"01.txt": (900, 1020)}}
 
 
-def highway_seeds(first: int, count: int) -> list[int]:
-    """The first ``count`` seeds from ``first`` whose drive is a ``HIGHWAY_BEAMS``-beam
-    highway (``simulator.randomisation.randomised_drive``)."""
+def seeds_where(first: int, count: int, wanted) -> list[int]:
+    """The first ``count`` seeds from ``first`` whose randomised drive
+    (``simulator.randomisation.randomised_drive``) is ``wanted`` (a predicate)."""
     from hregnet_core.simulator.randomisation import randomised_drive
 
     seeds, seed = [], first
     while len(seeds) < count:
-        drive = randomised_drive(seed)
-        if drive.highway and drive.beams == HIGHWAY_BEAMS:
+        if wanted(randomised_drive(seed)):
             seeds.append(seed)
         seed += 1
     return seeds
+
+
+def highway_seeds(first: int, count: int) -> list[int]:
+    """The first ``count`` seeds from ``first`` whose drive is a ``HIGHWAY_BEAMS``-beam
+    highway."""
+    return seeds_where(first, count, lambda d: d.highway and d.beams == HIGHWAY_BEAMS)
 
 
 def _highway_split(split: str, prefix: str) -> list[SplitDrive]:
@@ -236,6 +241,32 @@ FRESH_TEST_WINDOWS = {"02.txt": (570, 1710, 2850, 3990), "06.txt": (100, 495, 88
 FRESH_TEST_SPLITS = {"fresh_test": _split("tf", TEST_FRAMES, range(3100, 3110),
                                           itertools.count(3600), FRESH_TEST_WINDOWS)}
 
+# Sharp turns in dense towns, validation drives in their own folder WORK/splits/dense_turns,
+# added after the default of the along-track retries: the test drive tek06 (KITTI 06, a town
+# of density 0.74) fails at 30-50 deg turns, and the validation split registered every one
+# of its pairs turning by 30-60 deg at gaps 11 and 12 (six of its eight sharp-turn drives in
+# towns under 0.4), so nothing could be chosen for such turns.
+# The twelve KITTI windows (outside 02, 04 and 06, disjoint from every other window and from
+# the shipped recipe's drives, drivable) with the most pairs turning by TURN_MIN_DEG or more
+# at gaps 10-12 (22-41 each); each drive's seed the
+# next from DENSE_TURN_SEED whose randomisation is a town (no highway) of at least
+# DENSE_TOWN density. Only retry policies are chosen on them; no run trains or stops on them.
+DENSE_TOWN, DENSE_TURN_SEED = 0.6, 2800
+DENSE_TURN_WINDOWS = {"00.txt": (1910, 2855, 4360), "07.txt": (700, 440, 895, 320),
+                      "08.txt": (2930, 1070, 785), "05.txt": (885, 1285)}
+
+
+def dense_town_seeds(first: int, count: int) -> list[int]:
+    """The first ``count`` seeds from ``first`` whose drive is a town of at least
+    ``DENSE_TOWN`` density."""
+    return seeds_where(first, count, lambda d: not d.highway and d.town_density >= DENSE_TOWN)
+
+
+DENSE_TURN_SPLITS = {"dense_turns": _split(
+    "vdt", SPLIT_FRAMES, range(0),
+    dense_town_seeds(DENSE_TURN_SEED, sum(map(len, DENSE_TURN_WINDOWS.values()))),
+    DENSE_TURN_WINDOWS)}
+
 
 def _joined(*parts: dict) -> dict:
     return {name: [d for part in parts for d in part.get(name, [])] for name in BASE_SPLITS}
@@ -245,7 +276,8 @@ def _joined(*parts: dict) -> dict:
 # drives (as when it was chosen), the highway step and --simulate-splits all of them.
 TURN_STEP_SPLITS = _joined(BASE_SPLITS, TURN_SPLITS)
 SPLITS = _joined(BASE_SPLITS, TURN_SPLITS, HIGHWAY_SPLITS)
-SIMULATED_SPLITS = {**SPLITS, **FRESH_TEST_SPLITS}  # what --simulate-splits simulates
+SIMULATED_SPLITS = {**SPLITS, **FRESH_TEST_SPLITS,  # what --simulate-splits simulates
+                    **DENSE_TURN_SPLITS}
 # Pairs of the splits: the paper's gap 10 with jitter, plus one pair at a gap of 1-12 per
 # source frame; yaw augmentation and backward pairs as the shipped recipe (training only).
 SPLIT_PAIRS = {"gap": 10, "gap_jitter": 2, "extra_gaps": tuple(range(1, 13)),
@@ -932,9 +964,9 @@ def main(argv: list[str] | None = None) -> int:
                              "matching loss, or contrastive (its own run folders; both measured "
                              "in MODEL_CARD.md)")
     parser.add_argument("--simulate-splits", action="store_true",
-                        help="only simulate issue 14's training, validation and test drives "
-                             "and the fresh test drives (WORK/splits/NAME; resumable: finished "
-                             "drives are skipped)")
+                        help="only simulate issue 14's training, validation and test drives, "
+                             "the fresh test drives and the dense-town sharp-turn validation "
+                             "drives (WORK/splits/NAME; resumable: finished drives are skipped)")
     args = parser.parse_args(argv)
     if args.simulate_splits:
         for name, drives in SIMULATED_SPLITS.items():

@@ -81,7 +81,9 @@ def test_splits_are_disjoint_and_kitti_02_04_06_are_only_in_test():
     assert len(splits["training"]) >= 150
     named = dict(recipe.SIMULATED_SPLITS)  # the fresh test drives too
     for name, drives in named.items():
-        assert any(d.trajectory is None for d in drives) and any(d.trajectory for d in drives), name
+        if name != "dense_turns":  # KITTI windows only, by design (below)
+            assert any(d.trajectory is None for d in drives), name
+        assert any(d.trajectory for d in drives), name
     # The shipped weights' drives may share trajectories with training, never with the others.
     named["shipped recipe"] = _legacy_drives()
     for a in named:
@@ -181,7 +183,30 @@ def test_the_fresh_test_drives_share_nothing_with_the_drives_before_them():
     assert all(d.frames == recipe.TEST_FRAMES for d in fresh)
     # the test split is still the one the earlier choices were reported on
     assert recipe.SPLITS["test"] == recipe.BASE_SPLITS["test"]
-    assert recipe.SIMULATED_SPLITS == {**recipe.SPLITS, "fresh_test": fresh}
+    assert recipe.SIMULATED_SPLITS == {**recipe.SPLITS, "fresh_test": fresh,
+                                       **recipe.DENSE_TURN_SPLITS}
+
+
+def test_the_dense_turn_drives_are_sharp_turns_in_dense_towns(shared_dir):
+    from hregnet_core.simulator.randomisation import randomised_drive
+
+    [drives] = recipe.DENSE_TURN_SPLITS.values()
+    assert all(d.trajectory and d.frames == recipe.SPLIT_FRAMES for d in drives)
+    for drive in drives:
+        town = randomised_drive(drive.seed)
+        assert not town.highway and town.town_density >= recipe.DENSE_TOWN, drive
+        # every drive holds a few dozen pairs turning by 30 deg or more at gaps 10-12
+        assert sum(_sharp_pairs(shared_dir, [drive], gap) for gap in (10, 11, 12)) >= 20, drive
+    # the seeds are the first dense_town_seeds finds: every seed it skipped is another kind
+    seeds = [d.seed for d in drives]
+    assert seeds == recipe.dense_town_seeds(recipe.DENSE_TURN_SEED, len(drives))
+    skipped = set(range(recipe.DENSE_TURN_SEED, seeds[-1])) - set(seeds)
+    assert skipped and all(randomised_drive(s).highway
+                           or randomised_drive(s).town_density < recipe.DENSE_TOWN
+                           for s in skipped)
+    # validation drives that no run trains or stops on: not in the splits training reads
+    assert not {d.sequence for d in drives} & {d.sequence for split in recipe.SPLITS.values()
+                                               for d in split}
 
 
 def test_split_simulation_resumes_without_redoing_finished_drives(monkeypatch, tmp_path):
@@ -264,7 +289,8 @@ def test_simulate_splits_simulates_the_three_splits_and_trains_nothing(monkeypat
     monkeypatch.setattr(recipe, "hregnet", lambda *args: calls.append(args))
     assert recipe.main(["--work", str(tmp_path), "--simulate-splits"]) == 0
     assert [(root.name, drives) for root, drives in simulated] == \
-        list(recipe.SPLITS.items()) + list(recipe.FRESH_TEST_SPLITS.items())
+        list(recipe.SPLITS.items()) + list(recipe.FRESH_TEST_SPLITS.items()) + \
+        list(recipe.DENSE_TURN_SPLITS.items())
     assert calls == []
 
 
@@ -336,7 +362,7 @@ def test_splits_run_trains_on_training_chooses_on_validation_and_only_reports_te
     # the three splits, then the sharp-turn drives', the highway drives' and every drive's
     # (twice: both heads' arms) training and validation drives (simulate_split skips those
     # simulated before)
-    assert simulated == ["training", "validation", "test", "fresh_test"] + \
+    assert simulated == ["training", "validation", "test", "fresh_test", "dense_turns"] + \
         ["training", "validation"] * 4
     soup = recipe.SOUP_RUN
     assert gated == ["run_splits", "run_finetune", "run_splits_descriptor_heads",

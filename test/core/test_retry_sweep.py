@@ -42,6 +42,17 @@ def test_replay_counts_what_each_policy_registers_and_retries():
     assert (all_moves["registered"], all_moves["retried"]) == (3, 3)
     assert cells(low, 12) == [2, 2, 1]        # under 0.4 only the far pair is retried
     assert low["registered"] == 3 and low["pairs"] == 4
+    # the runs each policy costs: +20 ends the first miss (1); the others run every move
+    assert (turns["moved_source_runs"], all_moves["moved_source_runs"]) == (1 + 2 + 2, 1 + 3 + 3)
+    assert turns["fine_layer_runs"] == all_moves["fine_layer_runs"] == 0
+
+
+def test_replay_counts_the_fine_layer_runs_of_along_track_starts_apart():
+    sweep = {"moves": ["a8", "t20"], "doubt_below": 0.7, "pairs": [
+        record(10, 6.0, 1.0, 0.3, a8=[0.2, 0.3, 0.8], t20=[0.3, 0.3, 0.8]),  # a8 mends it
+        record(10, 6.0, 1.0, 0.3, a8=[6.0, 1.0, 0.3], t20=[0.3, 0.3, 0.8])]}  # t20 does
+    [row] = tool.replay(sweep, ["a8,t20@0.6"])
+    assert (row["registered"], row["fine_layer_runs"], row["moved_source_runs"]) == (2, 2, 1)
 
 
 def test_replay_refuses_a_move_or_threshold_the_sweep_did_not_record(tmp_path, capsys):
