@@ -248,9 +248,9 @@ FRESH_TEST_SPLITS = {"fresh_test": _split("tf", TEST_FRAMES, range(3100, 3110),
 # towns under 0.4), so nothing could be chosen for such turns.
 # The twelve KITTI windows (outside 02, 04 and 06, disjoint from every other window and from
 # the shipped recipe's drives, drivable) with the most pairs turning by TURN_MIN_DEG or more
-# at gaps 10-12 (22-41 each); each drive's seed the
-# next from DENSE_TURN_SEED whose randomisation is a town (no highway) of at least
-# DENSE_TOWN density. Only retry policies are chosen on them; no run trains or stops on them.
+# at gaps 10-12 (22-41 each); each drive's seed the next from DENSE_TURN_SEED whose
+# randomisation is a town (no highway) of at least DENSE_TOWN density. Only retry policies
+# are chosen on them; no run trains or stops on them.
 DENSE_TOWN, DENSE_TURN_SEED = 0.6, 2800
 DENSE_TURN_WINDOWS = {"00.txt": (1910, 2855, 4360), "07.txt": (700, 440, 895, 320),
                       "08.txt": (2930, 1070, 785), "05.txt": (885, 1285)}
