@@ -26,8 +26,9 @@ def shared_folder() -> Path:
 DEVICES = ("auto", "cpu", "cuda")
 # How the network's poses are solved and retried: inference choices beside the paper's
 # network, which every command that registers with the network exposes as options
-INFERENCE = ("coarse_robust_m", "fine_robust_m", "retry_below_overlap", "retry_along_m",
-             "retry_turns_deg", "retry_shifts_m", "retry_budget_ms")
+SOLVES = ("coarse_robust_m", "fine_robust_m", "plane_m")
+INFERENCE = (*SOLVES, "retry_below_overlap", "retry_along_m", "retry_turns_deg",
+             "retry_shifts_m", "retry_budget_ms")
 PRECISIONS = ("auto", "float32", "bfloat16")
 
 
@@ -69,6 +70,11 @@ class RegistrarConfig:
                                           "weighted SVD of the virtual points (the paper)")
     fine_robust_m: float = setting(16.0, "the same for each fine layer's pose, at this scale, "
                                         "m | 0: the paper's weighted SVD")
+    plane_m: float = setting(0.3, "layer 1's pose solved point-to-plane from its candidates "
+                                  "and the target's surface normals, with robust weights at "
+                                  "this distance from the plane, m (its matcher run three "
+                                  "times) | "
+                                  "0: point-to-point, as layer 2")
     retry_below_overlap: float = setting(0.6, "while the network's pose lands fewer than "
                                               "this share of the source's points within 1 m "
                                               "of a target point, the network runs again "
@@ -104,7 +110,7 @@ class RegistrarConfig:
         if not 0 <= self.min_range < self.max_range:
             raise ValueError(f"need 0 <= min_range < max_range, got {self.min_range}, "
                              f"{self.max_range}")
-        for name in ("coarse_robust_m", "fine_robust_m"):
+        for name in ("coarse_robust_m", "fine_robust_m", "plane_m"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must not be negative, got {getattr(self, name)}")
         if not (math.isfinite(self.retry_budget_ms) and self.retry_budget_ms >= 0):

@@ -60,3 +60,93 @@ def robust_kabsch(src: torch.Tensor, dst: torch.Tensor, weights: torch.Tensor, s
         factor = (scale_m ** 2 / (scale_m ** 2 + squared)) ** 2
         rot, trans = weighted_kabsch(src, dst, weights * factor)
     return rot, trans
+
+
+def surface_normals(neighbours: torch.Tensor) -> torch.Tensor:
+    """Unit normals ``[B, M, 3]`` of point neighbourhoods ``[B, M, k, 3]``: the direction of
+    least spread of each (the eigenvector of the smallest eigenvalue of its covariance)."""
+    with torch.autocast(neighbours.device.type, enabled=False):
+        centred = neighbours.float() - neighbours.float().mean(dim=2, keepdim=True)
+        covariance = torch.matmul(centred.transpose(2, 3), centred)
+        return torch.linalg.eigh(covariance.double())[1][..., 0].to(torch.float32)
+
+
+def plane_kabsch(src: torch.Tensor, dst: torch.Tensor, normals: torch.Tensor,
+                 weights: torch.Tensor, scale_m: float, point_weight: float = 0.0,
+                 iterations: int = 5) -> tuple[torch.Tensor, torch.Tensor]:
+    """The rigid motion that moves ``src`` onto the planes through ``dst`` with ``normals``
+    (point-to-plane): Gauss-Newton from no motion, ``iterations`` steps, each
+    correspondence's weight times the Geman-McClure factor ``(s^2 / (s^2 + r^2))^2`` of its
+    distance ``r`` from its plane under the pose before (``s = scale_m``). ``point_weight``
+    adds that share of the point-to-point residual, which fixes the motion along directions
+    that no plane constrains (a long flat road); at 0 those get a tiny damping only.
+
+    Where correspondences are not the same surface point twice (keypoints that are not
+    repeatable, a virtual point that blends neighbours), their offsets lie mostly along the
+    surface, where a point-to-plane residual does not count them. ``src, dst, normals``:
+    ``[B, N, 3]``, ``weights [B, N]`` (non-negative) -> R ``[B, 3, 3]``, t ``[B, 3]``.
+    """
+    with torch.autocast(src.device.type, enabled=False):  # Gauss-Newton in double
+        p, q, n, w = (x.double() for x in (src, dst, normals, weights))
+        batch = p.shape[0]
+        eye3 = torch.eye(3, dtype=p.dtype, device=p.device)
+        rot, trans = eye3.expand(batch, 3, 3), p.new_zeros(batch, 3)
+        for _ in range(iterations):
+            moved = torch.matmul(p, rot.transpose(1, 2)) + trans.unsqueeze(1)
+            residual = moved - q
+            along = (residual * n).sum(dim=-1)
+            used = w * (scale_m ** 2 / (scale_m ** 2 + along ** 2)) ** 2
+            # d(n . r) / d(omega, t) for a small turn omega and shift t
+            jacobian = torch.cat([_cross(moved, n), n], dim=-1)
+            weighted = jacobian * used.unsqueeze(-1)
+            hessian = torch.matmul(weighted.transpose(1, 2), jacobian)
+            gradient = (weighted * along.unsqueeze(-1)).sum(dim=1)
+            if point_weight > 0:
+                point_h, point_g = _point_terms(moved, residual, used)
+                hessian = hessian + point_weight * point_h
+                gradient = gradient + point_weight * point_g
+            damping = 1e-9 * hessian.diagonal(dim1=1, dim2=2).sum(-1).clamp_min(1e-12)
+            step = -torch.linalg.solve(
+                hessian + damping[:, None, None] * torch.eye(6, dtype=p.dtype,
+                                                             device=p.device), gradient)
+            turn = torch.linalg.matrix_exp(_skew(step[:, :3]))
+            rot = torch.matmul(turn, rot)
+            trans = torch.matmul(turn, trans.unsqueeze(-1)).squeeze(-1) + step[:, 3:]
+        return rot.to(src.dtype), trans.to(src.dtype)
+
+
+def _point_terms(moved: torch.Tensor, residual: torch.Tensor, weights: torch.Tensor):
+    """The Gauss-Newton terms ``[B, 6, 6]``, ``[B, 6]`` of the weighted point-to-point
+    residuals ``r = moved - dst`` for a small turn omega and shift t, from weighted moments:
+    per point, d r / d(omega, t) = ``[-[m]x, I]``, so the Hessian's blocks are
+    ``|m|^2 I - m m^T``, ``[m]x`` and ``I``, and the gradient is ``(m x r, r)``."""
+    w = weights.unsqueeze(-1)
+    total = weights.sum(dim=1)
+    first = (w * moved).sum(dim=1)
+    second = torch.matmul((w * moved).transpose(1, 2), moved)
+    eye3 = torch.eye(3, dtype=moved.dtype, device=moved.device)
+    turn_block = second.diagonal(dim1=1, dim2=2).sum(-1)[:, None, None] * eye3 - second
+    cross_block = _skew(first)
+    hessian = torch.cat([torch.cat([turn_block, cross_block], 2),
+                         torch.cat([cross_block.transpose(1, 2),
+                                    total[:, None, None] * eye3], 2)], 1)
+    moments = torch.matmul((w * moved).transpose(1, 2), residual)  # sum of w m r^T
+    turn = torch.stack([moments[:, 1, 2] - moments[:, 2, 1], moments[:, 2, 0] - moments[:, 0, 2],
+                        moments[:, 0, 1] - moments[:, 1, 0]], dim=-1)  # sum of w m x r
+    return hessian, torch.cat([turn, (w * residual).sum(dim=1)], dim=-1)
+
+
+def _cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``a x b`` over the last dimension (3), elementwise: faster than ``torch.cross`` on
+    many short vectors."""
+    a0, a1, a2 = a.unbind(-1)
+    b0, b1, b2 = b.unbind(-1)
+    return torch.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], dim=-1)
+
+
+def _skew(v: torch.Tensor) -> torch.Tensor:
+    """``[B, 3]`` -> the cross-product matrices ``[B, 3, 3]``."""
+    zero = torch.zeros_like(v[:, 0])
+    return torch.stack([torch.stack([zero, -v[:, 2], v[:, 1]], -1),
+                        torch.stack([v[:, 2], zero, -v[:, 0]], -1),
+                        torch.stack([-v[:, 1], v[:, 0], zero], -1)], 1)

@@ -14,7 +14,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from hregnet_core.kabsch import robust_kabsch, weighted_kabsch
+from hregnet_core.kabsch import plane_kabsch, robust_kabsch, surface_normals, weighted_kabsch
 from hregnet_core.runtime import onednn_bf16
 from hregnet_core.sampling import (
     farthest_point_sample,
@@ -377,7 +377,7 @@ class CoarseMatcher(_Matcher):
                 src_nb_desc=None, dst_nb_desc=None, with_candidates: bool = False):
         """Points and weights (see the class); ``*_nb_desc``: ``neighbour_aware`` precomputed.
         ``with_candidates``: also the attention over each point's ``MATCH_K`` candidates
-        ``[B, N, k]`` and the candidates ``[B, N, k, 3]``."""
+        ``[B, N, k]``, the candidates ``[B, N, k, 3]`` and their indices ``[B, N, k]``."""
         src_d, dst_d = src_desc.transpose(1, 2), dst_desc.transpose(1, 2)
         cand_idx = torch.topk(square_distance(src_d, dst_d), MATCH_K, dim=-1,
                               largest=False, sorted=True).indices
@@ -392,7 +392,7 @@ class CoarseMatcher(_Matcher):
         similarities = torch.cat(plain + aware, dim=-1)
         first = self.first_layer(geometry, sigmas, similarities, src_desc, dst_desc, cand_idx)
         if with_candidates:
-            return (*self.attend(first, cand_xyz, with_attention=True), cand_xyz)
+            return (*self.attend(first, cand_xyz, with_attention=True), cand_xyz, cand_idx)
         return self.attend(first, cand_xyz)
 
 
@@ -415,7 +415,8 @@ class FineMatcher(_Matcher):
                                                              dst_sigmas, cand_idx)
         first = self.first_layer(geometry, sigmas, None, src_desc, dst_desc, cand_idx)
         if with_candidates:
-            return (*self.attend(first, cand_xyz, sharpness, with_attention=True), cand_xyz)
+            return (*self.attend(first, cand_xyz, sharpness, with_attention=True), cand_xyz,
+                    cand_idx)
         return self.attend(first, cand_xyz, sharpness)
 
 
@@ -443,6 +444,38 @@ def candidate_pose(src_xyz, weights, attention, cand_xyz, scale_m: float, start,
                          start)
 
 
+# The point-to-plane solve of layer 1 (``plane_pose``; chosen on the validation drives): the
+# input points whose spread gives a target keypoint's normal, the layer-1 matcher's runs, the
+# point-to-point share and the Gauss-Newton steps of each solve
+NORMAL_K, PLANE_PASSES, PLANE_POINT_WEIGHT, PLANE_ITERATIONS = 64, 3, 0.01, 5
+
+
+def keypoint_normals(keypoints: torch.Tensor, points: torch.Tensor, knn_backend: str = "torch",
+                     tree=None) -> torch.Tensor:
+    """The surface normal ``[B, M, 3]`` at each keypoint ``[B, M, 3]``: that of its
+    ``NORMAL_K`` nearest input ``points [B, N, 3]`` (``tree``: as ``sampling.knn``'s)."""
+    return surface_normals(group_points(points, knn(keypoints, points, NORMAL_K, knn_backend,
+                                                    tree)))
+
+
+def plane_pose(src_xyz, weights, attention, cand_xyz, cand_normals, scale_m: float):
+    """A fine layer's pose solved point-to-plane from every candidate.
+
+    As ``candidate_pose``, each of a keypoint's ``MATCH_K`` candidates ``cand_xyz [B, N, k,
+    3]`` is a correspondence weighted by the keypoint's confidence ``weights [B, N]`` times
+    its ``attention [B, N, k]``, but its residual is the distance from the plane through the
+    candidate with the target's surface normal there (``cand_normals [B, N, k, 3]``):
+    ``kabsch.plane_kabsch`` at ``scale_m``, with ``PLANE_POINT_WEIGHT`` of the
+    point-to-point residual. Layer 1's keypoints are not repeatable (a moved source keypoint
+    lies about a metre from the nearest target keypoint, mostly along the surface), which a
+    point-to-point solve counts as error and a point-to-plane one does not.
+    """
+    points = src_xyz.unsqueeze(2).expand_as(cand_xyz).flatten(1, 2)
+    return plane_kabsch(points, cand_xyz.flatten(1, 2), cand_normals.flatten(1, 2),
+                        (weights.unsqueeze(-1) * attention).flatten(1), scale_m,
+                        PLANE_POINT_WEIGHT, PLANE_ITERATIONS)
+
+
 def transform_points(xyz: torch.Tensor, rot: torch.Tensor, trans: torch.Tensor) -> torch.Tensor:
     """``R x + t`` for ``xyz [B, N, 3]``, ``rot [B, 3, 3]``, ``trans [B, 3]``."""
     return torch.matmul(xyz, rot.transpose(1, 2)) + trans.unsqueeze(1)
@@ -456,15 +489,20 @@ class HRegNet(nn.Module):
     ``coarse_robust_m`` and ``fine_robust_m`` above 0 solve the coarse layer's and each fine
     layer's pose again from the candidates at that scale (``candidate_pose``: an inference
     choice, not the paper's; 0: the paper's single weighted SVD, which training uses).
+    ``plane_m`` above 0 solves layer 1's pose point-to-plane instead, at that scale, its
+    matcher run ``PLANE_PASSES`` times (``plane_pose``; ``extract`` then adds the target
+    normals ``normals_1`` that it needs).
 
     ``forward(src [B, N, 3], dst [B, N, 3])`` returns ``rotation_{1,2,3} [B, 3, 3]`` and
     ``translation_{1,2,3} [B, 3]`` (layer 3 = coarse, layer 1 = final), mapping src into dst.
     """
 
     def __init__(self, knn_backend: str = "torch", fps_backend: str = "auto",
-                 coarse_robust_m: float = 0.0, fine_robust_m: float = 0.0):
+                 coarse_robust_m: float = 0.0, fine_robust_m: float = 0.0,
+                 plane_m: float = 0.0):
         super().__init__()
         self.coarse_robust_m, self.fine_robust_m = coarse_robust_m, fine_robust_m
+        self.plane_m, self.knn_backend = plane_m, knn_backend
         self.feature_extraction = FeatureExtraction(knn_backend, fps_backend)
         self.coarse_corres = CoarseMatcher(LAYERS[3][4])
         self.fine_corres_2 = FineMatcher(LAYERS[2][4], knn_backend)
@@ -474,10 +512,14 @@ class HRegNet(nn.Module):
         """One scan's feature pyramid ``[1, N, 3]`` -> ``FeatureExtraction``'s dict plus the
         coarse layer's neighbour-aware descriptors ``nb_desc_3``: all that ``match`` reads
         of a scan, so that a scan's pyramid is computed once and serves every pair.
-        ``tree``: a KD-tree of ``points`` for layer 1's kNN (the kdtree backend)."""
+        ``tree``: a KD-tree of ``points`` for layer 1's kNN (the kdtree backend). With
+        ``plane_m``, also layer 1's keypoint normals ``normals_1`` (``keypoint_normals``)."""
         pyramid = self.feature_extraction(points, tree)
         pyramid["nb_desc_3"] = self.coarse_corres.neighbour_aware(pyramid["xyz_3"],
                                                                  pyramid["desc_3"])
+        if self.plane_m > 0:
+            pyramid["normals_1"] = keypoint_normals(pyramid["xyz_1"], points, self.knn_backend,
+                                                    tree)
         return pyramid
 
     def set_precision(self, features: torch.dtype | None, matchers: torch.dtype | None,
@@ -500,7 +542,7 @@ class HRegNet(nn.Module):
         corres, weights = coarse[:2]
         rot, trans = weighted_kabsch(src["xyz_3"], corres, weights)
         if robust:
-            rot, trans = candidate_pose(src["xyz_3"], *coarse[1:], self.coarse_robust_m,
+            rot, trans = candidate_pose(src["xyz_3"], *coarse[1:4], self.coarse_robust_m,
                                         (rot, trans), COARSE_ROBUST_ITERATIONS)
         out = {"rotation_3": rot, "translation_3": trans, "weights_3": weights}
         self.fine_layers(src, dst, rot, trans, (2, 1), out)
@@ -522,6 +564,9 @@ class HRegNet(nn.Module):
         out = {} if out is None else out
         robust = self.fine_robust_m > 0
         for layer in layers:
+            if layer == 1 and self.plane_m > 0:
+                rot, trans = self._plane_layer(src, dst, rot, trans, sharpness, weight_power, out)
+                continue
             matcher = getattr(self, f"fine_corres_{layer}")
             moved = transform_points(src[f"xyz_{layer}"], rot, trans)
             matched = matcher(moved, src[f"desc_{layer}"], dst[f"xyz_{layer}"],
@@ -531,7 +576,7 @@ class HRegNet(nn.Module):
             used = weights if weight_power == 1.0 else weights ** weight_power
             d_rot, d_trans = weighted_kabsch(moved, corres, used)
             if robust:
-                d_rot, d_trans = candidate_pose(moved, used, *matched[2:], self.fine_robust_m,
+                d_rot, d_trans = candidate_pose(moved, used, *matched[2:4], self.fine_robust_m,
                                                 (d_rot, d_trans), FINE_ROBUST_ITERATIONS)
             rot = torch.matmul(d_rot, rot)
             trans = torch.matmul(d_rot, trans.unsqueeze(-1)).squeeze(-1) + d_trans
@@ -539,8 +584,31 @@ class HRegNet(nn.Module):
                         f"weights_{layer}": weights, f"corres_{layer}": corres})
         return rot, trans
 
+    def _plane_layer(self, src: dict, dst: dict, rot, trans, sharpness: float,
+                     weight_power: float, out: dict):
+        """Layer 1 with ``plane_m``: its matcher from the pose, then the pose solved
+        point-to-plane (``plane_pose``), ``PLANE_PASSES`` times; ``fine_layers``'s outputs."""
+        if "normals_1" not in dst:
+            raise KeyError("plane_m needs the target's layer-1 normals (normals_1): make its "
+                           "pyramid with HRegNet.extract of a network built with plane_m")
+        for _ in range(PLANE_PASSES):
+            moved = transform_points(src["xyz_1"], rot, trans)
+            corres, weights, attention, cand_xyz, cand_idx = self.fine_corres_1(
+                moved, src["desc_1"], dst["xyz_1"], dst["desc_1"], src["sigmas_1"],
+                dst["sigmas_1"], sharpness, with_candidates=True)
+            used = weights if weight_power == 1.0 else weights ** weight_power
+            d_rot, d_trans = plane_pose(moved, used, attention, cand_xyz,
+                                        group_points(dst["normals_1"], cand_idx), self.plane_m)
+            rot = torch.matmul(d_rot, rot)
+            trans = torch.matmul(d_rot, trans.unsqueeze(-1)).squeeze(-1) + d_trans
+        out.update({"rotation_1": rot, "translation_1": trans, "weights_1": weights,
+                    "corres_1": corres})
+        return rot, trans
+
     def forward(self, src, dst):
         """``src, dst [B, N, 3]`` -> the poses of every layer (see the class)."""
+        if self.plane_m > 0:
+            return self.match(self.extract(src), self.extract(dst))
         return self.match(self.feature_extraction(src), self.feature_extraction(dst))
 
 

@@ -130,7 +130,7 @@ class Registrar:
         self.weights_path = Path(config.weights) if config.weights else default_weights_path()
         self.model = HRegNet(knn_backend=knn, fps_backend=config.fps_backend,
                              coarse_robust_m=config.coarse_robust_m,
-                             fine_robust_m=config.fine_robust_m)
+                             fine_robust_m=config.fine_robust_m, plane_m=config.plane_m)
         self.metadata = load_weights(self.model, self.weights_path)
         self.model.eval().to(self.device)
         if config.fuse:

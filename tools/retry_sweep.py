@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hregnet_core.config import INFERENCE, RegistrarConfig, add_arguments, from_arguments
+from hregnet_core.config import SOLVES, RegistrarConfig, add_arguments, from_arguments
 
 
 def move_matrix(name: str) -> np.ndarray:
@@ -166,7 +166,7 @@ def main(argv=None) -> int:
     parser.add_argument("--policies", nargs="+", default=[])
     parser.add_argument("--json", action="store_true", help="print only JSON on stdout")
     add_arguments(parser, RegistrarConfig, ["weights", "device", "feature_precision",
-                                            "matcher_precision", *INFERENCE[:2]])
+                                            "matcher_precision", *SOLVES])
     args = parser.parse_args(argv)
     if args.replay is None:
         if args.root is None or args.out is None:

@@ -179,6 +179,7 @@ def run(args: argparse.Namespace) -> int:
               "refinement": registrar.refinement,
               "coarse_robust_m": registrar.config.coarse_robust_m,
               "fine_robust_m": registrar.config.fine_robust_m,
+              "plane_m": registrar.config.plane_m,
               "retry": {"below_overlap": registrar.config.retry_below_overlap,
                         "along_m": list(registrar.config.retry_along_m),
                         "turns_deg": list(registrar.config.retry_turns_deg),
@@ -240,7 +241,8 @@ def run(args: argparse.Namespace) -> int:
     print(f"weights {report['weights']} on {report['device']}, "
           f"gaps {', '.join(map(str, gaps))}, refinement {report['refinement']}, "
           f"coarse solve {layer_solve(report['coarse_robust_m'])}, "
-          f"fine solve {layer_solve(report['fine_robust_m'])}, "
+          f"fine solve {layer_solve(report['fine_robust_m'])}"
+          f"{plane_solve(report['plane_m'])}, "
           f"precision {report['precision']['features']} / {report['precision']['matchers']}")
     print(format_table("drive", {**report["sequences"], "all": report["overall"]}))
     print(attribution_line(report["overall"]["layers"]))
@@ -262,6 +264,11 @@ def layer_solve(robust_m: float) -> str:
     """How a layer's pose was solved, in words."""
     return (f"from the candidates, robust at {robust_m:g} m" if robust_m > 0
             else "one weighted SVD (the paper)")
+
+
+def plane_solve(plane_m: float) -> str:
+    """How layer 1's pose was solved where it differs from layer 2's, in words."""
+    return f" (layer 1 point-to-plane, robust at {plane_m:g} m)" if plane_m > 0 else ""
 
 
 def retry_line(retry: dict, overall: dict) -> str:

@@ -573,8 +573,10 @@ def hregnet_train(*args: str, processes: int = 1) -> None:
 
 # The network's inference with which the recipe's choices were made and recorded (the model
 # card): the paper's single weighted SVD per layer and no retries. The Registrar's defaults
-# since (the candidate solve, the retries) came after the weights and would choose otherwise.
-CHOICE_INFERENCE = {"coarse_robust_m": 0.0, "fine_robust_m": 0.0, "retry_below_overlap": 0.0}
+# since (the candidate solve, layer 1 point-to-plane, the retries) came after the weights and
+# would choose otherwise.
+CHOICE_INFERENCE = {"coarse_robust_m": 0.0, "fine_robust_m": 0.0, "plane_m": 0.0,
+                    "retry_below_overlap": 0.0}
 
 
 def choice_inference_options() -> list[str]:

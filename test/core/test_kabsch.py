@@ -3,7 +3,7 @@ import math
 
 import torch
 
-from hregnet_core.kabsch import robust_kabsch, weighted_kabsch
+from hregnet_core.kabsch import plane_kabsch, robust_kabsch, surface_normals, weighted_kabsch
 
 
 def random_rotation(gen):
@@ -108,3 +108,84 @@ def test_the_candidates_pose_finds_the_right_candidate_that_the_blend_averages_a
     robust_t, robust_r = _errors(*robust, rot_gt, trans_gt)
     assert paper_t > 2.0  # the blends are pulled towards the wrong candidates
     assert robust_t < 0.3 and robust_r < 0.5
+
+
+def _three_planes(gen, count=300):
+    """Points on a ground plane and two walls, with their normals ``[1, 3 count, 3]``."""
+    u = torch.rand(count, 2, generator=gen, dtype=torch.float64) * 40 - 20
+    h = torch.rand(count, generator=gen, dtype=torch.float64) * 5 - 1.7
+    ground = torch.stack([u[:, 0], u[:, 1], torch.full_like(h, -1.7)], 1)
+    wall_y = torch.stack([u[:, 0], torch.full_like(h, 6.0), h], 1)
+    wall_x = torch.stack([torch.full_like(h, -9.0), u[:, 1], h], 1)
+    normals = torch.cat([torch.tensor([[0, 0, 1.0]]), torch.tensor([[0, 1.0, 0]]),
+                         torch.tensor([[1.0, 0, 0]])]).double().repeat_interleave(count, 0)
+    return torch.cat([ground, wall_y, wall_x])[None], normals[None]
+
+
+def test_point_to_plane_ignores_offsets_along_the_surface_that_point_to_point_follows():
+    """Correspondences that are other points of the same surfaces (keypoints that are not
+    repeatable): the plane solve recovers the motion, a weighted SVD of them does not."""
+    gen = torch.Generator().manual_seed(21)
+    surface, normals = _three_planes(gen)
+    rot_gt = random_rotation(gen)
+    # a small motion, as a fine layer's: about 1 deg and 0.3 m
+    rot_gt = torch.linalg.matrix_exp(0.02 * (rot_gt - rot_gt.T) / 2)
+    trans_gt = torch.tensor([0.3, -0.2, 0.1], dtype=torch.float64)
+    src = torch.matmul(surface - trans_gt, rot_gt)  # rot_gt src + trans_gt = surface
+    slide = torch.randn(surface.shape, generator=gen, dtype=torch.float64) * 0.6
+    slide = slide - (slide * normals).sum(-1, keepdim=True) * normals
+    slide[0, :300, 0] += 0.4  # offsets with a bias along the road, as a blend of neighbours
+    dst = surface + slide
+    weights = torch.ones(1, dst.shape[1], dtype=torch.float64)
+    rot, trans = plane_kabsch(src, dst, normals, weights, scale_m=0.3)
+    assert torch.allclose(rot[0], rot_gt, atol=1e-8)
+    assert torch.allclose(trans[0], trans_gt, atol=1e-8)
+    rot_svd, trans_svd = weighted_kabsch(src, dst, weights)
+    assert (trans_svd[0] - trans_gt).norm() > 0.05
+
+
+def test_point_to_plane_with_a_point_share_stays_put_where_no_plane_constrains():
+    """One flat plane leaves x, y and the turn about z free: with ``point_weight`` the
+    point-to-point residual fixes them (no wild motion), and the plane's own directions are
+    still solved."""
+    gen = torch.Generator().manual_seed(22)
+    surface, normals = _three_planes(gen, 200)
+    ground, up = surface[:, :200], normals[:, :200]
+    src = ground - torch.tensor([0.0, 0.0, 0.25], dtype=torch.float64)  # 0.25 m low
+    for point_weight in (0.0, 0.01):
+        rot, trans = plane_kabsch(src, ground, up, torch.ones(1, 200, dtype=torch.float64),
+                                  scale_m=0.3, point_weight=point_weight)
+        assert torch.isfinite(rot).all() and torch.isfinite(trans).all()
+        assert abs(trans[0, 2].item() - 0.25) < 1e-6
+        assert trans[0, :2].norm() < 1e-6
+        assert math.isclose(torch.linalg.det(rot[0]).item(), 1.0, abs_tol=1e-9)
+
+
+def test_point_to_plane_discounts_a_confident_minority_off_their_planes():
+    gen = torch.Generator().manual_seed(23)
+    surface, normals = _three_planes(gen)
+    src = surface.clone()
+    dst = surface.clone()
+    dst[0, :90] += 2.0 * normals[0, :90]  # a third of the ground 2 m off, very confident
+    weights = torch.ones(1, dst.shape[1], dtype=torch.float64)
+    weights[0, :90] = 5.0
+    _, trans = plane_kabsch(src, dst, normals, weights, scale_m=0.3)
+    assert trans[0].norm() < 0.01
+    _, plain = plane_kabsch(src, dst, normals, weights, scale_m=1e6)
+    assert plain[0].norm() > 0.5
+
+
+def test_surface_normals_are_the_planes_normals():
+    gen = torch.Generator().manual_seed(24)
+    flat = torch.randn(1, 6, 40, 3, generator=gen) * torch.tensor([2.0, 3.0, 0.01])
+    tilted = flat @ random_rotation(gen).float().T
+    for points, expected in ((flat, torch.tensor([0.0, 0.0, 1.0])),
+                             (tilted, None)):
+        normals = surface_normals(points)
+        assert torch.allclose(normals.norm(dim=-1), torch.ones(1, 6), atol=1e-5)
+        if expected is not None:
+            assert torch.allclose(normals.abs(), expected.expand(1, 6, 3), atol=0.02)
+        centred = points - points.mean(dim=2, keepdim=True)
+        # the spread along the normal is the least of any direction's
+        along = (centred * normals.unsqueeze(2)).sum(-1).abs().mean()
+        assert along < 0.02

@@ -8,11 +8,14 @@ from hregnet_core.kabsch import robust_kabsch, weighted_kabsch
 from hregnet_core.network import (
     COARSE_ROBUST_ITERATIONS,
     FINE_ROBUST_ITERATIONS,
+    PLANE_PASSES,
     HRegNet,
     candidate_pose,
+    keypoint_normals,
+    plane_pose,
     transform_points,
 )
-from hregnet_core.sampling import farthest_point_sample, fps_weights_from_sigmas
+from hregnet_core.sampling import farthest_point_sample, fps_weights_from_sigmas, group_points
 
 # Teacher-forced detector and descriptor: float32 rounding of a correct implementation stays
 # well inside these; a change of the arithmetic (e.g. the 1e-3 added to the sigmas) does not.
@@ -145,7 +148,7 @@ def test_a_robust_coarse_layer_solves_again_from_the_candidates_and_the_fine_lay
     src, dst = pyramid["src"], pyramid["dst"]
     with torch.no_grad():
         out = robust.match(src, dst)
-        corres, weights, attention, cand = robust.coarse_corres(
+        corres, weights, attention, cand, _ = robust.coarse_corres(
             src["xyz_3"], src["desc_3"], dst["xyz_3"], dst["desc_3"], src["sigmas_3"],
             dst["sigmas_3"], with_candidates=True)
         # the virtual points are the attention's blend of the candidates: the paper's input
@@ -178,7 +181,7 @@ def test_robust_fine_layers_solve_each_layer_again_from_its_spatial_candidates(
         out = robust.match(src, dst)
         rot3, trans3 = out["rotation_3"], out["translation_3"]
         moved = transform_points(src["xyz_2"], rot3, trans3)
-        corres, weights, attention, cand = robust.fine_corres_2(
+        corres, weights, attention, cand, _ = robust.fine_corres_2(
             moved, src["desc_2"], dst["xyz_2"], dst["desc_2"], src["sigmas_2"],
             dst["sigmas_2"], with_candidates=True)
         d_rot, d_trans = candidate_pose(moved, weights, attention, cand, 2.0,
@@ -191,6 +194,56 @@ def test_robust_fine_layers_solve_each_layer_again_from_its_spatial_candidates(
     np.testing.assert_allclose(out["rotation_2"].numpy(), (d_rot @ rot3).numpy(), atol=1e-5)
     # the fixture's heads are random: its virtual points are poor, and the solve moves far
     assert np.abs(out["translation_2"][0].numpy() - fixture["translation_2"]).max() > 0.1
+
+
+def test_layer_one_is_solved_point_to_plane_from_its_candidates_and_the_target_normals(
+        fixture, fixture_checkpoint, net):
+    """``plane_m`` leaves layers 3 and 2 the paper's and solves layer 1 point-to-plane,
+    its matcher run ``PLANE_PASSES`` times from layer 2's pose; without the target's
+    normals it says what is missing."""
+    plane = HRegNet(plane_m=0.3)
+    load_weights(plane, fixture_checkpoint)
+    plane.eval()
+    src, dst = ({f"{key}_{layer}": t(fixture, f"{side}_{key}_{layer}")
+                 for key in ("xyz", "desc", "sigmas") for layer in (1, 2, 3)}
+                for side in ("src", "dst"))
+    dst["normals_1"] = keypoint_normals(dst["xyz_1"], t(fixture, "dst_points"))
+    with torch.no_grad():
+        out, paper = plane.match(src, dst), net.match(src, dst)
+        rot, trans = out["rotation_2"], out["translation_2"]
+        for _ in range(PLANE_PASSES):
+            moved = transform_points(src["xyz_1"], rot, trans)
+            _, weights, attention, cand, cand_idx = plane.fine_corres_1(
+                moved, src["desc_1"], dst["xyz_1"], dst["desc_1"], src["sigmas_1"],
+                dst["sigmas_1"], with_candidates=True)
+            d_rot, d_trans = plane_pose(moved, weights, attention, cand,
+                                        group_points(dst["normals_1"], cand_idx), 0.3)
+            rot = d_rot @ rot
+            trans = (d_rot @ trans.unsqueeze(-1)).squeeze(-1) + d_trans
+        del dst["normals_1"]
+        with pytest.raises(KeyError, match="normals_1"):
+            plane.match(src, dst)
+    np.testing.assert_array_equal(out["translation_2"].numpy(), paper["translation_2"].numpy())
+    np.testing.assert_allclose(out["translation_1"].numpy(), trans.numpy(), atol=1e-5)
+    np.testing.assert_allclose(out["rotation_1"].numpy(), rot.numpy(), atol=1e-5)
+    assert np.abs(out["translation_1"].numpy() - paper["translation_1"].numpy()).max() > 0.01
+
+
+def test_extract_adds_the_layer_one_normals_only_for_the_plane_solve(fixture,
+                                                                      fixture_checkpoint):
+    points = t(fixture, "dst_points")
+    with torch.no_grad():
+        for plane_m in (0.0, 0.3):
+            model = HRegNet(plane_m=plane_m)
+            load_weights(model, fixture_checkpoint)
+            pyramid = model.eval().extract(points)
+            assert ("normals_1" in pyramid) == (plane_m > 0)
+    normals = pyramid["normals_1"]
+    assert normals.shape == pyramid["xyz_1"].shape
+    np.testing.assert_allclose(normals.norm(dim=-1).numpy(), 1.0, atol=1e-5)
+    # each is the direction of least spread of the keypoint's nearest input points
+    expected = keypoint_normals(pyramid["xyz_1"], points)
+    assert torch.equal(normals, expected)
 
 
 def test_official_feature_weights_load_strict(official_feats):

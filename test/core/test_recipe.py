@@ -947,7 +947,8 @@ def test_the_recipe_chooses_with_the_inference_its_recorded_choices_were_made_wi
     [args] = captured
     assert args[0] == "benchmark"
     parsed = parser.parse_args(args[1:])
-    assert (parsed.coarse_robust_m, parsed.fine_robust_m, parsed.retry_below_overlap) == (0, 0, 0)
+    assert (parsed.coarse_robust_m, parsed.fine_robust_m, parsed.plane_m,
+            parsed.retry_below_overlap) == (0, 0, 0, 0)
     swept = {}
     monkeypatch.setattr("hregnet_core.training.card.real_pair_sweep",
                         lambda weights, shared, **settings: swept.update(settings)
