@@ -73,8 +73,8 @@ class RegistrarConfig:
     plane_m: float = setting(0.3, "layer 1's pose solved point-to-plane from its candidates "
                                   "and the target's surface normals, with robust weights at "
                                   "this distance from the plane, m (its matcher run three "
-                                  "times) | "
-                                  "0: point-to-point, as layer 2")
+                                  "times, at 4, 2 and 1 times this scale) | 0: "
+                                  "point-to-point, as layer 2")
     retry_below_overlap: float = setting(0.6, "while the network's pose lands fewer than "
                                               "this share of the source's points within 1 m "
                                               "of a target point, the network runs again "

@@ -445,9 +445,11 @@ def candidate_pose(src_xyz, weights, attention, cand_xyz, scale_m: float, start,
 
 
 # The point-to-plane solve of layer 1 (``plane_pose``; chosen on the validation drives): the
-# input points whose spread gives a target keypoint's normal, the layer-1 matcher's runs, the
-# point-to-point share and the Gauss-Newton steps of each solve
-NORMAL_K, PLANE_PASSES, PLANE_POINT_WEIGHT, PLANE_ITERATIONS = 64, 3, 0.01, 5
+# input points whose spread gives a target keypoint's normal, the point-to-point share and
+# the Gauss-Newton steps of each solve, and the layer-1 matcher's runs, each with its robust
+# scale as a multiple of ``plane_m``
+NORMAL_K, PLANE_POINT_WEIGHT, PLANE_ITERATIONS = 64, 0.01, 5
+PLANE_PASS_SCALES = (4.0, 2.0, 1.0)
 
 
 def keypoint_normals(keypoints: torch.Tensor, points: torch.Tensor, knn_backend: str = "torch",
@@ -490,7 +492,7 @@ class HRegNet(nn.Module):
     layer's pose again from the candidates at that scale (``candidate_pose``: an inference
     choice, not the paper's; 0: the paper's single weighted SVD, which training uses).
     ``plane_m`` above 0 solves layer 1's pose point-to-plane instead, at that scale, its
-    matcher run ``PLANE_PASSES`` times (``plane_pose``; ``extract`` then adds the target
+    matcher run once per ``PLANE_PASS_SCALES`` (``plane_pose``; ``extract`` then adds the target
     normals ``normals_1`` that it needs).
 
     ``forward(src [B, N, 3], dst [B, N, 3])`` returns ``rotation_{1,2,3} [B, 3, 3]`` and
@@ -587,18 +589,20 @@ class HRegNet(nn.Module):
     def _plane_layer(self, src: dict, dst: dict, rot, trans, sharpness: float,
                      weight_power: float, out: dict):
         """Layer 1 with ``plane_m``: its matcher from the pose, then the pose solved
-        point-to-plane (``plane_pose``), ``PLANE_PASSES`` times; ``fine_layers``'s outputs."""
+        point-to-plane (``plane_pose``) at ``plane_m`` times each of ``PLANE_PASS_SCALES`` in
+        turn; ``fine_layers``'s outputs."""
         if "normals_1" not in dst:
             raise KeyError("plane_m needs the target's layer-1 normals (normals_1): make its "
                            "pyramid with HRegNet.extract of a network built with plane_m")
-        for _ in range(PLANE_PASSES):
+        for factor in PLANE_PASS_SCALES:
             moved = transform_points(src["xyz_1"], rot, trans)
             corres, weights, attention, cand_xyz, cand_idx = self.fine_corres_1(
                 moved, src["desc_1"], dst["xyz_1"], dst["desc_1"], src["sigmas_1"],
                 dst["sigmas_1"], sharpness, with_candidates=True)
             used = weights if weight_power == 1.0 else weights ** weight_power
             d_rot, d_trans = plane_pose(moved, used, attention, cand_xyz,
-                                        group_points(dst["normals_1"], cand_idx), self.plane_m)
+                                        group_points(dst["normals_1"], cand_idx),
+                                        self.plane_m * factor)
             rot = torch.matmul(d_rot, rot)
             trans = torch.matmul(d_rot, trans.unsqueeze(-1)).squeeze(-1) + d_trans
         out.update({"rotation_1": rot, "translation_1": trans, "weights_1": weights,

@@ -8,7 +8,7 @@ from hregnet_core.kabsch import robust_kabsch, weighted_kabsch
 from hregnet_core.network import (
     COARSE_ROBUST_ITERATIONS,
     FINE_ROBUST_ITERATIONS,
-    PLANE_PASSES,
+    PLANE_PASS_SCALES,
     HRegNet,
     candidate_pose,
     keypoint_normals,
@@ -199,7 +199,7 @@ def test_robust_fine_layers_solve_each_layer_again_from_its_spatial_candidates(
 def test_layer_one_is_solved_point_to_plane_from_its_candidates_and_the_target_normals(
         fixture, fixture_checkpoint, net):
     """``plane_m`` leaves layers 3 and 2 the paper's and solves layer 1 point-to-plane,
-    its matcher run ``PLANE_PASSES`` times from layer 2's pose; without the target's
+    its matcher run once per ``PLANE_PASS_SCALES`` from layer 2's pose; without the target's
     normals it says what is missing."""
     plane = HRegNet(plane_m=0.3)
     load_weights(plane, fixture_checkpoint)
@@ -211,13 +211,13 @@ def test_layer_one_is_solved_point_to_plane_from_its_candidates_and_the_target_n
     with torch.no_grad():
         out, paper = plane.match(src, dst), net.match(src, dst)
         rot, trans = out["rotation_2"], out["translation_2"]
-        for _ in range(PLANE_PASSES):
+        for factor in PLANE_PASS_SCALES:
             moved = transform_points(src["xyz_1"], rot, trans)
             _, weights, attention, cand, cand_idx = plane.fine_corres_1(
                 moved, src["desc_1"], dst["xyz_1"], dst["desc_1"], src["sigmas_1"],
                 dst["sigmas_1"], with_candidates=True)
             d_rot, d_trans = plane_pose(moved, weights, attention, cand,
-                                        group_points(dst["normals_1"], cand_idx), 0.3)
+                                        group_points(dst["normals_1"], cand_idx), 0.3 * factor)
             rot = d_rot @ rot
             trans = (d_rot @ trans.unsqueeze(-1)).squeeze(-1) + d_trans
         del dst["normals_1"]

@@ -67,6 +67,22 @@ def test_the_coarse_layers_solver_is_a_setting_that_changes_only_the_coarse_solv
     assert not np.array_equal(on_paper.layers[0], on_robust.layers[0])
 
 
+def test_the_plane_solve_is_a_setting_that_changes_only_layer_one_and_lands_it_nearer(
+        shipped_weights, scans, truth):
+    source, target = scans
+    with pytest.raises(ValueError, match="plane_m"):
+        Registrar(weights=shipped_weights, plane_m=-0.1)
+    point, plane = (Registrar(weights=shipped_weights, refinement="none", plane_m=plane_m,
+                              retry_below_overlap=0.0) for plane_m in (0.0, 0.3))
+    on_point = point.register(source, target)
+    on_plane = plane.register(source, target)
+    for layer in (0, 1):  # the coarse layer and layer 2 are the same
+        np.testing.assert_array_equal(on_point.layers[layer], on_plane.layers[layer])
+    errors = [np.linalg.norm(result.transform[:3, 3] - truth[:3, 3])
+              for result in (on_point, on_plane)]
+    assert errors[1] < errors[0]
+
+
 def turned(points: np.ndarray, deg: float) -> np.ndarray:
     """``points [N, 3|4]`` turned about z by ``deg``; any further columns kept."""
     out = points.copy()
