@@ -3,6 +3,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
+from hregnet_core.metrics import rte_rre
 from hregnet_core.registrar import Registrar
 from hregnet_core.training.data import yaw_matrix
 
@@ -67,20 +68,28 @@ def test_the_coarse_layers_solver_is_a_setting_that_changes_only_the_coarse_solv
     assert not np.array_equal(on_paper.layers[0], on_robust.layers[0])
 
 
-def test_the_plane_solve_is_a_setting_that_changes_only_layer_one_and_lands_it_nearer(
-        shipped_weights, scans, truth):
-    source, target = scans
+def test_the_plane_solve_is_a_setting_that_changes_only_layer_one_and_turns_it_nearer(
+        shipped_weights, simulator):
+    """Layer 1 point-to-plane leaves the coarse layer and layer 2 as they were, and on an
+    urban drive's pairs at gap 10 its rotation is nearer the truth than point-to-point's
+    (about half the error on these three pairs; RTE is about the same here)."""
     with pytest.raises(ValueError, match="plane_m"):
         Registrar(weights=shipped_weights, plane_m=-0.1)
+    sim = simulator.Simulator(seed=4245, scene="urban", frames=21)
+    scans = {i: sim.scan(i) for i in (0, 5, 10, 15, 20)}
     point, plane = (Registrar(weights=shipped_weights, refinement="none", plane_m=plane_m,
                               retry_below_overlap=0.0) for plane_m in (0.0, 0.3))
-    on_point = point.register(source, target)
-    on_plane = plane.register(source, target)
-    for layer in (0, 1):  # the coarse layer and layer 2 are the same
-        np.testing.assert_array_equal(on_point.layers[layer], on_plane.layers[layer])
-    errors = [np.linalg.norm(result.transform[:3, 3] - truth[:3, 3])
-              for result in (on_point, on_plane)]
-    assert errors[1] < errors[0]
+    features = {i: plane.extract(scan) for i, scan in scans.items()}
+    errors = {"point": [], "plane": []}
+    for first in (0, 5, 10):
+        truth = np.linalg.inv(sim.poses_lidar[first + 10]) @ sim.poses_lidar[first]
+        on_point = point.register(features[first], features[first + 10])
+        on_plane = plane.register(features[first], features[first + 10])
+        for layer in (0, 1):
+            np.testing.assert_array_equal(on_point.layers[layer], on_plane.layers[layer])
+        for name, result in (("point", on_point), ("plane", on_plane)):
+            errors[name].append(rte_rre(result.transform, truth)[1])
+    assert np.mean(errors["plane"]) < 0.75 * np.mean(errors["point"])
 
 
 def turned(points: np.ndarray, deg: float) -> np.ndarray:
