@@ -29,9 +29,10 @@
     # the same for each fine layer's pose, at this scale, m | 0: the paper's weighted SVD
     # (read-only)
     fine_robust_m: 16.0
-    # layer 1's pose solved point-to-plane from its candidates and the target's surface normals,
-    # with robust weights at this distance from the plane, m (its matcher run three times, at 4, 2
-    # and 1 times this scale) | 0: point-to-point, as layer 2 (read-only)
+    # with refinement none, layer 1's pose solved point-to-plane from its candidates and the
+    # target's surface normals, with robust weights at this distance from the plane, m (its matcher
+    # run three times, at 4, 2 and 1 times this scale); with GICP, and at 0, point-to-point, as
+    # layer 2 (read-only)
     plane_m: 0.3
     # while the network's pose lands fewer than this share of the source's points within 1 m of a
     # target point, the network runs again from the source turned, then shifted (the retry turns and

@@ -70,10 +70,11 @@ class RegistrarConfig:
                                           "weighted SVD of the virtual points (the paper)")
     fine_robust_m: float = setting(16.0, "the same for each fine layer's pose, at this scale, "
                                         "m | 0: the paper's weighted SVD")
-    plane_m: float = setting(0.3, "layer 1's pose solved point-to-plane from its candidates "
-                                  "and the target's surface normals, with robust weights at "
-                                  "this distance from the plane, m (its matcher run three "
-                                  "times, at 4, 2 and 1 times this scale) | 0: "
+    plane_m: float = setting(0.3, "with refinement none, layer 1's pose solved "
+                                  "point-to-plane from its candidates and the target's "
+                                  "surface normals, with robust weights at this distance "
+                                  "from the plane, m (its matcher run three times, at 4, 2 "
+                                  "and 1 times this scale); with GICP, and at 0, "
                                   "point-to-point, as layer 2")
     retry_below_overlap: float = setting(0.6, "while the network's pose lands fewer than "
                                               "this share of the source's points within 1 m "

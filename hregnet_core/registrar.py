@@ -128,9 +128,12 @@ class Registrar:
         if knn == "auto":
             knn = "kdtree" if self.device.type == "cpu" else "torch"
         self.weights_path = Path(config.weights) if config.weights else default_weights_path()
+        # layer 1 point-to-plane for the network alone; GICP starts from point-to-point's pose,
+        # from which it reaches the real pair's reference (README, "Layer 1 point-to-plane")
+        self.plane_m = config.plane_m if config.refinement == "none" else 0.0
         self.model = HRegNet(knn_backend=knn, fps_backend=config.fps_backend,
                              coarse_robust_m=config.coarse_robust_m,
-                             fine_robust_m=config.fine_robust_m, plane_m=config.plane_m)
+                             fine_robust_m=config.fine_robust_m, plane_m=self.plane_m)
         self.metadata = load_weights(self.model, self.weights_path)
         self.model.eval().to(self.device)
         if config.fuse:

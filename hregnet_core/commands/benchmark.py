@@ -179,7 +179,7 @@ def run(args: argparse.Namespace) -> int:
               "refinement": registrar.refinement,
               "coarse_robust_m": registrar.config.coarse_robust_m,
               "fine_robust_m": registrar.config.fine_robust_m,
-              "plane_m": registrar.config.plane_m,
+              "plane_m": registrar.plane_m,
               "retry": {"below_overlap": registrar.config.retry_below_overlap,
                         "along_m": list(registrar.config.retry_along_m),
                         "turns_deg": list(registrar.config.retry_turns_deg),

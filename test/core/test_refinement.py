@@ -38,10 +38,16 @@ def sim_pair():
 
 def test_refinement_none_is_the_paper_path(gicp_registrar, sim_pair):
     source, target, _ = sim_pair
+    # GICP starts from the network with layer 1 point-to-point (plane_m applies to the
+    # network alone): bit for bit the network alone with plane_m 0
     paper = Registrar(device="cpu", matcher_precision="float32", feature_precision="float32",
-                      refinement="none")
+                      refinement="none", plane_m=0.0)
     plain, refined = paper.register(source, target), gicp_registrar.register(source, target)
     assert np.array_equal(plain.transform, refined.network_transform)  # bit for bit
+    alone = Registrar(device="cpu", matcher_precision="float32", feature_precision="float32",
+                      refinement="none").register(source, target)
+    assert np.array_equal(alone.layers[1], refined.layers[1])
+    assert not np.array_equal(alone.transform, refined.network_transform)
     assert plain.fitness is None and plain.information is None and plain.candidate == "network"
     assert paper.extract(source).refine_input is None
     assert not np.array_equal(refined.transform, refined.network_transform)

@@ -70,11 +70,13 @@ def test_the_coarse_layers_solver_is_a_setting_that_changes_only_the_coarse_solv
 
 def test_the_plane_solve_is_a_setting_that_changes_only_layer_one_and_turns_it_nearer(
         shipped_weights, simulator):
-    """Layer 1 point-to-plane leaves the coarse layer and layer 2 as they were, and on an
-    urban drive's pairs at gap 10 its rotation is nearer the truth than point-to-point's
-    (about half the error on these three pairs; RTE is about the same here)."""
+    """Layer 1 point-to-plane (the network alone) leaves the coarse layer and layer 2 as they
+    were, and on an urban drive's pairs at gap 10 its rotation is nearer the truth than
+    point-to-point's (about half the error on these three pairs; RTE is about the same)."""
     with pytest.raises(ValueError, match="plane_m"):
         Registrar(weights=shipped_weights, plane_m=-0.1)
+    # with GICP the network's pose is GICP's start, and layer 1 stays point-to-point
+    assert Registrar(weights=shipped_weights, refinement="gicp", plane_m=0.3).model.plane_m == 0
     sim = simulator.Simulator(seed=4245, scene="urban", frames=21)
     scans = {i: sim.scan(i) for i in (0, 5, 10, 15, 20)}
     point, plane = (Registrar(weights=shipped_weights, refinement="none", plane_m=plane_m,
