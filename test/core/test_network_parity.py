@@ -41,6 +41,13 @@ def t(fixture, key):
     return torch.from_numpy(fixture[key]).unsqueeze(0)
 
 
+def fixture_pyramids(fixture):
+    """The fixture's source and target pyramids (keypoints, descriptors, sigmas per layer)."""
+    return ({f"{key}_{layer}": t(fixture, f"{side}_{key}_{layer}")
+             for key in ("xyz", "desc", "sigmas") for layer in (1, 2, 3)}
+            for side in ("src", "dst"))
+
+
 @pytest.mark.parametrize("backend", ["torch", "numba"])
 def test_exact_fps_reproduces_fixture_indices(fixture, backend, request):
     if backend == "numba":
@@ -142,10 +149,7 @@ def test_a_robust_coarse_layer_solves_again_from_the_candidates_and_the_fine_lay
     robust = HRegNet(coarse_robust_m=6.0)
     load_weights(robust, fixture_checkpoint)
     robust.eval()
-    pyramid = {side: {f"{key}_{layer}": t(fixture, f"{side}_{key}_{layer}")
-                      for key in ("xyz", "desc", "sigmas") for layer in (1, 2, 3)}
-               for side in ("src", "dst")}
-    src, dst = pyramid["src"], pyramid["dst"]
+    src, dst = fixture_pyramids(fixture)
     with torch.no_grad():
         out = robust.match(src, dst)
         corres, weights, attention, cand, _ = robust.coarse_corres(
@@ -174,9 +178,7 @@ def test_robust_fine_layers_solve_each_layer_again_from_its_spatial_candidates(
     robust = HRegNet(fine_robust_m=2.0)
     load_weights(robust, fixture_checkpoint)
     robust.eval()
-    src, dst = ({f"{key}_{layer}": t(fixture, f"{side}_{key}_{layer}")
-                 for key in ("xyz", "desc", "sigmas") for layer in (1, 2, 3)}
-                for side in ("src", "dst"))
+    src, dst = fixture_pyramids(fixture)
     with torch.no_grad():
         out = robust.match(src, dst)
         rot3, trans3 = out["rotation_3"], out["translation_3"]
@@ -204,9 +206,7 @@ def test_layer_one_is_solved_point_to_plane_from_its_candidates_and_the_target_n
     plane = HRegNet(plane_m=0.3)
     load_weights(plane, fixture_checkpoint)
     plane.eval()
-    src, dst = ({f"{key}_{layer}": t(fixture, f"{side}_{key}_{layer}")
-                 for key in ("xyz", "desc", "sigmas") for layer in (1, 2, 3)}
-                for side in ("src", "dst"))
+    src, dst = fixture_pyramids(fixture)
     dst["normals_1"] = keypoint_normals(dst["xyz_1"], t(fixture, "dst_points"))
     with torch.no_grad():
         out, paper = plane.match(src, dst), net.match(src, dst)
