@@ -34,6 +34,11 @@
     # run three times, at 4, 2 and 1 times this scale); with GICP, and at 0, point-to-point, as
     # layer 2 (read-only)
     plane_m: 0.3
+    # with layer 1 point-to-plane, take each scan as a moving spinning LiDAR records it (KITTI's,
+    # most drivers'; a revolution from behind, clockwise, its pose facing forward) and solve each
+    # scan's motion during its revolution with the pose | false: scans that are already
+    # motion-compensated (read-only)
+    deskew: true
     # while the network's pose lands fewer than this share of the source's points within 1 m of a
     # target point, the network runs again from the source turned, then shifted (the retry turns and
     # shifts), and the pose that lands the most is kept | 0: never retry (read-only)

@@ -26,7 +26,7 @@ def shared_folder() -> Path:
 DEVICES = ("auto", "cpu", "cuda")
 # How the network's poses are solved and retried: inference choices beside the paper's
 # network, which every command that registers with the network exposes as options
-SOLVES = ("coarse_robust_m", "fine_robust_m", "plane_m")
+SOLVES = ("coarse_robust_m", "fine_robust_m", "plane_m", "deskew")
 INFERENCE = (*SOLVES, "retry_below_overlap", "retry_along_m", "retry_turns_deg",
              "retry_shifts_m", "retry_budget_ms")
 PRECISIONS = ("auto", "float32", "bfloat16")
@@ -76,6 +76,12 @@ class RegistrarConfig:
                                   "from the plane, m (its matcher run three times, at 4, 2 "
                                   "and 1 times this scale); with GICP, and at 0, "
                                   "point-to-point, as layer 2")
+    deskew: bool = setting(True, "with layer 1 point-to-plane, take each scan as a moving "
+                                 "spinning LiDAR records it (KITTI's, most drivers'; a "
+                                 "revolution from behind, clockwise, its pose facing "
+                                 "forward) and solve each scan's motion during its "
+                                 "revolution with the pose | false: scans that are already "
+                                 "motion-compensated")
     retry_below_overlap: float = setting(0.6, "while the network's pose lands fewer than "
                                               "this share of the source's points within 1 m "
                                               "of a target point, the network runs again "

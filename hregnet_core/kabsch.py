@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import torch
 
+from hregnet_core.sweep import deskew
+
 
 def weighted_kabsch(src: torch.Tensor, dst: torch.Tensor,
                     weights: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -93,26 +95,94 @@ def plane_kabsch(src: torch.Tensor, dst: torch.Tensor, normals: torch.Tensor,
         rot, trans = eye3.expand(batch, 3, 3), p.new_zeros(batch, 3)
         for _ in range(iterations):
             moved = torch.matmul(p, rot.transpose(1, 2)) + trans.unsqueeze(1)
-            residual = moved - q
-            along = (residual * n).sum(dim=-1)
-            used = w * (scale_m ** 2 / (scale_m ** 2 + along ** 2)) ** 2
-            # d(n . r) / d(omega, t) for a small turn omega and shift t
-            jacobian = torch.cat([_cross(moved, n), n], dim=-1)
-            weighted = jacobian * used.unsqueeze(-1)
-            hessian = torch.matmul(weighted.transpose(1, 2), jacobian)
-            gradient = (weighted * along.unsqueeze(-1)).sum(dim=1)
+            residual, along, used, jacobian = _plane_terms(moved, q, n, w, scale_m)
+            hessian, gradient = _normal_equations(jacobian, used, along)
             if point_weight > 0:
                 point_h, point_g = _point_terms(moved, residual, used)
                 hessian = hessian + point_weight * point_h
                 gradient = gradient + point_weight * point_g
-            damping = 1e-9 * hessian.diagonal(dim1=1, dim2=2).sum(-1).clamp_min(1e-12)
-            step = -torch.linalg.solve(
-                hessian + damping[:, None, None] * torch.eye(6, dtype=p.dtype,
-                                                             device=p.device), gradient)
-            turn = torch.linalg.matrix_exp(_skew(step[:, :3]))
-            rot = torch.matmul(turn, rot)
-            trans = torch.matmul(turn, trans.unsqueeze(-1)).squeeze(-1) + step[:, 3:]
+            rot, trans = _turned(_gauss_newton_step(hessian, gradient), rot, trans)
         return rot.to(src.dtype), trans.to(src.dtype)
+
+
+def sweep_plane_kabsch(src: torch.Tensor, src_fraction: torch.Tensor, dst: torch.Tensor,
+                       dst_fraction: torch.Tensor, normals: torch.Tensor, weights: torch.Tensor,
+                       start: tuple[torch.Tensor, ...], scale_m: float, point_weight: float,
+                       iterations: int, prior: tuple[float, ...]) -> tuple[torch.Tensor, ...]:
+    """``plane_kabsch`` with each scan's motion during its revolution solved with the pose.
+
+    ``src`` and ``dst [B, N, 3]`` are as recorded, each point at ``src_fraction`` /
+    ``dst_fraction [B, N]`` of its scan's revolution (``sweep.revolution_fraction``); the
+    residual is that of the source, deskewed by its revolution's motion and moved by the
+    pose, from the plane through the deskewed target point (``sweep.deskew``). ``start``:
+    ``(R [B, 3, 3], t [B, 3], source twist [B, 6], target twist [B, 6])``, returned
+    improved by ``iterations`` Gauss-Newton steps. ``prior`` (6: rad about x, y, z, then m
+    along x, y, z) pulls each twist toward no motion: a revolution's motion of ``prior[i]``
+    along component ``i`` costs what every correspondence 1 m off its plane costs.
+
+    The motions show where a point is seen at other azimuths from the two scans, which the
+    sensor's travel brings; a motion common to both scans shows little (the pose takes up
+    most of it), so the prior decides much of it.
+    """
+    with torch.autocast(src.device.type, enabled=False):
+        p0, q0, n, w, fs, fd = (x.double() for x in (src, dst, normals, weights, src_fraction,
+                                                     dst_fraction))
+        rot, trans, src_twist, dst_twist = (x.double() for x in start)
+        precision = p0.new_tensor(prior) ** -2
+        for _ in range(iterations):
+            p, q = deskew(p0, fs, src_twist), deskew(q0, fd, dst_twist)
+            moved = torch.matmul(p, rot.transpose(1, 2)) + trans.unsqueeze(1)
+            residual, along, used, jacobian = _plane_terms(moved, q, n, w, scale_m)
+            turned_normals = torch.matmul(n, rot)  # R^T n: the source's motion acts before R
+            jacobian = torch.cat([
+                jacobian, fs.unsqueeze(-1) * torch.cat([_cross(p, turned_normals),
+                                                         turned_normals], dim=-1),
+                -fd.unsqueeze(-1) * torch.cat([_cross(q, n), n], dim=-1)], dim=-1)
+            hessian, gradient = _normal_equations(jacobian, used, along)
+            point_h, point_g = _point_terms(moved, residual, used)
+            hessian[:, :6, :6] += point_weight * point_h
+            gradient[:, :6] += point_weight * point_g
+            pull = used.sum(dim=1, keepdim=True) * precision  # [B, 6]
+            for block, twist in ((slice(6, 12), src_twist), (slice(12, 18), dst_twist)):
+                hessian[:, block, block] += torch.diag_embed(pull)
+                gradient[:, block] += pull * twist
+            step = _gauss_newton_step(hessian, gradient)
+            rot, trans = _turned(step[:, :6], rot, trans)
+            src_twist, dst_twist = src_twist + step[:, 6:12], dst_twist + step[:, 12:]
+        return tuple(x.to(src.dtype) for x in (rot, trans, src_twist, dst_twist))
+
+
+def _plane_terms(moved, dst, normals, weights, scale_m: float):
+    """Point-to-plane residuals ``[B, N, 3]`` and their lengths along the normals ``[B, N]``,
+    the robust (Geman-McClure) weights ``[B, N]`` and the Jacobian ``[B, N, 6]`` of the
+    lengths for a small turn omega and shift t applied after the pose."""
+    residual = moved - dst
+    along = (residual * normals).sum(dim=-1)
+    used = weights * (scale_m ** 2 / (scale_m ** 2 + along ** 2)) ** 2
+    return residual, along, used, torch.cat([_cross(moved, normals), normals], dim=-1)
+
+
+def _normal_equations(jacobian, weights, residual):
+    """The weighted Gauss-Newton Hessian ``[B, D, D]`` and gradient ``[B, D]``."""
+    weighted = jacobian * weights.unsqueeze(-1)
+    return (torch.matmul(weighted.transpose(1, 2), jacobian),
+            (weighted * residual.unsqueeze(-1)).sum(dim=1))
+
+
+def _gauss_newton_step(hessian, gradient):
+    """The step ``[B, D]`` that solves the damped normal equations."""
+    size = hessian.shape[-1]
+    damping = 1e-9 * hessian.diagonal(dim1=1, dim2=2).sum(-1).clamp_min(1e-12)
+    return -torch.linalg.solve(
+        hessian + damping[:, None, None] * torch.eye(size, dtype=hessian.dtype,
+                                                     device=hessian.device), gradient)
+
+
+def _turned(step, rot, trans):
+    """The pose ``rot [B, 3, 3]``, ``trans [B, 3]`` after the step ``(omega, t) [B, 6]``."""
+    turn = torch.linalg.matrix_exp(_skew(step[:, :3]))
+    return (torch.matmul(turn, rot),
+            torch.matmul(turn, trans.unsqueeze(-1)).squeeze(-1) + step[:, 3:6])
 
 
 def _point_terms(moved: torch.Tensor, residual: torch.Tensor, weights: torch.Tensor):

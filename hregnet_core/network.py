@@ -14,7 +14,13 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from hregnet_core.kabsch import plane_kabsch, robust_kabsch, surface_normals, weighted_kabsch
+from hregnet_core.kabsch import (
+    plane_kabsch,
+    robust_kabsch,
+    surface_normals,
+    sweep_plane_kabsch,
+    weighted_kabsch,
+)
 from hregnet_core.runtime import onednn_bf16
 from hregnet_core.sampling import (
     farthest_point_sample,
@@ -24,6 +30,7 @@ from hregnet_core.sampling import (
     knn,
     square_distance,
 )
+from hregnet_core.sweep import deskew, revolution_fraction
 
 # (keypoints M, neighbours k, input feature channels, detector MLP widths, descriptor dim)
 LAYERS = {
@@ -450,6 +457,10 @@ def candidate_pose(src_xyz, weights, attention, cand_xyz, scale_m: float, start,
 # scale as a multiple of ``plane_m``
 NORMAL_K, PLANE_POINT_WEIGHT, PLANE_ITERATIONS = 64, 0.01, 5
 PLANE_PASS_SCALES = (4.0, 2.0, 1.0)
+# With ``deskew``, the pull of each scan's revolution motion toward none (rad about x, y, z,
+# m along x, y, z: ``kabsch.sweep_plane_kabsch``'s ``prior``; chosen on the validation
+# drives): a car's roll and pitch rates are small, its yaw rate and speed are not
+SWEEP_PRIOR = (0.05, 0.05, 1.0, 10.0, 10.0, 10.0)
 
 
 def keypoint_normals(keypoints: torch.Tensor, points: torch.Tensor, knn_backend: str = "torch",
@@ -478,6 +489,21 @@ def plane_pose(src_xyz, weights, attention, cand_xyz, cand_normals, scale_m: flo
                         PLANE_POINT_WEIGHT, PLANE_ITERATIONS)
 
 
+def sweep_pose(src_xyz, src_fraction, weights, attention, cand_xyz, cand_fraction,
+               cand_normals, start: tuple, scale_m: float):
+    """``plane_pose`` with each scan's motion during its revolution solved too: the source
+    keypoints ``src_xyz [B, N, 3]`` and the candidates ``cand_xyz [B, N, k, 3]`` as recorded,
+    at ``src_fraction [B, N]`` and ``cand_fraction [B, N, k]`` of their revolutions
+    (``kabsch.sweep_plane_kabsch`` from ``start``, with ``SWEEP_PRIOR``). Returns the pose
+    and the two revolutions' twists."""
+    points = src_xyz.unsqueeze(2).expand_as(cand_xyz).flatten(1, 2)
+    fractions = src_fraction.unsqueeze(2).expand_as(cand_fraction).flatten(1, 2)
+    return sweep_plane_kabsch(points, fractions, cand_xyz.flatten(1, 2),
+                              cand_fraction.flatten(1, 2), cand_normals.flatten(1, 2),
+                              (weights.unsqueeze(-1) * attention).flatten(1), start, scale_m,
+                              PLANE_POINT_WEIGHT, PLANE_ITERATIONS, SWEEP_PRIOR)
+
+
 def transform_points(xyz: torch.Tensor, rot: torch.Tensor, trans: torch.Tensor) -> torch.Tensor:
     """``R x + t`` for ``xyz [B, N, 3]``, ``rot [B, 3, 3]``, ``trans [B, 3]``."""
     return torch.matmul(xyz, rot.transpose(1, 2)) + trans.unsqueeze(1)
@@ -493,7 +519,9 @@ class HRegNet(nn.Module):
     choice, not the paper's; 0: the paper's single weighted SVD, which training uses).
     ``plane_m`` above 0 solves layer 1's pose point-to-plane instead, at that scale, its
     matcher run once per ``PLANE_PASS_SCALES`` (``plane_pose``; ``extract`` then adds the target
-    normals ``normals_1`` that it needs).
+    normals ``normals_1`` that it needs). ``deskew`` (with ``plane_m``) takes the scans as a
+    moving spinning LiDAR records them and solves each one's motion during its revolution
+    with layer 1's pose (``sweep_pose``; ``hregnet_core.sweep``).
 
     ``forward(src [B, N, 3], dst [B, N, 3])`` returns ``rotation_{1,2,3} [B, 3, 3]`` and
     ``translation_{1,2,3} [B, 3]`` (layer 3 = coarse, layer 1 = final), mapping src into dst.
@@ -501,10 +529,10 @@ class HRegNet(nn.Module):
 
     def __init__(self, knn_backend: str = "torch", fps_backend: str = "auto",
                  coarse_robust_m: float = 0.0, fine_robust_m: float = 0.0,
-                 plane_m: float = 0.0):
+                 plane_m: float = 0.0, deskew: bool = False):
         super().__init__()
         self.coarse_robust_m, self.fine_robust_m = coarse_robust_m, fine_robust_m
-        self.plane_m, self.knn_backend = plane_m, knn_backend
+        self.plane_m, self.deskew, self.knn_backend = plane_m, deskew, knn_backend
         self.feature_extraction = FeatureExtraction(knn_backend, fps_backend)
         self.coarse_corres = CoarseMatcher(LAYERS[3][4])
         self.fine_corres_2 = FineMatcher(LAYERS[2][4], knn_backend)
@@ -590,21 +618,37 @@ class HRegNet(nn.Module):
                      weight_power: float, out: dict):
         """Layer 1 with ``plane_m``: its matcher from the pose, then the pose solved
         point-to-plane (``plane_pose``) at ``plane_m`` times each of ``PLANE_PASS_SCALES`` in
-        turn; ``fine_layers``'s outputs."""
+        turn; ``fine_layers``'s outputs. With ``deskew``, the two revolutions' motions are
+        solved too (``sweep_pose``, from none) and written into ``out`` as ``sweeps_1``."""
         if "normals_1" not in dst:
             raise KeyError("plane_m needs the target's layer-1 normals (normals_1): make its "
                            "pyramid with HRegNet.extract of a network built with plane_m")
+        if self.deskew:
+            fractions = [revolution_fraction(scan["xyz_1"]) for scan in (src, dst)]
+            twists = [src["xyz_1"].new_zeros(src["xyz_1"].shape[0], 6) for _ in range(2)]
         for factor in PLANE_PASS_SCALES:
-            moved = transform_points(src["xyz_1"], rot, trans)
+            src_xyz, dst_xyz = src["xyz_1"], dst["xyz_1"]
+            if self.deskew:  # the matcher sees the keypoints where the solve last put them
+                src_xyz, dst_xyz = (deskew(xyz, f, w) for xyz, f, w in
+                                    zip((src_xyz, dst_xyz), fractions, twists))
+            moved = transform_points(src_xyz, rot, trans)
             corres, weights, attention, cand_xyz, cand_idx = self.fine_corres_1(
-                moved, src["desc_1"], dst["xyz_1"], dst["desc_1"], src["sigmas_1"],
+                moved, src["desc_1"], dst_xyz, dst["desc_1"], src["sigmas_1"],
                 dst["sigmas_1"], sharpness, with_candidates=True)
             used = weights if weight_power == 1.0 else weights ** weight_power
-            d_rot, d_trans = plane_pose(moved, used, attention, cand_xyz,
-                                        group_points(dst["normals_1"], cand_idx),
-                                        self.plane_m * factor)
-            rot = torch.matmul(d_rot, rot)
-            trans = torch.matmul(d_rot, trans.unsqueeze(-1)).squeeze(-1) + d_trans
+            normals = group_points(dst["normals_1"], cand_idx)
+            if self.deskew:
+                rot, trans, *twists = sweep_pose(
+                    src["xyz_1"], fractions[0], used, attention,
+                    group_points(dst["xyz_1"], cand_idx),
+                    group_points(fractions[1].unsqueeze(-1), cand_idx).squeeze(-1), normals,
+                    (rot, trans, *twists), self.plane_m * factor)
+                out["sweeps_1"] = twists  # the source's and the target's, [B, 6] each
+            else:
+                d_rot, d_trans = plane_pose(moved, used, attention, cand_xyz, normals,
+                                            self.plane_m * factor)
+                rot = torch.matmul(d_rot, rot)
+                trans = torch.matmul(d_rot, trans.unsqueeze(-1)).squeeze(-1) + d_trans
         out.update({"rotation_1": rot, "translation_1": trans, "weights_1": weights,
                     "corres_1": corres})
         return rot, trans

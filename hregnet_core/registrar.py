@@ -133,7 +133,8 @@ class Registrar:
         self.plane_m = config.plane_m if config.refinement == "none" else 0.0
         self.model = HRegNet(knn_backend=knn, fps_backend=config.fps_backend,
                              coarse_robust_m=config.coarse_robust_m,
-                             fine_robust_m=config.fine_robust_m, plane_m=self.plane_m)
+                             fine_robust_m=config.fine_robust_m, plane_m=self.plane_m,
+                             deskew=config.deskew)
         self.metadata = load_weights(self.model, self.weights_path)
         self.model.eval().to(self.device)
         if config.fuse:

@@ -13,9 +13,11 @@ from hregnet_core.network import (
     candidate_pose,
     keypoint_normals,
     plane_pose,
+    sweep_pose,
     transform_points,
 )
 from hregnet_core.sampling import farthest_point_sample, fps_weights_from_sigmas, group_points
+from hregnet_core.sweep import deskew, revolution_fraction
 
 # Teacher-forced detector and descriptor: float32 rounding of a correct implementation stays
 # well inside these; a change of the arithmetic (e.g. the 1e-3 added to the sigmas) does not.
@@ -227,6 +229,41 @@ def test_layer_one_is_solved_point_to_plane_from_its_candidates_and_the_target_n
     np.testing.assert_allclose(out["translation_1"].numpy(), trans.numpy(), atol=1e-5)
     np.testing.assert_allclose(out["rotation_1"].numpy(), rot.numpy(), atol=1e-5)
     assert np.abs(out["translation_1"].numpy() - paper["translation_1"].numpy()).max() > 0.01
+
+
+def test_deskew_solves_layer_one_with_each_scans_revolution_motion(fixture,
+                                                                   fixture_checkpoint):
+    """``deskew`` (with ``plane_m``) leaves layers 3 and 2 alone; each layer-1 pass matches
+    the keypoints deskewed by the motions that the pass before found, then solves the pose
+    and both motions together (``sweep_pose``, from no motion)."""
+    rigid, swept = HRegNet(plane_m=0.3), HRegNet(plane_m=0.3, deskew=True)
+    for model in (rigid, swept):
+        load_weights(model, fixture_checkpoint)
+        model.eval()
+    src, dst = fixture_pyramids(fixture)
+    dst["normals_1"] = keypoint_normals(dst["xyz_1"], t(fixture, "dst_points"))
+    with torch.no_grad():
+        out, before = swept.match(src, dst), rigid.match(src, dst)
+        rot, trans = out["rotation_2"], out["translation_2"]
+        fractions = [revolution_fraction(scan["xyz_1"]) for scan in (src, dst)]
+        twists = [torch.zeros(1, 6), torch.zeros(1, 6)]
+        for factor in PLANE_PASS_SCALES:
+            src_xyz, dst_xyz = (deskew(scan["xyz_1"], f, w)
+                                for scan, f, w in zip((src, dst), fractions, twists))
+            _, weights, attention, _, cand_idx = swept.fine_corres_1(
+                transform_points(src_xyz, rot, trans), src["desc_1"], dst_xyz, dst["desc_1"],
+                src["sigmas_1"], dst["sigmas_1"], with_candidates=True)
+            rot, trans, *twists = sweep_pose(
+                src["xyz_1"], fractions[0], weights, attention,
+                group_points(dst["xyz_1"], cand_idx),
+                group_points(fractions[1].unsqueeze(-1), cand_idx).squeeze(-1),
+                group_points(dst["normals_1"], cand_idx), (rot, trans, *twists), 0.3 * factor)
+    np.testing.assert_array_equal(out["translation_2"].numpy(), before["translation_2"].numpy())
+    np.testing.assert_allclose(out["translation_1"].numpy(), trans.numpy(), atol=1e-5)
+    np.testing.assert_allclose(out["rotation_1"].numpy(), rot.numpy(), atol=1e-5)
+    for found, by_hand in zip(out["sweeps_1"], twists):
+        np.testing.assert_allclose(found.numpy(), by_hand.numpy(), atol=1e-5)
+    assert np.abs(out["translation_1"].numpy() - before["translation_1"].numpy()).max() > 1e-3
 
 
 def test_extract_adds_the_layer_one_normals_only_for_the_plane_solve(fixture,

@@ -80,7 +80,7 @@ def test_the_plane_solve_is_a_setting_that_changes_only_layer_one_and_turns_it_n
     sim = simulator.Simulator(seed=4245, scene="urban", frames=21)
     scans = {i: sim.scan(i) for i in (0, 5, 10, 15, 20)}
     point, plane = (Registrar(weights=shipped_weights, refinement="none", plane_m=plane_m,
-                              retry_below_overlap=0.0) for plane_m in (0.0, 0.3))
+                              deskew=False, retry_below_overlap=0.0) for plane_m in (0.0, 0.3))
     features = {i: plane.extract(scan) for i, scan in scans.items()}
     errors = {"point": [], "plane": []}
     for first in (0, 5, 10):
@@ -92,6 +92,34 @@ def test_the_plane_solve_is_a_setting_that_changes_only_layer_one_and_turns_it_n
         for name, result in (("point", on_point), ("plane", on_plane)):
             errors[name].append(rte_rre(result.transform, truth)[1])
     assert np.mean(errors["plane"]) < 0.75 * np.mean(errors["point"])
+
+
+def test_deskew_brings_a_moving_spinning_lidars_pairs_nearer_the_truth(shipped_weights,
+                                                                        simulator):
+    """On a drive recorded as KITTI's are (each azimuth from where the sensor was) and
+    yawing back and forth, solving each scan's motion during its revolution with layer 1's
+    pose leaves layers 3 and 2 alone and brings the network's pose nearer the truth than
+    the rigid plane solve, over five pairs at gap 10 (about half the translation error)."""
+    from hregnet_core.simulator.scanner import ScannerConfig
+
+    sim = simulator.Simulator(seed=4245, scene="urban", frames=31, shake=(3.0, 2.0),
+                              scanner=ScannerConfig(motion_distortion=True))
+    rigid, swept = (Registrar(weights=shipped_weights, refinement="none", deskew=deskew,
+                              retry_below_overlap=0.0) for deskew in (False, True))
+    features = {i: rigid.extract(sim.scan(i)) for i in range(0, 31, 5)}
+    errors = {"rigid": [], "swept": []}
+    for first in (0, 5, 10, 15, 20):
+        truth = np.linalg.inv(sim.poses_lidar[first + 10]) @ sim.poses_lidar[first]
+        on_rigid = rigid.register(features[first], features[first + 10])
+        on_swept = swept.register(features[first], features[first + 10])
+        for layer in (0, 1):
+            np.testing.assert_array_equal(on_rigid.layers[layer], on_swept.layers[layer])
+        errors["rigid"].append(rte_rre(on_rigid.transform, truth))
+        errors["swept"].append(rte_rre(on_swept.transform, truth))
+    rigid_rte, rigid_rre = np.mean(errors["rigid"], axis=0)
+    swept_rte, swept_rre = np.mean(errors["swept"], axis=0)
+    assert swept_rte < 0.7 * rigid_rte
+    assert swept_rre < rigid_rre
 
 
 def turned(points: np.ndarray, deg: float) -> np.ndarray:
