@@ -1,17 +1,24 @@
 """Layer 1 point-to-plane: its robust scales per matcher run, on validation pairs and the real pair.
 
     python tools/plane_sweep.py ROOT [--every 10] [--plane-m 0.3] \
-        [--schedules 1,1,1 4,2,1 ...] [--real-pair] [--json]
+        [--schedules 1,1,1 4,2,1 ...] [--sweep-priors 0.05,0.05,1,10,10,10 ...] \
+        [--real-pair] [--json]
 
 For pairs ``(i, i + 10)`` forward of every sequence under ROOT, every ``--every``-th source
 frame (``fine_layer_floor.gap10_pairs``: the training pipeline's network input), it registers
 each pair with the network alone and no retries, once with layer 1 point-to-point
 (``plane_m = 0``) and once per schedule: layer 1's matcher run once per entry, each solve
-point-to-plane at ``--plane-m`` times that entry (``network.PLANE_PASS_SCALES``). Each
-scan's pyramid is computed once and serves every schedule. It reports the registered pairs
-and the RTE (m) / RRE (deg) means, medians and worst on them; ``--real-pair`` adds the
-real-pair sweep (``training.card.real_pair_sweep``, 72 tries) per schedule. Exact float32.
-Prints a Markdown table (``--json``: the figures only, on stdout).
+point-to-plane at ``--plane-m`` times that entry (``network.PLANE_PASS_SCALES``), the scans
+taken as rigid; then once per ``--sweep-priors`` entry with the shipped schedule and each
+scan's motion during its revolution solved too (``deskew``), pulled toward none by that
+prior (``network.SWEEP_PRIOR``: rad about x, y, z, m along x, y, z). Each scan's pyramid is
+computed once and serves every solve. It reports the registered pairs and the RTE (m) / RRE
+(deg) means, medians and worst on them, also apart for the drives recorded with and
+without motion distortion where their ``drive.json`` says (the recipe's splits); and per
+solve how many drives have a mean RTE of at most 0.15 m and a mean RRE of at most 0.3 deg
+(the issue's per-drive targets). ``--real-pair`` adds the real-pair sweep
+(``training.card.real_pair_sweep``, 72 tries) per solve. Exact float32. Prints a Markdown
+table (``--json``: the figures only, on stdout).
 """
 from __future__ import annotations
 
@@ -35,6 +42,8 @@ from hregnet_core.registrar import Registrar, to_matrix  # noqa: E402
 from hregnet_core.training.data import network_input  # noqa: E402
 
 POINT = "point"  # the schedule name of layer 1 point-to-point
+DESKEW = "deskew "  # the name of a solve with the revolutions' motions: this and its prior
+DRIVE_TARGETS = (0.15, 0.3)  # a drive's mean RTE (m) and RRE (deg) the issue asks for
 
 
 def schedule(text: str) -> tuple[float, ...]:
@@ -42,8 +51,16 @@ def schedule(text: str) -> tuple[float, ...]:
     return tuple(float(x) for x in text.split(","))
 
 
+def sweep_prior(text: str) -> tuple[float, ...]:
+    """``"0.05,0.05,1,10,10,10"`` -> the six prior scales (all above 0)."""
+    prior = schedule(text)
+    if len(prior) != 6 or min(prior) <= 0:
+        raise argparse.ArgumentTypeError(f"a sweep prior is six scales above 0, got '{text}'")
+    return prior
+
+
 def summary(errors: list) -> dict:
-    """Registered count and RTE / RRE statistics of the registered pairs."""
+    """Registered count and RTE / RRE statistics of the registered pairs ``[n, 2]``."""
     e = np.asarray(errors, float).reshape(-1, 2)
     ok = registered(e[:, 0], e[:, 1])
     if not ok.any():
@@ -55,52 +72,94 @@ def summary(errors: list) -> dict:
 
 
 @contextmanager
-def scales_set(scales: tuple[float, ...] | None, plane_m: float):
-    """``network.PLANE_PASS_SCALES`` set to ``scales`` within the block, which gets the
-    ``plane_m`` to register with (None: layer 1 point-to-point, ``plane_m`` 0)."""
-    saved = network.PLANE_PASS_SCALES
-    network.PLANE_PASS_SCALES = scales or saved
+def solve_set(scales: tuple[float, ...] | None, plane_m: float,
+              prior: tuple[float, ...] | None = None):
+    """``network.PLANE_PASS_SCALES`` set to ``scales`` and ``network.SWEEP_PRIOR`` to
+    ``prior`` within the block, which gets the ``plane_m`` and ``deskew`` to register with
+    (scales None: layer 1 point-to-point, ``plane_m`` 0; prior None: rigid scans)."""
+    saved = network.PLANE_PASS_SCALES, network.SWEEP_PRIOR
+    network.PLANE_PASS_SCALES = scales or saved[0]
+    network.SWEEP_PRIOR = prior or saved[1]
     try:
-        yield 0.0 if scales is None else plane_m
+        yield (0.0 if scales is None else plane_m), prior is not None
     finally:
-        network.PLANE_PASS_SCALES = saved
+        network.PLANE_PASS_SCALES, network.SWEEP_PRIOR = saved
+
+
+def distortion_of(root: str, sequence: str) -> str:
+    """"distorted" or "compensated" as the sequence's ``drive.json`` records its scans
+    (the recipe's randomised drives), else ""."""
+    path = Path(root) / "sequences" / sequence / "drive.json"
+    if not path.is_file():
+        return ""
+    drive = json.loads(path.read_text()).get("randomisation", {})
+    if "motion_distortion" not in drive:
+        return ""
+    return "distorted" if drive["motion_distortion"] else "compensated"
+
+
+def drives_on_target(errors: list, sequences: list) -> dict:
+    """How many drives' registered pairs have a mean RTE and a mean RRE within
+    ``DRIVE_TARGETS``, of how many."""
+    e = np.asarray(errors, float).reshape(-1, 2)
+    ok = registered(e[:, 0], e[:, 1])
+    names = np.asarray(sequences)
+    rte = rre = 0
+    drives = sorted(set(sequences))
+    for name in drives:
+        mine = ok & (names == name)
+        rte += bool(mine.any() and e[mine, 0].mean() <= DRIVE_TARGETS[0])
+        rre += bool(mine.any() and e[mine, 1].mean() <= DRIVE_TARGETS[1])
+    return {"drives": len(drives), "rte_on_target": rte, "rre_on_target": rre}
 
 
 @torch.inference_mode()
-def measure(root: str, every: int, plane_m: float, schedules: dict, show: bool = True) -> dict:
-    """{schedule name: ``summary``} over the pairs of the module docstring; ``schedules``:
-    name -> multiples of ``plane_m`` (None: layer 1 point-to-point)."""
+def measure(root: str, every: int, plane_m: float, solves: dict, show: bool = True) -> dict:
+    """{solve name: ``summary``, with ``by_distortion`` and ``drives_on_target``} over the
+    pairs of the module docstring; ``solves``: name -> (multiples of ``plane_m`` or None
+    for layer 1 point-to-point, the sweep prior or None for rigid scans)."""
     pairs = gap10_pairs(root, every)
     registrar = Registrar(refinement="none", feature_precision="float32",
                           matcher_precision="float32", plane_m=plane_m,
                           retry_below_overlap=0.0)
     model = registrar.model
-    errors: dict[str, list] = {name: [] for name in schedules}
+    errors: dict[str, list] = {name: [] for name in solves}
+    kinds = {seq: distortion_of(root, seq) for seq in {pair.sequence for pair in pairs}}
     for pair in progress(pairs, desc="pairs", unit="pair", enabled=show):
         source, target = (registrar.extract(network_input(root, pair.sequence, frame, 0.0,
                                                           registrar.num_points,
                                                           registrar.voxel_size),
                                             preprocess=False)
                           for frame in (pair.source, pair.target))
-        for name, scales in schedules.items():
-            with scales_set(scales, plane_m) as scale_m:
-                model.plane_m = scale_m  # the pyramids already hold the normals
+        for name, (scales, prior) in solves.items():
+            with solve_set(scales, plane_m, prior) as (scale_m, deskew):
+                # the pyramids already hold the normals
+                model.plane_m, model.deskew = scale_m, deskew
                 out = model.match(source.pyramid, target.pyramid)
             model.plane_m = plane_m
             pose = to_matrix(out["rotation_1"], out["translation_1"])
             errors[name].append([float(x) for x in rte_rre(pose, pair.transform)])
-    return {name: summary(e) for name, e in errors.items()}
+    sequences = [pair.sequence for pair in pairs]
+    report = {}
+    for name, e in errors.items():
+        report[name] = summary(e)
+        report[name]["by_distortion"] = {
+            kind: summary([x for x, seq in zip(e, sequences) if kinds[seq] == kind])
+            for kind in sorted(set(kinds.values()) - {""})}
+        report[name]["drives_on_target"] = drives_on_target(e, sequences)
+    return report
 
 
-def real_pair(plane_m: float, schedules: dict) -> dict:
-    """{schedule name: the real-pair sweep's count and medians}."""
+def real_pair(plane_m: float, solves: dict) -> dict:
+    """{solve name: the real-pair sweep's count and medians}."""
     from hregnet_core.checkpoint import default_weights_path
     from hregnet_core.training.card import real_pair_sweep
 
     out = {}
-    for name, scales in schedules.items():
-        with scales_set(scales, plane_m) as scale_m:
-            r = real_pair_sweep(default_weights_path(), shared_folder(), plane_m=scale_m)
+    for name, (scales, prior) in solves.items():
+        with solve_set(scales, plane_m, prior) as (scale_m, deskew):
+            r = real_pair_sweep(default_weights_path(), shared_folder(), plane_m=scale_m,
+                                deskew=deskew)
         out[name] = {key: r[key] for key in ("successful", "registrations", "rte_median_m",
                                              "rre_median_deg")}
     return out
@@ -114,26 +173,38 @@ def main(argv=None) -> int:
     parser.add_argument("--schedules", nargs="+", type=schedule,
                         default=[(1.0, 1.0, 1.0), (4.0, 2.0, 1.0)],
                         help="multiples of --plane-m, one per layer-1 matcher run")
+    parser.add_argument("--sweep-priors", nargs="*", type=sweep_prior, default=[],
+                        help="each: the shipped schedule with the revolutions' motions solved, "
+                             "pulled toward none at these six scales (rad x y z, m x y z)")
     parser.add_argument("--real-pair", action="store_true", help="add the real-pair sweep")
     parser.add_argument("--json", action="store_true", help="print only JSON on stdout")
     args = parser.parse_args(argv)
     if args.plane_m <= 0 or any(min(s) <= 0 for s in args.schedules):
         parser.error("--plane-m and every schedule's multiples must be above 0")
-    schedules = {POINT: None, **{",".join(f"{x:g}" for x in s): s for s in args.schedules}}
-    report = {"pairs": measure(args.root, args.every, args.plane_m, schedules)}
+    solves = {POINT: (None, None),
+              **{",".join(f"{x:g}" for x in s): (s, None) for s in args.schedules},
+              **{DESKEW + ",".join(f"{x:g}" for x in p): (network.PLANE_PASS_SCALES, p)
+                 for p in args.sweep_priors}}
+    report = {"pairs": measure(args.root, args.every, args.plane_m, solves)}
     if args.real_pair:
-        report["real_pair"] = real_pair(args.plane_m, schedules)
+        report["real_pair"] = real_pair(args.plane_m, solves)
     if args.json:
         print(json.dumps(report, indent=1))
         return 0
     print("| layer 1 | registered | RTE mean / median m | RRE mean / median deg | worst RTE m |"
+          " distorted / compensated drives, RTE / RRE mean | drives on target RTE / RRE |"
           + (" real pair (of 72), median m / deg |" if args.real_pair else "")
-          + "\n|---|---|---|---|---|" + ("---|" if args.real_pair else ""))
+          + "\n|---|---|---|---|---|---|---|" + ("---|" if args.real_pair else ""))
     for name, s in report["pairs"].items():
-        label = name if name == POINT else f"plane x {name}"
+        label = name if name == POINT or name.startswith(DESKEW) else f"plane x {name}"
+        kinds = " / ".join(f"{k.get('rte_mean_m', 0):.3f}, {k.get('rre_mean_deg', 0):.3f}"
+                           for k in s["by_distortion"].values()) or "-"
+        target = s["drives_on_target"]
         row = (f"| {label} | {s['registered']}/{s['pairs']} | {s.get('rte_mean_m', 0):.3f} / "
                f"{s.get('rte_median_m', 0):.3f} | {s.get('rre_mean_deg', 0):.3f} / "
-               f"{s.get('rre_median_deg', 0):.3f} | {s.get('rte_max_m', 0):.2f} |")
+               f"{s.get('rre_median_deg', 0):.3f} | {s.get('rte_max_m', 0):.2f} | {kinds} | "
+               f"{target['rte_on_target']} / {target['rre_on_target']} of "
+               f"{target['drives']} |")
         if args.real_pair:
             r = report["real_pair"][name]
             row += (f" {r['successful']}, {r['rte_median_m']:.2f} / "

@@ -1,4 +1,5 @@
-"""tools/plane_sweep.py: layer 1 point-to-plane at several schedules of robust scales."""
+"""tools/plane_sweep.py: layer 1 point-to-plane at several schedules of robust scales, and
+with each scan's motion during its revolution at several priors."""
 import importlib.util
 import json
 from pathlib import Path
@@ -11,26 +12,45 @@ tool = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(tool)
 
 
-def test_each_schedule_registers_the_pairs_with_its_own_scales_and_the_setting_is_restored(
+def test_each_solve_registers_the_pairs_its_own_way_and_the_settings_are_restored(
         tmp_path, capsys):
     from hregnet_core.simulator import ScannerConfig, simulate_drive
 
     simulate_drive(tmp_path, "00", frames=11, seed=5, progress=False,
-                   scanner=ScannerConfig(azimuth_steps=900))
-    shipped = network.PLANE_PASS_SCALES
+                   scanner=ScannerConfig(azimuth_steps=900, motion_distortion=True))
+    shipped = network.PLANE_PASS_SCALES, network.SWEEP_PRIOR
     assert tool.main([str(tmp_path), "--every", "1", "--schedules", "1,1,1", "40,20,10",
-                      "--json"]) == 0
+                      "--sweep-priors", "0.05,0.05,1,10,10,10", "--json"]) == 0
     report = json.loads(capsys.readouterr().out)["pairs"]
-    assert list(report) == ["point", "1,1,1", "40,20,10"]
+    assert list(report) == ["point", "1,1,1", "40,20,10", "deskew 0.05,0.05,1,10,10,10"]
     assert all(r["pairs"] == 1 for r in report.values())
-    # three solves of one pair: point-to-point and two plane schedules give three poses
+    # four solves of one pair: point-to-point, two rigid plane schedules and one with the
+    # revolutions' motions give four poses
     medians = {name: (r.get("rte_median_m"), r.get("rre_median_deg"))
                for name, r in report.items()}
-    assert len(set(medians.values())) == 3
-    assert network.PLANE_PASS_SCALES == shipped
-    # the context sets the scales only within it, and says which plane_m to register with
-    with tool.scales_set((3.0,), 0.3) as scale_m:
-        assert network.PLANE_PASS_SCALES == (3.0,) and scale_m == 0.3
-    with tool.scales_set(None, 0.3) as scale_m:
-        assert network.PLANE_PASS_SCALES == shipped and scale_m == 0.0
-    assert network.PLANE_PASS_SCALES == shipped
+    assert len(set(medians.values())) == 4
+    # one drive, without the recipe's drive.json: no split by distortion
+    assert all(r["drives_on_target"]["drives"] == 1 and r["by_distortion"] == {}
+               for r in report.values())
+    assert (network.PLANE_PASS_SCALES, network.SWEEP_PRIOR) == shipped
+    # the context sets the constants only within it, and says how to register
+    with tool.solve_set((3.0,), 0.3, (1.0,) * 6) as how:
+        assert network.PLANE_PASS_SCALES == (3.0,) and network.SWEEP_PRIOR == (1.0,) * 6
+        assert how == (0.3, True)
+    with tool.solve_set(None, 0.3) as how:
+        assert (network.PLANE_PASS_SCALES, network.SWEEP_PRIOR) == shipped
+        assert how == (0.0, False)
+    assert (network.PLANE_PASS_SCALES, network.SWEEP_PRIOR) == shipped
+
+
+def test_a_drive_counts_on_target_by_its_registered_pairs_and_the_split_reads_drive_json(
+        tmp_path):
+    errors = [[0.1, 0.2], [0.12, 0.25], [5.0, 9.0], [0.3, 0.2], [0.2, 0.5]]
+    drives = ["a", "a", "a", "b", "b"]  # a: a miss and two good pairs; b: both means over
+    assert tool.drives_on_target(errors, drives) == {"drives": 2, "rte_on_target": 1,
+                                                     "rre_on_target": 1}
+    folder = tmp_path / "sequences" / "x"
+    folder.mkdir(parents=True)
+    assert tool.distortion_of(str(tmp_path), "x") == ""
+    (folder / "drive.json").write_text(json.dumps({"randomisation": {"motion_distortion": 1}}))
+    assert tool.distortion_of(str(tmp_path), "x") == "distorted"
