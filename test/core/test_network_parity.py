@@ -34,8 +34,13 @@ def fixture(shared_dir):
 
 @pytest.fixture(scope="module")
 def net(fixture_checkpoint):
-    model = HRegNet()
-    load_weights(model, fixture_checkpoint)
+    return fixture_model(fixture_checkpoint)
+
+
+def fixture_model(checkpoint, **settings) -> HRegNet:
+    """An ``HRegNet(**settings)`` with the fixture's weights, in eval mode."""
+    model = HRegNet(**settings)
+    load_weights(model, checkpoint)
     return model.eval()
 
 
@@ -43,11 +48,15 @@ def t(fixture, key):
     return torch.from_numpy(fixture[key]).unsqueeze(0)
 
 
-def fixture_pyramids(fixture):
-    """The fixture's source and target pyramids (keypoints, descriptors, sigmas per layer)."""
-    return ({f"{key}_{layer}": t(fixture, f"{side}_{key}_{layer}")
-             for key in ("xyz", "desc", "sigmas") for layer in (1, 2, 3)}
-            for side in ("src", "dst"))
+def fixture_pyramids(fixture, target_normals: bool = False):
+    """The fixture's source and target pyramids (keypoints, descriptors, sigmas per layer);
+    ``target_normals`` adds the target's layer-1 normals that the plane solve reads."""
+    src, dst = ({f"{key}_{layer}": t(fixture, f"{side}_{key}_{layer}")
+                 for key in ("xyz", "desc", "sigmas") for layer in (1, 2, 3)}
+                for side in ("src", "dst"))
+    if target_normals:
+        dst["normals_1"] = keypoint_normals(dst["xyz_1"], t(fixture, "dst_points"))
+    return src, dst
 
 
 @pytest.mark.parametrize("backend", ["torch", "numba"])
@@ -148,9 +157,7 @@ def test_a_robust_coarse_layer_solves_again_from_the_candidates_and_the_fine_lay
     """``coarse_robust_m`` changes only the coarse layer's solver: from the paper's pose, it
     solves every keypoint's candidates, weighted by confidence times attention, robustly;
     layers 2 and 1 run from that pose."""
-    robust = HRegNet(coarse_robust_m=6.0)
-    load_weights(robust, fixture_checkpoint)
-    robust.eval()
+    robust = fixture_model(fixture_checkpoint, coarse_robust_m=6.0)
     src, dst = fixture_pyramids(fixture)
     with torch.no_grad():
         out = robust.match(src, dst)
@@ -177,9 +184,7 @@ def test_robust_fine_layers_solve_each_layer_again_from_its_spatial_candidates(
         fixture, fixture_checkpoint):
     """``fine_robust_m`` leaves the coarse layer the paper's and re-solves layer 2 (and 1)
     from the fine matcher's candidates, from the paper's pose of that layer."""
-    robust = HRegNet(fine_robust_m=2.0)
-    load_weights(robust, fixture_checkpoint)
-    robust.eval()
+    robust = fixture_model(fixture_checkpoint, fine_robust_m=2.0)
     src, dst = fixture_pyramids(fixture)
     with torch.no_grad():
         out = robust.match(src, dst)
@@ -205,11 +210,8 @@ def test_layer_one_is_solved_point_to_plane_from_its_candidates_and_the_target_n
     """``plane_m`` leaves layers 3 and 2 the paper's and solves layer 1 point-to-plane,
     its matcher run once per ``PLANE_PASS_SCALES`` from layer 2's pose; without the target's
     normals it says what is missing."""
-    plane = HRegNet(plane_m=0.3)
-    load_weights(plane, fixture_checkpoint)
-    plane.eval()
-    src, dst = fixture_pyramids(fixture)
-    dst["normals_1"] = keypoint_normals(dst["xyz_1"], t(fixture, "dst_points"))
+    plane = fixture_model(fixture_checkpoint, plane_m=0.3)
+    src, dst = fixture_pyramids(fixture, target_normals=True)
     with torch.no_grad():
         out, paper = plane.match(src, dst), net.match(src, dst)
         rot, trans = out["rotation_2"], out["translation_2"]
@@ -236,12 +238,9 @@ def test_deskew_solves_layer_one_with_each_scans_revolution_motion(fixture,
     """``deskew`` (with ``plane_m``) leaves layers 3 and 2 alone; each layer-1 pass matches
     the keypoints deskewed by the motions that the pass before found, then solves the pose
     and both motions together (``sweep_pose``, from no motion)."""
-    rigid, swept = HRegNet(plane_m=0.3), HRegNet(plane_m=0.3, deskew=True)
-    for model in (rigid, swept):
-        load_weights(model, fixture_checkpoint)
-        model.eval()
-    src, dst = fixture_pyramids(fixture)
-    dst["normals_1"] = keypoint_normals(dst["xyz_1"], t(fixture, "dst_points"))
+    rigid, swept = (fixture_model(fixture_checkpoint, plane_m=0.3, deskew=deskew)
+                    for deskew in (False, True))
+    src, dst = fixture_pyramids(fixture, target_normals=True)
     with torch.no_grad():
         out, before = swept.match(src, dst), rigid.match(src, dst)
         rot, trans = out["rotation_2"], out["translation_2"]
@@ -271,9 +270,7 @@ def test_extract_adds_the_layer_one_normals_only_for_the_plane_solve(fixture,
     points = t(fixture, "dst_points")
     with torch.no_grad():
         for plane_m in (0.0, 0.3):
-            model = HRegNet(plane_m=plane_m)
-            load_weights(model, fixture_checkpoint)
-            pyramid = model.eval().extract(points)
+            pyramid = fixture_model(fixture_checkpoint, plane_m=plane_m).extract(points)
             assert ("normals_1" in pyramid) == (plane_m > 0)
     normals = pyramid["normals_1"]
     assert normals.shape == pyramid["xyz_1"].shape
