@@ -44,6 +44,7 @@ from hregnet_core.training.data import network_input  # noqa: E402
 POINT = "point"  # the schedule name of layer 1 point-to-point
 DESKEW = "deskew "  # the name of a solve with the revolutions' motions: this and its prior
 DRIVE_TARGETS = (0.15, 0.3)  # a drive's mean RTE (m) and RRE (deg) the issue asks for
+DISTORTIONS = ("distorted", "compensated")  # how a drive's scans were recorded (drive.json)
 
 
 def schedule(text: str) -> tuple[float, ...]:
@@ -95,7 +96,15 @@ def distortion_of(root: str, sequence: str) -> str:
     drive = json.loads(path.read_text()).get("randomisation", {})
     if "motion_distortion" not in drive:
         return ""
-    return "distorted" if drive["motion_distortion"] else "compensated"
+    return DISTORTIONS[0] if drive["motion_distortion"] else DISTORTIONS[1]
+
+
+def distortion_cell(by_distortion: dict) -> str:
+    """The table's "distorted / compensated" cell: each kind's RTE and RRE means, in the
+    header's order ("-" where no drive says how it was recorded)."""
+    return " / ".join(f"{k.get('rte_mean_m', 0):.3f}, {k.get('rre_mean_deg', 0):.3f}"
+                      for k in (by_distortion.get(kind) for kind in DISTORTIONS)
+                      if k is not None) or "-"
 
 
 def drives_on_target(errors: list, sequences: list) -> dict:
@@ -145,7 +154,7 @@ def measure(root: str, every: int, plane_m: float, solves: dict, show: bool = Tr
         report[name] = summary(e)
         report[name]["by_distortion"] = {
             kind: summary([x for x, seq in zip(e, sequences) if kinds[seq] == kind])
-            for kind in sorted(set(kinds.values()) - {""})}
+            for kind in DISTORTIONS if kind in kinds.values()}
         report[name]["drives_on_target"] = drives_on_target(e, sequences)
     return report
 
@@ -197,12 +206,11 @@ def main(argv=None) -> int:
           + "\n|---|---|---|---|---|---|---|" + ("---|" if args.real_pair else ""))
     for name, s in report["pairs"].items():
         label = name if name == POINT or name.startswith(DESKEW) else f"plane x {name}"
-        kinds = " / ".join(f"{k.get('rte_mean_m', 0):.3f}, {k.get('rre_mean_deg', 0):.3f}"
-                           for k in s["by_distortion"].values()) or "-"
         target = s["drives_on_target"]
         row = (f"| {label} | {s['registered']}/{s['pairs']} | {s.get('rte_mean_m', 0):.3f} / "
                f"{s.get('rte_median_m', 0):.3f} | {s.get('rre_mean_deg', 0):.3f} / "
-               f"{s.get('rre_median_deg', 0):.3f} | {s.get('rte_max_m', 0):.2f} | {kinds} | "
+               f"{s.get('rre_median_deg', 0):.3f} | {s.get('rte_max_m', 0):.2f} | "
+               f"{distortion_cell(s['by_distortion'])} | "
                f"{target['rte_on_target']} / {target['rre_on_target']} of "
                f"{target['drives']} |")
         if args.real_pair:

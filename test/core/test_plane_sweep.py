@@ -54,3 +54,10 @@ def test_a_drive_counts_on_target_by_its_registered_pairs_and_the_split_reads_dr
     assert tool.distortion_of(str(tmp_path), "x") == ""
     (folder / "drive.json").write_text(json.dumps({"randomisation": {"motion_distortion": 1}}))
     assert tool.distortion_of(str(tmp_path), "x") == "distorted"
+
+
+def test_the_distortion_cell_gives_distorted_drives_first_as_its_header_says():
+    by_distortion = {"compensated": {"rte_mean_m": 0.07, "rre_mean_deg": 0.25},
+                     "distorted": {"rte_mean_m": 0.15, "rre_mean_deg": 0.41}}
+    assert tool.distortion_cell(by_distortion) == "0.150, 0.410 / 0.070, 0.250"
+    assert tool.distortion_cell({}) == "-"
