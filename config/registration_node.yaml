@@ -39,6 +39,10 @@
     # scan's motion during its revolution with the pose | false: scans that are already
     # motion-compensated (read-only)
     deskew: true
+    # with layer 1 point-to-plane, the layer-1 keypoints that it matches: the paper's 1024 (which
+    # layers 2 and 3 read) and more, sampled on from them (1024: the paper's only; at most
+    # num_points) (read-only)
+    layer1_keypoints: 2048
     # while the network's pose lands fewer than this share of the source's points within 1 m of a
     # target point, the network runs again from the source turned, then shifted (the retry turns and
     # shifts), and the pose that lands the most is kept | 0: never retry (read-only)

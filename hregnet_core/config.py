@@ -26,7 +26,7 @@ def shared_folder() -> Path:
 DEVICES = ("auto", "cpu", "cuda")
 # How the network's poses are solved and retried: inference choices beside the paper's
 # network, which every command that registers with the network exposes as options
-SOLVES = ("coarse_robust_m", "fine_robust_m", "plane_m", "deskew")
+SOLVES = ("coarse_robust_m", "fine_robust_m", "plane_m", "deskew", "layer1_keypoints")
 INFERENCE = (*SOLVES, "retry_below_overlap", "retry_along_m", "retry_turns_deg",
              "retry_shifts_m", "retry_budget_ms")
 PRECISIONS = ("auto", "float32", "bfloat16")
@@ -82,6 +82,10 @@ class RegistrarConfig:
                                  "forward) and solve each scan's motion during its "
                                  "revolution with the pose | false: scans that are already "
                                  "motion-compensated")
+    layer1_keypoints: int = setting(2048, "with layer 1 point-to-plane, the layer-1 keypoints "
+                                          "that it matches: the paper's 1024 (which layers 2 "
+                                          "and 3 read) and more, sampled on from them "
+                                          "(1024: the paper's only; at most num_points)")
     retry_below_overlap: float = setting(0.6, "while the network's pose lands fewer than "
                                               "this share of the source's points within 1 m "
                                               "of a target point, the network runs again "

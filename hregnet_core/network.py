@@ -248,18 +248,27 @@ class FeatureExtraction(nn.Module):
     ``desc_{1,2,3} [B, D, M]`` (plus the attentive features and FPS indices per layer).
     """
 
-    def __init__(self, knn_backend: str = "torch", fps_backend: str = "auto"):
+    def __init__(self, knn_backend: str = "torch", fps_backend: str = "auto",
+                 layer1_keypoints: int = 0):
         super().__init__()
         for layer, (m, k, c_in, widths, desc_dim) in LAYERS.items():
+            if layer == 1:
+                m = max(m, layer1_keypoints)
             self.add_module(f"detector_{layer}",
                             KeypointDetector(m, k, c_in, widths, knn_backend, fps_backend))
             self.add_module(f"desc_extractor_{layer}", DescriptorExtractor(c_in, widths, desc_dim))
 
     def forward(self, points, tree=None):
-        """``tree``: optional KD-tree (or future of one) of ``points`` for layer 1's kNN."""
+        """``tree``: optional KD-tree (or future of one) of ``points`` for layer 1's kNN.
+
+        With more layer-1 keypoints than the paper's (``layer1_keypoints``), the next layer
+        reads the first ``LAYERS[1][0]`` of them only: farthest point sampling picks its
+        points in order, so those are the paper's keypoints, and layers 2 and 3 are the
+        paper's (each keypoint's descriptor reads its own neighbourhood of input points, so
+        the added ones are described as the paper's are)."""
         out: dict[str, torch.Tensor] = {}
         xyz, features, fps_weights = points, None, None
-        for layer in LAYERS:
+        for layer, (paper_m, *_) in LAYERS.items():
             det = getattr(self, f"detector_{layer}")(xyz, features, fps_weights,
                                                      tree if layer == 1 else None)
             desc = getattr(self, f"desc_extractor_{layer}")(det["grouped"], det["mlp_out"],
@@ -267,8 +276,8 @@ class FeatureExtraction(nn.Module):
             out.update({f"xyz_{layer}": det["xyz"], f"sigmas_{layer}": det["sigmas"],
                         f"desc_{layer}": desc, f"fps_idx_{layer}": det["fps_idx"],
                         f"attentive_feature_{layer}": det["attentive_feature"]})
-            xyz, features = det["xyz"], det["attentive_feature"]
-            fps_weights = fps_weights_from_sigmas(det["sigmas"]).detach()
+            xyz, features = det["xyz"][:, :paper_m], det["attentive_feature"][..., :paper_m]
+            fps_weights = fps_weights_from_sigmas(det["sigmas"][:, :paper_m]).detach()
         return out
 
 
@@ -455,7 +464,7 @@ def candidate_pose(src_xyz, weights, attention, cand_xyz, scale_m: float, start,
 # input points whose spread gives a target keypoint's normal, the point-to-point share and
 # the Gauss-Newton steps of each solve, and the layer-1 matcher's runs, each with its robust
 # scale as a multiple of ``plane_m``
-NORMAL_K, PLANE_POINT_WEIGHT, PLANE_ITERATIONS = 64, 0.01, 5
+NORMAL_K, PLANE_POINT_WEIGHT, PLANE_ITERATIONS = 32, 0.01, 5
 PLANE_PASS_SCALES = (4.0, 2.0, 1.0)
 # With ``deskew``, the pull of each scan's revolution motion toward none (rad about x, y, z,
 # m along x, y, z: ``kabsch.sweep_plane_kabsch``'s ``prior``; chosen on the validation
@@ -469,6 +478,19 @@ def keypoint_normals(keypoints: torch.Tensor, points: torch.Tensor, knn_backend:
     ``NORMAL_K`` nearest input ``points [B, N, 3]`` (``tree``: as ``sampling.knn``'s)."""
     return surface_normals(group_points(points, knn(keypoints, points, NORMAL_K, knn_backend,
                                                     tree)))
+
+
+def symmetric_normals(cand_normals: torch.Tensor, src_normals: torch.Tensor,
+                      rot: torch.Tensor) -> torch.Tensor:
+    """The normal of each correspondence's plane from both scans' surfaces: the unit mean of
+    the target's normal at each candidate ``cand_normals [B, N, k, 3]`` and the source's at
+    its keypoint ``src_normals [B, N, 3]`` turned by the pose ``rot [B, 3, 3]``, the latter
+    flipped to the former's side (an eigenvector's sign is arbitrary). A symmetric
+    point-to-plane residual (as Rusinkiewicz's symmetric ICP, 2019): neither scan's
+    normal alone, each estimated from a few LiDAR rings, decides the plane."""
+    turned = torch.matmul(src_normals, rot.transpose(1, 2)).unsqueeze(2)
+    side = torch.where((turned * cand_normals).sum(dim=-1, keepdim=True) < 0, -1.0, 1.0)
+    return F.normalize(cand_normals + side * turned, dim=-1)
 
 
 def plane_pose(src_xyz, weights, attention, cand_xyz, cand_normals, scale_m: float):
@@ -521,7 +543,10 @@ class HRegNet(nn.Module):
     matcher run once per ``PLANE_PASS_SCALES`` (``plane_pose``; ``extract`` then adds the target
     normals ``normals_1`` that it needs). ``deskew`` (with ``plane_m``) takes the scans as a
     moving spinning LiDAR records them and solves each one's motion during its revolution
-    with layer 1's pose (``sweep_pose``; ``hregnet_core.sweep``).
+    with layer 1's pose (``sweep_pose``; ``hregnet_core.sweep``). ``layer1_keypoints`` above
+    the paper's 1024 samples that many layer-1 keypoints for layer 1's matching, and the
+    paper's first 1024 for layers 2 and 3 (``FeatureExtraction``; an inference choice for
+    the plane solve, which more correspondences steady).
 
     ``forward(src [B, N, 3], dst [B, N, 3])`` returns ``rotation_{1,2,3} [B, 3, 3]`` and
     ``translation_{1,2,3} [B, 3]`` (layer 3 = coarse, layer 1 = final), mapping src into dst.
@@ -529,11 +554,11 @@ class HRegNet(nn.Module):
 
     def __init__(self, knn_backend: str = "torch", fps_backend: str = "auto",
                  coarse_robust_m: float = 0.0, fine_robust_m: float = 0.0,
-                 plane_m: float = 0.0, deskew: bool = False):
+                 plane_m: float = 0.0, deskew: bool = False, layer1_keypoints: int = 0):
         super().__init__()
         self.coarse_robust_m, self.fine_robust_m = coarse_robust_m, fine_robust_m
         self.plane_m, self.deskew, self.knn_backend = plane_m, deskew, knn_backend
-        self.feature_extraction = FeatureExtraction(knn_backend, fps_backend)
+        self.feature_extraction = FeatureExtraction(knn_backend, fps_backend, layer1_keypoints)
         self.coarse_corres = CoarseMatcher(LAYERS[3][4])
         self.fine_corres_2 = FineMatcher(LAYERS[2][4], knn_backend)
         self.fine_corres_1 = FineMatcher(LAYERS[1][4], knn_backend)
@@ -617,12 +642,13 @@ class HRegNet(nn.Module):
     def _plane_layer(self, src: dict, dst: dict, rot, trans, sharpness: float,
                      weight_power: float, out: dict):
         """Layer 1 with ``plane_m``: its matcher from the pose, then the pose solved
-        point-to-plane (``plane_pose``) at ``plane_m`` times each of ``PLANE_PASS_SCALES`` in
-        turn; ``fine_layers``'s outputs. With ``deskew``, the two revolutions' motions are
+        point-to-plane (``plane_pose``, each plane's normal from both scans:
+        ``symmetric_normals``) at ``plane_m`` times each of ``PLANE_PASS_SCALES`` in turn;
+        ``fine_layers``'s outputs. With ``deskew``, the two revolutions' motions are
         solved too (``sweep_pose``, from none) and written into ``out`` as ``sweeps_1``."""
-        if "normals_1" not in dst:
-            raise KeyError("plane_m needs the target's layer-1 normals (normals_1): make its "
-                           "pyramid with HRegNet.extract of a network built with plane_m")
+        if "normals_1" not in dst or "normals_1" not in src:
+            raise KeyError("plane_m needs both scans' layer-1 normals (normals_1): make their "
+                           "pyramids with HRegNet.extract of a network built with plane_m")
         if self.deskew:
             fractions = [revolution_fraction(scan["xyz_1"]) for scan in (src, dst)]
             twists = [src["xyz_1"].new_zeros(src["xyz_1"].shape[0], 6) for _ in range(2)]
@@ -636,7 +662,8 @@ class HRegNet(nn.Module):
                 moved, src["desc_1"], dst_xyz, dst["desc_1"], src["sigmas_1"],
                 dst["sigmas_1"], sharpness, with_candidates=True)
             used = weights if weight_power == 1.0 else weights ** weight_power
-            normals = group_points(dst["normals_1"], cand_idx)
+            normals = symmetric_normals(group_points(dst["normals_1"], cand_idx),
+                                        src["normals_1"], rot)
             if self.deskew:
                 rot, trans, *twists = sweep_pose(
                     src["xyz_1"], fractions[0], used, attention,

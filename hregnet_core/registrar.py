@@ -131,10 +131,17 @@ class Registrar:
         # layer 1 point-to-plane for the network alone; GICP starts from point-to-point's pose,
         # from which it reaches the real pair's reference (README, "Layer 1 point-to-plane")
         self.plane_m = config.plane_m if config.refinement == "none" else 0.0
+        if config.layer1_keypoints < LAYERS[1][0]:
+            raise ValueError(f"layer1_keypoints must be at least the paper's {LAYERS[1][0]}, "
+                             f"got {config.layer1_keypoints}")
+        # the plane solve's layer-1 keypoints (no more than the network's input points)
+        self.layer1_keypoints = min(config.layer1_keypoints, config.num_points) \
+            if self.plane_m > 0 else LAYERS[1][0]
         self.model = HRegNet(knn_backend=knn, fps_backend=config.fps_backend,
                              coarse_robust_m=config.coarse_robust_m,
                              fine_robust_m=config.fine_robust_m, plane_m=self.plane_m,
-                             deskew=config.deskew)
+                             deskew=config.deskew,
+                             layer1_keypoints=self.layer1_keypoints)
         self.metadata = load_weights(self.model, self.weights_path)
         self.model.eval().to(self.device)
         if config.fuse:

@@ -181,6 +181,7 @@ def run(args: argparse.Namespace) -> int:
               "fine_robust_m": registrar.config.fine_robust_m,
               "plane_m": registrar.plane_m,
               "deskew": registrar.plane_m > 0 and registrar.config.deskew,
+              "layer1_keypoints": registrar.layer1_keypoints,
               "retry": {"below_overlap": registrar.config.retry_below_overlap,
                         "along_m": list(registrar.config.retry_along_m),
                         "turns_deg": list(registrar.config.retry_turns_deg),
@@ -243,7 +244,7 @@ def run(args: argparse.Namespace) -> int:
           f"gaps {', '.join(map(str, gaps))}, refinement {report['refinement']}, "
           f"coarse solve {layer_solve(report['coarse_robust_m'])}, "
           f"fine solve {layer_solve(report['fine_robust_m'])}"
-          f"{plane_solve(report['plane_m'], report['deskew'])}, "
+          f"{plane_solve(report['plane_m'], report['deskew'], report['layer1_keypoints'])}, "
           f"precision {report['precision']['features']} / {report['precision']['matchers']}")
     print(format_table("drive", {**report["sequences"], "all": report["overall"]}))
     print(attribution_line(report["overall"]["layers"]))
@@ -267,12 +268,12 @@ def layer_solve(robust_m: float) -> str:
             else "one weighted SVD (the paper)")
 
 
-def plane_solve(plane_m: float, deskew: bool) -> str:
+def plane_solve(plane_m: float, deskew: bool, keypoints: int) -> str:
     """How layer 1's pose was solved where it differs from layer 2's, in words."""
     if plane_m <= 0:
         return ""
     swept = ", with each scan's motion during its revolution" if deskew else ""
-    return f" (layer 1 point-to-plane, robust at {plane_m:g} m{swept})"
+    return f" (layer 1 point-to-plane from {keypoints} keypoints, robust at {plane_m:g} m{swept})"
 
 
 def retry_line(retry: dict, overall: dict) -> str:

@@ -62,6 +62,7 @@ class NodeConfig:
     fine_robust_m: float = _registrar_param("fine_robust_m", range_=(0.0, HUGE))
     plane_m: float = _registrar_param("plane_m", range_=(0.0, HUGE))
     deskew: bool = _registrar_param("deskew")
+    layer1_keypoints: int = _registrar_param("layer1_keypoints", range_=(1024, 1 << 20))
     retry_below_overlap: float = _registrar_param("retry_below_overlap", range_=(0.0, 1.0))
     retry_along_m: list = _registrar_param("retry_along_m")
     retry_turns: list = _param([math.radians(d) for d in REGISTRAR.retry_turns_deg],
@@ -283,6 +284,7 @@ def registrar_config(config: NodeConfig) -> RegistrarConfig:
                    matcher_precision=config.precision, feature_precision=config.precision,
                    coarse_robust_m=config.coarse_robust_m, fine_robust_m=config.fine_robust_m,
                    plane_m=config.plane_m, deskew=config.deskew,
+                   layer1_keypoints=config.layer1_keypoints,
                    retry_below_overlap=config.retry_below_overlap,
                    retry_along_m=list(config.retry_along_m),
                    retry_turns_deg=[math.degrees(r) for r in config.retry_turns],

@@ -14,6 +14,7 @@ from hregnet_core.network import (
     keypoint_normals,
     plane_pose,
     sweep_pose,
+    symmetric_normals,
     transform_points,
 )
 from hregnet_core.sampling import farthest_point_sample, fps_weights_from_sigmas, group_points
@@ -48,14 +49,15 @@ def t(fixture, key):
     return torch.from_numpy(fixture[key]).unsqueeze(0)
 
 
-def fixture_pyramids(fixture, target_normals: bool = False):
+def fixture_pyramids(fixture, normals: bool = False):
     """The fixture's source and target pyramids (keypoints, descriptors, sigmas per layer);
-    ``target_normals`` adds the target's layer-1 normals that the plane solve reads."""
+    ``normals`` adds both scans' layer-1 normals that the plane solve reads."""
     src, dst = ({f"{key}_{layer}": t(fixture, f"{side}_{key}_{layer}")
                  for key in ("xyz", "desc", "sigmas") for layer in (1, 2, 3)}
                 for side in ("src", "dst"))
-    if target_normals:
-        dst["normals_1"] = keypoint_normals(dst["xyz_1"], t(fixture, "dst_points"))
+    if normals:
+        for side, scan in (("src", src), ("dst", dst)):
+            scan["normals_1"] = keypoint_normals(scan["xyz_1"], t(fixture, f"{side}_points"))
     return src, dst
 
 
@@ -205,13 +207,13 @@ def test_robust_fine_layers_solve_each_layer_again_from_its_spatial_candidates(
     assert np.abs(out["translation_2"][0].numpy() - fixture["translation_2"]).max() > 0.1
 
 
-def test_layer_one_is_solved_point_to_plane_from_its_candidates_and_the_target_normals(
+def test_layer_one_is_solved_point_to_plane_from_its_candidates_and_both_scans_normals(
         fixture, fixture_checkpoint, net):
     """``plane_m`` leaves layers 3 and 2 the paper's and solves layer 1 point-to-plane,
-    its matcher run once per ``PLANE_PASS_SCALES`` from layer 2's pose; without the target's
-    normals it says what is missing."""
+    its matcher run once per ``PLANE_PASS_SCALES`` from layer 2's pose, each plane's normal
+    from both scans; without either scan's normals it says what is missing."""
     plane = fixture_model(fixture_checkpoint, plane_m=0.3)
-    src, dst = fixture_pyramids(fixture, target_normals=True)
+    src, dst = fixture_pyramids(fixture, normals=True)
     with torch.no_grad():
         out, paper = plane.match(src, dst), net.match(src, dst)
         rot, trans = out["rotation_2"], out["translation_2"]
@@ -220,13 +222,16 @@ def test_layer_one_is_solved_point_to_plane_from_its_candidates_and_the_target_n
             _, weights, attention, cand, cand_idx = plane.fine_corres_1(
                 moved, src["desc_1"], dst["xyz_1"], dst["desc_1"], src["sigmas_1"],
                 dst["sigmas_1"], with_candidates=True)
-            d_rot, d_trans = plane_pose(moved, weights, attention, cand,
-                                        group_points(dst["normals_1"], cand_idx), 0.3 * factor)
+            normals = symmetric_normals(group_points(dst["normals_1"], cand_idx),
+                                        src["normals_1"], rot)
+            d_rot, d_trans = plane_pose(moved, weights, attention, cand, normals, 0.3 * factor)
             rot = d_rot @ rot
             trans = (d_rot @ trans.unsqueeze(-1)).squeeze(-1) + d_trans
-        del dst["normals_1"]
-        with pytest.raises(KeyError, match="normals_1"):
-            plane.match(src, dst)
+        for scan in (src, dst):  # each scan's normals are needed
+            saved = scan.pop("normals_1")
+            with pytest.raises(KeyError, match="normals_1"):
+                plane.match(src, dst)
+            scan["normals_1"] = saved
     np.testing.assert_array_equal(out["translation_2"].numpy(), paper["translation_2"].numpy())
     np.testing.assert_allclose(out["translation_1"].numpy(), trans.numpy(), atol=1e-5)
     np.testing.assert_allclose(out["rotation_1"].numpy(), rot.numpy(), atol=1e-5)
@@ -240,7 +245,7 @@ def test_deskew_solves_layer_one_with_each_scans_revolution_motion(fixture,
     and both motions together (``sweep_pose``, from no motion)."""
     rigid, swept = (fixture_model(fixture_checkpoint, plane_m=0.3, deskew=deskew)
                     for deskew in (False, True))
-    src, dst = fixture_pyramids(fixture, target_normals=True)
+    src, dst = fixture_pyramids(fixture, normals=True)
     with torch.no_grad():
         out, before = swept.match(src, dst), rigid.match(src, dst)
         rot, trans = out["rotation_2"], out["translation_2"]
@@ -256,13 +261,53 @@ def test_deskew_solves_layer_one_with_each_scans_revolution_motion(fixture,
                 src["xyz_1"], fractions[0], weights, attention,
                 group_points(dst["xyz_1"], cand_idx),
                 group_points(fractions[1].unsqueeze(-1), cand_idx).squeeze(-1),
-                group_points(dst["normals_1"], cand_idx), (rot, trans, *twists), 0.3 * factor)
+                symmetric_normals(group_points(dst["normals_1"], cand_idx), src["normals_1"],
+                                  rot), (rot, trans, *twists), 0.3 * factor)
     np.testing.assert_array_equal(out["translation_2"].numpy(), before["translation_2"].numpy())
     np.testing.assert_allclose(out["translation_1"].numpy(), trans.numpy(), atol=1e-5)
     np.testing.assert_allclose(out["rotation_1"].numpy(), rot.numpy(), atol=1e-5)
     for found, by_hand in zip(out["sweeps_1"], twists):
         np.testing.assert_allclose(found.numpy(), by_hand.numpy(), atol=1e-5)
     assert np.abs(out["translation_1"].numpy() - before["translation_1"].numpy()).max() > 1e-3
+
+
+def test_more_layer_one_keypoints_continue_the_papers_and_leave_layers_two_and_three(
+        fixture, fixture_checkpoint, net):
+    """``layer1_keypoints`` samples on past the paper's 1024 layer-1 keypoints: the first
+    1024 and their descriptors are the paper's, the others new points, and layers 2 and 3,
+    which read the first 1024 only, are the paper's to the bit."""
+    dense = fixture_model(fixture_checkpoint, layer1_keypoints=2048)
+    points = t(fixture, "src_points")
+    with torch.no_grad():
+        paper, more = net.feature_extraction(points), dense.feature_extraction(points)
+    assert more["xyz_1"].shape == (1, 2048, 3) and more["desc_1"].shape == (1, 64, 2048)
+    assert torch.equal(more["fps_idx_1"][:, :1024], paper["fps_idx_1"])
+    assert len(set(more["fps_idx_1"][0].tolist())) == 2048
+    assert torch.equal(more["xyz_1"][:, :1024], paper["xyz_1"])
+    assert torch.equal(more["desc_1"][..., :1024], paper["desc_1"])
+    for layer in (2, 3):
+        for key in ("xyz", "desc", "sigmas"):
+            assert torch.equal(more[f"{key}_{layer}"], paper[f"{key}_{layer}"])
+
+
+def test_a_planes_normal_is_the_mean_of_both_scans_normals():
+    """``symmetric_normals``: the unit mean of the target's normal and the source's turned
+    by the pose, whichever way each eigenvector points."""
+    up = torch.tensor([0.0, 0.0, 1.0])
+    tilted = torch.tensor([np.sin(0.2), 0.0, np.cos(0.2)], dtype=torch.float32)
+    cand = torch.stack([up, up, -up, up]).reshape(1, 4, 1, 3)
+    src = torch.stack([up, -up, tilted, tilted]).reshape(1, 4, 3)
+    got = symmetric_normals(cand, src, torch.eye(3)[None])[0, :, 0]
+    half = torch.tensor([np.sin(0.1), 0.0, np.cos(0.1)], dtype=torch.float32)
+    expected = torch.stack([up, up, -half, half])
+    np.testing.assert_allclose(got.numpy(), expected.numpy(), atol=1e-6)
+    # the source's normal is turned by the pose first: a pose that turns it onto the
+    # target's leaves the target's
+    turn = torch.tensor([[np.cos(0.2), 0.0, -np.sin(0.2)], [0.0, 1.0, 0.0],
+                         [np.sin(0.2), 0.0, np.cos(0.2)]], dtype=torch.float32)
+    np.testing.assert_allclose((turn @ tilted).numpy(), up.numpy(), atol=1e-6)
+    got = symmetric_normals(up.reshape(1, 1, 1, 3), tilted.reshape(1, 1, 3), turn[None])
+    np.testing.assert_allclose(got[0, 0, 0].numpy(), up.numpy(), atol=1e-6)
 
 
 def test_extract_adds_the_layer_one_normals_only_for_the_plane_solve(fixture,

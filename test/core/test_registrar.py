@@ -80,7 +80,8 @@ def test_the_plane_solve_is_a_setting_that_changes_only_layer_one_and_turns_it_n
     sim = simulator.Simulator(seed=4245, scene="urban", frames=21)
     scans = {i: sim.scan(i) for i in (0, 5, 10, 15, 20)}
     point, plane = (Registrar(weights=shipped_weights, refinement="none", plane_m=plane_m,
-                              deskew=False, retry_below_overlap=0.0) for plane_m in (0.0, 0.3))
+                              deskew=False, layer1_keypoints=1024, retry_below_overlap=0.0)
+                    for plane_m in (0.0, 0.3))
     features = {i: plane.extract(scan) for i, scan in scans.items()}
     errors = {"point": [], "plane": []}
     for first in (0, 5, 10):
@@ -120,6 +121,36 @@ def test_deskew_brings_a_moving_spinning_lidars_pairs_nearer_the_truth(shipped_w
     swept_rte, swept_rre = np.mean(errors["swept"], axis=0)
     assert swept_rte < 0.7 * rigid_rte
     assert swept_rre < rigid_rre
+
+
+def test_the_plane_solve_from_more_layer_one_keypoints_turns_nearer_the_truth(shipped_weights,
+                                                                             simulator):
+    """The plane solve's layer-1 keypoints beyond the paper's 1024 (``layer1_keypoints``,
+    the network alone only) leave the coarse layer and layer 2 as they were and, on an urban
+    drive's pairs at gap 10, bring the rotation nearer the truth than the paper's 1024 (on
+    the validation drives, about a quarter less RRE; the margin on three pairs is smaller)."""
+    with pytest.raises(ValueError, match="layer1_keypoints"):
+        Registrar(weights=shipped_weights, refinement="none", layer1_keypoints=512)
+    assert Registrar(weights=shipped_weights, refinement="gicp").layer1_keypoints == 1024
+    assert Registrar(weights=shipped_weights, refinement="none",
+                     num_points=1536).layer1_keypoints == 1536  # no more than its input
+    sim = simulator.Simulator(seed=4245, scene="urban", frames=21)
+    scans = {i: sim.scan(i) for i in (0, 5, 10, 15, 20)}
+    paper, more = (Registrar(weights=shipped_weights, refinement="none", layer1_keypoints=m,
+                             retry_below_overlap=0.0) for m in (1024, 2048))
+    errors = {1024: [], 2048: []}
+    for registrar, mine in ((paper, errors[1024]), (more, errors[2048])):
+        features = {i: registrar.extract(scan) for i, scan in scans.items()}
+        assert features[0].pyramid["xyz_1"].shape[1] == registrar.layer1_keypoints
+        for first in (0, 5, 10):
+            truth = np.linalg.inv(sim.poses_lidar[first + 10]) @ sim.poses_lidar[first]
+            result = registrar.register(features[first], features[first + 10])
+            mine.append((result.layers, rte_rre(result.transform, truth)[1]))
+    for (paper_layers, _), (more_layers, _) in zip(errors[1024], errors[2048]):
+        for layer in (0, 1):
+            np.testing.assert_array_equal(paper_layers[layer], more_layers[layer])
+    rre = {m: np.mean([e for _, e in errors[m]]) for m in errors}
+    assert rre[2048] < 0.9 * rre[1024]  # 0.088 against 0.107 deg here (seeded, repeatable)
 
 
 def turned(points: np.ndarray, deg: float) -> np.ndarray:
