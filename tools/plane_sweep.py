@@ -2,7 +2,7 @@
 
     python tools/plane_sweep.py ROOT [--every 10] [--plane-m 0.3] \
         [--schedules 1,1,1 4,2,1 ...] [--sweep-priors 0.05,0.05,1,10,10,10 ...] \
-        [--real-pair] [--json]
+        [--layer1-keypoints 2048] [--real-pair] [--json]
 
 For pairs ``(i, i + 10)`` forward of every sequence under ROOT, every ``--every``-th source
 frame (``fine_layer_floor.gap10_pairs``: the training pipeline's network input), it registers
@@ -13,11 +13,13 @@ taken as rigid; then once per ``--sweep-priors`` entry with the shipped schedule
 scan's motion during its revolution solved too (``deskew``), pulled toward none by that
 prior (``network.SWEEP_PRIOR``: rad about x, y, z, m along x, y, z). Each scan's pyramid is
 computed once and serves every solve. It reports the registered pairs and the RTE (m) / RRE
-(deg) means, medians and worst on them, also apart for the drives recorded with and
-without motion distortion where their ``drive.json`` says (the recipe's splits); and per
+(deg) means, medians and worst on them, also apart for the drives recorded with and without
+motion distortion where their ``drive.json`` says (the recipe's splits); and per
 solve how many drives have a mean RTE of at most 0.15 m and a mean RRE of at most 0.3 deg
 (the issue's per-drive targets). ``--real-pair`` adds the real-pair sweep
-(``training.card.real_pair_sweep``, 72 tries) per solve. Exact float32. Prints a Markdown
+(``training.card.real_pair_sweep``, 72 tries) per solve. Layer 1 has
+``--layer1-keypoints`` keypoints (``network.HRegNet``'s ``layer1_keypoints``: the shipped
+count; 1024, the paper's) in every solve. Exact float32. Prints a Markdown
 table (``--json``: the figures only, on stdout).
 """
 from __future__ import annotations
@@ -35,7 +37,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from fine_layer_floor import gap10_pairs  # noqa: E402
 
 from hregnet_core import network  # noqa: E402
-from hregnet_core.config import shared_folder  # noqa: E402
+from hregnet_core.config import RegistrarConfig, shared_folder  # noqa: E402
 from hregnet_core.metrics import registered, rte_rre  # noqa: E402
 from hregnet_core.progress import progress  # noqa: E402
 from hregnet_core.registrar import Registrar, to_matrix  # noqa: E402
@@ -45,6 +47,7 @@ POINT = "point"  # the schedule name of layer 1 point-to-point
 DESKEW = "deskew "  # the name of a solve with the revolutions' motions: this and its prior
 DRIVE_TARGETS = (0.15, 0.3)  # a drive's mean RTE (m) and RRE (deg) the issue asks for
 DISTORTIONS = ("distorted", "compensated")  # how a drive's scans were recorded (drive.json)
+SHIPPED_KEYPOINTS = RegistrarConfig().layer1_keypoints  # layer 1's, for the plane solve
 
 
 def schedule(text: str) -> tuple[float, ...]:
@@ -123,14 +126,15 @@ def drives_on_target(errors: list, sequences: list) -> dict:
 
 
 @torch.inference_mode()
-def measure(root: str, every: int, plane_m: float, solves: dict, show: bool = True) -> dict:
+def measure(root: str, every: int, plane_m: float, solves: dict, show: bool = True,
+            layer1_keypoints: int = SHIPPED_KEYPOINTS) -> dict:
     """{solve name: ``summary``, with ``by_distortion`` and ``drives_on_target``} over the
     pairs of the module docstring; ``solves``: name -> (multiples of ``plane_m`` or None
     for layer 1 point-to-point, the sweep prior or None for rigid scans)."""
     pairs = gap10_pairs(root, every)
     registrar = Registrar(refinement="none", feature_precision="float32",
                           matcher_precision="float32", plane_m=plane_m,
-                          retry_below_overlap=0.0)
+                          layer1_keypoints=layer1_keypoints, retry_below_overlap=0.0)
     model = registrar.model
     errors: dict[str, list] = {name: [] for name in solves}
     kinds = {seq: distortion_of(root, seq) for seq in {pair.sequence for pair in pairs}}
@@ -159,7 +163,8 @@ def measure(root: str, every: int, plane_m: float, solves: dict, show: bool = Tr
     return report
 
 
-def real_pair(plane_m: float, solves: dict) -> dict:
+def real_pair(plane_m: float, solves: dict,
+              layer1_keypoints: int = SHIPPED_KEYPOINTS) -> dict:
     """{solve name: the real-pair sweep's count and medians}."""
     from hregnet_core.checkpoint import default_weights_path
     from hregnet_core.training.card import real_pair_sweep
@@ -168,7 +173,7 @@ def real_pair(plane_m: float, solves: dict) -> dict:
     for name, (scales, prior) in solves.items():
         with solve_set(scales, plane_m, prior) as (scale_m, deskew):
             r = real_pair_sweep(default_weights_path(), shared_folder(), plane_m=scale_m,
-                                deskew=deskew)
+                                deskew=deskew, layer1_keypoints=layer1_keypoints)
         out[name] = {key: r[key] for key in ("successful", "registrations", "rte_median_m",
                                              "rre_median_deg")}
     return out
@@ -185,6 +190,8 @@ def main(argv=None) -> int:
     parser.add_argument("--sweep-priors", nargs="*", type=sweep_prior, default=[],
                         help="each: the shipped schedule with the revolutions' motions solved, "
                              "pulled toward none at these six scales (rad x y z, m x y z)")
+    parser.add_argument("--layer1-keypoints", type=int, default=SHIPPED_KEYPOINTS,
+                        help="layer 1's keypoints (default %(default)s; 1024: the paper's)")
     parser.add_argument("--real-pair", action="store_true", help="add the real-pair sweep")
     parser.add_argument("--json", action="store_true", help="print only JSON on stdout")
     args = parser.parse_args(argv)
@@ -194,9 +201,11 @@ def main(argv=None) -> int:
               **{",".join(f"{x:g}" for x in s): (s, None) for s in args.schedules},
               **{DESKEW + ",".join(f"{x:g}" for x in p): (network.PLANE_PASS_SCALES, p)
                  for p in args.sweep_priors}}
-    report = {"pairs": measure(args.root, args.every, args.plane_m, solves)}
+    report = {"layer1_keypoints": args.layer1_keypoints,
+              "pairs": measure(args.root, args.every, args.plane_m, solves,
+                               layer1_keypoints=args.layer1_keypoints)}
     if args.real_pair:
-        report["real_pair"] = real_pair(args.plane_m, solves)
+        report["real_pair"] = real_pair(args.plane_m, solves, args.layer1_keypoints)
     if args.json:
         print(json.dumps(report, indent=1))
         return 0

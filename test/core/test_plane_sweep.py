@@ -43,6 +43,21 @@ def test_each_solve_registers_the_pairs_its_own_way_and_the_settings_are_restore
     assert (network.PLANE_PASS_SCALES, network.SWEEP_PRIOR) == shipped
 
 
+def test_layer_one_keypoints_are_the_shipped_count_unless_told(tmp_path, capsys):
+    from hregnet_core.simulator import ScannerConfig, simulate_drive
+
+    simulate_drive(tmp_path, "00", frames=11, seed=5, progress=False,
+                   scanner=ScannerConfig(azimuth_steps=900))
+    poses = {}
+    for keypoints in ([], ["--layer1-keypoints", "1024"]):
+        assert tool.main([str(tmp_path), "--every", "1", "--schedules", "4,2,1", *keypoints,
+                          "--json"]) == 0
+        report = json.loads(capsys.readouterr().out)
+        poses[report["layer1_keypoints"]] = report["pairs"]["4,2,1"]["rre_median_deg"]
+    assert set(poses) == {tool.SHIPPED_KEYPOINTS, 1024} and tool.SHIPPED_KEYPOINTS > 1024
+    assert poses[1024] != poses[tool.SHIPPED_KEYPOINTS]
+
+
 def test_a_drive_counts_on_target_by_its_registered_pairs_and_the_split_reads_drive_json(
         tmp_path):
     errors = [[0.1, 0.2], [0.12, 0.25], [5.0, 9.0], [0.3, 0.2], [0.2, 0.5]]
