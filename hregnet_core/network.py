@@ -463,8 +463,11 @@ def candidate_pose(src_xyz, weights, attention, cand_xyz, scale_m: float, start,
 # The point-to-plane solve of layer 1 (``plane_pose``; chosen on the validation drives): the
 # input points whose spread gives a target keypoint's normal, the point-to-point share and
 # the Gauss-Newton steps of each solve, and the layer-1 matcher's runs, each with its robust
-# scale as a multiple of ``plane_m``
-NORMAL_K, PLANE_POINT_WEIGHT, PLANE_ITERATIONS = 32, 0.01, 5
+# scale as a multiple of ``plane_m``. The point-to-point share was 0.01 until the tenth
+# session: with planes from both scans' normals and 2048 keypoints, 0.001 halved the tilt
+# it added (layer-1 keypoints are not repeatable, and their offsets along the surface
+# turned the pose), and still pins what no plane constrains
+NORMAL_K, PLANE_POINT_WEIGHT, PLANE_ITERATIONS = 32, 0.001, 5
 PLANE_PASS_SCALES = (4.0, 2.0, 1.0)
 # With ``deskew``, the pull of each scan's revolution motion toward none (rad about x, y, z,
 # m along x, y, z: ``kabsch.sweep_plane_kabsch``'s ``prior``; chosen on the validation

@@ -2,7 +2,7 @@
 
     python tools/plane_sweep.py ROOT [--every 10] [--plane-m 0.3] \
         [--schedules 1,1,1 4,2,1 ...] [--sweep-priors 0.05,0.05,1,10,10,10 ...] \
-        [--layer1-keypoints 2048] [--real-pair] [--json]
+        [--point-weights 0.01 0.001 ...] [--layer1-keypoints 2048] [--real-pair] [--json]
 
 For pairs ``(i, i + 10)`` forward of every sequence under ROOT, every ``--every``-th source
 frame (``fine_layer_floor.gap10_pairs``: the training pipeline's network input), it registers
@@ -11,10 +11,13 @@ each pair with the network alone and no retries, once with layer 1 point-to-poin
 point-to-plane at ``--plane-m`` times that entry (``network.PLANE_PASS_SCALES``), the scans
 taken as rigid; then once per ``--sweep-priors`` entry with the shipped schedule and each
 scan's motion during its revolution solved too (``deskew``), pulled toward none by that
-prior (``network.SWEEP_PRIOR``: rad about x, y, z, m along x, y, z). Each scan's pyramid is
-computed once and serves every solve. It reports the registered pairs and the RTE (m) / RRE
+prior (``network.SWEEP_PRIOR``: rad about x, y, z, m along x, y, z); then once per
+``--point-weights`` entry with the shipped schedule and prior, that share of the
+point-to-point residual in the solve (``network.PLANE_POINT_WEIGHT``). Each scan's pyramid
+is computed once and serves every solve. It reports the registered pairs and the RTE (m) / RRE
 (deg) means, medians and worst on them, also apart for the drives recorded with and without
-motion distortion where their ``drive.json`` says (the recipe's splits); and per
+motion distortion and by the sensor's beam count where their ``drive.json`` says (the
+recipe's splits); and per
 solve how many drives have a mean RTE of at most 0.15 m and a mean RRE of at most 0.3 deg
 (the issue's per-drive targets). ``--real-pair`` adds the real-pair sweep
 (``training.card.real_pair_sweep``, 72 tries) per solve. Layer 1 has
@@ -45,6 +48,7 @@ from hregnet_core.training.data import network_input  # noqa: E402
 
 POINT = "point"  # the schedule name of layer 1 point-to-point
 DESKEW = "deskew "  # the name of a solve with the revolutions' motions: this and its prior
+POINT_SHARE = "point share "  # the name of a deskew solve with this point-to-point share
 DRIVE_TARGETS = (0.15, 0.3)  # a drive's mean RTE (m) and RRE (deg) the issue asks for
 DISTORTIONS = ("distorted", "compensated")  # how a drive's scans were recorded (drive.json)
 SHIPPED_KEYPOINTS = RegistrarConfig().layer1_keypoints  # layer 1's, for the plane solve
@@ -77,26 +81,33 @@ def summary(errors: list) -> dict:
 
 @contextmanager
 def solve_set(scales: tuple[float, ...] | None, plane_m: float,
-              prior: tuple[float, ...] | None = None):
-    """``network.PLANE_PASS_SCALES`` set to ``scales`` and ``network.SWEEP_PRIOR`` to
-    ``prior`` within the block, which gets the ``plane_m`` and ``deskew`` to register with
-    (scales None: layer 1 point-to-point, ``plane_m`` 0; prior None: rigid scans)."""
-    saved = network.PLANE_PASS_SCALES, network.SWEEP_PRIOR
+              prior: tuple[float, ...] | None = None, point_weight: float | None = None):
+    """``network.PLANE_PASS_SCALES`` set to ``scales``, ``network.SWEEP_PRIOR`` to
+    ``prior`` and ``network.PLANE_POINT_WEIGHT`` to ``point_weight`` within the block, which
+    gets the ``plane_m`` and ``deskew`` to register with (scales None: layer 1
+    point-to-point, ``plane_m`` 0; prior None: rigid scans; point_weight None: the shipped
+    share)."""
+    saved = network.PLANE_PASS_SCALES, network.SWEEP_PRIOR, network.PLANE_POINT_WEIGHT
     network.PLANE_PASS_SCALES = scales or saved[0]
     network.SWEEP_PRIOR = prior or saved[1]
+    network.PLANE_POINT_WEIGHT = saved[2] if point_weight is None else point_weight
     try:
         yield (0.0 if scales is None else plane_m), prior is not None
     finally:
-        network.PLANE_PASS_SCALES, network.SWEEP_PRIOR = saved
+        network.PLANE_PASS_SCALES, network.SWEEP_PRIOR, network.PLANE_POINT_WEIGHT = saved
+
+
+def randomisation_of(root: str, sequence: str) -> dict:
+    """The randomisation the sequence's ``drive.json`` records (the recipe's randomised
+    drives), else {}."""
+    path = Path(root) / "sequences" / sequence / "drive.json"
+    return json.loads(path.read_text()).get("randomisation", {}) if path.is_file() else {}
 
 
 def distortion_of(root: str, sequence: str) -> str:
     """"distorted" or "compensated" as the sequence's ``drive.json`` records its scans
     (the recipe's randomised drives), else ""."""
-    path = Path(root) / "sequences" / sequence / "drive.json"
-    if not path.is_file():
-        return ""
-    drive = json.loads(path.read_text()).get("randomisation", {})
+    drive = randomisation_of(root, sequence)
     if "motion_distortion" not in drive:
         return ""
     return DISTORTIONS[0] if drive["motion_distortion"] else DISTORTIONS[1]
@@ -108,6 +119,13 @@ def distortion_cell(by_distortion: dict) -> str:
     return " / ".join(f"{k.get('rte_mean_m', 0):.3f}, {k.get('rre_mean_deg', 0):.3f}"
                       for k in (by_distortion.get(kind) for kind in DISTORTIONS)
                       if k is not None) or "-"
+
+
+def beams_cell(by_beams: dict) -> str:
+    """The table's "by beams" cell: each beam count's RRE mean, fewest beams first ("-" where
+    no drive says its beam count)."""
+    return " / ".join(f"{count}: {k.get('rre_mean_deg', 0):.3f}"
+                      for count, k in by_beams.items()) or "-"
 
 
 def drives_on_target(errors: list, sequences: list) -> dict:
@@ -128,9 +146,10 @@ def drives_on_target(errors: list, sequences: list) -> dict:
 @torch.inference_mode()
 def measure(root: str, every: int, plane_m: float, solves: dict, show: bool = True,
             layer1_keypoints: int = SHIPPED_KEYPOINTS) -> dict:
-    """{solve name: ``summary``, with ``by_distortion`` and ``drives_on_target``} over the
-    pairs of the module docstring; ``solves``: name -> (multiples of ``plane_m`` or None
-    for layer 1 point-to-point, the sweep prior or None for rigid scans)."""
+    """{solve name: ``summary``, with ``by_distortion``, ``by_beams`` and
+    ``drives_on_target``} over the pairs of the module docstring; ``solves``: name ->
+    (multiples of ``plane_m`` or None for layer 1 point-to-point, the sweep prior or None
+    for rigid scans, the point-to-point share or None for the shipped one)."""
     pairs = gap10_pairs(root, every)
     registrar = Registrar(refinement="none", feature_precision="float32",
                           matcher_precision="float32", plane_m=plane_m,
@@ -138,14 +157,15 @@ def measure(root: str, every: int, plane_m: float, solves: dict, show: bool = Tr
     model = registrar.model
     errors: dict[str, list] = {name: [] for name in solves}
     kinds = {seq: distortion_of(root, seq) for seq in {pair.sequence for pair in pairs}}
+    beams = {seq: randomisation_of(root, seq).get("beams") for seq in kinds}
     for pair in progress(pairs, desc="pairs", unit="pair", enabled=show):
         source, target = (registrar.extract(network_input(root, pair.sequence, frame, 0.0,
                                                           registrar.num_points,
                                                           registrar.voxel_size),
                                             preprocess=False)
                           for frame in (pair.source, pair.target))
-        for name, (scales, prior) in solves.items():
-            with solve_set(scales, plane_m, prior) as (scale_m, deskew):
+        for name, (scales, prior, point_weight) in solves.items():
+            with solve_set(scales, plane_m, prior, point_weight) as (scale_m, deskew):
                 # the pyramids already hold the normals
                 model.plane_m, model.deskew = scale_m, deskew
                 out = model.match(source.pyramid, target.pyramid)
@@ -159,6 +179,9 @@ def measure(root: str, every: int, plane_m: float, solves: dict, show: bool = Tr
         report[name]["by_distortion"] = {
             kind: summary([x for x, seq in zip(e, sequences) if kinds[seq] == kind])
             for kind in DISTORTIONS if kind in kinds.values()}
+        report[name]["by_beams"] = {
+            str(count): summary([x for x, seq in zip(e, sequences) if beams[seq] == count])
+            for count in sorted({b for b in beams.values() if b is not None})}
         report[name]["drives_on_target"] = drives_on_target(e, sequences)
     return report
 
@@ -170,8 +193,8 @@ def real_pair(plane_m: float, solves: dict,
     from hregnet_core.training.card import real_pair_sweep
 
     out = {}
-    for name, (scales, prior) in solves.items():
-        with solve_set(scales, plane_m, prior) as (scale_m, deskew):
+    for name, (scales, prior, point_weight) in solves.items():
+        with solve_set(scales, plane_m, prior, point_weight) as (scale_m, deskew):
             r = real_pair_sweep(default_weights_path(), shared_folder(), plane_m=scale_m,
                                 deskew=deskew, layer1_keypoints=layer1_keypoints)
         out[name] = {key: r[key] for key in ("successful", "registrations", "rte_median_m",
@@ -190,6 +213,9 @@ def main(argv=None) -> int:
     parser.add_argument("--sweep-priors", nargs="*", type=sweep_prior, default=[],
                         help="each: the shipped schedule with the revolutions' motions solved, "
                              "pulled toward none at these six scales (rad x y z, m x y z)")
+    parser.add_argument("--point-weights", nargs="*", type=float, default=[],
+                        help="each: the shipped schedule and prior with this share of the "
+                             f"point-to-point residual (shipped: {network.PLANE_POINT_WEIGHT:g})")
     parser.add_argument("--layer1-keypoints", type=int, default=SHIPPED_KEYPOINTS,
                         help="layer 1's keypoints (default %(default)s; 1024: the paper's)")
     parser.add_argument("--real-pair", action="store_true", help="add the real-pair sweep")
@@ -197,10 +223,14 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     if args.plane_m <= 0 or any(min(s) <= 0 for s in args.schedules):
         parser.error("--plane-m and every schedule's multiples must be above 0")
-    solves = {POINT: (None, None),
-              **{",".join(f"{x:g}" for x in s): (s, None) for s in args.schedules},
-              **{DESKEW + ",".join(f"{x:g}" for x in p): (network.PLANE_PASS_SCALES, p)
-                 for p in args.sweep_priors}}
+    if any(w < 0 for w in args.point_weights):
+        parser.error("every --point-weights entry must be at least 0")
+    shipped = network.PLANE_PASS_SCALES, network.SWEEP_PRIOR
+    solves = {POINT: (None, None, None),
+              **{",".join(f"{x:g}" for x in s): (s, None, None) for s in args.schedules},
+              **{DESKEW + ",".join(f"{x:g}" for x in p): (shipped[0], p, None)
+                 for p in args.sweep_priors},
+              **{f"{POINT_SHARE}{w:g}": (*shipped, w) for w in args.point_weights}}
     report = {"layer1_keypoints": args.layer1_keypoints,
               "pairs": measure(args.root, args.every, args.plane_m, solves,
                                layer1_keypoints=args.layer1_keypoints)}
@@ -210,16 +240,18 @@ def main(argv=None) -> int:
         print(json.dumps(report, indent=1))
         return 0
     print("| layer 1 | registered | RTE mean / median m | RRE mean / median deg | worst RTE m |"
-          " distorted / compensated drives, RTE / RRE mean | drives on target RTE / RRE |"
+          " distorted / compensated drives, RTE / RRE mean | RRE mean by beams |"
+          " drives on target RTE / RRE |"
           + (" real pair (of 72), median m / deg |" if args.real_pair else "")
-          + "\n|---|---|---|---|---|---|---|" + ("---|" if args.real_pair else ""))
+          + "\n|---|---|---|---|---|---|---|---|" + ("---|" if args.real_pair else ""))
     for name, s in report["pairs"].items():
-        label = name if name == POINT or name.startswith(DESKEW) else f"plane x {name}"
+        label = name if name == POINT or name.startswith((DESKEW, POINT_SHARE)) \
+            else f"plane x {name}"
         target = s["drives_on_target"]
         row = (f"| {label} | {s['registered']}/{s['pairs']} | {s.get('rte_mean_m', 0):.3f} / "
                f"{s.get('rte_median_m', 0):.3f} | {s.get('rre_mean_deg', 0):.3f} / "
                f"{s.get('rre_median_deg', 0):.3f} | {s.get('rte_max_m', 0):.2f} | "
-               f"{distortion_cell(s['by_distortion'])} | "
+               f"{distortion_cell(s['by_distortion'])} | {beams_cell(s['by_beams'])} | "
                f"{target['rte_on_target']} / {target['rre_on_target']} of "
                f"{target['drives']} |")
         if args.real_pair:

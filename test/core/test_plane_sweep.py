@@ -18,29 +18,35 @@ def test_each_solve_registers_the_pairs_its_own_way_and_the_settings_are_restore
 
     simulate_drive(tmp_path, "00", frames=11, seed=5, progress=False,
                    scanner=ScannerConfig(azimuth_steps=900, motion_distortion=True))
-    shipped = network.PLANE_PASS_SCALES, network.SWEEP_PRIOR
+    shipped = network.PLANE_PASS_SCALES, network.SWEEP_PRIOR, network.PLANE_POINT_WEIGHT
     assert tool.main([str(tmp_path), "--every", "1", "--schedules", "1,1,1", "40,20,10",
-                      "--sweep-priors", "0.05,0.05,1,10,10,10", "--json"]) == 0
+                      "--sweep-priors", "0.05,0.05,1,10,10,10", "--point-weights", "0", "0.5",
+                      "--json"]) == 0
     report = json.loads(capsys.readouterr().out)["pairs"]
-    assert list(report) == ["point", "1,1,1", "40,20,10", "deskew 0.05,0.05,1,10,10,10"]
+    assert list(report) == ["point", "1,1,1", "40,20,10", "deskew 0.05,0.05,1,10,10,10",
+                            "point share 0", "point share 0.5"]
     assert all(r["pairs"] == 1 for r in report.values())
-    # four solves of one pair: point-to-point, two rigid plane schedules and one with the
-    # revolutions' motions give four poses
+    # six solves of one pair: point-to-point, two rigid plane schedules, one with the
+    # revolutions' motions and that one with two point-to-point shares give six poses
     medians = {name: (r.get("rte_median_m"), r.get("rre_median_deg"))
                for name, r in report.items()}
-    assert len(set(medians.values())) == 4
-    # one drive, without the recipe's drive.json: no split by distortion
+    assert len(set(medians.values())) == 6
+    # one drive, without the recipe's drive.json: no split by distortion or beams
     assert all(r["drives_on_target"]["drives"] == 1 and r["by_distortion"] == {}
-               for r in report.values())
-    assert (network.PLANE_PASS_SCALES, network.SWEEP_PRIOR) == shipped
+               and r["by_beams"] == {} for r in report.values())
+    assert (network.PLANE_PASS_SCALES, network.SWEEP_PRIOR,
+            network.PLANE_POINT_WEIGHT) == shipped
     # the context sets the constants only within it, and says how to register
     with tool.solve_set((3.0,), 0.3, (1.0,) * 6) as how:
         assert network.PLANE_PASS_SCALES == (3.0,) and network.SWEEP_PRIOR == (1.0,) * 6
         assert how == (0.3, True)
-    with tool.solve_set(None, 0.3) as how:
-        assert (network.PLANE_PASS_SCALES, network.SWEEP_PRIOR) == shipped
+        assert network.PLANE_POINT_WEIGHT == shipped[2]
+    with tool.solve_set(None, 0.3, point_weight=0.0) as how:
+        assert (network.PLANE_PASS_SCALES, network.SWEEP_PRIOR) == shipped[:2]
+        assert network.PLANE_POINT_WEIGHT == 0.0 != shipped[2]
         assert how == (0.0, False)
-    assert (network.PLANE_PASS_SCALES, network.SWEEP_PRIOR) == shipped
+    assert (network.PLANE_PASS_SCALES, network.SWEEP_PRIOR,
+            network.PLANE_POINT_WEIGHT) == shipped
 
 
 def test_layer_one_keypoints_are_the_shipped_count_unless_told(tmp_path, capsys):
@@ -67,8 +73,11 @@ def test_a_drive_counts_on_target_by_its_registered_pairs_and_the_split_reads_dr
     folder = tmp_path / "sequences" / "x"
     folder.mkdir(parents=True)
     assert tool.distortion_of(str(tmp_path), "x") == ""
-    (folder / "drive.json").write_text(json.dumps({"randomisation": {"motion_distortion": 1}}))
+    assert tool.randomisation_of(str(tmp_path), "x") == {}
+    (folder / "drive.json").write_text(json.dumps({"randomisation": {"motion_distortion": 1,
+                                                                     "beams": 32}}))
     assert tool.distortion_of(str(tmp_path), "x") == "distorted"
+    assert tool.randomisation_of(str(tmp_path), "x")["beams"] == 32
 
 
 def test_the_distortion_cell_gives_distorted_drives_first_as_its_header_says():
@@ -76,3 +85,6 @@ def test_the_distortion_cell_gives_distorted_drives_first_as_its_header_says():
                      "distorted": {"rte_mean_m": 0.15, "rre_mean_deg": 0.41}}
     assert tool.distortion_cell(by_distortion) == "0.150, 0.410 / 0.070, 0.250"
     assert tool.distortion_cell({}) == "-"
+    by_beams = {"32": {"rre_mean_deg": 0.2}, "128": {"rre_mean_deg": 0.07}}
+    assert tool.beams_cell(by_beams) == "32: 0.200 / 128: 0.070"
+    assert tool.beams_cell({}) == "-"
