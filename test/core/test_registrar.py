@@ -3,6 +3,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
+from hregnet_core import network
 from hregnet_core.metrics import rte_rre
 from hregnet_core.registrar import Registrar
 from hregnet_core.training.data import yaw_matrix
@@ -124,7 +125,8 @@ def test_deskew_brings_a_moving_spinning_lidars_pairs_nearer_the_truth(shipped_w
 
 
 def test_the_plane_solve_from_more_layer_one_keypoints_turns_nearer_the_truth(shipped_weights,
-                                                                             simulator):
+                                                                             simulator,
+                                                                             monkeypatch):
     """The plane solve's layer-1 keypoints beyond the paper's 1024 (``layer1_keypoints``,
     the network alone only) leave the coarse layer and layer 2 as they were and, on an urban
     drive's pairs at gap 10, bring the rotation nearer the truth than the paper's 1024 (on
@@ -139,18 +141,28 @@ def test_the_plane_solve_from_more_layer_one_keypoints_turns_nearer_the_truth(sh
     paper, more = (Registrar(weights=shipped_weights, refinement="none", layer1_keypoints=m,
                              retry_below_overlap=0.0) for m in (1024, 2048))
     errors = {1024: [], 2048: []}
-    for registrar, mine in ((paper, errors[1024]), (more, errors[2048])):
-        features = {i: registrar.extract(scan) for i, scan in scans.items()}
-        assert features[0].pyramid["xyz_1"].shape[1] == registrar.layer1_keypoints
+    def rre_of(registrar, features):
+        out = []
         for first in (0, 5, 10):
             truth = np.linalg.inv(sim.poses_lidar[first + 10]) @ sim.poses_lidar[first]
             result = registrar.register(features[first], features[first + 10])
-            mine.append((result.layers, rte_rre(result.transform, truth)[1]))
+            out.append((result.layers, rte_rre(result.transform, truth)[1]))
+        return out
+
+    for registrar, mine in ((paper, errors[1024]), (more, errors[2048])):
+        features = {i: registrar.extract(scan) for i, scan in scans.items()}
+        assert features[0].pyramid["xyz_1"].shape[1] == registrar.layer1_keypoints
+        mine.extend(rre_of(registrar, features))
     for (paper_layers, _), (more_layers, _) in zip(errors[1024], errors[2048]):
         for layer in (0, 1):
             np.testing.assert_array_equal(paper_layers[layer], more_layers[layer])
     rre = {m: np.mean([e for _, e in errors[m]]) for m in errors}
-    assert rre[2048] < 0.9 * rre[1024]  # 0.088 against 0.107 deg here (seeded, repeatable)
+    assert rre[2048] < 0.9 * rre[1024]  # 0.077 against 0.099 deg here (seeded, repeatable)
+    # the solve's point-to-point share (0.1 %) tilts the pose less than the 1 % before it
+    # (0.077 against 0.089 deg here; on the validation drives 0.145 against 0.201 deg)
+    monkeypatch.setattr(network, "PLANE_POINT_WEIGHT", 0.01)
+    before = np.mean([e for _, e in rre_of(more, features)])
+    assert rre[2048] < 0.95 * before
 
 
 def turned(points: np.ndarray, deg: float) -> np.ndarray:
