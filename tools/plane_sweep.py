@@ -107,7 +107,11 @@ def randomisation_of(root: str, sequence: str) -> dict:
 def distortion_of(root: str, sequence: str) -> str:
     """"distorted" or "compensated" as the sequence's ``drive.json`` records its scans
     (the recipe's randomised drives), else ""."""
-    drive = randomisation_of(root, sequence)
+    return distortion(randomisation_of(root, sequence))
+
+
+def distortion(drive: dict) -> str:
+    """"distorted" or "compensated" as a drive's randomisation records its scans, else ""."""
     if "motion_distortion" not in drive:
         return ""
     return DISTORTIONS[0] if drive["motion_distortion"] else DISTORTIONS[1]
@@ -126,6 +130,13 @@ def beams_cell(by_beams: dict) -> str:
     no drive says its beam count)."""
     return " / ".join(f"{count}: {k.get('rre_mean_deg', 0):.3f}"
                       for count, k in by_beams.items()) or "-"
+
+
+def grouped(errors: list, sequences: list, group_of: dict, groups) -> dict:
+    """{str(group): ``summary`` of the errors of the sequences in it} for each of ``groups``
+    (``group_of``: sequence -> its group)."""
+    return {str(group): summary([x for x, seq in zip(errors, sequences)
+                                 if group_of[seq] == group]) for group in groups}
 
 
 def drives_on_target(errors: list, sequences: list) -> dict:
@@ -156,8 +167,9 @@ def measure(root: str, every: int, plane_m: float, solves: dict, show: bool = Tr
                           layer1_keypoints=layer1_keypoints, retry_below_overlap=0.0)
     model = registrar.model
     errors: dict[str, list] = {name: [] for name in solves}
-    kinds = {seq: distortion_of(root, seq) for seq in {pair.sequence for pair in pairs}}
-    beams = {seq: randomisation_of(root, seq).get("beams") for seq in kinds}
+    drives = {seq: randomisation_of(root, seq) for seq in {pair.sequence for pair in pairs}}
+    kinds = {seq: distortion(drive) for seq, drive in drives.items()}
+    beams = {seq: drive.get("beams") for seq, drive in drives.items()}
     for pair in progress(pairs, desc="pairs", unit="pair", enabled=show):
         source, target = (registrar.extract(network_input(root, pair.sequence, frame, 0.0,
                                                           registrar.num_points,
@@ -176,12 +188,10 @@ def measure(root: str, every: int, plane_m: float, solves: dict, show: bool = Tr
     report = {}
     for name, e in errors.items():
         report[name] = summary(e)
-        report[name]["by_distortion"] = {
-            kind: summary([x for x, seq in zip(e, sequences) if kinds[seq] == kind])
-            for kind in DISTORTIONS if kind in kinds.values()}
-        report[name]["by_beams"] = {
-            str(count): summary([x for x, seq in zip(e, sequences) if beams[seq] == count])
-            for count in sorted({b for b in beams.values() if b is not None})}
+        report[name]["by_distortion"] = grouped(
+            e, sequences, kinds, [kind for kind in DISTORTIONS if kind in kinds.values()])
+        report[name]["by_beams"] = grouped(
+            e, sequences, beams, sorted({b for b in beams.values() if b is not None}))
         report[name]["drives_on_target"] = drives_on_target(e, sequences)
     return report
 
