@@ -26,7 +26,8 @@ def shared_folder() -> Path:
 DEVICES = ("auto", "cpu", "cuda")
 # How the network's poses are solved and retried: inference choices beside the paper's
 # network, which every command that registers with the network exposes as options
-SOLVES = ("coarse_robust_m", "fine_robust_m", "plane_m", "deskew", "layer1_keypoints")
+SOLVES = ("coarse_robust_m", "fine_robust_m", "coarse_hypotheses", "plane_m", "deskew",
+          "layer1_keypoints")
 INFERENCE = (*SOLVES, "retry_below_overlap", "retry_along_m", "retry_turns_deg",
              "retry_shifts_m", "retry_budget_ms")
 PRECISIONS = ("auto", "float32", "bfloat16")
@@ -70,6 +71,13 @@ class RegistrarConfig:
                                           "weighted SVD of the virtual points (the paper)")
     fine_robust_m: float = setting(16.0, "the same for each fine layer's pose, at this scale, "
                                         "m | 0: the paper's weighted SVD")
+    coarse_hypotheses: int = setting(1000, "with coarse_robust_m, the coarse layer's solve "
+                                           "starts from the pose that the most coarse "
+                                           "keypoints agree with (within 1.5 m of a "
+                                           "candidate) among this many fits of three "
+                                           "candidate matches each, where more agree with it "
+                                           "than with the paper's pose | 0: from the "
+                                           "paper's pose")
     plane_m: float = setting(0.3, "with refinement none, layer 1's pose solved "
                                   "point-to-plane from its candidates and the target's "
                                   "surface normals, with robust weights at this distance "
@@ -124,6 +132,9 @@ class RegistrarConfig:
         for name in ("coarse_robust_m", "fine_robust_m", "plane_m"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must not be negative, got {getattr(self, name)}")
+        if self.coarse_hypotheses < 0:
+            raise ValueError(f"coarse_hypotheses must not be negative, got "
+                             f"{self.coarse_hypotheses}")
         if not (math.isfinite(self.retry_budget_ms) and self.retry_budget_ms >= 0):
             raise ValueError(f"retry_budget_ms must be finite and not negative, got "
                              f"{self.retry_budget_ms}")

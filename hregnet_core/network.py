@@ -460,6 +460,53 @@ def candidate_pose(src_xyz, weights, attention, cand_xyz, scale_m: float, start,
                          start)
 
 
+# The coarse layer's consensus start (``consensus_pose``): a hypothesis agrees with a keypoint
+# when it puts the keypoint within CONSENSUS_M of one of its candidates (chosen on the
+# dense-town sharp-turn validation drives); the hypotheses' random draws are seeded, so a
+# pair registers the same every time
+CONSENSUS_M, CONSENSUS_SEED = 1.5, 0
+
+
+def agreement(rot: torch.Tensor, trans: torch.Tensor, src_xyz: torch.Tensor,
+              cand_xyz: torch.Tensor, inlier_m: float) -> torch.Tensor:
+    """How many keypoints each pose puts within ``inlier_m`` of one of their candidates:
+    poses ``rot [B, H, 3, 3]``, ``trans [B, H, 3]``, keypoints ``src_xyz [B, N, 3]``,
+    candidates ``cand_xyz [B, N, k, 3]`` -> ``[B, H]``."""
+    moved = torch.einsum("bhij,bnj->bhni", rot, src_xyz) + trans.unsqueeze(2)
+    # |a - b|^2 expanded: no [B, H, N, k, 3] difference tensor (2.4x faster on the CPU)
+    squared = ((moved ** 2).sum(dim=-1, keepdim=True) + (cand_xyz ** 2).sum(dim=-1).unsqueeze(1)
+               - 2 * torch.einsum("bhni,bnki->bhnk", moved, cand_xyz))
+    return (squared < inlier_m ** 2).any(dim=-1).sum(dim=-1)
+
+
+def consensus_pose(src_xyz, weights, attention, cand_xyz, hypotheses: int,
+                   inlier_m: float = CONSENSUS_M):
+    """The pose that most coarse keypoints agree with (``agreement``) among ``hypotheses``
+    rigid fits of three candidate correspondences each, drawn in proportion to their
+    weights (keypoint confidence ``weights [B, N]`` times ``attention [B, N, k]``, as
+    ``candidate_pose`` weighs them), with its agreement: ``(R [B, 3, 3], t [B, 3], [B])``.
+
+    Hypothesise-and-verify (RANSAC, Fischler and Bolles 1981) over the coarse matcher's
+    candidates: the weighted solves follow the confident majority, which at a sharp turn
+    can be wrong while a third of the keypoints still have their true match among their
+    candidates."""
+    batch, n, k = attention.shape
+    flat = (weights.unsqueeze(-1) * attention).flatten(1).float()
+    cdf = torch.cumsum(flat, dim=1)
+    generator = torch.Generator(device=flat.device).manual_seed(CONSENSUS_SEED)
+    draws = torch.rand(batch, hypotheses * 3, generator=generator, device=flat.device)
+    picks = torch.searchsorted(cdf, draws * cdf[:, -1:]).clamp(max=n * k - 1)
+    points = src_xyz.unsqueeze(2).expand_as(cand_xyz).flatten(1, 2)
+    gather = lambda x: torch.gather(x, 1, picks.unsqueeze(-1).expand(-1, -1, 3))  # noqa: E731
+    fit = [gather(x).reshape(batch * hypotheses, 3, 3) for x in (points, cand_xyz.flatten(1, 2))]
+    rot, trans = weighted_kabsch(*fit, torch.ones_like(fit[0][..., 0]))
+    rot, trans = rot.reshape(batch, hypotheses, 3, 3), trans.reshape(batch, hypotheses, 3)
+    agreed = agreement(rot, trans, src_xyz, cand_xyz, inlier_m)
+    best = agreed.argmax(dim=1)
+    pick = torch.arange(batch, device=flat.device)
+    return rot[pick, best], trans[pick, best], agreed[pick, best]
+
+
 # The point-to-plane solve of layer 1 (``plane_pose``; chosen on the validation drives): the
 # input points whose spread gives a target keypoint's normal, the point-to-point share and
 # the Gauss-Newton steps of each solve, and the layer-1 matcher's runs, each with its robust
@@ -549,7 +596,10 @@ class HRegNet(nn.Module):
     with layer 1's pose (``sweep_pose``; ``hregnet_core.sweep``). ``layer1_keypoints`` above
     the paper's 1024 samples that many layer-1 keypoints for layer 1's matching, and the
     paper's first 1024 for layers 2 and 3 (``FeatureExtraction``; an inference choice for
-    the plane solve, which more correspondences steady).
+    the plane solve, which more correspondences steady). ``coarse_hypotheses`` above 0 (with
+    ``coarse_robust_m``) starts the coarse robust solve from the consensus of that many
+    three-correspondence hypotheses where more keypoints agree with it than with the
+    weighted SVD's pose (``consensus_pose``).
 
     ``forward(src [B, N, 3], dst [B, N, 3])`` returns ``rotation_{1,2,3} [B, 3, 3]`` and
     ``translation_{1,2,3} [B, 3]`` (layer 3 = coarse, layer 1 = final), mapping src into dst.
@@ -557,9 +607,11 @@ class HRegNet(nn.Module):
 
     def __init__(self, knn_backend: str = "torch", fps_backend: str = "auto",
                  coarse_robust_m: float = 0.0, fine_robust_m: float = 0.0,
-                 plane_m: float = 0.0, deskew: bool = False, layer1_keypoints: int = 0):
+                 plane_m: float = 0.0, deskew: bool = False, layer1_keypoints: int = 0,
+                 coarse_hypotheses: int = 0):
         super().__init__()
         self.coarse_robust_m, self.fine_robust_m = coarse_robust_m, fine_robust_m
+        self.coarse_hypotheses = coarse_hypotheses
         self.plane_m, self.deskew, self.knn_backend = plane_m, deskew, knn_backend
         self.feature_extraction = FeatureExtraction(knn_backend, fps_backend, layer1_keypoints)
         self.coarse_corres = CoarseMatcher(LAYERS[3][4])
@@ -600,11 +652,24 @@ class HRegNet(nn.Module):
         corres, weights = coarse[:2]
         rot, trans = weighted_kabsch(src["xyz_3"], corres, weights)
         if robust:
+            if self.coarse_hypotheses > 0:
+                rot, trans = self._consensus_start(src["xyz_3"], *coarse[1:4], rot, trans)
             rot, trans = candidate_pose(src["xyz_3"], *coarse[1:4], self.coarse_robust_m,
                                         (rot, trans), COARSE_ROBUST_ITERATIONS)
         out = {"rotation_3": rot, "translation_3": trans, "weights_3": weights}
         self.fine_layers(src, dst, rot, trans, (2, 1), out)
         return out
+
+    def _consensus_start(self, src_xyz, weights, attention, cand_xyz, rot, trans):
+        """The start of the coarse robust solve: the weighted SVD's pose ``rot [B, 3, 3]``,
+        ``trans [B, 3]``, or the consensus pose where more keypoints agree with it."""
+        c_rot, c_trans, c_agreed = consensus_pose(src_xyz, weights, attention, cand_xyz,
+                                                  self.coarse_hypotheses)
+        agreed = agreement(rot.unsqueeze(1), trans.unsqueeze(1), src_xyz, cand_xyz,
+                           CONSENSUS_M)[:, 0]
+        wins = c_agreed > agreed
+        return (torch.where(wins[:, None, None], c_rot, rot),
+                torch.where(wins[:, None], c_trans, trans))
 
     def fine_layers(self, src: dict, dst: dict, rot: torch.Tensor, trans: torch.Tensor,
                     layers=(2, 1), out: dict | None = None, sharpness: float = 1.0,

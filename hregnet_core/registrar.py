@@ -139,6 +139,7 @@ class Registrar:
             if self.plane_m > 0 else LAYERS[1][0]
         self.model = HRegNet(knn_backend=knn, fps_backend=config.fps_backend,
                              coarse_robust_m=config.coarse_robust_m,
+                             coarse_hypotheses=config.coarse_hypotheses,
                              fine_robust_m=config.fine_robust_m, plane_m=self.plane_m,
                              deskew=config.deskew,
                              layer1_keypoints=self.layer1_keypoints)

@@ -178,6 +178,8 @@ def run(args: argparse.Namespace) -> int:
     report = {"root": args.root, "gaps": gaps, "weights": registrar.weights_description,
               "refinement": registrar.refinement,
               "coarse_robust_m": registrar.config.coarse_robust_m,
+              "coarse_hypotheses": registrar.config.coarse_hypotheses
+              if registrar.config.coarse_robust_m > 0 else 0,
               "fine_robust_m": registrar.config.fine_robust_m,
               "plane_m": registrar.plane_m,
               "deskew": registrar.plane_m > 0 and registrar.config.deskew,
@@ -242,7 +244,7 @@ def run(args: argparse.Namespace) -> int:
         return 0
     print(f"weights {report['weights']} on {report['device']}, "
           f"gaps {', '.join(map(str, gaps))}, refinement {report['refinement']}, "
-          f"coarse solve {layer_solve(report['coarse_robust_m'])}, "
+          f"coarse solve {layer_solve(report['coarse_robust_m'], report['coarse_hypotheses'])}, "
           f"fine solve {layer_solve(report['fine_robust_m'])}"
           f"{plane_solve(report['plane_m'], report['deskew'], report['layer1_keypoints'])}, "
           f"precision {report['precision']['features']} / {report['precision']['matchers']}")
@@ -262,10 +264,12 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def layer_solve(robust_m: float) -> str:
+def layer_solve(robust_m: float, hypotheses: int = 0) -> str:
     """How a layer's pose was solved, in words."""
-    return (f"from the candidates, robust at {robust_m:g} m" if robust_m > 0
-            else "one weighted SVD (the paper)")
+    if robust_m <= 0:
+        return "one weighted SVD (the paper)"
+    start = f" from the consensus of {hypotheses} hypotheses" if hypotheses > 0 else ""
+    return f"from the candidates, robust at {robust_m:g} m{start}"
 
 
 def plane_solve(plane_m: float, deskew: bool, keypoints: int) -> str:

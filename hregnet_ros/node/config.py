@@ -60,6 +60,7 @@ class NodeConfig:
     max_range: float = _registrar_param("max_range", range_=(0.0, HUGE))
     coarse_robust_m: float = _registrar_param("coarse_robust_m", range_=(0.0, HUGE))
     fine_robust_m: float = _registrar_param("fine_robust_m", range_=(0.0, HUGE))
+    coarse_hypotheses: int = _registrar_param("coarse_hypotheses", range_=(0, 1 << 20))
     plane_m: float = _registrar_param("plane_m", range_=(0.0, HUGE))
     deskew: bool = _registrar_param("deskew")
     layer1_keypoints: int = _registrar_param("layer1_keypoints", range_=(1024, 1 << 20))
@@ -282,7 +283,8 @@ def registrar_config(config: NodeConfig) -> RegistrarConfig:
                    num_points=config.num_points, voxel_size=config.voxel_size,
                    min_range=config.min_range, max_range=config.max_range,
                    matcher_precision=config.precision, feature_precision=config.precision,
-                   coarse_robust_m=config.coarse_robust_m, fine_robust_m=config.fine_robust_m,
+                   coarse_robust_m=config.coarse_robust_m,
+                   coarse_hypotheses=config.coarse_hypotheses, fine_robust_m=config.fine_robust_m,
                    plane_m=config.plane_m, deskew=config.deskew,
                    layer1_keypoints=config.layer1_keypoints,
                    retry_below_overlap=config.retry_below_overlap,

@@ -73,7 +73,8 @@ def test_benchmark_json_is_pure_json_with_its_progress_as_lines_on_stderr(kitti_
                                                                           fixture_checkpoint):
     result = _hregnet("benchmark", str(kitti_root), "--sequences", "00", "--gap", "1",
                       "--limit", "2", "--weights", str(fixture_checkpoint), "--device", "cpu",
-                      "--coarse-robust-m", "3.5", "--matcher-precision", "float32",
+                      "--coarse-robust-m", "3.5", "--coarse-hypotheses", "50",
+                      "--matcher-precision", "float32",
                       "--retry-below-overlap", "1", "--retry-along-m", "6",
                       "--retry-turns-deg", "15",
                       "--retry-shifts-m", "--retry-budget-ms", "60000", "--json")
@@ -81,6 +82,7 @@ def test_benchmark_json_is_pure_json_with_its_progress_as_lines_on_stderr(kitti_
     assert report["gaps"] == [1] and list(report["sequences"]) == ["00"]
     # the settings that change the figures are in the report
     assert report["coarse_robust_m"] == 3.5 and report["precision"]["matchers"] == "float32"
+    assert report["coarse_hypotheses"] == 50
     assert report["retry"] == {"below_overlap": 1.0, "along_m": [6.0], "turns_deg": [15.0],
                                "shifts_m": [],
                                "budget_ms": 60000.0}

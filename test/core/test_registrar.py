@@ -217,6 +217,25 @@ def test_a_missed_pair_is_retried_from_a_moved_source_and_the_pose_that_lands_is
         assert rte_rre(layer, true_turned)[1] < 5.0
 
 
+def test_the_consensus_start_registers_turns_that_the_weighted_start_misses(
+        shipped_weights, scans, truth):
+    """With the source turned by 60 and 70 deg, past the training's 30 deg, the coarse
+    layer's weighted solve follows the wrong matches and the network misses the pair; the
+    consensus start (``coarse_hypotheses``, the default) finds the turn, with no retry."""
+    with pytest.raises(ValueError, match="coarse_hypotheses"):
+        Registrar(weights=shipped_weights, coarse_hypotheses=-1)
+    weighted, consensus = (Registrar(weights=shipped_weights, refinement="none",
+                                     retry_below_overlap=0.0, **h)
+                           for h in ({"coarse_hypotheses": 0}, {}))
+    for deg in (60.0, 70.0):
+        features = [weighted.extract(turned(scans[0], deg)), weighted.extract(scans[1])]
+        true_turned = truth @ np.linalg.inv(yaw_matrix(deg))
+        rte, rre = rte_rre(weighted.register(*features).transform, true_turned)
+        assert rte > 2.0 and rre > 5.0
+        rte, rre = rte_rre(consensus.register(*features).transform, true_turned)
+        assert rte < 0.1 and rre < 1.0  # 0.01 m and 0.5 deg here
+
+
 def test_a_pair_that_lands_is_not_retried_and_the_setting_is_checked(shipped_weights, scans):
     with pytest.raises(ValueError, match="retry_below_overlap"):
         Registrar(weights=shipped_weights, retry_below_overlap=1.5)
