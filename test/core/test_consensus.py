@@ -13,6 +13,7 @@ from hregnet_core.network import (
     transform_points,
 )
 from hregnet_core.registrar import to_matrix
+from hregnet_core.training.data import yaw_matrix
 
 KEYPOINTS, CANDIDATES, TOP_ATTENTION = 256, 8, 0.6
 # shares of the keypoints: true match among the candidates, a confident wrong pose's, neither
@@ -20,8 +21,8 @@ TRUE_SHARE, WRONG_SHARE, WRONG_WEIGHT = 0.4, 0.25, 4.0
 
 
 def yaw_pose(deg: float, shift) -> tuple[torch.Tensor, torch.Tensor]:
-    c, s = np.cos(np.radians(deg)), np.sin(np.radians(deg))
-    rot = torch.tensor([[[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]], dtype=torch.float32)
+    """A turn about z and a shift as the batched ``(R [1, 3, 3], t [1, 3])``."""
+    rot = torch.as_tensor(yaw_matrix(deg)[:3, :3], dtype=torch.float32).unsqueeze(0)
     return rot, torch.tensor([shift], dtype=torch.float32)
 
 
