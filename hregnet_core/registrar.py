@@ -131,6 +131,10 @@ class Registrar:
         # layer 1 point-to-plane for the network alone; GICP starts from point-to-point's pose,
         # from which it reaches the real pair's reference (README, "Layer 1 point-to-plane")
         self.plane_m = config.plane_m if config.refinement == "none" else 0.0
+        # the coarse layer's consensus start for the network alone; GICP keeps the weighted
+        # SVD's start, whose misses the odometry's priors repair (README, "A consensus start")
+        self.coarse_hypotheses = config.coarse_hypotheses \
+            if config.refinement == "none" and config.coarse_robust_m > 0 else 0
         if config.layer1_keypoints < LAYERS[1][0]:
             raise ValueError(f"layer1_keypoints must be at least the paper's {LAYERS[1][0]}, "
                              f"got {config.layer1_keypoints}")
@@ -139,7 +143,7 @@ class Registrar:
             if self.plane_m > 0 else LAYERS[1][0]
         self.model = HRegNet(knn_backend=knn, fps_backend=config.fps_backend,
                              coarse_robust_m=config.coarse_robust_m,
-                             coarse_hypotheses=config.coarse_hypotheses,
+                             coarse_hypotheses=self.coarse_hypotheses,
                              fine_robust_m=config.fine_robust_m, plane_m=self.plane_m,
                              deskew=config.deskew,
                              layer1_keypoints=self.layer1_keypoints)

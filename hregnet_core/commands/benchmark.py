@@ -178,8 +178,7 @@ def run(args: argparse.Namespace) -> int:
     report = {"root": args.root, "gaps": gaps, "weights": registrar.weights_description,
               "refinement": registrar.refinement,
               "coarse_robust_m": registrar.config.coarse_robust_m,
-              "coarse_hypotheses": registrar.config.coarse_hypotheses
-              if registrar.config.coarse_robust_m > 0 else 0,
+              "coarse_hypotheses": registrar.coarse_hypotheses,
               "fine_robust_m": registrar.config.fine_robust_m,
               "plane_m": registrar.plane_m,
               "deskew": registrar.plane_m > 0 and registrar.config.deskew,

@@ -221,9 +221,14 @@ def test_the_consensus_start_registers_turns_that_the_weighted_start_misses(
         shipped_weights, scans, truth):
     """With the source turned by 60 and 70 deg, past the training's 30 deg, the coarse
     layer's weighted solve follows the wrong matches and the network misses the pair; the
-    consensus start (``coarse_hypotheses``, the default) finds the turn, with no retry."""
+    consensus start (``coarse_hypotheses``, the network alone's default) finds the turn,
+    with no retry."""
     with pytest.raises(ValueError, match="coarse_hypotheses"):
         Registrar(weights=shipped_weights, coarse_hypotheses=-1)
+    # GICP starts from the weighted solve, and the paper's solve has no robust stage to start
+    assert Registrar(weights=shipped_weights, refinement="gicp").model.coarse_hypotheses == 0
+    assert Registrar(weights=shipped_weights, refinement="none",
+                     coarse_robust_m=0.0).model.coarse_hypotheses == 0
     weighted, consensus = (Registrar(weights=shipped_weights, refinement="none",
                                      retry_below_overlap=0.0, **h)
                            for h in ({"coarse_hypotheses": 0}, {}))
