@@ -38,14 +38,15 @@ def sim_pair():
 
 def test_refinement_none_is_the_paper_path(gicp_registrar, sim_pair):
     source, target, _ = sim_pair
-    # GICP starts from the network with layer 1 point-to-point (plane_m applies to the
-    # network alone): bit for bit the network alone with plane_m 0
+    # GICP starts from the network with layer 1 point-to-point and the coarse layer from
+    # the weighted SVD (plane_m and coarse_hypotheses apply to the network alone): bit for
+    # bit the network alone with both off
     paper = Registrar(device="cpu", matcher_precision="float32", feature_precision="float32",
-                      refinement="none", plane_m=0.0)
+                      refinement="none", plane_m=0.0, coarse_hypotheses=0)
     plain, refined = paper.register(source, target), gicp_registrar.register(source, target)
     assert np.array_equal(plain.transform, refined.network_transform)  # bit for bit
     alone = Registrar(device="cpu", matcher_precision="float32", feature_precision="float32",
-                      refinement="none").register(source, target)
+                      refinement="none", coarse_hypotheses=0).register(source, target)
     assert np.array_equal(alone.layers[1], refined.layers[1])
     assert not np.array_equal(alone.transform, refined.network_transform)
     assert plain.fitness is None and plain.information is None and plain.candidate == "network"
