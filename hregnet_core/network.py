@@ -460,10 +460,11 @@ def candidate_pose(src_xyz, weights, attention, cand_xyz, scale_m: float, start,
                          start)
 
 
-# The coarse layer's consensus start (``consensus_pose``): a hypothesis agrees with a keypoint
-# when it puts the keypoint within CONSENSUS_M of one of its candidates (chosen on the
-# dense-town sharp-turn validation drives); the hypotheses' random draws are seeded, so a
-# pair registers the same every time
+# The coarse layer's consensus start (``consensus_pose``; the start was chosen on the
+# dense-town sharp-turn validation drives, its 1.5 m and 1000 hypotheses set beforehand and
+# not swept): a hypothesis agrees with a keypoint when it puts the keypoint within
+# CONSENSUS_M of one of its candidates; the hypotheses' random draws are seeded, so a pair
+# registers the same every time
 CONSENSUS_M, CONSENSUS_SEED = 1.5, 0
 
 
