@@ -104,12 +104,6 @@ def randomisation_of(root: str, sequence: str) -> dict:
     return json.loads(path.read_text()).get("randomisation", {}) if path.is_file() else {}
 
 
-def distortion_of(root: str, sequence: str) -> str:
-    """"distorted" or "compensated" as the sequence's ``drive.json`` records its scans
-    (the recipe's randomised drives), else ""."""
-    return distortion(randomisation_of(root, sequence))
-
-
 def distortion(drive: dict) -> str:
     """"distorted" or "compensated" as a drive's randomisation records its scans, else ""."""
     if "motion_distortion" not in drive:

@@ -72,11 +72,11 @@ def test_a_drive_counts_on_target_by_its_registered_pairs_and_the_split_reads_dr
                                                      "rre_on_target": 1}
     folder = tmp_path / "sequences" / "x"
     folder.mkdir(parents=True)
-    assert tool.distortion_of(str(tmp_path), "x") == ""
+    assert tool.distortion(tool.randomisation_of(str(tmp_path), "x")) == ""
     assert tool.randomisation_of(str(tmp_path), "x") == {}
     (folder / "drive.json").write_text(json.dumps({"randomisation": {"motion_distortion": 1,
                                                                      "beams": 32}}))
-    assert tool.distortion_of(str(tmp_path), "x") == "distorted"
+    assert tool.distortion(tool.randomisation_of(str(tmp_path), "x")) == "distorted"
     assert tool.randomisation_of(str(tmp_path), "x")["beams"] == 32
 
 
