@@ -464,8 +464,20 @@ def candidate_pose(src_xyz, weights, attention, cand_xyz, scale_m: float, start,
 # dense-town sharp-turn validation drives, its 1.5 m and 1000 hypotheses set beforehand and
 # not swept): a hypothesis agrees with a keypoint when it puts the keypoint within
 # CONSENSUS_M of one of its candidates; the hypotheses' random draws are seeded, so a pair
-# registers the same every time
+# registers the same every time. The robust solve's pose is kept only where no fewer
+# keypoints agree with it than with its start (``more_agreed``; chosen on the same drives in
+# the twelfth session): at 6 m the confident wrong matches can pull a right start away
 CONSENSUS_M, CONSENSUS_SEED = 1.5, 0
+
+
+def more_agreed(src_xyz, cand_xyz, pose, other):
+    """``pose`` (``(R [B, 3, 3], t [B, 3])``), or ``other`` where more keypoints agree with it
+    (``agreement`` at ``CONSENSUS_M``)."""
+    agreed = [agreement(r.unsqueeze(1), t.unsqueeze(1), src_xyz, cand_xyz, CONSENSUS_M)[:, 0]
+              for r, t in (pose, other)]
+    wins = agreed[1] > agreed[0]
+    return (torch.where(wins[:, None, None], other[0], pose[0]),
+            torch.where(wins[:, None], other[1], pose[1]))
 
 
 def agreement(rot: torch.Tensor, trans: torch.Tensor, src_xyz: torch.Tensor,
@@ -655,8 +667,11 @@ class HRegNet(nn.Module):
         if robust:
             if self.coarse_hypotheses > 0:
                 rot, trans = self._consensus_start(src["xyz_3"], *coarse[1:4], rot, trans)
+            start = rot, trans
             rot, trans = candidate_pose(src["xyz_3"], *coarse[1:4], self.coarse_robust_m,
                                         (rot, trans), COARSE_ROBUST_ITERATIONS)
+            if self.coarse_hypotheses > 0:  # the solve must not lose the start's consensus
+                rot, trans = more_agreed(src["xyz_3"], coarse[3], (rot, trans), start)
         out = {"rotation_3": rot, "translation_3": trans, "weights_3": weights}
         self.fine_layers(src, dst, rot, trans, (2, 1), out)
         return out
@@ -664,13 +679,9 @@ class HRegNet(nn.Module):
     def _consensus_start(self, src_xyz, weights, attention, cand_xyz, rot, trans):
         """The start of the coarse robust solve: the weighted SVD's pose ``rot [B, 3, 3]``,
         ``trans [B, 3]``, or the consensus pose where more keypoints agree with it."""
-        c_rot, c_trans, c_agreed = consensus_pose(src_xyz, weights, attention, cand_xyz,
-                                                  self.coarse_hypotheses)
-        agreed = agreement(rot.unsqueeze(1), trans.unsqueeze(1), src_xyz, cand_xyz,
-                           CONSENSUS_M)[:, 0]
-        wins = c_agreed > agreed
-        return (torch.where(wins[:, None, None], c_rot, rot),
-                torch.where(wins[:, None], c_trans, trans))
+        c_rot, c_trans, _ = consensus_pose(src_xyz, weights, attention, cand_xyz,
+                                           self.coarse_hypotheses)
+        return more_agreed(src_xyz, cand_xyz, (rot, trans), (c_rot, c_trans))
 
     def fine_layers(self, src: dict, dst: dict, rot: torch.Tensor, trans: torch.Tensor,
                     layers=(2, 1), out: dict | None = None, sharpness: float = 1.0,

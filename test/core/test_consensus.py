@@ -1,15 +1,19 @@
 """The coarse layer's consensus start (network.consensus_pose, HRegNet._consensus_start)."""
 import numpy as np
+import pytest
 import torch
 from torch import nn
 
 from hregnet_core.kabsch import weighted_kabsch
 from hregnet_core.metrics import rte_rre
 from hregnet_core.network import (
+    COARSE_ROBUST_ITERATIONS,
     CONSENSUS_M,
     HRegNet,
     agreement,
+    candidate_pose,
     consensus_pose,
+    more_agreed,
     transform_points,
 )
 from hregnet_core.registrar import to_matrix
@@ -26,10 +30,13 @@ def yaw_pose(deg: float, shift) -> tuple[torch.Tensor, torch.Tensor]:
     return rot, torch.tensor([shift], dtype=torch.float32)
 
 
-def sharp_turn_candidates(seed: int = 0):
+WRONG_POSE = (5.0, [2.0, 0.0, 0.0])  # the turn missed
+
+
+def sharp_turn_candidates(seed: int = 0, wrong=WRONG_POSE):
     """Coarse candidates as at a sharp turn: 40 % of the keypoints have their true match (a
     35 deg turn, 6 m on) in one of their 8 candidate slots, 0.1 m off; 25 % instead a match
-    under a wrong pose (5 deg, 2 m on: the turn missed), 0.5 m off, and four times the
+    under a wrong pose (``wrong``: deg, shift), 0.5 m off, and four times the
     confidence; the rest only random candidates. Each keypoint gives its match (or a random
     candidate) 60 % of its attention. Returns keypoints [1, N, 3], weights [1, N], attention
     [1, N, k], candidates [1, N, k, 3], the true pose and how many keypoints have their
@@ -41,7 +48,7 @@ def sharp_turn_candidates(seed: int = 0):
     group = rng.choice(3, KEYPOINTS, p=[TRUE_SHARE, WRONG_SHARE, 1 - TRUE_SHARE - WRONG_SHARE])
     slots = rng.integers(0, CANDIDATES, KEYPOINTS)
     for kind, (deg, shift, noise_m) in enumerate(((35.0, [6.0, 1.0, 0.0], 0.1),
-                                                  (5.0, [2.0, 0.0, 0.0], 0.5))):
+                                                  (*wrong, 0.5))):
         rot, trans = yaw_pose(deg, shift)
         mine = group == kind
         moved = src[mine] @ rot[0].numpy().T + trans[0].numpy()
@@ -139,3 +146,37 @@ def test_the_coarse_robust_solve_starts_from_the_consensus_where_more_keypoints_
         rte, rre = coarse_pose(HRegNet(coarse_robust_m=6.0, coarse_hypotheses=1000),
                                monkeypatch, candidates, clean=True)
         assert rte < 1e-3 and rre < 1e-3
+
+
+def test_more_agreed_takes_the_other_pose_only_where_more_keypoints_agree_with_it():
+    src = torch.tensor([[[0.0, 0.0, 0.0], [10.0, 0.0, 0.0]]]).expand(3, -1, -1)
+    cand = src.unsqueeze(2).clone()  # each keypoint's one candidate: itself
+    still = torch.eye(3).expand(3, 3, 3), torch.zeros(3, 3)
+    # the other pose: 5 m along y (no keypoint agrees), none (a tie), and, in the third
+    # batch item, none while the first pose is 5 m along y
+    pose = still[0], torch.tensor([[0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 5.0, 0.0]])
+    other = still[0], torch.tensor([[0.0, 5.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    pose = pose[0], pose[1].clone()
+    pose[1][1, 0] = 0.1  # a tie (both agree with both keypoints) keeps the first pose
+    _, trans = more_agreed(src, cand, pose, other)
+    torch.testing.assert_close(trans, torch.tensor([[0.0, 0.0, 0.0], [0.1, 0.0, 0.0],
+                                                    [0.0, 0.0, 0.0]]), rtol=0, atol=0)
+
+
+def test_the_coarse_robust_solve_keeps_the_consensus_where_a_near_wrong_pose_pulls_it(
+        monkeypatch):
+    """A wrong pose 6 deg and 3 m from the true one (the sharp turn's 35 deg and 6 m): its
+    confident matches lie within the 6 m robust scale, and the solve from the consensus
+    follows them off; the coarse layer keeps the consensus instead."""
+    candidates = sharp_turn_candidates(wrong=(29.0, [3.0, 0.0, 0.0]))
+    src, weights, attention, cand, truth, _ = candidates
+    with torch.no_grad():
+        start = consensus_pose(src, weights, attention, cand, 1000)[:2]
+        rte, rre = pose_error(*start, truth)
+        assert rte < 1.0 and rre < 1.5
+        drifted = candidate_pose(src, weights, attention, cand, 6.0, start,
+                                 COARSE_ROBUST_ITERATIONS)
+        rte, rre = pose_error(*drifted, truth)
+        assert rte > 2.0 and rre > 4.0
+        assert coarse_pose(HRegNet(coarse_robust_m=6.0, coarse_hypotheses=1000), monkeypatch,
+                           candidates) == pytest.approx(pose_error(*start, truth), abs=1e-4)

@@ -195,15 +195,17 @@ def test_overlap_is_the_share_of_source_points_landing_on_the_target(shipped_wei
 
 def test_a_missed_pair_is_retried_from_a_moved_source_and_the_pose_that_lands_is_kept(
         shipped_weights, scans, truth):
-    """Turned by 90 deg, far outside the training's turns, the source is missed; a retry that
-    turns it back by 90 deg finds the true pose of the turned source."""
+    """Turned by 90 deg, far outside the training's turns, the source is missed from the
+    weighted start (the consensus start finds it: the next test); a retry that turns it back
+    by 90 deg finds the true pose of the turned source."""
     from hregnet_core.metrics import rte_rre
 
     source, target = turned(scans[0], 90.0), scans[1]
     true_turned = truth @ np.linalg.inv(yaw_matrix(90.0))
-    missed = Registrar(weights=shipped_weights, refinement="none", retry_below_overlap=0.0)
+    missed = Registrar(weights=shipped_weights, refinement="none", retry_below_overlap=0.0,
+                       coarse_hypotheses=0)
     retried = Registrar(weights=shipped_weights, refinement="none", retry_along_m=[],
-                        retry_turns_deg=[-90.0], retry_shifts_m=[])
+                        retry_turns_deg=[-90.0], retry_shifts_m=[], coarse_hypotheses=0)
     features = [missed.extract(source), missed.extract(target)]
     alone, again = missed.register(*features), retried.register(*features)
     assert alone.overlap is None and alone.retries == 0
@@ -219,7 +221,7 @@ def test_a_missed_pair_is_retried_from_a_moved_source_and_the_pose_that_lands_is
 
 def test_the_consensus_start_registers_turns_that_the_weighted_start_misses(
         shipped_weights, scans, truth):
-    """With the source turned by 60 and 70 deg, past the training's 30 deg, the coarse
+    """With the source turned by 60 to 120 deg, past the training's 30 deg, the coarse
     layer's weighted solve follows the wrong matches and the network misses the pair; the
     consensus start (``coarse_hypotheses``, the network alone's default) finds the turn,
     with no retry."""
@@ -232,7 +234,8 @@ def test_the_consensus_start_registers_turns_that_the_weighted_start_misses(
     weighted, consensus = (Registrar(weights=shipped_weights, refinement="none",
                                      retry_below_overlap=0.0, **h)
                            for h in ({"coarse_hypotheses": 0}, {}))
-    for deg in (60.0, 70.0):
+    # 90 and 120 deg since the robust solve keeps the consensus it starts from
+    for deg in (60.0, 70.0, 90.0, 120.0):
         features = [weighted.extract(turned(scans[0], deg)), weighted.extract(scans[1])]
         true_turned = truth @ np.linalg.inv(yaw_matrix(deg))
         rte, rre = rte_rre(weighted.register(*features).transform, true_turned)
