@@ -1,4 +1,5 @@
-"""The coarse layer's consensus start (network.consensus_pose, HRegNet._consensus_start)."""
+"""The coarse layer's consensus start (network.consensus_pose, HRegNet._consensus_start) and
+its keeping by the robust solve (network.more_agreed)."""
 import numpy as np
 import pytest
 import torch
@@ -151,16 +152,13 @@ def test_the_coarse_robust_solve_starts_from_the_consensus_where_more_keypoints_
 def test_more_agreed_takes_the_other_pose_only_where_more_keypoints_agree_with_it():
     src = torch.tensor([[[0.0, 0.0, 0.0], [10.0, 0.0, 0.0]]]).expand(3, -1, -1)
     cand = src.unsqueeze(2).clone()  # each keypoint's one candidate: itself
-    still = torch.eye(3).expand(3, 3, 3), torch.zeros(3, 3)
-    # the other pose: 5 m along y (no keypoint agrees), none (a tie), and, in the third
-    # batch item, none while the first pose is 5 m along y
-    pose = still[0], torch.tensor([[0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 5.0, 0.0]])
-    other = still[0], torch.tensor([[0.0, 5.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
-    pose = pose[0], pose[1].clone()
-    pose[1][1, 0] = 0.1  # a tie (both agree with both keypoints) keeps the first pose
-    _, trans = more_agreed(src, cand, pose, other)
-    torch.testing.assert_close(trans, torch.tensor([[0.0, 0.0, 0.0], [0.1, 0.0, 0.0],
-                                                    [0.0, 0.0, 0.0]]), rtol=0, atol=0)
+    rot = torch.eye(3).expand(3, 3, 3)
+    # per batch item, the pose's and the other's shift and how many keypoints agree:
+    # 0 m (2) against 5 m along y (0); 0.1 m (2) against 0 m (2), a tie; 5 m (0) against 0 m (2)
+    pose = torch.tensor([[0.0, 0.0, 0.0], [0.1, 0.0, 0.0], [0.0, 5.0, 0.0]])
+    other = torch.tensor([[0.0, 5.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    _, trans = more_agreed(src, cand, (rot, pose), (rot, other))
+    torch.testing.assert_close(trans, torch.stack([pose[0], pose[1], other[2]]), rtol=0, atol=0)
 
 
 def test_the_coarse_robust_solve_keeps_the_consensus_where_a_near_wrong_pose_pulls_it(
