@@ -31,8 +31,9 @@
     fine_robust_m: 16.0
     # with refinement none and coarse_robust_m, the coarse layer's solve starts from the pose that
     # the most coarse keypoints agree with (within 1.5 m of a candidate) among this many fits of
-    # three candidate matches each, where more agree with it than with the paper's pose; with GICP,
-    # and at 0, from the paper's pose (read-only)
+    # three candidate matches each, where more agree with it than with the paper's pose, and keeps
+    # that start where the solve's pose has fewer agreeing; with GICP, and at 0, from the paper's
+    # pose (read-only)
     coarse_hypotheses: 1000
     # with refinement none, layer 1's pose solved point-to-plane from its candidates and the
     # target's surface normals, with robust weights at this distance from the plane, m (its matcher

@@ -76,8 +76,10 @@ class RegistrarConfig:
                                            "the most coarse keypoints agree with (within "
                                            "1.5 m of a candidate) among this many fits of "
                                            "three candidate matches each, where more agree "
-                                           "with it than with the paper's pose; with GICP, "
-                                           "and at 0, from the paper's pose")
+                                           "with it than with the paper's pose, and keeps "
+                                           "that start where the solve's pose has fewer "
+                                           "agreeing; with GICP, and at 0, from the paper's "
+                                           "pose")
     plane_m: float = setting(0.3, "with refinement none, layer 1's pose solved "
                                   "point-to-plane from its candidates and the target's "
                                   "surface normals, with robust weights at this distance "
