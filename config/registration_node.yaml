@@ -31,10 +31,10 @@
     fine_robust_m: 16.0
     # with refinement none and coarse_robust_m, the coarse layer's solve starts from the pose that
     # the most coarse keypoints agree with (within 1.5 m of a candidate) among this many fits of
-    # three candidate matches each, where more agree with it than with the paper's pose, and keeps
-    # that start where the solve's pose has fewer agreeing; with GICP, and at 0, from the paper's
-    # pose (read-only)
-    coarse_hypotheses: 1000
+    # three candidate matches each (half drawn by confidence, half with every keypoint as likely),
+    # where more agree with it than with the paper's pose, and keeps that start where the solve's
+    # pose has fewer agreeing; with GICP, and at 0, from the paper's pose (read-only)
+    coarse_hypotheses: 2000
     # with refinement none, layer 1's pose solved point-to-plane from its candidates and the
     # target's surface normals, with robust weights at this distance from the plane, m (its matcher
     # run three times, at 4, 2 and 1 times this scale); with GICP, and at 0, point-to-point, as

@@ -71,15 +71,16 @@ class RegistrarConfig:
                                           "weighted SVD of the virtual points (the paper)")
     fine_robust_m: float = setting(16.0, "the same for each fine layer's pose, at this scale, "
                                         "m | 0: the paper's weighted SVD")
-    coarse_hypotheses: int = setting(1000, "with refinement none and coarse_robust_m, the "
+    coarse_hypotheses: int = setting(2000, "with refinement none and coarse_robust_m, the "
                                            "coarse layer's solve starts from the pose that "
                                            "the most coarse keypoints agree with (within "
                                            "1.5 m of a candidate) among this many fits of "
-                                           "three candidate matches each, where more agree "
-                                           "with it than with the paper's pose, and keeps "
-                                           "that start where the solve's pose has fewer "
-                                           "agreeing; with GICP, and at 0, from the paper's "
-                                           "pose")
+                                           "three candidate matches each (half drawn by "
+                                           "confidence, half with every keypoint as likely), "
+                                           "where more agree with it than with the paper's "
+                                           "pose, and keeps that start where the solve's pose "
+                                           "has fewer agreeing; with GICP, and at 0, from the "
+                                           "paper's pose")
     plane_m: float = setting(0.3, "with refinement none, layer 1's pose solved "
                                   "point-to-plane from its candidates and the target's "
                                   "surface normals, with robust weights at this distance "

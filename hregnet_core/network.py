@@ -461,12 +461,15 @@ def candidate_pose(src_xyz, weights, attention, cand_xyz, scale_m: float, start,
 
 
 # The coarse layer's consensus start (``consensus_pose``; the start was chosen on the
-# dense-town sharp-turn validation drives, its 1.5 m and 1000 hypotheses set beforehand and
-# not swept): a hypothesis agrees with a keypoint when it puts the keypoint within
-# CONSENSUS_M of one of its candidates; the hypotheses' random draws are seeded, so a pair
-# registers the same every time. The robust solve's pose is kept only where no fewer
-# keypoints agree with it than with its start (``more_agreed``; chosen on the same drives in
-# the twelfth session): at 6 m the confident wrong matches can pull a right start away
+# dense-town sharp-turn validation drives, its 1.5 m set beforehand; its 2000 hypotheses, half
+# of them drawn with every keypoint as likely, chosen in the thirteenth session on the
+# validation and dense-town drives' pairs that turn 35 deg or more at gaps 15 and 20, where
+# 1000 drawn by confidence alone missed more): a hypothesis agrees with a keypoint when it
+# puts the keypoint within CONSENSUS_M of one of its candidates; the hypotheses' random draws
+# are seeded, so a pair registers the same every time. The robust solve's pose is kept only
+# where no fewer keypoints agree with it than with its start (``more_agreed``; chosen on the
+# same drives in the twelfth session): at 6 m the confident wrong matches can pull a right
+# start away
 CONSENSUS_M, CONSENSUS_SEED = 1.5, 0
 
 
@@ -495,29 +498,43 @@ def agreement(rot: torch.Tensor, trans: torch.Tensor, src_xyz: torch.Tensor,
 def consensus_pose(src_xyz, weights, attention, cand_xyz, hypotheses: int,
                    inlier_m: float = CONSENSUS_M):
     """The pose that most coarse keypoints agree with (``agreement``) among ``hypotheses``
-    rigid fits of three candidate correspondences each, drawn in proportion to their
-    weights (keypoint confidence ``weights [B, N]`` times ``attention [B, N, k]``, as
-    ``candidate_pose`` weighs them), with its agreement: ``(R [B, 3, 3], t [B, 3], [B])``.
+    rigid fits of three candidate correspondences each, with its agreement: ``(R [B, 3, 3],
+    t [B, 3], [B])``. Half the fits (the odd one too) draw their correspondences in
+    proportion to their weights (keypoint confidence ``weights [B, N]`` times ``attention
+    [B, N, k]``, as ``candidate_pose`` weighs them), the other half with every keypoint as
+    likely (``attention`` alone).
 
     Hypothesise-and-verify (RANSAC, Fischler and Bolles 1981) over the coarse matcher's
     candidates: the weighted solves follow the confident majority, which at a sharp turn
     can be wrong while a third of the keypoints still have their true match among their
-    candidates."""
-    batch, n, k = attention.shape
-    flat = (weights.unsqueeze(-1) * attention).flatten(1).float()
-    cdf = torch.cumsum(flat, dim=1)
-    generator = torch.Generator(device=flat.device).manual_seed(CONSENSUS_SEED)
-    draws = torch.rand(batch, hypotheses * 3, generator=generator, device=flat.device)
-    picks = torch.searchsorted(cdf, draws * cdf[:, -1:]).clamp(max=n * k - 1)
-    points = src_xyz.unsqueeze(2).expand_as(cand_xyz).flatten(1, 2)
-    gather = lambda x: torch.gather(x, 1, picks.unsqueeze(-1).expand(-1, -1, 3))  # noqa: E731
-    fit = [gather(x).reshape(batch * hypotheses, 3, 3) for x in (points, cand_xyz.flatten(1, 2))]
-    rot, trans = weighted_kabsch(*fit, torch.ones_like(fit[0][..., 0]))
-    rot, trans = rot.reshape(batch, hypotheses, 3, 3), trans.reshape(batch, hypotheses, 3)
+    candidates; those keypoints are often not the confident ones, hence the even draws."""
+    confident = hypotheses - hypotheses // 2
+    fits = [_three_point_fits(src_xyz, (weights.unsqueeze(-1) * attention).flatten(1).float(),
+                              cand_xyz, confident, CONSENSUS_SEED)]
+    if hypotheses // 2:
+        fits.append(_three_point_fits(src_xyz, attention.flatten(1).float(), cand_xyz,
+                                      hypotheses // 2, CONSENSUS_SEED + 1))
+    rot, trans = (torch.cat(parts, dim=1) for parts in zip(*fits))
     agreed = agreement(rot, trans, src_xyz, cand_xyz, inlier_m)
     best = agreed.argmax(dim=1)
-    pick = torch.arange(batch, device=flat.device)
+    pick = torch.arange(rot.shape[0], device=rot.device)
     return rot[pick, best], trans[pick, best], agreed[pick, best]
+
+
+def _three_point_fits(src_xyz, flat, cand_xyz, count: int, seed: int):
+    """``count`` rigid fits ``(R [B, count, 3, 3], t [B, count, 3])``, each of three of the
+    candidate correspondences ``src_xyz [B, N, 3]`` -> ``cand_xyz [B, N, k, 3]`` drawn in
+    proportion to ``flat [B, N * k]`` (seeded: a pair registers the same every time)."""
+    batch = cand_xyz.shape[0]
+    cdf = torch.cumsum(flat, dim=1)
+    generator = torch.Generator(device=flat.device).manual_seed(seed)
+    draws = torch.rand(batch, count * 3, generator=generator, device=flat.device)
+    picks = torch.searchsorted(cdf, draws * cdf[:, -1:]).clamp(max=flat.shape[1] - 1)
+    points = src_xyz.unsqueeze(2).expand_as(cand_xyz).flatten(1, 2)
+    gather = lambda x: torch.gather(x, 1, picks.unsqueeze(-1).expand(-1, -1, 3))  # noqa: E731
+    fit = [gather(x).reshape(batch * count, 3, 3) for x in (points, cand_xyz.flatten(1, 2))]
+    rot, trans = weighted_kabsch(*fit, torch.ones_like(fit[0][..., 0]))
+    return rot.reshape(batch, count, 3, 3), trans.reshape(batch, count, 3)
 
 
 # The point-to-plane solve of layer 1 (``plane_pose``; chosen on the validation drives): the

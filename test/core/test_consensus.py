@@ -10,7 +10,9 @@ from hregnet_core.metrics import rte_rre
 from hregnet_core.network import (
     COARSE_ROBUST_ITERATIONS,
     CONSENSUS_M,
+    CONSENSUS_SEED,
     HRegNet,
+    _three_point_fits,
     agreement,
     candidate_pose,
     consensus_pose,
@@ -84,7 +86,7 @@ def test_the_consensus_finds_the_pose_that_a_confident_wrong_minority_hides():
     virtual = (attention.unsqueeze(-1) * cand).sum(dim=2)
     svd = weighted_kabsch(src, virtual, weights)
     assert pose_error(*svd, truth)[0] > 2.0  # the paper's solve follows the weights
-    rot, trans, agreed = consensus_pose(src, weights, attention, cand, 1000)
+    rot, trans, agreed = consensus_pose(src, weights, attention, cand, 2000)
     rte, rre = pose_error(rot, trans, truth)
     assert rte < 0.5 and rre < 1.0
     # about the keypoints with their true match, and far more than the SVD's pose
@@ -137,14 +139,14 @@ def test_the_coarse_robust_solve_starts_from_the_consensus_where_more_keypoints_
     plain = HRegNet(coarse_robust_m=6.0)
     with torch.no_grad():
         assert coarse_pose(plain, monkeypatch, candidates)[0] > 2.0
-        rte, rre = coarse_pose(HRegNet(coarse_robust_m=6.0, coarse_hypotheses=1000),
+        rte, rre = coarse_pose(HRegNet(coarse_robust_m=6.0, coarse_hypotheses=2000),
                                monkeypatch, candidates)
         # a coarse layer's accuracy (the robust solve at 6 m still feels the wrong matches)
         assert rte < 1.0 and rre < 2.0
         # the paper's solve has no robust stage to start: the consensus does not enter
-        assert coarse_pose(HRegNet(coarse_hypotheses=1000), monkeypatch, candidates)[0] > 2.0
+        assert coarse_pose(HRegNet(coarse_hypotheses=2000), monkeypatch, candidates)[0] > 2.0
         # where the weighted SVD is right already, it stays the start
-        rte, rre = coarse_pose(HRegNet(coarse_robust_m=6.0, coarse_hypotheses=1000),
+        rte, rre = coarse_pose(HRegNet(coarse_robust_m=6.0, coarse_hypotheses=2000),
                                monkeypatch, candidates, clean=True)
         assert rte < 1e-3 and rre < 1e-3
 
@@ -166,15 +168,31 @@ def test_the_coarse_robust_solve_keeps_the_consensus_where_a_near_wrong_pose_pul
     """A wrong pose 6 deg and 3 m from the true one (the sharp turn's 35 deg and 6 m): its
     confident matches lie within the 6 m robust scale, and the solve from the consensus
     follows them off; the coarse layer keeps the consensus instead."""
-    candidates = sharp_turn_candidates(wrong=(29.0, [3.0, 0.0, 0.0]))
+    candidates = sharp_turn_candidates(seed=2, wrong=(29.0, [3.0, 0.0, 0.0]))
     src, weights, attention, cand, truth, _ = candidates
     with torch.no_grad():
-        start = consensus_pose(src, weights, attention, cand, 1000)[:2]
+        start = consensus_pose(src, weights, attention, cand, 2000)[:2]
         rte, rre = pose_error(*start, truth)
         assert rte < 1.0 and rre < 1.5
         drifted = candidate_pose(src, weights, attention, cand, 6.0, start,
                                  COARSE_ROBUST_ITERATIONS)
         rte, rre = pose_error(*drifted, truth)
         assert rte > 2.0 and rre > 4.0
-        assert coarse_pose(HRegNet(coarse_robust_m=6.0, coarse_hypotheses=1000), monkeypatch,
+        assert coarse_pose(HRegNet(coarse_robust_m=6.0, coarse_hypotheses=2000), monkeypatch,
                            candidates) == pytest.approx(pose_error(*start, truth), abs=1e-4)
+
+
+def test_half_the_fits_draw_every_keypoint_as_likely_so_unconfident_true_matches_count():
+    """Where the keypoints with their true match are the least confident (a hundredth of
+    the others' weight), fits drawn by confidence almost never take three of them; the half
+    drawn with every keypoint as likely does."""
+    src, weights, attention, cand, truth, _ = sharp_turn_candidates(seed=4)
+    true_match = ((cand - transform_points(src, *truth).unsqueeze(2)).norm(dim=-1)
+                  < 0.5).any(dim=-1)
+    weights = torch.where(true_match, 0.01, weights)
+    confident = _three_point_fits(src, (weights.unsqueeze(-1) * attention).flatten(1), cand,
+                                  1000, CONSENSUS_SEED)
+    best = agreement(*confident, src, cand, CONSENSUS_M).argmax(dim=1)
+    assert pose_error(confident[0][:, best[0]], confident[1][:, best[0]], truth)[0] > 2.0
+    rte, rre = pose_error(*consensus_pose(src, weights, attention, cand, 2000)[:2], truth)
+    assert rte < 0.5 and rre < 1.0
