@@ -470,7 +470,7 @@ def candidate_pose(src_xyz, weights, attention, cand_xyz, scale_m: float, start,
 # where no fewer keypoints agree with it than with its start (``more_agreed``; chosen on the
 # same drives in the twelfth session): at 6 m the confident wrong matches can pull a right
 # start away
-CONSENSUS_M, CONSENSUS_SEED = 1.5, 0
+CONSENSUS_M, CONSENSUS_SEED, CONSENSUS_EVEN_SHARE = 1.5, 0, 0.5
 
 
 def more_agreed(src_xyz, cand_xyz, pose, other):
@@ -496,24 +496,23 @@ def agreement(rot: torch.Tensor, trans: torch.Tensor, src_xyz: torch.Tensor,
 
 
 def consensus_pose(src_xyz, weights, attention, cand_xyz, hypotheses: int,
-                   inlier_m: float = CONSENSUS_M):
+                   inlier_m: float = CONSENSUS_M, even_share: float = CONSENSUS_EVEN_SHARE):
     """The pose that most coarse keypoints agree with (``agreement``) among ``hypotheses``
     rigid fits of three candidate correspondences each, with its agreement: ``(R [B, 3, 3],
-    t [B, 3], [B])``. Half the fits (the odd one too) draw their correspondences in
-    proportion to their weights (keypoint confidence ``weights [B, N]`` times ``attention
-    [B, N, k]``, as ``candidate_pose`` weighs them), the other half with every keypoint as
-    likely (``attention`` alone).
+    t [B, 3], [B])``. ``even_share`` of the fits (rounded down) draw their correspondences
+    with every keypoint as likely (by ``attention [B, N, k]`` alone), the others in
+    proportion to their weights (keypoint confidence ``weights [B, N]`` times ``attention``,
+    as ``candidate_pose`` weighs them).
 
     Hypothesise-and-verify (RANSAC, Fischler and Bolles 1981) over the coarse matcher's
     candidates: the weighted solves follow the confident majority, which at a sharp turn
     can be wrong while a third of the keypoints still have their true match among their
     candidates; those keypoints are often not the confident ones, hence the even draws."""
-    confident = hypotheses - hypotheses // 2
-    fits = [_three_point_fits(src_xyz, (weights.unsqueeze(-1) * attention).flatten(1).float(),
-                              cand_xyz, confident, CONSENSUS_SEED)]
-    if hypotheses // 2:
-        fits.append(_three_point_fits(src_xyz, attention.flatten(1).float(), cand_xyz,
-                                      hypotheses // 2, CONSENSUS_SEED + 1))
+    even = int(hypotheses * even_share)
+    fits = [_three_point_fits(src_xyz, flat, cand_xyz, count, seed) for flat, count, seed in (
+        ((weights.unsqueeze(-1) * attention).flatten(1).float(), hypotheses - even,
+         CONSENSUS_SEED),
+        (attention.flatten(1).float(), even, CONSENSUS_SEED + 1)) if count]
     rot, trans = (torch.cat(parts, dim=1) for parts in zip(*fits))
     agreed = agreement(rot, trans, src_xyz, cand_xyz, inlier_m)
     best = agreed.argmax(dim=1)
@@ -697,7 +696,8 @@ class HRegNet(nn.Module):
         """The start of the coarse robust solve: the weighted SVD's pose ``rot [B, 3, 3]``,
         ``trans [B, 3]``, or the consensus pose where more keypoints agree with it."""
         c_rot, c_trans, _ = consensus_pose(src_xyz, weights, attention, cand_xyz,
-                                           self.coarse_hypotheses)
+                                           self.coarse_hypotheses,
+                                           even_share=CONSENSUS_EVEN_SHARE)
         return more_agreed(src_xyz, cand_xyz, (rot, trans), (c_rot, c_trans))
 
     def fine_layers(self, src: dict, dst: dict, rot: torch.Tensor, trans: torch.Tensor,

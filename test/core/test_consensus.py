@@ -10,9 +10,7 @@ from hregnet_core.metrics import rte_rre
 from hregnet_core.network import (
     COARSE_ROBUST_ITERATIONS,
     CONSENSUS_M,
-    CONSENSUS_SEED,
     HRegNet,
-    _three_point_fits,
     agreement,
     candidate_pose,
     consensus_pose,
@@ -190,9 +188,7 @@ def test_half_the_fits_draw_every_keypoint_as_likely_so_unconfident_true_matches
     true_match = ((cand - transform_points(src, *truth).unsqueeze(2)).norm(dim=-1)
                   < 0.5).any(dim=-1)
     weights = torch.where(true_match, 0.01, weights)
-    confident = _three_point_fits(src, (weights.unsqueeze(-1) * attention).flatten(1), cand,
-                                  1000, CONSENSUS_SEED)
-    best = agreement(*confident, src, cand, CONSENSUS_M).argmax(dim=1)
-    assert pose_error(confident[0][:, best[0]], confident[1][:, best[0]], truth)[0] > 2.0
+    confident = consensus_pose(src, weights, attention, cand, 1000, even_share=0.0)
+    assert pose_error(*confident[:2], truth)[0] > 2.0
     rte, rre = pose_error(*consensus_pose(src, weights, attention, cand, 2000)[:2], truth)
     assert rte < 0.5 and rre < 1.0

@@ -1,0 +1,74 @@
+"""tools/consensus_sweep.py: the coarse layer's consensus start at several hypothesis counts
+and even shares, on the pairs that turn the most."""
+import argparse
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from hregnet_core import network
+from hregnet_core.kitti import KittiSequence, gap_pairs
+from hregnet_core.metrics import rte_rre
+from hregnet_core.registrar import Registrar, to_matrix
+from hregnet_core.simulator import ScannerConfig, simulate_drive
+from hregnet_core.training.card import EXACT
+
+_spec = importlib.util.spec_from_file_location(
+    "consensus_sweep", Path(__file__).parents[2] / "tools" / "consensus_sweep.py")
+tool = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(tool)
+
+
+def test_each_arm_matches_the_pair_with_its_own_consensus_and_the_settings_are_restored(
+        tmp_path, capsys, monkeypatch):
+    simulate_drive(tmp_path, "00", frames=11, seed=5, progress=False,
+                   scanner=ScannerConfig(azimuth_steps=900))
+    drawn = []  # (hypotheses, even share) of each consensus the arms run
+    real = network.consensus_pose
+
+    def spy(*args, even_share, **kwargs):
+        drawn.append((args[4], even_share))
+        return real(*args, even_share=even_share, **kwargs)
+
+    monkeypatch.setattr(network, "consensus_pose", spy)
+    shipped = network.CONSENSUS_EVEN_SHARE
+    assert tool.main([str(tmp_path), "--gaps", "10", "--min-turn", "0", "--arms", "0:0",
+                      "30:0", "30:1", "--json"]) == 0
+    assert network.CONSENSUS_EVEN_SHARE == shipped
+    assert drawn == [(30, 0.0), (30, 1.0)]  # the first arm has the consensus off
+    report = json.loads(capsys.readouterr().out)
+    assert list(report["arms"]) == ["0:0", "30:0", "30:1"]
+    (pair,) = report["pairs"]
+    assert (pair["source"], pair["gap"]) == (0, 10)
+    for s in report["arms"].values():
+        assert s["pairs"] == 1
+        assert s["registered"] - report["arms"]["0:0"]["registered"] == s["gained"] - s["lost"]
+    # the first arm's errors are those of a Registrar built with the consensus off
+    sequence = KittiSequence(tmp_path, "00")
+    plain = Registrar(refinement="none", coarse_hypotheses=0, **EXACT)
+    with torch.inference_mode():
+        out = plain.model.match(plain.extract(sequence.scan(0)).pyramid,
+                                plain.extract(sequence.scan(10)).pyramid)
+    truth = gap_pairs(sequence.poses_lidar, 10)[0][2]
+    final = rte_rre(to_matrix(out["rotation_1"], out["translation_1"]), truth)
+    assert pair["arms"]["0:0"][2:] == pytest.approx([float(e) for e in final], abs=1e-6)
+
+
+def test_the_consensus_settings_are_set_within_the_context_only():
+    model = network.HRegNet(coarse_robust_m=6.0, coarse_hypotheses=2000)
+    shipped = network.CONSENSUS_EVEN_SHARE
+    with pytest.raises(RuntimeError):
+        with tool.consensus_set(model, 10, 1.0):
+            assert (model.coarse_hypotheses, network.CONSENSUS_EVEN_SHARE) == (10, 1.0)
+            raise RuntimeError("an arm failed")
+    assert (model.coarse_hypotheses, network.CONSENSUS_EVEN_SHARE) == (2000, shipped)
+
+
+def test_an_arm_is_a_count_and_a_share():
+    assert tool.parse_arm("2000:0.25") == (2000, 0.25)
+    assert tool.parse_arm("500") == (500, network.CONSENSUS_EVEN_SHARE)
+    for bad in ("-1:0.5", "100:1.5"):
+        with pytest.raises(argparse.ArgumentTypeError, match="HYPOTHESES:SHARE"):
+            tool.parse_arm(bad)
