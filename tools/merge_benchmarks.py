@@ -100,14 +100,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"merge_benchmarks: {error}", file=sys.stderr)
         return 2
     if args.plot_breakdown:
-        from hregnet_core.plots import plot_recall_breakdown
+        from hregnet_core.commands.benchmark import plot_breakdown
 
-        plot_recall_breakdown(args.plot_breakdown, {"frame gap": pooled["by_gap"],
-                                                    "speed (m/s)": pooled["by_speed_m_s"],
-                                                    "turn (deg)": pooled["by_turn_deg"]},
-                              title=f"{pooled['root']}: gaps {pooled['gaps'][0]}-"
-                                    f"{pooled['gaps'][-1]}, {pooled['overall']['pairs']} pairs")
-        pooled["plot_breakdown"] = args.plot_breakdown
+        plot_breakdown(args.plot_breakdown, pooled,
+                       f"{pooled['root']}: gaps {pooled['gaps'][0]}-{pooled['gaps'][-1]}, "
+                       f"{pooled['overall']['pairs']} pairs")
     if args.json:
         print(json.dumps(pooled))
         return 0

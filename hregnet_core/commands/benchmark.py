@@ -154,6 +154,17 @@ def breakdown(keys, rte, rre) -> dict:
     return {str(k): registration_summary(rte[keys == k], rre[keys == k]) for k in order}
 
 
+def plot_breakdown(path: str, report: dict, title: str) -> None:
+    """The report's recall by gap, by speed and by turn as one figure at ``path``
+    (``--plot-breakdown``), named in the report as ``plot_breakdown``."""
+    from hregnet_core.plots import plot_recall_breakdown
+
+    plot_recall_breakdown(path, {"frame gap": report["by_gap"],
+                                 "speed (m/s)": report["by_speed_m_s"],
+                                 "turn (deg)": report["by_turn_deg"]}, title=title)
+    report["plot_breakdown"] = path
+
+
 def run(args: argparse.Namespace) -> int:
     import numpy as np
 
@@ -231,13 +242,7 @@ def run(args: argparse.Namespace) -> int:
                            rre_thresholds, recall_curve(rre, rre_thresholds), title=title)
         report["plot"] = args.plot
     if args.plot_breakdown:
-        from hregnet_core.plots import plot_recall_breakdown
-
-        plot_recall_breakdown(args.plot_breakdown, {"frame gap": report["by_gap"],
-                                                    "speed (m/s)": report["by_speed_m_s"],
-                                                    "turn (deg)": report["by_turn_deg"]},
-                              title=title)
-        report["plot_breakdown"] = args.plot_breakdown
+        plot_breakdown(args.plot_breakdown, report, title)
     if args.json:
         print(json.dumps(report))
         return 0
