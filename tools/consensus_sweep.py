@@ -53,13 +53,16 @@ def consensus_set(model, hypotheses: int, even_share: float):
         model.coarse_hypotheses, network.CONSENSUS_EVEN_SHARE = shipped
 
 
-def summary(rows: list[dict], arm: str, first: str) -> dict:
-    """One arm's registered pairs (coarse, final), gains and losses against ``first``."""
-    errors = np.array([r["arms"][arm] for r in rows]).reshape(-1, 4)
+def arm_errors(rows: list[dict], arm: str) -> np.ndarray:
+    """One arm's errors of every pair, ``[pairs, 4]``: coarse RTE, RRE, final RTE, RRE."""
+    return np.array([r["arms"][arm] for r in rows]).reshape(-1, 4)
+
+
+def summary(errors: np.ndarray, base_ok: np.ndarray) -> dict:
+    """One arm's registered pairs (coarse, final) from its ``arm_errors``, gains and losses
+    against the pairs ``base_ok`` that the first arm registers."""
     ok = registered(errors[:, 2], errors[:, 3])
-    base = np.array([r["arms"][first] for r in rows]).reshape(-1, 4)
-    base_ok = registered(base[:, 2], base[:, 3])
-    return {"pairs": len(rows), "coarse_registered": int(registered(errors[:, 0],
+    return {"pairs": len(errors), "coarse_registered": int(registered(errors[:, 0],
                                                                       errors[:, 1]).sum()),
             "registered": int(ok.sum()), "gained": int((ok & ~base_ok).sum()),
             "lost": int((base_ok & ~ok).sum()),
@@ -113,9 +116,11 @@ def main(argv: list[str] | None = None) -> int:
                               args.min_turn, arms)
         print(f"{name}: {sum(r['sequence'] == name for r in rows)} pairs turning "
               f">= {args.min_turn:g} deg", file=sys.stderr, flush=True)
-    first = next(iter(arms))
+    base = arm_errors(rows, next(iter(arms)))
+    base_ok = registered(base[:, 2], base[:, 3])
     report = {"root": args.root, "gaps": args.gaps, "min_turn_deg": args.min_turn,
-              "arms": {label: summary(rows, label, first) for label in arms} if rows else {},
+              "arms": ({label: summary(arm_errors(rows, label), base_ok) for label in arms}
+                       if rows else {}),
               "pairs": rows}
     if args.json:
         print(json.dumps(report))
