@@ -60,8 +60,8 @@ def test_colcon_install_is_found_and_runs_like_ros2_run(colcon_install, fixture_
 
     proc = subprocess.Popen([str(executable), "--ros-args", "--params-file", str(params),
                              "-p", f"weights:={fixture_checkpoint}", "-p", "num_points:=1024"],
-                            env=env, cwd="/", stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            text=True)
+                            env=dict(env, PYTHONFAULTHANDLER="1"), cwd="/",
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     lines, deadline = [], time.monotonic() + 60
     try:
         while time.monotonic() < deadline and proc.poll() is None:
@@ -70,7 +70,9 @@ def test_colcon_install_is_found_and_runs_like_ros2_run(colcon_install, fixture_
                 break
         assert "ready:" in lines[-1], "".join(lines)
         proc.send_signal(signal.SIGINT)
-        assert proc.wait(timeout=20) == 0  # Ctrl-C ends it cleanly
+        rest, _ = proc.communicate(timeout=20)
+        # Ctrl-C ends it cleanly; on a crash the output carries faulthandler's tracebacks
+        assert proc.returncode == 0, "".join(lines) + rest
     finally:
         proc.kill()
         proc.stdout.close()
