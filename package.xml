@@ -20,6 +20,12 @@
   <exec_depend>ament_index_python</exec_depend>
   <exec_depend>launch</exec_depend>
   <exec_depend>launch_ros</exec_depend>
+  <!-- `ros2 launch` itself, and RViz for the launch file's rviz:=true -->
+  <exec_depend>ros2launch</exec_depend>
+  <exec_depend>rviz2</exec_depend>
+  <!-- static_transform_publisher, to put the LiDAR's mount on /tf_static where nothing else
+       does; the node reads /tf_static with tf2_msgs alone -->
+  <exec_depend>tf2_ros</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-scipy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>

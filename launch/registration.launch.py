@@ -1,20 +1,25 @@
 """ros2 launch hregnet_ros registration.launch.py [points:=/velodyne_points] [rviz:=true] ...
 
-Starts registration_node with config/registration_node.yaml (or params_file:=...); the
-frame and TF arguments override the file. rviz:=true also opens config/hregnet.rviz.
+Starts registration_node with config/registration_node.yaml (or params_file:=...). The frame
+and TF arguments (use_sim_time, odom_frame, base_frame, publish_tf, invert_tf) are empty
+unless given: one given on the command line overrides the file, one left out leaves the
+file's value. launch_ros applies every entry of ``parameters`` after the file, so an
+OpaqueFunction reads the arguments once the command line is known and passes only the ones
+given. rviz:=true also opens config/hregnet.rviz (on /clock too with use_sim_time:=true).
 """
 import os
 
 from ament_index_python.packages import get_package_share_directory
 from launch import LaunchDescription
-from launch.actions import DeclareLaunchArgument
+from launch.actions import DeclareLaunchArgument, OpaqueFunction
 from launch.conditions import IfCondition
 from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
-from launch_ros.parameter_descriptions import ParameterValue
 
 BOOL_PARAMETERS = ("use_sim_time", "publish_tf", "invert_tf")
 STRING_PARAMETERS = ("odom_frame", "base_frame")
+TRUE, FALSE = ("true", "1"), ("false", "0")  # as launch's IfCondition reads a boolean
+FROM_FILE = " (left out: the parameter file's value)"
 
 
 def launch_arguments(share: str):
@@ -25,31 +30,43 @@ def launch_arguments(share: str):
         ("params_file", os.path.join(share, "config", "registration_node.yaml"),
          "Parameter file of registration_node"),
         ("rviz", "false", "Also start RViz with config/hregnet.rviz"),
-        ("use_sim_time", "false", "Use /clock (bag playback with --clock)"),
-        ("odom_frame", "odom", "Frame of the published poses"),
-        ("base_frame", "base_link", "Frame whose pose is published"),
-        ("publish_tf", "true", "Broadcast odom_frame -> base_frame on /tf (false when an EKF "
-                               "owns that transform)"),
-        ("invert_tf", "false", "Broadcast base_frame -> odom_frame instead"),
+        ("use_sim_time", "", "Use /clock (bag playback with --clock)" + FROM_FILE),
+        ("odom_frame", "", "Frame of the published poses" + FROM_FILE),
+        ("base_frame", "", "Frame whose pose is published" + FROM_FILE),
+        ("publish_tf", "", "Broadcast odom_frame -> base_frame on /tf (false when an EKF owns "
+                           "that transform)" + FROM_FILE),
+        ("invert_tf", "", "Broadcast base_frame -> odom_frame instead" + FROM_FILE),
     ]
 
 
-def generate_launch_description():
+def node_overrides(given: dict) -> dict:
+    """The node parameters among the launch arguments ``given`` (name -> text) that are not
+    empty, typed as the node declares them."""
+    overrides = {}
+    for name in BOOL_PARAMETERS + STRING_PARAMETERS:
+        value = given.get(name, "")
+        if value and name in BOOL_PARAMETERS:
+            if value.lower() not in TRUE + FALSE:
+                raise ValueError(f"{name}:={value} is neither true nor false")
+            overrides[name] = value.lower() in TRUE
+        elif value:
+            overrides[name] = value
+    return overrides
+
+
+def nodes(context):
+    """registration_node and RViz, given only the overrides on the command line."""
     share = get_package_share_directory("hregnet_ros")
-    arguments = [DeclareLaunchArgument(name, default_value=default, description=description)
-                 for name, default, description in launch_arguments(share)]
-    overrides = {name: ParameterValue(LaunchConfiguration(name), value_type=bool)
-                 for name in BOOL_PARAMETERS}
-    overrides.update({name: LaunchConfiguration(name) for name in STRING_PARAMETERS})
-    return LaunchDescription([
-        *arguments,
+    overrides = node_overrides(context.launch_configurations)
+    sim_time = {name: value for name, value in overrides.items() if name == "use_sim_time"}
+    return [
         Node(
             package="hregnet_ros",
             executable="registration_node",
             name="registration_node",
             namespace=LaunchConfiguration("namespace"),
             output="screen",
-            parameters=[LaunchConfiguration("params_file"), overrides],
+            parameters=[LaunchConfiguration("params_file")] + ([overrides] if overrides else []),
             remappings=[("points", LaunchConfiguration("points"))],
         ),
         Node(
@@ -57,8 +74,14 @@ def generate_launch_description():
             executable="rviz2",
             name="rviz2",
             arguments=["-d", os.path.join(share, "config", "hregnet.rviz")],
-            parameters=[{"use_sim_time": ParameterValue(LaunchConfiguration("use_sim_time"),
-                                                        value_type=bool)}],
+            parameters=[sim_time] if sim_time else [],
             condition=IfCondition(LaunchConfiguration("rviz")),
         ),
-    ])
+    ]
+
+
+def generate_launch_description():
+    share = get_package_share_directory("hregnet_ros")
+    arguments = [DeclareLaunchArgument(name, default_value=default, description=description)
+                 for name, default, description in launch_arguments(share)]
+    return LaunchDescription([*arguments, OpaqueFunction(function=nodes)])

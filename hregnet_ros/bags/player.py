@@ -1,13 +1,15 @@
 """The ROS 2 side of ``hregnet replay``: the node under test and the player that feeds it.
 
-The node runs as a ``hregnet_ros.harness.process.NodeProcess``. :class:`Player` publishes
-``/clock`` and serialized clouds straight from the bag and records the node's odometry,
-keyed by stamp, with the wall time it arrived, and its keypoints.
+The node runs as a ``hregnet_ros.harness.process.NodeProcess``. :class:`Player` latches the
+bag's ``/tf_static`` (so the node finds the LiDAR's mount before the first scan, as on the
+robot), publishes ``/clock`` and serialized clouds straight from the bag and records the
+node's odometry, keyed by stamp, with the wall time it arrived, and its keypoints.
 """
 from __future__ import annotations
 
 import os
 import re
+import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -16,8 +18,9 @@ import rclpy
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray
 from nav_msgs.msg import Odometry
+from rclpy.duration import Duration
 from rclpy.executors import SingleThreadedExecutor
-from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import PointCloud2
 
@@ -29,6 +32,8 @@ from hregnet_ros.node.dds import use_large_cloud_transport
 from hregnet_ros.node.status import COUNTERS, STATUS_SUFFIX
 
 PARAM_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_.]*$")
+TF_STATIC_MATCH_S = 2.0  # a node without tf2_msgs never subscribes to /tf_static
+TF_STATIC_ACK_S = 5.0
 
 
 def node_arguments(cloud_topic: str, odom_topic: str, params: list[str]) -> list[str]:
@@ -53,13 +58,15 @@ class Received:
 class Player:
     """An rclpy node publishing ``/clock`` and clouds, subscribed to the odometry topic.
 
+    ``static_transforms`` (serialized tf2_msgs/TFMessage, the bag's ``/tf_static``) are
+    published at once, reliable and transient local, all of them kept for late joiners.
     ``received`` maps stamp ns -> :class:`Received`; ``keypoints`` maps stamp ns -> the
     serialized keypoints cloud; ``node_counts`` holds the node's counters (see
     ``node_status.COUNTERS``) from its latest ``/diagnostics``.
     """
 
     def __init__(self, cloud_topic: str, odom_topic: str,
-                 keypoints_topic: str = KEYPOINTS_TOPIC):
+                 keypoints_topic: str = KEYPOINTS_TOPIC, static_transforms: list[bytes] = ()):
         os.environ.setdefault(DISCOVERY_RANGE, ros_environment()[DISCOVERY_RANGE])
         use_large_cloud_transport()
         self.received: dict[int, Received] = {}
@@ -70,6 +77,7 @@ class Player:
         rclpy.init(context=self._context)
         self.node = rclpy.create_node("hregnet_replay", context=self._context)
         reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+        self._tf_static = self._latch(list(static_transforms))
         self._clock = self.node.create_publisher(Clock, "/clock", reliable)
         self._clouds = self.node.create_publisher(PointCloud2, cloud_topic, reliable)
         self._odom = self.node.create_subscription(
@@ -82,6 +90,25 @@ class Player:
         self._executor.add_node(self.node)
         self._spin = threading.Thread(target=self._executor.spin, daemon=True)
         self._spin.start()
+
+    def _latch(self, static_transforms: list[bytes]):
+        """Publish ``static_transforms`` on a latched ``/tf_static``; -> its publisher or None."""
+        if not static_transforms:
+            return None
+        try:
+            from tf2_msgs.msg import TFMessage
+        except ImportError:
+            print("hregnet replay: warning: tf2_msgs is not importable, so the bag's /tf_static "
+                  "is not played: the node's LiDAR mount is base_to_lidar or the identity",
+                  file=sys.stderr)
+            return None
+        latched = QoSProfile(depth=len(static_transforms),
+                             reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        publisher = self.node.create_publisher(TFMessage, "/tf_static", latched)
+        for raw in static_transforms:
+            publisher.publish(raw)
+        return publisher
 
     def _on_odometry(self, raw: bytes) -> None:
         odom = msgs.typestore().deserialize_cdr(raw, msgs.ODOMETRY_TYPE)
@@ -110,7 +137,8 @@ class Player:
             return dict(self.node_counts)
 
     def wait_for_node(self, timeout_s: float, node: NodeProcess | None) -> None:
-        """Until the node subscribes to the clouds and publishes odometry, or raise."""
+        """Until the node subscribes to the clouds and publishes odometry, or raise; then
+        until its ``/tf_static`` subscription has acknowledged the latched transforms."""
         deadline = time.monotonic() + timeout_s
         while (self._clouds.get_subscription_count() == 0
                or self._odom.get_publisher_count() == 0):
@@ -120,6 +148,11 @@ class Player:
                 raise HRegNetError(f"no registration_node answered on {self._clouds.topic_name} "
                                    f"and {self._odom.topic_name} within {timeout_s:.0f} s")
             time.sleep(0.1)
+        if self._tf_static is not None:
+            matched = time.monotonic() + TF_STATIC_MATCH_S
+            while self._tf_static.get_subscription_count() == 0 and time.monotonic() < matched:
+                time.sleep(0.05)
+            self._tf_static.wait_for_all_acked(Duration(seconds=TF_STATIC_ACK_S))
 
     def publish(self, stamp: int, raw_cloud: bytes) -> float:
         """Advance ``/clock`` to ``stamp`` (ns), publish the cloud; -> wall time (s) sent."""

@@ -2,8 +2,9 @@
 
 1. Open the bag and check the cloud topic (before anything starts).
 2. Start the node (sim time, reliable QoS) or attach to a running one.
-3. Publish ``/clock`` and each cloud with its original stamp: in lockstep (wait for each
-   scan's odometry) or at R times real time (the node drops what it cannot keep up with).
+3. Latch the bag's ``/tf_static`` (the LiDAR's mount), then publish ``/clock`` and each
+   cloud with its original stamp: in lockstep (wait for each scan's odometry) or at R times
+   real time (the node drops what it cannot keep up with).
 4. Record the node's odometry; write the trajectory, metrics and plots (``replay_report``).
 A bag that breaks part-way still gets its outputs for the scans played, then one error.
 """
@@ -105,7 +106,7 @@ def replay(bag: Path, out: Path, *, topic: str | None = None, odom_topic: str = 
         node = None if attach else NodeProcess(arguments, out / "node.log")
         player = summary = None
         try:
-            player = Player(source.topic, odom_topic, keypoints_topic)
+            player = Player(source.topic, odom_topic, keypoints_topic, source.static_transforms())
             if progress:
                 print(f"replay: waiting for registration_node on {source.topic} "
                       f"({'attached' if attach else 'starting, log in ' + str(node.log_path)})",

@@ -1,4 +1,5 @@
-"""A rosbag2 bag as replay input: its PointCloud2 stream and the ground truth it carries.
+"""A rosbag2 bag as replay input: its PointCloud2 stream, its ``/tf_static`` and the ground
+truth it carries.
 
 Opening checks the bag, the cloud topic and its message type up front, so a wrong bag fails
 with one clear line before any node is started; a bag that breaks part-way (truncated,
@@ -18,7 +19,7 @@ from rosbags.rosbag2.storage_mcap import McapReader, read_sized
 
 from hregnet_core.errors import DataError
 from hregnet_ros.bags import messages as msgs
-from hregnet_ros.bags.topics import CLOUD_TOPIC, GROUND_TRUTH_TOPIC
+from hregnet_ros.bags.topics import CLOUD_TOPIC, GROUND_TRUTH_TOPIC, TF_STATIC_TOPIC
 
 
 class BagSource:
@@ -99,6 +100,22 @@ class BagSource:
             print(f"hregnet replay: warning: ground truth in {self.path} stops after "
                   f"{len(poses)} poses: {_one_line(exc)}", file=sys.stderr)
         return poses
+
+    def static_transforms(self) -> list[bytes]:
+        """The serialized tf2_msgs/TFMessage of the bag's ``/tf_static``, in bag order (empty
+        if none): the robot's fixed frames, the LiDAR's mount among them."""
+        static = [c for c in self._reader.connections
+                  if c.topic == TF_STATIC_TOPIC and c.msgtype == msgs.TF_TYPE]
+        if not static:
+            return []
+        messages = []
+        try:
+            for _, _, raw in self._reader.messages(connections=static):
+                messages.append(bytes(raw))
+        except Exception as exc:  # the replay goes on with the transforms read before the break
+            print(f"hregnet replay: warning: /tf_static in {self.path} stops after "
+                  f"{len(messages)} messages: {_one_line(exc)}", file=sys.stderr)
+        return messages
 
     def _default_topic(self) -> str:
         clouds = sorted(t for t, c in self.connections.items() if c.msgtype == msgs.CLOUD_TYPE)
