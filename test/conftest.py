@@ -100,7 +100,7 @@ def official_feats(shared_dir) -> Path:
 def real_pair_motion() -> np.ndarray:
     """The issue's large motion ``[4, 4]`` for the real pair (30 deg yaw, 8 m): the pair's own
     motion is too small for "not registering" to fail a check."""
-    from hregnet_core.training.data import yaw_matrix
+    from hregnet_core.transforms import yaw_matrix
 
     motion = yaw_matrix(30.0)
     motion[:3, 3] = [8.0, 0.0, 0.0]

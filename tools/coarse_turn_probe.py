@@ -25,7 +25,7 @@ from hregnet_core.kitti import KittiSequence
 from hregnet_core.metrics import rte_rre
 from hregnet_core.registrar import Registrar, to_matrix
 from hregnet_core.training.card import moved_by
-from hregnet_core.training.data import yaw_matrix
+from hregnet_core.transforms import yaw_matrix
 
 
 def yaw_deg(transform: np.ndarray) -> float:

@@ -24,7 +24,8 @@ import torch
 from hregnet_core.checkpoint import load_weights
 from hregnet_core.network import HRegNet, cosine_similarity
 from hregnet_core.progress import progress
-from hregnet_core.training.data import list_pairs, network_input, yaw_matrix
+from hregnet_core.training.data import list_pairs, network_input
+from hregnet_core.transforms import yaw_matrix
 
 LAYERS = (1, 2, 3)
 

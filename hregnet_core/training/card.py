@@ -33,7 +33,7 @@ VARIANTS = {"default": {}, "exact float32": EXACT,
 
 def yaw_then_shift(yaw_deg: float, translation_m) -> np.ndarray:
     """The rigid motion [4, 4]: a yaw of ``yaw_deg``, then ``translation_m`` [3]."""
-    from hregnet_core.training.data import yaw_matrix
+    from hregnet_core.transforms import yaw_matrix
 
     motion = yaw_matrix(yaw_deg)
     motion[:3, 3] = translation_m

@@ -18,6 +18,7 @@ import numpy as np
 import torch
 
 from hregnet_core.preprocess import preprocess_scan
+from hregnet_core.transforms import yaw_matrix
 
 FEATURE_KEYS = [f"{name}_{layer}" for layer in (1, 2, 3) for name in ("xyz", "sigmas", "desc")]
 
@@ -32,14 +33,6 @@ class PairSpec:
     target: int
     transform: np.ndarray
     source_yaw_deg: float = 0.0
-
-
-def yaw_matrix(yaw_deg: float) -> np.ndarray:
-    """Rotation by ``yaw_deg`` about z as a transform [4, 4]."""
-    c, s = np.cos(np.radians(yaw_deg)), np.sin(np.radians(yaw_deg))
-    mat = np.eye(4)
-    mat[:2, :2] = [[c, -s], [s, c]]
-    return mat
 
 
 def list_pairs(roots: list[str], sequences: list[str], gap: int = 10, gap_jitter: int = 0,

@@ -18,7 +18,7 @@ from hregnet_core.network import (
     transform_points,
 )
 from hregnet_core.registrar import to_matrix
-from hregnet_core.training.data import yaw_matrix
+from hregnet_core.transforms import yaw_matrix
 
 KEYPOINTS, CANDIDATES, TOP_ATTENTION = 256, 8, 0.6
 # shares of the keypoints: true match among the candidates, a confident wrong pose's, neither

@@ -10,7 +10,7 @@ import pytest
 from hregnet_core.refinement import covariance
 from hregnet_core.registrar import Registrar
 from hregnet_core.simulator import Simulator
-from hregnet_core.training.data import yaw_matrix
+from hregnet_core.transforms import yaw_matrix
 
 # Bounds from the task (issue targets for refined registration), fixed, not tuned to a model
 REFINED_REAL_M, REFINED_REAL_DEG = 0.05, 0.2

@@ -6,7 +6,7 @@ from scipy.spatial import cKDTree
 from hregnet_core import network
 from hregnet_core.metrics import rte_rre
 from hregnet_core.registrar import Registrar
-from hregnet_core.training.data import yaw_matrix
+from hregnet_core.transforms import yaw_matrix
 
 
 def voxel_centroids(xyz: np.ndarray, voxel_size_m: float) -> np.ndarray:

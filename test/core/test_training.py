@@ -105,7 +105,8 @@ def test_torchrun_two_cpu_processes_on_gloo(tiny_root, tmp_path, official_feats)
 
 def test_pairs_backwards_and_yawed_carry_the_matching_ground_truth(tiny_root):
     from hregnet_core.kitti import KittiSequence
-    from hregnet_core.training.data import list_pairs, yaw_matrix
+    from hregnet_core.training.data import list_pairs
+    from hregnet_core.transforms import yaw_matrix
 
     poses = KittiSequence(tiny_root, "00").poses_lidar
     forward = list_pairs([str(tiny_root)], ["00"], gap=4)
@@ -168,7 +169,7 @@ def _noisy_copy(tiny_root, tmp_path, rng):
     import shutil
 
     from hregnet_core.kitti import KittiSequence, save_poses_kitti
-    from hregnet_core.training.data import yaw_matrix
+    from hregnet_core.transforms import yaw_matrix
 
     noisy = tmp_path / "noisy"
     shutil.copytree(tiny_root, noisy)
@@ -437,7 +438,7 @@ def test_matcher_loss_weight_adds_the_fine_matcher_loss_to_the_registration_loss
 def _turning_poses(frames: int = 40, turn_from: int = 16, turn_to: int = 24,
                    deg_per_frame: float = 8.0) -> np.ndarray:
     """A drive at 1 m a frame that turns by ``deg_per_frame`` on frames [turn_from, turn_to)."""
-    from hregnet_core.training.data import yaw_matrix
+    from hregnet_core.transforms import yaw_matrix
 
     poses, pose = [], np.eye(4)
     for i in range(frames):
@@ -451,7 +452,8 @@ def _turning_poses(frames: int = 40, turn_from: int = 16, turn_to: int = 24,
 def test_turning_frames_are_taken_whatever_the_stride_and_repeated(tmp_path, monkeypatch):
     import hregnet_core.kitti
     from hregnet_core.metrics import rotation_angle_deg
-    from hregnet_core.training.data import list_pairs, yaw_matrix
+    from hregnet_core.training.data import list_pairs
+    from hregnet_core.transforms import yaw_matrix
 
     poses = _turning_poses()
     (tmp_path / "sequences" / "00").mkdir(parents=True)

@@ -1,0 +1,12 @@
+"""Small rigid-transform helpers that every layer uses (no torch, no ROS)."""
+from __future__ import annotations
+
+import numpy as np
+
+
+def yaw_matrix(yaw_deg: float) -> np.ndarray:
+    """Rotation by ``yaw_deg`` about z as a transform [4, 4]."""
+    c, s = np.cos(np.radians(yaw_deg)), np.sin(np.radians(yaw_deg))
+    mat = np.eye(4)
+    mat[:2, :2] = [[c, -s], [s, c]]
+    return mat
