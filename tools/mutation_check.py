@@ -68,6 +68,8 @@ class Mutation:
     tests: tuple[str, ...]  # the test files that specify the mutated behaviour
 
 
+REFINED_PATH = ("test/core/test_refined_path.py",)
+
 MUTATIONS = (
     Mutation("identity registrar", append("hregnet_core/registrar.py", '''
 def _returning_identity(register):
@@ -97,6 +99,33 @@ Registrar.register = _returning_identity(Registrar.register)
         ("test/ros/test_node_tf.py",)),
     Mutation("shipped weights deleted", delete("hregnet_core/weights/hregnet_sim.safetensors"),
              ("test/core/test_default_weights.py",)),
+    # the refined default path (FrameGapOdometry with GICP), each as a plausible bug would
+    Mutation("constraints always agree", replace_once(
+        "hregnet_core/odometry.py", r"def _agree\(self, a: np\.ndarray, b: np\.ndarray\) -> bool:",
+        r"\g<0>\n        return True"), REFINED_PATH),
+    Mutation("fused is consecutive alone", replace_once(
+        "hregnet_core/odometry.py", r'return "fused", consecutive\.pose @ se3_exp\(step\)',
+        'return "fused", consecutive.pose'), REFINED_PATH),
+    Mutation("disagreeing gap never wins", replace_once(
+        "hregnet_core/odometry.py",
+        r"if consecutive is None or trial\.fitness > consecutive\.fitness \+ margin:",
+        "if consecutive is None:"), REFINED_PATH),
+    Mutation("fusion by consecutive info", replace_once(
+        "hregnet_core/odometry.py", r"gap\.information @ delta", "consecutive.information @ delta"),
+        REFINED_PATH),
+    Mutation("refined path ungated", replace_once(
+        "hregnet_core/odometry.py",
+        r"reason = self\._implausibility\(motion, confidence, stamp_s - target\.stamp_s\)",
+        'reason = ""'), REFINED_PATH),
+    Mutation("prior keeps whole rotation", replace_once(
+        "hregnet_core/odometry.py", r"rotation_vector\(motion\[:3, :3\]\) \* fraction",
+        "rotation_vector(motion[:3, :3])"), REFINED_PATH),
+    Mutation("GICP information unscaled", replace_once(
+        "hregnet_core/refinement.py", r"information = information / residual_variance", "pass"),
+        REFINED_PATH),
+    Mutation("last GICP guess wins", replace_once(
+        "hregnet_core/registrar.py", r"if best is None or refined\.fitness > best\.fitness:",
+        "if True:"), REFINED_PATH),
 )
 
 
@@ -147,7 +176,7 @@ def check(mutation: Mutation | None, tests: tuple[str, ...]) -> bool:
             if mutation:
                 mutation.apply(root)
         except NotApplied as exc:
-            print(f"{name:<26} NOT APPLIED  {exc}", flush=True)
+            print(f"{name:<28} NOT APPLIED  {exc}", flush=True)
             return False
         code, detail = run_tests(root, tests)
     if mutation is None:
@@ -158,7 +187,7 @@ def check(mutation: Mutation | None, tests: tuple[str, ...]) -> bool:
         verdict, ok = "SURVIVED", False
     else:
         verdict, ok = f"ERROR (pytest exit {code})", False
-    print(f"{name:<26} {verdict:<9} {detail}", flush=True)
+    print(f"{name:<28} {verdict:<9} {detail}", flush=True)
     return ok
 
 
