@@ -4,6 +4,17 @@
 #   --ros-args --params-file config/registration_node.yaml
 /**:
   ros__parameters:
+    # online: every scan's pose from the front end (GICP against the previous scan) at once, the
+    # network's frame-gap constraint fused in when it arrives, on its own thread | lockstep: every
+    # scan waits for its frame-gap registration (offline evaluation; always so with refinement none)
+    # (read-only)
+    schedule: "online"
+    # With schedule online, the network runs in a process of its own, at a lower priority (false: on
+    # a thread of the node's, where it and the front end wait for each other's Python) (read-only)
+    network_process: true
+    # threads of every pool (PyTorch's, small_gicp's, numba's) | 0: the cores this process may run
+    # on (read-only)
+    threads: 0
     # Scan k is registered against scan k - frame_gap (HRegNet's KITTI protocol: 10) (read-only)
     frame_gap: 10
     # checkpoint: an official HRegNet .pth or a project .safetensors; empty = the shipped default
@@ -60,8 +71,9 @@
     retry_turns: [0.3490658503988659, -0.3490658503988659]
     # then the shifts of the source along x that it tries, m (read-only)
     retry_shifts_m: [-8.0, 8.0]
-    # the time a registration may spend on retries, ms: a retry starts only while the time spent
-    # retrying plus the longest retry so far fits in it | 0: no limit (read-only)
+    # The time a registration may spend on retries, ms: a retry starts only while the time spent
+    # retrying plus the longest retry so far fits in it | 0: one scan period, from the clouds'
+    # stamps (read-only)
     retry_budget_ms: 0.0
     # Frame of the published poses (REP 105) (read-only)
     odom_frame: "odom"

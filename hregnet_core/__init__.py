@@ -3,6 +3,8 @@
 Public API: ``HRegNet`` (the network), ``Registrar`` (preprocess + cached features +
 registration), ``ScanFeatures``, ``Registration``, ``weighted_kabsch``.
 """
+# first: it sets the OpenMP wait policy before PyTorch's OpenMP runtime loads
+import hregnet_core.threads  # noqa: F401, I001
 from hregnet_core.kabsch import weighted_kabsch
 from hregnet_core.network import HRegNet
 from hregnet_core.registrar import Registrar, Registration, ScanFeatures

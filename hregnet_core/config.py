@@ -116,6 +116,8 @@ class RegistrarConfig:
                                           "ms: a retry starts only while the time spent "
                                           "retrying plus the longest retry so far fits in it "
                                           "| 0: no limit")
+    threads: int = setting(0, "threads of every pool (PyTorch's, small_gicp's, numba's) | 0: "
+                              "the cores this process may run on")
     refinement: str = setting("gicp", "gicp: GICP from the network's pose and any prior, the "
                                       "best fit kept | none: the network alone (the paper)",
                               REFINEMENTS)
@@ -144,6 +146,8 @@ class RegistrarConfig:
         if not 0 <= self.retry_below_overlap <= 1:
             raise ValueError(f"retry_below_overlap must lie in [0, 1], got "
                              f"{self.retry_below_overlap}")
+        if self.threads < 0:
+            raise ValueError(f"threads must not be negative, got {self.threads}")
         if self.voxel_size < 0:
             raise ValueError(f"voxel_size must not be negative, got {self.voxel_size}")
 

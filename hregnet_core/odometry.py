@@ -152,6 +152,11 @@ class FrameGapOdometry:
         self.base_to_sensor = np.asarray(base_to_sensor, float)
         self._sensor_to_base = np.linalg.inv(self.base_to_sensor)
 
+    def extract(self, points):
+        """A raw scan's features as ``process_extracted`` takes them (ValueError where too
+        sparse)."""
+        return self.registrar.extract(points)
+
     def process(self, points: np.ndarray, stamp_s: float) -> OdometryStep:
         """Points [N, 3] of one scan at ``stamp_s`` -> its OdometryStep.
 

@@ -28,7 +28,7 @@ class GicpSettings:
     neighbours: int = 10              # points per local covariance
     max_correspondence_m: float = 1.0  # farther pairs are outliers (and not inliers)
     max_iterations: int = 20
-    threads: int = 2  # small_gicp's threads, for a scan's preprocessing and an alignment
+    threads: int = 2  # small_gicp's threads (the Registrar sets them from its threads)
 
 
 @dataclass
@@ -128,3 +128,44 @@ def covariance(information: np.ndarray, floor: np.ndarray | None = None) -> np.n
     if floor is not None:
         cov = cov + np.diag(floor)
     return cov
+
+
+SWEEP_POINTS = 1000  # source points a sweep moves, evenly spread over its GICP cloud
+SWEEP_INLIER_M = 1.0  # a moved point lands where a target point lies this close
+
+
+def sweep_moves(yaws_deg=(), shifts_m=(0.0,)) -> dict[str, np.ndarray]:
+    """Moves of a source scan to try after a guess: each turn about z (deg) after each
+    shift along x (m), the forward axis of a vehicle's LiDAR; "" is no move."""
+    from hregnet_core.transforms import yaw_matrix
+
+    moves = {}
+    for shift_m in shifts_m:
+        for yaw_deg in (0.0, *yaws_deg):
+            move = yaw_matrix(yaw_deg)
+            move[0, 3] = shift_m
+            name = " ".join(part for part in (f"shift {shift_m:+g} m" if shift_m else "",
+                                              f"turn {yaw_deg:+g} deg" if yaw_deg else "")
+                            if part)
+            moves.setdefault(name, move)
+    return moves
+
+
+def best_start(source: RefineInput, target: RefineInput, guess: np.ndarray,
+               moves: dict[str, np.ndarray]) -> str:
+    """Of ``moves`` (name -> [4, 4], applied after ``guess`` [4, 4]), the one that lands the
+    most of ``SWEEP_POINTS`` source points within ``SWEEP_INLIER_M`` of a target point: a
+    start for GICP where a motion prior is far off (a shaking platform, a scan without a
+    velocity yet), at the cost of a few nearest-neighbour queries a move. The earlier of
+    ``moves`` wins a tie."""
+    points = np.asarray(source.cloud.points())[:, :3]
+    points = points[:: max(1, len(points) // SWEEP_POINTS)]
+    best, best_landed = "", -1
+    for name, move in moves.items():
+        start = guess @ move
+        moved = points @ start[:3, :3].T + start[:3, 3]
+        _, squared = target.tree.batch_nearest_neighbor_search(moved)
+        landed = int(np.count_nonzero(np.asarray(squared) < SWEEP_INLIER_M ** 2))
+        if landed > best_landed:
+            best, best_landed = name, landed
+    return best

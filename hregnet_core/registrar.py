@@ -35,9 +35,10 @@ from hregnet_core.degeneracy import Observability, observability
 from hregnet_core.metrics import rte_rre
 from hregnet_core.network import LAYERS, HRegNet, fold_batchnorm
 from hregnet_core.preprocess import clean_and_crop, preprocess_scan, sample_voxels, voxel_downsample
-from hregnet_core.refinement import Refined, RefineInput, prepare, refine, voxel_for
+from hregnet_core.refinement import Refined, RefineInput, best_start, prepare, refine, voxel_for
 from hregnet_core.runtime import keep_freed_memory, native_bf16, resolve_device
-from hregnet_core.training.data import yaw_matrix
+from hregnet_core.threads import configure_threads
+from hregnet_core.transforms import yaw_matrix
 
 PRECISIONS = {"float32": None, "bfloat16": torch.bfloat16}  # name -> the MLPs' dtype
 GICP_FROM_NETWORK_GRID = 1.5  # GICP's voxel / the network's from which GICP starts from its grid
@@ -49,7 +50,7 @@ OVERLAP_STRIDE = 4  # the overlap is measured on every 4th source point (a 2 ms 
 class ScanFeatures:
     """One scan's feature pyramid (tensors ``[1, ...]`` on the registrar's device)."""
 
-    pyramid: dict[str, torch.Tensor]
+    pyramid: dict[str, torch.Tensor] | None  # None: not computed yet (``extract_front``)
     num_points: int
     extract_ms: float
     observability: Observability | None = None  # of the network input; None: not measured
@@ -113,8 +114,11 @@ class Registrar:
         self.num_points, self.seed = config.num_points, config.seed
         self.voxel_size = config.voxel_size
         self.min_range, self.max_range = config.min_range, config.max_range
-        self.refinement, self.gicp = config.refinement, config.gicp
+        self.threads = configure_threads(config.threads)
+        self.refinement = config.refinement
+        self.gicp = replace(config.gicp, threads=self.threads.gicp)
         self.retry_below_overlap = config.retry_below_overlap
+        self.retry_budget_ms = config.retry_budget_ms  # the node sets it from the scan period
         # (name, [4, 4]) in the order a retry tries them
         self.retry_moves = source_moves(config.retry_turns_deg, config.retry_shifts_m)
         self._clock = time.perf_counter  # the retries' budget's clock (s)
@@ -171,23 +175,49 @@ class Registrar:
     def extract(self, points, preprocess: bool = True) -> ScanFeatures:
         """Compute a scan's feature pyramid once; ``preprocess=False`` takes exactly num_points."""
         start = time.perf_counter()
-        if preprocess:  # the network's input: the range-cropped scan's voxels, sampled
-            cropped = clean_and_crop(points, self.min_range, self.max_range)
-            voxels = voxel_downsample(cropped, self.voxel_size)
-            xyz = sample_voxels(voxels, self.num_points, self.voxel_size, self.min_range,
-                                self.max_range, self.min_points, self.seed)
-        else:
-            xyz = np.asarray(points, dtype=np.float32)[:, :3]
-            if xyz.shape[0] != self.num_points or not np.isfinite(xyz).all():
-                raise ValueError(f"without preprocessing the scan must hold exactly "
-                                 f"{self.num_points} finite points, got {xyz.shape[0]}")
-            cropped = voxels = xyz
+        cropped, voxels, xyz = self._inputs(points, preprocess)
         pyramid, tree, pending = self._pyramid(xyz, check_observability=True)
         # after the network, not beside it: small_gicp holds the GIL, which the network's
         # Python needs between its operations, and it runs faster on both cores
         gicp_input = self._gicp_input(cropped, voxels) if self.refinement == "gicp" else None
         return ScanFeatures(pyramid, len(xyz), (time.perf_counter() - start) * 1e3,
                             pending.result(), gicp_input, xyz, tree and tree.result())
+
+    def _inputs(self, points, preprocess: bool = True):
+        """Raw scan -> (range-cropped points, their voxels, the network input
+        ``[num_points, 3]``); ValueError where too sparse."""
+        if preprocess:  # the network's input: the range-cropped scan's voxels, sampled
+            cropped = clean_and_crop(points, self.min_range, self.max_range)
+            voxels = voxel_downsample(cropped, self.voxel_size)
+            xyz = sample_voxels(voxels, self.num_points, self.voxel_size, self.min_range,
+                                self.max_range, self.min_points, self.seed)
+            return cropped, voxels, xyz
+        xyz = np.asarray(points, dtype=np.float32)[:, :3]
+        if xyz.shape[0] != self.num_points or not np.isfinite(xyz).all():
+            raise ValueError(f"without preprocessing the scan must hold exactly "
+                             f"{self.num_points} finite points, got {xyz.shape[0]}")
+        return xyz, xyz, xyz
+
+    def extract_front(self, points) -> ScanFeatures:
+        """What the online front end needs of a scan, without the network: its network
+        input, its degeneracy check and its GICP input (``pyramid`` stays None until
+        ``extract_pyramid``). ValueError where too sparse, as ``extract``."""
+        if self.refinement != "gicp":
+            raise ValueError("the online front end needs refinement 'gicp'")
+        start = time.perf_counter()
+        cropped, voxels, xyz = self._inputs(points)
+        return ScanFeatures(None, len(xyz), (time.perf_counter() - start) * 1e3,
+                            observability(xyz), self._gicp_input(cropped, voxels), xyz)
+
+    @torch.inference_mode()
+    def extract_pyramid(self, features: ScanFeatures) -> ScanFeatures:
+        """Fill in the network's feature pyramid of a scan from ``extract_front`` (once)."""
+        if features.pyramid is None:
+            start = time.perf_counter()
+            features.pyramid, tree, _ = self._pyramid(features.points)
+            features.tree = tree and tree.result()
+            features.extract_ms += (time.perf_counter() - start) * 1e3
+        return features
 
     def _pyramid(self, xyz: np.ndarray, check_observability: bool = False):
         """The network's feature pyramid of the input ``xyz [num_points, 3]``, with the
@@ -226,23 +256,31 @@ class Registrar:
                 scan = self.extract(scan)
                 timings[f"extract_{name}_ms"] = scan.extract_ms
             feats.append(scan)
-        start = time.perf_counter()
-        result = self._network(feats[0].pyramid, feats[1])
-        timings["match_ms"] = (time.perf_counter() - start) * 1e3
-        result.timings_ms = timings
-        if self.retry_below_overlap > 0:
-            start = time.perf_counter()
-            result = self._retried(feats[0], feats[1], result)
-            timings["retry_ms"] = (time.perf_counter() - start) * 1e3
+        result = self.network_registration(feats[0], feats[1], timings)
         if self.refinement == "none":
             return result
         start = time.perf_counter()
-        best, name = self._best_refined(feats[0], feats[1],
-                                        {"network": result.layers[-1], **(guesses or {})})
+        best, name = self.best_refined(feats[0], feats[1],
+                                       {"network": result.layers[-1], **(guesses or {})})
         timings["refine_ms"] = (time.perf_counter() - start) * 1e3
         result.transform, result.fitness = best.transform, best.fitness
         result.information = best.information
         result.candidate = name
+        return result
+
+    @torch.inference_mode()
+    def network_registration(self, source: ScanFeatures, target: ScanFeatures,
+                             timings: dict[str, float] | None = None) -> Registration:
+        """The network's registration of two extracted scans, with its retries; no GICP."""
+        timings = {} if timings is None else timings
+        start = time.perf_counter()
+        result = self._network(source.pyramid, target)
+        timings["match_ms"] = (time.perf_counter() - start) * 1e3
+        result.timings_ms = timings
+        if self.retry_below_overlap > 0:
+            start = time.perf_counter()
+            result = self._retried(source, target, result)
+            timings["retry_ms"] = (time.perf_counter() - start) * 1e3
         return result
 
     def _network(self, source_pyramid: dict, target: ScanFeatures,
@@ -313,7 +351,7 @@ class Registrar:
                                               f"along {d:g} m"))
              for d in self.config.retry_along_m),
             (timed(lambda m=m: again(*m)) for m in self.retry_moves))
-        budget_s = self.config.retry_budget_ms / 1e3
+        budget_s = self.retry_budget_ms / 1e3
         fits = (lambda: self._clock() - start + longest[0] <= budget_s) if budget_s > 0 \
             else None
         best, retries = best_landing(result, tries, self.retry_below_overlap,
@@ -327,7 +365,13 @@ class Registrar:
             raise ValueError("refine needs scans extracted with refinement 'gicp'")
         return refine(source.refine_input, target.refine_input, initial, self.gicp)
 
-    def _best_refined(self, source: ScanFeatures, target: ScanFeatures,
+    def sweep(self, source: ScanFeatures, target: ScanFeatures, guess: np.ndarray,
+              moves: dict[str, np.ndarray]) -> str:
+        """The name of the move of ``moves`` (after ``guess`` [4, 4]) that lands the most of
+        the source's points on the target (``refinement.best_start``)."""
+        return best_start(source.refine_input, target.refine_input, guess, moves)
+
+    def best_refined(self, source: ScanFeatures, target: ScanFeatures,
                       guesses: dict[str, np.ndarray]) -> tuple[Refined, str]:
         """Refine every distinct guess; the one with the highest fitness, and its name."""
         best, best_name, started = None, "", []
@@ -340,15 +384,20 @@ class Registrar:
                 best, best_name = refined, name
         return best, best_name
 
-    def warm_up(self) -> float:
+    def warm_up(self, network: bool = True) -> float:
         """Register a synthetic scene with itself so that the first real scan does not pay for
         compiling the FPS and voxel kernels (seconds on a fresh install) or for the first
-        oneDNN calls; returns the seconds it took."""
+        oneDNN calls; ``network=False``: only the front end's preprocessing and GICP.
+        Returns the seconds it took."""
         start = time.perf_counter()
         rng = np.random.default_rng(0)
         box = rng.uniform([-40.0, -40.0, -2.0], [40.0, 40.0, 3.0], (4 * self.num_points, 3))
-        features = self.extract(box.astype(np.float32))
-        self.register(features, features)
+        if network:
+            features = self.extract(box.astype(np.float32))
+            self.register(features, features)
+        else:
+            features = self.extract_front(box.astype(np.float32))
+            self.refine(features, features, np.eye(4))
         return time.perf_counter() - start
 
     def _sync(self) -> None:

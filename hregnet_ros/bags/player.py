@@ -29,7 +29,7 @@ from hregnet_ros.bags import messages as msgs
 from hregnet_ros.bags.topics import KEYPOINTS_TOPIC
 from hregnet_ros.harness.process import DISCOVERY_RANGE, NodeProcess, ros_environment
 from hregnet_ros.node.dds import use_large_cloud_transport
-from hregnet_ros.node.status import COUNTERS, STATUS_SUFFIX
+from hregnet_ros.node.status import COUNTERS, ONLINE_VALUES, STATUS_SUFFIX
 
 PARAM_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_.]*$")
 TF_STATIC_MATCH_S = 2.0  # a node without tf2_msgs never subscribes to /tf_static
@@ -125,6 +125,8 @@ class Player:
         for status in msg.status:
             if status.name.endswith(STATUS_SUFFIX):
                 counts = {kv.key: int(kv.value) for kv in status.values if kv.key in COUNTERS}
+                counts.update((kv.key, float(kv.value)) for kv in status.values
+                              if kv.key in ONLINE_VALUES)
                 with self._arrived:
                     self.node_counts = counts
                     self._arrived.notify_all()

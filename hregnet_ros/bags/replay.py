@@ -92,6 +92,8 @@ def replay(bag: Path, out: Path, *, topic: str | None = None, odom_topic: str = 
     if out.exists() and any(out.iterdir()):
         raise HRegNetError(f"{out} is not empty; choose a new --out folder")
     with BagSource(bag, topic) as source:
+        if rate is None and not any(p.startswith("schedule=") for p in params):
+            params = [*params, "schedule=lockstep"]  # every scan waits for its registration
         arguments = node_arguments(source.topic, odom_topic, list(params))
         truth = ground_truth_from_file(poses, calib) if poses else source.ground_truth()
         if poses and source.num_clouds not in (None, len(truth)):

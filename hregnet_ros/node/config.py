@@ -19,6 +19,7 @@ from hregnet_core.odometry import PlausibilityLimits, VerificationLimits
 from hregnet_core.refinement import REFINEMENTS
 
 QOS_PROFILES = ("sensor_data", "reliable")
+SCHEDULES = ("online", "lockstep")
 
 # The core's defaults are the node's too: each is written once, in its dataclass
 REGISTRAR = RegistrarConfig()
@@ -45,6 +46,17 @@ def _registrar_param(name: str, **kwargs):
 class NodeConfig:
     """Parameters of ``registration_node`` with their defaults."""
 
+    schedule: str = _param("online", "online: every scan's pose from the front end (GICP "
+                                     "against the previous scan) at once, the network's "
+                                     "frame-gap constraint fused in when it arrives, on its own "
+                                     "thread | lockstep: every scan waits for its frame-gap "
+                                     "registration (offline evaluation; always so with "
+                                     "refinement none)")
+    network_process: bool = _param(True, "With schedule online, the network runs in a process "
+                                         "of its own, at a lower priority (false: on a thread "
+                                         "of the node's, where it and the front end wait for "
+                                         "each other's Python)")
+    threads: int = _registrar_param("threads", range_=(0, 1024))
     frame_gap: int = _param(10, "Scan k is registered against scan k - frame_gap (HRegNet's "
                                 "KITTI protocol: 10)", range_=(1, 1000))
     weights: str = _registrar_param("weights")
@@ -69,7 +81,10 @@ class NodeConfig:
     retry_turns: list = _param([math.radians(d) for d in REGISTRAR.retry_turns_deg],
                                "Then the source's turns about z that a retry tries, rad")
     retry_shifts_m: list = _registrar_param("retry_shifts_m")
-    retry_budget_ms: float = _registrar_param("retry_budget_ms", range_=(0.0, HUGE))
+    retry_budget_ms: float = _param(0.0, "The time a registration may spend on retries, ms: a "
+                                         "retry starts only while the time spent retrying plus "
+                                         "the longest retry so far fits in it | 0: one scan "
+                                         "period, from the clouds' stamps", range_=(0.0, HUGE))
     odom_frame: str = _param("odom", "Frame of the published poses (REP 105)")
     base_frame: str = _param("base_link", "Frame whose pose is published (child frame)")
     lidar_frame: str = _param("", "Expected header.frame_id of the clouds; empty = the first "
@@ -160,6 +175,8 @@ class NodeConfig:
             (self.refinement in REFINEMENTS,
              f"refinement must be one of {', '.join(REFINEMENTS)}"),
             (self.qos in QOS_PROFILES, f"qos must be one of {', '.join(QOS_PROFILES)}"),
+            (self.schedule in SCHEDULES, f"schedule must be one of {', '.join(SCHEDULES)}"),
+            (self.threads >= 0, "threads must not be negative"),
             (0 <= self.min_range < self.max_range, "need 0 <= min_range < max_range"),
             (self.voxel_size >= 0, "voxel_size must not be negative"),
             (len(self.base_to_lidar) == 6, "base_to_lidar needs 6 numbers: x y z roll pitch yaw"),
@@ -292,7 +309,7 @@ def registrar_config(config: NodeConfig) -> RegistrarConfig:
                    retry_turns_deg=[math.degrees(r) for r in config.retry_turns],
                    retry_shifts_m=list(config.retry_shifts_m),
                    retry_budget_ms=config.retry_budget_ms,
-                   refinement=config.refinement)
+                   threads=config.threads, refinement=config.refinement)
 
 
 YAML_HEADER = """\

@@ -1,14 +1,20 @@
 """``registration_node``: PointCloud2 in, HRegNet frame-gap odometry out.
 
-    points (sensor_msgs/PointCloud2) -> worker: decode -> FrameGapOdometry -> publish
+    points (sensor_msgs/PointCloud2) -> front end: decode -> odometry -> publish
         odom (nav_msgs/Odometry), transform (geometry_msgs/TransformStamped), /tf,
         ~/keypoints and ~/registered_scan (sensor_msgs/PointCloud2, for RViz and Foxglove)
+    network thread (schedule online): the newest scan's frame-gap registration, fused in
 
 The subscription callback only parks the newest cloud in a one-cloud slot (a cloud still
-waiting there when a newer one arrives is dropped and counted); one worker thread does
-the registration. Bad clouds are skipped with a throttled warning, implausible
-registrations replaced by a constant-velocity prediction with inflated covariance, and
-nothing non-finite is ever published. ``~/reset`` clears the state; ``/diagnostics``
+waiting there when a newer one arrives is dropped and counted); one worker thread places
+each scan. With ``schedule: online`` (the default) that is the front end of
+``OnlineOdometry`` (GICP against the previous scan, about 25 ms), and a second thread runs
+the network on the newest scan whenever it is free; with ``lockstep`` every scan waits for
+its frame-gap registration (``FrameGapOdometry``).
+
+Bad clouds are skipped with a throttled warning, implausible registrations replaced by a
+constant-velocity prediction with inflated covariance, and nothing non-finite is ever
+published. ``~/reset`` clears the state; ``/diagnostics``
 reports about once a second. The LiDAR's mount in the base frame is read from ``/tf_static``
 before the first scan (after a reset: anew), unless ``base_to_lidar`` overrides it.
 """
@@ -34,7 +40,9 @@ from sensor_msgs.msg import PointCloud2
 from std_srvs.srv import Trigger
 
 from hregnet_core.errors import HRegNetError
+from hregnet_core.network_worker import LocalNetwork, NetworkProcess
 from hregnet_core.odometry import FrameGapOdometry, OdometryStep
+from hregnet_core.online import HELD_GAPS, OnlineOdometry
 from hregnet_core.runtime import keep_freed_memory
 from hregnet_ros.node.config import (
     NodeConfig,
@@ -47,12 +55,13 @@ from hregnet_ros.node.config import (
 )
 from hregnet_ros.node.dds import use_large_cloud_transport
 from hregnet_ros.node.messages import (
+    KEYPOINT_FIELDS,
     keypoints_message,
     odometry_message,
     registered_scan_message,
     transform_message,
 )
-from hregnet_ros.node.pointcloud2 import cloud_to_xyz
+from hregnet_ros.node.pointcloud2 import cloud_to_xyz, float32_cloud
 from hregnet_ros.node.static_tf import StaticTransforms, same_mount, tf_static_qos
 from hregnet_ros.node.status import NodeStatus, effective_settings, status_name
 
@@ -86,10 +95,14 @@ class RegistrationNode(Node):
             hardware_id=config.hardware_id or config.lidar_frame,
             stale_input_s=config.stale_input_s, error_after_failures=config.error_after_failures)
         self.registrar = registrar
-        self.odometry = FrameGapOdometry(
+        kind, extra = ((OnlineOdometry, {"network": self.network}) if self.online
+                       else (FrameGapOdometry, {}))
+        self.odometry = kind(
             registrar, config.frame_gap, initial_pose=pose_matrix(config.initial_pose),
             base_to_sensor=pose_matrix(config.base_to_lidar),
-            limits=plausibility_limits(config), verification=verification_limits(config))
+            limits=plausibility_limits(config), verification=verification_limits(config),
+            **extra)
+        self._headers: dict[int, object] = {}  # scan index -> header, for late keypoints
         self._lidar_frame = config.lidar_frame or None
         self._previous: OdometryStep | None = None
         self._state_lock = threading.Lock()  # odometry state: worker vs ~/reset
@@ -122,11 +135,15 @@ class RegistrationNode(Node):
                           clock=Clock(clock_type=ClockType.STEADY_TIME))
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.subscription = self.create_subscription(PointCloud2, "points", self._on_cloud, qos)
+        if self.online:  # the network's thread is the one that built it; the front end's:
+            self._front = threading.Thread(target=self._work, args=(None,), name="front-end")
+            self._front.start()
         self._started.set()  # the worker may take clouds now
         self.get_logger().info(
             f"ready: {self.subscription.topic_name} ({config.qos}) -> "
             f"{self.odom_pub.topic_name}, {self.transform_pub.topic_name}"
-            f"{', /tf' if self.tf_pub else ''}; frame_gap {config.frame_gap}, "
+            f"{', /tf' if self.tf_pub else ''}; {'online' if self.online else 'lockstep'}, "
+            f"frame_gap {config.frame_gap}, "
             f"device {self.status.device}, weights {self.status.weights}; "
             f"warmed up in {warm_up_s:.1f} s")
 
@@ -137,19 +154,31 @@ class RegistrationNode(Node):
         return StartupError(message)
 
     def _start_worker(self, registrar):
-        """Start the worker thread, which builds the registrar (unless given) and warms it
-        up before it takes any cloud -> (registrar, warm-up seconds), or the error raised.
+        """Start the worker thread, which builds the registrar (unless given), starts the
+        network process (online, unless the registrar was given) and warms them up before
+        it takes any cloud -> (registrar, warm-up seconds), or the error raised.
 
-        The worker runs every computation of the network: oneDNN's threads belong to the
-        thread that first used them, and calls from another thread run markedly slower.
+        The worker runs every computation of the network in this process: oneDNN's threads
+        belong to the thread that first used them, and calls from another thread run
+        markedly slower. Online, it is the network's thread and a second one (started in
+        the constructor) is the front end.
         """
         self._started, ready, outcome = threading.Event(), threading.Event(), {}
+        self._job_ready, self._front, self.network = False, None, None
 
         def prepare():
             try:
                 made = registrar if registrar is not None else _make_registrar(self.config)
+                self.online = self.config.schedule == "online" and runs_online(made)
+                if self.online and registrar is None and self.config.network_process:
+                    self.network = NetworkProcess(registrar_config(self.config),
+                                                  kept=HELD_GAPS * self.config.frame_gap + 1)
+                elif self.online:
+                    self.network = LocalNetwork(made)
                 # before subscribing: the first scan must not wait for kernels to compile
-                outcome["result"] = made, made.warm_up() if hasattr(made, "warm_up") else 0.0
+                in_process = not isinstance(self.network, NetworkProcess)
+                outcome["result"] = made, (made.warm_up(network=in_process)
+                                           if hasattr(made, "warm_up") else 0.0)
             except Exception as exc:  # re-raised on the constructing thread
                 outcome["error"] = exc
             ready.set()
@@ -160,6 +189,8 @@ class RegistrationNode(Node):
         self._worker.start()
         ready.wait()
         if "error" in outcome:  # the worker has ended
+            if self.network is not None:
+                self.network.close()
             raise outcome["error"]
         return outcome["result"]
 
@@ -171,7 +202,7 @@ class RegistrationNode(Node):
                 self.status.count("dropped")
             self._pending = (msg, time.monotonic())
             self.status.count("received")
-            self._slot.notify()
+            self._slot.notify_all()
 
     def _on_reset(self, request, response):
         with self._state_lock:
@@ -208,9 +239,14 @@ class RegistrationNode(Node):
 
     # --- worker thread ---------------------------------------------------------------
     def _work(self, prepare) -> None:
-        if not prepare():
+        """Place each cloud; ``prepare`` (None: already done) builds the registrar first.
+        Online, the thread that prepared runs the network instead."""
+        if prepare is not None and not prepare():
             return
         self._started.wait()
+        if prepare is not None and self.online:
+            self._network_work()
+            return
         while True:
             with self._slot:
                 self._slot.wait_for(lambda: self._pending is not None or self._stopping)
@@ -223,6 +259,34 @@ class RegistrationNode(Node):
                 self.status.count("errors")
                 self._warn(f"scan skipped after an unexpected error: "
                            f"{type(exc).__name__}: {exc}")
+
+    def _network_work(self) -> None:
+        """Online: run the network on the newest scan whenever a new one has come."""
+        while True:
+            with self._slot:
+                self._slot.wait_for(lambda: self._job_ready or self._stopping)
+                if self._stopping:
+                    return
+                self._job_ready = False
+            job = self.odometry.next_job()
+            if job is None:
+                continue
+            start = time.perf_counter()
+            try:
+                correction = self.odometry.run_job(job)
+            except Exception as exc:  # never let one scan end the node
+                self.status.count("errors")
+                self._warn(f"frame-gap registration of scan {job.scan.index} failed: "
+                           f"{type(exc).__name__}: {exc}")
+                continue
+            self.status.network(correction, self.odometry.coverage(),
+                                (time.perf_counter() - start) * 1e3)
+            header = self._headers.pop(job.scan.index, None)
+            if header is not None and correction.keypoints is not None and \
+                    self.keypoints_pub is not None and self.keypoints_pub.get_subscription_count():
+                self.keypoints_pub.publish(float32_cloud(
+                    correction.keypoints, KEYPOINT_FIELDS, frame_id=header.frame_id,
+                    stamp=header.stamp))
 
     def process_cloud(self, msg: PointCloud2, received_s: float) -> None:
         """Validate, register and publish one cloud (``received_s``: time.monotonic()).
@@ -246,7 +310,7 @@ class RegistrationNode(Node):
             # the registrar's extraction is the last check: a scan too sparse after its
             # preprocessing raises here, before any state is touched
             points = cloud_to_xyz(msg)
-            features = self.registrar.extract(points)
+            features = self.odometry.extract(points)
         except ValueError as exc:
             self._bad_cloud(f"cloud skipped: {exc}")
             return
@@ -259,6 +323,8 @@ class RegistrationNode(Node):
                 self._reset_state()
             if self.odometry.last_stamp_s is None:  # the first scan: the mount may change
                 self._set_mount(frame_id)
+            else:
+                self._set_retry_budget(stamp_s - self.odometry.last_stamp_s)
             step = self.odometry.process_extracted(features, stamp_s)
             registration_ms = (time.perf_counter() - start) * 1e3
             if self._lidar_frame is None:
@@ -270,10 +336,24 @@ class RegistrationNode(Node):
             self.status.processed(step, registration_ms=registration_ms,
                                   latency_ms=(time.monotonic() - received_s) * 1e3)
             self._publish(step, stamp)
+        if self.online:
+            self._headers[step.index] = msg.header
+            while len(self._headers) > self.odometry.frame_gap * 3:
+                self._headers.pop(next(iter(self._headers)))
+            with self._slot:
+                self._job_ready = True
+                self._slot.notify_all()
         if step.fallback:
             self._warn(f"registration of scan {step.index} against scan {step.target_index} "
                        f"rejected ({step.reason}): constant-velocity pose published, "
                        f"covariance inflated")
+
+    def _set_retry_budget(self, period_s: float) -> None:
+        """retry_budget_ms 0: the retries of a registration may take one scan period."""
+        if self.config.retry_budget_ms == 0 and period_s > 0:
+            self.registrar.retry_budget_ms = period_s * 1e3
+        else:
+            self.registrar.retry_budget_ms = self.config.retry_budget_ms
 
     def _step_back_s(self, stamp_s: float) -> float | None:
         """How far ``stamp_s`` is not after the last scan's stamp (0: the same); None if after."""
@@ -354,6 +434,7 @@ class RegistrationNode(Node):
     def _reset_state(self) -> None:
         """Caller holds the state lock."""
         self.odometry.reset()
+        self._headers.clear()
         self._previous = None
         self._lidar_frame = self.config.lidar_frame or None
         self.status.count("resets")
@@ -381,8 +462,12 @@ class RegistrationNode(Node):
         """Stop the worker thread and wait for it to finish."""
         with self._slot:
             self._stopping = True
-            self._slot.notify()
+            self._slot.notify_all()
         self._worker.join()
+        if self._front is not None:
+            self._front.join()
+        if self.network is not None:
+            self.network.close()
 
 
 def _tf_message_type():
@@ -392,6 +477,15 @@ def _tf_message_type():
     except ImportError:
         return None
     return TFMessage
+
+
+def runs_online(registrar) -> bool:
+    """Whether ``registrar`` has what the online odometry needs: GICP refinement and the
+    split extraction (``extract_front``); otherwise every scan waits for the network."""
+    return (getattr(registrar, "refinement", "none") == "gicp"
+            and all(callable(getattr(registrar, name, None)) for name in (
+                "refine", "extract_front", "extract_pyramid", "network_registration", "sweep",
+                "best_refined")))
 
 
 def _make_registrar(config: NodeConfig):

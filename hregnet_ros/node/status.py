@@ -14,6 +14,10 @@ from hregnet_core.runtime import rss_mb
 
 COUNTERS = ("received", "processed", "dropped", "bad_clouds", "out_of_order", "duplicates",
             "fallbacks", "errors", "resets")
+# what the online schedule adds: the share of scans with a frame-gap constraint, the
+# network's lag behind the front end, the front end's and the network's mean time
+ONLINE_VALUES = ("frame_gap_coverage", "network_lag_scans", "registration_ms_mean",
+                 "network_ms_mean")
 STATUS_SUFFIX = ": odometry"
 # what the node reports of its Registrar and FrameGapOdometry, read back from the objects
 REGISTRAR_SETTINGS = ("num_points", "voxel_size", "min_range", "max_range", "matcher_precision",
@@ -58,6 +62,10 @@ class NodeStatus:
         self._reported = dict(self.counts)
         self._latency_ms = deque(maxlen=window)
         self._registration_ms = deque(maxlen=window)
+        self._network_ms = deque(maxlen=window)
+        self.network_counts: dict[str, int] = {}  # network_<source> (online schedule)
+        self.frame_gap_coverage: float | None = None
+        self.network_lag_scans = 0
         self.last_fallback = ""
         self.failures_in_a_row = 0
         self._last_input_s = time.monotonic()  # from the start: no input at all is stale too
@@ -87,6 +95,17 @@ class NodeStatus:
             else:
                 self.failures_in_a_row = 0
 
+    def network(self, correction, coverage: float, network_ms: float) -> None:
+        """The online network's run ended (``correction``: hregnet_core.online.Correction);
+        ``coverage``: the share of scans that have received a frame-gap constraint."""
+        with self._lock:
+            key = f"network_{correction.source}"
+            self.network_counts[key] = self.network_counts.get(key, 0) + 1
+            self._network_ms.append(network_ms)
+            self.frame_gap_coverage = coverage
+            if correction.source != "none" or correction.lag_scans:
+                self.network_lag_scans = correction.lag_scans
+
     def diagnostics(self, stamp, settings: dict[str, str] | None = None) -> DiagnosticArray:
         """One DiagnosticStatus: the counts, timings, device and ``settings`` as values."""
         with self._lock:
@@ -94,8 +113,13 @@ class NodeStatus:
             self._reported = dict(self.counts)
             values = {name: str(n) for name, n in (*self.counts.items(),
                                                     *sorted(self.constraints.items()))}
+            values.update((name, str(n)) for name, n in sorted(self.network_counts.items()))
+            if self.frame_gap_coverage is not None:
+                values["frame_gap_coverage"] = f"{self.frame_gap_coverage:.3f}"
+                values["network_lag_scans"] = str(self.network_lag_scans)
             for name, series in (("latency_ms", self._latency_ms),
-                                 ("registration_ms", self._registration_ms)):
+                                 ("registration_ms", self._registration_ms),
+                                 ("network_ms", self._network_ms)):
                 if series:
                     values[f"{name}_mean"] = f"{np.mean(series):.1f}"
                     values[f"{name}_max"] = f"{np.max(series):.1f}"
