@@ -70,3 +70,14 @@ def observability(xyz: np.ndarray, **normal_options) -> Observability:
         return Observability(np.zeros(3), np.array([1.0, 0.0, 0.0]), 0)
     eigenvalues, eigenvectors = np.linalg.eigh(normals.T @ normals / len(normals))
     return Observability(eigenvalues, eigenvectors[:, 0], len(normals))
+
+
+def information_observability(information: np.ndarray) -> float:
+    """``lambda_min / lambda_max`` of the translational block of a registration's
+    information ``[6, 6]`` (ROS order, translation first; GICP's): the same question asked
+    of the registration itself, free once it has run. GICP's information is a sum of
+    ``n n^T`` weighted by each surface's flatness, so its scores differ from
+    ``observability``'s (README, "Degenerate scenes")."""
+    block = 0.5 * (information[:3, :3] + information[:3, :3].T)
+    eigenvalues = np.linalg.eigvalsh(block)
+    return float(eigenvalues[0] / eigenvalues[2]) if eigenvalues[2] > 0 else 0.0

@@ -41,6 +41,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from hregnet_core.degeneracy import information_observability
 from hregnet_core.network_worker import LocalNetwork
 from hregnet_core.odometry import (
     FrameGapOdometry,
@@ -56,6 +57,7 @@ from hregnet_core.refinement import covariance, sweep_moves
 TURNS = sweep_moves(yaws_deg=(-4.0, 4.0, -8.0, 8.0, -12.0, 12.0))
 TURNS_AND_SHIFTS = sweep_moves(yaws_deg=(-4.0, 4.0, -8.0, 8.0),
                                shifts_m=(0.0, 0.5, -0.5, 1.0, -1.0, 1.5, -1.5, 2.0, -2.0))
+SWEEP_BELOW_FITNESS = 0.05  # a GICP fit this much worse than the last scan's is doubted
 HELD_GAPS = 3  # scans held: this many frame gaps (a network that lags finds its targets)
 
 
@@ -211,23 +213,39 @@ class OnlineOdometry(FrameGapOdometry):
 
     def _consecutive(self, features, last: _Scan, stamp_s: float, prior: np.ndarray,
                      rejected) -> _Constraint | None:
-        """GICP of the scan into ``last`` from the prediction and from the sweep's best
-        yaw about it; the better fit, verified."""
+        """GICP of the scan into ``last`` from the prediction; where that fits worse than
+        the last scan's by ``SWEEP_BELOW_FITNESS`` (or no velocity is known), also from the
+        sweep's best move about it. The better fit, verified."""
         guess = np.linalg.inv(last.sensor_pose) @ prior
-        guesses = {"prior": guess}
-        # without a velocity (the second scan, or after a prediction): shifts too
-        moves = TURNS if last.motion is not None else TURNS_AND_SHIFTS
-        move = self.registrar.sweep(features, last.features, guess, moves)
-        if move:
-            guesses[move] = guess @ moves[move]
         try:
-            refined, name = self.registrar.best_refined(features, last.features, guesses)
+            refined, name = self.registrar.refine(features, last.features, guess), "prior"
+            usual = last.motion.fitness - SWEEP_BELOW_FITNESS if last.motion else 1.0
+            if refined.fitness < usual:
+                # without a velocity (the second scan, or after a prediction): shifts too
+                moves = TURNS if last.motion is not None else TURNS_AND_SHIFTS
+                move = self.registrar.sweep(features, last.features, guess, moves)
+                if move:
+                    other = self.registrar.refine(features, last.features, guess @ moves[move])
+                    if other.fitness > refined.fitness:
+                        refined, name = other, move
         except Exception as exc:  # a failing registration must not end the odometry
             rejected["consecutive"] = f"refinement raised {type(exc).__name__}: {exc}"
             return None
         return self._verified(_Constraint("consecutive", last.sensor_pose @ refined.transform,
                                           float(refined.fitness), refined.information, name),
                               last, stamp_s, rejected)
+
+    def _verified(self, constraint: _Constraint, target, stamp_s: float,
+                  rejected) -> _Constraint | None:
+        """``FrameGapOdometry``'s gates, and GICP's own degeneracy check: a registration
+        whose information barely constrains a direction of translation (a tunnel, an
+        empty field) is not believed."""
+        score = information_observability(constraint.information)
+        if score < self.limits.min_observability:
+            rejected[constraint.name] = (f"degenerate scene (GICP information observability "
+                                         f"{score:.3f} < {self.limits.min_observability})")
+            return None
+        return super()._verified(constraint, target, stamp_s, rejected)
 
     def _published(self, step: OdometryStep) -> OdometryStep:
         """``step`` with the part of the corrections that the published poses have not taken

@@ -200,14 +200,15 @@ class Registrar:
 
     def extract_front(self, points) -> ScanFeatures:
         """What the online front end needs of a scan, without the network: its network
-        input, its degeneracy check and its GICP input (``pyramid`` stays None until
-        ``extract_pyramid``). ValueError where too sparse, as ``extract``."""
+        input and its GICP input (``pyramid`` stays None until ``extract_pyramid``; the
+        degeneracy check is GICP's own, ``degeneracy.information_observability``).
+        ValueError where too sparse, as ``extract``."""
         if self.refinement != "gicp":
             raise ValueError("the online front end needs refinement 'gicp'")
         start = time.perf_counter()
         cropped, voxels, xyz = self._inputs(points)
-        return ScanFeatures(None, len(xyz), (time.perf_counter() - start) * 1e3,
-                            observability(xyz), self._gicp_input(cropped, voxels), xyz)
+        return ScanFeatures(None, len(xyz), (time.perf_counter() - start) * 1e3, None,
+                            self._gicp_input(cropped, voxels), xyz)
 
     @torch.inference_mode()
     def extract_pyramid(self, features: ScanFeatures) -> ScanFeatures:
