@@ -357,3 +357,60 @@ def _after_pose(step: OdometryStep) -> tuple:
     """The fields of ``step`` after its pose, in order."""
     return (step.target_index, step.confidence, step.fallback, step.reason, step.source,
             step.covariance, step.fitness, step.candidates, step.gated)
+
+
+@dataclass
+class OnlineDrive:
+    """What :func:`stream_online` gives back: the published steps, each scan's front-end
+    time (ms), each network run's time (ms) and its correction."""
+
+    steps: list[OdometryStep]
+    latency_ms: list[float]
+    network_ms: list[float]
+    corrections: list[Correction]
+    coverage: float
+
+    @property
+    def poses(self) -> np.ndarray:
+        """The published base poses ``[F, 4, 4]``."""
+        return np.stack([step.pose for step in self.steps])
+
+
+def stream_online(odometry: OnlineOdometry, scans, stamps_s, rate: float = 1.0,
+                  desc: str = "online") -> OnlineDrive:
+    """Run ``odometry`` over ``scans`` as a LiDAR sends them: scan k at
+    ``(stamps_s[k] - stamps_s[0]) / rate`` seconds after the first (none waits for the
+    network, which runs on a thread of this function's), with progress on stderr."""
+    import time
+
+    from hregnet_core.progress import progress
+
+    stamps_s = list(stamps_s)
+    drive = OnlineDrive([], [], [], [], 0.0)
+    done = threading.Event()
+
+    def network():
+        while not done.is_set():
+            job = odometry.next_job()
+            if job is None:
+                time.sleep(0.001)
+                continue
+            start = time.perf_counter()
+            drive.corrections.append(odometry.run_job(job))
+            drive.network_ms.append((time.perf_counter() - start) * 1e3)
+
+    worker = threading.Thread(target=network, name="network", daemon=True)
+    worker.start()
+    began = time.perf_counter()
+    try:
+        for scan, stamp_s in progress(zip(scans, stamps_s), total=len(stamps_s), desc=desc,
+                                      unit="scan"):
+            time.sleep(max(0.0, (stamp_s - stamps_s[0]) / rate - (time.perf_counter() - began)))
+            start = time.perf_counter()
+            drive.steps.append(odometry.process(scan, float(stamp_s)))
+            drive.latency_ms.append((time.perf_counter() - start) * 1e3)
+    finally:
+        done.set()
+        worker.join()
+    drive.coverage = odometry.coverage()
+    return drive

@@ -21,7 +21,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_config_arguments(parser, RegistrarConfig, ["weights", "device", "num_points",
                                                    "fps_backend", "matcher_precision",
                                                    "feature_precision", "refinement",
-                                                   *INFERENCE])
+                                                   "threads", *INFERENCE])
     parser.add_argument("--frames", type=int, default=60, help="scans streamed (default 60)")
     parser.add_argument("--warmup", type=int, default=3, help="scans not counted (default 3)")
     parser.add_argument("--frame-gap", type=int, default=10)
@@ -30,6 +30,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--sequence", default="00")
     parser.add_argument("--compare", action="append", default=[], choices=["naive", "kiss-icp"])
     parser.add_argument("--naive-frames", type=int, default=4, help="scans for the slow naive path")
+    parser.add_argument("--online", action="store_true",
+                        help="stream the scans at their own rate (times --rate) with the "
+                             "network on a process of its own, as the node's online schedule "
+                             "does: the latency is the front end's, and the report adds the "
+                             "share of scans that the network reached")
+    parser.add_argument("--rate", type=float, default=1.0,
+                        help="with --online: times real time (default 1)")
     parser.add_argument("--json", action="store_true", help="print only JSON on stdout")
 
 
@@ -66,6 +73,49 @@ def _drive(args, tmp):
     return [seq.scan(i) for i in range(frames)], seq.poses_lidar[:frames], seq.times[:frames]
 
 
+def _online(args, config, registrar, scans, times):
+    """Stream online (see ``--online``) -> (the drive, the report's online figures)."""
+    import numpy as np
+
+    from hregnet_core.metrics import latency_summary
+    from hregnet_core.network_worker import NetworkProcess
+    from hregnet_core.online import HELD_GAPS, OnlineOdometry, stream_online
+
+    registrar.warm_up(network=False)
+    network = NetworkProcess(config, kept=HELD_GAPS * args.frame_gap + 1)
+    try:
+        period_ms = float(np.median(np.diff(times))) * 1e3 / args.rate
+        registrar.retry_budget_ms = config.retry_budget_ms or period_ms  # as the node does
+        drive = stream_online(OnlineOdometry(registrar, args.frame_gap, network=network),
+                              scans, times, args.rate)
+    finally:
+        network.close()
+    lags = [c.lag_scans for c in drive.corrections if c.source != "none"]
+    network_ms = latency_summary(drive.network_ms)
+    return drive, {"rate": args.rate, "frame_gap_coverage": drive.coverage,
+                   "network_runs": len(drive.network_ms),
+                   "network_p50_ms": network_ms["p50"], "network_p95_ms": network_ms["p95"],
+                   "network_lag_p50_scans": float(np.median(lags)) if lags else None,
+                   "network_lag_max_scans": max(lags, default=None)}
+
+
+def cpu_flags() -> str:
+    """The CPU's vector and matrix extensions that matter to the network (lscpu's flags
+    among avx2, avx512*, amx*, *bf16*, *vnni*), and ONEDNN_MAX_CPU_ISA where set."""
+    import os
+    import re
+
+    try:
+        text = open("/proc/cpuinfo").read()
+    except OSError:
+        return "unknown"
+    found = re.search(r"^flags\s*:(.*)$", text, re.MULTILINE)
+    flags = sorted({f for f in (found.group(1).split() if found else [])
+                    if re.fullmatch(r"avx2|avx512\w*|amx\w*|\w*bf16\w*|\w*vnni\w*", f)})
+    isa = os.environ.get("ONEDNN_MAX_CPU_ISA")
+    return " ".join(flags) + (f" (ONEDNN_MAX_CPU_ISA={isa})" if isa else "")
+
+
 def _naive(args, scans):
     import time
 
@@ -94,21 +144,35 @@ def run(args: argparse.Namespace) -> int:
 
     import numpy as np
 
+    from hregnet_core.errors import HRegNetError
     from hregnet_core.metrics import odometry_summary
     from hregnet_core.odometry import FrameGapOdometry, stream
     from hregnet_core.registrar import Registrar
 
+    if args.online and args.refinement != "gicp":
+        raise HRegNetError("--online needs --refinement gicp (its front end is GICP)")
+    if not args.rate > 0:
+        raise HRegNetError(f"--rate must be positive, got {args.rate}")
     with tempfile.TemporaryDirectory() as tmp:
         scans, gt, times = _drive(args, tmp)
-    registrar = Registrar(from_arguments(RegistrarConfig, args))
-    drive = stream(FrameGapOdometry(registrar, args.frame_gap), scans, times, "streaming")
-    latencies, cpu_ms = drive.latency_ms[args.warmup:], drive.cpu_ms[args.warmup:]
+    config = from_arguments(RegistrarConfig, args)
+    registrar = Registrar(config)
+    online = {}
+    if args.online:
+        drive, online = _online(args, config, registrar, scans, times)
+        cpu_ms = [float("nan")]
+    else:
+        drive = stream(FrameGapOdometry(registrar, args.frame_gap), scans, times, "streaming")
+        cpu_ms = drive.cpu_ms[args.warmup:]
+    latencies = drive.latency_ms[args.warmup:]
     poses, fallbacks = drive.poses, sum(step.fallback for step in drive.steps)
     gt_rel = np.linalg.inv(gt[0]) @ gt
     report = {"device": registrar.device.type, "weights": str(registrar.weights_path),
-              "frames": len(scans), "num_points": args.num_points, "fps_backend": args.fps_backend,
-              "matcher_precision": registrar.matcher_precision, "refinement": args.refinement,
-              "feature_precision": registrar.feature_precision,
+              "cpu_flags": cpu_flags(), "frames": len(scans), "num_points": args.num_points,
+              "fps_backend": args.fps_backend, "matcher_precision": registrar.matcher_precision,
+              "refinement": args.refinement, "feature_precision": registrar.feature_precision,
+              "threads": registrar.threads.torch_intra_op,
+              "schedule": "online" if args.online else "lockstep", **online,
               **_percentiles(latencies), "cpu_ms_per_scan_p50": float(np.median(cpu_ms)),
               "peak_rss_mb": _peak_rss_mb(), "fallbacks": fallbacks,
               "hregnet": odometry_summary(gt_rel, poses, args.frame_gap)}
@@ -142,6 +206,11 @@ def _print_table(r: dict) -> None:
     if "kiss_icp_p50_ms" in r:
         rows.append(("KISS-ICP", r["kiss_icp_p50_ms"], r["kiss_icp_p95_ms"],
                      *accuracy(r["kiss_icp"])))
+    if r["schedule"] == "online":
+        print(f"online at {r['rate']:g}x: the network reached {r['frame_gap_coverage']:.0%} of "
+              f"the scans ({r['network_runs']} runs, p50 {fmt(r['network_p50_ms'])} ms, lag "
+              f"p50 {fmt(r['network_lag_p50_scans'])} scans); latency is the front end's")
+    print(f"CPU flags: {r['cpu_flags']}; {r['threads']} threads")
     print(f"device {r['device']}, {r['frames']} scans, {r['num_points']} points, "
           f"peak RSS {r['peak_rss_mb']:.0f} MB, "
           f"{r['cpu_ms_per_scan_p50']:.0f} ms CPU time per scan (p50), "

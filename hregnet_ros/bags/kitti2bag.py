@@ -45,18 +45,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--start", type=int, default=0, help="first frame (default 0)")
     parser.add_argument("--end", type=int, default=None,
                         help="frame to stop before (default: the end of the sequence)")
+    parser.add_argument("--stride", type=int, default=1,
+                        help="take every n-th frame: a LiDAR at 1/n of the rate (default 1)")
 
 
 def run(args: argparse.Namespace) -> int:
     out = convert(args.kitti_root, args.sequence, args.out, storage=args.storage,
-                  start=args.start, end=args.end)
+                  start=args.start, end=args.end, stride=args.stride)
     print(f"wrote {out}")
     return 0
 
 
 def convert(kitti_root: Path, sequence: str, out: Path, *, storage: str = "mcap",
-            start: int = 0, end: int | None = None, progress: bool = True) -> Path:
-    """Write frames ``[start, end)`` of KITTI ``sequence`` as the bag folder ``out``.
+            start: int = 0, end: int | None = None, stride: int = 1,
+            progress: bool = True) -> Path:
+    """Write every ``stride``-th of frames ``[start, end)`` of KITTI ``sequence`` as the bag
+    folder ``out``.
 
     Raises DataError when ``out`` exists, a KITTI file is missing or malformed, or the frame
     range is empty or outside the sequence. Without ``poses/NN.txt`` (KITTI's test sequences
@@ -79,6 +83,8 @@ def convert(kitti_root: Path, sequence: str, out: Path, *, storage: str = "mcap"
     if not 0 <= start < end <= len(times_s):
         raise DataError(f"frames [{start}, {end}) are outside sequence {sequence}, "
                         f"which has frames [0, {len(times_s)})")
+    if stride < 1:
+        raise DataError(f"stride must be at least 1, got {stride}")
     stamps = START_EPOCH_NS + np.round(np.asarray(times_s) * 1e9).astype(np.int64)
 
     store = msgs.typestore()
@@ -95,7 +101,7 @@ def convert(kitti_root: Path, sequence: str, out: Path, *, storage: str = "mcap"
         first = int(stamps[start])
         tf = msgs.static_transform(np.eye(4), first, BASE_FRAME, LIDAR_FRAME)
         writer.write(tf_static, first, store.serialize_cdr(tf, msgs.TF_TYPE))
-        for i in stage(range(start, end), desc=f"kitti2bag {sequence}", unit="scan",
+        for i in stage(range(start, end, stride), desc=f"kitti2bag {sequence}", unit="scan",
                        enabled=progress):
             stamp = int(stamps[i])
             cloud = msgs.point_cloud(kitti.scan(i), stamp, LIDAR_FRAME)

@@ -16,8 +16,8 @@ COUNTERS = ("received", "processed", "dropped", "bad_clouds", "out_of_order", "d
             "fallbacks", "errors", "resets")
 # what the online schedule adds: the share of scans with a frame-gap constraint, the
 # network's lag behind the front end, the front end's and the network's mean time
-ONLINE_VALUES = ("frame_gap_coverage", "network_lag_scans", "registration_ms_mean",
-                 "network_ms_mean")
+ONLINE_VALUES = ("frame_gap_coverage", "network_lag_scans", "network_lag_max",
+                 "registration_ms_mean", "network_ms_mean")
 STATUS_SUFFIX = ": odometry"
 # what the node reports of its Registrar and FrameGapOdometry, read back from the objects
 REGISTRAR_SETTINGS = ("num_points", "voxel_size", "min_range", "max_range", "matcher_precision",
@@ -65,7 +65,7 @@ class NodeStatus:
         self._network_ms = deque(maxlen=window)
         self.network_counts: dict[str, int] = {}  # network_<source> (online schedule)
         self.frame_gap_coverage: float | None = None
-        self.network_lag_scans = 0
+        self.network_lag_scans = self.network_lag_max = 0
         self.last_fallback = ""
         self.failures_in_a_row = 0
         self._last_input_s = time.monotonic()  # from the start: no input at all is stale too
@@ -105,6 +105,7 @@ class NodeStatus:
             self.frame_gap_coverage = coverage
             if correction.source != "none" or correction.lag_scans:
                 self.network_lag_scans = correction.lag_scans
+                self.network_lag_max = max(self.network_lag_max, correction.lag_scans)
 
     def diagnostics(self, stamp, settings: dict[str, str] | None = None) -> DiagnosticArray:
         """One DiagnosticStatus: the counts, timings, device and ``settings`` as values."""
@@ -117,6 +118,7 @@ class NodeStatus:
             if self.frame_gap_coverage is not None:
                 values["frame_gap_coverage"] = f"{self.frame_gap_coverage:.3f}"
                 values["network_lag_scans"] = str(self.network_lag_scans)
+                values["network_lag_max"] = str(self.network_lag_max)
             for name, series in (("latency_ms", self._latency_ms),
                                  ("registration_ms", self._registration_ms),
                                  ("network_ms", self._network_ms)):

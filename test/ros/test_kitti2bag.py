@@ -114,6 +114,19 @@ def test_frame_range_keeps_original_stamps(kitti_root, tmp_path):
                                   scans[2])
 
 
+def test_a_stride_keeps_every_nth_scan_with_its_stamp_and_pose(kitti_root, tmp_path):
+    out = tmp_path / "bag"
+    assert cli.main(["kitti2bag", str(kitti_root), "--sequence", "4", str(out),
+                     "--stride", "2"]) == 0
+    topics, _ = _read_bag(out)
+    scans, _, times_s = _kitti_files(kitti_root)
+    clouds = topics["/kitti/velodyne_points"]
+    assert [t for t, _ in clouds] == [START_EPOCH_NS + round(t * 1e9) for t in times_s[::2]]
+    np.testing.assert_array_equal(np.frombuffer(clouds[1][1].data, "<f4").reshape(-1, 4),
+                                  scans[2])
+    assert len(topics["/kitti/ground_truth"]) == len(clouds)
+
+
 def test_refuses_to_overwrite_an_existing_bag(kitti_root, tmp_path, capsys):
     out = tmp_path / "bag"
     out.mkdir()
