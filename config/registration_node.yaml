@@ -51,11 +51,11 @@
     # run three times, at 4, 2 and 1 times this scale); with GICP, and at 0, point-to-point, as
     # layer 2 (read-only)
     plane_m: 0.3
-    # with layer 1 point-to-plane, take each scan as a moving spinning LiDAR records it (KITTI's,
-    # most drivers'; a revolution from behind, clockwise, its pose facing forward) and solve each
-    # scan's motion during its revolution with the pose | false: scans that are already
-    # motion-compensated (read-only)
-    deskew: true
+    # with refinement none and layer 1 point-to-plane, take each scan as a moving spinning LiDAR
+    # records it (KITTI's; a revolution from behind, clockwise, its pose facing forward) and solve
+    # each scan's motion during its revolution with the pose, from the two scans alone | false: the
+    # scans taken as rigid there (read-only)
+    solve_revolution: true
     # with layer 1 point-to-plane, the layer-1 keypoints that it matches: the paper's 1024 (which
     # layers 2 and 3 read) and more, sampled on from them (1024: the paper's only; at most
     # num_points) (read-only)
@@ -130,6 +130,16 @@
     # Scans whose surface normals constrain translation less (lambda_min / lambda_max, 0..1; a
     # tunnel or an empty field: ~0) are not registered; 0 = never
     min_observability: 0.025
+    # each scan's points moved to where the sensor saw them at its stamp, at the odometry's constant
+    # velocity, before preprocessing: auto (from the cloud's per-point time field where it has one,
+    # else not) | time (from that field; a scan without one is refused) | azimuth (from each point's
+    # azimuth, one revolution a scan period, the stamp mid-revolution) | off (read-only)
+    deskew: "auto"
+    # with deskew azimuth, the LiDAR's turn seen from above (read-only)
+    deskew_spin: "clockwise"
+    # With deskew azimuth, the azimuth where a revolution starts, rad (x forward, y left; KITTI's
+    # HDL-64E: pi, behind) (read-only)
+    deskew_start: 3.141592653589793
     # gicp: every registration refined by GICP from the network's pose and a constant-velocity
     # prior, verified, and linked to the previous scan | none: the network alone (the paper),
     # chained at frame_gap (read-only)

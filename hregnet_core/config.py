@@ -13,6 +13,7 @@ import os
 from dataclasses import MISSING, dataclass, field, fields
 from pathlib import Path
 
+from hregnet_core.deskew import DESKEW_MODES, SPINS
 from hregnet_core.refinement import REFINEMENTS, GicpSettings
 
 REPOSITORY = Path(__file__).resolve().parents[1]
@@ -26,11 +27,14 @@ def shared_folder() -> Path:
 DEVICES = ("auto", "cpu", "cuda")
 # How the network's poses are solved and retried: inference choices beside the paper's
 # network, which every command that registers with the network exposes as options
-SOLVES = ("coarse_robust_m", "fine_robust_m", "coarse_hypotheses", "plane_m", "deskew",
-          "layer1_keypoints")
+SOLVES = ("coarse_robust_m", "fine_robust_m", "coarse_hypotheses", "plane_m",
+          "solve_revolution", "layer1_keypoints")
 INFERENCE = (*SOLVES, "retry_below_overlap", "retry_along_m", "retry_turns_deg",
              "retry_shifts_m", "retry_budget_ms")
 PRECISIONS = ("auto", "float32", "bfloat16")
+# How a scan is motion-compensated with the odometry's prior (``hregnet_core.deskew``): the
+# options of every command that runs the odometry
+DESKEW = ("deskew", "deskew_spin", "deskew_start_deg")
 
 
 def setting(default, help_: str, choices: tuple | None = None):
@@ -87,12 +91,13 @@ class RegistrarConfig:
                                   "from the plane, m (its matcher run three times, at 4, 2 "
                                   "and 1 times this scale); with GICP, and at 0, "
                                   "point-to-point, as layer 2")
-    deskew: bool = setting(True, "with layer 1 point-to-plane, take each scan as a moving "
-                                 "spinning LiDAR records it (KITTI's, most drivers'; a "
-                                 "revolution from behind, clockwise, its pose facing "
-                                 "forward) and solve each scan's motion during its "
-                                 "revolution with the pose | false: scans that are already "
-                                 "motion-compensated")
+    solve_revolution: bool = setting(True, "with refinement none and layer 1 point-to-plane, "
+                                           "take each scan as a moving spinning LiDAR "
+                                           "records it (KITTI's; a revolution from behind, "
+                                           "clockwise, its pose facing forward) and solve "
+                                           "each scan's motion during its revolution with "
+                                           "the pose, from the two scans alone | false: the "
+                                           "scans taken as rigid there")
     layer1_keypoints: int = setting(2048, "with layer 1 point-to-plane, the layer-1 keypoints "
                                           "that it matches: the paper's 1024 (which layers 2 "
                                           "and 3 read) and more, sampled on from them "
@@ -121,6 +126,18 @@ class RegistrarConfig:
     refinement: str = setting("gicp", "gicp: GICP from the network's pose and any prior, the "
                                       "best fit kept | none: the network alone (the paper)",
                               REFINEMENTS)
+    deskew: str = setting("auto", "each scan's points moved to where the sensor saw them at "
+                                  "its stamp, at the odometry's constant velocity, before "
+                                  "preprocessing: auto (from the cloud's per-point time "
+                                  "field where it has one, else not) | time (from that "
+                                  "field; a scan without one is refused) | azimuth (from "
+                                  "each point's azimuth, one revolution a scan period, the "
+                                  "stamp mid-revolution) | off", DESKEW_MODES)
+    deskew_spin: str = setting("clockwise", "with deskew azimuth, the LiDAR's turn seen from "
+                                            "above", SPINS)
+    deskew_start_deg: float = setting(180.0, "with deskew azimuth, the azimuth where a "
+                                             "revolution starts, deg (x forward, y left; "
+                                             "KITTI's HDL-64E: 180, behind)")
     gicp: GicpSettings = field(default_factory=GicpSettings,
                                metadata={"help": "", "choices": None, "cli": False})
 
@@ -150,6 +167,8 @@ class RegistrarConfig:
             raise ValueError(f"threads must not be negative, got {self.threads}")
         if self.voxel_size < 0:
             raise ValueError(f"voxel_size must not be negative, got {self.voxel_size}")
+        if not math.isfinite(self.deskew_start_deg):
+            raise ValueError(f"deskew_start_deg must be finite, got {self.deskew_start_deg}")
 
 
 def add_arguments(parser: argparse.ArgumentParser, cls, names: list[str] | None = None,

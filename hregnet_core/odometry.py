@@ -2,7 +2,9 @@
 
 For each scan k (``FrameGapOdometry.process``):
 
-1. Extract its features once (network pyramid and GICP input); they serve every
+1. Deskew it (where the registrar does: its per-point times, or azimuths, and the motion
+   of the last two scans as the velocity over its sweep; ``hregnet_core.deskew``), then
+   extract its features once (network pyramid and GICP input); they serve every
    registration that uses the scan.
 2. Predict its pose at constant velocity from the last two scans and their stamps (a
    dropped scan or an irregular rate scales the prediction).
@@ -34,6 +36,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from hregnet_core.degeneracy import DEFAULT_MIN_OBSERVABILITY
+from hregnet_core.deskew import RevolutionMotion
 from hregnet_core.metrics import rte_rre
 from hregnet_core.refinement import covariance
 
@@ -127,6 +130,8 @@ class FrameGapOdometry:
         self._sensor_to_base = np.linalg.inv(self.base_to_sensor)
         self.refines = (callable(getattr(registrar, "refine", None))
                         and getattr(registrar, "refinement", "gicp") != "none")
+        # a registrar without ``deskew`` (a test double) takes the points alone
+        self.deskews = getattr(getattr(registrar, "deskew", None), "mode", "off") != "off"
         self.reset()
 
     def reset(self) -> None:
@@ -152,19 +157,44 @@ class FrameGapOdometry:
         self.base_to_sensor = np.asarray(base_to_sensor, float)
         self._sensor_to_base = np.linalg.inv(self.base_to_sensor)
 
-    def extract(self, points):
-        """A raw scan's features as ``process_extracted`` takes them (ValueError where too
-        sparse)."""
-        return self.registrar.extract(points)
+    def extract(self, points, times_s: np.ndarray | None = None):
+        """A raw scan's features as ``process_extracted`` takes them, deskewed at the last
+        velocity (``times_s [N]``: each point's time from the scan's stamp, s, or None).
+        ValueError where too sparse (or without times where the registrar's deskew needs
+        them)."""
+        return self.registrar.extract(points, **self._deskew_inputs(times_s))
 
-    def process(self, points: np.ndarray, stamp_s: float) -> OdometryStep:
-        """Points [N, 3] of one scan at ``stamp_s`` -> its OdometryStep.
+    def process(self, points: np.ndarray, stamp_s: float,
+                times_s: np.ndarray | None = None) -> OdometryStep:
+        """Points [N, 3] of one scan at ``stamp_s`` (their times ``times_s``) -> its
+        OdometryStep.
 
         Raises ValueError (state unchanged) when the scan has too few points or its stamp
         is not after the last one.
         """
         self._check_stamp(stamp_s)
-        return self.process_extracted(self.registrar.extract(points), stamp_s)
+        return self.process_extracted(self.extract(points, times_s), stamp_s)
+
+    def revolution_motion(self) -> RevolutionMotion | None:
+        """The motion prior of the next scan's sweep: the sensor's motion between the last
+        two scans over the gap between their stamps (constant velocity); None before the
+        second scan."""
+        scans = self._last_two()
+        if len(scans) < 2:
+            return None
+        before, last = scans
+        return RevolutionMotion(np.linalg.inv(before.sensor_pose) @ last.sensor_pose,
+                                last.stamp_s - before.stamp_s)
+
+    def _last_two(self) -> list:
+        """The last two scans (oldest first; fewer before the second)."""
+        return list(self._recent)
+
+    def _deskew_inputs(self, times_s) -> dict:
+        """What the registrar's extraction deskews with ({} where it does not deskew)."""
+        if not self.deskews:
+            return {}
+        return {"times_s": times_s, "motion": self.revolution_motion()}
 
     def process_extracted(self, features, stamp_s: float) -> OdometryStep:
         """The same for a scan already extracted by the registrar (whose extraction is the
@@ -411,8 +441,9 @@ class StreamedDrive:
 
 
 def stream(odometry: FrameGapOdometry, scans, stamps_s, desc: str = "odometry") -> StreamedDrive:
-    """Run ``odometry`` over ``scans`` (an iterable of ``[N, 3|4]``, read lazily if it is a
-    generator) at ``stamps_s``, with progress on stderr, as a stream of scans would."""
+    """Run ``odometry`` over ``scans`` (an iterable of ``[N, 3|4]``, or of ``(points,
+    times_s)`` with each point's time from the stamp, read lazily if it is a generator) at
+    ``stamps_s``, with progress on stderr, as a stream of scans would."""
     import time
 
     from hregnet_core.progress import progress
@@ -421,8 +452,9 @@ def stream(odometry: FrameGapOdometry, scans, stamps_s, desc: str = "odometry") 
     drive = StreamedDrive([], [], [])
     for scan, stamp_s in progress(zip(scans, stamps_s), total=len(stamps_s), desc=desc,
                                   unit="scan"):
+        points, times_s = scan if isinstance(scan, tuple) else (scan, None)
         start, start_cpu = time.perf_counter(), time.process_time()
-        drive.steps.append(odometry.process(scan, float(stamp_s)))
+        drive.steps.append(odometry.process(points, float(stamp_s), times_s))
         drive.latency_ms.append((time.perf_counter() - start) * 1e3)
         drive.cpu_ms.append((time.process_time() - start_cpu) * 1e3)
     return drive

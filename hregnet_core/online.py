@@ -164,14 +164,20 @@ class OnlineOdometry(FrameGapOdometry):
         scans = self.counts["scans"]
         return self.counts["frame_gap_constraints"] / scans if scans else 0.0
 
-    def extract(self, points):
-        """The front end's preparation of a raw scan (no network)."""
-        return self.registrar.extract_front(points)
+    def extract(self, points, times_s: np.ndarray | None = None):
+        """The front end's preparation of a raw scan (no network), deskewed as
+        ``FrameGapOdometry.extract``."""
+        return self.registrar.extract_front(points, **self._deskew_inputs(times_s))
 
-    def process(self, points: np.ndarray, stamp_s: float) -> OdometryStep:
+    def process(self, points: np.ndarray, stamp_s: float,
+                times_s: np.ndarray | None = None) -> OdometryStep:
         """Points [N, 3] of one scan at ``stamp_s`` -> its OdometryStep (front end only)."""
         self._check_stamp(stamp_s)
-        return self.process_extracted(self.extract(points), stamp_s)
+        return self.process_extracted(self.extract(points, times_s), stamp_s)
+
+    def _last_two(self) -> list:
+        with self.lock:
+            return list(self._scans)[-2:]
 
     # --- front end -------------------------------------------------------------------
     def process_extracted(self, features, stamp_s: float) -> OdometryStep:

@@ -4,9 +4,11 @@
     target = reg.extract(scan_k_minus_10)      # ScanFeatures, reusable as a later target
     result = reg.register(scan_k, target)      # result.transform maps scan_k into target
 
-The data path of ``register``: preprocess -> features (cached per scan) -> coarse match ->
-fine match x2 (the network, HRegNet) -> GICP from the network's pose and from any motion
-prior given (``refinement="gicp"``) -> the candidate with the most inliers.
+The data path of ``register``: deskew (each point moved to the scan's stamp by the motion
+prior, where the odometry gives one: ``hregnet_core.deskew``) -> preprocess -> features
+(cached per scan) -> coarse match -> fine match x2 (the network, HRegNet) -> GICP from the
+network's pose and from any motion prior given (``refinement="gicp"``) -> the candidate with
+the most inliers.
 ``refinement="none"`` is the paper's network alone.
 
 Where the network's pose puts fewer than ``retry_below_overlap`` of the source's points
@@ -32,6 +34,7 @@ from scipy.spatial import cKDTree
 from hregnet_core.checkpoint import default_weights_path, load_weights
 from hregnet_core.config import RegistrarConfig
 from hregnet_core.degeneracy import Observability, observability
+from hregnet_core.deskew import Deskew, RevolutionMotion
 from hregnet_core.metrics import rte_rre
 from hregnet_core.network import LAYERS, HRegNet, fold_batchnorm
 from hregnet_core.preprocess import clean_and_crop, preprocess_scan, sample_voxels, voxel_downsample
@@ -115,6 +118,7 @@ class Registrar:
         self.voxel_size = config.voxel_size
         self.min_range, self.max_range = config.min_range, config.max_range
         self.threads = configure_threads(config.threads)
+        self.deskew = Deskew(config.deskew, config.deskew_spin, config.deskew_start_deg)
         self.refinement = config.refinement
         self.gicp = replace(config.gicp, threads=self.threads.gicp)
         self.retry_below_overlap = config.retry_below_overlap
@@ -149,7 +153,7 @@ class Registrar:
                              coarse_robust_m=config.coarse_robust_m,
                              coarse_hypotheses=self.coarse_hypotheses,
                              fine_robust_m=config.fine_robust_m, plane_m=self.plane_m,
-                             deskew=config.deskew,
+                             deskew=config.solve_revolution,
                              layer1_keypoints=self.layer1_keypoints)
         self.metadata = load_weights(self.model, self.weights_path)
         self.model.eval().to(self.device)
@@ -172,10 +176,15 @@ class Registrar:
                                self.max_range, self.min_points, self.seed)
 
     @torch.inference_mode()
-    def extract(self, points, preprocess: bool = True) -> ScanFeatures:
-        """Compute a scan's feature pyramid once; ``preprocess=False`` takes exactly num_points."""
+    def extract(self, points, preprocess: bool = True, *, times_s: np.ndarray | None = None,
+                motion: RevolutionMotion | None = None) -> ScanFeatures:
+        """Compute a scan's feature pyramid once; ``preprocess=False`` takes exactly num_points.
+        ``times_s [N]``: each point's time from the scan's stamp, s; ``motion``: the sensor's
+        during one scan period (the odometry's prior); with both (or ``deskew`` azimuth and
+        ``motion``) the points are deskewed first (``hregnet_core.deskew``)."""
         start = time.perf_counter()
-        cropped, voxels, xyz = self._inputs(points, preprocess)
+        cropped, voxels, xyz = self._inputs(self.deskew.apply(points, times_s, motion),
+                                            preprocess)
         pyramid, tree, pending = self._pyramid(xyz, check_observability=True)
         # after the network, not beside it: small_gicp holds the GIL, which the network's
         # Python needs between its operations, and it runs faster on both cores
@@ -198,15 +207,16 @@ class Registrar:
                              f"{self.num_points} finite points, got {xyz.shape[0]}")
         return xyz, xyz, xyz
 
-    def extract_front(self, points) -> ScanFeatures:
+    def extract_front(self, points, *, times_s: np.ndarray | None = None,
+                      motion: RevolutionMotion | None = None) -> ScanFeatures:
         """What the online front end needs of a scan, without the network: its network
         input and its GICP input (``pyramid`` stays None until ``extract_pyramid``; the
         degeneracy check is GICP's own, ``degeneracy.information_observability``).
-        ValueError where too sparse, as ``extract``."""
+        ValueError where too sparse, as ``extract``; deskewed as there."""
         if self.refinement != "gicp":
             raise ValueError("the online front end needs refinement 'gicp'")
         start = time.perf_counter()
-        cropped, voxels, xyz = self._inputs(points)
+        cropped, voxels, xyz = self._inputs(self.deskew.apply(points, times_s, motion))
         return ScanFeatures(None, len(xyz), (time.perf_counter() - start) * 1e3, None,
                             self._gicp_input(cropped, voxels), xyz)
 

@@ -192,7 +192,7 @@ def run(args: argparse.Namespace) -> int:
               "coarse_hypotheses": registrar.coarse_hypotheses,
               "fine_robust_m": registrar.config.fine_robust_m,
               "plane_m": registrar.plane_m,
-              "deskew": registrar.plane_m > 0 and registrar.config.deskew,
+              "deskew": registrar.plane_m > 0 and registrar.config.solve_revolution,
               "layer1_keypoints": registrar.layer1_keypoints,
               "retry": {"below_overlap": registrar.config.retry_below_overlap,
                         "along_m": list(registrar.config.retry_along_m),

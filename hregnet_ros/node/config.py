@@ -15,6 +15,7 @@ from dataclasses import dataclass, field, fields, replace
 import numpy as np
 
 from hregnet_core.config import DEVICES, PRECISIONS, RegistrarConfig
+from hregnet_core.deskew import DESKEW_MODES, SPINS
 from hregnet_core.odometry import PlausibilityLimits, VerificationLimits
 from hregnet_core.refinement import REFINEMENTS
 
@@ -74,7 +75,7 @@ class NodeConfig:
     fine_robust_m: float = _registrar_param("fine_robust_m", range_=(0.0, HUGE))
     coarse_hypotheses: int = _registrar_param("coarse_hypotheses", range_=(0, 1 << 20))
     plane_m: float = _registrar_param("plane_m", range_=(0.0, HUGE))
-    deskew: bool = _registrar_param("deskew")
+    solve_revolution: bool = _registrar_param("solve_revolution")
     layer1_keypoints: int = _registrar_param("layer1_keypoints", range_=(1024, 1 << 20))
     retry_below_overlap: float = _registrar_param("retry_below_overlap", range_=(0.0, 1.0))
     retry_along_m: list = _registrar_param("retry_along_m")
@@ -148,6 +149,11 @@ class NodeConfig:
                                       "a tunnel or an empty field: ~0) are not registered; "
                                       "0 = never", range_=(0.0, 1.0), runtime=True)
 
+    deskew: str = _registrar_param("deskew")
+    deskew_spin: str = _registrar_param("deskew_spin")
+    deskew_start: float = _param(math.radians(REGISTRAR.deskew_start_deg),
+                                 "With deskew azimuth, the azimuth where a revolution starts, "
+                                 "rad (x forward, y left; KITTI's HDL-64E: pi, behind)")
     refinement: str = _param(REGISTRAR.refinement, "gicp: every registration refined by GICP "
                                                    "from the network's pose and a "
                                                    "constant-velocity prior, verified, and "
@@ -176,6 +182,9 @@ class NodeConfig:
              f"refinement must be one of {', '.join(REFINEMENTS)}"),
             (self.qos in QOS_PROFILES, f"qos must be one of {', '.join(QOS_PROFILES)}"),
             (self.schedule in SCHEDULES, f"schedule must be one of {', '.join(SCHEDULES)}"),
+            (self.deskew in DESKEW_MODES, f"deskew must be one of {', '.join(DESKEW_MODES)}"),
+            (self.deskew_spin in SPINS, f"deskew_spin must be one of {', '.join(SPINS)}"),
+            (math.isfinite(self.deskew_start), "deskew_start must be finite"),
             (self.threads >= 0, "threads must not be negative"),
             (0 <= self.min_range < self.max_range, "need 0 <= min_range < max_range"),
             (self.voxel_size >= 0, "voxel_size must not be negative"),
@@ -302,7 +311,9 @@ def registrar_config(config: NodeConfig) -> RegistrarConfig:
                    matcher_precision=config.precision, feature_precision=config.precision,
                    coarse_robust_m=config.coarse_robust_m,
                    coarse_hypotheses=config.coarse_hypotheses, fine_robust_m=config.fine_robust_m,
-                   plane_m=config.plane_m, deskew=config.deskew,
+                   plane_m=config.plane_m, solve_revolution=config.solve_revolution,
+                   deskew=config.deskew, deskew_spin=config.deskew_spin,
+                   deskew_start_deg=math.degrees(config.deskew_start),
                    layer1_keypoints=config.layer1_keypoints,
                    retry_below_overlap=config.retry_below_overlap,
                    retry_along_m=list(config.retry_along_m),

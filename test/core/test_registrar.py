@@ -81,7 +81,8 @@ def test_the_plane_solve_is_a_setting_that_changes_only_layer_one_and_turns_it_n
     sim = simulator.Simulator(seed=4245, scene="urban", frames=21)
     scans = {i: sim.scan(i) for i in (0, 5, 10, 15, 20)}
     point, plane = (Registrar(weights=shipped_weights, refinement="none", plane_m=plane_m,
-                              deskew=False, layer1_keypoints=1024, retry_below_overlap=0.0)
+                              solve_revolution=False, layer1_keypoints=1024,
+                              retry_below_overlap=0.0)
                     for plane_m in (0.0, 0.3))
     features = {i: plane.extract(scan) for i, scan in scans.items()}
     errors = {"point": [], "plane": []}
@@ -96,8 +97,8 @@ def test_the_plane_solve_is_a_setting_that_changes_only_layer_one_and_turns_it_n
     assert np.mean(errors["plane"]) < 0.75 * np.mean(errors["point"])
 
 
-def test_deskew_brings_a_moving_spinning_lidars_pairs_nearer_the_truth(shipped_weights,
-                                                                        simulator):
+def test_solve_revolution_brings_a_moving_spinning_lidars_pairs_nearer_the_truth(
+        shipped_weights, simulator):
     """On a drive recorded as KITTI's are (each azimuth from where the sensor was) and
     yawing back and forth, solving each scan's motion during its revolution with layer 1's
     pose leaves layers 3 and 2 alone and brings the network's pose nearer the truth than
@@ -106,8 +107,8 @@ def test_deskew_brings_a_moving_spinning_lidars_pairs_nearer_the_truth(shipped_w
 
     sim = simulator.Simulator(seed=4245, scene="urban", frames=31, shake=(3.0, 2.0),
                               scanner=ScannerConfig(motion_distortion=True))
-    rigid, swept = (Registrar(weights=shipped_weights, refinement="none", deskew=deskew,
-                              retry_below_overlap=0.0) for deskew in (False, True))
+    rigid, swept = (Registrar(weights=shipped_weights, refinement="none", solve_revolution=solve,
+                              retry_below_overlap=0.0) for solve in (False, True))
     features = {i: rigid.extract(sim.scan(i)) for i in range(0, 31, 5)}
     errors = {"rigid": [], "swept": []}
     for first in (0, 5, 10, 15, 20):
