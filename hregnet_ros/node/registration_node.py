@@ -33,9 +33,10 @@ from geometry_msgs.msg import TransformStamped
 from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock, ClockType
-from rclpy.executors import ExternalShutdownException
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from rclpy.signals import SignalHandlerOptions
 from sensor_msgs.msg import PointCloud2
 from std_srvs.srv import Trigger
 
@@ -67,6 +68,8 @@ from hregnet_ros.node.status import NodeStatus, effective_settings, status_name
 
 NODE_NAME = "registration_node"
 WARN_PERIOD_S = 5.0
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+SPIN_WAIT_S = 0.1
 
 
 class StartupError(Exception):
@@ -81,14 +84,30 @@ class RegistrationNode(Node):
         self._slot = threading.Condition()   # the newest unprocessed cloud
         self._pending: tuple[PointCloud2, float] | None = None
         self._stopping = False
+        self._started = threading.Event()  # the worker threads may take clouds
+        self._worker = self._front = self.network = None
         try:
-            self.config = config = declare_parameters(self)
-            registrar, warm_up_s = self._start_worker(registrar)
-        except (ValueError, HRegNetError) as exc:
-            raise self._cannot_start(str(exc)) from None
-        except RuntimeError as exc:  # e.g. out of device memory
-            raise self._cannot_start(f"the network failed its warm-up on device "
-                                     f"{self.config.device}: {exc}") from None
+            try:
+                self.config = declare_parameters(self)
+                registrar, warm_up_s = self._start_worker(registrar)
+            except (ValueError, HRegNetError) as exc:
+                raise StartupError(str(exc)) from None
+            except RuntimeError as exc:  # e.g. out of device memory
+                raise StartupError(f"the network failed its warm-up on device "
+                                   f"{self.config.device}: {exc}") from None
+            self._set_up(registrar, warm_up_s)
+        except BaseException:
+            # whatever was started goes now: the threads and the network process, then the
+            # node's DDS entities, before the context shuts down (at interpreter exit their
+            # teardown can hang)
+            self.stop()
+            self.destroy_node()
+            raise
+
+    def _set_up(self, registrar, warm_up_s: float) -> None:
+        """The rest of the constructor, once the registrar is warm: odometry, topics, the
+        front end's thread."""
+        config = self.config
         self.status = NodeStatus(
             status_name(self.get_fully_qualified_name()), device=str(registrar.device),
             weights=registrar.weights_description,
@@ -147,12 +166,6 @@ class RegistrationNode(Node):
             f"device {self.status.device}, weights {self.status.weights}; "
             f"warmed up in {warm_up_s:.1f} s")
 
-    def _cannot_start(self, message: str) -> StartupError:
-        """Destroy the half-built node now -> the error to raise. Its DDS entities go before
-        the context shuts down, not at interpreter exit, where their teardown can hang."""
-        self.destroy_node()
-        return StartupError(message)
-
     def _start_worker(self, registrar):
         """Start the worker thread, which builds the registrar (unless given), starts the
         network process (online, unless the registrar was given) and warms them up before
@@ -163,8 +176,8 @@ class RegistrationNode(Node):
         markedly slower. Online, it is the network's thread and a second one (started in
         the constructor) is the front end.
         """
-        self._started, ready, outcome = threading.Event(), threading.Event(), {}
-        self._job_ready, self._front, self.network = False, None, None
+        ready, outcome = threading.Event(), {}
+        self._job_ready = False
 
         def prepare():
             try:
@@ -184,13 +197,10 @@ class RegistrationNode(Node):
             ready.set()
             return "result" in outcome
 
-        self._worker = threading.Thread(target=self._work, args=(prepare,), name="registration",
-                                        daemon=True)
+        self._worker = threading.Thread(target=self._work, args=(prepare,), name="registration")
         self._worker.start()
         ready.wait()
-        if "error" in outcome:  # the worker has ended
-            if self.network is not None:
-                self.network.close()
+        if "error" in outcome:  # the worker has ended; stop() closes a network it started
             raise outcome["error"]
         return outcome["result"]
 
@@ -275,6 +285,8 @@ class RegistrationNode(Node):
             try:
                 correction = self.odometry.run_job(job)
             except Exception as exc:  # never let one scan end the node
+                if self._stopping:  # e.g. a SIGTERM to the process group ended the network's
+                    return
                 self.status.count("errors")
                 self._warn(f"frame-gap registration of scan {job.scan.index} failed: "
                            f"{type(exc).__name__}: {exc}")
@@ -459,15 +471,18 @@ class RegistrationNode(Node):
             self.get_logger().warn(message)
 
     def stop(self) -> None:
-        """Stop the worker thread and wait for it to finish."""
+        """Stop the worker threads, each once it has finished its scan or network run, then
+        the network process. Before ``destroy_node``; may be called again."""
         with self._slot:
             self._stopping = True
             self._slot.notify_all()
-        self._worker.join()
-        if self._front is not None:
-            self._front.join()
+        self._started.set()  # a constructor that failed after the warm-up: let them see it
+        for thread in (self._front, self._worker):
+            if thread is not None:
+                thread.join()
         if self.network is not None:
             self.network.close()
+            self.network = None
 
 
 def _tf_message_type():
@@ -495,31 +510,36 @@ def _make_registrar(config: NodeConfig):
 
 
 def main(args=None) -> int:
-    """Run registration_node until shutdown; -> exit status (2 when it cannot start)."""
+    """Run registration_node until SIGINT or SIGTERM; -> exit status (2 when it cannot start).
+
+    The node owns both signals: rclpy's own handler would shut the context down while the
+    worker threads may still be publishing. Here a signal only ends the spin loop; the
+    threads are stopped and joined, the node destroyed, and only then the context shut down.
+    """
     keep_freed_memory()  # before any cloud arrives: one allocator policy for the whole process
     use_large_cloud_transport()
-    rclpy.init(args=args)
-    node = None
+    stop = threading.Event()
+    for signum in STOP_SIGNALS:  # from here on a stop request is a flag, never an exception
+        signal.signal(signum, lambda *_: stop.set())
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    node = executor = None
     try:
-        try:  # one handler from construction on: a Ctrl-C just after "ready:" is a clean stop
-            node = RegistrationNode()
-            rclpy.spin(node)
-        except StartupError as exc:
-            print(f"{NODE_NAME}: error: {exc}", file=sys.stderr, flush=True)
-            return 2
-        except (KeyboardInterrupt, ExternalShutdownException):
-            pass
-        finally:
-            # rclpy's handler shuts the context down, then hands the signal on to Python's,
-            # whose KeyboardInterrupt can land after spin has already returned: from here on
-            # a Ctrl-C no longer interrupts the teardown
-            signal.signal(signal.SIGINT, signal.SIG_IGN)
-            if node is not None:
-                node.stop()
-                node.destroy_node()
-            rclpy.try_shutdown()
-    except KeyboardInterrupt:  # one that landed between the handlers above: a clean stop too
-        pass
+        node = RegistrationNode()
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        while not stop.is_set() and rclpy.ok():
+            # a signal's Python handler runs between waits: this bounds how late a stop is seen
+            executor.spin_once(timeout_sec=SPIN_WAIT_S)
+    except StartupError as exc:  # the constructor has cleaned up
+        print(f"{NODE_NAME}: error: {exc}", file=sys.stderr, flush=True)
+        return 2
+    finally:
+        if node is not None:
+            node.stop()
+            if executor is not None:
+                executor.shutdown()
+            node.destroy_node()
+        rclpy.try_shutdown()
     return 0
 
 
