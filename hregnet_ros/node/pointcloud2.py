@@ -1,11 +1,16 @@
-"""sensor_msgs/PointCloud2 <-> [N, 3] float32 points, without sensor_msgs_py.
+"""sensor_msgs/PointCloud2 <-> [N, 3] float32 points and their times, without sensor_msgs_py.
 
-The core, :func:`decode_xyz`, works on the message's fields and bytes only (pure numpy), so
-every layout a driver may send can be tested without ROS: fields in any order, any of the
+The core, :func:`decode_points`, works on the message's fields and bytes only (pure numpy),
+so every layout a driver may send can be tested without ROS: fields in any order, any of the
 eight PointField datatypes, padding inside a point (``point_step`` larger than the fields)
 and at the end of a row (``row_step`` larger than ``width * point_step``), big-endian data
 and organised clouds (``height > 1``). Points with a NaN or infinite coordinate are dropped.
 A cloud that cannot give points raises one ``ValueError`` that says what is wrong.
+
+Each point's time, for deskewing, is the first of ``TIME_FIELDS`` that the cloud has
+(velodyne ``time``, ouster ``t``, hesai ``timestamp``, livox ``offset_time``): integers are
+nanoseconds, floats seconds; relative to the header's stamp, or absolute (values nearer the
+stamp than zero), and returned relative to the stamp in seconds.
 """
 from __future__ import annotations
 
@@ -21,6 +26,8 @@ DATATYPES = {
 }
 FLOAT32 = 7
 XYZ = ("x", "y", "z")
+TIME_FIELDS = ("t", "time", "timestamp", "offset_time")  # the first one present is used
+MAX_SWEEP_S = 1.0  # a point time farther from the stamp is not one scan's (a clock mix-up)
 
 
 @dataclass(frozen=True)
@@ -42,6 +49,16 @@ def decode_xyz(fields: Sequence[Field], data: bytes | memoryview, *, width: int,
     has no x/y/z field, a field outside the point, an unknown datatype, no points, a data
     buffer shorter than ``row_step * height``, or no finite point.
     """
+    return decode_points(fields, data, width=width, height=height, point_step=point_step,
+                         row_step=row_step, is_bigendian=is_bigendian)[0]
+
+
+def decode_points(fields: Sequence[Field], data: bytes | memoryview, *, width: int,
+                  height: int, point_step: int, row_step: int, is_bigendian: bool,
+                  stamp_s: float = 0.0) -> tuple[np.ndarray, np.ndarray | None]:
+    """``decode_xyz``'s points and each one's time ``[N]`` float64, s from ``stamp_s`` (the
+    header's), from the first of ``TIME_FIELDS`` present (None where none is). ValueError
+    also where a time lies more than ``MAX_SWEEP_S`` from the stamp."""
     if width < 0 or height < 0 or point_step < 0 or row_step < 0:
         raise ValueError("PointCloud2 has a negative width, height, point_step or row_step")
     if width * height == 0:
@@ -54,19 +71,43 @@ def decode_xyz(fields: Sequence[Field], data: bytes | memoryview, *, width: int,
         raise ValueError(f"PointCloud2 data has {buffer.size} bytes, fewer than "
                          f"row_step * height = {row_step * height}")
     byte_order = ">" if is_bigendian else "<"
+    layout = {"width": width, "height": height, "point_step": point_step, "row_step": row_step}
     points = np.empty((width * height, 3), dtype=np.float32)
     # float64 beyond float32's range becomes inf here and is dropped below as non-finite
     with np.errstate(over="ignore"):
         for axis, name in enumerate(XYZ):
-            points[:, axis] = _field_view(fields, name, buffer, byte_order, width=width,
-                                          height=height, point_step=point_step,
-                                          row_step=row_step).reshape(-1)
+            points[:, axis] = _field_view(fields, name, buffer, byte_order,
+                                          **layout).reshape(-1)
+    time_name = next((n for n in TIME_FIELDS if any(f.name == n for f in fields)), None)
+    times_s = None if time_name is None else _times_s(
+        _field_view(fields, time_name, buffer, byte_order, **layout).reshape(-1), time_name,
+        stamp_s)
     if not np.isfinite(points).all():  # per-column masks: much faster than per-row reductions
-        points = points[np.isfinite(points[:, 0]) & np.isfinite(points[:, 1])
-                        & np.isfinite(points[:, 2])]
+        finite = (np.isfinite(points[:, 0]) & np.isfinite(points[:, 1])
+                  & np.isfinite(points[:, 2]))
+        points = points[finite]
+        times_s = None if times_s is None else times_s[finite]
         if len(points) == 0:
             raise ValueError(f"PointCloud2 has no finite point among its {width * height}")
-    return points
+    if times_s is not None:
+        farthest = float(np.max(np.abs(times_s), initial=0.0, where=np.isfinite(times_s)))
+        if farthest > MAX_SWEEP_S:
+            raise ValueError(f"PointCloud2 field '{time_name}' puts a point {farthest:.3g} s "
+                             f"from the header's stamp, more than a scan's {MAX_SWEEP_S:g} s "
+                             f"(its unit or clock is not the stamp's)")
+    return points, times_s
+
+
+def _times_s(raw: np.ndarray, name: str, stamp_s: float) -> np.ndarray:
+    """A time field's values -> s from the stamp: integers are ns, floats s; values nearer
+    the stamp than zero are absolute."""
+    times = raw.astype(np.float64) * (1e-9 if np.issubdtype(raw.dtype, np.integer) else 1.0)
+    finite = times[np.isfinite(times)]
+    if finite.size:
+        middle = float(np.median(finite))
+        if abs(middle - stamp_s) < abs(middle):
+            times = times - stamp_s
+    return times
 
 
 def _field_view(fields: Sequence[Field], name: str, buffer: np.ndarray, byte_order: str, *,
@@ -98,6 +139,16 @@ def cloud_to_xyz(msg) -> np.ndarray:
     return decode_xyz(msg.fields, msg.data, width=msg.width, height=msg.height,
                       point_step=msg.point_step, row_step=msg.row_step,
                       is_bigendian=msg.is_bigendian)
+
+
+def cloud_to_points(msg) -> tuple[np.ndarray, np.ndarray | None]:
+    """sensor_msgs/PointCloud2 -> ([N, 3] float32 finite points, their times [N] s from the
+    header's stamp or None) (see :func:`decode_points`)."""
+    stamp = msg.header.stamp
+    return decode_points(msg.fields, msg.data, width=msg.width, height=msg.height,
+                         point_step=msg.point_step, row_step=msg.row_step,
+                         is_bigendian=msg.is_bigendian,
+                         stamp_s=stamp.sec + stamp.nanosec * 1e-9)
 
 
 def xyz_to_cloud(points: np.ndarray, *, frame_id: str, stamp=None, height: int = 1):

@@ -62,7 +62,7 @@ from hregnet_ros.node.messages import (
     registered_scan_message,
     transform_message,
 )
-from hregnet_ros.node.pointcloud2 import cloud_to_xyz, float32_cloud
+from hregnet_ros.node.pointcloud2 import cloud_to_points, float32_cloud
 from hregnet_ros.node.static_tf import StaticTransforms, same_mount, tf_static_qos
 from hregnet_ros.node.status import NodeStatus, effective_settings, status_name
 
@@ -321,8 +321,8 @@ class RegistrationNode(Node):
         try:
             # the registrar's extraction is the last check: a scan too sparse after its
             # preprocessing raises here, before any state is touched
-            points = cloud_to_xyz(msg)
-            features = self.odometry.extract(points)
+            points, times_s = cloud_to_points(msg)
+            features = self.odometry.extract(points, times_s)
         except ValueError as exc:
             self._bad_cloud(f"cloud skipped: {exc}")
             return
