@@ -462,13 +462,13 @@ def candidate_pose(src_xyz, weights, attention, cand_xyz, scale_m: float, start,
 
 # The coarse layer's consensus start (``consensus_pose``; the start was chosen on the
 # dense-town sharp-turn validation drives, its 1.5 m set beforehand; its 2000 hypotheses, half
-# of them drawn with every keypoint as likely, chosen in the thirteenth session on the
+# of them drawn with every keypoint as likely, chosen on the
 # validation and dense-town drives' pairs that turn 35 deg or more at gaps 15 and 20, where
 # 1000 drawn by confidence alone missed more): a hypothesis agrees with a keypoint when it
 # puts the keypoint within CONSENSUS_M of one of its candidates; the hypotheses' random draws
 # are seeded, so a pair registers the same every time. The robust solve's pose is kept only
 # where no fewer keypoints agree with it than with its start (``more_agreed``; chosen on the
-# same drives in the twelfth session): at 6 m the confident wrong matches can pull a right
+# same drives): at 6 m the confident wrong matches can pull a right
 # start away
 CONSENSUS_M, CONSENSUS_SEED, CONSENSUS_EVEN_SHARE = 1.5, 0, 0.5
 
@@ -539,10 +539,10 @@ def _three_point_fits(src_xyz, flat, cand_xyz, count: int, seed: int):
 # The point-to-plane solve of layer 1 (``plane_pose``; chosen on the validation drives): the
 # input points whose spread gives a target keypoint's normal, the point-to-point share and
 # the Gauss-Newton steps of each solve, and the layer-1 matcher's runs, each with its robust
-# scale as a multiple of ``plane_m``. The point-to-point share was 0.01 until the tenth
-# session: with planes from both scans' normals and 2048 keypoints, 0.001 halved the tilt
-# it added (layer-1 keypoints are not repeatable, and their offsets along the surface
-# turned the pose), and still pins what no plane constrains
+# scale as a multiple of ``plane_m``. The point-to-point share is 0.001, not 0.01: with
+# planes from both scans' normals and 2048 keypoints, 0.001 halves the tilt that the share
+# adds (layer-1 keypoints are not repeatable, and their offsets along the surface
+# turn the pose), and still pins what no plane constrains
 NORMAL_K, PLANE_POINT_WEIGHT, PLANE_ITERATIONS = 32, 0.001, 5
 PLANE_PASS_SCALES = (4.0, 2.0, 1.0)
 # With ``deskew``, the pull of each scan's revolution motion toward none (rad about x, y, z,
