@@ -173,7 +173,7 @@ BASE_SPLITS = {
                          VALIDATION_WINDOWS),
     "test": _split("te", TEST_FRAMES, range(3000, 3010), itertools.count(3500), TEST_WINDOWS),
 }
-# Sharp turns, added to the training and validation splits after the default of 2026-12-19:
+# Sharp turns, added to the training and validation splits after a default had been chosen:
 # the base splits held 22 gap-10 pairs turning by 30 deg or more in training and 25 in
 # validation, too few to learn from or to choose on, and those are where the network fails.
 # KITTI windows (outside 02, 04 and 06) with the most such pairs, disjoint from every other
@@ -451,8 +451,8 @@ ALL_DRIVES_ARGS = [*ALL_DRIVES_PAIRS, "--heads", "coarse"]
 # train and its coarse head stays: the fine layers set the RTE and RRE floor of the
 # registered pairs (MODEL_CARD.md, "Where the RTE and RRE floor comes from"), and the coarse
 # head trained on every drive gave back recall. It and its blend (TURN_BLEND) join the
-# candidates of the steps before, chosen on every validation drive; on 2026-12-20 it won
-# there (2020 of 2100 pairs against the winner's 2014) and is the default.
+# candidates of the steps before, chosen on every validation drive; it wins there (2020 of
+# 2100 pairs against the winner's 2014) and is the default.
 ALL_DRIVES_FINE_RUN = "run_splits_all_drives_fine"
 ALL_DRIVES_FINE_ARGS = [*ALL_DRIVES_PAIRS, "--heads", "fine2", "fine1"]
 # The run folders (descriptors, heads) of the arm for each descriptor loss.
