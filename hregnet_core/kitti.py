@@ -5,6 +5,9 @@ Layout (real KITTI and ``hregnet simulate`` alike)::
     ROOT/sequences/NN/velodyne/000000.bin   float32 [N, 4]: x, y, z, reflectance
     ROOT/sequences/NN/calib.txt             P0..P3 and Tr (velodyne -> camera 0), 3x4 each
     ROOT/sequences/NN/times.txt             one timestamp (s) a line
+    ROOT/sequences/NN/point_times/000000.bin  float32 [N]: each point's time from the scan's
+                                            stamp, s (optional: ``hregnet simulate
+                                            --point-times``; KITTI has none)
     ROOT/poses/NN.txt                       3x4 row-major camera-0 poses, 12 numbers a line
 
 Poses in the LiDAR frame are ``inv(Tr) @ P @ Tr``. A relative transform ``T_rel`` of a pair
@@ -22,6 +25,7 @@ from hregnet_core.errors import DataError
 from hregnet_core.pointio import read_points
 
 NOMINAL_PERIOD_S = 0.1  # KITTI's 10 Hz: the scan period where a sequence has no times.txt
+POINT_TIMES = "point_times"  # the folder of each scan's per-point times, beside velodyne/
 
 
 def _read_rows(path: Path, what: str) -> list[list[str]]:
@@ -101,6 +105,11 @@ def read_times(path: str | Path) -> np.ndarray:
     """``times.txt`` -> ``[F]`` float64 seconds."""
     path = Path(path)
     return _table(path, _read_rows(path, "times file"), "times file", "seconds")[:, 0]
+
+
+def write_point_times(path: str | Path, times_s: np.ndarray) -> None:
+    """Write one scan's point times ``[N]`` (s from its stamp) as float32."""
+    np.asarray(times_s, dtype="<f4").tofile(path)
 
 
 def write_times(path: str | Path, times: np.ndarray) -> None:
@@ -213,6 +222,30 @@ class KittiSequence:
     def scan(self, index: int) -> np.ndarray:
         """Scan ``index`` as float32 ``[N, 4]`` in the LiDAR frame."""
         return read_points(self.scan_paths[index])
+
+    @property
+    def has_point_times(self) -> bool:
+        """Whether the sequence holds each point's time (``point_times/``)."""
+        return (self.folder / POINT_TIMES).is_dir()
+
+    def point_times(self, index: int) -> np.ndarray | None:
+        """Scan ``index``'s point times ``[N]`` float32, s from its stamp; None without
+        ``point_times/``. DataError where the file is missing or not one time a point."""
+        if not self.has_point_times:
+            return None
+        path = self.folder / POINT_TIMES / self.scan_paths[index].name
+        if not path.is_file():
+            raise DataError(f"{path}: no such point times file")
+        times = np.fromfile(path, dtype="<f4")
+        points = self.scan_paths[index].stat().st_size // 16
+        if len(times) != points:
+            raise DataError(f"{path}: {len(times)} point times for the {points} points of "
+                            f"{self.scan_paths[index]}")
+        return times
+
+    def timed_scan(self, index: int) -> tuple[np.ndarray, np.ndarray | None]:
+        """``(scan(index), point_times(index))``, as ``odometry.stream`` takes a scan."""
+        return self.scan(index), self.point_times(index)
 
     @property
     def tr(self) -> np.ndarray:

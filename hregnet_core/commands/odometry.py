@@ -12,7 +12,7 @@ import json
 import sys
 from pathlib import Path
 
-from hregnet_core.config import INFERENCE, RegistrarConfig, from_arguments
+from hregnet_core.config import DESKEW, INFERENCE, RegistrarConfig, from_arguments
 from hregnet_core.config import add_arguments as add_config_arguments
 
 HELP = "run the odometry over a KITTI-format sequence (no ROS) and evaluate it"
@@ -32,7 +32,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--frames", type=int, help="stop after this many scans kept")
     add_config_arguments(parser, RegistrarConfig, ["weights", "device", "num_points",
                                                    "matcher_precision", "feature_precision",
-                                                   "refinement", *INFERENCE])
+                                                   "refinement", *INFERENCE, *DESKEW])
     parser.add_argument("--compare", action="append", default=[], choices=["kiss-icp"],
                         help="also run KISS-ICP (defaults) on the same scans")
     parser.add_argument("--json", action="store_true", help="print only JSON on stdout")
@@ -53,8 +53,8 @@ def run(args: argparse.Namespace) -> int:
     gt = _ground_truth(seq, kept)
     registrar = Registrar(from_arguments(RegistrarConfig, args))
     registrar.warm_up()
-    drive = stream(FrameGapOdometry(registrar, args.frame_gap), (seq.scan(i) for i in kept),
-                   seq.times_or_nominal()[kept])
+    drive = stream(FrameGapOdometry(registrar, args.frame_gap),
+                   (seq.timed_scan(i) for i in kept), seq.times_or_nominal()[kept])
     poses = drive.poses
     poses = np.linalg.inv(poses[0]) @ poses
     args.out.mkdir(parents=True, exist_ok=True)
@@ -63,6 +63,7 @@ def run(args: argparse.Namespace) -> int:
     ours.update(fallbacks=sum(step.fallback for step in drive.steps), sources=drive.tallies())
     report = {"root": str(args.root), "sequence": seq.name, "scans": len(kept),
               "stride": args.stride, "frame_gap": args.frame_gap, "refinement": args.refinement,
+              "deskew": args.deskew, "point_times": seq.has_point_times,
               "device": registrar.device.type, "hregnet": ours}
     if "kiss-icp" in args.compare:
         from hregnet_core.baselines import kiss_icp_odometry

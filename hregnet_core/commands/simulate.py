@@ -37,6 +37,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--motion-distortion", action="store_true",
                         help="record each azimuth from where the moving sensor was, as KITTI's "
                              "uncompensated scans (default: every scan taken at one instant)")
+    parser.add_argument("--point-times", action="store_true",
+                        help="also write each point's time from its scan's stamp (s, float32) "
+                             "under point_times/, as a driver's per-point time field (kitti2bag "
+                             "carries it into the clouds)")
     parser.add_argument("--shake-deg", type=float, default=0.0,
                         help="amplitude of a yaw oscillation added to the trajectory, degrees "
                              "(a hand-held or legged platform; default 0: none)")
@@ -56,7 +60,8 @@ def run(args: argparse.Namespace) -> int:
     wall, cpu = time.perf_counter(), time.process_time()
     folder = simulate_drive(args.out, args.sequence, frames, args.seed, args.trajectory,
                             args.scene, progress=True, calib=args.calib, scanner=scanner,
-                            start=args.start, shake=(args.shake_deg, args.shake_hz))
+                            start=args.start, shake=(args.shake_deg, args.shake_hz),
+                            point_times=args.point_times)
     wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
     scans = len(list((folder / "velodyne").glob("*.bin")))
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024

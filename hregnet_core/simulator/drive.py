@@ -89,15 +89,27 @@ class Simulator:
 
     def scan(self, index: int) -> np.ndarray:
         """Scan ``index``: float32 ``[N, 4]`` (x, y, z, reflectance), deterministic per seed."""
+        return self.timed_scan(index)[0]
+
+    def timed_scan(self, index: int) -> tuple[np.ndarray, np.ndarray]:
+        """Scan ``index`` and each point's time ``[N]`` float32, s from the scan's stamp
+        (``times[index]``, mid-revolution; one revolution a scan period). With
+        ``motion_distortion`` each point was recorded at that time; without, all at once
+        (zeros)."""
         rng = np.random.default_rng([self.seed, index, 1])
         motion = None
+        after = min(index + 1, len(self) - 1)  # the last scan keeps the previous motion
         if self.scanner.config.motion_distortion and len(self) > 1:
-            after = min(index + 1, len(self) - 1)  # the last scan keeps the previous motion
             motion = np.linalg.inv(self.poses_lidar[after - 1]) @ self.poses_lidar[after]
         pose = self.poses_lidar[index]
         if self._world_from_first is not None:
             pose = self._world_from_first @ pose
-        return self.scanner.scan(self.world.at(self.times[index]), pose, rng, motion)
+        points, fraction = self.scanner.timed_scan(self.world.at(self.times[index]), pose, rng,
+                                                   motion)
+        if motion is None:
+            return points, np.zeros(len(points), np.float32)
+        period_s = self.times[after] - self.times[after - 1]
+        return points, (fraction * period_s).astype(np.float32)
 
     def drive(self, frames: int | None = None) -> Iterator[tuple[np.ndarray, np.ndarray]]:
         """Yield ``(points [N, 4] float32, pose_lidar [4, 4])`` for the first ``frames`` scans."""
@@ -139,7 +151,7 @@ def simulate_drive(out_root: str | Path, sequence: str = "00", frames: int | Non
                    scanner: ScannerConfig = ScannerConfig(), start: int = 0,
                    shake: tuple[float, float] | None = None,
                    driving: DrivingStyle = DrivingStyle(), town: TownStyle = TownStyle(),
-                   traffic: Traffic = Traffic()) -> Path:
+                   traffic: Traffic = Traffic(), point_times: bool = False) -> Path:
     """Write a drive in KITTI's odometry layout under ``out_root``; returns the sequence folder.
 
     An existing sequence of the same name is replaced.
@@ -151,6 +163,8 @@ def simulate_drive(out_root: str | Path, sequence: str = "00", frames: int | Non
 
     ``shake``: ``(amplitude_deg, frequency_hz)`` of a yaw oscillation added to the trajectory.
     ``driving``, ``town``, ``traffic``: as for :class:`Simulator` (defaults: the shipped drive).
+    ``point_times``: also write each point's time (``Simulator.timed_scan``) under
+    ``point_times/``, as a driver's per-point time field.
 
     A trajectory window that is not a drivable motion (``implausible_motion``) is refused.
     """
@@ -181,17 +195,26 @@ def simulate_drive(out_root: str | Path, sequence: str = "00", frames: int | Non
 
     folder = Path(out_root) / "sequences" / sequence
     (folder / "velodyne").mkdir(parents=True, exist_ok=True)
-    for stale in (folder / "velodyne").glob("*.bin"):  # a rerun replaces the sequence
+    for stale in (*(folder / "velodyne").glob("*.bin"),  # a rerun replaces the sequence
+                  *(folder / kitti.POINT_TIMES).glob("*.bin")):
         stale.unlink()
+    if (folder / kitti.POINT_TIMES).is_dir() and not point_times:
+        (folder / kitti.POINT_TIMES).rmdir()
+    if point_times:
+        (folder / kitti.POINT_TIMES).mkdir(exist_ok=True)
     (Path(out_root) / "poses").mkdir(parents=True, exist_ok=True)
     kitti.write_calib(folder / "calib.txt", projections, tr)
     kitti.write_times(folder / "times.txt", sim.times)
     kitti.save_poses_kitti(Path(out_root) / "poses" / f"{sequence}.txt",
                            kitti.lidar_to_camera(sim.poses_lidar, tr))
-    scans = sim.drive()
+    indices = range(len(sim))
     if progress:
         from hregnet_core.progress import progress as show_progress
-        scans = show_progress(scans, total=len(sim), desc=f"simulating {sequence}", unit="scan")
-    for index, (points, _) in enumerate(scans):
+        indices = show_progress(indices, total=len(sim), desc=f"simulating {sequence}",
+                                unit="scan")
+    for index in indices:
+        points, times_s = sim.timed_scan(index)
         write_points(folder / "velodyne" / f"{index:06d}.bin", points)
+        if point_times:
+            kitti.write_point_times(folder / kitti.POINT_TIMES / f"{index:06d}.bin", times_s)
     return folder

@@ -152,6 +152,13 @@ class Scanner:
         azimuth fired, as KITTI's uncompensated scans are. ``pose`` is the pose when the
         lasers face forward (mid-revolution), as KITTI's poses are.
         """
+        return self.timed_scan(world, pose, rng, revolution_motion)[0]
+
+    def timed_scan(self, world, pose: np.ndarray, rng: np.random.Generator,
+                   revolution_motion: np.ndarray | None = None
+                   ) -> tuple[np.ndarray, np.ndarray]:
+        """``scan``'s points and the share of the revolution ``[N]`` float32 in [-0.5, 0.5)
+        from the pose's moment to each point's firing (its azimuth column's)."""
         cfg = self.config
         rotation, origin = pose[:3, :3], pose[:3, 3].astype(np.float64)
         r = rotation.astype(np.float32)
@@ -175,10 +182,10 @@ class Scanner:
         points = np.empty((int(keep.sum()), 4), np.float32)
         points[:, :3] = self.directions[ray[keep]] * measured[keep, None]
         points[:, 3] = np.clip(reflectance[keep], 0.0, 1.0)
+        fraction = (ray[keep] % cfg.azimuth_steps + 0.5) / cfg.azimuth_steps - 0.5
         if revolution_motion is not None:
-            fraction = (ray[keep] % cfg.azimuth_steps + 0.5) / cfg.azimuth_steps - 0.5
             points[:, :3] = _seen_from_moved_sensor(points[:, :3], fraction, revolution_motion)
-        return points
+        return points, fraction.astype(np.float32)
 
 
 def _seen_from_moved_sensor(xyz: np.ndarray, fraction: np.ndarray,

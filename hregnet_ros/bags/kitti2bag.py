@@ -1,7 +1,9 @@
 """``hregnet kitti2bag``: a KITTI odometry sequence as a ROS 2 bag, written with rosbags.
 
 Topics (stamps = a fixed start epoch + ``times.txt``, so the same input gives the same bag):
-- ``/kitti/velodyne_points`` sensor_msgs/PointCloud2, x y z intensity float32, frame ``velodyne``;
+- ``/kitti/velodyne_points`` sensor_msgs/PointCloud2, x y z intensity float32, frame ``velodyne``
+  (and ``time``, float32 s from the stamp, where the sequence holds point times:
+  ``hregnet simulate --point-times``);
 - ``/kitti/ground_truth`` nav_msgs/Odometry, the LiDAR's ground-truth pose (``inv(Tr) P Tr``)
   of ``velodyne`` in ``world``;
 - ``/tf_static`` ``base_link -> velodyne`` (identity: KITTI odometry has no vehicle frame).
@@ -104,7 +106,8 @@ def convert(kitti_root: Path, sequence: str, out: Path, *, storage: str = "mcap"
         for i in stage(range(start, end, stride), desc=f"kitti2bag {sequence}", unit="scan",
                        enabled=progress):
             stamp = int(stamps[i])
-            cloud = msgs.point_cloud(kitti.scan(i), stamp, LIDAR_FRAME)
+            points, times_s = kitti.timed_scan(i)
+            cloud = msgs.point_cloud(points, stamp, LIDAR_FRAME, times_s)
             writer.write(clouds, stamp, store.serialize_cdr(cloud, msgs.CLOUD_TYPE))
             if truth is not None:
                 odom = msgs.odometry(poses_lidar[i], stamp, WORLD_FRAME, LIDAR_FRAME)

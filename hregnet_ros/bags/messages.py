@@ -33,8 +33,11 @@ def stamp_ns(msg_header) -> int:
     return int(msg_header.stamp.sec) * 10**9 + int(msg_header.stamp.nanosec)
 
 
-def point_cloud(points: np.ndarray, stamp: int, frame_id: str):
-    """sensor_msgs/PointCloud2 of KITTI points [N, 4] (x, y, z, intensity): float32, 16 bytes.
+def point_cloud(points: np.ndarray, stamp: int, frame_id: str,
+                times_s: np.ndarray | None = None):
+    """sensor_msgs/PointCloud2 of KITTI points [N, 4] (x, y, z, intensity): float32, 16 bytes;
+    with ``times_s [N]`` (each point's time from ``stamp``, s) a float32 ``time`` field too,
+    20 bytes, as velodyne_pointcloud writes it.
 
     The rosbags twin of :func:`hregnet_ros.node.pointcloud2.xyz_to_cloud` (which builds the rclpy
     message), so bags can be written without a ROS install.
@@ -42,13 +45,19 @@ def point_cloud(points: np.ndarray, stamp: int, frame_id: str):
     from hregnet_ros.node.pointcloud2 import FLOAT32
 
     types = typestore().types
-    points = np.ascontiguousarray(points, dtype="<f4")
+    names = ["x", "y", "z", "intensity"]
+    points = np.asarray(points, dtype="<f4")
+    if times_s is not None:
+        points = np.column_stack([points, np.asarray(times_s, dtype="<f4")])
+        names.append("time")
+    points = np.ascontiguousarray(points)
     fields = [types["sensor_msgs/msg/PointField"](name=name, offset=4 * i, datatype=FLOAT32,
                                                    count=1)
-              for i, name in enumerate(("x", "y", "z", "intensity"))]
+              for i, name in enumerate(names)]
+    step = 4 * len(names)
     return types[CLOUD_TYPE](
         header=header(stamp, frame_id), height=1, width=len(points), fields=fields,
-        is_bigendian=False, point_step=16, row_step=16 * len(points),
+        is_bigendian=False, point_step=step, row_step=step * len(points),
         data=points.reshape(-1).view(np.uint8), is_dense=bool(np.isfinite(points).all()))
 
 

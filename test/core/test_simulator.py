@@ -216,3 +216,31 @@ def test_drive_yields_scans_with_their_lidar_poses_and_refuses_frames_it_has_not
         np.testing.assert_array_equal(pose, sim.poses_lidar[index])
     with pytest.raises(ValueError, match="3 frames"):
         next(sim.drive(4))
+
+
+def test_point_times_are_each_firings_share_of_the_scan_period_written_beside_the_scans(
+        tmp_path):
+    """With motion distortion each point's time (s from the mid-revolution stamp) is its
+    azimuth column's share of the scan period; ``--point-times`` writes them and the KITTI
+    reader gives them back beside their scan; a rerun without drops them."""
+    scanner = ScannerConfig(azimuth_steps=400, motion_distortion=True)
+    sim = Simulator(seed=9, frames=4, scanner=scanner)
+    points, times_s = sim.timed_scan(1)
+    np.testing.assert_array_equal(points, sim.scan(1))
+    period_s = sim.times[2] - sim.times[1]
+    assert times_s.dtype == np.float32 and len(times_s) == len(points)
+    assert -period_s / 2 <= times_s.min() < -0.45 * period_s
+    assert 0.45 * period_s < times_s.max() <= period_s / 2
+    still = Simulator(seed=9, frames=4, scanner=ScannerConfig(azimuth_steps=400))
+    azimuth = np.arctan2(still.scan(1)[:, 1], still.scan(1)[:, 0])
+    np.testing.assert_allclose(times_s, -azimuth / (2 * np.pi) * period_s, atol=1e-3 * period_s)
+    assert not still.timed_scan(1)[1].any()  # a scan at one instant: every time 0
+
+    simulate_drive(tmp_path, "05", frames=4, seed=9, progress=False, scanner=scanner,
+                   point_times=True)
+    seq = kitti.KittiSequence(tmp_path, "05")
+    read, read_times = seq.timed_scan(1)
+    np.testing.assert_array_equal(read, points)
+    np.testing.assert_array_equal(read_times, times_s)
+    simulate_drive(tmp_path, "05", frames=4, seed=9, progress=False, scanner=scanner)
+    assert not seq.has_point_times and seq.point_times(1) is None

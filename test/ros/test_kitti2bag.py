@@ -163,3 +163,29 @@ def test_scan_malformed_mid_sequence_leaves_nothing_that_looks_complete(kitti_ro
     assert cli.main(["kitti2bag", str(kitti_root), "--sequence", "04", str(out)]) == 2
     assert "000004.bin" in capsys.readouterr().err
     assert list(tmp_path.iterdir()) == [kitti_root]  # neither the bag nor its staging folder
+
+
+def test_point_times_of_a_sequence_ride_in_each_cloud_as_its_time_field(kitti_root, tmp_path):
+    """A sequence with ``point_times/`` (``hregnet simulate --point-times``): each cloud has a
+    float32 ``time`` field, s from its stamp, that the node's decoder reads back."""
+    from hregnet_core.kitti import POINT_TIMES, write_point_times
+    from hregnet_ros.node.pointcloud2 import decode_points
+
+    seq = kitti_root / "sequences" / "04"
+    (seq / POINT_TIMES).mkdir()
+    scans = _kitti_files(kitti_root)[0]
+    point_times = [np.linspace(-0.05, 0.05, len(scan)) for scan in scans]
+    for i, times in enumerate(point_times):
+        write_point_times(seq / POINT_TIMES / f"{i:06d}.bin", times)
+    out = tmp_path / "bag"
+    assert cli.main(["kitti2bag", str(kitti_root), "--sequence", "04", str(out)]) == 0
+    clouds = _read_bag(out)[0]["/kitti/velodyne_points"]
+    for (_, cloud), scan, times in zip(clouds, scans, point_times):
+        assert [f.name for f in cloud.fields] == ["x", "y", "z", "intensity", "time"]
+        assert cloud.point_step == 20
+        points, decoded = decode_points(
+            cloud.fields, cloud.data, width=cloud.width, height=cloud.height,
+            point_step=cloud.point_step, row_step=cloud.row_step,
+            is_bigendian=cloud.is_bigendian, stamp_s=msgs.stamp_ns(cloud.header) * 1e-9)
+        np.testing.assert_array_equal(points, scan[:, :3])
+        np.testing.assert_allclose(decoded, times, atol=1e-7)

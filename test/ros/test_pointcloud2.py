@@ -9,7 +9,13 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hregnet_ros.node.pointcloud2 import Field, cloud_to_xyz, decode_xyz, xyz_to_cloud
+from hregnet_ros.node.pointcloud2 import (
+    Field,
+    cloud_to_xyz,
+    decode_points,
+    decode_xyz,
+    xyz_to_cloud,
+)
 
 STRUCT_CODES = {1: "b", 2: "B", 3: "h", 4: "H", 5: "i", 6: "I", 7: "f", 8: "d"}
 
@@ -176,3 +182,87 @@ def test_encoded_message_round_trips():
     msg = xyz_to_cloud(xyz, frame_id="velodyne", height=4)
     assert (msg.height, msg.width, msg.header.frame_id) == (4, 30, "velodyne")
     np.testing.assert_array_equal(cloud_to_xyz(msg), xyz[:, :3])
+
+
+# --- per-point time, for deskewing ---------------------------------------------------------
+STAMP_S = 1_700_000_000.25  # an epoch stamp, as a driver's
+TIME_FORMATS = {  # name -> (field, numpy type, PointField datatype, encode(s from the stamp))
+    "ouster t, uint32 ns": ("t", "<u4", 6, lambda s: np.round(s * 1e9)),
+    "velodyne time, float32 s": ("time", "<f4", 7, lambda s: s),
+    "hesai timestamp, float64 absolute s": ("timestamp", "<f8", 8, lambda s: STAMP_S + s),
+    "livox offset_time, uint32 ns": ("offset_time", "<u4", 6, lambda s: np.round(s * 1e9)),
+    "time, float64 s": ("time", "<f8", 8, lambda s: s),
+}
+
+
+def _timed_layout(xyz: np.ndarray, times_s: np.ndarray, name: str, numpy_type: str,
+                  datatype: int, encode):
+    """A PointCloud2 layout of x y z float32 and a time field after 4 bytes of padding."""
+    dtype = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("pad", "<u4"),
+                      (name, numpy_type)])
+    table = np.zeros(len(xyz), dtype=dtype)
+    for axis, column in enumerate("xyz"):
+        table[column] = xyz[:, axis]
+    table[name] = encode(times_s)
+    fields = [Field("x", 0, 7), Field("y", 4, 7), Field("z", 8, 7),
+              Field(name, dtype.fields[name][1], datatype)]
+    return fields, table.tobytes(), dict(width=len(xyz), height=1, point_step=dtype.itemsize,
+                                         row_step=dtype.itemsize * len(xyz), is_bigendian=False)
+
+
+@pytest.mark.parametrize("time_format", TIME_FORMATS)
+def test_each_time_format_decodes_and_deskew_restores_a_scan_moved_at_constant_velocity(
+        time_format):
+    """Points seen by a sensor moving at a known constant velocity over its 0.1 s sweep: each
+    driver's time field decodes to seconds from the stamp, and deskew from it with that
+    velocity puts every point back where it lies at the stamp."""
+    from hregnet_core.deskew import Deskew, RevolutionMotion
+    from hregnet_core.odometry import scale_motion
+
+    rng = np.random.default_rng(7)
+    truth = rng.uniform(-40, 40, size=(2000, 3))
+    times_s = np.sort(rng.uniform(0.0, 0.1, size=2000))  # the stamp at the sweep's start
+    turn = np.array([[np.cos(0.04), -np.sin(0.04), 0, 1.5], [np.sin(0.04), np.cos(0.04), 0, 0.1],
+                     [0, 0, 1, 0], [0, 0, 0, 1]])
+    motion = RevolutionMotion(turn, 0.1)
+    seen = np.stack([np.linalg.inv(scale_motion(turn, t / 0.1)) @ [*p, 1.0]
+                     for p, t in zip(truth, times_s)])[:, :3].astype(np.float32)
+    seen[5] = np.nan  # a dropped return keeps the others' times in step
+    fields, data, layout = _timed_layout(seen, times_s, *TIME_FORMATS[time_format])
+    points, decoded = decode_points(fields, data, stamp_s=STAMP_S, **layout)
+    keep = np.arange(2000) != 5
+    np.testing.assert_allclose(decoded, times_s[keep], atol=1e-6)
+    restored = Deskew("time").apply(points, decoded, motion)
+    assert np.abs(seen[keep] - truth[keep]).max() > 0.5
+    np.testing.assert_allclose(restored, truth[keep], atol=2e-3)
+
+
+def test_a_cloud_without_a_time_field_has_no_times_and_a_foreign_clock_is_refused():
+    xyz = np.ones((4, 3), np.float32)
+    fields = [Field(n, 4 * i, 7) for i, n in enumerate("xyz")]
+    _, times = decode_points(fields, xyz.tobytes(), width=4, height=1, point_step=12,
+                             row_step=48, is_bigendian=False, stamp_s=STAMP_S)
+    assert times is None
+    # absolute times of another clock than the stamp's, or ms taken for s
+    name, numpy_type, datatype, _ = TIME_FORMATS["velodyne time, float32 s"]
+    fields, data, layout = _timed_layout(xyz, np.array([0.0, 20.0, 40.0, 60.0]), name,
+                                         numpy_type, datatype, lambda s: s)
+    with pytest.raises(ValueError, match="field 'time' puts a point 60 s from the header's "
+                                         "stamp"):
+        decode_points(fields, data, stamp_s=STAMP_S, **layout)
+
+
+def test_a_message_gives_its_points_times_from_its_own_header_stamp():
+    pytest.importorskip("sensor_msgs.msg")
+    from builtin_interfaces.msg import Time
+
+    from hregnet_ros.node.pointcloud2 import cloud_to_points, float32_cloud
+
+    columns = np.random.default_rng(0).normal(size=(50, 4)).astype(np.float32)
+    columns[:, 3] = np.linspace(-0.05, 0.05, 50)
+    msg = float32_cloud(columns, ("x", "y", "z", "time"), frame_id="velodyne",
+                        stamp=Time(sec=1_700_000_000, nanosec=250_000_000))
+    points, times_s = cloud_to_points(msg)
+    np.testing.assert_array_equal(points, columns[:, :3])
+    np.testing.assert_allclose(times_s, columns[:, 3], atol=1e-7)
+    assert cloud_to_points(xyz_to_cloud(columns[:, :3], frame_id="velodyne"))[1] is None
