@@ -112,8 +112,9 @@
     # and ros2 bag play of their recordings, which offers the QoS in the bag's metadata) | reliable
     # (no loss, but matches only reliable publishers) (read-only)
     qos: "sensor_data"
-    # A cloud stamped more than this before the last scan restarts the odometry (a looping bag), s;
-    # one stamped less before it (out of order) is dropped
+    # A cloud stamped before the last scan is dropped (out of order) unless it is more than 3 scan
+    # periods or this before it, or such clouds have kept coming for longer than this: then the
+    # odometry restarts (a looping bag, a clock set back; so does ROS time going back), s
     loop_reset_s: 3.0
     # Diagnostics WARN when no cloud arrived for this long, s; 0 = never
     stale_input_s: 2.0

@@ -27,6 +27,7 @@ REGISTRAR = RegistrarConfig()
 LIMITS = PlausibilityLimits()
 VERIFICATION = VerificationLimits()
 HUGE = 1e9  # the upper end of a range that only needs a lower one
+RESTART_PERIODS = 3  # a step back in stamps of more scan periods than this restarts the odometry
 
 
 def _param(default, description: str, *, range_: tuple | None = None, runtime: bool = False):
@@ -124,9 +125,12 @@ class NodeConfig:
                                      "their recordings, which offers the QoS in the bag's "
                                      "metadata) | reliable (no loss, but matches only reliable "
                                      "publishers)")
-    loop_reset_s: float = _param(3.0, "A cloud stamped more than this before the last scan "
-                                      "restarts the odometry (a looping bag), s; one stamped "
-                                      "less before it (out of order) is dropped",
+    loop_reset_s: float = _param(3.0, "A cloud stamped before the last scan is dropped (out of "
+                                      f"order) unless it is more than {RESTART_PERIODS} scan "
+                                      "periods or this "
+                                      "before it, or such clouds have kept coming for longer "
+                                      "than this: then the odometry restarts (a looping bag, a "
+                                      "clock set back; so does ROS time going back), s",
                                  range_=(0.0, HUGE), runtime=True)
     stale_input_s: float = _param(2.0, "Diagnostics WARN when no cloud arrived for this long, s; "
                                        "0 = never", range_=(0.0, HUGE), runtime=True)

@@ -5,9 +5,9 @@
         ~/keypoints and ~/registered_scan (sensor_msgs/PointCloud2, for RViz and Foxglove)
     network thread (schedule online): the newest scan's frame-gap registration, fused in
 
-The subscription callback only parks the newest cloud in a one-cloud slot (a cloud still
-waiting there when a newer one arrives is dropped and counted); one worker thread places
-each scan. With ``schedule: online`` (the default) that is the front end of
+The subscription callback only queues the cloud (online up to three wait, lockstep the
+newest only; a cloud pushed out of the queue is dropped and counted); one worker thread
+places each scan. With ``schedule: online`` (the default) that is the front end of
 ``OnlineOdometry`` (GICP against the previous scan, about 25 ms), and a second thread runs
 the network on the newest scan whenever it is free; with ``lockstep`` every scan waits for
 its frame-gap registration (``FrameGapOdometry``).
@@ -25,6 +25,7 @@ import signal
 import sys
 import threading
 import time
+from collections import deque
 
 import numpy as np
 import rclpy
@@ -32,7 +33,8 @@ from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import TransformStamped
 from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import SetParametersResult
-from rclpy.clock import Clock, ClockType
+from rclpy.clock import Clock, ClockType, JumpThreshold
+from rclpy.duration import Duration
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
@@ -46,6 +48,7 @@ from hregnet_core.odometry import FrameGapOdometry, OdometryStep
 from hregnet_core.online import HELD_GAPS, OnlineOdometry
 from hregnet_core.runtime import keep_freed_memory
 from hregnet_ros.node.config import (
+    RESTART_PERIODS,
     NodeConfig,
     declare_parameters,
     plausibility_limits,
@@ -70,6 +73,7 @@ NODE_NAME = "registration_node"
 WARN_PERIOD_S = 5.0
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 SPIN_WAIT_S = 0.1
+QUEUED_SCANS = 3  # online: clouds that may wait for the front end (see _on_cloud)
 
 
 class StartupError(Exception):
@@ -82,10 +86,13 @@ class RegistrationNode(Node):
     def __init__(self, registrar=None, **node_kwargs):
         super().__init__(NODE_NAME, **node_kwargs)
         self._slot = threading.Condition()   # the newest unprocessed cloud
-        self._pending: tuple[PointCloud2, float] | None = None
+        # clouds not yet placed, oldest first, with their arrival time: online a cloud waits
+        # behind up to QUEUED_SCANS - 1 others (a front end slower than one period now and
+        # then catches up, and every scan is placed); lockstep the newest only
+        self._pending: deque[tuple[PointCloud2, float]] = deque()
         self._stopping = False
         self._started = threading.Event()  # the worker threads may take clouds
-        self._worker = self._front = self.network = None
+        self._worker = self._front = self.network = self._time_jump = None
         try:
             try:
                 self.config = declare_parameters(self)
@@ -124,6 +131,8 @@ class RegistrationNode(Node):
         self._headers: dict[int, object] = {}  # scan index -> header, for late keypoints
         self._lidar_frame = config.lidar_frame or None
         self._previous: OdometryStep | None = None
+        self._period_s: float | None = None  # between the last two scans' stamps
+        self._dropping_since_s: float | None = None  # received: the first of a run of drops
         self._state_lock = threading.Lock()  # odometry state: worker vs ~/reset
         self._last_warned: dict[str, float] = {}
         self._warned_once: set[str] = set()
@@ -153,6 +162,9 @@ class RegistrationNode(Node):
         self.create_timer(1.0, self._publish_diagnostics,
                           clock=Clock(clock_type=ClockType.STEADY_TIME))
         self.add_on_set_parameters_callback(self._on_set_parameters)
+        self._time_jump = self.get_clock().create_jump_callback(
+            JumpThreshold(min_forward=None, min_backward=Duration(nanoseconds=-1),
+                          on_clock_change=False), post_callback=self._on_time_jump)
         self.subscription = self.create_subscription(PointCloud2, "points", self._on_cloud, qos)
         if self.online:  # the network's thread is the one that built it; the front end's:
             self._front = threading.Thread(target=self._work, args=(None,), name="front-end")
@@ -206,11 +218,13 @@ class RegistrationNode(Node):
 
     # --- executor thread -------------------------------------------------------------
     def _on_cloud(self, msg: PointCloud2) -> None:
-        """Park the newest cloud for the worker; a cloud still waiting is dropped."""
+        """Queue the cloud for the worker; the oldest waiting one is dropped when the queue
+        is full (one cloud lockstep, QUEUED_SCANS online)."""
         with self._slot:
-            if self._pending is not None:
+            if len(self._pending) >= (QUEUED_SCANS if self.online else 1):
+                self._pending.popleft()
                 self.status.count("dropped")
-            self._pending = (msg, time.monotonic())
+            self._pending.append((msg, time.monotonic()))
             self.status.count("received")
             self._slot.notify_all()
 
@@ -218,9 +232,9 @@ class RegistrationNode(Node):
         with self._state_lock:
             self._reset_state()
         with self._slot:
-            if self._pending is not None:  # from before the reset: dropped
+            for _ in self._pending:  # from before the reset: dropped
                 self.status.count("dropped")
-                self._pending = None
+            self._pending.clear()
         self.get_logger().info("reset: state cleared; the next scan starts at initial_pose")
         response.success, response.message = True, "state cleared"
         return response
@@ -259,10 +273,10 @@ class RegistrationNode(Node):
             return
         while True:
             with self._slot:
-                self._slot.wait_for(lambda: self._pending is not None or self._stopping)
+                self._slot.wait_for(lambda: self._pending or self._stopping)
                 if self._stopping:
                     return
-                (msg, received_s), self._pending = self._pending, None
+                msg, received_s = self._pending.popleft()
             try:
                 self.process_cloud(msg, received_s)
             except Exception as exc:  # never let one scan end the node
@@ -306,16 +320,16 @@ class RegistrationNode(Node):
         A cloud touches the odometry only once it has passed every check (frame, stamp,
         decoding, preprocessing): a bad cloud, whatever its stamp, changes nothing.
         """
-        stamp = msg.header.stamp
-        stamp_s = stamp.sec + stamp.nanosec * 1e-9
+        stamp, stamp_s = msg.header.stamp, _stamp_s(msg)
         frame_id = msg.header.frame_id
         if self._lidar_frame is not None and frame_id != self._lidar_frame:
             self._bad_cloud(f"cloud skipped: frame_id '{frame_id}' is not the LiDAR frame "
                             f"'{self._lidar_frame}' (set lidar_frame or call ~/reset)")
             return
         step_back_s = self._step_back_s(stamp_s)
-        if step_back_s is not None and step_back_s <= self.config.loop_reset_s:
-            self._drop_stamp(stamp_s, step_back_s)
+        restart = "" if step_back_s is None else self._restart_reason(step_back_s, received_s)
+        if step_back_s is not None and not restart:
+            self._drop_stamp(stamp_s, step_back_s, received_s)
             return
         start = time.perf_counter()  # registration time: the extraction and the odometry
         try:
@@ -327,17 +341,17 @@ class RegistrationNode(Node):
             self._bad_cloud(f"cloud skipped: {exc}")
             return
         with self._state_lock:
-            if step_back_s is not None and self.odometry.last_stamp_s is not None:
-                self.get_logger().warn(
-                    f"cloud stamp {stamp_s:.3f} s is {step_back_s:.1f} s before the last scan's "
-                    f"(more than loop_reset_s {self.config.loop_reset_s} s), as when a bag "
-                    f"loops: state reset")
+            if restart and self.odometry.last_stamp_s is not None:  # (not reset meanwhile)
+                self.get_logger().warn(f"cloud stamp {stamp_s:.3f} s: {restart}: state reset")
                 self._reset_state()
-            if self.odometry.last_stamp_s is None:  # the first scan: the mount may change
+            last_s = self.odometry.last_stamp_s
+            if last_s is None:  # the first scan: the mount may change
                 self._set_mount(frame_id)
             else:
-                self._set_retry_budget(stamp_s - self.odometry.last_stamp_s)
+                self._set_retry_budget(stamp_s - last_s)
             step = self.odometry.process_extracted(features, stamp_s)
+            self._period_s = None if last_s is None else stamp_s - last_s
+            self._dropping_since_s = None
             registration_ms = (time.perf_counter() - start) * 1e3
             if self._lidar_frame is None:
                 self._lidar_frame = frame_id
@@ -372,16 +386,58 @@ class RegistrationNode(Node):
         last_s = self.odometry.last_stamp_s
         return None if last_s is None or stamp_s > last_s else last_s - stamp_s
 
-    def _drop_stamp(self, stamp_s: float, step_back_s: float) -> None:
+    def _restart_step_back_s(self) -> float:
+        """The step back in stamps beyond which the odometry restarts: RESTART_PERIODS scan
+        periods, at most loop_reset_s (loop_reset_s while no period is known)."""
+        limit_s = self.config.loop_reset_s
+        return limit_s if self._period_s is None else min(limit_s,
+                                                          RESTART_PERIODS * self._period_s)
+
+    def _restart_reason(self, step_back_s: float, received_s: float) -> str:
+        """Why a cloud stamped ``step_back_s`` before the last scan restarts the odometry
+        ("": it is dropped as a duplicate or late cloud)."""
+        limit_s = self._restart_step_back_s()
+        if step_back_s > limit_s:
+            return (f"{step_back_s:.3f} s before the last scan's, more than {limit_s:.3f} s "
+                    f"({RESTART_PERIODS} scan periods, at most loop_reset_s), as when a bag "
+                    f"loops or a clock is set back")
+        since_s = self._dropping_since_s
+        if since_s is not None and received_s - since_s > self.config.loop_reset_s:
+            return (f"clouds stamped before the last scan's kept coming for "
+                    f"{received_s - since_s:.1f} s, more than loop_reset_s "
+                    f"{self.config.loop_reset_s} s")
+        return ""
+
+    def _on_time_jump(self, jump) -> None:
+        """ROS time went back (use_sim_time, a bag played with --loop): a state of scans
+        stamped after the new time restarts, and a waiting cloud of theirs is dropped."""
+        now_s = self.get_clock().now().nanoseconds * 1e-9
+        with self._state_lock:
+            last_s = self.odometry.last_stamp_s
+            if last_s is None or last_s - now_s <= self._restart_step_back_s():
+                return
+            self._reset_state()
+        with self._slot:
+            later = [cloud for cloud in self._pending if _stamp_s(cloud[0]) > now_s]
+            for cloud in later:
+                self._pending.remove(cloud)
+                self.status.count("dropped")
+        self.get_logger().warn(f"the clock went back {-jump.delta.nanoseconds * 1e-9:.3f} s to "
+                               f"{now_s:.3f} s, before the last scan's stamp {last_s:.3f} s "
+                               f"(a bag that loops): state reset")
+
+    def _drop_stamp(self, stamp_s: float, step_back_s: float, received_s: float) -> None:
         """A repeated stamp or one a little before the last: a duplicate or late cloud."""
+        if self._dropping_since_s is None:
+            self._dropping_since_s = received_s
         if step_back_s == 0:
             self.status.count("duplicates")
             self._warn(f"cloud dropped: duplicate stamp {stamp_s:.3f} s (the last scan's)")
             return
         self.status.count("out_of_order")
         self._warn(f"cloud dropped: stamp {stamp_s:.3f} s is {step_back_s:.3f} s before the last "
-                   f"scan's (out of order; a step back of more than loop_reset_s "
-                   f"{self.config.loop_reset_s} s resets the state)")
+                   f"scan's (out of order; a step back of more than "
+                   f"{self._restart_step_back_s():.3f} s resets the state)")
 
     def _publish(self, step: OdometryStep, stamp) -> None:
         if not np.isfinite(step.pose).all():  # unreachable by construction; never publish NaN
@@ -448,6 +504,7 @@ class RegistrationNode(Node):
         self.odometry.reset()
         self._headers.clear()
         self._previous = None
+        self._period_s = self._dropping_since_s = None
         self._lidar_frame = self.config.lidar_frame or None
         self.status.count("resets")
 
@@ -477,12 +534,20 @@ class RegistrationNode(Node):
             self._stopping = True
             self._slot.notify_all()
         self._started.set()  # a constructor that failed after the warm-up: let them see it
+        if self._time_jump is not None:
+            self._time_jump.unregister()
+            self._time_jump = None
         for thread in (self._front, self._worker):
             if thread is not None:
                 thread.join()
         if self.network is not None:
             self.network.close()
             self.network = None
+
+
+def _stamp_s(msg) -> float:
+    """A message's header stamp, s."""
+    return msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
 
 
 def _tf_message_type():

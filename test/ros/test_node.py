@@ -195,7 +195,7 @@ def test_stamp_going_back_more_than_loop_reset_s_resets_the_state_as_when_a_bag_
                                pose_matrix(NODE_PARAMS["initial_pose"]), atol=1e-6)
     assert node.odom[-1].twist.covariance[0] > 1e5  # no velocity known after a restart
     assert int(node.status_values()["resets"]) == resets + 1
-    assert "as when a bag loops: state reset" in node.log_path.read_text()
+    assert "as when a bag loops or a clock is set back: state reset" in node.log_path.read_text()
 
 
 def test_reset_service_starts_again_at_the_initial_pose(node):
