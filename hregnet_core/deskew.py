@@ -99,18 +99,25 @@ def azimuth_fraction(xyz: np.ndarray, spin: str = "clockwise",
 
 def correct(xyz: np.ndarray, fraction: np.ndarray, transform: np.ndarray) -> np.ndarray:
     """Points ``[N, 3]`` seen ``fraction [N]`` of ``transform`` [4, 4] after the stamp ->
-    as seen at the stamp: ``Rot(f w) p + f t`` (``w`` its rotation vector; Rodrigues)."""
+    as seen at the stamp: ``Rot(f w) p + f t`` (``w`` its rotation vector; Rodrigues), float32."""
     from scipy.spatial.transform import Rotation
 
     rotvec = Rotation.from_matrix(transform[:3, :3]).as_rotvec()
-    f = np.asarray(fraction, np.float64)[:, None]
-    p = np.asarray(xyz, np.float64)
     angle = float(np.linalg.norm(rotvec))
-    shift = f * transform[:3, 3]
+    f = np.asarray(fraction, np.float32)
+    x, y, z = (np.asarray(xyz, np.float32)[:, i] for i in range(3))
+    out = np.empty((len(f), 3), np.float32)
     if angle < 1e-12:
-        return (p + shift).astype(np.float32)
-    axis = rotvec / angle
-    theta = f * angle
-    cos, sin = np.cos(theta), np.sin(theta)
-    rotated = p * cos + np.cross(axis, p) * sin + axis * (p @ axis)[:, None] * (1 - cos)
-    return (rotated + shift).astype(np.float32)
+        sine = versine = np.zeros_like(f)
+        axis = np.zeros(3, np.float32)
+    else:
+        axis = (rotvec / angle).astype(np.float32)
+        sine, versine = np.sin(f * np.float32(angle)), 1 - np.cos(f * np.float32(angle))
+    a, b, c = axis
+    along = (a * x + b * y + c * z) * versine  # (p . axis)(1 - cos)
+    cos = 1 - versine
+    shift = transform[:3, 3].astype(np.float32)
+    out[:, 0] = x * cos + (b * z - c * y) * sine + a * along + f * shift[0]
+    out[:, 1] = y * cos + (c * x - a * z) * sine + b * along + f * shift[1]
+    out[:, 2] = z * cos + (a * y - b * x) * sine + c * along + f * shift[2]
+    return out
