@@ -9,6 +9,7 @@ registration for as long as a test wants, as a network slower than the LiDAR is.
 from __future__ import annotations
 
 import threading
+import time
 from dataclasses import dataclass
 from types import SimpleNamespace
 
@@ -23,11 +24,11 @@ from test_node import (  # (needs rclpy)
     true_pose,
 )
 
-from hregnet_core.odometry import FrameGapOdometry
+from hregnet_core.odometry import FrameGapOdometry, se3_adjoint
 from hregnet_core.online import OnlineOdometry
 from hregnet_core.refinement import Refined
 from hregnet_ros.bags.messages import odometry_pose
-from hregnet_ros.harness.client import to_time
+from hregnet_ros.harness.client import stamp_s, to_time
 from hregnet_ros.node.config import pose_matrix
 from hregnet_ros.node.pointcloud2 import xyz_to_cloud
 
@@ -137,7 +138,50 @@ def test_the_retries_may_take_one_scan_period_unless_set(rclpy_context, held):  
         assert held.retry_budget_ms == 250.0
 
 
+def test_the_twist_covariance_is_the_consecutive_registrations_over_dt_squared(
+        rclpy_context, held):  # noqa: F811
+    held.gate.set()
+    floor = 0.002
+    with in_process_node("twist", held, base_to_lidar=BASE_TO_LIDAR, frame_gap=4,
+                         twist_covariance=floor) as (node, client):
+        for k in range(4):
+            client.publish(cloud(k))
+    # GICP's information of scan k against k - 1 (the stand-in's), in the base frame
+    adjoint = se3_adjoint(pose_matrix(BASE_TO_LIDAR))
+    motion = adjoint @ np.diag([1e-2] * 3 + [1e-4] * 3) @ adjoint.T
+    for m in client.odom[2:]:  # the first has no velocity; the second's came from a sweep
+        twist = np.reshape(m.twist.covariance, (6, 6))
+        # (the pose covariance over dt^2 would be twice as large: position_covariance 0.01)
+        np.testing.assert_allclose(twist, motion / DT_S ** 2 + floor * np.eye(6), rtol=1e-6,
+                                   atol=1e-12)
+
+
 def test_lockstep_on_request(rclpy_context, held):  # noqa: F811
     held.gate.set()
     with in_process_node("lockstep", held, schedule="lockstep") as (node, client):
         assert type(node.odometry) is FrameGapOdometry
+
+
+class SlowFrontRegistrar(HeldNetworkRegistrar):
+    """Its front end takes 1.5 scan periods a scan (as a heavy scan or a busy CPU does)."""
+
+    def refine(self, source, target, initial):
+        if source.index - target.index == 1:
+            time.sleep(1.5 * DT_S)
+        return super().refine(source, target, initial)
+
+
+def test_clouds_that_come_while_the_front_end_works_wait_and_each_is_placed(
+        rclpy_context):  # noqa: F811
+    slow = SlowFrontRegistrar()
+    slow.gate.set()
+    with in_process_node("queued", slow, frame_gap=4) as (node, client):
+        client.publish(cloud(0))
+        for k in range(1, 5):  # a burst (DDS delivers late clouds together), the front end
+            client.publish(cloud(k), wait_for_odom_s=None)  # three periods behind at its end
+            time.sleep(0.5 * DT_S)
+        client.wait(lambda: len(client.odom) == 5, 10.0, "every cloud's odometry")
+        assert node.status.counts["dropped"] == 0
+        assert [round(stamp_s(m) - START_S, 3) for m in client.odom] == [
+            round(k * DT_S, 3) for k in range(5)]
+
