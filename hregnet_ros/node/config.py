@@ -255,12 +255,18 @@ def verification_limits(config: NodeConfig) -> VerificationLimits:
                    max_disagreement_rad=config.max_disagreement_rad)
 
 
+# A word parameter whose words ROS reads as booleans (``-p deskew:=off`` and an unquoted
+# ``deskew: off`` in YAML are false): the boolean stands for its word
+BOOLEAN_WORDS = {"deskew": {False: "off", True: "auto"}}
+
+
 def parameter_descriptor(f):
     """The ParameterDescriptor of a NodeConfig field: description, range, read-only."""
     from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 
     descriptor = ParameterDescriptor(description=f.metadata["description"],
-                                     read_only=not f.metadata["runtime"])
+                                     read_only=not f.metadata["runtime"],
+                                     dynamic_typing=f.name in BOOLEAN_WORDS)
     if f.metadata["range"] is not None:
         low, high = f.metadata["range"]
         if f.type == "int":
@@ -290,6 +296,8 @@ def declare_parameters(node) -> NodeConfig:
             low, high = f.metadata["range"]
             raise ValueError(f"parameter '{f.name}' is outside its range {low}..{high}") from None
         values[f.name] = list(param.value) if isinstance(default, list) else param.value
+        if isinstance(param.value, bool) and f.name in BOOLEAN_WORDS:
+            values[f.name] = BOOLEAN_WORDS[f.name][param.value]
     config = NodeConfig(**values)
     config.validate()
     return config

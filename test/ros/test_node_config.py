@@ -3,14 +3,14 @@ ranges and read-only descriptors, a run-time change applied or refused with its 
 from __future__ import annotations
 
 import math
-from dataclasses import fields
+from dataclasses import fields, replace
 from pathlib import Path
 
 import pytest
 import yaml
 
 from hregnet_core.odometry import PlausibilityLimits
-from hregnet_ros.node.config import NodeConfig
+from hregnet_ros.node.config import NodeConfig, registrar_config
 
 REPO = Path(__file__).resolve().parents[2]
 YAML = REPO / "config" / "registration_node.yaml"
@@ -128,3 +128,13 @@ def test_run_time_parameters_are_applied_or_refused_with_the_reason(rclpy_contex
         (result,) = _set(node, client, max_speed=0.0)  # in range, but impossible
         assert not result.successful and "max_speed" in result.reason
         assert node.describe_parameter("max_speed").floating_point_range[0].from_value == 0.0
+
+
+def test_deskew_off_on_the_command_line_is_the_word_off_and_reaches_the_registrar(
+        rclpy_context):
+    """ROS reads ``-p deskew:=off`` (and an unquoted YAML ``off``) as false: it is ``off``,
+    and the registrar deskews with it."""
+    with in_process_node("deskew_off", truth_registrar(), cli_args=[
+            "--ros-args", "-p", "deskew:=off"]) as (node, _):
+        assert node.config.deskew == "off"
+    assert registrar_config(replace(NodeConfig(), deskew="time")).deskew == "time"
