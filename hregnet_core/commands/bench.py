@@ -37,6 +37,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "share of scans that the network reached")
     parser.add_argument("--rate", type=float, default=1.0,
                         help="with --online: times real time (default 1)")
+    parser.add_argument("--neighbour", action="store_true",
+                        help="stream the scans a second time beside a process that keeps one "
+                             "core busy, and report both (oversubscription shows as a ratio "
+                             "far above 2)")
     parser.add_argument("--json", action="store_true", help="print only JSON on stdout")
 
 
@@ -99,6 +103,21 @@ def _online(args, config, registrar, scans, times):
                    "network_lag_max_scans": max(lags, default=None)}
 
 
+class _busy_neighbour:
+    """A process that keeps one core busy while the block runs (a robot's other work)."""
+
+    def __enter__(self):
+        import subprocess
+        import sys
+
+        self._process = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+        return self
+
+    def __exit__(self, *exc):
+        self._process.kill()
+        self._process.wait()
+
+
 def cpu_flags() -> str:
     """The CPU's vector and matrix extensions that matter to the network (lscpu's flags
     among avx2, avx512*, amx*, *bf16*, *vnni*), and ONEDNN_MAX_CPU_ISA where set."""
@@ -157,13 +176,15 @@ def run(args: argparse.Namespace) -> int:
         scans, gt, times = _drive(args, tmp)
     config = from_arguments(RegistrarConfig, args)
     registrar = Registrar(config)
-    online = {}
-    if args.online:
-        drive, online = _online(args, config, registrar, scans, times)
-        cpu_ms = [float("nan")]
-    else:
+
+    def streamed():
+        if args.online:
+            drive, online = _online(args, config, registrar, scans, times)
+            return drive, online, [float("nan")]
         drive = stream(FrameGapOdometry(registrar, args.frame_gap), scans, times, "streaming")
-        cpu_ms = drive.cpu_ms[args.warmup:]
+        return drive, {}, drive.cpu_ms[args.warmup:]
+
+    drive, online, cpu_ms = streamed()
     latencies = drive.latency_ms[args.warmup:]
     poses, fallbacks = drive.poses, sum(step.fallback for step in drive.steps)
     gt_rel = np.linalg.inv(gt[0]) @ gt
@@ -176,6 +197,13 @@ def run(args: argparse.Namespace) -> int:
               **_percentiles(latencies), "cpu_ms_per_scan_p50": float(np.median(cpu_ms)),
               "peak_rss_mb": _peak_rss_mb(), "fallbacks": fallbacks,
               "hregnet": odometry_summary(gt_rel, poses, args.frame_gap)}
+    if args.neighbour:
+        with _busy_neighbour():
+            beside, beside_online, _ = streamed()
+        near = _percentiles(beside.latency_ms[args.warmup:])
+        report["neighbour"] = {"p50_ms": near["p50_ms"], "p95_ms": near["p95_ms"],
+                               "p50_ratio": near["p50_ms"] / report["p50_ms"],
+                               "frame_gap_coverage": beside_online.get("frame_gap_coverage")}
     if "naive" in args.compare:
         naive = _percentiles(_naive(args, scans))
         report.update({"naive_p50_ms": naive["p50_ms"], "naive_p95_ms": naive["p95_ms"],
@@ -211,6 +239,12 @@ def _print_table(r: dict) -> None:
               f"the scans ({r['network_runs']} runs, p50 {fmt(r['network_p50_ms'])} ms, lag "
               f"p50 {fmt(r['network_lag_p50_scans'])} scans); latency is the front end's")
     print(f"CPU flags: {r['cpu_flags']}; {r['threads']} threads")
+    if "neighbour" in r:
+        near = r["neighbour"]
+        print(f"beside a process that keeps one core busy: p50 {near['p50_ms']:.1f} ms, p95 "
+              f"{near['p95_ms']:.1f} ms ({near['p50_ratio']:.2f} x alone's p50)"
+              + (f", coverage {near['frame_gap_coverage']:.0%}"
+                 if near["frame_gap_coverage"] is not None else ""))
     print(f"device {r['device']}, {r['frames']} scans, {r['num_points']} points, "
           f"peak RSS {r['peak_rss_mb']:.0f} MB, "
           f"{r['cpu_ms_per_scan_p50']:.0f} ms CPU time per scan (p50), "

@@ -27,3 +27,24 @@ def test_bench_reports_latency_memory_and_both_comparisons(tmp_path, fixture_che
     # the speed-up is the naive port's time over this one's, not the other way round
     assert report["speedup_vs_naive"] == pytest.approx(report["naive_p50_ms"] / report["p50_ms"])
     assert report["hregnet"]["frames"] == 6 and report["kiss_icp"]["frames"] == 6
+
+
+def test_bench_online_reports_coverage_lag_and_the_neighbours_figures(tmp_path,
+                                                                      fixture_checkpoint):
+    simulate_drive(tmp_path, "00", frames=8, seed=4, progress=False,
+                   scanner=ScannerConfig(azimuth_steps=900))
+    result = subprocess.run(
+        [sys.executable, "-m", "hregnet_core.cli", "bench", "--root", str(tmp_path),
+         "--frames", "8", "--frame-gap", "2", "--warmup", "1", "--num-points", "2048",
+         "--weights", str(fixture_checkpoint), "--online", "--rate", "0.5", "--neighbour",
+         "--json"],
+        capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stderr[-2000:]
+    report = json.loads(result.stdout)
+    assert report["schedule"] == "online" and report["rate"] == 0.5
+    assert 0 < report["frame_gap_coverage"] <= 1 and report["network_runs"] >= 1
+    assert report["hregnet"]["frames"] == 8  # every scan placed
+    near = report["neighbour"]
+    assert near["p50_ratio"] == pytest.approx(near["p50_ms"] / report["p50_ms"])
+    assert 0 < near["frame_gap_coverage"] <= 1
+    assert "avx" in report["cpu_flags"] or report["cpu_flags"] == "unknown"
