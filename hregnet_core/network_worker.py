@@ -4,7 +4,7 @@ beside the front end (``LocalNetwork``: tests, a registrar built by hand).
 Python runs one thread at a time. The network hands that lock back and forth thousands of
 times a pair (each small operation between PyTorch kernels), and so does the front end
 (numpy, small_gicp), so that in one process each waits for the other at every hand-over:
-the README's measurements give the front end's cost both ways. A process of its own has
+the README's online section gives the front end's cost both ways. A process of its own has
 its own interpreter; it also runs at a lower priority (``nice``), so that the front end
 takes the cores whenever a scan arrives and the network has the rest.
 
@@ -25,7 +25,11 @@ import numpy as np
 
 from hregnet_core.errors import HRegNetError
 
-NETWORK_NICE = 5  # the network process's priority below the front end's
+# The network process's priority below the front end's. On the jerky validation drive at 1x
+# (AVX2, two loaded cores) nice 5 left the front end p95 173 ms, 10 138 ms and 19 117 ms, with
+# coverage 0.25, 0.27 and 0.21: 10 keeps the front end ahead without starving the network
+# behind a robot's other nice-0 work, which 19 would (docs/experiments, online records).
+NETWORK_NICE = 10
 START_TIMEOUT_S = 300.0
 
 
