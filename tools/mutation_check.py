@@ -65,10 +65,11 @@ class Mutation:
 
     name: str
     apply: Callable[[Path], None]
-    tests: tuple[str, ...]  # the test files that specify the mutated behaviour
+    tests: tuple[str, ...]  # the test files (or tests) that specify the mutated behaviour
 
 
 REFINED_PATH = ("test/core/test_refined_path.py",)
+NODE_REFINED = "test/ros/test_node_refined.py"
 
 MUTATIONS = (
     Mutation("identity registrar", append("hregnet_core/registrar.py", '''
@@ -126,6 +127,25 @@ Registrar.register = _returning_identity(Registrar.register)
     Mutation("last GICP guess wins", replace_once(
         "hregnet_core/registrar.py", r"if best is None or refined\.fitness > best\.fitness:",
         "if True:"), REFINED_PATH),
+    # the node's messages on the refined path: the one test of each that must notice it
+    Mutation("pose covariance floor only", replace_once(
+        "hregnet_ros/node/messages.py", r"return step\.covariance \+ floor", "return floor"),
+        (f"{NODE_REFINED}::test_pose_covariance_is_the_registration_s_inverse_information_in_"
+         "odom_axes",)),
+    Mutation("covariance in base axes", replace_once(
+        "hregnet_ros/node/messages.py",
+        r"rotate = np\.kron\(np\.eye\(2\), step\.pose\[:3, :3\]\)", "rotate = np.eye(6)"),
+        (f"{NODE_REFINED}::test_pose_covariance_is_the_registration_s_inverse_information_in_"
+         "odom_axes",)),
+    Mutation("mount kept over reset", replace_once(
+        "hregnet_ros/node/registration_node.py", r"if last_s is None:  # the first scan",
+        "if last_s is None and not self.mount_source:  # the first scan"),
+        (f"{NODE_REFINED}::test_the_mount_is_looked_up_again_after_reset",)),
+    Mutation("registered scan unmounted", replace_once(
+        "hregnet_ros/node/registration_node.py",
+        r"sensor_pose = step\.pose @ self\.odometry\.base_to_sensor", "sensor_pose = step.pose"),
+        (f"{NODE_REFINED}::test_registered_scan_lands_in_odom_where_the_truth_says_under_an_"
+         "offset_rotated_mount",)),
 )
 
 
