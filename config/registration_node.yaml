@@ -106,6 +106,9 @@
     position_covariance: 0.01
     # The same for roll, pitch, yaw, rad^2
     orientation_covariance: 0.001
+    # Variances added to the twist's linear (m/s)^2 and angular (rad/s)^2 components, over the
+    # consecutive registration's own covariance divided by dt^2
+    twist_covariance: [0.001, 0.0001]
     # Covariance multiplier for poses from the constant-velocity fallback
     fallback_covariance_scale: 100.0
     # Subscription QoS: sensor_data (best effort, keep last 5: matches every publisher, e.g. drivers

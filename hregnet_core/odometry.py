@@ -79,6 +79,9 @@ class OdometryStep:
     fitness: float | None = None  # GICP inlier share of the published constraint
     candidates: dict[str, str] = field(default_factory=dict)  # constraint -> winning guess
     gated: tuple[str, ...] = ()  # constraints rejected by verification
+    # [6, 6] of the motion from the previous scan, base frame: GICP's own (no floor) of this
+    # scan against it; None where no such registration placed the scan
+    motion_covariance: np.ndarray | None = None
 
     def tallies(self) -> list[str]:
         """What this step counts for: ``published_<source>``, ``won_<constraint>_<guess>``
@@ -247,11 +250,13 @@ class FrameGapOdometry:
             [self.verification.position_variance_m2,
              self.verification.orientation_variance_rad2], 3)))
         candidates = {c.name: c.guess for c in (consecutive, gap) if c is not None}
+        motion_cov = None if consecutive is None else self._to_base(
+            covariance(consecutive.information))
         confidence = next((c.confidence for c in (gap, consecutive)
                            if c is not None and c.confidence is not None), None)
         step = OdometryStep(index, stamp_s, sensor_pose @ self._sensor_to_base,
                             (gap_target or last).index, confidence, False, reason, source,
-                            base_cov, fitness, candidates, tuple(rejected))
+                            base_cov, fitness, candidates, tuple(rejected), motion_cov)
         return step, sensor_pose
 
     def _network_constraint(self, name, features, target: _HeldScan, stamp_s, guess_pose,

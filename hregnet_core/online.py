@@ -215,7 +215,8 @@ class OnlineOdometry(FrameGapOdometry):
         return self._published(OdometryStep(
             index, stamp_s, consecutive.pose @ self._sensor_to_base, last.index, None, False,
             "", "consecutive", self._base_covariance(consecutive.information),
-            consecutive.fitness, {"consecutive": consecutive.guess})), scan
+            consecutive.fitness, {"consecutive": consecutive.guess}, (),
+            self._to_base(covariance(consecutive.information)))), scan
 
     def _consecutive(self, features, last: _Scan, stamp_s: float, prior: np.ndarray,
                      rejected) -> _Constraint | None:
@@ -257,8 +258,7 @@ class OnlineOdometry(FrameGapOdometry):
         """``step`` with the part of the corrections that the published poses have not taken
         up yet, once it has shrunk by ``blend``."""
         self._offset = scale_motion(self._offset, 1.0 - self.blend)
-        return OdometryStep(step.index, step.stamp_s, self._offset @ step.pose,
-                            *_after_pose(step))
+        return replace(step, pose=self._offset @ step.pose)
 
     def _base_covariance(self, information: np.ndarray) -> np.ndarray:
         return self._to_base(covariance(information, np.repeat(
@@ -357,12 +357,6 @@ class OnlineOdometry(FrameGapOdometry):
             return Correction(scan.index, job.target.index, source,
                               float(np.linalg.norm(correction[:3, 3])), self.last_lag_scans,
                               reason)
-
-
-def _after_pose(step: OdometryStep) -> tuple:
-    """The fields of ``step`` after its pose, in order."""
-    return (step.target_index, step.confidence, step.fallback, step.reason, step.source,
-            step.covariance, step.fitness, step.candidates, step.gated)
 
 
 @dataclass

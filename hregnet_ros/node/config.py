@@ -117,6 +117,11 @@ class NodeConfig:
                                         range_=(0.0, HUGE), runtime=True)
     orientation_covariance: float = _param(0.001, "The same for roll, pitch, yaw, rad^2",
                                            range_=(0.0, HUGE), runtime=True)
+    twist_covariance: list = _param([0.001, 0.0001], "Variances added to the twist's linear "
+                                                     "(m/s)^2 and angular (rad/s)^2 components, "
+                                                     "over the consecutive registration's own "
+                                                     "covariance divided by dt^2",
+                                    runtime=True)
     fallback_covariance_scale: float = _param(100.0, "Covariance multiplier for poses from the "
                                                      "constant-velocity fallback",
                                               range_=(1.0, HUGE), runtime=True)
@@ -201,6 +206,9 @@ class NodeConfig:
             (len(self.initial_pose) == 6, "initial_pose needs 6 numbers: x y z roll pitch yaw"),
             (all(map(math.isfinite, [*self.base_to_lidar, *self.initial_pose])),
              "base_to_lidar and initial_pose must be finite"),
+            (len(self.twist_covariance) == 2
+             and all(math.isfinite(v) and v >= 0 for v in self.twist_covariance),
+             "twist_covariance needs 2 finite variances, not negative: linear angular"),
             (self.position_covariance >= 0 and self.orientation_covariance >= 0,
              "covariances must not be negative"),
             (self.fallback_covariance_scale >= 1, "fallback_covariance_scale must be >= 1"),

@@ -50,6 +50,20 @@ def step_covariance(step: OdometryStep, config) -> np.ndarray:
     return step.covariance + floor
 
 
+def twist_covariance(step: OdometryStep, config, dt_s: float) -> np.ndarray:
+    """Covariance [6, 6] of the twist over the ``dt_s`` since the previous scan, base frame.
+
+    Where GICP registered the scan against the previous one, that registration's own
+    covariance over dt^2 plus ``config.twist_covariance`` (linear, angular) on the diagonal
+    (a fused or frame-gap pose keeps the fused estimate's pose covariance; the twist is the
+    consecutive motion's); elsewhere (a fallback, the network alone) the pose covariance
+    over dt^2.
+    """
+    if step.fallback or step.motion_covariance is None:
+        return step_covariance(step, config) / dt_s ** 2
+    return step.motion_covariance / dt_s ** 2 + np.diag(np.repeat(config.twist_covariance, 3))
+
+
 def odometry_message(step: OdometryStep, previous: OdometryStep | None, stamp, config) -> Odometry:
     """Odometry of ``config.base_frame`` in ``config.odom_frame`` at ``stamp``.
 
@@ -73,7 +87,7 @@ def odometry_message(step: OdometryStep, previous: OdometryStep | None, stamp, c
     linear, angular = body_twist(previous.pose, step.pose, dt_s)
     msg.twist.twist.linear = Vector3(**dict(zip("xyz", map(float, linear))))
     msg.twist.twist.angular = Vector3(**dict(zip("xyz", map(float, angular))))
-    msg.twist.covariance = (body_cov / dt_s ** 2).ravel().tolist()
+    msg.twist.covariance = twist_covariance(step, config, dt_s).ravel().tolist()
     return msg
 
 

@@ -164,6 +164,9 @@ def test_agreeing_constraints_are_fused_by_their_information():
                            VERIFICATION.orientation_variance_rad2], 3)
         assert np.allclose(steps[k].covariance, np.linalg.inv(total) + np.diag(floor),
                            rtol=1e-5, atol=0)  # inversion's ridge: 1e-9 of the trace
+        # the twist's: the motion from scan k - 1, measured by the consecutive pair alone
+        assert np.allclose(steps[k].motion_covariance, np.linalg.inv(consecutive_info),
+                           rtol=1e-5, atol=0)
         corrections.append(error(a, expected)[0])
         wrong = a @ motion_of(np.linalg.solve(total, consecutive_info @ delta))
         misweighted.append(error(wrong, expected)[0])

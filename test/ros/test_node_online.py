@@ -141,7 +141,7 @@ def test_the_retries_may_take_one_scan_period_unless_set(rclpy_context, held):  
 def test_the_twist_covariance_is_the_consecutive_registrations_over_dt_squared(
         rclpy_context, held):  # noqa: F811
     held.gate.set()
-    floor = 0.002
+    floor = [0.002, 0.0003]
     with in_process_node("twist", held, base_to_lidar=BASE_TO_LIDAR, frame_gap=4,
                          twist_covariance=floor) as (node, client):
         for k in range(4):
@@ -152,7 +152,8 @@ def test_the_twist_covariance_is_the_consecutive_registrations_over_dt_squared(
     for m in client.odom[2:]:  # the first has no velocity; the second's came from a sweep
         twist = np.reshape(m.twist.covariance, (6, 6))
         # (the pose covariance over dt^2 would be twice as large: position_covariance 0.01)
-        np.testing.assert_allclose(twist, motion / DT_S ** 2 + floor * np.eye(6), rtol=1e-6,
+        np.testing.assert_allclose(twist, motion / DT_S ** 2 + np.diag(np.repeat(floor, 3)),
+                                   rtol=1e-6,
                                    atol=1e-12)
 
 
