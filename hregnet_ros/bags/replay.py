@@ -103,12 +103,13 @@ def replay(bag: Path, out: Path, *, topic: str | None = None, odom_topic: str = 
         played = Replayed(bag=str(bag), topic=source.topic, rate=rate, params=list(params),
                           ground_truth=truth, ground_truth_by_frame=poses is not None,
                           ground_truth_source=str(poses) if poses else
-                          (f"bag {GROUND_TRUTH_TOPIC}" if truth else None))
+                          (f"bag {GROUND_TRUTH_TOPIC}" if truth else None),
+                          static_transforms=source.static_transforms())
         out.mkdir(parents=True, exist_ok=True)
         node = None if attach else NodeProcess(arguments, out / "node.log")
         player = summary = None
         try:
-            player = Player(source.topic, odom_topic, keypoints_topic, source.static_transforms())
+            player = Player(source.topic, odom_topic, keypoints_topic, played.static_transforms)
             if progress:
                 print(f"replay: waiting for registration_node on {source.topic} "
                       f"({'attached' if attach else 'starting, log in ' + str(node.log_path)})",
@@ -149,6 +150,8 @@ def _play(source, player, node, played, rate: float | None, timeout_s: float,
                 first_wall = first_wall if first_wall is not None else time.monotonic()
                 time.sleep(max(0.0, first_wall + (stamp - first_stamp) * 1e-9 / rate
                                - time.monotonic()))
+            if played.lidar_frame is None:  # the mount the node looks up ends here
+                played.lidar_frame = _frame_id(raw)
             played.sent.append((stamp, player.publish(stamp, raw)))
             if rate is None and player.wait_for(stamp, timeout_s) is None:
                 _check_alive(node)
@@ -159,6 +162,13 @@ def _play(source, player, node, played, rate: float | None, timeout_s: float,
             _check_alive(node)
     finally:
         bar.close()
+
+
+def _frame_id(raw: bytes) -> str:
+    """The frame_id of a serialized PointCloud2."""
+    from hregnet_ros.bags import messages as msgs
+
+    return msgs.typestore().deserialize_cdr(raw, msgs.CLOUD_TYPE).header.frame_id
 
 
 def _interrupt(signum, frame) -> None:

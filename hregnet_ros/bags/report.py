@@ -50,6 +50,8 @@ class Replayed:
     keypoints: dict = field(default_factory=dict)  # stamp ns -> the node's serialized keypoints
     node_counts: dict = field(default_factory=dict)  # the node's diagnostics counters
     error: str | None = None
+    static_transforms: list = field(default_factory=list)  # the bag's serialized /tf_static
+    lidar_frame: str | None = None  # the clouds' frame_id
 
     def _param(self, wanted: str):
         """The node parameter ``wanted`` as the node parses it (YAML), None if not given."""
@@ -70,11 +72,28 @@ class Replayed:
 
     @property
     def base_to_lidar(self) -> np.ndarray:
-        """[4, 4] LiDAR pose in the node's base frame: its poses, times this, are LiDAR poses."""
+        """[4, 4] LiDAR pose in the node's base frame: its poses, times this, are LiDAR poses.
+
+        As the node takes it: the ``base_to_lidar`` parameter unless all zero, else the bag's
+        ``/tf_static`` from the base frame to the clouds' frame, else the identity.
+        """
         xyz_rpy = self._param("base_to_lidar")
-        if isinstance(xyz_rpy, list) and len(xyz_rpy) == 6:
+        if isinstance(xyz_rpy, list) and len(xyz_rpy) == 6 and any(xyz_rpy):
             return pose_matrix([float(v) for v in xyz_rpy])
-        return np.eye(4)
+        mount = self._bag_mount()
+        return np.eye(4) if mount is None else mount
+
+    def _bag_mount(self) -> np.ndarray | None:
+        """The bag's /tf_static from the node's base frame to the clouds' (None: not there)."""
+        from hregnet_ros.node.static_tf import StaticTransforms
+
+        if self.lidar_frame is None or not self.static_transforms:
+            return None
+        base_frame = self._param("base_frame") or NodeConfig().base_frame
+        tree, store = StaticTransforms(), msgs.typestore()
+        for raw in self.static_transforms:
+            tree.add(store.deserialize_cdr(raw, msgs.TF_TYPE))
+        return tree.lookup(str(base_frame), self.lidar_frame)
 
 
 def ground_truth_from_file(poses: Path, calib: Path | None) -> dict[int, np.ndarray]:

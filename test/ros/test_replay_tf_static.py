@@ -85,3 +85,18 @@ def test_replay_latches_the_mount_for_a_node_that_starts_after_it(tmp_path, ros_
     log = (out / "node.log").read_text()
     assert "LiDAR mount from /tf_static: base_link -> velodyne" in log
     assert "base_to_lidar is not set" not in log
+
+
+def test_the_report_scores_base_poses_with_the_bag_s_mount_unless_base_to_lidar_is_given():
+    from hregnet_ros.bags.report import Replayed
+
+    store = msgs.typestore()
+    mount = msgs.static_transform(pose_matrix(MOUNT), 0, "base_link", "velodyne")
+    played = Replayed("bag", "/points", None, [], {}, False, None, lidar_frame="velodyne",
+                      static_transforms=[bytes(store.serialize_cdr(mount, msgs.TF_TYPE))])
+    np.testing.assert_allclose(played.base_to_lidar, pose_matrix(MOUNT), atol=1e-9)
+    given = [0.1, 0.0, 1.5, 0.0, 0.0, 0.2]
+    played.params = [f"base_to_lidar={given}"]  # the node's override, and so the report's
+    np.testing.assert_allclose(played.base_to_lidar, pose_matrix(given), atol=1e-9)
+    played.params = ["base_frame=odom_base"]  # a frame the bag's tree does not hold
+    np.testing.assert_allclose(played.base_to_lidar, np.eye(4))
