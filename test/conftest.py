@@ -2,9 +2,11 @@
 numba, simulator) and a loopback-only ROS 2 environment.
 
 The project's own parts are dependencies, not options: a test that needs one fails when it
-is missing. ``HREGNET_ALLOW_MISSING=weights,numba,simulator`` (any subset) turns that
-failure into a skip, for an installation that leaves them out on purpose (apt-ROS CI). The
-shared folder is external: without it the tests that need it skip, saying so.
+is missing. ``HREGNET_ALLOW_MISSING=weights,numba,simulator,ros,tf2_msgs`` (any subset) turns
+that failure into a skip, for an installation that leaves them out on purpose (apt-ROS CI);
+``ros`` is rclpy with the message packages, required at a test module's top by
+``require_modules``. The shared folder is external: without it the tests that need it skip,
+saying so.
 """
 from __future__ import annotations
 
@@ -46,7 +48,8 @@ def require_part(part: str, present: bool, what: str) -> None:
         return
     allowed = {name.strip() for name in os.environ.get(ALLOW_MISSING, "").split(",")}
     if part in allowed:
-        pytest.skip(f"{what} is missing ({ALLOW_MISSING} allows '{part}')")
+        pytest.skip(f"{what} is missing ({ALLOW_MISSING} allows '{part}')",
+                    allow_module_level=True)
     pytest.fail(f"{what} is missing; it is part of the project (set {ALLOW_MISSING}={part} "
                 "to skip the tests that need it instead)", pytrace=False)
 
@@ -56,10 +59,17 @@ def _importable(module: str) -> bool:
     try:
         importlib.import_module(module)
     except ModuleNotFoundError as exc:
-        if exc.name != module:
+        if exc.name != module and not module.startswith(f"{exc.name}."):
             raise
         return False
     return True
+
+
+def require_modules(part: str, *modules: str) -> None:
+    """``require_part`` for each of ``modules``: at a test module's top (before the imports
+    that need them) or in a test. ``part``: the name HREGNET_ALLOW_MISSING gives them."""
+    for module in modules:
+        require_part(part, _importable(module), module)
 
 
 @pytest.fixture(scope="session")

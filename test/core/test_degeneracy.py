@@ -5,6 +5,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import pytest
+from conftest import require_modules
 
 from hregnet_core.degeneracy import DEFAULT_MIN_OBSERVABILITY, Observability, observability
 from hregnet_core.odometry import FrameGapOdometry, PlausibilityLimits
@@ -143,7 +144,8 @@ class _NodeRegistrar:
 
 
 def test_node_passes_min_observability_to_the_odometry():
-    rclpy = pytest.importorskip("rclpy")
+    require_modules("ros", "rclpy")
+    import rclpy
     from rclpy.parameter import Parameter
 
     from hregnet_ros.node.registration_node import RegistrationNode

@@ -1,7 +1,7 @@
 """The QoS a kitti2bag bag records: what `ros2 bag play` offers, and whether the node matches."""
 from __future__ import annotations
 
-import pytest
+from conftest import require_modules
 from rosbags.interfaces import QosDurability, QosReliability
 from rosbags.rosbag2 import Reader
 from test_kitti2bag import kitti_root  # noqa: F401  (a fixture)
@@ -29,7 +29,9 @@ def test_kitti2bag_records_an_explicit_offered_qos_for_every_topic(
 
 def test_the_node_s_sensor_data_qos_matches_the_played_clouds_and_reliable_does_not(
         kitti_root, tmp_path):  # noqa: F811
-    rclpy_qos = pytest.importorskip("rclpy.qos")
+    require_modules("ros", "rclpy")
+    from rclpy import qos as rclpy_qos
+
     (clouds,) = _offered(convert(kitti_root, "04", tmp_path / "bag", progress=False))[CLOUD_TOPIC]
     offered = rclpy_qos.QoSProfile(
         depth=clouds.depth, reliability=rclpy_qos.ReliabilityPolicy.BEST_EFFORT,

@@ -20,8 +20,9 @@ from unittest import mock
 
 import pytest
 import yaml
+from conftest import require_modules
 
-pytest.importorskip("rclpy")
+require_modules("ros", "rclpy")
 from test_node import in_process_node, rclpy_context, truth_registrar  # noqa: E402
 
 __all__ = ["rclpy_context"]  # a fixture of these tests

@@ -12,10 +12,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
+from conftest import require_modules
 
 from hregnet_ros.node.config import pose_matrix
 
-pytest.importorskip("rclpy")
+require_modules("ros", "rclpy")
 from hregnet_ros.bags.messages import odometry_pose  # noqa: E402  (needs rclpy)
 from hregnet_ros.harness.client import NodeClient, stamp_s, start_node, to_time  # noqa: E402  (needs rclpy)
 from hregnet_ros.harness.process import find_node_executable  # noqa: E402
@@ -274,7 +275,8 @@ def test_node_exits_at_start_up_naming_a_bad_weights_file(content, tmp_path, ros
 
 
 def test_node_exits_when_cuda_is_asked_for_but_absent(fixture_checkpoint, ros_env):
-    torch = pytest.importorskip("torch")
+    import torch
+
     if torch.cuda.is_available():
         pytest.skip("CUDA is available here")
     result = _run_node(["-p", f"weights:={fixture_checkpoint}", "-p", "device:=cuda"], ros_env)

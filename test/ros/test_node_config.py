@@ -8,6 +8,7 @@ from pathlib import Path
 
 import pytest
 import yaml
+from conftest import require_modules
 
 from hregnet_core.odometry import PlausibilityLimits
 from hregnet_ros.node.config import NodeConfig, registrar_config
@@ -68,7 +69,7 @@ def test_config_rejects_impossible_values_with_one_line():
         assert "\n" not in str(exc.value) and next(iter(bad)) in str(exc.value)
 
 
-pytest.importorskip("rclpy")
+require_modules("ros", "rclpy")
 from test_node import BASE_TO_LIDAR, in_process_node, rclpy_context, truth_cloud, truth_registrar  # noqa: E402  (needs rclpy)
 
 __all__ = ["rclpy_context"]  # a fixture of these tests

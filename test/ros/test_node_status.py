@@ -2,11 +2,11 @@
 from __future__ import annotations
 
 import numpy as np
-import pytest
+from conftest import require_modules
 
 from hregnet_core.odometry import OdometryStep
 
-pytest.importorskip("diagnostic_msgs")
+require_modules("ros", "diagnostic_msgs")
 from hregnet_ros.node.status import NodeStatus  # noqa: E402  (needs the ROS messages)
 
 

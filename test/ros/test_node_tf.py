@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import require_part
+from conftest import require_modules, require_part
 
 from hregnet_ros.node.config import pose_matrix
 
-pytest.importorskip("rclpy")
+require_modules("ros", "rclpy")
 from test_node import TruthRegistrar, in_process_node, rclpy_context, reset, true_pose, truth_cloud  # noqa: E402
 
 from hregnet_ros.bags.messages import odometry_pose  # noqa: E402  (needs rclpy)

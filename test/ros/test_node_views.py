@@ -4,9 +4,9 @@ and neither is built while nobody subscribes."""
 from __future__ import annotations
 
 import numpy as np
-import pytest
+from conftest import require_modules
 
-pytest.importorskip("rclpy")
+require_modules("ros", "rclpy")
 from test_node import (  # noqa: E402
     TruthRegistrar,
     drive_cloud,

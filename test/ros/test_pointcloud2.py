@@ -6,6 +6,7 @@ import struct
 
 import numpy as np
 import pytest
+from conftest import require_modules
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -177,7 +178,7 @@ def test_all_nan_cloud_raises_value_error():
 
 
 def test_encoded_message_round_trips():
-    pytest.importorskip("sensor_msgs.msg")
+    require_modules("ros", "sensor_msgs.msg")
     xyz = np.random.default_rng(0).normal(size=(120, 4)).astype(np.float32)
     msg = xyz_to_cloud(xyz, frame_id="velodyne", height=4)
     assert (msg.height, msg.width, msg.header.frame_id) == (4, 30, "velodyne")
@@ -253,7 +254,7 @@ def test_a_cloud_without_a_time_field_has_no_times_and_a_foreign_clock_is_refuse
 
 
 def test_a_message_gives_its_points_times_from_its_own_header_stamp():
-    pytest.importorskip("sensor_msgs.msg")
+    require_modules("ros", "sensor_msgs.msg")
     from builtin_interfaces.msg import Time
 
     from hregnet_ros.node.pointcloud2 import cloud_to_points, float32_cloud

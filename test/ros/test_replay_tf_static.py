@@ -12,13 +12,13 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import pytest
+from conftest import require_modules
 
 from hregnet_ros.bags import messages as msgs
 from hregnet_ros.bags.topics import TF_STATIC_TOPIC, latched_qos, qos_profile
 from hregnet_ros.node.config import pose_matrix
 
-pytest.importorskip("rclpy")
+require_modules("ros", "rclpy")
 from test_node import DT_S, START_S, in_process_node, rclpy_context, true_pose  # noqa: E402
 from test_node_tf import MOUNT, mounted_registrar, tf2_msgs  # noqa: E402
 
