@@ -10,9 +10,10 @@ from scipy.spatial import cKDTree
 from hregnet_core.simulator import ScannerConfig, Simulator, Traffic
 from hregnet_core.simulator.world import Primitives
 
-# These pin the default drives: `hregnet simulate` (seed 0, 200 frames) and `make demo`
-# (seed 7, 300 frames), whose scans the published figures were made from. Computed before
-# moving objects and randomisation were added; a change here changes those figures.
+# Bit-reproducibility is the promise here, so golden hashes are the test: `hregnet simulate`
+# (seed 0, 200 frames) and `make demo` (seed 7, 300 frames) give, bit for bit, the scans that
+# the published figures were made from; a change here changes those figures. (Every other
+# drive is specified by what it must show, not by its bits.)
 DEFAULT_DRIVE_SHA256 = "15847d17c9e8e9411a29c264abf37e4f4b2f5dbf72b9d4d4b23b8534c69e2e73"
 DEMO_DRIVE_SHA256 = "f94b30132b3d453bd31970525c168393082584f7d9ccc3026b85ae7ee9d499de"
 
