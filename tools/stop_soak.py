@@ -85,6 +85,10 @@ def stop_round(client, ros_args: list[str], signum: int, rng: random.Random) -> 
                 proc.wait()
 
 
+def _interrupt(signum, frame) -> None:
+    raise KeyboardInterrupt
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the soak; -> exit status (1 when a stop failed)."""
     parser = argparse.ArgumentParser(description=__doc__,
@@ -97,6 +101,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
 
     import rclpy
+    from rclpy.signals import SignalHandlerOptions
 
     from hregnet_ros.harness.bench_node import simulated_clouds
     from hregnet_ros.harness.client import NodeClient
@@ -106,7 +111,10 @@ def main(argv: list[str] | None = None) -> int:
     ros_args += ["-p", f"weights:={args.weights}"] if args.weights else []
     ros_args += ["-p", f"num_points:={args.num_points}"] if args.num_points else []
     rng = random.Random(args.seed)
-    rclpy.init()
+    # no rclpy signal handler: a Ctrl-C or SIGTERM of the soak is a KeyboardInterrupt, and the
+    # cleanup (the round's node, the stream, the client) runs before the context shuts down
+    signal.signal(signal.SIGTERM, _interrupt)
+    rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
     client = NodeClient()
     stream = CloudStream(client, simulated_clouds(FRAMES, None))
     passed = 0
