@@ -139,7 +139,7 @@ Registrar.register = _returning_identity(Registrar.register)
          "odom_axes",)),
     Mutation("mount kept over reset", replace_once(
         "hregnet_ros/node/registration_node.py", r"if last_s is None:  # the first scan",
-        "if last_s is None and not self.mount_source:  # the first scan"),
+        'if last_s is None and not self.status.counts["resets"]:  # the first scan'),
         (f"{NODE_REFINED}::test_the_mount_is_looked_up_again_after_reset",)),
     Mutation("registered scan unmounted", replace_once(
         "hregnet_ros/node/registration_node.py",

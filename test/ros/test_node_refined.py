@@ -180,7 +180,8 @@ def test_the_mount_is_looked_up_again_after_reset(rclpy_context, tf2_msgs):  # n
             client.wait(lambda mount=mount: _latched(node, mount), 10.0,
                         "the node to receive the mount on /tf_static")
             registrar.mount = pose_matrix(mount)  # the LiDAR now sits there
-            reset(client, "/remount/registration_node/reset")
+            if first:
+                reset(client, "/remount/registration_node/reset")
             for k in range(first, first + 4):
                 client.publish(marked_cloud(k))
             assert node.mount_source == "tf"
