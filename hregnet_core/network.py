@@ -350,15 +350,12 @@ class _Matcher(ScalarHead, MixedPrecision):
         y = y + F.linear(src_d, w_src).unsqueeze(2)
         return y + group_points(F.linear(dst_d, w_cand), cand_idx)
 
-    def attend(self, first: torch.Tensor, cand_xyz: torch.Tensor, sharpness: float = 1.0,
-               with_attention: bool = False):
+    def attend(self, first: torch.Tensor, cand_xyz: torch.Tensor, with_attention: bool = False):
         """First-layer output ``[B, N, k, C]``, candidates ``[B, N, k, 3]`` -> points
         ``[B, N, 3]``, weights ``[B, N]`` (and the attention ``[B, N, k]`` over the
-        candidates with ``with_attention``). ``sharpness`` multiplies the attention's logits
-        before their softmax (1: the paper's; above 1 leans on the best candidate)."""
+        candidates with ``with_attention``)."""
         x = pointwise(self.convs_1[1:], first, self.mlp_dtype, own_input=True)
-        logits = x.amax(dim=-1)
-        attention = F.softmax(logits if sharpness == 1.0 else logits * sharpness, dim=-1)
+        attention = F.softmax(x.amax(dim=-1), dim=-1)
         points = attend_sum(attention, cand_xyz)
         weights = torch.sigmoid(self.head(attend_sum(attention, x)))
         return (points, weights, attention) if with_attention else (points, weights)
@@ -423,17 +420,16 @@ class FineMatcher(_Matcher):
         self.knn_backend = knn_backend
 
     def forward(self, src_xyz, src_desc, dst_xyz, dst_desc, src_sigmas, dst_sigmas,
-                sharpness: float = 1.0, with_candidates: bool = False):
+                with_candidates: bool = False):
         """Points ``[B, N, 3]`` and weights ``[B, N]`` from the ``MATCH_K`` nearest targets
-        (``sharpness``: see ``attend``; ``with_candidates``: as ``CoarseMatcher``'s)."""
+        (``with_candidates``: as ``CoarseMatcher``'s)."""
         cand_idx = knn(src_xyz.detach(), dst_xyz.detach(), MATCH_K, self.knn_backend)
         geometry, sigmas, cand_xyz = self.candidate_geometry(src_xyz, dst_xyz, src_sigmas,
                                                              dst_sigmas, cand_idx)
         first = self.first_layer(geometry, sigmas, None, src_desc, dst_desc, cand_idx)
         if with_candidates:
-            return (*self.attend(first, cand_xyz, sharpness, with_attention=True), cand_xyz,
-                    cand_idx)
-        return self.attend(first, cand_xyz, sharpness)
+            return (*self.attend(first, cand_xyz, with_attention=True), cand_xyz, cand_idx)
+        return self.attend(first, cand_xyz)
 
 
 # Reweighting passes of candidate_pose: coarse layer, fine layers (chosen with the scales on
@@ -701,34 +697,27 @@ class HRegNet(nn.Module):
         return more_agreed(src_xyz, cand_xyz, (rot, trans), (c_rot, c_trans))
 
     def fine_layers(self, src: dict, dst: dict, rot: torch.Tensor, trans: torch.Tensor,
-                    layers=(2, 1), out: dict | None = None, sharpness: float = 1.0,
-                    weight_power: float = 1.0):
+                    layers=(2, 1), out: dict | None = None):
         """The fine matchers of ``layers`` in turn, from the pose ``rot [B, 3, 3]``, ``trans
         [B, 3]`` (``match`` starts them from the coarse layer's): the final pose, with each
-        layer's pose, weights and virtual points ``corres`` written into ``out``.
-
-        Two inference knobs, the paper's network at 1 (only ``tools/fine_weighting_sweep.py``
-        sets others): ``sharpness`` multiplies the matchers' attention logits
-        (``_Matcher.attend``; the attention forms both the virtual points and the
-        confidences), and each weighted SVD takes the confidences raised to ``weight_power``
-        (0: all correspondences alike). With ``fine_robust_m`` each layer's pose is then
-        solved again from its candidates (``candidate_pose``)."""
+        layer's pose, weights and virtual points ``corres`` written into ``out``. With
+        ``fine_robust_m`` each layer's pose is then solved again from its candidates
+        (``candidate_pose``)."""
         out = {} if out is None else out
         robust = self.fine_robust_m > 0
         for layer in layers:
             if layer == 1 and self.plane_m > 0:
-                rot, trans = self._plane_layer(src, dst, rot, trans, sharpness, weight_power, out)
+                rot, trans = self._plane_layer(src, dst, rot, trans, out)
                 continue
             matcher = getattr(self, f"fine_corres_{layer}")
             moved = transform_points(src[f"xyz_{layer}"], rot, trans)
             matched = matcher(moved, src[f"desc_{layer}"], dst[f"xyz_{layer}"],
                               dst[f"desc_{layer}"], src[f"sigmas_{layer}"],
-                              dst[f"sigmas_{layer}"], sharpness, with_candidates=robust)
+                              dst[f"sigmas_{layer}"], with_candidates=robust)
             corres, weights = matched[:2]
-            used = weights if weight_power == 1.0 else weights ** weight_power
-            d_rot, d_trans = weighted_kabsch(moved, corres, used)
+            d_rot, d_trans = weighted_kabsch(moved, corres, weights)
             if robust:
-                d_rot, d_trans = candidate_pose(moved, used, *matched[2:4], self.fine_robust_m,
+                d_rot, d_trans = candidate_pose(moved, weights, *matched[2:4], self.fine_robust_m,
                                                 (d_rot, d_trans), FINE_ROBUST_ITERATIONS)
             rot = torch.matmul(d_rot, rot)
             trans = torch.matmul(d_rot, trans.unsqueeze(-1)).squeeze(-1) + d_trans
@@ -736,8 +725,7 @@ class HRegNet(nn.Module):
                         f"weights_{layer}": weights, f"corres_{layer}": corres})
         return rot, trans
 
-    def _plane_layer(self, src: dict, dst: dict, rot, trans, sharpness: float,
-                     weight_power: float, out: dict):
+    def _plane_layer(self, src: dict, dst: dict, rot, trans, out: dict):
         """Layer 1 with ``plane_m``: its matcher from the pose, then the pose solved
         point-to-plane (``plane_pose``, each plane's normal from both scans:
         ``symmetric_normals``) at ``plane_m`` times each of ``PLANE_PASS_SCALES`` in turn;
@@ -757,19 +745,18 @@ class HRegNet(nn.Module):
             moved = transform_points(src_xyz, rot, trans)
             corres, weights, attention, cand_xyz, cand_idx = self.fine_corres_1(
                 moved, src["desc_1"], dst_xyz, dst["desc_1"], src["sigmas_1"],
-                dst["sigmas_1"], sharpness, with_candidates=True)
-            used = weights if weight_power == 1.0 else weights ** weight_power
+                dst["sigmas_1"], with_candidates=True)
             normals = symmetric_normals(group_points(dst["normals_1"], cand_idx),
                                         src["normals_1"], rot)
             if self.deskew:
                 rot, trans, *twists = sweep_pose(
-                    src["xyz_1"], fractions[0], used, attention,
+                    src["xyz_1"], fractions[0], weights, attention,
                     group_points(dst["xyz_1"], cand_idx),
                     group_points(fractions[1].unsqueeze(-1), cand_idx).squeeze(-1), normals,
                     (rot, trans, *twists), self.plane_m * factor)
                 out["sweeps_1"] = twists  # the source's and the target's, [B, 6] each
             else:
-                d_rot, d_trans = plane_pose(moved, used, attention, cand_xyz, normals,
+                d_rot, d_trans = plane_pose(moved, weights, attention, cand_xyz, normals,
                                             self.plane_m * factor)
                 rot = torch.matmul(d_rot, rot)
                 trans = torch.matmul(d_rot, trans.unsqueeze(-1)).squeeze(-1) + d_trans

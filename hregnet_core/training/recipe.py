@@ -415,7 +415,7 @@ SOUP_HEAD_PARTS = ((1.0, 0.0), (1.0, 0.2), (1.0, 0.3), (0.2, 0.5), (0.2, 1.0))
 # split's sharp-turn drives (TURN_SPLITS, SPLIT_PAIRS), the best epoch by the loss on the
 # sharp-turn validation drives. Why the coarse head: with 20-30 deg of a turn left to it,
 # the winner's coarse layer misses on the KITTI 06 window of the test drives, and its fine
-# layers recover coarse errors under 10 deg only (tools/coarse_turn_probe.py; a probe made on
+# layers recover coarse errors under 10 deg only (research/coarse_turn_probe.py; a probe made on
 # a test drive, as MODEL_CARD.md says); the base training split had 22 pairs at 30 deg or
 # more. The arm and its blend with the winner (TURN_BLEND of the way) are then compared with
 # the winner on the base and sharp-turn validation drives (TURN_STEP_SPLITS), by the same rule.

@@ -1,15 +1,10 @@
-"""tools/descriptor_inliers.py: the mutual-nearest-neighbour inlier ratio of descriptors."""
-import importlib.util
-from pathlib import Path
+"""research/descriptor_inliers.py: the mutual-nearest-neighbour inlier ratio of descriptors."""
 
 import numpy as np
 import pytest
 import torch
 
-_spec = importlib.util.spec_from_file_location(
-    "descriptor_inliers", Path(__file__).parents[2] / "tools" / "descriptor_inliers.py")
-tool = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(tool)
+from research import descriptor_inliers as tool
 
 
 def _scene(n=50, seed=0):

@@ -1,9 +1,7 @@
-"""tools/consensus_sweep.py: the coarse layer's consensus start at several hypothesis counts
+"""research/consensus_sweep.py: the coarse layer's consensus start at several hypothesis counts
 and even shares, on the pairs that turn the most."""
 import argparse
-import importlib.util
 import json
-from pathlib import Path
 
 import pytest
 import torch
@@ -14,11 +12,7 @@ from hregnet_core.metrics import rte_rre
 from hregnet_core.registrar import Registrar, to_matrix
 from hregnet_core.simulator import ScannerConfig, simulate_drive
 from hregnet_core.training.card import EXACT
-
-_spec = importlib.util.spec_from_file_location(
-    "consensus_sweep", Path(__file__).parents[2] / "tools" / "consensus_sweep.py")
-tool = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(tool)
+from research import consensus_sweep as tool
 
 
 def test_each_arm_matches_the_pair_with_its_own_consensus_and_the_settings_are_restored(

@@ -1,8 +1,8 @@
 """Which retries mend which pairs: every doubtful pair registered again from a set of moves.
 
-    python tools/retry_sweep.py ROOT [--gaps 10 11 12] [--turns-deg 20 -20 40 -40]
+    python -m research.retry_sweep ROOT [--gaps 10 11 12] [--turns-deg 20 -20 40 -40]
         [--shifts-m -8 8 -16 16] [--doubt-below 0.7] --out sweep.json
-    python tools/retry_sweep.py --replay sweep.json --policies "t20,t-20,s-8,s8@0.6" ...
+    python -m research.retry_sweep --replay sweep.json --policies "t20,t-20,s-8,s8@0.6" ...
 
 The Registrar retries a pair whose pose lands less than ``retry_below_overlap`` of the
 source (``Registration.overlap``) from the source turned and shifted, in a fixed order, and

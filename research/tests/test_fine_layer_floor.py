@@ -1,15 +1,10 @@
-"""tools/fine_layer_floor.py: the fine layers started from the truth, and the ideal floor."""
-import importlib.util
+"""research/fine_layer_floor.py: the fine layers started from the truth, and the ideal floor."""
 import shutil
-from pathlib import Path
 
 import numpy as np
 import torch
 
-_spec = importlib.util.spec_from_file_location(
-    "fine_layer_floor", Path(__file__).parents[2] / "tools" / "fine_layer_floor.py")
-tool = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(tool)
+from research import fine_layer_floor as tool
 
 
 def _motion(yaw_deg=12.0, shift=(6.0, -1.5, 0.2)):

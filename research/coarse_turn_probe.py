@@ -1,6 +1,6 @@
 """How large a turn the coarse layer takes: the source turned so that R deg of its turn is left.
 
-    python tools/coarse_turn_probe.py ROOT --sequences tek06 te005 [--min-turn 30] [--every 3]
+    python -m research.coarse_turn_probe ROOT --sequences tek06 te005 [--min-turn 30] [--every 3]
         [--left 0 10 20 30 40] [--weights W] [--json]
 
 For the gap-10 pairs ``(i, i + 10)`` of each sequence whose true rotation turns by at least

@@ -1,6 +1,6 @@
 """Where the network's pose error comes from: the fine layers, started from the truth.
 
-    python tools/fine_layer_floor.py ROOT --weights A.safetensors [B ...] [--every 10] [--json]
+    python -m research.fine_layer_floor ROOT --weights A.safetensors [B ...] [--every 10] [--json]
 
 For pairs ``(i, i + 10)`` forward (the paper's protocol) of every sequence under ROOT, every
 ``--every``-th source frame, it measures RTE (m) and RRE (deg) of five poses (``POSES``):

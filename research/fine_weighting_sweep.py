@@ -1,41 +1,67 @@
 """Whether the fine layers' weighting is where the network's precision is lost: inference
 knobs on the network's own correspondences.
 
-    python tools/fine_weighting_sweep.py ROOT --weights W [--sharpness 1 1.5 2 3]
+    python -m research.fine_weighting_sweep ROOT --weights W [--sharpness 1 1.5 2 3]
         [--weight-power 1 0.75 0.5 0] [--every 10] [--json]
 
 For pairs ``(i, i + 10)`` forward of every sequence under ROOT, every ``--every``-th source
-frame (as ``tools/fine_layer_floor.py``), the coarse layer runs once, and layers 2 then 1 run
-from its pose once per combination of two knobs of ``HRegNet.fine_layers``: ``sharpness``,
-which multiplies the fine matchers' attention logits (above 1 each virtual point leans on
-its best candidate), and ``weight_power``, which raises the confidences before each
-weighted SVD (above 1 fewer correspondences count, 0 counts all alike). ``1, 1`` is the
-network itself. Per combination: recall (RTE < 2 m, RRE < 5 deg), mean RTE and RRE on the
-successful pairs, and the medians over all pairs. ``--json`` prints the figures only, on
-stdout.
+frame (as ``research/fine_layer_floor.py``), the coarse layer runs once, and layers 2 then 1
+run from its pose (``HRegNet.fine_layers``) once per combination of two knobs that this
+script gives the fine matchers (``reweighted``): ``sharpness``, which multiplies their
+attention logits (above 1 each virtual point leans on its best candidate), and
+``weight_power``, which raises the confidences before each weighted SVD (above 1 fewer
+correspondences count, 0 counts all alike). ``1, 1`` is the network itself. Per
+combination: recall (RTE < 2 m, RRE < 5 deg), mean RTE and RRE on the successful pairs, and
+the medians over all pairs. ``--json`` prints the figures only, on stdout.
 """
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import itertools
 import json
 import sys
-from pathlib import Path
+from contextlib import contextmanager
+from functools import partial
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from hregnet_core.checkpoint import load_weights
 from hregnet_core.metrics import registration_summary, rte_rre
-from hregnet_core.network import HRegNet
+from hregnet_core.network import HRegNet, attend_sum, pointwise
 from hregnet_core.progress import progress
 from hregnet_core.registrar import to_matrix
+from research import fine_layer_floor as floor
 
-_spec = importlib.util.spec_from_file_location("fine_layer_floor",
-                                               Path(__file__).with_name("fine_layer_floor.py"))
-floor = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(floor)
+
+def _attend(matcher, first, cand_xyz, with_attention=False, *, sharpness: float,
+            weight_power: float):
+    """``_Matcher.attend`` with its logits times ``sharpness`` before their softmax and its
+    confidences raised to ``weight_power`` (both 1: the matcher's own)."""
+    x = pointwise(matcher.convs_1[1:], first, matcher.mlp_dtype, own_input=True)
+    logits = x.amax(dim=-1)
+    attention = F.softmax(logits if sharpness == 1.0 else logits * sharpness, dim=-1)
+    points = attend_sum(attention, cand_xyz)
+    weights = torch.sigmoid(matcher.head(attend_sum(attention, x)))
+    if weight_power != 1.0:
+        weights = weights ** weight_power
+    return (points, weights, attention) if with_attention else (points, weights)
+
+
+@contextmanager
+def reweighted(model: HRegNet, sharpness: float, weight_power: float):
+    """Within the context, ``model``'s fine matchers attend and weigh as ``_attend`` does:
+    the SVDs of ``fine_layers`` take the raised confidences (so do its ``weights_*``)."""
+    matchers = (model.fine_corres_2, model.fine_corres_1)
+    for matcher in matchers:
+        matcher.attend = partial(_attend, matcher, sharpness=sharpness,
+                                 weight_power=weight_power)
+    try:
+        yield model
+    finally:
+        for matcher in matchers:
+            del matcher.attend
 
 
 @torch.inference_mode()
@@ -54,9 +80,9 @@ def measure(root: str, weights: str, sharpness, weight_power, every: int,
         src, dst = floor.pair_pyramids(model, root, pair)
         coarse = model.match(src, dst)
         for s, p in variants:
-            poses[(s, p)].append(to_matrix(*model.fine_layers(
-                src, dst, coarse["rotation_3"], coarse["translation_3"], (2, 1),
-                sharpness=s, weight_power=p)))
+            with reweighted(model, s, p):
+                poses[(s, p)].append(to_matrix(*model.fine_layers(
+                    src, dst, coarse["rotation_3"], coarse["translation_3"], (2, 1))))
     truths = np.array([pair.transform for pair in pairs])
     return {"pairs": len(pairs), "weights": weights,
             "variants": [{"sharpness": s, "weight_power": p,

@@ -1,15 +1,11 @@
-"""tools/retry_sweep.py's replay: policies played on recorded pairs as the Registrar plays them."""
-import importlib.util
+"""research/retry_sweep.py's replay: policies played on recorded pairs as the Registrar
+plays them."""
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-_spec = importlib.util.spec_from_file_location(
-    "retry_sweep", Path(__file__).parents[2] / "tools" / "retry_sweep.py")
-tool = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(tool)
+from research import retry_sweep as tool
 
 
 def record(gap, rte, rre, overlap, **moves):

@@ -1,7 +1,5 @@
-"""The fine layers' inference knobs (HRegNet.fine_layers) and tools/fine_weighting_sweep.py."""
-import importlib.util
+"""research/fine_weighting_sweep.py: its knobs on the fine matchers, and the sweep."""
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,11 +10,7 @@ from hregnet_core.kabsch import weighted_kabsch
 from hregnet_core.network import HRegNet, transform_points
 from hregnet_core.registrar import to_matrix
 from hregnet_core.simulator import ScannerConfig, simulate_drive
-
-_spec = importlib.util.spec_from_file_location(
-    "fine_weighting_sweep", Path(__file__).parents[2] / "tools" / "fine_weighting_sweep.py")
-tool = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(tool)
+from research import fine_weighting_sweep as tool
 
 
 @pytest.fixture(scope="module")
@@ -44,11 +38,12 @@ def test_the_knobs_at_one_are_the_network_and_each_changes_what_it_says(pyramids
     model, src, dst, coarse = pyramids
     start = coarse["rotation_3"], coarse["translation_3"]
     paper = to_matrix(coarse["rotation_1"], coarse["translation_1"])
-    assert np.array_equal(to_matrix(*model.fine_layers(src, dst, *start, (2, 1), sharpness=1.0,
-                                                       weight_power=1.0)), paper)
+    with tool.reweighted(model, 1.0, 1.0):
+        assert np.array_equal(to_matrix(*model.fine_layers(src, dst, *start, (2, 1))), paper)
     # weight power 0: layer 2's SVD counts every virtual point alike
     out = {}
-    flat = to_matrix(*model.fine_layers(src, dst, *start, (2,), out, weight_power=0.0))
+    with tool.reweighted(model, 1.0, 0.0):
+        flat = to_matrix(*model.fine_layers(src, dst, *start, (2,), out))
     moved = transform_points(src["xyz_2"], *start)
     d_rot, d_trans = weighted_kabsch(moved, out["corres_2"], torch.ones_like(out["weights_2"]))
     expected = to_matrix(d_rot, d_trans) @ to_matrix(*start)
@@ -57,7 +52,8 @@ def test_the_knobs_at_one_are_the_network_and_each_changes_what_it_says(pyramids
                            atol=1e-4)
     # a very sharp attention puts nearly every virtual point on one of the target's keypoints
     out = {}
-    model.fine_layers(src, dst, *start, (1,), out, sharpness=1e4)
+    with tool.reweighted(model, 1e4, 1.0):
+        model.fine_layers(src, dst, *start, (1,), out)
 
     def on_a_keypoint(corres):  # the share of virtual points within 1 mm of a target keypoint
         nearest = torch.cdist(corres[0], dst["xyz_1"][0]).min(dim=1).values
@@ -65,7 +61,7 @@ def test_the_knobs_at_one_are_the_network_and_each_changes_what_it_says(pyramids
 
     assert on_a_keypoint(out["corres_1"]) > 0.85  # (the rest: candidates tied at the top)
     out_paper = {}
-    model.fine_layers(src, dst, *start, (1,), out_paper)
+    model.fine_layers(src, dst, *start, (1,), out_paper)  # outside: the matchers' own again
     assert on_a_keypoint(out_paper["corres_1"]) < 0.1  # the paper blends its candidates
 
 

@@ -1,15 +1,9 @@
-"""tools/plane_sweep.py: layer 1 point-to-plane at several schedules of robust scales, and
+"""research/plane_sweep.py: layer 1 point-to-plane at several schedules of robust scales, and
 with each scan's motion during its revolution at several priors."""
-import importlib.util
 import json
-from pathlib import Path
 
 from hregnet_core import network
-
-_spec = importlib.util.spec_from_file_location(
-    "plane_sweep", Path(__file__).parents[2] / "tools" / "plane_sweep.py")
-tool = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(tool)
+from research import plane_sweep as tool
 
 
 def test_each_solve_registers_the_pairs_its_own_way_and_the_settings_are_restored(

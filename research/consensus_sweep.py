@@ -1,7 +1,7 @@
 """The coarse layer's consensus start at several hypothesis counts and even shares, on the
 pairs that turn the most.
 
-    python tools/consensus_sweep.py ROOT [--sequences all] [--gaps 15 20] [--min-turn 35]
+    python -m research.consensus_sweep ROOT [--sequences all] [--gaps 15 20] [--min-turn 35]
         [--arms 1000:0 2000:0.5 ...] [--weights W] [--json]
 
 For each pair ``(i, i + gap)`` of each sequence, at each of ``--gaps``, whose true rotation

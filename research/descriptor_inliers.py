@@ -1,6 +1,6 @@
 """How well each layer's descriptors match on their own, per checkpoint: a feature diagnostic.
 
-    python tools/descriptor_inliers.py ROOT --weights A.safetensors [B ...] [--every 12] [--json]
+    python -m research.descriptor_inliers ROOT --weights A.safetensors [B ...] [--every 12] [--json]
 
 For pairs ``(i, i + 10)`` forward (the paper's protocol, no augmentation unless the source
 is turned by ``--yaw-deg``) of every sequence under ``ROOT``, every ``--every``-th source

@@ -1,6 +1,6 @@
 """Layer 1 point-to-plane: its robust scales per matcher run, on validation pairs and the real pair.
 
-    python tools/plane_sweep.py ROOT [--every 10] [--plane-m 0.3] \
+    python -m research.plane_sweep ROOT [--every 10] [--plane-m 0.3] \
         [--schedules 1,1,1 4,2,1 ...] [--sweep-priors 0.05,0.05,1,10,10,10 ...] \
         [--point-weights 0.01 0.001 ...] [--layer1-keypoints 2048] [--real-pair] [--json]
 
@@ -36,15 +36,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from fine_layer_floor import gap10_pairs  # noqa: E402
-
-from hregnet_core import network  # noqa: E402
-from hregnet_core.config import RegistrarConfig, shared_folder  # noqa: E402
-from hregnet_core.metrics import registered, rte_rre  # noqa: E402
-from hregnet_core.progress import progress  # noqa: E402
-from hregnet_core.registrar import Registrar, to_matrix  # noqa: E402
-from hregnet_core.training.data import network_input  # noqa: E402
+from hregnet_core import network
+from hregnet_core.config import RegistrarConfig, shared_folder
+from hregnet_core.metrics import registered, rte_rre
+from hregnet_core.progress import progress
+from hregnet_core.registrar import Registrar, to_matrix
+from hregnet_core.training.data import network_input
+from research.fine_layer_floor import gap10_pairs
 
 POINT = "point"  # the schedule name of layer 1 point-to-point
 DESKEW = "deskew "  # the name of a solve with the revolutions' motions: this and its prior
