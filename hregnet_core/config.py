@@ -123,6 +123,11 @@ class RegistrarConfig:
                                           "| 0: no limit")
     threads: int = setting(0, "threads of every pool (PyTorch's, small_gicp's, numba's) | 0: "
                               "the cores this process may run on")
+    online_detector_neighbours: float = setting(
+        0.5, "the share of the paper's neighbours (64, 32, 16 a keypoint) that the keypoint "
+             "detectors group in the online schedule's network process, whose pose GICP "
+             "refines: 0.5 costs 20-29 % less on a CPU with the same refined accuracy "
+             "(docs/experiments) | 1: the paper's")
     refinement: str = setting("gicp", "gicp: GICP from the network's pose and any prior, the "
                                       "best fit kept | none: the network alone (the paper)",
                               REFINEMENTS)
@@ -165,6 +170,9 @@ class RegistrarConfig:
                              f"{self.retry_below_overlap}")
         if self.threads < 0:
             raise ValueError(f"threads must not be negative, got {self.threads}")
+        if not 0 < self.online_detector_neighbours <= 1:
+            raise ValueError(f"online_detector_neighbours must lie in (0, 1], got "
+                             f"{self.online_detector_neighbours}")
         if self.voxel_size < 0:
             raise ValueError(f"voxel_size must not be negative, got {self.voxel_size}")
         if not math.isfinite(self.deskew_start_deg):

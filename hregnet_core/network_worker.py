@@ -132,6 +132,7 @@ def _serve(conn, config, kept: int, nice: int) -> None:
         from hregnet_core.registrar import Registrar, ScanFeatures
 
         registrar = Registrar(config)
+        registrar.use_detector_neighbours(config.online_detector_neighbours)
         conn.send(("ready", registrar.warm_up()))
     except Exception as exc:  # the parent raises it as one line
         conn.send(("error", f"{type(exc).__name__}: {exc}"))

@@ -220,6 +220,12 @@ class Registrar:
         return ScanFeatures(None, len(xyz), (time.perf_counter() - start) * 1e3, None,
                             self._gicp_input(cropped, voxels), xyz)
 
+    def use_detector_neighbours(self, share: float) -> None:
+        """Let the keypoint detectors group ``share`` of the paper's neighbours (64, 32, 16
+        a keypoint, at least one); 1 restores the paper's."""
+        for layer, (_, k, *_) in LAYERS.items():
+            getattr(self.model.feature_extraction, f"detector_{layer}").k = max(1, round(k * share))
+
     @torch.inference_mode()
     def extract_pyramid(self, features: ScanFeatures) -> ScanFeatures:
         """Fill in the network's feature pyramid of a scan from ``extract_front`` (once)."""
