@@ -15,6 +15,10 @@
     # threads of every pool (PyTorch's, small_gicp's, numba's) | 0: the cores this process may run
     # on (read-only)
     threads: 0
+    # the share of the paper's neighbours (64, 32, 16 a keypoint) that the keypoint detectors group
+    # in the online schedule's network process, whose pose GICP refines: 0.5 costs 20-29 % less on a
+    # CPU with the same refined accuracy (docs/experiments) | 1: the paper's (read-only)
+    online_detector_neighbours: 0.5
     # Scan k is registered against scan k - frame_gap (HRegNet's KITTI protocol: 10) (read-only)
     frame_gap: 10
     # checkpoint: an official HRegNet .pth or a project .safetensors; empty = the shipped default
@@ -82,10 +86,14 @@
     # Expected header.frame_id of the clouds; empty = the first cloud's frame_id. Clouds from
     # another frame are skipped (read-only)
     lidar_frame: ""
-    # Pose of the LiDAR in base_frame: x y z (m) roll pitch yaw (rad). All zero: taken from
-    # /tf_static (base_frame -> the clouds' frame_id) at the first scan, identity where TF has none;
-    # any other value overrides TF (read-only)
+    # Pose of the LiDAR in base_frame: x y z (m) roll pitch yaw (rad). All zero: looked up in TF
+    # (/tf_static and /tf, between any two frames of the tree) at the first scan and after each
+    # reset; any other value overrides TF (read-only)
     base_to_lidar: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+    # While TF has no base_frame -> the clouds' frame (and base_to_lidar is all zero), scans are
+    # skipped for up to this long, then the identity is used, with a warning; 0 = wait forever, s
+    # (read-only)
+    mount_timeout_s: 5.0
     # Pose of base_frame in odom_frame at the first scan: x y z (m) roll pitch yaw (rad) (read-only)
     initial_pose: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
     # Broadcast odom_frame -> base_frame on /tf (needs tf2_msgs) (read-only)

@@ -85,12 +85,12 @@ class Replayed:
 
     def _bag_mount(self) -> np.ndarray | None:
         """The bag's /tf_static from the node's base frame to the clouds' (None: not there)."""
-        from hregnet_ros.node.static_tf import StaticTransforms
+        from hregnet_ros.node.static_tf import TransformTree
 
         if self.lidar_frame is None or not self.static_transforms:
             return None
         base_frame = self._param("base_frame") or NodeConfig().base_frame
-        tree, store = StaticTransforms(), msgs.typestore()
+        tree, store = TransformTree(), msgs.typestore()
         for raw in self.static_transforms:
             tree.add(store.deserialize_cdr(raw, msgs.TF_TYPE))
         return tree.lookup(str(base_frame), self.lidar_frame)

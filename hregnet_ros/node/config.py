@@ -59,6 +59,8 @@ class NodeConfig:
                                          "of the node's, where it and the front end wait for "
                                          "each other's Python)")
     threads: int = _registrar_param("threads", range_=(0, 1024))
+    online_detector_neighbours: float = _registrar_param("online_detector_neighbours",
+                                                         range_=(0.01, 1.0))
     frame_gap: int = _param(10, "Scan k is registered against scan k - frame_gap (HRegNet's "
                                 "KITTI protocol: 10)", range_=(1, 1000))
     weights: str = _registrar_param("weights")
@@ -92,10 +94,15 @@ class NodeConfig:
     lidar_frame: str = _param("", "Expected header.frame_id of the clouds; empty = the first "
                                   "cloud's frame_id. Clouds from another frame are skipped")
     base_to_lidar: list = _param([0.0] * 6, "Pose of the LiDAR in base_frame: x y z (m) roll "
-                                            "pitch yaw (rad). All zero: taken from /tf_static "
-                                            "(base_frame -> the clouds' frame_id) at the first "
-                                            "scan, identity where TF has none; any other value "
-                                            "overrides TF")
+                                            "pitch yaw (rad). All zero: looked up in TF "
+                                            "(/tf_static and /tf, between any two frames of "
+                                            "the tree) at the first scan and after each reset; "
+                                            "any other value overrides TF")
+    mount_timeout_s: float = _param(5.0, "While TF has no base_frame -> the clouds' frame "
+                                         "(and base_to_lidar is all zero), scans are skipped "
+                                         "for up to this long, then the identity is used, with "
+                                         "a warning; 0 = wait forever, s",
+                                    range_=(0.0, HUGE))
     initial_pose: list = _param([0.0] * 6, "Pose of base_frame in odom_frame at the first scan: "
                                            "x y z (m) roll pitch yaw (rad)")
     publish_tf: bool = _param(True, "Broadcast odom_frame -> base_frame on /tf (needs tf2_msgs)")
@@ -213,6 +220,7 @@ class NodeConfig:
              "covariances must not be negative"),
             (self.fallback_covariance_scale >= 1, "fallback_covariance_scale must be >= 1"),
             (self.loop_reset_s >= 0, "loop_reset_s must not be negative"),
+            (self.mount_timeout_s >= 0, "mount_timeout_s must not be negative"),
             (self.stale_input_s >= 0, "stale_input_s must not be negative"),
             (self.error_after_failures >= 0, "error_after_failures must not be negative"),
             (self.max_speed > 0 and self.max_yaw_rate > 0,
@@ -340,7 +348,8 @@ def registrar_config(config: NodeConfig) -> RegistrarConfig:
                    retry_turns_deg=[math.degrees(r) for r in config.retry_turns],
                    retry_shifts_m=list(config.retry_shifts_m),
                    retry_budget_ms=config.retry_budget_ms,
-                   threads=config.threads, refinement=config.refinement)
+                   threads=config.threads, refinement=config.refinement,
+                   online_detector_neighbours=config.online_detector_neighbours)
 
 
 YAML_HEADER = """\

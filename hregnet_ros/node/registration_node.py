@@ -15,8 +15,9 @@ its frame-gap registration (``FrameGapOdometry``).
 Bad clouds are skipped with a throttled warning, implausible registrations replaced by a
 constant-velocity prediction with inflated covariance, and nothing non-finite is ever
 published. ``~/reset`` clears the state; ``/diagnostics``
-reports about once a second. The LiDAR's mount in the base frame is read from ``/tf_static``
-before the first scan (after a reset: anew), unless ``base_to_lidar`` overrides it.
+reports about once a second. The LiDAR's mount in the base frame is looked up in TF
+(``static_tf``) at the first scan, and again after each reset, unless ``base_to_lidar``
+overrides it; until TF has it, scans are skipped (for up to ``mount_timeout_s``).
 """
 from __future__ import annotations
 
@@ -66,7 +67,7 @@ from hregnet_ros.node.messages import (
     transform_message,
 )
 from hregnet_ros.node.pointcloud2 import cloud_to_points, float32_cloud
-from hregnet_ros.node.static_tf import StaticTransforms, same_mount, tf_static_qos
+from hregnet_ros.node.static_tf import same_mount, transform_lookup
 from hregnet_ros.node.status import NodeStatus, effective_settings, status_name
 
 NODE_NAME = "registration_node"
@@ -136,8 +137,11 @@ class RegistrationNode(Node):
         self._state_lock = threading.Lock()  # odometry state: worker vs ~/reset
         self._last_warned: dict[str, float] = {}
         self._warned_once: set[str] = set()
-        self.static_tf = StaticTransforms()
-        self.mount_source = ""  # where the current mount came from: base_to_lidar | tf | none
+        # where the odometry's mount came from: base_to_lidar | base_frame (the clouds' own) |
+        # tf | none (the identity, after mount_timeout_s) | "" (none yet); since when the
+        # first scan (after a reset: the next) has waited for it
+        self.mount_source = ""
+        self._mount_wait_since_s: float | None = None
 
         qos = qos_profile_sensor_data if config.qos == "sensor_data" else QoSProfile(
             depth=10, reliability=ReliabilityPolicy.RELIABLE)
@@ -150,9 +154,7 @@ class RegistrationNode(Node):
                                    "still published")
         self.tf_pub = (self.create_publisher(tf_message, "/tf", 100)
                        if config.publish_tf and tf_message else None)
-        if tf_message is not None:
-            self.create_subscription(tf_message, "/tf_static", self.static_tf.add,
-                                     tf_static_qos())
+        self.transforms = transform_lookup(self, tf_message)  # the mount's: None without TF
         self.keypoints_pub = (self.create_publisher(PointCloud2, "~/keypoints", 5)
                               if config.publish_keypoints else None)
         self.registered_scan_pub = (self.create_publisher(PointCloud2, "~/registered_scan", 5)
@@ -258,6 +260,7 @@ class RegistrationNode(Node):
 
     def _publish_diagnostics(self) -> None:
         settings = effective_settings(self.registrar, self.odometry)  # no lock: read-only
+        settings["mount"] = self.mount_source or "waiting"
         self.diagnostics_pub.publish(
             self.status.diagnostics(self.get_clock().now().to_msg(), settings))
 
@@ -331,6 +334,11 @@ class RegistrationNode(Node):
         if step_back_s is not None and not restart:
             self._drop_stamp(stamp_s, step_back_s, received_s)
             return
+        mount = None
+        if self.odometry.last_stamp_s is None or restart:  # a first scan: is its mount known?
+            mount = self._mount(frame_id, received_s)
+            if mount is None:
+                return
         start = time.perf_counter()  # registration time: the extraction and the odometry
         try:
             # the registrar's extraction is the last check: a scan too sparse after its
@@ -346,7 +354,11 @@ class RegistrationNode(Node):
                 self._reset_state()
             last_s = self.odometry.last_stamp_s
             if last_s is None:  # the first scan: the mount may change
-                self._set_mount(frame_id)
+                mount = self._mount(frame_id, received_s) if mount is None else mount  # (reset)
+                if mount is None:
+                    return
+                base_to_sensor, self.mount_source = mount
+                self.odometry.set_base_to_sensor(base_to_sensor)
             else:
                 self._set_retry_budget(stamp_s - last_s)
             step = self.odometry.process_extracted(features, stamp_s)
@@ -475,29 +487,46 @@ class RegistrationNode(Node):
             scan_pub.publish(registered_scan_message(registered, sensor_pose, header.stamp,
                                                      self.config.odom_frame))
 
-    def _set_mount(self, lidar_frame: str) -> None:
-        """Before the first scan: the LiDAR's pose in base_frame, from base_to_lidar when it
-        is set, else from /tf_static, else the identity. Caller holds the state lock."""
+    def _mount(self, lidar_frame: str, received_s: float) -> tuple[np.ndarray, str] | None:
+        """The LiDAR's pose [4, 4] in base_frame for a first scan (after a reset: anew) and
+        where it came from: base_to_lidar when it is set, the identity for clouds in
+        base_frame, else TF's. None while TF has none: the scan is skipped, counted, until
+        mount_timeout_s has passed since the first one that waited; then the identity, with
+        a warning."""
         cfg = self.config
-        from_tf = self.static_tf.lookup(cfg.base_frame, lidar_frame)
         chain = f"{cfg.base_frame} -> {lidar_frame}"
+        in_base = lidar_frame == cfg.base_frame
+        from_tf = (None if in_base or self.transforms is None
+                   else self.transforms.lookup(cfg.base_frame, lidar_frame))
         if any(cfg.base_to_lidar):
-            mount, self.mount_source = pose_matrix(cfg.base_to_lidar), "base_to_lidar"
+            mount = pose_matrix(cfg.base_to_lidar)
             if from_tf is not None and not same_mount(mount, from_tf):
                 self._warn_once("mount disagrees", (
-                    f"base_to_lidar {cfg.base_to_lidar} disagrees with /tf_static's {chain} "
+                    f"base_to_lidar {cfg.base_to_lidar} disagrees with TF's {chain} "
                     f"(xyz {np.round(from_tf[:3, 3], 3).tolist()}): base_to_lidar is used"))
-        elif from_tf is not None:
-            mount, self.mount_source = from_tf, "tf"
-            self.get_logger().info(f"LiDAR mount from /tf_static: {chain}")
-        else:
-            mount, self.mount_source = np.eye(4), "none"
-            if lidar_frame != cfg.base_frame:
-                self._warn_once("no mount", (
-                    f"no {chain} on /tf_static and base_to_lidar is not set: the LiDAR's "
-                    f"motion is published as {cfg.base_frame}'s (publish the mount on "
-                    f"/tf_static, set base_to_lidar, or set base_frame to '{lidar_frame}')"))
-        self.odometry.set_base_to_sensor(mount)
+            return mount, "base_to_lidar"
+        if in_base:
+            return np.eye(4), "base_frame"
+        if from_tf is not None:
+            self._mount_wait_since_s = None
+            self.get_logger().info(f"LiDAR mount from TF: {chain}")
+            return from_tf, "tf"
+        if self._mount_wait_since_s is None:
+            self._mount_wait_since_s = received_s
+        waited_s, timeout_s = received_s - self._mount_wait_since_s, cfg.mount_timeout_s
+        if self.transforms is not None and (timeout_s == 0 or waited_s < timeout_s):
+            self.status.count("waiting_for_mount")
+            self._warn(f"scan skipped: waiting for the LiDAR mount {chain} on /tf_static or "
+                       f"/tf ({waited_s:.1f} s; the identity after mount_timeout_s "
+                       f"{timeout_s} s, 0 = never), or set base_to_lidar")
+            return None
+        self._mount_wait_since_s = None
+        self.get_logger().warn(
+            f"no {chain} in TF after {waited_s:.1f} s (mount_timeout_s) and base_to_lidar is "
+            f"not set: the identity is used, and the LiDAR's motion is published as "
+            f"{cfg.base_frame}'s (publish the mount on /tf_static, set base_to_lidar, or set "
+            f"base_frame to '{lidar_frame}')")
+        return np.eye(4), "none"
 
     def _reset_state(self) -> None:
         """Caller holds the state lock."""
@@ -506,6 +535,7 @@ class RegistrationNode(Node):
         self._previous = None
         self._period_s = self._dropping_since_s = None
         self._lidar_frame = self.config.lidar_frame or None
+        self._mount_wait_since_s = None  # (the mount is looked up anew at the next scan)
         self.status.count("resets")
 
     def _bad_cloud(self, message: str) -> None:

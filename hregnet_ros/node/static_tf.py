@@ -1,9 +1,12 @@
-"""The LiDAR's mount from ``/tf_static``, without tf2_ros.
+"""The LiDAR's mount from TF: the pose of one frame of the tree in any other.
 
-``StaticTransforms`` keeps the latest static transform of each child frame, as they arrive on
-``/tf_static`` (transient-local: a late subscriber still gets every broadcaster's last
-message), and chains them from a child frame up to one of its ancestors. A mount that moves
-(on ``/tf``) is not followed: the mount is read once, before the first scan.
+``transform_lookup`` picks what the node looks it up in: tf2_ros's ``Buffer`` and
+``TransformListener`` where tf2_ros imports (every ROS 2 install), else a ``TransformTree``
+fed by ``/tf_static`` (transient-local: a late subscriber still gets every static
+broadcaster's last message) and ``/tf`` (volatile: the latest transform of each edge), for
+the install from PyPI, which has tf2_msgs but no tf2_ros. Either answers
+``lookup(parent, child)``: the pose [4, 4] of ``child`` in ``parent``, composed through
+their common ancestor, or None while the tree does not connect them.
 """
 from __future__ import annotations
 
@@ -13,8 +16,9 @@ import numpy as np
 
 from hregnet_ros.node.messages import transform_matrix
 
-# what the subscription must offer to receive every static broadcaster's latest message
+# what the subscriptions must offer to receive every broadcaster's latest message
 TF_STATIC_DEPTH = 100
+TF_DEPTH = 100  # tf2_ros's own listener's
 
 
 def tf_static_qos():
@@ -25,8 +29,17 @@ def tf_static_qos():
                       durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 
-class StaticTransforms:
-    """Static transforms by child frame; ``add`` and ``lookup`` may run on different threads."""
+def tf_qos():
+    """Reliable, volatile QoS: that of tf2's broadcasters and listeners on /tf."""
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+
+    return QoSProfile(depth=TF_DEPTH, reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.VOLATILE)
+
+
+class TransformTree:
+    """The latest transform of each child frame; ``add`` and ``lookup`` may run on different
+    threads."""
 
     def __init__(self):
         self._parent: dict[str, tuple[str, np.ndarray]] = {}  # child -> (parent, [4, 4])
@@ -40,16 +53,62 @@ class StaticTransforms:
                                                   transform_matrix(t.transform))
 
     def lookup(self, parent: str, child: str) -> np.ndarray | None:
-        """Pose [4, 4] of ``child`` in ``parent``, an ancestor of it; None if not connected."""
-        pose, frame, seen = np.eye(4), child, set()
+        """Pose [4, 4] of ``child`` in ``parent``; None if the tree does not connect them."""
         with self._lock:
-            while frame != parent:
-                if frame in seen or frame not in self._parent:
-                    return None
-                seen.add(frame)
-                frame, up = self._parent[frame]
-                pose = up @ pose
-        return pose
+            up_from_child, up_from_parent = self._ancestors(child), self._ancestors(parent)
+        common = next((frame for frame in up_from_child if frame in up_from_parent), None)
+        if common is None:
+            return None
+        return np.linalg.inv(up_from_parent[common]) @ up_from_child[common]
+
+    def _ancestors(self, frame: str) -> dict[str, np.ndarray]:
+        """``frame`` and each frame above it, nearest first -> its pose [4, 4] in each."""
+        poses, pose = {frame: np.eye(4)}, np.eye(4)
+        while frame in self._parent:
+            frame, up = self._parent[frame]
+            if frame in poses:  # a loop: not a tree above here
+                break
+            pose = up @ pose
+            poses[frame] = pose
+        return poses
+
+
+class Tf2Lookup:
+    """tf2_ros's Buffer, filled by a TransformListener on ``node`` (spun by its executor)."""
+
+    def __init__(self, node, tf2_ros):
+        self._error = tf2_ros.TransformException
+        self.buffer = tf2_ros.Buffer()
+        self.listener = tf2_ros.TransformListener(self.buffer, node)
+
+    def lookup(self, parent: str, child: str) -> np.ndarray | None:
+        """Pose [4, 4] of ``child`` in ``parent``, at the latest time TF has both; None
+        while it cannot say."""
+        from rclpy.time import Time
+
+        try:
+            transform = self.buffer.lookup_transform(parent, child, Time())
+        except self._error:
+            return None
+        return transform_matrix(transform.transform)
+
+
+def transform_lookup(node, tf_message):
+    """What ``node`` looks transforms up in: a Tf2Lookup where tf2_ros imports, else a
+    TransformTree subscribed to /tf_static and /tf (``tf_message``: tf2_msgs/TFMessage), else
+    None (neither is installed)."""
+    try:
+        import tf2_ros
+    except ImportError:
+        tf2_ros = None
+    if tf2_ros is not None:
+        return Tf2Lookup(node, tf2_ros)
+    if tf_message is None:
+        return None
+    tree = TransformTree()
+    node.create_subscription(tf_message, "/tf_static", tree.add, tf_static_qos())
+    node.create_subscription(tf_message, "/tf", tree.add, tf_qos())
+    return tree
 
 
 def same_mount(a: np.ndarray, b: np.ndarray, tolerance_m: float = 1e-3,

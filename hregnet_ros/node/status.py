@@ -13,7 +13,7 @@ from std_msgs.msg import Header
 from hregnet_core.runtime import rss_mb
 
 COUNTERS = ("received", "processed", "dropped", "bad_clouds", "out_of_order", "duplicates",
-            "fallbacks", "errors", "resets")
+            "waiting_for_mount", "fallbacks", "errors", "resets")
 # what the online schedule adds: the share of scans with a frame-gap constraint, the
 # network's lag behind the front end, the front end's and the network's mean time
 ONLINE_VALUES = ("frame_gap_coverage", "network_lag_scans", "network_lag_max",
@@ -145,7 +145,7 @@ class NodeStatus:
             return DiagnosticStatus.WARN, (f"no cloud received for {input_age_s:.1f} s "
                                            f"(stale_input_s {self.stale_input_s})")
         skipped = {name: new[name] for name in ("fallbacks", "bad_clouds", "out_of_order",
-                                                "duplicates") if new[name]}
+                                                "duplicates", "waiting_for_mount") if new[name]}
         if skipped:
             return DiagnosticStatus.WARN, ", ".join(f"{n} {name.replace('_', ' ')}"
                                                     for name, n in skipped.items())

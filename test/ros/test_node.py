@@ -72,9 +72,53 @@ def rclpy_context():
     rclpy.try_shutdown()
 
 
+def tf_message(client, tf2_msgs, edges):
+    """A TFMessage of ``edges`` ((parent, child, x y z roll pitch yaw) each: the child's pose
+    in the parent), stamped now."""
+    from hregnet_ros.node.messages import transform_message
+
+    stamp = client.node.get_clock().now().to_msg()
+    return tf2_msgs.TFMessage(transforms=[
+        transform_message(pose_matrix(mount), stamp, parent, child)
+        for parent, child, mount in edges])
+
+
+def publish_transforms(client, tf2_msgs, edges, topic: str = "/tf_static"):
+    """Publish ``edges`` (see tf_message) on ``topic`` (/tf_static: latched, as a static
+    broadcaster does; /tf: volatile, only to those already matched) -> the publisher (a
+    latched message lives as long as it does)."""
+    from hregnet_ros.node.static_tf import tf_qos, tf_static_qos
+
+    qos = tf_static_qos() if topic == "/tf_static" else tf_qos()
+    publisher = client.node.create_publisher(tf2_msgs.TFMessage, topic, qos)
+    publisher.publish(tf_message(client, tf2_msgs, edges))
+    return publisher
+
+
+def publish_static_mount(client, tf2_msgs, parent: str, child: str, mount):
+    """Latch ``child``'s pose in ``parent`` on /tf_static -> the publisher."""
+    return publish_transforms(client, tf2_msgs, [(parent, child, mount)])
+
+
+def first_odometry(client, cloud_at, tries: int = 30) -> None:
+    """Publish ``cloud_at(t_s)``, a second later each time, until one has its odometry: the
+    node has its mount then (a cloud that came before the mount was skipped)."""
+    for t_s in range(START_S - 900, START_S - 900 + tries):
+        try:
+            client.publish(cloud_at(float(t_s)), wait_for_odom_s=5.0)
+            return
+        except TimeoutError:
+            continue
+    raise TimeoutError(f"no odometry for any of {tries} clouds")
+
+
 @pytest.fixture(scope="module")
 def node(rclpy_context, fixture_checkpoint, tmp_path_factory):
-    """One registration_node subprocess shared by the DDS tests, configured from YAML."""
+    """One registration_node subprocess shared by the DDS tests, configured from YAML; its
+    LiDAR (velodyne) sits at base_test's origin, as /tf_static says."""
+    require_modules("tf2_msgs", "tf2_msgs")
+    import tf2_msgs.msg
+
     config = yaml.safe_load(YAML.read_text())
     config["/**"]["ros__parameters"].update(NODE_PARAMS, weights=str(fixture_checkpoint))
     params_file = tmp_path_factory.mktemp("node") / "params.yaml"
@@ -82,18 +126,19 @@ def node(rclpy_context, fixture_checkpoint, tmp_path_factory):
     log = (params_file.parent / "node.log").open("w+")
     proc = start_node(["--params-file", str(params_file)], log)
     client = NodeClient()
+    publish_static_mount(client, tf2_msgs.msg, NODE_PARAMS["base_frame"], "velodyne", [0.0] * 6)
     try:
         client.wait(lambda: "ready:" in Path(log.name).read_text(), 60.0, "the start-up line")
         client.wait_for_node()
         client.world = world_points()
+        first_odometry(client, lambda t_s: drive_cloud(client, 0, t_s))
         client.log_path = Path(log.name)
         client.proc = proc
         yield client
     finally:
-        client.close()
+        client.close()  # and the latch with the client's node
         proc.terminate()
         proc.wait(timeout=20)
-        log.close()
         log.close()
 
 
@@ -626,8 +671,9 @@ SUCCESS_RTE_M, SUCCESS_RRE_DEG = 2.0, 5.0  # the paper's success criterion of a 
 
 def test_node_odometry_follows_the_ground_truth_of_a_simulated_drive(rclpy_context, tmp_path,
                                                                    simulator, shipped_weights):
-    """Every published pose within the paper's 2 m / 5 deg of the true one (identity mount,
-    so the base pose is the LiDAR's). Doing nothing misses it: the drive goes farther."""
+    """Every published pose within the paper's 2 m / 5 deg of the true one (base_frame the
+    LiDAR's own: the base pose is the LiDAR's). Doing nothing misses it: the drive goes
+    farther."""
     from hregnet_core.metrics import rte_rre
 
     drive = simulator.Simulator(seed=7, frames=13)
@@ -635,7 +681,7 @@ def test_node_odometry_follows_the_ground_truth_of_a_simulated_drive(rclpy_conte
     log = (tmp_path / "node.log").open("w")
     proc = start_node(["-p", "qos:=reliable", "-p", "num_points:=8192", "-p", "device:=cpu",
                        "-p", "precision:=float32", "-p", f"weights:={shipped_weights}",
-                       "-r", "__ns:=/accuracy"], log)
+                       "-p", "base_frame:=velodyne", "-r", "__ns:=/accuracy"], log)
     client = NodeClient("/accuracy")
     try:
         client.wait_for_node()

@@ -119,7 +119,8 @@ def test_read_only_parameters_refuse_a_change_and_keep_their_value(rclpy_context
 
 
 def test_run_time_parameters_are_applied_or_refused_with_the_reason(rclpy_context):
-    with in_process_node("runtime", truth_registrar()) as (node, client):
+    with in_process_node("runtime", truth_registrar(),
+                         base_to_lidar=BASE_TO_LIDAR) as (node, client):
         assert all(r.successful for r in _set(node, client, max_speed=20.0, stale_input_s=9.0))
         assert node.odometry.limits.max_speed_mps == 20.0 and node.status.stale_input_s == 9.0
         client.publish(truth_cloud(0))

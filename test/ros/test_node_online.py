@@ -127,12 +127,13 @@ def test_every_scan_has_odometry_while_the_network_is_held_and_its_constraint_co
 
 def test_the_retries_may_take_one_scan_period_unless_set(rclpy_context, held):  # noqa: F811
     held.gate.set()
-    with in_process_node("budget", held, frame_gap=4) as (node, client):
+    with in_process_node("budget", held, base_to_lidar=BASE_TO_LIDAR,
+                         frame_gap=4) as (node, client):
         for k in range(3):
             client.publish(cloud(k))
         assert held.retry_budget_ms == pytest.approx(DT_S * 1e3)
-    with in_process_node("budget_set", held, frame_gap=4, retry_budget_ms=250.0) as (node,
-                                                                                   client):
+    with in_process_node("budget_set", held, base_to_lidar=BASE_TO_LIDAR, frame_gap=4,
+                         retry_budget_ms=250.0) as (node, client):
         for k in range(3):
             client.publish(cloud(k))
         assert held.retry_budget_ms == 250.0
@@ -176,7 +177,8 @@ def test_clouds_that_come_while_the_front_end_works_wait_and_each_is_placed(
         rclpy_context):  # noqa: F811
     slow = SlowFrontRegistrar()
     slow.gate.set()
-    with in_process_node("queued", slow, frame_gap=4) as (node, client):
+    with in_process_node("queued", slow, base_to_lidar=BASE_TO_LIDAR,
+                         frame_gap=4) as (node, client):
         client.publish(cloud(0))
         for k in range(1, 5):  # a burst (DDS delivers late clouds together), the front end
             client.publish(cloud(k), wait_for_odom_s=None)  # three periods behind at its end

@@ -193,7 +193,7 @@ def test_the_mount_is_looked_up_again_after_reset(rclpy_context, tf2_msgs):  # n
 
 
 def _latched(node, mount) -> bool:
-    found = node.static_tf.lookup("base_link", "velodyne")
+    found = node.transforms.lookup("base_link", "velodyne")
     return found is not None and np.allclose(found, pose_matrix(mount), atol=1e-9)
 
 

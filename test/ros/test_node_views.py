@@ -71,6 +71,7 @@ def test_keypoints_are_those_the_registration_used_and_the_scan_is_moved_into_od
                                              num_points=1024, feature_precision="float32",
                                              matcher_precision="float32"))
     with in_process_node("views", registrar, frame_gap=1, min_observability=0.0,
+                         base_frame="velodyne",  # the drive's scans are seen from the base
                          initial_pose=[2.0, 1.0, 0.0, 0.0, 0.0, 0.4]) as (node, client):
         views = Views(node, client)
         client.world = world_points()

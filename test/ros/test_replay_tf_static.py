@@ -83,7 +83,7 @@ def test_replay_latches_the_mount_for_a_node_that_starts_after_it(tmp_path, ros_
         env=ros_env, capture_output=True, text=True, timeout=240)
     assert result.returncode == 0, result.stderr[-2000:]
     log = (out / "node.log").read_text()
-    assert "LiDAR mount from /tf_static: base_link -> velodyne" in log
+    assert "LiDAR mount from TF: base_link -> velodyne" in log
     assert "base_to_lidar is not set" not in log
 
 
