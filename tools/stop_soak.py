@@ -103,11 +103,11 @@ def main(argv: list[str] | None = None) -> int:
     import rclpy
     from rclpy.signals import SignalHandlerOptions
 
-    from hregnet_ros.harness.bench_node import simulated_clouds
+    from hregnet_ros.harness.bench_node import BASE_FRAME_ARGS, simulated_clouds
     from hregnet_ros.harness.client import NodeClient
 
     # reliable, as bench-node: Fast DDS's default transports lose big best-effort clouds
-    ros_args = ["-p", f"device:={args.device}", "-p", "qos:=reliable"]
+    ros_args = ["-p", f"device:={args.device}", "-p", "qos:=reliable", *BASE_FRAME_ARGS]
     ros_args += ["-p", f"weights:={args.weights}"] if args.weights else []
     ros_args += ["-p", f"num_points:={args.num_points}"] if args.num_points else []
     rng = random.Random(args.seed)

@@ -24,6 +24,10 @@ OVERHEAD_TARGET_MS = 5.0
 MEMORY_GROWTH_LIMIT_MB = 50.0
 START_S = 1000.0
 FRAME_PERIOD_S = 0.1
+# the simulated drive's clouds are the LiDAR's, with no vehicle around it: the node's
+# base_frame is the LiDAR's frame, and the mount the identity with no TF to wait for
+LIDAR_FRAME = "velodyne"
+BASE_FRAME_ARGS = ["-p", f"base_frame:={LIDAR_FRAME}"]
 
 
 def add_arguments(parser) -> None:
@@ -64,7 +68,7 @@ def simulated_clouds(frames: int, num_points: int | None):
     for points, _ in Simulator(seed=0, frames=frames).drive():
         if num_points is not None:
             points = points[np.arange(num_points) % len(points)]
-        clouds.append(xyz_to_cloud(points, frame_id="velodyne"))
+        clouds.append(xyz_to_cloud(points, frame_id=LIDAR_FRAME))
     return clouds
 
 
@@ -114,6 +118,7 @@ class InstantRegistrar:
 
 def bench_overhead(args, clouds) -> int:
     """Per scan: decode + odometry bookkeeping + publish, by the node's own code path."""
+    from rclpy.parameter import Parameter
     from rclpy.serialization import deserialize_message, serialize_message
     from sensor_msgs.msg import PointCloud2
 
@@ -123,7 +128,8 @@ def bench_overhead(args, clouds) -> int:
 
     scans = args.scans or 300
     keep_freed_memory()  # as registration_node's main() does
-    node = RegistrationNode(registrar=InstantRegistrar())
+    node = RegistrationNode(registrar=InstantRegistrar(), parameter_overrides=[
+        Parameter("base_frame", value=LIDAR_FRAME)])
     total_ms, decode_ms, transport_ms = [], [], []
     try:
         for i in range(scans):
@@ -163,7 +169,7 @@ def running_node(args):
     # reliable: Fast DDS's default transports lose best-effort clouds of over ~1 MB between
     # processes (UDP fragments); drivers of big clouds need a tuned transport for sensor_data
     ros_args = ["-p", f"device:={args.device}", "-p", f"num_points:={args.num_points}",
-                "-p", "qos:=reliable"]
+                "-p", "qos:=reliable", *BASE_FRAME_ARGS]
     if args.weights:
         ros_args += ["-p", f"weights:={args.weights}"]
     with tempfile.NamedTemporaryFile("w+", prefix="registration_node_", suffix=".log") as log:
