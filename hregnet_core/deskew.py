@@ -17,7 +17,7 @@ Where each point's time comes from is ``Deskew.mode``:
 - ``auto``: the time field where the scan has one, else no correction;
 - ``off``: no correction (scans that are motion-compensated already).
 
-Layer 1's own solve of each scan's revolution (``network.sweep_pose``, with refinement
+Layer 1's own solve of each scan's revolution (``solvers.sweep_pose``, with refinement
 none) is another thing: it needs no prior and is set by ``solve_revolution``.
 """
 from __future__ import annotations

@@ -14,13 +14,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from hregnet_core.kabsch import (
-    plane_kabsch,
-    robust_kabsch,
-    surface_normals,
-    sweep_plane_kabsch,
-    weighted_kabsch,
-)
+from hregnet_core.kabsch import weighted_kabsch
 from hregnet_core.runtime import onednn_bf16
 from hregnet_core.sampling import (
     farthest_point_sample,
@@ -29,6 +23,16 @@ from hregnet_core.sampling import (
     group_points,
     knn,
     square_distance,
+)
+from hregnet_core.solvers import (
+    SolverSettings,
+    candidate_pose,
+    consensus_pose,
+    keypoint_normals,
+    more_agreed,
+    plane_pose,
+    sweep_pose,
+    symmetric_normals,
 )
 from hregnet_core.sweep import deskew, revolution_fraction
 
@@ -432,175 +436,6 @@ class FineMatcher(_Matcher):
         return self.attend(first, cand_xyz)
 
 
-# Reweighting passes of candidate_pose: coarse layer, fine layers (chosen with the scales on
-# the validation drives)
-COARSE_ROBUST_ITERATIONS, FINE_ROBUST_ITERATIONS = 8, 5
-
-
-def candidate_pose(src_xyz, weights, attention, cand_xyz, scale_m: float, start,
-                   iterations: int):
-    """A layer's pose solved again from every candidate rather than from the virtual points.
-
-    The paper solves one weighted SVD over the virtual points ``[B, N, 3]``, each the
-    attention-weighted blend of a keypoint's ``MATCH_K`` candidates ``cand_xyz [B, N, k, 3]``
-    (descriptor-space neighbours in the coarse layer, spatial ones in the fine layers); a
-    blend of a right and a wrong candidate lies between them, right for neither. Here each
-    candidate is a correspondence of its own, weighted by its keypoint's confidence
-    ``weights [B, N]`` times its ``attention [B, N, k]`` (the same total weight per
-    keypoint), solved by ``kabsch.robust_kabsch`` at ``scale_m`` from ``start`` (the paper's
-    pose) for ``iterations`` passes.
-    """
-    points = src_xyz.unsqueeze(2).expand_as(cand_xyz).flatten(1, 2)
-    return robust_kabsch(points, cand_xyz.flatten(1, 2),
-                         (weights.unsqueeze(-1) * attention).flatten(1), scale_m, iterations,
-                         start)
-
-
-# The coarse layer's consensus start (``consensus_pose``; the start was chosen on the
-# dense-town sharp-turn validation drives, its 1.5 m set beforehand; its 2000 hypotheses, half
-# of them drawn with every keypoint as likely, chosen on the
-# validation and dense-town drives' pairs that turn 35 deg or more at gaps 15 and 20, where
-# 1000 drawn by confidence alone missed more): a hypothesis agrees with a keypoint when it
-# puts the keypoint within CONSENSUS_M of one of its candidates; the hypotheses' random draws
-# are seeded, so a pair registers the same every time. The robust solve's pose is kept only
-# where no fewer keypoints agree with it than with its start (``more_agreed``; chosen on the
-# same drives): at 6 m the confident wrong matches can pull a right
-# start away
-CONSENSUS_M, CONSENSUS_SEED, CONSENSUS_EVEN_SHARE = 1.5, 0, 0.5
-
-
-def more_agreed(src_xyz, cand_xyz, pose, other):
-    """``pose`` (``(R [B, 3, 3], t [B, 3])``), or ``other`` where more keypoints agree with it
-    (``agreement`` at ``CONSENSUS_M``)."""
-    agreed = [agreement(r.unsqueeze(1), t.unsqueeze(1), src_xyz, cand_xyz, CONSENSUS_M)[:, 0]
-              for r, t in (pose, other)]
-    wins = agreed[1] > agreed[0]
-    return (torch.where(wins[:, None, None], other[0], pose[0]),
-            torch.where(wins[:, None], other[1], pose[1]))
-
-
-def agreement(rot: torch.Tensor, trans: torch.Tensor, src_xyz: torch.Tensor,
-              cand_xyz: torch.Tensor, inlier_m: float) -> torch.Tensor:
-    """How many keypoints each pose puts within ``inlier_m`` of one of their candidates:
-    poses ``rot [B, H, 3, 3]``, ``trans [B, H, 3]``, keypoints ``src_xyz [B, N, 3]``,
-    candidates ``cand_xyz [B, N, k, 3]`` -> ``[B, H]``."""
-    moved = torch.einsum("bhij,bnj->bhni", rot, src_xyz) + trans.unsqueeze(2)
-    # |a - b|^2 expanded: no [B, H, N, k, 3] difference tensor (2.4x faster on the CPU)
-    squared = ((moved ** 2).sum(dim=-1, keepdim=True) + (cand_xyz ** 2).sum(dim=-1).unsqueeze(1)
-               - 2 * torch.einsum("bhni,bnki->bhnk", moved, cand_xyz))
-    return (squared < inlier_m ** 2).any(dim=-1).sum(dim=-1)
-
-
-def consensus_pose(src_xyz, weights, attention, cand_xyz, hypotheses: int,
-                   inlier_m: float = CONSENSUS_M, even_share: float = CONSENSUS_EVEN_SHARE):
-    """The pose that most coarse keypoints agree with (``agreement``) among ``hypotheses``
-    rigid fits of three candidate correspondences each, with its agreement: ``(R [B, 3, 3],
-    t [B, 3], [B])``. ``even_share`` of the fits (rounded down) draw their correspondences
-    with every keypoint as likely (by ``attention [B, N, k]`` alone), the others in
-    proportion to their weights (keypoint confidence ``weights [B, N]`` times ``attention``,
-    as ``candidate_pose`` weighs them).
-
-    Hypothesise-and-verify (RANSAC, Fischler and Bolles 1981) over the coarse matcher's
-    candidates: the weighted solves follow the confident majority, which at a sharp turn
-    can be wrong while a third of the keypoints still have their true match among their
-    candidates; those keypoints are often not the confident ones, hence the even draws."""
-    even = int(hypotheses * even_share)
-    fits = [_three_point_fits(src_xyz, flat, cand_xyz, count, seed) for flat, count, seed in (
-        ((weights.unsqueeze(-1) * attention).flatten(1).float(), hypotheses - even,
-         CONSENSUS_SEED),
-        (attention.flatten(1).float(), even, CONSENSUS_SEED + 1)) if count]
-    rot, trans = (torch.cat(parts, dim=1) for parts in zip(*fits))
-    agreed = agreement(rot, trans, src_xyz, cand_xyz, inlier_m)
-    best = agreed.argmax(dim=1)
-    pick = torch.arange(rot.shape[0], device=rot.device)
-    return rot[pick, best], trans[pick, best], agreed[pick, best]
-
-
-def _three_point_fits(src_xyz, flat, cand_xyz, count: int, seed: int):
-    """``count`` rigid fits ``(R [B, count, 3, 3], t [B, count, 3])``, each of three of the
-    candidate correspondences ``src_xyz [B, N, 3]`` -> ``cand_xyz [B, N, k, 3]`` drawn in
-    proportion to ``flat [B, N * k]`` (seeded: a pair registers the same every time)."""
-    batch = cand_xyz.shape[0]
-    cdf = torch.cumsum(flat, dim=1)
-    generator = torch.Generator(device=flat.device).manual_seed(seed)
-    draws = torch.rand(batch, count * 3, generator=generator, device=flat.device)
-    picks = torch.searchsorted(cdf, draws * cdf[:, -1:]).clamp(max=flat.shape[1] - 1)
-    points = src_xyz.unsqueeze(2).expand_as(cand_xyz).flatten(1, 2)
-    gather = lambda x: torch.gather(x, 1, picks.unsqueeze(-1).expand(-1, -1, 3))  # noqa: E731
-    fit = [gather(x).reshape(batch * count, 3, 3) for x in (points, cand_xyz.flatten(1, 2))]
-    rot, trans = weighted_kabsch(*fit, torch.ones_like(fit[0][..., 0]))
-    return rot.reshape(batch, count, 3, 3), trans.reshape(batch, count, 3)
-
-
-# The point-to-plane solve of layer 1 (``plane_pose``; chosen on the validation drives): the
-# input points whose spread gives a target keypoint's normal, the point-to-point share and
-# the Gauss-Newton steps of each solve, and the layer-1 matcher's runs, each with its robust
-# scale as a multiple of ``plane_m``. The point-to-point share is 0.001, not 0.01: with
-# planes from both scans' normals and 2048 keypoints, 0.001 halves the tilt that the share
-# adds (layer-1 keypoints are not repeatable, and their offsets along the surface
-# turn the pose), and still pins what no plane constrains
-NORMAL_K, PLANE_POINT_WEIGHT, PLANE_ITERATIONS = 32, 0.001, 5
-PLANE_PASS_SCALES = (4.0, 2.0, 1.0)
-# With ``deskew``, the pull of each scan's revolution motion toward none (rad about x, y, z,
-# m along x, y, z: ``kabsch.sweep_plane_kabsch``'s ``prior``; chosen on the validation
-# drives): a car's roll and pitch rates are small, its yaw rate and speed are not
-SWEEP_PRIOR = (0.05, 0.05, 1.0, 10.0, 10.0, 10.0)
-
-
-def keypoint_normals(keypoints: torch.Tensor, points: torch.Tensor, knn_backend: str = "torch",
-                     tree=None) -> torch.Tensor:
-    """The surface normal ``[B, M, 3]`` at each keypoint ``[B, M, 3]``: that of its
-    ``NORMAL_K`` nearest input ``points [B, N, 3]`` (``tree``: as ``sampling.knn``'s)."""
-    return surface_normals(group_points(points, knn(keypoints, points, NORMAL_K, knn_backend,
-                                                    tree)))
-
-
-def symmetric_normals(cand_normals: torch.Tensor, src_normals: torch.Tensor,
-                      rot: torch.Tensor) -> torch.Tensor:
-    """The normal of each correspondence's plane from both scans' surfaces: the unit mean of
-    the target's normal at each candidate ``cand_normals [B, N, k, 3]`` and the source's at
-    its keypoint ``src_normals [B, N, 3]`` turned by the pose ``rot [B, 3, 3]``, the latter
-    flipped to the former's side (an eigenvector's sign is arbitrary). A symmetric
-    point-to-plane residual (as Rusinkiewicz's symmetric ICP, 2019): neither scan's
-    normal alone, each estimated from a few LiDAR rings, decides the plane."""
-    turned = torch.matmul(src_normals, rot.transpose(1, 2)).unsqueeze(2)
-    side = torch.where((turned * cand_normals).sum(dim=-1, keepdim=True) < 0, -1.0, 1.0)
-    return F.normalize(cand_normals + side * turned, dim=-1)
-
-
-def plane_pose(src_xyz, weights, attention, cand_xyz, cand_normals, scale_m: float):
-    """A fine layer's pose solved point-to-plane from every candidate.
-
-    As ``candidate_pose``, each of a keypoint's ``MATCH_K`` candidates ``cand_xyz [B, N, k,
-    3]`` is a correspondence weighted by the keypoint's confidence ``weights [B, N]`` times
-    its ``attention [B, N, k]``, but its residual is the distance from the plane through the
-    candidate with the target's surface normal there (``cand_normals [B, N, k, 3]``):
-    ``kabsch.plane_kabsch`` at ``scale_m``, with ``PLANE_POINT_WEIGHT`` of the
-    point-to-point residual. Layer 1's keypoints are not repeatable (a moved source keypoint
-    lies about a metre from the nearest target keypoint, mostly along the surface), which a
-    point-to-point solve counts as error and a point-to-plane one does not.
-    """
-    points = src_xyz.unsqueeze(2).expand_as(cand_xyz).flatten(1, 2)
-    return plane_kabsch(points, cand_xyz.flatten(1, 2), cand_normals.flatten(1, 2),
-                        (weights.unsqueeze(-1) * attention).flatten(1), scale_m,
-                        PLANE_POINT_WEIGHT, PLANE_ITERATIONS)
-
-
-def sweep_pose(src_xyz, src_fraction, weights, attention, cand_xyz, cand_fraction,
-               cand_normals, start: tuple, scale_m: float):
-    """``plane_pose`` with each scan's motion during its revolution solved too: the source
-    keypoints ``src_xyz [B, N, 3]`` and the candidates ``cand_xyz [B, N, k, 3]`` as recorded,
-    at ``src_fraction [B, N]`` and ``cand_fraction [B, N, k]`` of their revolutions
-    (``kabsch.sweep_plane_kabsch`` from ``start``, with ``SWEEP_PRIOR``). Returns the pose
-    and the two revolutions' twists."""
-    points = src_xyz.unsqueeze(2).expand_as(cand_xyz).flatten(1, 2)
-    fractions = src_fraction.unsqueeze(2).expand_as(cand_fraction).flatten(1, 2)
-    return sweep_plane_kabsch(points, fractions, cand_xyz.flatten(1, 2),
-                              cand_fraction.flatten(1, 2), cand_normals.flatten(1, 2),
-                              (weights.unsqueeze(-1) * attention).flatten(1), start, scale_m,
-                              PLANE_POINT_WEIGHT, PLANE_ITERATIONS, SWEEP_PRIOR)
-
-
 def transform_points(xyz: torch.Tensor, rot: torch.Tensor, trans: torch.Tensor) -> torch.Tensor:
     """``R x + t`` for ``xyz [B, N, 3]``, ``rot [B, 3, 3]``, ``trans [B, 3]``."""
     return torch.matmul(xyz, rot.transpose(1, 2)) + trans.unsqueeze(1)
@@ -614,17 +449,18 @@ class HRegNet(nn.Module):
     ``coarse_robust_m`` and ``fine_robust_m`` above 0 solve the coarse layer's and each fine
     layer's pose again from the candidates at that scale (``candidate_pose``: an inference
     choice, not the paper's; 0: the paper's single weighted SVD, which training uses).
-    ``plane_m`` above 0 solves layer 1's pose point-to-plane instead, at that scale, its
-    matcher run once per ``PLANE_PASS_SCALES`` (``plane_pose``; ``extract`` then adds the target
+    ``plane_m`` above 0 solves layer 1's pose point-to-plane instead, at that scale, its matcher
+    run once per ``solver.plane_pass_scales`` (``plane_pose``; ``extract`` then adds the target
     normals ``normals_1`` that it needs). ``deskew`` (with ``plane_m``) takes the scans as a
-    moving spinning LiDAR records them and solves each one's motion during its revolution
-    with layer 1's pose (``sweep_pose``; ``hregnet_core.sweep``). ``layer1_keypoints`` above
-    the paper's 1024 samples that many layer-1 keypoints for layer 1's matching, and the
-    paper's first 1024 for layers 2 and 3 (``FeatureExtraction``; an inference choice for
-    the plane solve, which more correspondences steady). ``coarse_hypotheses`` above 0 (with
+    moving spinning LiDAR records them and solves each one's motion during its revolution with
+    layer 1's pose (``sweep_pose``; ``hregnet_core.sweep``). ``layer1_keypoints`` above the
+    paper's 1024 samples that many layer-1 keypoints for layer 1's matching, and the paper's
+    first 1024 for layers 2 and 3 (``FeatureExtraction``; an inference choice for the plane
+    solve, which more correspondences steady). ``coarse_hypotheses`` above 0 (with
     ``coarse_robust_m``) starts the coarse robust solve from the consensus of that many
-    three-correspondence hypotheses where more keypoints agree with it than with the
-    weighted SVD's pose (``consensus_pose``).
+    three-correspondence hypotheses where more keypoints agree with it than with the weighted
+    SVD's pose (``consensus_pose``). These solves are in ``hregnet_core.solvers``; ``solver``
+    holds their tuned values (``SolverSettings``).
 
     ``forward(src [B, N, 3], dst [B, N, 3])`` returns ``rotation_{1,2,3} [B, 3, 3]`` and
     ``translation_{1,2,3} [B, 3]`` (layer 3 = coarse, layer 1 = final), mapping src into dst.
@@ -633,8 +469,9 @@ class HRegNet(nn.Module):
     def __init__(self, knn_backend: str = "torch", fps_backend: str = "auto",
                  coarse_robust_m: float = 0.0, fine_robust_m: float = 0.0,
                  plane_m: float = 0.0, deskew: bool = False, layer1_keypoints: int = 0,
-                 coarse_hypotheses: int = 0):
+                 coarse_hypotheses: int = 0, solver: SolverSettings = SolverSettings()):
         super().__init__()
+        self.solver = solver
         self.coarse_robust_m, self.fine_robust_m = coarse_robust_m, fine_robust_m
         self.coarse_hypotheses = coarse_hypotheses
         self.plane_m, self.deskew, self.knn_backend = plane_m, deskew, knn_backend
@@ -654,7 +491,7 @@ class HRegNet(nn.Module):
                                                                  pyramid["desc_3"])
         if self.plane_m > 0:
             pyramid["normals_1"] = keypoint_normals(pyramid["xyz_1"], points, self.knn_backend,
-                                                    tree)
+                                                    tree, self.solver.normal_k)
         return pyramid
 
     def set_precision(self, features: torch.dtype | None, matchers: torch.dtype | None,
@@ -681,9 +518,10 @@ class HRegNet(nn.Module):
                 rot, trans = self._consensus_start(src["xyz_3"], *coarse[1:4], rot, trans)
             start = rot, trans
             rot, trans = candidate_pose(src["xyz_3"], *coarse[1:4], self.coarse_robust_m,
-                                        (rot, trans), COARSE_ROBUST_ITERATIONS)
+                                        (rot, trans), self.solver.coarse_robust_iterations)
             if self.coarse_hypotheses > 0:  # the solve must not lose the start's consensus
-                rot, trans = more_agreed(src["xyz_3"], coarse[3], (rot, trans), start)
+                rot, trans = more_agreed(src["xyz_3"], coarse[3], (rot, trans), start,
+                                         self.solver.consensus_m)
         out = {"rotation_3": rot, "translation_3": trans, "weights_3": weights}
         self.fine_layers(src, dst, rot, trans, (2, 1), out)
         return out
@@ -691,10 +529,13 @@ class HRegNet(nn.Module):
     def _consensus_start(self, src_xyz, weights, attention, cand_xyz, rot, trans):
         """The start of the coarse robust solve: the weighted SVD's pose ``rot [B, 3, 3]``,
         ``trans [B, 3]``, or the consensus pose where more keypoints agree with it."""
+        solver = self.solver
         c_rot, c_trans, _ = consensus_pose(src_xyz, weights, attention, cand_xyz,
-                                           self.coarse_hypotheses,
-                                           even_share=CONSENSUS_EVEN_SHARE)
-        return more_agreed(src_xyz, cand_xyz, (rot, trans), (c_rot, c_trans))
+                                           self.coarse_hypotheses, inlier_m=solver.consensus_m,
+                                           even_share=solver.consensus_even_share,
+                                           seed=solver.consensus_seed)
+        return more_agreed(src_xyz, cand_xyz, (rot, trans), (c_rot, c_trans),
+                           solver.consensus_m)
 
     def fine_layers(self, src: dict, dst: dict, rot: torch.Tensor, trans: torch.Tensor,
                     layers=(2, 1), out: dict | None = None):
@@ -718,7 +559,8 @@ class HRegNet(nn.Module):
             d_rot, d_trans = weighted_kabsch(moved, corres, weights)
             if robust:
                 d_rot, d_trans = candidate_pose(moved, weights, *matched[2:4], self.fine_robust_m,
-                                                (d_rot, d_trans), FINE_ROBUST_ITERATIONS)
+                                                (d_rot, d_trans),
+                                                self.solver.fine_robust_iterations)
             rot = torch.matmul(d_rot, rot)
             trans = torch.matmul(d_rot, trans.unsqueeze(-1)).squeeze(-1) + d_trans
             out.update({f"rotation_{layer}": rot, f"translation_{layer}": trans,
@@ -728,7 +570,7 @@ class HRegNet(nn.Module):
     def _plane_layer(self, src: dict, dst: dict, rot, trans, out: dict):
         """Layer 1 with ``plane_m``: its matcher from the pose, then the pose solved
         point-to-plane (``plane_pose``, each plane's normal from both scans:
-        ``symmetric_normals``) at ``plane_m`` times each of ``PLANE_PASS_SCALES`` in turn;
+        ``symmetric_normals``) at ``plane_m`` times each of ``solver.plane_pass_scales``;
         ``fine_layers``'s outputs. With ``deskew``, the two revolutions' motions are
         solved too (``sweep_pose``, from none) and written into ``out`` as ``sweeps_1``."""
         if "normals_1" not in dst or "normals_1" not in src:
@@ -737,7 +579,7 @@ class HRegNet(nn.Module):
         if self.deskew:
             fractions = [revolution_fraction(scan["xyz_1"]) for scan in (src, dst)]
             twists = [src["xyz_1"].new_zeros(src["xyz_1"].shape[0], 6) for _ in range(2)]
-        for factor in PLANE_PASS_SCALES:
+        for factor in self.solver.plane_pass_scales:
             src_xyz, dst_xyz = src["xyz_1"], dst["xyz_1"]
             if self.deskew:  # the matcher sees the keypoints where the solve last put them
                 src_xyz, dst_xyz = (deskew(xyz, f, w) for xyz, f, w in
@@ -753,11 +595,11 @@ class HRegNet(nn.Module):
                     src["xyz_1"], fractions[0], weights, attention,
                     group_points(dst["xyz_1"], cand_idx),
                     group_points(fractions[1].unsqueeze(-1), cand_idx).squeeze(-1), normals,
-                    (rot, trans, *twists), self.plane_m * factor)
+                    (rot, trans, *twists), self.plane_m * factor, self.solver)
                 out["sweeps_1"] = twists  # the source's and the target's, [B, 6] each
             else:
                 d_rot, d_trans = plane_pose(moved, weights, attention, cand_xyz, normals,
-                                            self.plane_m * factor)
+                                            self.plane_m * factor, self.solver)
                 rot = torch.matmul(d_rot, rot)
                 trans = torch.matmul(d_rot, trans.unsqueeze(-1)).squeeze(-1) + d_trans
         out.update({"rotation_1": rot, "translation_1": trans, "weights_1": weights,

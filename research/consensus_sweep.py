@@ -8,7 +8,7 @@ For each pair ``(i, i + gap)`` of each sequence, at each of ``--gaps``, whose tr
 turns by at least ``--min-turn`` deg, each scan's features are computed once and the network
 alone (default settings, exact float32, without the retries on moved sources) matches the
 pair once per arm ``HYPOTHESES:SHARE``: ``coarse_hypotheses`` and the share of the fits drawn
-with every keypoint as likely (``network.CONSENSUS_EVEN_SHARE``). Per arm: the pairs that
+with every keypoint as likely (``SolverSettings.consensus_even_share``). Per arm: the pairs that
 the coarse layer (layer 3) and the final pose register by the paper's criterion, those
 gained and lost against the first arm, and the mean RTE / RRE of the registered ones. The
 shipped 2000:0.5 was chosen with it on the validation split and the dense-town sharp-turn
@@ -20,22 +20,23 @@ import argparse
 import contextlib
 import json
 import sys
+from dataclasses import replace
 
 import numpy as np
 import torch
 
-from hregnet_core import network
 from hregnet_core.commands.benchmark import sequence_names, sequence_pairs
 from hregnet_core.kitti import KittiSequence
 from hregnet_core.metrics import registered, rte_rre
 from hregnet_core.registrar import Registrar, to_matrix
+from hregnet_core.solvers import SHIPPED
 from hregnet_core.training.card import EXACT
 
 
 def parse_arm(text: str) -> tuple[int, float]:
     """``"2000:0.5"`` -> ``(2000, 0.5)``."""
     count, _, share = text.partition(":")
-    arm = int(count), float(share or network.CONSENSUS_EVEN_SHARE)
+    arm = int(count), float(share or SHIPPED.consensus_even_share)
     if arm[0] < 0 or not 0.0 <= arm[1] <= 1.0:
         raise argparse.ArgumentTypeError(f"an arm is HYPOTHESES:SHARE with HYPOTHESES >= 0 "
                                          f"and 0 <= SHARE <= 1, got {text!r}")
@@ -44,13 +45,15 @@ def parse_arm(text: str) -> tuple[int, float]:
 
 @contextlib.contextmanager
 def consensus_set(model, hypotheses: int, even_share: float):
-    """The model's hypothesis count and the module's even share, within the context only."""
-    shipped = model.coarse_hypotheses, network.CONSENSUS_EVEN_SHARE
-    model.coarse_hypotheses, network.CONSENSUS_EVEN_SHARE = hypotheses, even_share
+    """The model's hypothesis count and even share (its ``solver``), within the context
+    only."""
+    shipped = model.coarse_hypotheses, model.solver
+    model.coarse_hypotheses = hypotheses
+    model.solver = replace(model.solver, consensus_even_share=even_share)
     try:
         yield
     finally:
-        model.coarse_hypotheses, network.CONSENSUS_EVEN_SHARE = shipped
+        model.coarse_hypotheses, model.solver = shipped
 
 
 def arm_errors(rows: list[dict], arm: str) -> np.ndarray:

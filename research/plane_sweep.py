@@ -8,19 +8,20 @@ For pairs ``(i, i + 10)`` forward of every sequence under ROOT, every ``--every`
 frame (``fine_layer_floor.gap10_pairs``: the training pipeline's network input), it registers
 each pair with the network alone and no retries, once with layer 1 point-to-point
 (``plane_m = 0``) and once per schedule: layer 1's matcher run once per entry, each solve
-point-to-plane at ``--plane-m`` times that entry (``network.PLANE_PASS_SCALES``), the scans
+point-to-plane at ``--plane-m`` times that entry (``SolverSettings.plane_pass_scales``), the scans
 taken as rigid; then once per ``--sweep-priors`` entry with the shipped schedule and each
 scan's motion during its revolution solved too (``deskew``), pulled toward none by that
-prior (``network.SWEEP_PRIOR``: rad about x, y, z, m along x, y, z); then once per
+prior (``SolverSettings.sweep_prior``: rad about x, y, z, m along x, y, z); then once per
 ``--point-weights`` entry with the shipped schedule and prior, that share of the
-point-to-point residual in the solve (``network.PLANE_POINT_WEIGHT``). Each scan's pyramid
+point-to-point residual in the solve (``SolverSettings.plane_point_weight``). Each scan's pyramid
 is computed once and serves every solve. It reports the registered pairs and the RTE (m) / RRE
 (deg) means, medians and worst on them, also apart for the drives recorded with and without
 motion distortion and by the sensor's beam count where their ``drive.json`` says (the
 recipe's splits); and per
 solve how many drives have a mean RTE of at most 0.15 m and a mean RRE of at most 0.3 deg
 (the issue's per-drive targets). ``--real-pair`` adds the real-pair sweep
-(``training.card.real_pair_sweep``, 72 tries) per solve. Layer 1 has
+(as ``training.card.real_pair_sweep``, 72 tries) per solve. Each solve is a variant of
+the shipped ``solvers.SolverSettings`` given to the network (``solve``). Layer 1 has
 ``--layer1-keypoints`` keypoints (``network.HRegNet``'s ``layer1_keypoints``: the shipped
 count; 1024, the paper's) in every solve. Exact float32. Prints a Markdown
 table (``--json``: the figures only, on stdout).
@@ -30,17 +31,17 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from contextlib import contextmanager
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from hregnet_core import network
 from hregnet_core.config import RegistrarConfig, shared_folder
 from hregnet_core.metrics import registered, rte_rre
 from hregnet_core.progress import progress
 from hregnet_core.registrar import Registrar, to_matrix
+from hregnet_core.solvers import SHIPPED, SolverSettings
 from hregnet_core.training.data import network_input
 from research.fine_layer_floor import gap10_pairs
 
@@ -77,22 +78,18 @@ def summary(errors: list) -> dict:
             "rre_median_deg": float(np.median(rre)), "rte_max_m": float(rte.max())}
 
 
-@contextmanager
-def solve_set(scales: tuple[float, ...] | None, plane_m: float,
-              prior: tuple[float, ...] | None = None, point_weight: float | None = None):
-    """``network.PLANE_PASS_SCALES`` set to ``scales``, ``network.SWEEP_PRIOR`` to
-    ``prior`` and ``network.PLANE_POINT_WEIGHT`` to ``point_weight`` within the block, which
-    gets the ``plane_m`` and ``deskew`` to register with (scales None: layer 1
-    point-to-point, ``plane_m`` 0; prior None: rigid scans; point_weight None: the shipped
-    share)."""
-    saved = network.PLANE_PASS_SCALES, network.SWEEP_PRIOR, network.PLANE_POINT_WEIGHT
-    network.PLANE_PASS_SCALES = scales or saved[0]
-    network.SWEEP_PRIOR = prior or saved[1]
-    network.PLANE_POINT_WEIGHT = saved[2] if point_weight is None else point_weight
-    try:
-        yield (0.0 if scales is None else plane_m), prior is not None
-    finally:
-        network.PLANE_PASS_SCALES, network.SWEEP_PRIOR, network.PLANE_POINT_WEIGHT = saved
+def solve(scales: tuple[float, ...] | None, plane_m: float,
+          prior: tuple[float, ...] | None = None,
+          point_weight: float | None = None) -> tuple[float, bool, SolverSettings]:
+    """The ``plane_m``, ``deskew`` and solver settings of one solve: ``scales`` as
+    ``plane_pass_scales``, ``prior`` as ``sweep_prior`` and ``point_weight`` as
+    ``plane_point_weight`` of the shipped settings (scales None: layer 1 point-to-point,
+    ``plane_m`` 0; prior None: rigid scans; point_weight None: the shipped share)."""
+    settings = replace(SHIPPED, plane_pass_scales=scales or SHIPPED.plane_pass_scales,
+                       sweep_prior=prior or SHIPPED.sweep_prior,
+                       plane_point_weight=SHIPPED.plane_point_weight if point_weight is None
+                       else point_weight)
+    return (0.0 if scales is None else plane_m), prior is not None, settings
 
 
 def randomisation_of(root: str, sequence: str) -> dict:
@@ -169,11 +166,10 @@ def measure(root: str, every: int, plane_m: float, solves: dict, show: bool = Tr
                                             preprocess=False)
                           for frame in (pair.source, pair.target))
         for name, (scales, prior, point_weight) in solves.items():
-            with solve_set(scales, plane_m, prior, point_weight) as (scale_m, deskew):
-                # the pyramids already hold the normals
-                model.plane_m, model.deskew = scale_m, deskew
-                out = model.match(source.pyramid, target.pyramid)
-            model.plane_m = plane_m
+            # the pyramids already hold the normals
+            model.plane_m, model.deskew, model.solver = solve(scales, plane_m, prior,
+                                                              point_weight)
+            out = model.match(source.pyramid, target.pyramid)
             pose = to_matrix(out["rotation_1"], out["translation_1"])
             errors[name].append([float(x) for x in rte_rre(pose, pair.transform)])
     sequences = [pair.sequence for pair in pairs]
@@ -192,13 +188,21 @@ def real_pair(plane_m: float, solves: dict,
               layer1_keypoints: int = SHIPPED_KEYPOINTS) -> dict:
     """{solve name: the real-pair sweep's count and medians}."""
     from hregnet_core.checkpoint import default_weights_path
-    from hregnet_core.training.card import real_pair_sweep
+    from hregnet_core.training import card
 
+    pairs = list(card.moved_pairs(*card.real_pair(shared_folder())))
     out = {}
     for name, (scales, prior, point_weight) in solves.items():
-        with solve_set(scales, plane_m, prior, point_weight) as (scale_m, deskew):
-            r = real_pair_sweep(default_weights_path(), shared_folder(), plane_m=scale_m,
-                                deskew=deskew, layer1_keypoints=layer1_keypoints)
+        scale_m, deskew, settings = solve(scales, plane_m, prior, point_weight)
+
+        def make(seed, scale_m=scale_m, deskew=deskew, settings=settings):
+            registrar = Registrar(weights=default_weights_path(), seed=seed, refinement="none",
+                                  **card.EXACT, plane_m=scale_m, solve_revolution=deskew,
+                                  layer1_keypoints=layer1_keypoints)
+            registrar.model.solver = settings
+            return registrar
+
+        r = card.sweep(make, pairs, card.SWEEP_SEEDS, desc=name)
         out[name] = {key: r[key] for key in ("successful", "registrations", "rte_median_m",
                                              "rre_median_deg")}
     return out
@@ -217,7 +221,7 @@ def main(argv=None) -> int:
                              "pulled toward none at these six scales (rad x y z, m x y z)")
     parser.add_argument("--point-weights", nargs="*", type=float, default=[],
                         help="each: the shipped schedule and prior with this share of the "
-                             f"point-to-point residual (shipped: {network.PLANE_POINT_WEIGHT:g})")
+                             f"point-to-point residual (shipped: {SHIPPED.plane_point_weight:g})")
     parser.add_argument("--layer1-keypoints", type=int, default=SHIPPED_KEYPOINTS,
                         help="layer 1's keypoints (default %(default)s; 1024: the paper's)")
     parser.add_argument("--real-pair", action="store_true", help="add the real-pair sweep")
@@ -227,7 +231,7 @@ def main(argv=None) -> int:
         parser.error("--plane-m and every schedule's multiples must be above 0")
     if any(w < 0 for w in args.point_weights):
         parser.error("every --point-weights entry must be at least 0")
-    shipped = network.PLANE_PASS_SCALES, network.SWEEP_PRIOR
+    shipped = SHIPPED.plane_pass_scales, SHIPPED.sweep_prior
     solves = {POINT: (None, None, None),
               **{",".join(f"{x:g}" for x in s): (s, None, None) for s in args.schedules},
               **{DESKEW + ",".join(f"{x:g}" for x in p): (shipped[0], p, None)

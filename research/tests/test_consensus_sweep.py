@@ -11,11 +11,12 @@ from hregnet_core.kitti import KittiSequence, gap_pairs
 from hregnet_core.metrics import rte_rre
 from hregnet_core.registrar import Registrar, to_matrix
 from hregnet_core.simulator import ScannerConfig, simulate_drive
+from hregnet_core.solvers import SHIPPED
 from hregnet_core.training.card import EXACT
 from research import consensus_sweep as tool
 
 
-def test_each_arm_matches_the_pair_with_its_own_consensus_and_the_settings_are_restored(
+def test_each_arm_matches_the_pair_with_its_own_consensus(
         tmp_path, capsys, monkeypatch):
     simulate_drive(tmp_path, "00", frames=11, seed=5, progress=False,
                    scanner=ScannerConfig(azimuth_steps=900))
@@ -27,10 +28,8 @@ def test_each_arm_matches_the_pair_with_its_own_consensus_and_the_settings_are_r
         return real(*args, even_share=even_share, **kwargs)
 
     monkeypatch.setattr(network, "consensus_pose", spy)
-    shipped = network.CONSENSUS_EVEN_SHARE
     assert tool.main([str(tmp_path), "--gaps", "10", "--min-turn", "0", "--arms", "0:0",
                       "30:0", "30:1", "--json"]) == 0
-    assert network.CONSENSUS_EVEN_SHARE == shipped
     assert drawn == [(30, 0.0), (30, 1.0)]  # the first arm has the consensus off
     report = json.loads(capsys.readouterr().out)
     assert list(report["arms"]) == ["0:0", "30:0", "30:1"]
@@ -52,17 +51,17 @@ def test_each_arm_matches_the_pair_with_its_own_consensus_and_the_settings_are_r
 
 def test_the_consensus_settings_are_set_within_the_context_only():
     model = network.HRegNet(coarse_robust_m=6.0, coarse_hypotheses=2000)
-    shipped = network.CONSENSUS_EVEN_SHARE
     with pytest.raises(RuntimeError):
         with tool.consensus_set(model, 10, 1.0):
-            assert (model.coarse_hypotheses, network.CONSENSUS_EVEN_SHARE) == (10, 1.0)
+            assert (model.coarse_hypotheses, model.solver.consensus_even_share) == (10, 1.0)
             raise RuntimeError("an arm failed")
-    assert (model.coarse_hypotheses, network.CONSENSUS_EVEN_SHARE) == (2000, shipped)
+    assert (model.coarse_hypotheses, model.solver) == (2000, SHIPPED)
+    assert SHIPPED.consensus_even_share == 0.5  # the shipped settings are never edited
 
 
 def test_an_arm_is_a_count_and_a_share():
     assert tool.parse_arm("2000:0.25") == (2000, 0.25)
-    assert tool.parse_arm("500") == (500, network.CONSENSUS_EVEN_SHARE)
+    assert tool.parse_arm("500") == (500, SHIPPED.consensus_even_share)
     for bad in ("-1:0.5", "100:1.5"):
         with pytest.raises(argparse.ArgumentTypeError, match="HYPOTHESES:SHARE"):
             tool.parse_arm(bad)

@@ -2,17 +2,16 @@
 with each scan's motion during its revolution at several priors."""
 import json
 
-from hregnet_core import network
+from hregnet_core.solvers import SHIPPED
 from research import plane_sweep as tool
 
 
-def test_each_solve_registers_the_pairs_its_own_way_and_the_settings_are_restored(
+def test_each_solve_registers_the_pairs_its_own_way_with_its_own_settings(
         tmp_path, capsys):
     from hregnet_core.simulator import ScannerConfig, simulate_drive
 
     simulate_drive(tmp_path, "00", frames=11, seed=5, progress=False,
                    scanner=ScannerConfig(azimuth_steps=900, motion_distortion=True))
-    shipped = network.PLANE_PASS_SCALES, network.SWEEP_PRIOR, network.PLANE_POINT_WEIGHT
     assert tool.main([str(tmp_path), "--every", "1", "--schedules", "1,1,1", "40,20,10",
                       "--sweep-priors", "0.05,0.05,1,10,10,10", "--point-weights", "0", "0.5",
                       "--json"]) == 0
@@ -28,19 +27,16 @@ def test_each_solve_registers_the_pairs_its_own_way_and_the_settings_are_restore
     # one drive, without the recipe's drive.json: no split by distortion or beams
     assert all(r["drives_on_target"]["drives"] == 1 and r["by_distortion"] == {}
                and r["by_beams"] == {} for r in report.values())
-    assert (network.PLANE_PASS_SCALES, network.SWEEP_PRIOR,
-            network.PLANE_POINT_WEIGHT) == shipped
-    # the context sets the constants only within it, and says how to register
-    with tool.solve_set((3.0,), 0.3, (1.0,) * 6) as how:
-        assert network.PLANE_PASS_SCALES == (3.0,) and network.SWEEP_PRIOR == (1.0,) * 6
-        assert how == (0.3, True)
-        assert network.PLANE_POINT_WEIGHT == shipped[2]
-    with tool.solve_set(None, 0.3, point_weight=0.0) as how:
-        assert (network.PLANE_PASS_SCALES, network.SWEEP_PRIOR) == shipped[:2]
-        assert network.PLANE_POINT_WEIGHT == 0.0 != shipped[2]
-        assert how == (0.0, False)
-    assert (network.PLANE_PASS_SCALES, network.SWEEP_PRIOR,
-            network.PLANE_POINT_WEIGHT) == shipped
+    # a solve is a variant of the shipped settings, and says how to register
+    scale_m, deskew, settings = tool.solve((3.0,), 0.3, (1.0,) * 6)
+    assert (scale_m, deskew) == (0.3, True)
+    assert settings.plane_pass_scales == (3.0,) and settings.sweep_prior == (1.0,) * 6
+    assert settings.plane_point_weight == SHIPPED.plane_point_weight
+    scale_m, deskew, settings = tool.solve(None, 0.3, point_weight=0.0)
+    assert (scale_m, deskew) == (0.0, False)
+    assert (settings.plane_pass_scales, settings.sweep_prior) == (SHIPPED.plane_pass_scales,
+                                                                  SHIPPED.sweep_prior)
+    assert settings.plane_point_weight == 0.0 != SHIPPED.plane_point_weight
 
 
 def test_layer_one_keypoints_are_the_shipped_count_unless_told(tmp_path, capsys):

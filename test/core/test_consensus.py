@@ -1,5 +1,5 @@
-"""The coarse layer's consensus start (network.consensus_pose, HRegNet._consensus_start) and
-its keeping by the robust solve (network.more_agreed)."""
+"""The coarse layer's consensus start (solvers.consensus_pose, HRegNet._consensus_start) and
+its keeping by the robust solve (solvers.more_agreed)."""
 import numpy as np
 import pytest
 import torch
@@ -7,17 +7,9 @@ from torch import nn
 
 from hregnet_core.kabsch import weighted_kabsch
 from hregnet_core.metrics import rte_rre
-from hregnet_core.network import (
-    COARSE_ROBUST_ITERATIONS,
-    CONSENSUS_M,
-    HRegNet,
-    agreement,
-    candidate_pose,
-    consensus_pose,
-    more_agreed,
-    transform_points,
-)
+from hregnet_core.network import HRegNet, transform_points
 from hregnet_core.registrar import to_matrix
+from hregnet_core.solvers import SHIPPED, agreement, candidate_pose, consensus_pose, more_agreed
 from hregnet_core.transforms import yaw_matrix
 
 KEYPOINTS, CANDIDATES, TOP_ATTENTION = 256, 8, 0.6
@@ -73,10 +65,10 @@ def test_agreement_counts_the_keypoints_a_pose_puts_near_one_of_their_candidates
     cand[0, 1, 0] = torch.tensor([10.0, 2.0, 0.0])   # 2 m off: does not
     cand[0, 2, 1] = torch.tensor([0.0, 10.0, 0.5])   # 0.5 m off: agrees
     identity, still = torch.eye(3).expand(1, 1, 3, 3), torch.zeros(1, 1, 3)
-    assert agreement(identity, still, src, cand, CONSENSUS_M).tolist() == [[2]]
+    assert agreement(identity, still, src, cand, SHIPPED.consensus_m).tolist() == [[2]]
     # moved 2 m along y: only the second keypoint lands on its candidate
     assert agreement(identity, torch.tensor([[[0.0, 2.0, 0.0]]]), src, cand,
-                     CONSENSUS_M).tolist() == [[1]]
+                     SHIPPED.consensus_m).tolist() == [[1]]
 
 
 def test_the_consensus_finds_the_pose_that_a_confident_wrong_minority_hides():
@@ -90,7 +82,7 @@ def test_the_consensus_finds_the_pose_that_a_confident_wrong_minority_hides():
     # about the keypoints with their true match, and far more than the SVD's pose
     assert abs(int(agreed) - true_count) <= 0.1 * true_count
     assert int(agreed) > 3 * int(agreement(svd[0].unsqueeze(1), svd[1].unsqueeze(1), src,
-                                           cand, CONSENSUS_M))
+                                           cand, SHIPPED.consensus_m))
 
 
 def test_the_consensus_is_seeded_so_a_pair_registers_the_same_every_time():
@@ -173,7 +165,7 @@ def test_the_coarse_robust_solve_keeps_the_consensus_where_a_near_wrong_pose_pul
         rte, rre = pose_error(*start, truth)
         assert rte < 1.0 and rre < 1.5
         drifted = candidate_pose(src, weights, attention, cand, 6.0, start,
-                                 COARSE_ROBUST_ITERATIONS)
+                                 SHIPPED.coarse_robust_iterations)
         rte, rre = pose_error(*drifted, truth)
         assert rte > 2.0 and rre > 4.0
         assert coarse_pose(HRegNet(coarse_robust_m=6.0, coarse_hypotheses=2000), monkeypatch,

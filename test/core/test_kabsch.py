@@ -86,7 +86,7 @@ def test_robust_kabsch_starts_where_told_and_is_the_weighted_svd_without_outlier
 
 
 def test_the_candidates_pose_finds_the_right_candidate_that_the_blend_averages_away():
-    from hregnet_core.network import candidate_pose
+    from hregnet_core.solvers import candidate_pose
 
     gen = torch.Generator().manual_seed(2)
     n, k = 256, 8

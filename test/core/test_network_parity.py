@@ -5,19 +5,16 @@ import torch
 
 from hregnet_core.checkpoint import load_weights
 from hregnet_core.kabsch import robust_kabsch, weighted_kabsch
-from hregnet_core.network import (
-    COARSE_ROBUST_ITERATIONS,
-    FINE_ROBUST_ITERATIONS,
-    PLANE_PASS_SCALES,
-    HRegNet,
+from hregnet_core.network import HRegNet, transform_points
+from hregnet_core.sampling import farthest_point_sample, fps_weights_from_sigmas, group_points
+from hregnet_core.solvers import (
+    SHIPPED,
     candidate_pose,
     keypoint_normals,
     plane_pose,
     sweep_pose,
     symmetric_normals,
-    transform_points,
 )
-from hregnet_core.sampling import farthest_point_sample, fps_weights_from_sigmas, group_points
 from hregnet_core.sweep import deskew, revolution_fraction
 
 # Teacher-forced detector and descriptor: float32 rounding of a correct implementation stays
@@ -171,7 +168,7 @@ def test_a_robust_coarse_layer_solves_again_from_the_candidates_and_the_fine_lay
         points = src["xyz_3"].unsqueeze(2).expand_as(cand).flatten(1, 2)
         by_hand = robust_kabsch(points, cand.flatten(1, 2),
                                 (weights.unsqueeze(-1) * attention).flatten(1), 6.0,
-                                COARSE_ROBUST_ITERATIONS,
+                                SHIPPED.coarse_robust_iterations,
                                 weighted_kabsch(src["xyz_3"], corres, weights))
         fine = robust.fine_layers(src, dst, out["rotation_3"], out["translation_3"])
     np.testing.assert_allclose(out["rotation_3"][0].numpy(), by_hand[0][0].numpy(), atol=1e-5)
@@ -197,7 +194,7 @@ def test_robust_fine_layers_solve_each_layer_again_from_its_spatial_candidates(
             dst["sigmas_2"], with_candidates=True)
         d_rot, d_trans = candidate_pose(moved, weights, attention, cand, 2.0,
                                         weighted_kabsch(moved, corres, weights),
-                                        FINE_ROBUST_ITERATIONS)
+                                        SHIPPED.fine_robust_iterations)
     np.testing.assert_allclose(trans3[0].numpy(), fixture["translation_3"],
                                atol=MATCH_TRANSLATION_ATOL_M)
     by_hand = (d_rot @ trans3.unsqueeze(-1)).squeeze(-1) + d_trans
@@ -210,14 +207,14 @@ def test_robust_fine_layers_solve_each_layer_again_from_its_spatial_candidates(
 def test_layer_one_is_solved_point_to_plane_from_its_candidates_and_both_scans_normals(
         fixture, fixture_checkpoint, net):
     """``plane_m`` leaves layers 3 and 2 the paper's and solves layer 1 point-to-plane,
-    its matcher run once per ``PLANE_PASS_SCALES`` from layer 2's pose, each plane's normal
+    its matcher run once per ``SHIPPED.plane_pass_scales`` from layer 2's pose, each plane's normal
     from both scans; without either scan's normals it says what is missing."""
     plane = fixture_model(fixture_checkpoint, plane_m=0.3)
     src, dst = fixture_pyramids(fixture, normals=True)
     with torch.no_grad():
         out, paper = plane.match(src, dst), net.match(src, dst)
         rot, trans = out["rotation_2"], out["translation_2"]
-        for factor in PLANE_PASS_SCALES:
+        for factor in SHIPPED.plane_pass_scales:
             moved = transform_points(src["xyz_1"], rot, trans)
             _, weights, attention, cand, cand_idx = plane.fine_corres_1(
                 moved, src["desc_1"], dst["xyz_1"], dst["desc_1"], src["sigmas_1"],
@@ -251,7 +248,7 @@ def test_deskew_solves_layer_one_with_each_scans_revolution_motion(fixture,
         rot, trans = out["rotation_2"], out["translation_2"]
         fractions = [revolution_fraction(scan["xyz_1"]) for scan in (src, dst)]
         twists = [torch.zeros(1, 6), torch.zeros(1, 6)]
-        for factor in PLANE_PASS_SCALES:
+        for factor in SHIPPED.plane_pass_scales:
             src_xyz, dst_xyz = (deskew(scan["xyz_1"], f, w)
                                 for scan, f, w in zip((src, dst), fractions, twists))
             _, weights, attention, _, cand_idx = swept.fine_corres_1(

@@ -1,9 +1,10 @@
 """``Registrar``: cached features register as the scans do, and the voxel grid is the one asked."""
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from hregnet_core import network
 from hregnet_core.metrics import SUCCESS_RRE_DEG, rte_rre
 from hregnet_core.registrar import Registrar
 from hregnet_core.transforms import yaw_matrix
@@ -164,7 +165,7 @@ def test_the_plane_solve_from_more_layer_one_keypoints_turns_nearer_the_truth(sh
     # would leave 1/sqrt(2) of the error, the network's own bias stays whatever their number
     assert rre[2048] < rre[1024]
     # the solve's point-to-point share (0.1 %) tilts the pose less than the 1 % before it
-    monkeypatch.setattr(network, "PLANE_POINT_WEIGHT", 0.01)
+    monkeypatch.setattr(more.model, "solver", replace(more.model.solver, plane_point_weight=0.01))
     before = np.mean([e for _, e in rre_of(more, features)])
     assert rre[2048] < before
 
