@@ -57,8 +57,8 @@ class RecordingRegistrar:
     def __getattr__(self, name):
         return getattr(self._registrar, name)
 
-    def extract(self, points, preprocess=True):
-        features = self._registrar.extract(points, preprocess)
+    def extract(self, points, preprocess=True, **options):
+        features = self._registrar.extract(points, preprocess, **options)
         self.extracted.append(features)
         return features
 
@@ -70,7 +70,10 @@ def test_keypoints_are_those_the_registration_used_and_the_scan_is_moved_into_od
     registrar = RecordingRegistrar(Registrar(weights=fixture_checkpoint, device="cpu",
                                              num_points=1024, feature_precision="float32",
                                              matcher_precision="float32"))
+    # lockstep: each scan's keypoints are its own extraction's (online, only the scans the
+    # network reaches have keypoints: test_replay's rate replay checks that)
     with in_process_node("views", registrar, frame_gap=1, min_observability=0.0,
+                         schedule="lockstep",
                          base_frame="velodyne",  # the drive's scans are seen from the base
                          initial_pose=[2.0, 1.0, 0.0, 0.0, 0.0, 0.4]) as (node, client):
         views = Views(node, client)

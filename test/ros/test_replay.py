@@ -74,10 +74,16 @@ def _check_consistent(out: Path, bag_stamps: list[int]) -> dict:
     np.testing.assert_allclose([msgs.odometry_pose(o)[:3, 3] for o in topics["/odom"]],
                                kitti_rows[:, [3, 7, 11]], atol=1e-6)
     assert len(topics.get("/kitti/ground_truth", [])) == summary["evaluated_frames"]
-    # Foxglove shows the keypoints of every scan, placed by /tf (odom -> base -> LiDAR)
+    # Foxglove shows the keypoints, placed by /tf (odom -> base -> LiDAR): of every scan in
+    # lockstep; online of the scans the network reached, in order, the first among them
     odom_stamps = [msgs.stamp_ns(o.header) for o in topics["/odom"]]
     keypoints = topics.get("/registration_node/keypoints", [])
-    assert [msgs.stamp_ns(k.header) for k in keypoints] == odom_stamps
+    keypoint_stamps = [msgs.stamp_ns(k.header) for k in keypoints]
+    if summary["mode"] == "rate":
+        assert keypoint_stamps[:1] == odom_stamps[:1] and set(keypoint_stamps) <= set(odom_stamps)
+        assert keypoint_stamps == sorted(set(keypoint_stamps))
+    else:
+        assert keypoint_stamps == odom_stamps
     assert all(k.width == LAYERS[1][0] and k.header.frame_id == "velodyne" for k in keypoints)
     assert [msgs.stamp_ns(t.transforms[0].header) for t in topics["/tf"]] == odom_stamps
     if keypoints:
@@ -130,7 +136,8 @@ def test_attach_replays_through_a_node_already_running(bag, tmp_path, ros_env,
     from hregnet_ros.harness.process import find_node_executable
 
     node = subprocess.Popen([find_node_executable(), *node_arguments(
-                                "/kitti/velodyne_points", "/odom", _fast_node(fixture_checkpoint))],
+                                "/kitti/velodyne_points", "/odom",
+                                [*_fast_node(fixture_checkpoint), "schedule=lockstep"])],
                             env=ros_env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         out = tmp_path / "replay"
