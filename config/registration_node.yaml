@@ -5,9 +5,9 @@
 /**:
   ros__parameters:
     # online: every scan's pose from the front end (GICP against the previous scan) at once, the
-    # network's frame-gap constraint fused in when it arrives, on its own thread | lockstep: every
-    # scan waits for its frame-gap registration (offline evaluation; always so with refinement none)
-    # (read-only)
+    # network's frame-gap constraint fused in when it arrives, from a process of its own
+    # (network_process) | lockstep: every scan waits for its frame-gap registration (offline
+    # evaluation; always so with refinement none) (read-only)
     schedule: "online"
     # With schedule online, the network runs in a process of its own, at a lower priority (false: on
     # a thread of the node's, where it and the front end wait for each other's Python) (read-only)

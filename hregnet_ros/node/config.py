@@ -50,10 +50,10 @@ class NodeConfig:
 
     schedule: str = _param("online", "online: every scan's pose from the front end (GICP "
                                      "against the previous scan) at once, the network's "
-                                     "frame-gap constraint fused in when it arrives, on its own "
-                                     "thread | lockstep: every scan waits for its frame-gap "
-                                     "registration (offline evaluation; always so with "
-                                     "refinement none)")
+                                     "frame-gap constraint fused in when it arrives, from a "
+                                     "process of its own (network_process) | lockstep: "
+                                     "every scan waits for its frame-gap registration "
+                                     "(offline evaluation; always so with refinement none)")
     network_process: bool = _param(True, "With schedule online, the network runs in a process "
                                          "of its own, at a lower priority (false: on a thread "
                                          "of the node's, where it and the front end wait for "
