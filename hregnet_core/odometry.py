@@ -445,6 +445,11 @@ class StreamedDrive:
         return counts
 
 
+def points_and_times(scan) -> tuple[np.ndarray, np.ndarray | None]:
+    """A streamed scan, ``[N, 3|4]`` or ``(points, times_s)`` -> (points, times_s or None)."""
+    return scan if isinstance(scan, tuple) else (scan, None)
+
+
 def stream(odometry: FrameGapOdometry, scans, stamps_s, desc: str = "odometry") -> StreamedDrive:
     """Run ``odometry`` over ``scans`` (an iterable of ``[N, 3|4]``, or of ``(points,
     times_s)`` with each point's time from the stamp, read lazily if it is a generator) at
@@ -457,7 +462,7 @@ def stream(odometry: FrameGapOdometry, scans, stamps_s, desc: str = "odometry") 
     drive = StreamedDrive([], [], [])
     for scan, stamp_s in progress(zip(scans, stamps_s), total=len(stamps_s), desc=desc,
                                   unit="scan"):
-        points, times_s = scan if isinstance(scan, tuple) else (scan, None)
+        points, times_s = points_and_times(scan)
         start, start_cpu = time.perf_counter(), time.process_time()
         drive.steps.append(odometry.process(points, float(stamp_s), times_s))
         drive.latency_ms.append((time.perf_counter() - start) * 1e3)

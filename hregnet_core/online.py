@@ -49,6 +49,7 @@ from hregnet_core.odometry import (
     PlausibilityLimits,
     VerificationLimits,
     _Constraint,
+    points_and_times,
     scale_motion,
 )
 from hregnet_core.refinement import covariance, sweep_moves
@@ -378,7 +379,8 @@ class OnlineDrive:
 
 def stream_online(odometry: OnlineOdometry, scans, stamps_s, rate: float = 1.0,
                   desc: str = "online") -> OnlineDrive:
-    """Run ``odometry`` over ``scans`` as a LiDAR sends them: scan k at
+    """Run ``odometry`` over ``scans`` (as ``odometry.stream`` takes them: ``[N, 3|4]`` or
+    ``(points, times_s)``) as a LiDAR sends them: scan k at
     ``(stamps_s[k] - stamps_s[0]) / rate`` seconds after the first (none waits for the
     network, which runs on a thread of this function's), with progress on stderr."""
     import time
@@ -407,7 +409,8 @@ def stream_online(odometry: OnlineOdometry, scans, stamps_s, rate: float = 1.0,
                                       unit="scan"):
             time.sleep(max(0.0, (stamp_s - stamps_s[0]) / rate - (time.perf_counter() - began)))
             start = time.perf_counter()
-            drive.steps.append(odometry.process(scan, float(stamp_s)))
+            points, times_s = points_and_times(scan)
+            drive.steps.append(odometry.process(points, float(stamp_s), times_s))
             drive.latency_ms.append((time.perf_counter() - start) * 1e3)
     finally:
         done.set()

@@ -153,3 +153,23 @@ def test_the_default_gicp_odometry_deskews_each_scan_before_gicp(shipped_weights
     truth = cKDTree(still.scan(2)[:, :3])
     off_deskewed, off_smeared = (truth.query(cloud)[0].mean() for cloud in (deskewed, smeared))
     assert off_deskewed < 0.6 * off_smeared
+
+
+def test_both_streams_hand_each_scans_point_times_to_the_odometry():
+    from types import SimpleNamespace
+
+    from hregnet_core.odometry import stream
+    from hregnet_core.online import stream_online
+
+    points, times = np.zeros((5, 3)), np.linspace(-0.05, 0.05, 5)
+    for run in (stream, lambda odometry, scans, stamps: stream_online(odometry, scans, stamps,
+                                                                       rate=100.0)):
+        calls = []
+        odometry = SimpleNamespace(
+            process=lambda p, s, t=None, calls=calls: calls.append((p, s, t)) or
+            SimpleNamespace(pose=np.eye(4)),
+            next_job=lambda: None, coverage=lambda: 0.0)
+        run(odometry, [(points, times), points], [0.0, 0.1])
+        assert [(c[0] is points, c[1], c[2] is times) for c in calls] == [
+            (True, 0.0, True), (True, 0.1, False)]
+        assert calls[1][2] is None
