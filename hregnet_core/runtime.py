@@ -78,12 +78,21 @@ def native_bf16(device) -> bool:
     # ask for the instructions themselves.
     if not onednn_bf16():
         return False
+    flags = cpu_flags() or set()
+    return "amx_bf16" in flags or "avx512_bf16" in flags
+
+
+def cpu_flags() -> set[str] | None:
+    """The CPU's feature flags (``/proc/cpuinfo``'s, as lscpu lists them); None where
+    unreadable (not Linux)."""
+    import re
+
     try:
         with open("/proc/cpuinfo") as cpuinfo:
-            flags = cpuinfo.read().split()
+            found = re.search(r"^flags\s*:(.*)$", cpuinfo.read(), re.MULTILINE)
     except OSError:
-        return False
-    return "amx_bf16" in flags or "avx512_bf16" in flags
+        return None
+    return set(found.group(1).split()) if found else set()
 
 
 def rss_mb(pid: int | str = "self") -> float:

@@ -124,13 +124,13 @@ def cpu_flags() -> str:
     import os
     import re
 
-    try:
-        text = open("/proc/cpuinfo").read()
-    except OSError:
+    from hregnet_core.runtime import cpu_flags as all_flags
+
+    every = all_flags()
+    if every is None:
         return "unknown"
-    found = re.search(r"^flags\s*:(.*)$", text, re.MULTILINE)
-    flags = sorted({f for f in (found.group(1).split() if found else [])
-                    if re.fullmatch(r"avx2|avx512\w*|amx\w*|\w*bf16\w*|\w*vnni\w*", f)})
+    flags = sorted(f for f in every
+                   if re.fullmatch(r"avx2|avx512\w*|amx\w*|\w*bf16\w*|\w*vnni\w*", f))
     isa = os.environ.get("ONEDNN_MAX_CPU_ISA")
     return " ".join(flags) + (f" (ONEDNN_MAX_CPU_ISA={isa})" if isa else "")
 
