@@ -92,11 +92,33 @@ class Tf2Lookup:
             return None
         return transform_matrix(transform.transform)
 
+    def close(self) -> None:
+        """Stop listening (the listener's subscriptions go)."""
+        self.listener.unregister()
+
+
+class SubscribedTree(TransformTree):
+    """A TransformTree fed by ``node``'s subscriptions to /tf_static and /tf (``tf_message``:
+    tf2_msgs/TFMessage)."""
+
+    def __init__(self, node, tf_message):
+        super().__init__()
+        self._node = node
+        self._subscriptions = [
+            node.create_subscription(tf_message, "/tf_static", self.add, tf_static_qos()),
+            node.create_subscription(tf_message, "/tf", self.add, tf_qos())]
+
+    def close(self) -> None:
+        """Stop listening (the subscriptions go)."""
+        for subscription in self._subscriptions:
+            self._node.destroy_subscription(subscription)
+        self._subscriptions.clear()
+
 
 def transform_lookup(node, tf_message):
     """What ``node`` looks transforms up in: a Tf2Lookup where tf2_ros imports, else a
-    TransformTree subscribed to /tf_static and /tf (``tf_message``: tf2_msgs/TFMessage), else
-    None (neither is installed)."""
+    SubscribedTree (``tf_message``: tf2_msgs/TFMessage), else None (neither is installed).
+    Either's ``close`` ends its subscriptions."""
     try:
         import tf2_ros
     except ImportError:
@@ -105,10 +127,7 @@ def transform_lookup(node, tf_message):
         return Tf2Lookup(node, tf2_ros)
     if tf_message is None:
         return None
-    tree = TransformTree()
-    node.create_subscription(tf_message, "/tf_static", tree.add, tf_static_qos())
-    node.create_subscription(tf_message, "/tf", tree.add, tf_qos())
-    return tree
+    return SubscribedTree(node, tf_message)
 
 
 def same_mount(a: np.ndarray, b: np.ndarray, tolerance_m: float = 1e-3,
