@@ -4,6 +4,10 @@
 #   --ros-args --params-file config/registration_node.yaml
 /**:
   ros__parameters:
+    # true: the node configures and activates itself at start-up (ros2 run) | false: it waits
+    # unconfigured for a lifecycle manager (nav2's lifecycle_manager) to configure and activate it
+    # through ~/change_state (read-only)
+    autostart: true
     # online: every scan's pose from the front end (GICP against the previous scan) at once, the
     # network's frame-gap constraint fused in when it arrives, from a process of its own
     # (network_process) | lockstep: every scan waits for its frame-gap registration (offline

@@ -4,7 +4,8 @@ Every field is a ROS parameter of the same name, declared with its default, desc
 and range; ``config/registration_node.yaml`` mirrors the defaults (a test keeps the two
 from drifting). A parameter the node can apply while it runs is marked ``runtime``; every
 other one is read-only, since the registrar, the odometry and the topics are built from it
-at start-up. Units follow REP 103: metres, radians, seconds.
+when the node is configured (at start-up with ``autostart``). Units follow REP 103: metres,
+radians, seconds.
 """
 from __future__ import annotations
 
@@ -48,6 +49,10 @@ def _registrar_param(name: str, **kwargs):
 class NodeConfig:
     """Parameters of ``registration_node`` with their defaults."""
 
+    autostart: bool = _param(True, "true: the node configures and activates itself at "
+                                   "start-up (ros2 run) | false: it waits unconfigured for a "
+                                   "lifecycle manager (nav2's lifecycle_manager) to configure "
+                                   "and activate it through ~/change_state")
     schedule: str = _param("online", "online: every scan's pose from the front end (GICP "
                                      "against the previous scan) at once, the network's "
                                      "frame-gap constraint fused in when it arrives, from a "
@@ -292,28 +297,37 @@ def parameter_descriptor(f):
     return descriptor
 
 
-def declare_parameters(node) -> NodeConfig:
-    """Declare every NodeConfig field on an rclpy node -> the values it was given.
+def declare_parameters(node) -> None:
+    """Declare every NodeConfig field on an rclpy node, with its default and descriptor.
 
-    Raises ValueError (one line) for a value of the wrong type, outside its range, or
-    impossible.
+    Raises ValueError (one line) for a given value of the wrong type or outside its range.
     """
     from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
 
-    values = {}
+    defaults = NodeConfig()
     for f in fields(NodeConfig):
-        default = getattr(NodeConfig(), f.name)
+        default = getattr(defaults, f.name)
         try:
-            param = node.declare_parameter(f.name, default, parameter_descriptor(f))
+            node.declare_parameter(f.name, default, parameter_descriptor(f))
         except InvalidParameterTypeException:
             raise ValueError(f"parameter '{f.name}' has the wrong type: expected a value like "
                              f"{default!r}") from None
         except InvalidParameterValueException:
             low, high = f.metadata["range"]
             raise ValueError(f"parameter '{f.name}' is outside its range {low}..{high}") from None
-        values[f.name] = list(param.value) if isinstance(default, list) else param.value
-        if isinstance(param.value, bool) and f.name in BOOLEAN_WORDS:
-            values[f.name] = BOOLEAN_WORDS[f.name][param.value]
+
+
+def node_config(node) -> NodeConfig:
+    """The values of an rclpy node's declared parameters now, validated.
+
+    Raises ValueError (one line) naming the first parameter with an impossible value.
+    """
+    defaults, values = NodeConfig(), {}
+    for f in fields(NodeConfig):
+        value = node.get_parameter(f.name).value
+        values[f.name] = list(value) if isinstance(getattr(defaults, f.name), list) else value
+        if isinstance(value, bool) and f.name in BOOLEAN_WORDS:
+            values[f.name] = BOOLEAN_WORDS[f.name][value]
     config = NodeConfig(**values)
     config.validate()
     return config

@@ -18,6 +18,10 @@ published. ``~/reset`` clears the state; ``/diagnostics``
 reports about once a second. The LiDAR's mount in the base frame is looked up in TF
 (``static_tf``) at the first scan, and again after each reset, unless ``base_to_lidar``
 overrides it; until TF has it, scans are skipped (for up to ``mount_timeout_s``).
+
+It is a managed (lifecycle) node: with ``autostart`` (the default) it configures and
+activates itself at start-up; with ``autostart: false`` a lifecycle manager drives it
+through ``~/change_state`` (configure loads the weights and warms up, activate subscribes).
 """
 from __future__ import annotations
 
@@ -27,6 +31,8 @@ import sys
 import threading
 import time
 from collections import deque
+from functools import partial
+from operator import methodcaller
 
 import numpy as np
 import rclpy
@@ -37,7 +43,7 @@ from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock, ClockType, JumpThreshold
 from rclpy.duration import Duration
 from rclpy.executors import SingleThreadedExecutor
-from rclpy.node import Node
+from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
 from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from rclpy.signals import SignalHandlerOptions
 from sensor_msgs.msg import PointCloud2
@@ -52,6 +58,7 @@ from hregnet_ros.node.config import (
     RESTART_PERIODS,
     NodeConfig,
     declare_parameters,
+    node_config,
     plausibility_limits,
     pose_matrix,
     registrar_config,
@@ -81,11 +88,20 @@ class StartupError(Exception):
     """The node cannot start (bad parameter, weights or device): one line for the user."""
 
 
-class RegistrationNode(Node):
-    """The ROS 2 node. ``registrar`` defaults to a Registrar built from the parameters."""
+class RegistrationNode(LifecycleNode):
+    """The ROS 2 node, a managed one. ``registrar`` defaults to a Registrar built from the
+    parameters.
+
+    With ``autostart`` (the default) the constructor configures and activates it, and raises
+    StartupError (or what else went wrong) when it cannot. Otherwise it waits unconfigured for
+    a lifecycle manager: configure builds and warms up the registrar (and the network
+    process) and makes the topics, activate subscribes to the clouds, deactivate unsubscribes
+    (the odometry and the warm network stay), cleanup and shutdown undo configure.
+    """
 
     def __init__(self, registrar=None, **node_kwargs):
         super().__init__(NODE_NAME, **node_kwargs)
+        self._given_registrar = registrar  # configure's, every time
         self._slot = threading.Condition()   # the newest unprocessed cloud
         # clouds not yet placed, oldest first, with their arrival time: online a cloud waits
         # behind up to QUEUED_SCANS - 1 others (a front end slower than one period now and
@@ -93,17 +109,20 @@ class RegistrationNode(Node):
         self._pending: deque[tuple[PointCloud2, float]] = deque()
         self._stopping = False
         self._started = threading.Event()  # the worker threads may take clouds
+        self._state_lock = threading.Lock()  # odometry state: worker vs ~/reset, transitions
+        self._active = False  # scans are placed and published (under the state lock)
         self._worker = self._front = self.network = self._time_jump = None
+        self.subscription = None
+        self._undo: list = []  # what destroys configure's entities, in the order made
+        self._configure_error: Exception | None = None
         try:
             try:
-                self.config = declare_parameters(self)
-                registrar, warm_up_s = self._start_worker(registrar)
-            except (ValueError, HRegNetError) as exc:
+                declare_parameters(self)
+            except ValueError as exc:
                 raise StartupError(str(exc)) from None
-            except RuntimeError as exc:  # e.g. out of device memory
-                raise StartupError(f"the network failed its warm-up on device "
-                                   f"{self.config.device}: {exc}") from None
-            self._set_up(registrar, warm_up_s)
+            self.autostart = self.get_parameter("autostart").value
+            if self.autostart:
+                self._configure_and_activate()
         except BaseException:
             # whatever was started goes now: the threads and the network process, then the
             # node's DDS entities, before the context shuts down (at interpreter exit their
@@ -112,9 +131,117 @@ class RegistrationNode(Node):
             self.destroy_node()
             raise
 
+    def _configure_and_activate(self) -> None:
+        """Configure and activate now, as a lifecycle manager would; raise what configure
+        failed with."""
+        if self.trigger_configure() != TransitionCallbackReturn.SUCCESS:
+            raise self._configure_error
+        if self.trigger_activate() != TransitionCallbackReturn.SUCCESS:
+            raise StartupError("the node failed to activate")
+
+    # --- lifecycle transitions (executor thread; the constructor's with autostart) -----
+    def on_configure(self, state) -> TransitionCallbackReturn:
+        """Read the parameters, build and warm up the registrar, make the topics, the service
+        and the timers. A failure leaves nothing behind: configure may be tried again."""
+        try:
+            self._configure()
+        except Exception as exc:  # with autostart the constructor raises it
+            self._tear_down()
+            self._configure_error = exc
+            if not self.autostart:
+                self.get_logger().error(f"configure failed: {exc}")
+            return TransitionCallbackReturn.FAILURE
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_activate(self, state) -> TransitionCallbackReturn:
+        """Publish, then subscribe to the clouds: each one's scan is placed from now on."""
+        config = self.config
+        with self._state_lock:
+            self._active = True
+            # the times waited for the mount and dropped late clouds start anew
+            self._mount_wait_since_s = self._dropping_since_s = None
+        result = super().on_activate(state)  # the lifecycle publishers publish from here on
+        qos = qos_profile_sensor_data if config.qos == "sensor_data" else QoSProfile(
+            depth=10, reliability=ReliabilityPolicy.RELIABLE)
+        self.subscription = self.create_subscription(PointCloud2, "points", self._on_cloud, qos)
+        self.get_logger().info(
+            f"ready: {self.subscription.topic_name} ({config.qos}) -> "
+            f"{self.odom_pub.topic_name}, {self.transform_pub.topic_name}"
+            f"{', /tf' if self.tf_pub else ''}")
+        return result
+
+    def on_deactivate(self, state) -> TransitionCallbackReturn:
+        """Unsubscribe and drop the clouds that wait (counted); the odometry's state and the
+        warm network stay, and the next activate goes on from them."""
+        self._unsubscribe()
+        self.get_logger().info("inactive: clouds are no longer taken; activate to go on")
+        return super().on_deactivate(state)
+
+    def on_cleanup(self, state) -> TransitionCallbackReturn:
+        """Undo configure: the threads, the network process and the topics go."""
+        self._tear_down()
+        self.get_logger().info("unconfigured: the threads and the network have stopped; "
+                               "configure to start again")
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_shutdown(self, state) -> TransitionCallbackReturn:
+        """From any state: as deactivate (when active) and cleanup."""
+        self._tear_down()
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_error(self, state) -> TransitionCallbackReturn:
+        """A transition raised (rclpy keeps the exception to itself): back to unconfigured,
+        with nothing left running."""
+        self._tear_down()
+        self.get_logger().error("a lifecycle transition failed: the node is unconfigured")
+        return TransitionCallbackReturn.SUCCESS
+
+    def _configure(self) -> None:
+        try:
+            self.config = node_config(self)
+            registrar, warm_up_s = self._start_worker(self._given_registrar)
+        except (ValueError, HRegNetError) as exc:
+            raise StartupError(str(exc)) from None
+        except RuntimeError as exc:  # e.g. out of device memory
+            raise StartupError(f"the network failed its warm-up on device "
+                               f"{self.config.device}: {exc}") from None
+        self._set_up(registrar, warm_up_s)
+
+    def _unsubscribe(self) -> None:
+        """No clouds from now on: none taken, none waiting, none placed."""
+        self.destroy_subscription(self.subscription)
+        self.subscription = None
+        with self._state_lock:  # after the scan being placed, if any: no pose goes out later
+            self._active = False
+        self._drop_pending()
+
+    def _tear_down(self) -> None:
+        """Stop the threads and the network process and destroy what configure made, so that
+        configure may run again."""
+        if self.subscription is not None:
+            self._unsubscribe()
+        self.stop()
+        while self._undo:
+            self._undo.pop()()
+        with self._slot:
+            self._pending.clear()
+            self._stopping = False
+        self._started.clear()
+
+    def _made(self, entity, destroy):
+        """``entity``, made by configure: ``destroy(entity)`` at cleanup."""
+        self._undo.append(partial(destroy, entity))
+        return entity
+
+    def _publisher(self, message_type, topic: str, depth: int):
+        """A lifecycle publisher, made by configure: it publishes only while the node is
+        active."""
+        return self._made(self.create_lifecycle_publisher(message_type, topic, depth),
+                          self.destroy_lifecycle_publisher)
+
     def _set_up(self, registrar, warm_up_s: float) -> None:
-        """The rest of the constructor, once the registrar is warm: odometry, topics, the
-        front end's thread."""
+        """The rest of configure, once the registrar is warm: odometry, topics, the front
+        end's thread."""
         config = self.config
         self.status = NodeStatus(
             status_name(self.get_fully_qualified_name()), device=str(registrar.device),
@@ -134,7 +261,6 @@ class RegistrationNode(Node):
         self._previous: OdometryStep | None = None
         self._period_s: float | None = None  # between the last two scans' stamps
         self._dropping_since_s: float | None = None  # received: the first of a run of drops
-        self._state_lock = threading.Lock()  # odometry state: worker vs ~/reset
         self._last_warned: dict[str, float] = {}
         self._warned_once: set[str] = set()
         # where the odometry's mount came from: base_to_lidar | base_frame (the clouds' own) |
@@ -143,42 +269,40 @@ class RegistrationNode(Node):
         self.mount_source = ""
         self._mount_wait_since_s: float | None = None
 
-        qos = qos_profile_sensor_data if config.qos == "sensor_data" else QoSProfile(
-            depth=10, reliability=ReliabilityPolicy.RELIABLE)
-        self.odom_pub = self.create_publisher(Odometry, "odom", 10)
-        self.transform_pub = self.create_publisher(TransformStamped, "transform", 10)
+        self.odom_pub = self._publisher(Odometry, "odom", 10)
+        self.transform_pub = self._publisher(TransformStamped, "transform", 10)
         tf_message = _tf_message_type()
         if tf_message is None:
             self.get_logger().warn("tf2_msgs is not importable: no /tf, and the LiDAR mount "
                                    "comes from base_to_lidar alone; odom and transform are "
                                    "still published")
-        self.tf_pub = (self.create_publisher(tf_message, "/tf", 100)
+        self.tf_pub = (self._publisher(tf_message, "/tf", 100)
                        if config.publish_tf and tf_message else None)
         self.transforms = transform_lookup(self, tf_message)  # the mount's: None without TF
-        self.keypoints_pub = (self.create_publisher(PointCloud2, "~/keypoints", 5)
+        if self.transforms is not None:
+            self._made(self.transforms, methodcaller("close"))
+        self.keypoints_pub = (self._publisher(PointCloud2, "~/keypoints", 5)
                               if config.publish_keypoints else None)
-        self.registered_scan_pub = (self.create_publisher(PointCloud2, "~/registered_scan", 5)
+        self.registered_scan_pub = (self._publisher(PointCloud2, "~/registered_scan", 5)
                                     if config.publish_registered_scan else None)
-        self.diagnostics_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
-        self.create_service(Trigger, "~/reset", self._on_reset)
-        self.create_timer(1.0, self._publish_diagnostics,
-                          clock=Clock(clock_type=ClockType.STEADY_TIME))
-        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self.diagnostics_pub = self._publisher(DiagnosticArray, "/diagnostics", 10)
+        self._made(self.create_service(Trigger, "~/reset", self._on_reset), self.destroy_service)
+        self._made(self.create_timer(1.0, self._publish_diagnostics,
+                                     clock=Clock(clock_type=ClockType.STEADY_TIME)),
+                   self.destroy_timer)
+        self.add_on_set_parameters_callback(self._made(self._on_set_parameters,
+                                                       self.remove_on_set_parameters_callback))
         self._time_jump = self.get_clock().create_jump_callback(
             JumpThreshold(min_forward=None, min_backward=Duration(nanoseconds=-1),
                           on_clock_change=False), post_callback=self._on_time_jump)
-        self.subscription = self.create_subscription(PointCloud2, "points", self._on_cloud, qos)
         if self.online:  # the network's thread is the one that built it; the front end's:
             self._front = threading.Thread(target=self._work, args=(None,), name="front-end")
             self._front.start()
-        self._started.set()  # the worker may take clouds now
+        self._started.set()  # the worker may take clouds now (activate subscribes to them)
         self.get_logger().info(
-            f"ready: {self.subscription.topic_name} ({config.qos}) -> "
-            f"{self.odom_pub.topic_name}, {self.transform_pub.topic_name}"
-            f"{', /tf' if self.tf_pub else ''}; {'online' if self.online else 'lockstep'}, "
-            f"frame_gap {config.frame_gap}, "
-            f"device {self.status.device}, weights {self.status.weights}; "
-            f"warmed up in {warm_up_s:.1f} s")
+            f"configured: {'online' if self.online else 'lockstep'}, "
+            f"frame_gap {config.frame_gap}, device {self.status.device}, "
+            f"weights {self.status.weights}; warmed up in {warm_up_s:.1f} s")
 
     def _start_worker(self, registrar):
         """Start the worker thread, which builds the registrar (unless given), starts the
@@ -187,8 +311,8 @@ class RegistrationNode(Node):
 
         The worker runs every computation of the network in this process: oneDNN's threads
         belong to the thread that first used them, and calls from another thread run
-        markedly slower. Online, it is the network's thread and a second one (started in
-        the constructor) is the front end.
+        markedly slower. Online, it is the network's thread and a second one (started by
+        ``_set_up``) is the front end.
         """
         ready, outcome = threading.Event(), {}
         self._job_ready = False
@@ -233,13 +357,17 @@ class RegistrationNode(Node):
     def _on_reset(self, request, response):
         with self._state_lock:
             self._reset_state()
-        with self._slot:
-            for _ in self._pending:  # from before the reset: dropped
-                self.status.count("dropped")
-            self._pending.clear()
+        self._drop_pending()  # from before the reset
         self.get_logger().info("reset: state cleared; the next scan starts at initial_pose")
         response.success, response.message = True, "state cleared"
         return response
+
+    def _drop_pending(self) -> None:
+        """The clouds waiting for the worker are dropped (counted)."""
+        with self._slot:
+            for _ in self._pending:
+                self.status.count("dropped")
+            self._pending.clear()
 
     def _on_set_parameters(self, parameters) -> SetParametersResult:
         """Apply a change of run-time parameters, or refuse it with the reason.
@@ -259,6 +387,8 @@ class RegistrationNode(Node):
         return SetParametersResult(successful=True)
 
     def _publish_diagnostics(self) -> None:
+        if not self._active:  # (an inactive node reports nothing, and counts on)
+            return
         settings = effective_settings(self.registrar, self.odometry)  # no lock: read-only
         settings["mount"] = self.mount_source or "waiting"
         self.diagnostics_pub.publish(
@@ -349,6 +479,9 @@ class RegistrationNode(Node):
             self._bad_cloud(f"cloud skipped: {exc}")
             return
         with self._state_lock:
+            if not self._active:  # deactivated meanwhile
+                self.status.count("dropped")
+                return
             if restart and self.odometry.last_stamp_s is not None:  # (not reset meanwhile)
                 self.get_logger().warn(f"cloud stamp {stamp_s:.3f} s: {restart}: state reset")
                 self._reset_state()
@@ -563,7 +696,7 @@ class RegistrationNode(Node):
         with self._slot:
             self._stopping = True
             self._slot.notify_all()
-        self._started.set()  # a constructor that failed after the warm-up: let them see it
+        self._started.set()  # a configure that failed after the warm-up: let them see it
         if self._time_jump is not None:
             self._time_jump.unregister()
             self._time_jump = None
@@ -606,6 +739,9 @@ def _make_registrar(config: NodeConfig):
 
 def main(args=None) -> int:
     """Run registration_node until SIGINT or SIGTERM; -> exit status (2 when it cannot start).
+
+    With ``autostart: false`` it cannot start only for a parameter of the wrong type or out of
+    its range; a configure that fails leaves it running, unconfigured, for the manager.
 
     The node owns both signals: rclpy's own handler would shut the context down while the
     worker threads may still be publishing. Here a signal only ends the spin loop; the
