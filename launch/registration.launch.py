@@ -1,11 +1,13 @@
 """ros2 launch hregnet_ros registration.launch.py [points:=/velodyne_points] [rviz:=true] ...
 
-Starts registration_node with config/registration_node.yaml (or params_file:=...). The frame
-and TF arguments (use_sim_time, odom_frame, base_frame, publish_tf, invert_tf) are empty
-unless given: one given on the command line overrides the file, one left out leaves the
-file's value. launch_ros applies every entry of ``parameters`` after the file, so an
-OpaqueFunction reads the arguments once the command line is known and passes only the ones
-given. rviz:=true also opens config/hregnet.rviz (on /clock too with use_sim_time:=true).
+Starts registration_node with config/registration_node.yaml (or params_file:=...). The frame,
+TF and lifecycle arguments (use_sim_time, odom_frame, base_frame, publish_tf, invert_tf,
+autostart) are empty unless given: one given on the command line overrides the file, one left
+out leaves the file's value. launch_ros applies every entry of ``parameters`` after the file,
+so an OpaqueFunction reads the arguments once the command line is known and passes only the
+ones given. rviz:=true also opens config/hregnet.rviz (on /clock too with use_sim_time:=true).
+autostart:=false leaves the node unconfigured for a lifecycle manager (nav2's
+lifecycle_manager, given the node's name) to configure and activate.
 """
 import os
 
@@ -16,14 +18,14 @@ from launch.conditions import IfCondition
 from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 
-BOOL_PARAMETERS = ("use_sim_time", "publish_tf", "invert_tf")
+BOOL_PARAMETERS = ("use_sim_time", "publish_tf", "invert_tf", "autostart")
 STRING_PARAMETERS = ("odom_frame", "base_frame")
 TRUE, FALSE = ("true", "1"), ("false", "0")  # as launch's IfCondition reads a boolean
 FROM_FILE = " (left out: the parameter file's value)"
 
 
 def launch_arguments(share: str):
-    """(name, default, description) of every argument; the last five are node parameters."""
+    """(name, default, description) of every argument; the last six are node parameters."""
     return [
         ("namespace", "", "Namespace of the node and its topics (e.g. a robot's name)"),
         ("points", "points", "The sensor_msgs/PointCloud2 topic to register"),
@@ -36,6 +38,8 @@ def launch_arguments(share: str):
         ("publish_tf", "", "Broadcast odom_frame -> base_frame on /tf (false when an EKF owns "
                            "that transform)" + FROM_FILE),
         ("invert_tf", "", "Broadcast base_frame -> odom_frame instead" + FROM_FILE),
+        ("autostart", "", "Configure and activate at start-up (false: wait for a lifecycle "
+                          "manager)" + FROM_FILE),
     ]
 
 

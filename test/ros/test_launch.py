@@ -32,7 +32,8 @@ LAUNCH = REPO / "launch" / "registration.launch.py"
 YAML = REPO / "config" / "registration_node.yaml"
 SHARE = "/share"
 VIEW_TOPICS = ("/registration_node/keypoints", "/registration_node/registered_scan", "/odom")
-NODE_ARGUMENTS = ("use_sim_time", "odom_frame", "base_frame", "publish_tf", "invert_tf")
+NODE_ARGUMENTS = ("use_sim_time", "odom_frame", "base_frame", "publish_tf", "invert_tf",
+                  "autostart")
 STAND_INS = {"launch": ["LaunchDescription"],
              "launch.actions": ["DeclareLaunchArgument", "OpaqueFunction"],
              "launch.conditions": ["IfCondition"],
@@ -137,6 +138,21 @@ def test_node_parameters_given_on_the_command_line_are_passed_typed():
         "publish_tf": False, "invert_tf": True, "use_sim_time": True,
         "base_frame": "base_footprint"}
     assert nodes["rviz2"]["parameters"] == [{"use_sim_time": True}]  # RViz on /clock as well
+
+
+def test_autostart_false_given_on_the_command_line_leaves_the_node_to_a_lifecycle_manager(
+        rclpy_context, tmp_path):
+    from hregnet_ros.node.registration_node import RegistrationNode
+
+    nodes, configurations = launch(params_file=str(YAML), autostart="false")
+    assert nodes["registration_node"]["parameters"][1] == {"autostart": False}
+    arguments = params_file_arguments(nodes["registration_node"], configurations, tmp_path)
+    node = RegistrationNode(registrar=truth_registrar(), namespace="launch_managed",
+                            cli_args=["--ros-args", *arguments])
+    try:  # the file says true, the launch false: the node waits, not subscribed
+        assert node.get_parameter("autostart").value is False and node.subscription is None
+    finally:
+        node.destroy_node()
 
 
 def test_a_boolean_argument_that_is_not_true_or_false_is_refused_by_name():
