@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import importlib
 import os
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -31,6 +32,34 @@ os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 os.environ.setdefault("ROS_DOMAIN_ID", str(100 + os.getpid() % 100))
 os.environ.setdefault("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp")
 use_large_cloud_transport()
+
+
+@dataclass
+class CliRun:
+    """What one ``hregnet`` command did: its exit status and its output."""
+
+    returncode: int
+    stdout: str
+    stderr: str
+
+
+@pytest.fixture
+def hregnet_cli(capfd):
+    """``hregnet ARG...`` run in this process (the console script's own ``main``), with what
+    it wrote to file descriptors 1 and 2: the same command as a subprocess, less the start of
+    a Python with torch. An unexpected exception fails the test with its traceback."""
+    from hregnet_core.cli import main
+
+    def run(*args) -> CliRun:
+        capfd.readouterr()
+        try:
+            code = main([str(arg) for arg in args])
+        except SystemExit as exc:  # argparse's usage errors
+            code = exc.code if isinstance(exc.code, int) else 2
+        out, err = capfd.readouterr()
+        return CliRun(code or 0, out, err)
+
+    return run
 
 
 @pytest.fixture(scope="session")

@@ -1,23 +1,20 @@
 """``hregnet bench`` streams a drive and reports every figure the README quotes."""
 import json
 import math
-import subprocess
-import sys
 
 import pytest
 
 from hregnet_core.simulator import ScannerConfig, simulate_drive
 
 
-def test_bench_reports_latency_memory_and_both_comparisons(tmp_path, fixture_checkpoint):
+def test_bench_reports_latency_memory_and_both_comparisons(tmp_path, fixture_checkpoint,
+                                                           hregnet_cli):
     simulate_drive(tmp_path, "00", frames=6, seed=3, progress=False,
                    scanner=ScannerConfig(azimuth_steps=900))
-    result = subprocess.run(
-        [sys.executable, "-m", "hregnet_core.cli", "bench", "--root", str(tmp_path),
-         "--frames", "6", "--frame-gap", "2", "--warmup", "1", "--num-points", "2048",
-         "--weights", str(fixture_checkpoint), "--compare", "naive", "--naive-frames", "1",
-         "--compare", "kiss-icp", "--json"],
-        capture_output=True, text=True, timeout=600)
+    result = hregnet_cli(
+        "bench", "--root", tmp_path, "--frames", "6", "--frame-gap", "2", "--warmup", "1",
+        "--num-points", "2048", "--weights", fixture_checkpoint, "--compare", "naive",
+        "--naive-frames", "1", "--compare", "kiss-icp", "--json")
     assert result.returncode == 0, result.stderr[-2000:]
     report = json.loads(result.stdout)  # all of stdout: the simulator and progress go to stderr
     for key in ("p50_ms", "p95_ms", "max_ms", "scans_per_s", "peak_rss_mb",
@@ -30,15 +27,14 @@ def test_bench_reports_latency_memory_and_both_comparisons(tmp_path, fixture_che
 
 
 def test_bench_online_reports_coverage_lag_and_the_neighbours_figures(tmp_path,
-                                                                      fixture_checkpoint):
+                                                                      fixture_checkpoint,
+                                                                      hregnet_cli):
     simulate_drive(tmp_path, "00", frames=8, seed=4, progress=False,
                    scanner=ScannerConfig(azimuth_steps=900))
-    result = subprocess.run(
-        [sys.executable, "-m", "hregnet_core.cli", "bench", "--root", str(tmp_path),
-         "--frames", "8", "--frame-gap", "2", "--warmup", "1", "--num-points", "2048",
-         "--weights", str(fixture_checkpoint), "--online", "--rate", "0.5", "--neighbour",
-         "--json"],
-        capture_output=True, text=True, timeout=600)
+    result = hregnet_cli(
+        "bench", "--root", tmp_path, "--frames", "8", "--frame-gap", "2", "--warmup", "1",
+        "--num-points", "2048", "--weights", fixture_checkpoint, "--online", "--rate", "0.5",
+        "--neighbour", "--json")
     assert result.returncode == 0, result.stderr[-2000:]
     report = json.loads(result.stdout)
     assert report["schedule"] == "online" and report["rate"] == 0.5

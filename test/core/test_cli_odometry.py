@@ -1,9 +1,8 @@
 """``hregnet odometry``: the node's odometry over a KITTI folder, with pure JSON on stdout."""
 import json
-import subprocess
-import sys
 
 import numpy as np
+import pytest
 
 from hregnet_core import kitti
 from hregnet_core.commands.odometry import FIGURES
@@ -14,14 +13,18 @@ from hregnet_core.simulator import simulate_drive
 MAX_ONE_FRAME_M, MAX_ATE_M = 0.3, 0.1
 
 
-def run_odometry(*args):
-    result = subprocess.run([sys.executable, "-m", "hregnet_core.cli", "odometry", *args],
-                            capture_output=True, text=True, timeout=900)
-    assert result.returncode == 0, result.stderr[-3000:]
-    return result
+@pytest.fixture
+def run_odometry(hregnet_cli):
+    """``hregnet odometry ARG...``, which must succeed."""
+    def run(*args):
+        result = hregnet_cli("odometry", *args)
+        assert result.returncode == 0, result.stderr[-3000:]
+        return result
+
+    return run
 
 
-def test_odometry_json_is_the_only_stdout_and_names_every_figure(tmp_path):
+def test_odometry_json_is_the_only_stdout_and_names_every_figure(tmp_path, run_odometry):
     simulate_drive(tmp_path / "kitti", "00", frames=16, seed=913, progress=False)
     out = tmp_path / "out"
     result = run_odometry(str(tmp_path / "kitti"), "--sequence", "00", "--out", str(out),
@@ -44,7 +47,7 @@ def test_odometry_json_is_the_only_stdout_and_names_every_figure(tmp_path):
     assert json.loads((out / "summary.json").read_text())["hregnet"] == ours
 
 
-def test_stride_keeps_every_sth_scan(tmp_path):
+def test_stride_keeps_every_sth_scan(tmp_path, run_odometry):
     simulate_drive(tmp_path / "kitti", "00", frames=13, seed=914, progress=False)
     result = run_odometry(str(tmp_path / "kitti"), "--sequence", "00", "--out",
                           str(tmp_path / "out"), "--stride", "3", "--frame-gap", "2",

@@ -47,37 +47,37 @@ def test_point_formats_round_trip(tmp_path, ext):
         np.testing.assert_allclose(read_points(path), pts, atol=1e-5)
 
 
-def test_register_prints_the_source_into_target_transform(moved_pair, shipped_weights):
+def test_register_prints_the_source_into_target_transform(moved_pair, shipped_weights,
+                                                        hregnet_cli):
     source, target, expected = moved_pair
-    result = hregnet("register", str(source), str(target), "--json")
+    result = hregnet("register", str(source), str(target), "--json")  # the console script
     assert result.returncode == 0, result.stderr
     out = json.loads(result.stdout)
     transform = np.array(out["transform"])
     assert_registers(transform, expected)
     assert out["weights"] == str(shipped_weights)
-    text = hregnet("register", str(source), str(target))
+    text = hregnet_cli("register", source, target)
     assert text.returncode == 0, text.stderr
     np.testing.assert_allclose(text_transform(text.stdout), transform, atol=1e-5)
 
 
-def test_register_without_preprocessing_reads_bin_pcd_and_ply(tmp_path, real_pair_moved,
-                                                            real_pair_motion, shipped_weights):
-    # exactly --num-points points, as the network takes them; the target a rigid copy
+def test_register_without_preprocessing_takes_the_files_as_the_network_input(
+        tmp_path, real_pair_moved, real_pair_motion, shipped_weights, hregnet_cli):
+    # exactly --num-points points, as the network takes them; the target a rigid copy (every
+    # format's reader: test_point_formats_round_trip)
     source = preprocess_scan(real_pair_moved[0], 16384, 0.3, 0.0, 120.0, 1024, seed=0)
     motion = real_pair_motion
     target = source @ motion[:3, :3].T + motion[:3, 3]
-    files = {ext: (write_points(tmp_path / f"source.{ext}", source),
-                   write_points(tmp_path / f"target.{ext}", target))
-             for ext in ("bin", "pcd", "ply")}
-    for source_ext, target_ext in (("bin", "pcd"), ("ply", "bin"), ("pcd", "ply")):
-        result = hregnet("register", str(files[source_ext][0]), str(files[target_ext][1]),
-                         "--no-preprocess", "--json")
-        assert result.returncode == 0, result.stderr
-        assert_registers(np.array(json.loads(result.stdout)["transform"]), motion)
+    result = hregnet_cli("register", write_points(tmp_path / "source.ply", source),
+                         write_points(tmp_path / "target.pcd", target), "--no-preprocess",
+                         "--json")
+    assert result.returncode == 0, result.stderr
+    assert_registers(np.array(json.loads(result.stdout)["transform"]), motion)
 
 
 @pytest.mark.parametrize("case", ["missing", "not_a_checkpoint", "truncated", "wrong_keys"])
-def test_register_bad_checkpoint_is_one_line_and_nonzero(tmp_path, fixture_checkpoint, case):
+def test_register_bad_checkpoint_is_one_line_and_nonzero(tmp_path, fixture_checkpoint, case,
+                                                         hregnet_cli):
     import torch
 
     write_points(tmp_path / "a.npy", np.random.default_rng(2).uniform(-30, 30, (5000, 3)))
@@ -89,21 +89,22 @@ def test_register_bad_checkpoint_is_one_line_and_nonzero(tmp_path, fixture_check
     elif case == "wrong_keys":
         torch.save({"some.other.weight": torch.zeros(2)}, weights)
     scan = str(tmp_path / "a.npy")
-    result = hregnet("register", scan, scan, "--weights", str(weights))
+    result = hregnet_cli("register", scan, scan, "--weights", weights)
     assert result.returncode != 0
     assert "Traceback" not in result.stderr
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and weights.name in lines[0]
 
 
-def test_register_too_few_points_and_bad_file_are_clear(tmp_path, fixture_checkpoint):
+def test_register_too_few_points_and_bad_file_are_clear(tmp_path, fixture_checkpoint,
+                                                        hregnet_cli):
     write_points(tmp_path / "tiny.npy", np.zeros((10, 3)))
-    result = hregnet("register", str(tmp_path / "tiny.npy"), str(tmp_path / "tiny.npy"),
-                     "--weights", str(fixture_checkpoint))
+    result = hregnet_cli("register", tmp_path / "tiny.npy", tmp_path / "tiny.npy",
+                         "--weights", fixture_checkpoint)
     assert result.returncode != 0 and "too few points" in result.stderr
     assert "Traceback" not in result.stderr
     (tmp_path / "odd.bin").write_bytes(b"123")
-    result = hregnet("register", str(tmp_path / "odd.bin"), str(tmp_path / "tiny.npy"),
-                     "--weights", str(fixture_checkpoint))
+    result = hregnet_cli("register", tmp_path / "odd.bin", tmp_path / "tiny.npy",
+                         "--weights", fixture_checkpoint)
     assert result.returncode != 0 and "odd.bin" in result.stderr
     assert "Traceback" not in result.stderr

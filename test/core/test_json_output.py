@@ -3,8 +3,6 @@ progress and notes go to stderr, as plain lines when stderr is not a terminal.""
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -27,11 +25,15 @@ def _scene(rng: np.random.Generator, n: int = 6000) -> np.ndarray:
     return np.c_[points, rng.uniform(0, 1, len(points))].astype(np.float32)
 
 
-def _hregnet(*args: str) -> subprocess.CompletedProcess:
-    result = subprocess.run([sys.executable, "-m", "hregnet_core.cli", *args],
-                            capture_output=True, text=True, timeout=300)
-    assert result.returncode == 0, result.stderr[-2000:]
-    return result
+@pytest.fixture
+def hregnet_ok(hregnet_cli):
+    """``hregnet`` in this process, which must succeed; file descriptors 1 and 2 captured."""
+    def run(*args: str):
+        result = hregnet_cli(*args)
+        assert result.returncode == 0, result.stderr[-2000:]
+        return result
+
+    return run
 
 
 @pytest.fixture(scope="module")
@@ -53,25 +55,26 @@ def kitti_root(tmp_path_factory):
     return root
 
 
-def test_register_json_is_pure_json(kitti_root, fixture_checkpoint):
+def test_register_json_is_pure_json(kitti_root, fixture_checkpoint, hregnet_ok):
     velodyne = kitti_root / "sequences" / "00" / "velodyne"
-    result = _hregnet("register", str(velodyne / "000001.bin"), str(velodyne / "000000.bin"),
+    result = hregnet_ok("register", str(velodyne / "000001.bin"), str(velodyne / "000000.bin"),
                       "--weights", str(fixture_checkpoint), "--device", "cpu",
                       "--num-points", "1024", "--json")
     report = json.loads(result.stdout)
     assert np.asarray(report["transform"]).shape == (4, 4) and report["device"] == "cpu"
 
 
-def test_evaluate_json_is_pure_json(kitti_root):
+def test_evaluate_json_is_pure_json(kitti_root, hregnet_ok):
     poses = kitti_root / "poses" / "00.txt"
-    result = _hregnet("evaluate", str(poses), str(poses), "--gap", "1", "--json")
+    result = hregnet_ok("evaluate", str(poses), str(poses), "--gap", "1", "--json")
     report = json.loads(result.stdout)
     assert report["ate_m"] == pytest.approx(0.0, abs=1e-9) and report["frames"] == FRAMES
 
 
 def test_benchmark_json_is_pure_json_with_its_progress_as_lines_on_stderr(kitti_root,
-                                                                          fixture_checkpoint):
-    result = _hregnet("benchmark", str(kitti_root), "--sequences", "00", "--gap", "1",
+                                                                          fixture_checkpoint,
+                                                                          hregnet_ok):
+    result = hregnet_ok("benchmark", str(kitti_root), "--sequences", "00", "--gap", "1",
                       "--limit", "2", "--weights", str(fixture_checkpoint), "--device", "cpu",
                       "--coarse-robust-m", "3.5", "--coarse-hypotheses", "50",
                       "--matcher-precision", "float32",
