@@ -471,7 +471,10 @@ def compare(args, sequence) -> dict:
                 row["retried_pairs_none"] = sum(p["retries"] > 0 for p in results[name][path])
         row["real_pair"] = real.get(name, {})
         eager = next((r for r in rows if r["option"] == "eager"), None)
-        row["p50_vs_eager"] = row["p50_ms"] / eager["p50_ms"] if eager else 1.0
+        timed = eager is None or None not in (row["p50_ms"], eager["p50_ms"])
+        # None: no pair was timed (every pair went to the warm-up)
+        row["p50_vs_eager"] = (None if not timed else
+                               row["p50_ms"] / eager["p50_ms"] if eager else 1.0)
         rows.append(row)
     return {"cpu_flags": cpu_flags(), "threads": args.threads,
             "onednn_max_cpu_isa": os.environ.get("ONEDNN_MAX_CPU_ISA"),

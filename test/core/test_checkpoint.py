@@ -206,16 +206,12 @@ def test_a_blend_refuses_a_part_that_names_no_tensor_or_a_part_fraction_outside_
     assert not (tmp_path / "out.safetensors").exists()
 
 
-def test_hregnet_blend_writes_the_blend_and_reports_it_as_json(tmp_path):
-    import subprocess
-    import sys
-
+def test_hregnet_blend_writes_the_blend_and_reports_it_as_json(tmp_path, hregnet_cli):
     start, tuned = _two_checkpoints(tmp_path)
     out = tmp_path / "cli" / "blend.safetensors"
-    done = subprocess.run([sys.executable, "-m", "hregnet_core.cli", "blend", str(start),
-                           str(tuned), "--out", str(out), "--fraction", "0.25",
-                           "--part", "coarse_corres.=1", "--json"],
-                          capture_output=True, text=True, check=True)
+    done = hregnet_cli("blend", start, tuned, "--out", out, "--fraction", "0.25",
+                       "--part", "coarse_corres.=1", "--json")
+    assert done.returncode == 0, done.stderr
     report = json.loads(done.stdout)  # stdout holds the JSON only
     assert report["out"] == str(out) and report["parts"] == {"coarse_corres.": 1.0}
     expected = blend_checkpoints(start, tuned, 0.25, tmp_path / "api.safetensors",
@@ -225,8 +221,6 @@ def test_hregnet_blend_writes_the_blend_and_reports_it_as_json(tmp_path):
     for bad, says in ((["--part", "coarse_corres."], "expected PREFIX=FRACTION"),
                       (["--fraction", "2"], "must lie in [0, 1]"),
                       (["--part", "no_such_module=1"], "starts with no_such_module")):
-        failed = subprocess.run([sys.executable, "-m", "hregnet_core.cli", "blend", str(start),
-                                 str(tuned), "--out", str(tmp_path / "bad.safetensors"), *bad],
-                                capture_output=True, text=True)
+        failed = hregnet_cli("blend", start, tuned, "--out", tmp_path / "bad.safetensors", *bad)
         assert failed.returncode == 2 and failed.stdout == "" and says in failed.stderr
     assert not (tmp_path / "bad.safetensors").exists()

@@ -30,7 +30,8 @@ def tiny_drive(tmp_path_factory):
 
 def test_each_option_reports_latency_and_accuracy_on_both_paths_as_json_only(
         tiny_drive, tmp_path, capsys, monkeypatch):
-    options = ["eager", "points-8192", *[o for o in EXPORTED if tool.missing_package(o) is None]]
+    # one exported backend runs through the tool (each one's network: the MLP test below)
+    options = ["eager", *[o for o in EXPORTED if tool.missing_package(o) is None][:1]]
     monkeypatch.setitem(tool.PACKAGES, "int8", ("no_such_package_for_the_test",))
     capsys.readouterr()
     assert tool.main([str(tiny_drive), "--gap", "2", "--warmup", "0", "--no-real", "--json",
@@ -55,9 +56,10 @@ def test_each_option_reports_latency_and_accuracy_on_both_paths_as_json_only(
 
 def test_the_table_names_every_option_and_every_skipped_one(tiny_drive, tmp_path, capsys):
     assert tool.main([str(tiny_drive), "--gap", "2", "--limit", "1", "--no-real",
-                      "--workdir", str(tmp_path), "--options", "eager"]) == 0
+                      "--workdir", str(tmp_path), "--options", "eager", "points-8192"]) == 0
     out = capsys.readouterr().out
-    assert "| eager |" in out and "CPU flags:" in out and "1 pairs" in out
+    assert "| eager |" in out and "| points-8192 |" in out
+    assert "CPU flags:" in out and "1 pairs" in out
 
 
 @pytest.mark.parametrize("backend", ["torch", *EXPORTED])

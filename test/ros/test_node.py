@@ -308,31 +308,49 @@ def _run_node(args, env, timeout_s=60):
                           capture_output=True, text=True, timeout=timeout_s)
 
 
-@pytest.mark.parametrize("content", [None, b"not a checkpoint", b"PK\x03\x04truncated"])
-def test_node_exits_at_start_up_naming_a_bad_weights_file(content, tmp_path, ros_env):
+def _startup_error(**params) -> str:
+    """The StartupError of a node constructed in this process with ``params``: what main()
+    prints as its one line before it exits 2 (checked once, over a real process, below)."""
+    from rclpy.parameter import Parameter
+
+    from hregnet_ros.node.registration_node import RegistrationNode, StartupError
+
+    with pytest.raises(StartupError) as caught:
+        RegistrationNode(parameter_overrides=[Parameter(k, value=v) for k, v in params.items()])
+    message = str(caught.value)
+    assert "\n" not in message and "Traceback" not in message
+    return message
+
+
+def test_node_exits_at_start_up_naming_a_missing_weights_file(tmp_path, ros_env):
     weights = tmp_path / "weights.pth"
-    if content is not None:
-        weights.write_bytes(content)
     result = _run_node(["-p", f"weights:={weights}"], ros_env)
     assert result.returncode == 2
     lines = [line for line in result.stderr.splitlines() if "error" in line]
     assert len(lines) == 1 and str(weights) in lines[0] and "Traceback" not in result.stderr
 
 
-def test_node_exits_when_cuda_is_asked_for_but_absent(fixture_checkpoint, ros_env):
+@pytest.mark.parametrize("content", [b"not a checkpoint", b"PK\x03\x04truncated"])
+def test_node_refuses_a_bad_weights_file_naming_it(content, tmp_path, rclpy_context):
+    weights = tmp_path / "weights.pth"
+    weights.write_bytes(content)
+    assert str(weights) in _startup_error(weights=str(weights))
+
+
+def test_node_refuses_cuda_when_it_is_absent(fixture_checkpoint, rclpy_context):
     import torch
 
     if torch.cuda.is_available():
         pytest.skip("CUDA is available here")
-    result = _run_node(["-p", f"weights:={fixture_checkpoint}", "-p", "device:=cuda"], ros_env)
-    assert result.returncode == 2 and "CUDA is not available" in result.stderr
+    assert "CUDA is not available" in _startup_error(weights=str(fixture_checkpoint),
+                                                     device="cuda")
 
 
-@pytest.mark.parametrize("param", ["voxel_size:=fine", "precision:=half", "frame_gap:=0"])
-def test_node_exits_on_a_parameter_of_the_wrong_type_or_value(fixture_checkpoint, ros_env, param):
-    result = _run_node(["-p", f"weights:={fixture_checkpoint}", "-p", param], ros_env)
-    assert result.returncode == 2 and param.split(":=")[0] in result.stderr
-    assert "Traceback" not in result.stderr
+@pytest.mark.parametrize("name, value", [("voxel_size", "fine"), ("precision", "half"),
+                                         ("frame_gap", 0)])
+def test_node_refuses_a_parameter_of_the_wrong_type_or_value(fixture_checkpoint, rclpy_context,
+                                                             name, value):
+    assert name in _startup_error(weights=str(fixture_checkpoint), **{name: value})
 
 
 # --- the node's pose arithmetic, with a registrar that knows the truth -------------------

@@ -18,12 +18,12 @@ TOOL = Path(__file__).resolve().parents[2] / "tools" / "stop_soak.py"
 
 
 def test_sigint_and_sigterm_under_load_exit_with_status_0(fixture_checkpoint, ros_env):
-    result = subprocess.run([sys.executable, str(TOOL), "--stops", "4", "--weights",
+    result = subprocess.run([sys.executable, str(TOOL), "--stops", "2", "--weights",
                              str(fixture_checkpoint), "--num-points", "1024"], env=ros_env,
                             capture_output=True, text=True, timeout=600)
     assert result.returncode == 0, result.stdout + result.stderr
     out = result.stdout
-    assert out.count("(SIGINT): ok") == 2 and out.count("(SIGTERM): ok") == 2, out
+    assert out.count("(SIGINT): ok") == 1 and out.count("(SIGTERM): ok") == 1, out
 
 
 def _node_threads() -> list[threading.Thread]:

@@ -98,26 +98,6 @@ def _check_consistent(out: Path, bag_stamps: list[int]) -> dict:
     return summary
 
 
-def test_lockstep_replay_writes_every_output_consistently(bag, tmp_path, ros_env,
-                                                          fixture_checkpoint):
-    out = tmp_path / "replay"
-    result = _replay(bag, out, ros_env, fixture_checkpoint, "--lockstep")
-    assert result.returncode == 0, result.stderr[-2000:]
-    for name in OUTPUTS:
-        assert (out / name).stat().st_size > 0, name
-    assert not [p.name for p in out.iterdir() if p.name.startswith(".")]  # no staging left
-
-    summary = _check_consistent(out, _bag_stamps(bag))
-    assert summary["complete"] and summary["error"] is None
-    assert summary["mode"] == "lockstep"
-    assert summary["frames"] == summary["published"] == FRAMES  # lockstep: nothing dropped
-    assert summary["evaluated_frames"] == FRAMES
-    assert summary["ground_truth"] == "bag /kitti/ground_truth"
-    assert summary["t_err_pct"] is None and summary["r_err_deg_per_100m"] is None  # 13 m drive
-    assert np.isfinite(summary["ate_m"]) and summary["rpe_gap_frames"] == FRAME_GAP
-    assert np.isfinite(summary["rpe_trans_rmse_m"])
-
-
 def test_rate_replay_accounts_for_every_scan(bag, tmp_path, ros_env, fixture_checkpoint):
     out = tmp_path / "replay"
     result = _replay(bag, out, ros_env, fixture_checkpoint, "--rate", "2")
@@ -293,9 +273,20 @@ def test_demo_runs_the_whole_chain_and_prints_where_the_results_are(tmp_path, ro
          "--num-points", "1024", "--weights", str(fixture_checkpoint)],
         env=ros_env, capture_output=True, text=True, timeout=240)
     assert result.returncode == 0, result.stderr[-2000:]
-    summary = json.loads((out / "replay" / "summary.json").read_text())
-    assert summary["frames"] == summary["published"] == 12 and summary["complete"]
     for line in ("12 replayed (lockstep), 12 with odometry, 0 dropped", "KITTI drift",
                  "ATE (RMSE)", "latency", str(out / "replay" / "trajectory.png")):
         assert line in result.stdout, line
     assert (out / "drive_bag" / "metadata.yaml").is_file()
+    # the lockstep replay inside it wrote every output, consistently
+    replayed = out / "replay"
+    for name in OUTPUTS:
+        assert (replayed / name).stat().st_size > 0, name
+    assert not [p.name for p in replayed.iterdir() if p.name.startswith(".")]  # no staging left
+    summary = _check_consistent(replayed, _bag_stamps(out / "drive_bag"))
+    assert summary["complete"] and summary["error"] is None and summary["mode"] == "lockstep"
+    assert summary["frames"] == summary["published"] == 12  # lockstep: nothing dropped
+    assert summary["evaluated_frames"] == 12
+    assert summary["ground_truth"] == "bag /kitti/ground_truth"
+    assert summary["t_err_pct"] is None and summary["r_err_deg_per_100m"] is None  # a short drive
+    assert np.isfinite(summary["ate_m"]) and summary["rpe_gap_frames"] == 10  # the frame gap
+    assert np.isfinite(summary["rpe_trans_rmse_m"])
