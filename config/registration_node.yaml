@@ -4,36 +4,13 @@
 #   --ros-args --params-file config/registration_node.yaml
 /**:
   ros__parameters:
-    # true: the node configures and activates itself at start-up (ros2 run) | false: it waits
-    # unconfigured for a lifecycle manager (nav2's lifecycle_manager) to configure and activate it
-    # through ~/change_state (read-only)
-    autostart: true
-    # online: every scan's pose from the front end (GICP against the previous scan) at once, the
-    # network's frame-gap constraint fused in when it arrives, from a process of its own
-    # (network_process) | lockstep: every scan waits for its frame-gap registration (offline
-    # evaluation; always so with refinement none) (read-only)
-    schedule: "online"
-    # With schedule online, the network runs in a process of its own, at a lower priority (false: on
-    # a thread of the node's, where it and the front end wait for each other's Python) (read-only)
-    network_process: true
-    # threads of every pool (PyTorch's, small_gicp's, numba's) | 0: the cores this process may run
-    # on (read-only)
-    threads: 0
-    # the share of the paper's neighbours (64, 32, 16 a keypoint) that the keypoint detectors group
-    # in the online schedule's network process, whose pose GICP refines: 0.5 costs 20-29 % less on a
-    # CPU with the same refined accuracy (docs/experiments) | 1: the paper's (read-only)
-    online_detector_neighbours: 0.5
-    # Scan k is registered against scan k - frame_gap (HRegNet's KITTI protocol: 10) (read-only)
-    frame_gap: 10
     # checkpoint: an official HRegNet .pth or a project .safetensors; empty = the shipped default
     # weights (read-only)
     weights: ""
     # auto (CUDA when available, else CPU) | cpu | cuda (read-only)
     device: "auto"
-    # Network MLPs, the feature extractor's and the matchers': auto (bfloat16 where the CPU or GPU
-    # runs it natively, else float32) | float32 (exact) | bfloat16 (read-only)
-    precision: "auto"
-    # points fed to the network per scan, after voxelisation (the paper: 16384) (read-only)
+    # points fed to the network per scan, after voxelisation (the paper: 16384; at least its 1024
+    # layer-1 keypoints) (read-only)
     num_points: 16384
     # voxel grid before sampling, m (the paper: 0.3) (read-only)
     voxel_size: 0.3
@@ -41,6 +18,10 @@
     min_range: 0.0
     # points farther from the LiDAR are ignored, m (read-only)
     max_range: 120.0
+    # the network's MLPs: auto (bfloat16 where the hardware runs it natively, else float32) |
+    # float32 (exact) | bfloat16 (the feature extractor's and the matchers') | bfloat16_matchers
+    # (the matchers' only) (read-only)
+    precision: "auto"
     # the coarse layer's pose solved again from every keypoint's candidates with robust
     # (Geman-McClure) weights at this residual scale, m | 0: one weighted SVD of the virtual points
     # (the paper) (read-only)
@@ -48,26 +29,6 @@
     # the same for each fine layer's pose, at this scale, m | 0: the paper's weighted SVD
     # (read-only)
     fine_robust_m: 16.0
-    # with refinement none and coarse_robust_m, the coarse layer's solve starts from the pose that
-    # the most coarse keypoints agree with (within 1.5 m of a candidate) among this many fits of
-    # three candidate matches each (half drawn by confidence, half with every keypoint as likely),
-    # where more agree with it than with the paper's pose, and keeps that start where the solve's
-    # pose has fewer agreeing; with GICP, and at 0, from the paper's pose (read-only)
-    coarse_hypotheses: 2000
-    # with refinement none, layer 1's pose solved point-to-plane from its candidates and the
-    # target's surface normals, with robust weights at this distance from the plane, m (its matcher
-    # run three times, at 4, 2 and 1 times this scale); with GICP, and at 0, point-to-point, as
-    # layer 2 (read-only)
-    plane_m: 0.3
-    # with refinement none and layer 1 point-to-plane, take each scan as a moving spinning LiDAR
-    # records it (KITTI's; a revolution from behind, clockwise, its pose facing forward) and solve
-    # each scan's motion during its revolution with the pose, from the two scans alone | false: the
-    # scans taken as rigid there (read-only)
-    solve_revolution: true
-    # with layer 1 point-to-plane, the layer-1 keypoints that it matches: the paper's 1024 (which
-    # layers 2 and 3 read) and more, sampled on from them (1024: the paper's only; at most
-    # num_points) (read-only)
-    layer1_keypoints: 2048
     # while the network's pose lands fewer than this share of the source's points within 1 m of a
     # target point, the network runs again from the source turned, then shifted (the retry turns and
     # shifts), and the pose that lands the most is kept | 0: never retry (read-only)
@@ -75,14 +36,72 @@
     # first the fine layers alone, from the coarse layer's pose moved by each of these distances
     # along its own horizontal travel, m (no features computed again: cheap) (read-only)
     retry_along_m: [8.0]
-    # Then the source's turns about z that a retry tries, rad (read-only)
+    # then the turns of the source about z that a retry tries, in order, rad (read-only)
     retry_turns: [0.3490658503988659, -0.3490658503988659]
     # then the shifts of the source along x that it tries, m (read-only)
     retry_shifts_m: [-8.0, 8.0]
-    # The time a registration may spend on retries, ms: a retry starts only while the time spent
-    # retrying plus the longest retry so far fits in it | 0: one scan period, from the clouds'
-    # stamps (read-only)
+    # the time a registration may spend on retries, ms: a retry starts only while the time spent
+    # retrying plus the longest retry so far fits in it | 0: one scan period where the scans' stamps
+    # give it (the node, hregnet bench), else no limit (read-only)
     retry_budget_ms: 0.0
+    # threads of every pool (PyTorch's, small_gicp's, numba's) | 0: the cores this process may run
+    # on (read-only)
+    threads: 0
+    # the share of the paper's neighbours (64, 32, 16 a keypoint) that the keypoint detectors group
+    # in the online schedule's network process, whose pose GICP refines: 0.5 costs 20-29 % less on a
+    # CPU with the same refined accuracy (docs/experiments) | 1: the paper's (read-only)
+    online_detector_neighbours: 0.5
+    # gicp: GICP from the network's pose and any prior, the best fit kept | none: the network alone,
+    # with the robust solves, the retries and the network_alone settings | paper: the network alone
+    # as the paper solves it (one weighted SVD a layer, layer 1 point-to-point from 1024 keypoints,
+    # no retries), whatever those settings say: one choice, since a run takes one path and the
+    # paper's replaces them all (read-only)
+    refinement: "gicp"
+    # the network alone's solves beyond the paper, used only with refinement none (read-only)
+    network_alone:
+      # with coarse_robust_m, the coarse layer's solve starts from the pose that the most coarse
+      # keypoints agree with (within 1.5 m of a candidate) among this many fits of three candidate
+      # matches each (half drawn by confidence, half with every keypoint as likely), where more
+      # agree with it than with the paper's pose, and keeps that start where the solve's pose has
+      # fewer agreeing | 0: from the paper's pose (read-only)
+      coarse_hypotheses: 2000
+      # layer 1's pose solved point-to-plane from its candidates and the target's surface normals,
+      # with robust weights at this distance from the plane, m (its matcher run three times, at 4, 2
+      # and 1 times this scale) | 0: point-to-point, as layer 2 (read-only)
+      plane_m: 0.3
+      # with layer 1 point-to-plane, take each scan as a moving spinning LiDAR records it (KITTI's;
+      # a revolution from behind, clockwise, its pose facing forward) and solve each scan's motion
+      # during its revolution with the pose, from the two scans alone | false: the scans taken as
+      # rigid there (read-only)
+      solve_revolution: true
+      # with layer 1 point-to-plane, the layer-1 keypoints that it matches: the paper's 1024 (which
+      # layers 2 and 3 read) and more, sampled on from them (1024: the paper's only; at most
+      # num_points) (read-only)
+      layer1_keypoints: 2048
+    # each scan's points moved to where the sensor saw them at its stamp, at the odometry's constant
+    # velocity, before preprocessing: auto (from the cloud's per-point time field where it has one,
+    # else not) | time (from that field; a scan without one is refused) | azimuth (from each point's
+    # azimuth, one revolution a scan period, the stamp mid-revolution) | off (read-only)
+    deskew: "auto"
+    # with deskew azimuth, the LiDAR's turn seen from above (read-only)
+    deskew_spin: "clockwise"
+    # with deskew azimuth, the azimuth where a revolution starts, rad (x forward, y left; KITTI's
+    # HDL-64E: pi, behind) (read-only)
+    deskew_start: 3.141592653589793
+    # true: the node configures and activates itself at start-up (ros2 run) | false: it waits
+    # unconfigured for a lifecycle manager (nav2's lifecycle_manager) to configure and activate it
+    # through ~/change_state (read-only)
+    autostart: true
+    # online: every scan's pose from the front end (GICP against the previous scan) at once, the
+    # network's frame-gap constraint fused in when it arrives, from a process of its own
+    # (network_process) | lockstep: every scan waits for its frame-gap registration (offline
+    # evaluation; always so without GICP: refinement none or paper) (read-only)
+    schedule: "online"
+    # With schedule online, the network runs in a process of its own, at a lower priority (false: on
+    # a thread of the node's, where it and the front end wait for each other's Python) (read-only)
+    network_process: true
+    # Scan k is registered against scan k - frame_gap (HRegNet's KITTI protocol: 10) (read-only)
+    frame_gap: 10
     # Frame of the published poses (REP 105) (read-only)
     odom_frame: "odom"
     # Frame whose pose is published (child frame) (read-only)
@@ -146,20 +165,6 @@
     # Scans whose surface normals constrain translation less (lambda_min / lambda_max, 0..1; a
     # tunnel or an empty field: ~0) are not registered; 0 = never
     min_observability: 0.025
-    # each scan's points moved to where the sensor saw them at its stamp, at the odometry's constant
-    # velocity, before preprocessing: auto (from the cloud's per-point time field where it has one,
-    # else not) | time (from that field; a scan without one is refused) | azimuth (from each point's
-    # azimuth, one revolution a scan period, the stamp mid-revolution) | off (read-only)
-    deskew: "auto"
-    # with deskew azimuth, the LiDAR's turn seen from above (read-only)
-    deskew_spin: "clockwise"
-    # With deskew azimuth, the azimuth where a revolution starts, rad (x forward, y left; KITTI's
-    # HDL-64E: pi, behind) (read-only)
-    deskew_start: 3.141592653589793
-    # gicp: every registration refined by GICP from the network's pose and a constant-velocity
-    # prior, verified, and linked to the previous scan | none: the network alone (the paper),
-    # chained at frame_gap (read-only)
-    refinement: "gicp"
     # Refined registrations whose GICP inlier share (0..1) is lower are gated
     min_fitness: 0.35
     # The consecutive and the frame-gap estimate of a pose agree (and are fused) within this

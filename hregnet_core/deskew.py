@@ -12,8 +12,8 @@ Where each point's time comes from is ``Deskew.mode``:
 - ``time``: the cloud's per-point time field (``hregnet_ros.node.pointcloud2``; a scan
   without one is refused);
 - ``azimuth``: the point's azimuth, for a LiDAR that spins at one revolution per scan period
-  (``spin`` and ``start_deg``: where a revolution starts; the stamp lies mid-revolution,
-  KITTI's HDL-64E convention and the simulator's);
+  (``spin`` and ``start``: the azimuth where a revolution starts, rad; the stamp lies
+  mid-revolution, KITTI's HDL-64E convention and the simulator's);
 - ``auto``: the time field where the scan has one, else no correction;
 - ``off``: no correction (scans that are motion-compensated already).
 
@@ -22,6 +22,7 @@ none) is another thing: it needs no prior and is set by ``solve_revolution``.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -45,7 +46,7 @@ class Deskew:
 
     mode: str = "auto"
     spin: str = "clockwise"
-    start_deg: float = 180.0  # azimuth where a revolution starts (x forward, y left)
+    start: float = math.pi  # azimuth where a revolution starts, rad (x forward, y left)
 
     def __post_init__(self):
         if self.mode not in DESKEW_MODES:
@@ -53,8 +54,8 @@ class Deskew:
                              f"got '{self.mode}'")
         if self.spin not in SPINS:
             raise ValueError(f"deskew_spin must be one of {', '.join(SPINS)}, got '{self.spin}'")
-        if not np.isfinite(self.start_deg):
-            raise ValueError(f"deskew_start_deg must be finite, got {self.start_deg}")
+        if not np.isfinite(self.start):
+            raise ValueError(f"deskew_start must be finite, got {self.start}")
 
     def fractions(self, xyz: np.ndarray, times_s: np.ndarray | None,
                   period_s: float) -> np.ndarray | None:
@@ -65,7 +66,7 @@ class Deskew:
         if self.mode == "off" or (self.mode == "auto" and times_s is None):
             return None
         if self.mode == "azimuth":
-            return azimuth_fraction(xyz, self.spin, self.start_deg)
+            return azimuth_fraction(xyz, self.spin, self.start)
         if times_s is None:
             raise ValueError("deskew 'time' needs a per-point time field (t, time, timestamp "
                              "or offset_time) and the scan has none: use deskew auto, azimuth "
@@ -88,13 +89,14 @@ class Deskew:
 
 
 def azimuth_fraction(xyz: np.ndarray, spin: str = "clockwise",
-                     start_deg: float = 180.0) -> np.ndarray:
+                     start: float = math.pi) -> np.ndarray:
     """The share of a revolution ``[N]`` in [-0.5, 0.5) between the stamp (mid-revolution)
-    and the firing of each point ``[N, 3]``, for a revolution that starts at ``start_deg``
-    and turns ``spin``. Clockwise from 180 deg: ``hregnet_core.sweep.revolution_fraction``."""
-    azimuth_deg = np.degrees(np.arctan2(xyz[:, 1], xyz[:, 0]))
-    turned = start_deg - azimuth_deg if spin == "clockwise" else azimuth_deg - start_deg
-    return np.mod(turned, 360.0) / 360.0 - 0.5
+    and the firing of each point ``[N, 3]``, for a revolution that starts at the azimuth
+    ``start`` (rad) and turns ``spin``. Clockwise from pi: ``hregnet_core.sweep``'s
+    ``revolution_fraction``."""
+    azimuth = np.arctan2(xyz[:, 1], xyz[:, 0])
+    turned = start - azimuth if spin == "clockwise" else azimuth - start
+    return np.mod(turned, 2 * np.pi) / (2 * np.pi) - 0.5
 
 
 def correct(xyz: np.ndarray, fraction: np.ndarray, transform: np.ndarray) -> np.ndarray:

@@ -20,8 +20,9 @@ For each scan k (``FrameGapOdometry.process``):
 
 The first ``frame_gap`` scans have no frame-gap partner: they are registered against the
 previous scan from the network's pose and the prediction, each refined, the better fit
-kept. A registrar without ``refine`` (``refinement="none"``, or a test double) gives the
-paper's chained frame-gap odometry, ``pose[k] = pose[k - frame_gap] @ T``.
+kept. A registrar that does not refine (``refinement`` none or paper, or a test double
+without ``refine``) gives the paper's chained frame-gap odometry,
+``pose[k] = pose[k - frame_gap] @ T``.
 
 Poses are of the base frame; registrations are of the sensor and are conjugated with
 ``base_to_sensor``. No ROS here: the node, ``hregnet bench`` and ``hregnet odometry`` all
@@ -132,7 +133,7 @@ class FrameGapOdometry:
                                else np.asarray(base_to_sensor, float))
         self._sensor_to_base = np.linalg.inv(self.base_to_sensor)
         self.refines = (callable(getattr(registrar, "refine", None))
-                        and getattr(registrar, "refinement", "gicp") != "none")
+                        and getattr(registrar, "refinement", "gicp") == "gicp")
         # a registrar without ``deskew`` (a test double) takes the points alone
         self.deskews = getattr(getattr(registrar, "deskew", None), "mode", "off") != "off"
         self.reset()

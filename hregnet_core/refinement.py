@@ -17,7 +17,7 @@ import numpy as np
 
 from hregnet_core.errors import HRegNetError
 
-REFINEMENTS = ("gicp", "none")
+REFINEMENTS = ("gicp", "none", "paper")  # RegistrarConfig.refinement
 
 
 @dataclass(frozen=True)

@@ -9,19 +9,21 @@ prior, where the odometry gives one: ``hregnet_core.deskew``) -> preprocess -> f
 (cached per scan) -> coarse match -> fine match x2 (the network, HRegNet) -> GICP from the
 network's pose and from any motion prior given (``refinement="gicp"``) -> the candidate with
 the most inliers.
-``refinement="none"`` is the paper's network alone.
+``refinement="none"`` is the network alone, with this project's solves beyond the paper;
+``refinement="paper"`` the network alone as the paper solves it.
 
 Where the network's pose puts fewer than ``retry_below_overlap`` of the source's points
 within ``OVERLAP_M`` of a target point (``Registration.overlap``; a pose that misses lands
 few), the fine layers run again from the coarse pose moved further along its travel
 (``retry_along_m``: a coarse layer that falls short on a featureless road), then the network
-from the source turned and shifted (``retry_turns_deg``, then ``retry_shifts_m``), until one
+from the source turned and shifted (``retry_turns``, then ``retry_shifts_m``), until one
 lands enough or ``retry_budget_ms`` is spent; the pose that lands the most is kept. A moved
 source is a different input to the network, whose misses depend on it.
 """
 from __future__ import annotations
 
 import itertools
+import math
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
@@ -41,7 +43,7 @@ from hregnet_core.preprocess import clean_and_crop, preprocess_scan, sample_voxe
 from hregnet_core.refinement import Refined, RefineInput, best_start, prepare, refine, voxel_for
 from hregnet_core.runtime import keep_freed_memory, native_bf16, resolve_device
 from hregnet_core.threads import configure_threads
-from hregnet_core.transforms import yaw_matrix
+from hregnet_core.transforms import z_rotation
 
 PRECISIONS = {"float32": None, "bfloat16": torch.bfloat16}  # name -> the MLPs' dtype
 GICP_FROM_NETWORK_GRID = 1.5  # GICP's voxel / the network's from which GICP starts from its grid
@@ -105,12 +107,11 @@ class Registrar:
     def __init__(self, config: RegistrarConfig | None = None, **overrides):
         if overrides.get("weights") is None:
             overrides.pop("weights", None)
-        self.config = config = replace(config or RegistrarConfig(), **{
+        given = replace(config or RegistrarConfig(), **{
             k: str(v) if k == "weights" else v for k, v in overrides.items()})
-        config.validate()
-        if config.num_points < LAYERS[1][0]:
-            raise ValueError(f"num_points must be at least {LAYERS[1][0]} (layer-1 keypoints), "
-                             f"got {config.num_points}")
+        given.validate()
+        # the values that run (``RegistrarConfig.running``): what it reports
+        self.config = config = given.running()
         self.device = resolve_device(config.device)
         if self.device.type == "cpu":
             keep_freed_memory()
@@ -118,43 +119,30 @@ class Registrar:
         self.voxel_size = config.voxel_size
         self.min_range, self.max_range = config.min_range, config.max_range
         self.threads = configure_threads(config.threads)
-        self.deskew = Deskew(config.deskew, config.deskew_spin, config.deskew_start_deg)
+        self.deskew = Deskew(config.deskew, config.deskew_spin, config.deskew_start)
         self.refinement = config.refinement
         self.gicp = replace(config.gicp, threads=self.threads.gicp)
         self.retry_below_overlap = config.retry_below_overlap
         self.retry_budget_ms = config.retry_budget_ms  # the node sets it from the scan period
         # (name, [4, 4]) in the order a retry tries them
-        self.retry_moves = source_moves(config.retry_turns_deg, config.retry_shifts_m)
+        self.retry_moves = source_moves(config.retry_turns, config.retry_shifts_m)
         self._clock = time.perf_counter  # the retries' budget's clock (s)
         self.min_points = LAYERS[1][0]
-        auto = "bfloat16" if "auto" in (config.matcher_precision, config.feature_precision) \
-            and native_bf16(self.device) else "float32"
-        self.matcher_precision, self.feature_precision = (
-            auto if p == "auto" else p
-            for p in (config.matcher_precision, config.feature_precision))
+        self.feature_precision, self.matcher_precision = mlp_precisions(config.precision,
+                                                                        self.device)
         knn = config.knn_backend
         if knn == "auto":
             knn = "kdtree" if self.device.type == "cpu" else "torch"
         self.weights_path = Path(config.weights) if config.weights else default_weights_path()
-        # layer 1 point-to-plane for the network alone; GICP starts from point-to-point's pose,
-        # from which it reaches the real pair's reference (README, "Layer 1 point-to-plane")
-        self.plane_m = config.plane_m if config.refinement == "none" else 0.0
-        # the coarse layer's consensus start for the network alone; GICP keeps the weighted
-        # SVD's start, whose misses the odometry's priors repair (README, "A consensus start")
-        self.coarse_hypotheses = config.coarse_hypotheses \
-            if config.refinement == "none" and config.coarse_robust_m > 0 else 0
-        if config.layer1_keypoints < LAYERS[1][0]:
-            raise ValueError(f"layer1_keypoints must be at least the paper's {LAYERS[1][0]}, "
-                             f"got {config.layer1_keypoints}")
-        # the plane solve's layer-1 keypoints (no more than the network's input points)
-        self.layer1_keypoints = min(config.layer1_keypoints, config.num_points) \
-            if self.plane_m > 0 else LAYERS[1][0]
+        alone = config.network_alone
+        self.plane_m, self.coarse_hypotheses = alone.plane_m, alone.coarse_hypotheses
+        self.layer1_keypoints = alone.layer1_keypoints
         self.model = HRegNet(knn_backend=knn, fps_backend=config.fps_backend,
                              coarse_robust_m=config.coarse_robust_m,
-                             coarse_hypotheses=self.coarse_hypotheses,
-                             fine_robust_m=config.fine_robust_m, plane_m=self.plane_m,
-                             deskew=config.solve_revolution,
-                             layer1_keypoints=self.layer1_keypoints)
+                             coarse_hypotheses=alone.coarse_hypotheses,
+                             fine_robust_m=config.fine_robust_m, plane_m=alone.plane_m,
+                             deskew=alone.solve_revolution,
+                             layer1_keypoints=alone.layer1_keypoints)
         self.metadata = load_weights(self.model, self.weights_path)
         self.model.eval().to(self.device)
         if config.fuse:
@@ -274,7 +262,7 @@ class Registrar:
                 timings[f"extract_{name}_ms"] = scan.extract_ms
             feats.append(scan)
         result = self.network_registration(feats[0], feats[1], timings)
-        if self.refinement == "none":
+        if self.refinement != "gicp":
             return result
         start = time.perf_counter()
         best, name = self.best_refined(feats[0], feats[1],
@@ -425,10 +413,20 @@ class Registrar:
 SAME_START_M, SAME_START_RAD = 0.05, 0.005
 
 
-def source_moves(turns_deg, shifts_m) -> list[tuple[str, np.ndarray]]:
+def mlp_precisions(precision: str, device) -> tuple[str, str]:
+    """The feature extractor's and the matchers' MLP dtypes (keys of PRECISIONS) of
+    ``RegistrarConfig.precision`` on ``device``."""
+    if precision == "auto":
+        precision = "bfloat16" if native_bf16(device) else "float32"
+    if precision == "bfloat16_matchers":
+        return "float32", "bfloat16"
+    return precision, precision
+
+
+def source_moves(turns, shifts_m) -> list[tuple[str, np.ndarray]]:
     """The moves of the source that a retry tries, in order: ``(name, [4, 4])``, the turns
-    about z (deg), then the shifts along x (m)."""
-    turns = [(f"turn {deg:g} deg", yaw_matrix(deg)) for deg in turns_deg]
+    about z (rad; named in degrees), then the shifts along x (m)."""
+    turns = [(f"turn {math.degrees(turn):g} deg", z_rotation(turn)) for turn in turns]
     shifts = []
     for shift in shifts_m:
         move = np.eye(4)

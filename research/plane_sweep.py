@@ -37,7 +37,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from hregnet_core.config import RegistrarConfig, shared_folder
+from hregnet_core.config import NetworkAlone, shared_folder
 from hregnet_core.metrics import registered, rte_rre
 from hregnet_core.progress import progress
 from hregnet_core.registrar import Registrar, to_matrix
@@ -50,7 +50,7 @@ DESKEW = "deskew "  # the name of a solve with the revolutions' motions: this an
 POINT_SHARE = "point share "  # the name of a deskew solve with this point-to-point share
 DRIVE_TARGETS = (0.15, 0.3)  # a drive's mean RTE (m) and RRE (deg) the issue asks for
 DISTORTIONS = ("distorted", "compensated")  # how a drive's scans were recorded (drive.json)
-SHIPPED_KEYPOINTS = RegistrarConfig().layer1_keypoints  # layer 1's, for the plane solve
+SHIPPED_KEYPOINTS = NetworkAlone().layer1_keypoints  # layer 1's, for the plane solve
 
 
 def schedule(text: str) -> tuple[float, ...]:
@@ -151,9 +151,9 @@ def measure(root: str, every: int, plane_m: float, solves: dict, show: bool = Tr
     (multiples of ``plane_m`` or None for layer 1 point-to-point, the sweep prior or None
     for rigid scans, the point-to-point share or None for the shipped one)."""
     pairs = gap10_pairs(root, every)
-    registrar = Registrar(refinement="none", feature_precision="float32",
-                          matcher_precision="float32", plane_m=plane_m,
-                          layer1_keypoints=layer1_keypoints, retry_below_overlap=0.0)
+    registrar = Registrar(refinement="none", precision="float32", retry_below_overlap=0.0,
+                          network_alone=NetworkAlone(plane_m=plane_m,
+                                                     layer1_keypoints=layer1_keypoints))
     model = registrar.model
     errors: dict[str, list] = {name: [] for name in solves}
     drives = {seq: randomisation_of(root, seq) for seq in {pair.sequence for pair in pairs}}
@@ -197,8 +197,9 @@ def real_pair(plane_m: float, solves: dict,
 
         def make(seed, scale_m=scale_m, deskew=deskew, settings=settings):
             registrar = Registrar(weights=default_weights_path(), seed=seed, refinement="none",
-                                  **card.EXACT, plane_m=scale_m, solve_revolution=deskew,
-                                  layer1_keypoints=layer1_keypoints)
+                                  **card.EXACT, network_alone=NetworkAlone(
+                                      plane_m=scale_m, solve_revolution=deskew,
+                                      layer1_keypoints=layer1_keypoints))
             registrar.model.solver = settings
             return registrar
 

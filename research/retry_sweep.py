@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -40,7 +41,8 @@ def move_matrix(name: str) -> np.ndarray:
     if kind not in "ts":
         raise ValueError(f"a move of the source is tN (turn, deg) or sN (shift, m), "
                          f"got {name!r}")
-    return source_moves([value] if kind == "t" else [], [value] if kind == "s" else [])[0][1]
+    return source_moves([math.radians(value)] if kind == "t" else [],
+                        [value] if kind == "s" else [])[0][1]
 
 
 def sweep(args: argparse.Namespace, extend: dict | None = None) -> dict:
@@ -165,8 +167,7 @@ def main(argv=None) -> int:
     parser.add_argument("--replay", type=Path, help="a sweep's records: play --policies on them")
     parser.add_argument("--policies", nargs="+", default=[])
     parser.add_argument("--json", action="store_true", help="print only JSON on stdout")
-    add_arguments(parser, RegistrarConfig, ["weights", "device", "feature_precision",
-                                            "matcher_precision", *SOLVES])
+    add_arguments(parser, RegistrarConfig, ["weights", "device", "precision", *SOLVES])
     args = parser.parse_args(argv)
     if args.replay is None:
         if args.root is None or args.out is None:

@@ -252,8 +252,7 @@ class OptionRun:
 
         start = time.perf_counter()
         self.option, self.paths, self.notes = option, paths, ""
-        settings = {"device": "cpu", "threads": threads, "matcher_precision": "float32",
-                    "feature_precision": "float32"}
+        settings = {"device": "cpu", "threads": threads, "precision": "float32"}
         if option.startswith("points-"):
             settings["num_points"] = int(option.split("-")[1])
         if option == "eager-seed1":

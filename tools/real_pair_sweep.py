@@ -17,7 +17,13 @@ import argparse
 import json
 import sys
 
-from hregnet_core.config import INFERENCE, RegistrarConfig, add_arguments, shared_folder
+from hregnet_core.config import (
+    INFERENCE,
+    RegistrarConfig,
+    add_arguments,
+    from_arguments,
+    shared_folder,
+)
 from hregnet_core.training.card import SWEEP_SEEDS, real_pair_sweep
 
 
@@ -29,8 +35,9 @@ def main(argv=None) -> int:
     add_arguments(parser, RegistrarConfig, list(INFERENCE))
     parser.add_argument("--json", action="store_true", help="print only JSON on stdout")
     args = parser.parse_args(argv)
+    given = from_arguments(RegistrarConfig, args)
     report = {path: real_pair_sweep(path, shared_folder(), args.seeds,
-                                    **{name: getattr(args, name) for name in INFERENCE})
+                                    **{name: getattr(given, name) for name in INFERENCE})
               for path in args.weights}
     if args.json:
         print(json.dumps(report, indent=1))

@@ -19,8 +19,7 @@ HELP = "benchmark streaming latency (p50/p95/max, scans/s, peak RSS) against nai
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_config_arguments(parser, RegistrarConfig, ["weights", "device", "num_points",
-                                                   "fps_backend", "matcher_precision",
-                                                   "feature_precision", "refinement",
+                                                   "fps_backend", "precision", "refinement",
                                                    "threads", *INFERENCE])
     parser.add_argument("--frames", type=int, default=60, help="scans streamed (default 60)")
     parser.add_argument("--warmup", type=int, default=3, help="scans not counted (default 3)")
@@ -141,8 +140,7 @@ def _naive(args, scans):
     from hregnet_core.registrar import Registrar
 
     naive = Registrar(from_arguments(RegistrarConfig, args), knn_backend="torch",
-                      fps_backend="torch", fuse=False, matcher_precision="float32",
-                      feature_precision="float32", refinement="none")
+                      fps_backend="torch", fuse=False, precision="float32", refinement="none")
     latencies = []
     for k in range(1, min(len(scans), args.naive_frames + 2)):
         start = time.perf_counter()

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -36,11 +37,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--gap", "--gaps", dest="gaps", type=int, nargs="+", default=[10],
                         help="frame gap of a pair, or several (e.g. 1 2 ... 12: recall by gap); "
                              "default 10")
-    add_config_arguments(parser, RegistrarConfig, ["weights", "device", "matcher_precision",
-                                                   "feature_precision", *INFERENCE])
-    parser.add_argument("--refinement", default="none", choices=["none", "gicp"],
-                        help="none: the network alone, the paper's protocol (default) | gicp: "
-                             "refined by GICP from the network's pose")
+    add_config_arguments(parser, RegistrarConfig, ["weights", "device", "precision",
+                                                   *INFERENCE])
+    parser.add_argument("--refinement", default="none", choices=["none", "paper", "gicp"],
+                        help="none: the network alone, the paper's protocol, with this "
+                             "project's solves (default) | paper: the network alone as the "
+                             "paper solves it | gicp: refined by GICP from the network's pose")
     parser.add_argument("--limit", type=int, default=None,
                         help="at most N pairs per sequence and gap")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
@@ -189,14 +191,14 @@ def run(args: argparse.Namespace) -> int:
     report = {"root": args.root, "gaps": gaps, "weights": registrar.weights_description,
               "refinement": registrar.refinement,
               "coarse_robust_m": registrar.config.coarse_robust_m,
-              "coarse_hypotheses": registrar.coarse_hypotheses,
+              "coarse_hypotheses": registrar.config.network_alone.coarse_hypotheses,
               "fine_robust_m": registrar.config.fine_robust_m,
-              "plane_m": registrar.plane_m,
-              "deskew": registrar.plane_m > 0 and registrar.config.solve_revolution,
-              "layer1_keypoints": registrar.layer1_keypoints,
+              "plane_m": registrar.config.network_alone.plane_m,
+              "deskew": registrar.config.network_alone.solve_revolution,
+              "layer1_keypoints": registrar.config.network_alone.layer1_keypoints,
               "retry": {"below_overlap": registrar.config.retry_below_overlap,
                         "along_m": list(registrar.config.retry_along_m),
-                        "turns_deg": list(registrar.config.retry_turns_deg),
+                        "turns_rad": list(registrar.config.retry_turns),
                         "shifts_m": list(registrar.config.retry_shifts_m),
                         "budget_ms": registrar.config.retry_budget_ms},
               "precision": {"features": registrar.feature_precision,
@@ -289,7 +291,7 @@ def retry_line(retry: dict, overall: dict) -> str:
     if retry["below_overlap"] <= 0:
         return "retries: off (retry_below_overlap 0)"
     moves = [f"fine layers {a:g} m along" for a in retry.get("along_m", [])] + \
-        [f"turn {t:g} deg" for t in retry["turns_deg"]] + \
+        [f"turn {math.degrees(t):g} deg" for t in retry["turns_rad"]] + \
         [f"shift {s:g} m" for s in retry["shifts_m"]]
     budget = f", at most {retry['budget_ms']:g} ms" if retry.get("budget_ms") else ""
     return (f"retries below {retry['below_overlap']:g} overlap ({', '.join(moves) or 'no moves'}"

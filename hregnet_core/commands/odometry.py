@@ -31,8 +31,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="scan k is registered against scan k - G of those kept (default 10)")
     parser.add_argument("--frames", type=int, help="stop after this many scans kept")
     add_config_arguments(parser, RegistrarConfig, ["weights", "device", "num_points",
-                                                   "matcher_precision", "feature_precision",
-                                                   "refinement", *INFERENCE, *DESKEW])
+                                                   "precision", "refinement", *INFERENCE, *DESKEW])
     parser.add_argument("--compare", action="append", default=[], choices=["kiss-icp"],
                         help="also run KISS-ICP (defaults) on the same scans")
     parser.add_argument("--json", action="store_true", help="print only JSON on stdout")

@@ -20,14 +20,19 @@ from pathlib import Path
 
 import numpy as np
 
-from hregnet_core.config import INFERENCE, RegistrarConfig, add_arguments, shared_folder
+from hregnet_core.config import (
+    INFERENCE,
+    RegistrarConfig,
+    add_arguments,
+    from_arguments,
+    shared_folder,
+)
 
 LARGE_MOTION = {"yaw_deg": 30.0, "translation_m": [8.0, 0.0, 0.0]}
-EXACT = {"feature_precision": "float32", "matcher_precision": "float32"}
+EXACT = {"precision": "float32"}
 VARIANTS = {"default": {}, "exact float32": EXACT,
-            "bf16 matchers only": {**EXACT, "matcher_precision": "bfloat16"},
-            "bf16 features and matchers": {"feature_precision": "bfloat16",
-                                           "matcher_precision": "bfloat16"},
+            "bf16 matchers only": {"precision": "bfloat16_matchers"},
+            "bf16 features and matchers": {"precision": "bfloat16"},
             "bucket FPS (float32)": {**EXACT, "fps_backend": "bucket"}}
 
 
@@ -112,7 +117,8 @@ def real_pair_sweep(weights, shared: Path, seeds: int = SWEEP_SEEDS, **settings)
     from hregnet_core.registrar import Registrar
 
     def make(seed):
-        return Registrar(weights=weights, seed=seed, refinement="none", **EXACT, **settings)
+        return Registrar(**{"refinement": "none", **EXACT, **settings}, weights=weights,
+                         seed=seed)
 
     return sweep(make, list(moved_pairs(*real_pair(shared))), seeds, desc=str(weights))
 
@@ -164,7 +170,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--variants", action="store_true", help="also the approximate fast paths")
     add_arguments(parser, RegistrarConfig, list(INFERENCE))
     args = parser.parse_args(argv)
-    solver = {name: getattr(args, name) for name in INFERENCE}
+    given = from_arguments(RegistrarConfig, args)
+    solver = {name: getattr(given, name) for name in INFERENCE}
     shared = shared_folder()
     report = {}
     for name, options in VARIANTS.items() if args.variants else list(VARIANTS.items())[:1]:

@@ -2,23 +2,25 @@
 
 Every field is a ROS parameter of the same name, declared with its default, description
 and range; ``config/registration_node.yaml`` mirrors the defaults (a test keeps the two
-from drifting). A parameter the node can apply while it runs is marked ``runtime``; every
-other one is read-only, since the registrar, the odometry and the topics are built from it
-when the node is configured (at start-up with ``autostart``). Units follow REP 103: metres,
-radians, seconds.
+from drifting). The registrar's settings are RegistrarConfig's own fields, with its
+defaults, help and ranges (``REGISTRAR_PARAMETERS``), and a group of them (``network_alone``)
+is a group of parameters, ``network_alone.plane_m`` and so on (nested in the YAML). A
+parameter the node can apply while it runs is marked ``runtime``; every other one is
+read-only, since the registrar, the odometry and the topics are built from it when the node
+is configured (at start-up with ``autostart``). Units follow REP 103: metres, radians,
+seconds.
 """
 from __future__ import annotations
 
 import math
 import textwrap
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field, fields, is_dataclass, make_dataclass, replace
+from typing import NamedTuple
 
 import numpy as np
 
-from hregnet_core.config import DEVICES, PRECISIONS, RegistrarConfig
-from hregnet_core.deskew import DESKEW_MODES, SPINS
+from hregnet_core.config import RegistrarConfig
 from hregnet_core.odometry import PlausibilityLimits, VerificationLimits
-from hregnet_core.refinement import REFINEMENTS
 
 QOS_PROFILES = ("sensor_data", "reliable")
 SCHEDULES = ("online", "lockstep")
@@ -29,6 +31,13 @@ LIMITS = PlausibilityLimits()
 VERIFICATION = VerificationLimits()
 HUGE = 1e9  # the upper end of a range that only needs a lower one
 RESTART_PERIODS = 3  # a step back in stamps of more scan periods than this restarts the odometry
+# RegistrarConfig's fields that are the node's parameters of the same names; the others (the
+# seed, the kNN and FPS backends, fuse, GICP's settings) keep RegistrarConfig's defaults
+REGISTRAR_PARAMETERS = ("weights", "device", "num_points", "voxel_size", "min_range",
+                        "max_range", "precision", "coarse_robust_m", "fine_robust_m",
+                        "retry_below_overlap", "retry_along_m", "retry_turns", "retry_shifts_m",
+                        "retry_budget_ms", "threads", "online_detector_neighbours",
+                        "refinement", "network_alone", "deskew", "deskew_spin", "deskew_start")
 
 
 def _param(default, description: str, *, range_: tuple | None = None, runtime: bool = False):
@@ -36,18 +45,35 @@ def _param(default, description: str, *, range_: tuple | None = None, runtime: b
     metadata = {"description": description, "range": range_, "runtime": runtime}
     if isinstance(default, list):
         return field(default_factory=lambda: list(default), metadata=metadata)
+    if is_dataclass(default):  # a group of parameters (frozen)
+        return field(default_factory=lambda: default, metadata=metadata)
     return field(default=default, metadata=metadata)
 
 
-def _registrar_param(name: str, **kwargs):
-    """A parameter that is RegistrarConfig's field ``name``: its default and its help."""
-    help_ = next(f.metadata["help"] for f in fields(RegistrarConfig) if f.name == name)
-    return _param(getattr(REGISTRAR, name), help_, **kwargs)
+def _ros_range(range_: tuple | None) -> tuple | None:
+    """A RegistrarConfig range as a parameter's: no upper bound is HUGE."""
+    if range_ is None:
+        return None
+    low, high = range_
+    return low, HUGE if high is None else high
+
+
+def _registrar_fields() -> list[tuple]:
+    """``(name, type, field)`` of each registrar parameter: RegistrarConfig's field, with its
+    default, its help as the description and its range, read-only."""
+    return [(f.name, f.type, _param(getattr(REGISTRAR, f.name), f.metadata["help"],
+                                    range_=_ros_range(f.metadata.get("range"))))
+            for f in fields(RegistrarConfig) if f.name in REGISTRAR_PARAMETERS]
+
+
+RegistrarParameters = make_dataclass("RegistrarParameters", _registrar_fields())
+RegistrarParameters.__doc__ = "RegistrarConfig's fields named in REGISTRAR_PARAMETERS."
 
 
 @dataclass
-class NodeConfig:
-    """Parameters of ``registration_node`` with their defaults."""
+class NodeConfig(RegistrarParameters):
+    """Parameters of ``registration_node`` with their defaults: the registrar's
+    (``RegistrarParameters``, first), then the node's own."""
 
     autostart: bool = _param(True, "true: the node configures and activates itself at "
                                    "start-up (ros2 run) | false: it waits unconfigured for a "
@@ -58,42 +84,14 @@ class NodeConfig:
                                      "frame-gap constraint fused in when it arrives, from a "
                                      "process of its own (network_process) | lockstep: "
                                      "every scan waits for its frame-gap registration "
-                                     "(offline evaluation; always so with refinement none)")
+                                     "(offline evaluation; always so without GICP: refinement "
+                                     "none or paper)")
     network_process: bool = _param(True, "With schedule online, the network runs in a process "
                                          "of its own, at a lower priority (false: on a thread "
                                          "of the node's, where it and the front end wait for "
                                          "each other's Python)")
-    threads: int = _registrar_param("threads", range_=(0, 1024))
-    online_detector_neighbours: float = _registrar_param("online_detector_neighbours",
-                                                         range_=(0.01, 1.0))
     frame_gap: int = _param(10, "Scan k is registered against scan k - frame_gap (HRegNet's "
                                 "KITTI protocol: 10)", range_=(1, 1000))
-    weights: str = _registrar_param("weights")
-    device: str = _registrar_param("device")
-    precision: str = _param(REGISTRAR.matcher_precision, "Network MLPs, the feature "
-                                                         "extractor's and the matchers': auto "
-                                                         "(bfloat16 where the CPU or GPU runs "
-                                                         "it natively, else float32) | float32 "
-                                                         "(exact) | bfloat16")
-    num_points: int = _registrar_param("num_points", range_=(1, 1 << 20))
-    voxel_size: float = _registrar_param("voxel_size", range_=(0.0, 100.0))
-    min_range: float = _registrar_param("min_range", range_=(0.0, HUGE))
-    max_range: float = _registrar_param("max_range", range_=(0.0, HUGE))
-    coarse_robust_m: float = _registrar_param("coarse_robust_m", range_=(0.0, HUGE))
-    fine_robust_m: float = _registrar_param("fine_robust_m", range_=(0.0, HUGE))
-    coarse_hypotheses: int = _registrar_param("coarse_hypotheses", range_=(0, 1 << 20))
-    plane_m: float = _registrar_param("plane_m", range_=(0.0, HUGE))
-    solve_revolution: bool = _registrar_param("solve_revolution")
-    layer1_keypoints: int = _registrar_param("layer1_keypoints", range_=(1024, 1 << 20))
-    retry_below_overlap: float = _registrar_param("retry_below_overlap", range_=(0.0, 1.0))
-    retry_along_m: list = _registrar_param("retry_along_m")
-    retry_turns: list = _param([math.radians(d) for d in REGISTRAR.retry_turns_deg],
-                               "Then the source's turns about z that a retry tries, rad")
-    retry_shifts_m: list = _registrar_param("retry_shifts_m")
-    retry_budget_ms: float = _param(0.0, "The time a registration may spend on retries, ms: a "
-                                         "retry starts only while the time spent retrying plus "
-                                         "the longest retry so far fits in it | 0: one scan "
-                                         "period, from the clouds' stamps", range_=(0.0, HUGE))
     odom_frame: str = _param("odom", "Frame of the published poses (REP 105)")
     base_frame: str = _param("base_link", "Frame whose pose is published (child frame)")
     lidar_frame: str = _param("", "Expected header.frame_id of the clouds; empty = the first "
@@ -170,17 +168,6 @@ class NodeConfig:
                                       "a tunnel or an empty field: ~0) are not registered; "
                                       "0 = never", range_=(0.0, 1.0), runtime=True)
 
-    deskew: str = _registrar_param("deskew")
-    deskew_spin: str = _registrar_param("deskew_spin")
-    deskew_start: float = _param(math.radians(REGISTRAR.deskew_start_deg),
-                                 "With deskew azimuth, the azimuth where a revolution starts, "
-                                 "rad (x forward, y left; KITTI's HDL-64E: pi, behind)")
-    refinement: str = _param(REGISTRAR.refinement, "gicp: every registration refined by GICP "
-                                                   "from the network's pose and a "
-                                                   "constant-velocity prior, verified, and "
-                                                   "linked to the previous scan | none: the "
-                                                   "network alone (the paper), chained at "
-                                                   "frame_gap")
     min_fitness: float = _param(VERIFICATION.min_fitness, "Refined registrations whose GICP "
                                                           "inlier share (0..1) is lower are "
                                                           "gated", range_=(0.0, 1.0),
@@ -194,27 +181,13 @@ class NodeConfig:
                                          runtime=True)
 
     def validate(self) -> None:
-        """Raise ValueError (one line) naming the first parameter with an impossible value."""
+        """Raise ValueError (one line) naming the first parameter with an impossible value:
+        the node's own here, the registrar's by ``RegistrarConfig.validate``."""
         checks = [
             (self.frame_gap >= 1, "frame_gap must be at least 1"),
-            (self.device in DEVICES, f"device must be one of {', '.join(DEVICES)}"),
-            (self.precision in PRECISIONS, f"precision must be one of {', '.join(PRECISIONS)}"),
-            (self.refinement in REFINEMENTS,
-             f"refinement must be one of {', '.join(REFINEMENTS)}"),
             (self.qos in QOS_PROFILES, f"qos must be one of {', '.join(QOS_PROFILES)}"),
             (self.schedule in SCHEDULES, f"schedule must be one of {', '.join(SCHEDULES)}"),
-            (self.deskew in DESKEW_MODES, f"deskew must be one of {', '.join(DESKEW_MODES)}"),
-            (self.deskew_spin in SPINS, f"deskew_spin must be one of {', '.join(SPINS)}"),
-            (math.isfinite(self.deskew_start), "deskew_start must be finite"),
-            (self.threads >= 0, "threads must not be negative"),
-            (0 <= self.min_range < self.max_range, "need 0 <= min_range < max_range"),
-            (self.voxel_size >= 0, "voxel_size must not be negative"),
             (len(self.base_to_lidar) == 6, "base_to_lidar needs 6 numbers: x y z roll pitch yaw"),
-            (all(map(math.isfinite, [*self.retry_along_m, *self.retry_turns,
-                                     *self.retry_shifts_m])),
-             "retry_along_m, retry_turns and retry_shifts_m must be finite"),
-            (math.isfinite(self.retry_budget_ms) and self.retry_budget_ms >= 0,
-             "retry_budget_ms must be finite and not negative"),
             (len(self.initial_pose) == 6, "initial_pose needs 6 numbers: x y z roll pitch yaw"),
             (all(map(math.isfinite, [*self.base_to_lidar, *self.initial_pose])),
              "base_to_lidar and initial_pose must be finite"),
@@ -237,6 +210,47 @@ class NodeConfig:
         for ok, message in checks:
             if not ok:
                 raise ValueError(message)
+        registrar_config(self).validate()
+
+
+class Parameter(NamedTuple):
+    """One ROS parameter of the node: a NodeConfig field, or a member of a group of them."""
+
+    name: str  # a group's member: "group.member"
+    default: object
+    description: str
+    range: tuple | None  # (from, to)
+    runtime: bool  # may change while the node runs
+    integer: bool
+
+
+def node_parameters() -> list[Parameter]:
+    """Every parameter of the node, in NodeConfig's order, a group's members in the group's."""
+    out, defaults = [], NodeConfig()
+    for f in fields(NodeConfig):
+        default = getattr(defaults, f.name)
+        if is_dataclass(default):
+            out += [Parameter(f"{f.name}.{m.name}", getattr(default, m.name), m.metadata["help"],
+                              _ros_range(m.metadata.get("range")), False, m.type == "int")
+                    for m in fields(default)]
+        else:
+            out.append(Parameter(f.name, default, f.metadata["description"], f.metadata["range"],
+                                 f.metadata["runtime"], f.type == "int"))
+    return out
+
+
+def with_values(config: NodeConfig, values: dict) -> NodeConfig:
+    """``config`` with the parameters ``values`` (name -> value; a group's member as
+    ``group.member``) set."""
+    own, groups = {}, {}
+    for name, value in values.items():
+        group, _, member = name.rpartition(".")
+        if group:
+            groups.setdefault(group, {})[member] = value
+        else:
+            own[name] = value
+    return replace(config, **own, **{group: replace(getattr(config, group), **members)
+                                     for group, members in groups.items()})
 
 
 def pose_matrix(xyz_rpy) -> np.ndarray:
@@ -281,16 +295,16 @@ def verification_limits(config: NodeConfig) -> VerificationLimits:
 BOOLEAN_WORDS = {"deskew": {False: "off", True: "auto"}}
 
 
-def parameter_descriptor(f):
-    """The ParameterDescriptor of a NodeConfig field: description, range, read-only."""
+def parameter_descriptor(parameter: Parameter):
+    """The ParameterDescriptor of a parameter: description, range, read-only."""
     from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 
-    descriptor = ParameterDescriptor(description=f.metadata["description"],
-                                     read_only=not f.metadata["runtime"],
-                                     dynamic_typing=f.name in BOOLEAN_WORDS)
-    if f.metadata["range"] is not None:
-        low, high = f.metadata["range"]
-        if f.type == "int":
+    descriptor = ParameterDescriptor(description=parameter.description,
+                                     read_only=not parameter.runtime,
+                                     dynamic_typing=parameter.name in BOOLEAN_WORDS)
+    if parameter.range is not None:
+        low, high = parameter.range
+        if parameter.integer:
             descriptor.integer_range = [IntegerRange(from_value=low, to_value=high, step=1)]
         else:
             descriptor.floating_point_range = [FloatingPointRange(from_value=low, to_value=high)]
@@ -298,23 +312,23 @@ def parameter_descriptor(f):
 
 
 def declare_parameters(node) -> None:
-    """Declare every NodeConfig field on an rclpy node, with its default and descriptor.
+    """Declare every parameter of the node on an rclpy node, with its default and descriptor.
 
     Raises ValueError (one line) for a given value of the wrong type or outside its range.
     """
     from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
 
-    defaults = NodeConfig()
-    for f in fields(NodeConfig):
-        default = getattr(defaults, f.name)
+    for parameter in node_parameters():
         try:
-            node.declare_parameter(f.name, default, parameter_descriptor(f))
+            node.declare_parameter(parameter.name, parameter.default,
+                                   parameter_descriptor(parameter))
         except InvalidParameterTypeException:
-            raise ValueError(f"parameter '{f.name}' has the wrong type: expected a value like "
-                             f"{default!r}") from None
+            raise ValueError(f"parameter '{parameter.name}' has the wrong type: expected a "
+                             f"value like {parameter.default!r}") from None
         except InvalidParameterValueException:
-            low, high = f.metadata["range"]
-            raise ValueError(f"parameter '{f.name}' is outside its range {low}..{high}") from None
+            low, high = parameter.range
+            raise ValueError(f"parameter '{parameter.name}' is outside its range "
+                             f"{low}..{high}") from None
 
 
 def node_config(node) -> NodeConfig:
@@ -322,48 +336,36 @@ def node_config(node) -> NodeConfig:
 
     Raises ValueError (one line) naming the first parameter with an impossible value.
     """
-    defaults, values = NodeConfig(), {}
-    for f in fields(NodeConfig):
-        value = node.get_parameter(f.name).value
-        values[f.name] = list(value) if isinstance(getattr(defaults, f.name), list) else value
-        if isinstance(value, bool) and f.name in BOOLEAN_WORDS:
-            values[f.name] = BOOLEAN_WORDS[f.name][value]
-    config = NodeConfig(**values)
+    values = {}
+    for parameter in node_parameters():
+        value = node.get_parameter(parameter.name).value
+        if isinstance(parameter.default, list):
+            value = list(value)
+        if isinstance(value, bool) and parameter.name in BOOLEAN_WORDS:
+            value = BOOLEAN_WORDS[parameter.name][value]
+        values[parameter.name] = value
+    config = with_values(NodeConfig(), values)
     config.validate()
     return config
 
 
 def updated(config: NodeConfig, parameters) -> NodeConfig:
-    """``config`` with rclpy ``parameters`` of its fields applied (others ignored), validated.
+    """``config`` with rclpy ``parameters`` of the node applied (others ignored), validated.
 
     Raises ValueError (one line) when the result is impossible.
     """
-    names = {f.name for f in fields(NodeConfig)}
-    changes = {p.name: p.value for p in parameters if p.name in names}
-    new = replace(config, **changes)
+    names = {parameter.name for parameter in node_parameters()}
+    new = with_values(config, {p.name: p.value for p in parameters if p.name in names})
     new.validate()
     return new
 
 
 def registrar_config(config: NodeConfig) -> RegistrarConfig:
-    """The Registrar's settings from the node's parameters."""
-    return replace(REGISTRAR, weights=config.weights, device=config.device,
-                   num_points=config.num_points, voxel_size=config.voxel_size,
-                   min_range=config.min_range, max_range=config.max_range,
-                   matcher_precision=config.precision, feature_precision=config.precision,
-                   coarse_robust_m=config.coarse_robust_m,
-                   coarse_hypotheses=config.coarse_hypotheses, fine_robust_m=config.fine_robust_m,
-                   plane_m=config.plane_m, solve_revolution=config.solve_revolution,
-                   deskew=config.deskew, deskew_spin=config.deskew_spin,
-                   deskew_start_deg=math.degrees(config.deskew_start),
-                   layer1_keypoints=config.layer1_keypoints,
-                   retry_below_overlap=config.retry_below_overlap,
-                   retry_along_m=list(config.retry_along_m),
-                   retry_turns_deg=[math.degrees(r) for r in config.retry_turns],
-                   retry_shifts_m=list(config.retry_shifts_m),
-                   retry_budget_ms=config.retry_budget_ms,
-                   threads=config.threads, refinement=config.refinement,
-                   online_detector_neighbours=config.online_detector_neighbours)
+    """The Registrar's settings: RegistrarConfig's defaults with the node's parameters of
+    the same names (``REGISTRAR_PARAMETERS``)."""
+    values = {name: getattr(config, name) for name in REGISTRAR_PARAMETERS}
+    return replace(REGISTRAR, **{name: list(value) if isinstance(value, list) else value
+                                 for name, value in values.items()})
 
 
 YAML_HEADER = """\
@@ -377,7 +379,8 @@ YAML_HEADER = """\
 
 
 def render_yaml() -> str:
-    """``config/registration_node.yaml``: every parameter, its description and default."""
+    """``config/registration_node.yaml``: every parameter, its description and default; a
+    group's members nested under the group's name."""
     def value(v):
         if isinstance(v, bool):
             return "true" if v else "false"
@@ -387,11 +390,22 @@ def render_yaml() -> str:
             return "[" + ", ".join(repr(float(x)) for x in v) + "]"
         return repr(v)
 
+    def comment(text: str, indent: str) -> list[str]:
+        return textwrap.wrap(text, 100, initial_indent=indent + "# ",
+                             subsequent_indent=indent + "# ", break_on_hyphens=False)
+
     lines = [YAML_HEADER.rstrip("\n")]
-    defaults = NodeConfig()
-    for f in fields(NodeConfig):
-        comment = f.metadata["description"] + ("" if f.metadata["runtime"] else " (read-only)")
-        lines += textwrap.wrap(comment, 100, initial_indent="    # ", subsequent_indent="    # ",
-                               break_on_hyphens=False)
-        lines.append(f"    {f.name}: {value(getattr(defaults, f.name))}")
+    groups = {f.name: f.metadata["description"] for f in fields(NodeConfig)
+              if is_dataclass(getattr(REGISTRAR, f.name, None))}
+    group = ""
+    for parameter in node_parameters():
+        name = parameter.name
+        if "." in name and name.split(".")[0] != group:
+            group = name.split(".")[0]
+            lines += comment(groups[group] + " (read-only)", "    ")
+            lines.append(f"    {group}:")
+        indent = "      " if "." in name else "    "
+        lines += comment(parameter.description + ("" if parameter.runtime else " (read-only)"),
+                         indent)
+        lines.append(f"{indent}{name.rpartition('.')[2]}: {value(parameter.default)}")
     return "\n".join(lines) + "\n"

@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from hregnet_core import network
+from hregnet_core.config import NetworkAlone
 from hregnet_core.kitti import KittiSequence, gap_pairs
 from hregnet_core.metrics import rte_rre
 from hregnet_core.registrar import Registrar, to_matrix
@@ -40,7 +41,8 @@ def test_each_arm_matches_the_pair_with_its_own_consensus(
         assert s["registered"] - report["arms"]["0:0"]["registered"] == s["gained"] - s["lost"]
     # the first arm's errors are those of a Registrar built with the consensus off
     sequence = KittiSequence(tmp_path, "00")
-    plain = Registrar(refinement="none", coarse_hypotheses=0, **EXACT)
+    plain = Registrar(refinement="none", network_alone=NetworkAlone(coarse_hypotheses=0),
+                      **EXACT)
     with torch.inference_mode():
         out = plain.model.match(plain.extract(sequence.scan(0)).pyramid,
                                 plain.extract(sequence.scan(10)).pyramid)

@@ -29,7 +29,7 @@ def test_odometry_json_is_the_only_stdout_and_names_every_figure(tmp_path, run_o
     out = tmp_path / "out"
     result = run_odometry(str(tmp_path / "kitti"), "--sequence", "00", "--out", str(out),
                           "--frame-gap", "4", "--compare", "kiss-icp", "--json",
-                          "--matcher-precision", "float32", "--feature-precision", "float32")
+                          "--precision", "float32")
     report = json.loads(result.stdout)  # the whole of stdout, nothing else
     for run in ("hregnet", "kiss_icp"):
         for figure in (*FIGURES, "latency_p50_ms", "latency_p95_ms", "fallbacks"):

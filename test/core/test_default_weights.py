@@ -15,7 +15,7 @@ from hregnet_core.registrar import Registrar
 # fails here and the model card says so; the bound is not moved.
 SUCCESS_RTE_M, SUCCESS_RRE_DEG = 2.0, 5.0
 SEEDS = (0, 1, 2)  # Registrar(seed=...): the random sample of each scan's voxels
-FLOAT32 = {"matcher_precision": "float32", "feature_precision": "float32"}
+FLOAT32 = {"precision": "float32"}
 # The network alone is the paper's method; the default pipeline (the network, then GICP) is
 # held to the same criterion.
 PIPELINES = {"network alone": {"refinement": "none"}, "default": {}}

@@ -57,8 +57,8 @@ def test_azimuth_model_is_kittis_by_default_and_turns_and_starts_where_configure
     assert azimuth_fraction(left[None])[0] == pytest.approx(-0.25)
     assert azimuth_fraction(left[None], "counterclockwise")[0] == pytest.approx(0.25)
     # a revolution that starts facing forward: the stamp faces behind
-    assert azimuth_fraction(behind[None], start_deg=0.0)[0] == pytest.approx(0.0, abs=1e-6)
-    assert azimuth_fraction(ahead[None], start_deg=0.0)[0] == pytest.approx(-0.5)
+    assert azimuth_fraction(behind[None], start=0.0)[0] == pytest.approx(0.0, abs=1e-6)
+    assert azimuth_fraction(ahead[None], start=0.0)[0] == pytest.approx(-0.5)
 
 
 def test_auto_takes_the_time_field_where_the_scan_has_one_and_else_leaves_it_alone():

@@ -76,17 +76,19 @@ def test_benchmark_json_is_pure_json_with_its_progress_as_lines_on_stderr(kitti_
                                                                           hregnet_ok):
     result = hregnet_ok("benchmark", str(kitti_root), "--sequences", "00", "--gap", "1",
                       "--limit", "2", "--weights", str(fixture_checkpoint), "--device", "cpu",
-                      "--coarse-robust-m", "3.5", "--coarse-hypotheses", "50",
-                      "--matcher-precision", "float32",
+                      "--coarse-robust-m", "3.5", "--network-alone-coarse-hypotheses", "50",
+                      "--network-alone-plane-m", "0", "--precision", "float32",
                       "--retry-below-overlap", "1", "--retry-along-m", "6",
-                      "--retry-turns-deg", "15",
+                      "--retry-turns", "0.25",
                       "--retry-shifts-m", "--retry-budget-ms", "60000", "--json")
     report = json.loads(result.stdout)
     assert report["gaps"] == [1] and list(report["sequences"]) == ["00"]
-    # the settings that change the figures are in the report
-    assert report["coarse_robust_m"] == 3.5 and report["precision"]["matchers"] == "float32"
+    # the settings that change the figures are in the report, as they ran
+    assert report["coarse_robust_m"] == 3.5
+    assert report["precision"] == {"features": "float32", "matchers": "float32"}
     assert report["coarse_hypotheses"] == 50
-    assert report["retry"] == {"below_overlap": 1.0, "along_m": [6.0], "turns_deg": [15.0],
+    assert (report["plane_m"], report["deskew"], report["layer1_keypoints"]) == (0, False, 1024)
+    assert report["retry"] == {"below_overlap": 1.0, "along_m": [6.0], "turns_rad": [0.25],
                                "shifts_m": [],
                                "budget_ms": 60000.0}
     # below an overlap of 1 every pair is retried; what was kept is counted

@@ -31,7 +31,7 @@ def drive(tmp_path_factory):
 @pytest.fixture(scope="module")
 def config(shipped_weights):
     return RegistrarConfig(weights=str(shipped_weights), num_points=4096, threads=1,
-                           matcher_precision="float32", feature_precision="float32")
+                           precision="float32")
 
 
 def _keypoints(config, drive, network=None):

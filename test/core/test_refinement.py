@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 
+from hregnet_core.config import NetworkAlone
 from hregnet_core.refinement import covariance
 from hregnet_core.registrar import Registrar
 from hregnet_core.simulator import Simulator
@@ -26,7 +27,7 @@ def pose_error(estimate, truth):
 
 @pytest.fixture(scope="module")
 def gicp_registrar(shipped_weights):
-    return Registrar(device="cpu", matcher_precision="float32", feature_precision="float32")
+    return Registrar(device="cpu", precision="float32")
 
 
 @pytest.fixture(scope="module")
@@ -36,17 +37,17 @@ def sim_pair():
     return sim.scan(10), sim.scan(0), truth
 
 
-def test_refinement_none_is_the_paper_path(gicp_registrar, sim_pair):
+def test_gicp_starts_from_the_network_alone_without_its_own_solves(gicp_registrar, sim_pair):
     source, target, _ = sim_pair
     # GICP starts from the network with layer 1 point-to-point and the coarse layer from
-    # the weighted SVD (plane_m and coarse_hypotheses apply to the network alone): bit for
-    # bit the network alone with both off
-    paper = Registrar(device="cpu", matcher_precision="float32", feature_precision="float32",
-                      refinement="none", plane_m=0.0, coarse_hypotheses=0)
+    # the weighted SVD (the network_alone settings apply to the network alone): bit for bit
+    # the network alone with both off
+    paper = Registrar(device="cpu", precision="float32", refinement="none",
+                      network_alone=NetworkAlone(plane_m=0.0, coarse_hypotheses=0))
     plain, refined = paper.register(source, target), gicp_registrar.register(source, target)
     assert np.array_equal(plain.transform, refined.network_transform)  # bit for bit
-    alone = Registrar(device="cpu", matcher_precision="float32", feature_precision="float32",
-                      refinement="none", coarse_hypotheses=0).register(source, target)
+    alone = Registrar(device="cpu", precision="float32", refinement="none",
+                      network_alone=NetworkAlone(coarse_hypotheses=0)).register(source, target)
     assert np.array_equal(alone.layers[1], refined.layers[1])
     assert not np.array_equal(alone.transform, refined.network_transform)
     assert plain.fitness is None and plain.information is None and plain.candidate == "network"

@@ -1,10 +1,12 @@
 """``Registrar``: cached features register as the scans do, and the voxel grid is the one asked."""
+import math
 from dataclasses import replace
 
 import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
+from hregnet_core.config import NetworkAlone
 from hregnet_core.metrics import SUCCESS_RRE_DEG, rte_rre
 from hregnet_core.registrar import Registrar
 from hregnet_core.transforms import yaw_matrix
@@ -76,13 +78,15 @@ def test_the_plane_solve_is_a_setting_that_changes_only_layer_one_and_turns_it_n
     were, and on an urban drive's pairs at gap 10 its rotation is nearer the truth than
     point-to-point's."""
     with pytest.raises(ValueError, match="plane_m"):
-        Registrar(weights=shipped_weights, plane_m=-0.1)
+        Registrar(weights=shipped_weights, network_alone=NetworkAlone(plane_m=-0.1))
     # with GICP the network's pose is GICP's start, and layer 1 stays point-to-point
-    assert Registrar(weights=shipped_weights, refinement="gicp", plane_m=0.3).model.plane_m == 0
+    assert Registrar(weights=shipped_weights, refinement="gicp",
+                     network_alone=NetworkAlone(plane_m=0.3)).model.plane_m == 0
     sim = simulator.Simulator(seed=4245, scene="urban", frames=21)
     scans = {i: sim.scan(i) for i in (0, 5, 10, 15, 20)}
-    point, plane = (Registrar(weights=shipped_weights, refinement="none", plane_m=plane_m,
-                              solve_revolution=False, layer1_keypoints=1024,
+    point, plane = (Registrar(weights=shipped_weights, refinement="none",
+                              network_alone=NetworkAlone(plane_m=plane_m, solve_revolution=False,
+                                                         layer1_keypoints=1024),
                               retry_below_overlap=0.0)
                     for plane_m in (0.0, 0.3))
     features = {i: plane.extract(scan) for i, scan in scans.items()}
@@ -109,7 +113,8 @@ def test_solve_revolution_brings_a_moving_spinning_lidars_pairs_nearer_the_truth
 
     sim = simulator.Simulator(seed=4245, scene="urban", frames=31, shake=(3.0, 2.0),
                               scanner=ScannerConfig(motion_distortion=True))
-    rigid, swept = (Registrar(weights=shipped_weights, refinement="none", solve_revolution=solve,
+    rigid, swept = (Registrar(weights=shipped_weights, refinement="none",
+                              network_alone=NetworkAlone(solve_revolution=solve),
                               retry_below_overlap=0.0) for solve in (False, True))
     features = {i: rigid.extract(sim.scan(i)) for i in range(0, 31, 5)}
     errors = {"rigid": [], "swept": []}
@@ -135,13 +140,15 @@ def test_the_plane_solve_from_more_layer_one_keypoints_turns_nearer_the_truth(sh
     drive's pairs at gap 10, bring the rotation nearer the truth than the paper's 1024 (on
     the validation drives, about a quarter less RRE; the margin on three pairs is smaller)."""
     with pytest.raises(ValueError, match="layer1_keypoints"):
-        Registrar(weights=shipped_weights, refinement="none", layer1_keypoints=512)
+        Registrar(weights=shipped_weights, refinement="none",
+                  network_alone=NetworkAlone(layer1_keypoints=512))
     assert Registrar(weights=shipped_weights, refinement="gicp").layer1_keypoints == 1024
     assert Registrar(weights=shipped_weights, refinement="none",
                      num_points=1536).layer1_keypoints == 1536  # no more than its input
     sim = simulator.Simulator(seed=4245, scene="urban", frames=21)
     scans = {i: sim.scan(i) for i in (0, 5, 10, 15, 20)}
-    paper, more = (Registrar(weights=shipped_weights, refinement="none", layer1_keypoints=m,
+    paper, more = (Registrar(weights=shipped_weights, refinement="none",
+                             network_alone=NetworkAlone(layer1_keypoints=m),
                              retry_below_overlap=0.0) for m in (1024, 2048))
     errors = {1024: [], 2048: []}
     def rre_of(registrar, features):
@@ -207,10 +214,12 @@ def test_a_missed_pair_is_retried_from_a_moved_source_and_the_pose_that_lands_is
 
     source, target = turned(scans[0], 90.0), scans[1]
     true_turned = truth @ np.linalg.inv(yaw_matrix(90.0))
+    weighted_start = NetworkAlone(coarse_hypotheses=0)
     missed = Registrar(weights=shipped_weights, refinement="none", retry_below_overlap=0.0,
-                       coarse_hypotheses=0)
+                       network_alone=weighted_start)
     retried = Registrar(weights=shipped_weights, refinement="none", retry_along_m=[],
-                        retry_turns_deg=[-90.0], retry_shifts_m=[], coarse_hypotheses=0)
+                        retry_turns=[math.radians(-90.0)], retry_shifts_m=[],
+                        network_alone=weighted_start)
     features = [missed.extract(source), missed.extract(target)]
     alone, again = missed.register(*features), retried.register(*features)
     assert alone.overlap is None and alone.retries == 0
@@ -231,14 +240,14 @@ def test_the_consensus_start_registers_turns_that_the_weighted_start_misses(
     consensus start (``coarse_hypotheses``, the network alone's default) finds the turn,
     with no retry."""
     with pytest.raises(ValueError, match="coarse_hypotheses"):
-        Registrar(weights=shipped_weights, coarse_hypotheses=-1)
+        Registrar(weights=shipped_weights, network_alone=NetworkAlone(coarse_hypotheses=-1))
     # GICP starts from the weighted solve, and the paper's solve has no robust stage to start
     assert Registrar(weights=shipped_weights, refinement="gicp").model.coarse_hypotheses == 0
     assert Registrar(weights=shipped_weights, refinement="none",
                      coarse_robust_m=0.0).model.coarse_hypotheses == 0
     weighted, consensus = (Registrar(weights=shipped_weights, refinement="none",
                                      retry_below_overlap=0.0, **h)
-                           for h in ({"coarse_hypotheses": 0}, {}))
+                           for h in ({"network_alone": NetworkAlone(coarse_hypotheses=0)}, {}))
     # 90 and 120 deg since the robust solve keeps the consensus it starts from
     for deg in (60.0, 70.0, 90.0, 120.0):
         features = [weighted.extract(turned(scans[0], deg)), weighted.extract(scans[1])]
@@ -293,7 +302,7 @@ def test_the_retries_stop_before_one_that_would_overrun_their_budget(shipped_wei
 
     def retries_under(budget_ms):
         registrar = Registrar(weights=shipped_weights, refinement="none",
-                              retry_along_m=[], retry_turns_deg=[10.0, 20.0, 30.0],
+                              retry_along_m=[], retry_turns=[0.1, 0.2, 0.3],
                               retry_shifts_m=[5.0],
                               retry_budget_ms=budget_ms)
         clock = [0.0]
@@ -352,7 +361,7 @@ def test_a_retry_tries_the_fine_layers_along_the_coarse_travel_first(shipped_wei
     from hregnet_core.registrar import Registration, ScanFeatures
 
     registrar = Registrar(weights=shipped_weights, refinement="none",
-                          retry_along_m=[4.0, 8.0], retry_turns_deg=[20.0], retry_shifts_m=[])
+                          retry_along_m=[4.0, 8.0], retry_turns=[0.3], retry_shifts_m=[])
     coarse = np.eye(4)
     coarse[0, 3] = 6.0
     starts, networks = [], []
@@ -377,3 +386,31 @@ def test_a_retry_tries_the_fine_layers_along_the_coarse_travel_first(shipped_wei
     assert networks == [""]  # the pair itself; the turn never ran
     assert result.source_move == "along 8 m" and result.retries == 2
     assert result.transform[0, 3] == 14.0
+
+
+def test_refinement_paper_runs_the_paper_s_solves_and_the_seven_settings_give_it_too(
+        shipped_weights, scans):
+    """``paper``: one weighted SVD a layer, layer 1 point-to-point from 1024 keypoints, no
+    consensus start, no retries; bit for bit the network alone with those spelled out, and
+    another pose than ``none``'s solves."""
+    paper = Registrar(weights=shipped_weights, refinement="paper", coarse_robust_m=6.0)
+    model = paper.model
+    assert (model.coarse_robust_m, model.fine_robust_m, model.plane_m,
+            model.coarse_hypotheses) == (0.0, 0.0, 0.0, 0)
+    assert paper.layer1_keypoints == 1024 and paper.retry_below_overlap == 0.0
+    spelled_out = Registrar(weights=shipped_weights, refinement="none", coarse_robust_m=0.0,
+                            fine_robust_m=0.0, retry_below_overlap=0.0,
+                            network_alone=NetworkAlone(coarse_hypotheses=0, plane_m=0.0,
+                                                       layer1_keypoints=1024))
+    alone = Registrar(weights=shipped_weights, refinement="none")
+    on_paper = paper.register(*scans)
+    np.testing.assert_array_equal(on_paper.transform, spelled_out.register(*scans).transform)
+    assert not np.array_equal(on_paper.transform, alone.register(*scans).transform)
+    assert on_paper.fitness is None and on_paper.retries == 0
+
+
+def test_a_retry_turn_is_in_radians(shipped_weights):
+    registrar = Registrar(weights=shipped_weights, retry_turns=[math.pi / 2])
+    (name, move), *_ = registrar.retry_moves
+    assert name == "turn 90 deg"
+    np.testing.assert_allclose(move, yaw_matrix(90.0), atol=1e-15)

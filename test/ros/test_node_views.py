@@ -68,8 +68,7 @@ def test_keypoints_are_those_the_registration_used_and_the_scan_is_moved_into_od
     from hregnet_core.registrar import Registrar
 
     registrar = RecordingRegistrar(Registrar(weights=fixture_checkpoint, device="cpu",
-                                             num_points=1024, feature_precision="float32",
-                                             matcher_precision="float32"))
+                                             num_points=1024, precision="float32"))
     # lockstep: each scan's keypoints are its own extraction's (online, only the scans the
     # network reaches have keypoints: test_replay's rate replay checks that)
     with in_process_node("views", registrar, frame_gap=1, min_observability=0.0,
