@@ -20,9 +20,9 @@ import sys
 import numpy as np
 import torch
 
-from hregnet_core.commands.benchmark import sequence_pairs
 from hregnet_core.kitti import KittiSequence
 from hregnet_core.metrics import rte_rre
+from hregnet_core.pair_protocol import sequence_pairs
 from hregnet_core.registrar import Registrar, to_matrix
 from hregnet_core.training.card import moved_by
 from hregnet_core.transforms import yaw_matrix

@@ -25,9 +25,9 @@ from dataclasses import replace
 import numpy as np
 import torch
 
-from hregnet_core.commands.benchmark import sequence_names, sequence_pairs
 from hregnet_core.kitti import KittiSequence
 from hregnet_core.metrics import registered, rte_rre
+from hregnet_core.pair_protocol import sequence_names, sequence_pairs
 from hregnet_core.registrar import Registrar, to_matrix
 from hregnet_core.solvers import SHIPPED
 from hregnet_core.training.card import EXACT

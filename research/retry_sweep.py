@@ -48,9 +48,9 @@ def move_matrix(name: str) -> np.ndarray:
 def sweep(args: argparse.Namespace, extend: dict | None = None) -> dict:
     """The records of every pair of ``args.root`` (see the module); with ``extend`` (an
     earlier sweep's records), only its doubtful pairs, with the moves it lacks added."""
-    from hregnet_core.commands.benchmark import sequence_names, sequence_pairs
     from hregnet_core.kitti import KittiSequence
     from hregnet_core.metrics import rte_rre
+    from hregnet_core.pair_protocol import sequence_names, sequence_pairs
     from hregnet_core.progress import progress
     from hregnet_core.registrar import Registrar, along_track
 

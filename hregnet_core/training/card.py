@@ -141,9 +141,9 @@ def real_pair_errors(registrar, shared: Path) -> dict:
 
 def held_out(registrar, root: str, sequences: list[str], gap: int = 10) -> dict:
     """The pair protocol's summary over ``sequences`` of ``root``."""
-    from hregnet_core.commands.benchmark import register_sequence
     from hregnet_core.kitti import KittiSequence, gap_pairs
     from hregnet_core.metrics import registration_summary
+    from hregnet_core.pair_protocol import register_sequence
 
     rte, rre, times = [], [], []
     for name in sequences:

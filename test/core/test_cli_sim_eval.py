@@ -153,7 +153,7 @@ def test_benchmark_breaks_the_pairs_down_by_drive_gap_speed_and_turn(sim_root, s
 def test_benchmark_judges_the_coarse_layers_pose_of_each_pair_beside_the_final_one():
     from types import SimpleNamespace
 
-    from hregnet_core.commands.benchmark import register_sequence
+    from hregnet_core.pair_protocol import register_sequence
 
     def moved(x_m, yaw_deg=0.0):
         pose = np.eye(4)
@@ -197,7 +197,8 @@ def test_benchmark_judges_the_coarse_layers_pose_of_each_pair_beside_the_final_o
 def test_benchmark_pairs_carry_the_angle_of_their_true_turn():
     from types import SimpleNamespace
 
-    from hregnet_core.commands.benchmark import TURN_BIN_DEG, sequence_pairs, value_class
+    from hregnet_core.commands.benchmark import TURN_BIN_DEG, value_class
+    from hregnet_core.pair_protocol import sequence_pairs
 
     # a drive that yaws 3.5 deg and moves 1 m per scan, at 10 scans per second
     yaw = np.radians(3.5) * np.arange(14)
