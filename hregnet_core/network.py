@@ -10,6 +10,8 @@ layer 1, each refining the pose.
 """
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -354,15 +356,28 @@ class _Matcher(ScalarHead, MixedPrecision):
         y = y + F.linear(src_d, w_src).unsqueeze(2)
         return y + group_points(F.linear(dst_d, w_cand), cand_idx)
 
-    def attend(self, first: torch.Tensor, cand_xyz: torch.Tensor, with_attention: bool = False):
+    def attend(self, first: torch.Tensor, cand_xyz: torch.Tensor):
         """First-layer output ``[B, N, k, C]``, candidates ``[B, N, k, 3]`` -> points
-        ``[B, N, 3]``, weights ``[B, N]`` (and the attention ``[B, N, k]`` over the
-        candidates with ``with_attention``)."""
+        ``[B, N, 3]``, weights ``[B, N]`` and the attention ``[B, N, k]`` over the
+        candidates."""
         x = pointwise(self.convs_1[1:], first, self.mlp_dtype, own_input=True)
         attention = F.softmax(x.amax(dim=-1), dim=-1)
         points = attend_sum(attention, cand_xyz)
         weights = torch.sigmoid(self.head(attend_sum(attention, x)))
-        return (points, weights, attention) if with_attention else (points, weights)
+        return points, weights, attention
+
+
+class Correspondences(NamedTuple):
+    """A matcher's output for each source keypoint: its virtual point ``points [B, N, 3]``
+    (the attention-weighted sum of its candidates) and confidence ``weights [B, N]``, the
+    ``attention [B, N, k]`` over its ``MATCH_K`` candidates, the candidates ``candidates
+    [B, N, k, 3]`` and their indices ``candidate_idx [B, N, k]`` in the target."""
+
+    points: torch.Tensor
+    weights: torch.Tensor
+    attention: torch.Tensor
+    candidates: torch.Tensor
+    candidate_idx: torch.Tensor
 
 
 class CoarseMatcher(_Matcher):
@@ -391,10 +406,8 @@ class CoarseMatcher(_Matcher):
         return attend_sum(attention, nb_desc)
 
     def forward(self, src_xyz, src_desc, dst_xyz, dst_desc, src_sigmas, dst_sigmas,
-                src_nb_desc=None, dst_nb_desc=None, with_candidates: bool = False):
-        """Points and weights (see the class); ``*_nb_desc``: ``neighbour_aware`` precomputed.
-        ``with_candidates``: also the attention over each point's ``MATCH_K`` candidates
-        ``[B, N, k]``, the candidates ``[B, N, k, 3]`` and their indices ``[B, N, k]``."""
+                src_nb_desc=None, dst_nb_desc=None) -> Correspondences:
+        """The layer's ``Correspondences``; ``*_nb_desc``: ``neighbour_aware`` precomputed."""
         src_d, dst_d = src_desc.transpose(1, 2), dst_desc.transpose(1, 2)
         cand_idx = torch.topk(square_distance(src_d, dst_d), MATCH_K, dim=-1,
                               largest=False, sorted=True).indices
@@ -408,9 +421,7 @@ class CoarseMatcher(_Matcher):
         aware = normalised_similarities(cosine_similarity(src_nb_desc, dst_nb_desc), cand_idx)
         similarities = torch.cat(plain + aware, dim=-1)
         first = self.first_layer(geometry, sigmas, similarities, src_desc, dst_desc, cand_idx)
-        if with_candidates:
-            return (*self.attend(first, cand_xyz, with_attention=True), cand_xyz, cand_idx)
-        return self.attend(first, cand_xyz)
+        return Correspondences(*self.attend(first, cand_xyz), cand_xyz, cand_idx)
 
 
 class FineMatcher(_Matcher):
@@ -423,17 +434,14 @@ class FineMatcher(_Matcher):
         super().__init__(2 * desc_dim + 12, 2 * desc_dim)
         self.knn_backend = knn_backend
 
-    def forward(self, src_xyz, src_desc, dst_xyz, dst_desc, src_sigmas, dst_sigmas,
-                with_candidates: bool = False):
-        """Points ``[B, N, 3]`` and weights ``[B, N]`` from the ``MATCH_K`` nearest targets
-        (``with_candidates``: as ``CoarseMatcher``'s)."""
+    def forward(self, src_xyz, src_desc, dst_xyz, dst_desc, src_sigmas,
+                dst_sigmas) -> Correspondences:
+        """The layer's ``Correspondences`` among the ``MATCH_K`` nearest targets."""
         cand_idx = knn(src_xyz.detach(), dst_xyz.detach(), MATCH_K, self.knn_backend)
         geometry, sigmas, cand_xyz = self.candidate_geometry(src_xyz, dst_xyz, src_sigmas,
                                                              dst_sigmas, cand_idx)
         first = self.first_layer(geometry, sigmas, None, src_desc, dst_desc, cand_idx)
-        if with_candidates:
-            return (*self.attend(first, cand_xyz, with_attention=True), cand_xyz, cand_idx)
-        return self.attend(first, cand_xyz)
+        return Correspondences(*self.attend(first, cand_xyz), cand_xyz, cand_idx)
 
 
 def transform_points(xyz: torch.Tensor, rot: torch.Tensor, trans: torch.Tensor) -> torch.Tensor:
@@ -510,17 +518,18 @@ class HRegNet(nn.Module):
         robust = self.coarse_robust_m > 0
         coarse = self.coarse_corres(
             src["xyz_3"], src["desc_3"], dst["xyz_3"], dst["desc_3"], src["sigmas_3"],
-            dst["sigmas_3"], src.get("nb_desc_3"), dst.get("nb_desc_3"), with_candidates=robust)
-        corres, weights = coarse[:2]
-        rot, trans = weighted_kabsch(src["xyz_3"], corres, weights)
+            dst["sigmas_3"], src.get("nb_desc_3"), dst.get("nb_desc_3"))
+        weights = coarse.weights
+        rot, trans = weighted_kabsch(src["xyz_3"], coarse.points, weights)
         if robust:
+            candidates = coarse.weights, coarse.attention, coarse.candidates
             if self.coarse_hypotheses > 0:
-                rot, trans = self._consensus_start(src["xyz_3"], *coarse[1:4], rot, trans)
+                rot, trans = self._consensus_start(src["xyz_3"], *candidates, rot, trans)
             start = rot, trans
-            rot, trans = candidate_pose(src["xyz_3"], *coarse[1:4], self.coarse_robust_m,
+            rot, trans = candidate_pose(src["xyz_3"], *candidates, self.coarse_robust_m,
                                         (rot, trans), self.solver.coarse_robust_iterations)
             if self.coarse_hypotheses > 0:  # the solve must not lose the start's consensus
-                rot, trans = more_agreed(src["xyz_3"], coarse[3], (rot, trans), start,
+                rot, trans = more_agreed(src["xyz_3"], coarse.candidates, (rot, trans), start,
                                          self.solver.consensus_m)
         out = {"rotation_3": rot, "translation_3": trans, "weights_3": weights}
         self.fine_layers(src, dst, rot, trans, (2, 1), out)
@@ -554,11 +563,12 @@ class HRegNet(nn.Module):
             moved = transform_points(src[f"xyz_{layer}"], rot, trans)
             matched = matcher(moved, src[f"desc_{layer}"], dst[f"xyz_{layer}"],
                               dst[f"desc_{layer}"], src[f"sigmas_{layer}"],
-                              dst[f"sigmas_{layer}"], with_candidates=robust)
-            corres, weights = matched[:2]
+                              dst[f"sigmas_{layer}"])
+            corres, weights = matched.points, matched.weights
             d_rot, d_trans = weighted_kabsch(moved, corres, weights)
             if robust:
-                d_rot, d_trans = candidate_pose(moved, weights, *matched[2:4], self.fine_robust_m,
+                d_rot, d_trans = candidate_pose(moved, weights, matched.attention,
+                                                matched.candidates, self.fine_robust_m,
                                                 (d_rot, d_trans),
                                                 self.solver.fine_robust_iterations)
             rot = torch.matmul(d_rot, rot)
@@ -587,7 +597,7 @@ class HRegNet(nn.Module):
             moved = transform_points(src_xyz, rot, trans)
             corres, weights, attention, cand_xyz, cand_idx = self.fine_corres_1(
                 moved, src["desc_1"], dst_xyz, dst["desc_1"], src["sigmas_1"],
-                dst["sigmas_1"], with_candidates=True)
+                dst["sigmas_1"])
             normals = symmetric_normals(group_points(dst["normals_1"], cand_idx),
                                         src["normals_1"], rot)
             if self.deskew:

@@ -35,7 +35,7 @@ from hregnet_core.registrar import to_matrix
 from research import fine_layer_floor as floor
 
 
-def _attend(matcher, first, cand_xyz, with_attention=False, *, sharpness: float,
+def _attend(matcher, first, cand_xyz, *, sharpness: float,
             weight_power: float):
     """``_Matcher.attend`` with its logits times ``sharpness`` before their softmax and its
     confidences raised to ``weight_power`` (both 1: the matcher's own)."""
@@ -46,7 +46,7 @@ def _attend(matcher, first, cand_xyz, with_attention=False, *, sharpness: float,
     weights = torch.sigmoid(matcher.head(attend_sum(attention, x)))
     if weight_power != 1.0:
         weights = weights ** weight_power
-    return (points, weights, attention) if with_attention else (points, weights)
+    return points, weights, attention
 
 
 @contextmanager

@@ -7,7 +7,7 @@ from torch import nn
 
 from hregnet_core.kabsch import weighted_kabsch
 from hregnet_core.metrics import rte_rre
-from hregnet_core.network import HRegNet, transform_points
+from hregnet_core.network import Correspondences, HRegNet, transform_points
 from hregnet_core.registrar import to_matrix
 from hregnet_core.solvers import SHIPPED, agreement, candidate_pose, consensus_pose, more_agreed
 from hregnet_core.transforms import yaw_matrix
@@ -104,7 +104,7 @@ class CannedCoarse(nn.Module):
     def forward(self, *args, with_candidates=False, **kwargs):
         src, weights, attention, cand = self.out
         virtual = (attention.unsqueeze(-1) * cand).sum(dim=2)
-        return virtual, weights, attention, cand, None
+        return Correspondences(virtual, weights, attention, cand, None)
 
 
 def coarse_pose(model: HRegNet, monkeypatch, candidates, clean: bool = False):

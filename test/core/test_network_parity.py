@@ -113,7 +113,7 @@ def test_detector_and_descriptor_teacher_forced(fixture, net):
 
 def test_coarse_matcher_teacher_forced(fixture, net):
     with torch.no_grad():
-        corres, weights = net.coarse_corres(*(t(fixture, k) for k in (
+        corres, weights, *_ = net.coarse_corres(*(t(fixture, k) for k in (
             "src_xyz_3", "src_desc_3", "dst_xyz_3", "dst_desc_3", "src_sigmas_3", "dst_sigmas_3")))
     np.testing.assert_allclose(corres[0].numpy(), fixture["coarse_corres_xyz_3"], atol=5e-4)
     np.testing.assert_allclose(weights[0].numpy(), fixture["coarse_weights_3"], atol=2e-5)
@@ -123,7 +123,7 @@ def test_coarse_matcher_teacher_forced(fixture, net):
 def test_fine_matchers_teacher_forced(fixture, net, layer):
     matcher = getattr(net, f"fine_corres_{layer}")
     with torch.no_grad():
-        corres, weights = matcher(t(fixture, f"fine_src_xyz_{layer}_transformed"), *(
+        corres, weights, *_ = matcher(t(fixture, f"fine_src_xyz_{layer}_transformed"), *(
             t(fixture, f"{k}_{layer}")
             for k in ("src_desc", "dst_xyz", "dst_desc", "src_sigmas", "dst_sigmas")))
     np.testing.assert_allclose(corres[0].numpy(), fixture[f"fine_corres_xyz_{layer}"], atol=5e-4)
@@ -162,7 +162,7 @@ def test_a_robust_coarse_layer_solves_again_from_the_candidates_and_the_fine_lay
         out = robust.match(src, dst)
         corres, weights, attention, cand, _ = robust.coarse_corres(
             src["xyz_3"], src["desc_3"], dst["xyz_3"], dst["desc_3"], src["sigmas_3"],
-            dst["sigmas_3"], with_candidates=True)
+            dst["sigmas_3"])
         # the virtual points are the attention's blend of the candidates: the paper's input
         torch.testing.assert_close((attention.unsqueeze(-1) * cand).sum(dim=2), corres)
         points = src["xyz_3"].unsqueeze(2).expand_as(cand).flatten(1, 2)
@@ -191,7 +191,7 @@ def test_robust_fine_layers_solve_each_layer_again_from_its_spatial_candidates(
         moved = transform_points(src["xyz_2"], rot3, trans3)
         corres, weights, attention, cand, _ = robust.fine_corres_2(
             moved, src["desc_2"], dst["xyz_2"], dst["desc_2"], src["sigmas_2"],
-            dst["sigmas_2"], with_candidates=True)
+            dst["sigmas_2"])
         d_rot, d_trans = candidate_pose(moved, weights, attention, cand, 2.0,
                                         weighted_kabsch(moved, corres, weights),
                                         SHIPPED.fine_robust_iterations)
@@ -218,7 +218,7 @@ def test_layer_one_is_solved_point_to_plane_from_its_candidates_and_both_scans_n
             moved = transform_points(src["xyz_1"], rot, trans)
             _, weights, attention, cand, cand_idx = plane.fine_corres_1(
                 moved, src["desc_1"], dst["xyz_1"], dst["desc_1"], src["sigmas_1"],
-                dst["sigmas_1"], with_candidates=True)
+                dst["sigmas_1"])
             normals = symmetric_normals(group_points(dst["normals_1"], cand_idx),
                                         src["normals_1"], rot)
             d_rot, d_trans = plane_pose(moved, weights, attention, cand, normals, 0.3 * factor)
@@ -253,7 +253,7 @@ def test_deskew_solves_layer_one_with_each_scans_revolution_motion(fixture,
                                 for scan, f, w in zip((src, dst), fractions, twists))
             _, weights, attention, _, cand_idx = swept.fine_corres_1(
                 transform_points(src_xyz, rot, trans), src["desc_1"], dst_xyz, dst["desc_1"],
-                src["sigmas_1"], dst["sigmas_1"], with_candidates=True)
+                src["sigmas_1"], dst["sigmas_1"])
             rot, trans, *twists = sweep_pose(
                 src["xyz_1"], fractions[0], weights, attention,
                 group_points(dst["xyz_1"], cand_idx),
@@ -352,8 +352,8 @@ def test_folded_batchnorm_computes_the_same_pyramid(fixture, fixture_checkpoint)
         b = folded.feature_extraction(t(fixture, "src_points"))
         inputs = (t(fixture, "fine_src_xyz_1_transformed"), a["desc_1"], a["xyz_1"], a["desc_1"],
                   a["sigmas_1"], a["sigmas_1"])
-        corres_a, w_a = reference.fine_corres_1(*inputs)
-        corres_b, w_b = folded.fine_corres_1(*inputs)
+        corres_a, w_a, *_ = reference.fine_corres_1(*inputs)
+        corres_b, w_b, *_ = folded.fine_corres_1(*inputs)
     err = np.linalg.norm(a["xyz_1"][0].numpy() - b["xyz_1"][0].numpy(), axis=1)
     assert (err < 1e-3).mean() > 0.99
     assert np.abs(corres_a.numpy() - corres_b.numpy()).max() < 5e-4
