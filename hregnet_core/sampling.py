@@ -93,9 +93,8 @@ def _numba_fps(numba):
     # nnan/ninf/nsz only: no reassociation or contraction, so every float32 result is
     # the one the tensor loop computes; they let the block max vectorise.
     @numba.njit(cache=True, nogil=True, boundscheck=False, fastmath={"nnan", "ninf", "nsz"})
-    def kernel(x0, y0, z0, w0, num_samples, block):
+    def kernel(x0, y0, z0, w0, order, num_samples, block):
         n = x0.shape[0]
-        order = morton_order(x0, y0, z0)
         x, y, z, w = x0[order], y0[order], z0[order], w0[order]
         num_blocks = (n + block - 1) // block
         box_lo, box_hi = np.empty((num_blocks, 3)), np.empty((num_blocks, 3))
@@ -136,7 +135,13 @@ def _numba_fps(numba):
             chosen[i] = last
         return chosen
 
-    return kernel
+    # the order is computed here, not inside ``kernel``: a kernel that calls another kernel
+    # of this closure misses numba's on-disk cache (its key holds the callee, which differs
+    # in every process), and would be compiled again, seconds, at every start
+    def fps(x, y, z, w, num_samples, block):
+        return kernel(x, y, z, w, morton_order(x, y, z), num_samples, block)
+
+    return fps
 
 
 def _fps_numba(points: torch.Tensor, num_samples: int,
