@@ -83,7 +83,7 @@ class ManagedNode:
         params = dict(MANAGED_PARAMS, weights=str(weights))
         arguments = [arg for name, value in params.items()
                      for arg in ("-p", f"{name}:={_ros_value(value)}")]
-        self.log_path = log_path
+        self.log_path, self.weights_path = log_path, weights
         self._log = log_path.open("w")
         self.proc = start_node([*arguments, "-r", f"__ns:={namespace}"], self._log)
         self.client = NodeClient(namespace)
@@ -131,8 +131,10 @@ def _cmdline(pid: int) -> bytes:
 
 
 @pytest.fixture()
-def managed(rclpy_context, fixture_checkpoint, tmp_path):
-    node = ManagedNode("/managed", fixture_checkpoint, tmp_path / "node.log")
+def managed(rclpy_context, tmp_path):
+    """A managed node whose weights file is not there yet (``weights_path``)."""
+    weights = tmp_path / "mounted_later" / "weights.pth"
+    node = ManagedNode("/managed", weights, tmp_path / "node.log")
     yield node
     node.close()
 
@@ -147,9 +149,19 @@ def _publish(node: ManagedNode, scans) -> None:
         node.client.publish(drive_cloud(node.client, k), wait_for_odom_s=ODOM_TIMEOUT_S)
 
 
-def test_a_lifecycle_manager_configures_activates_deactivates_and_cleans_up_the_node(managed):
+def test_a_lifecycle_manager_configures_activates_deactivates_and_cleans_up_the_node(
+        managed, fixture_checkpoint):
     client, lifecycle = managed.client, managed.lifecycle
     assert lifecycle.state() == "unconfigured" and not managed.network_processes()
+    # a configure that fails leaves the node unconfigured, with the reason logged once; it
+    # may be tried again once the cause is gone
+    assert not lifecycle.change("configure")
+    assert lifecycle.state() == "unconfigured" and not managed.network_processes()
+    errors = [line for line in managed.log_path.read_text().splitlines()
+              if "configure failed" in line]
+    assert len(errors) == 1 and str(managed.weights_path) in errors[0]
+    managed.weights_path.parent.mkdir()
+    shutil.copy(fixture_checkpoint, managed.weights_path)
     assert lifecycle.change("configure") and lifecycle.state() == "inactive"
     assert len(managed.network_processes()) == 1  # warm, but not taking clouds
     _publish_unanswered(managed, [0, 1])
@@ -178,25 +190,8 @@ def test_a_lifecycle_manager_configures_activates_deactivates_and_cleans_up_the_
     _publish(managed, [9])  # a new odometry: at initial_pose again
     np.testing.assert_allclose(odometry_pose(client.odom[-1]), np.eye(4), atol=1e-6)
     assert len(managed.network_processes()) == 1
-    assert managed.stop_with_sigint() == 0
-
-
-def test_a_configure_that_fails_leaves_the_node_unconfigured_and_may_be_tried_again(
-        rclpy_context, fixture_checkpoint, tmp_path):  # noqa: F811
-    weights = tmp_path / "mounted_later" / "weights.pth"  # not there yet
-    node = ManagedNode("/late_weights", weights, tmp_path / "node.log")
-    try:
-        assert not node.lifecycle.change("configure")
-        assert node.lifecycle.state() == "unconfigured" and not node.network_processes()
-        errors = [line for line in node.log_path.read_text().splitlines()
-                  if "configure failed" in line]
-        assert len(errors) == 1 and str(weights) in errors[0]
-        weights.parent.mkdir()
-        shutil.copy(fixture_checkpoint, weights)
-        assert node.lifecycle.change("configure") and node.lifecycle.state() == "inactive"
-        assert node.stop_with_sigint() == 0
-    finally:
-        node.close()
+    managed.deactivate()
+    assert managed.stop_with_sigint() == 0  # from inactive (test_node_stop: from active)
 
 
 def test_with_autostart_the_node_is_active_at_once_with_its_lifecycle_services(

@@ -139,7 +139,8 @@ def test_truncated_bag_reports_one_error_and_keeps_what_was_replayed(bag, tmp_pa
     recording = (bag / "bag.mcap").read_bytes()
     (cut / "bag.mcap").write_bytes(recording[: len(recording) * 6 // 10])
     out = tmp_path / "replay"
-    result = _replay(cut, out, ros_env, fixture_checkpoint)
+    # (the network on a thread of the node's: a process of its own changes nothing here)
+    result = _replay(cut, out, ros_env, fixture_checkpoint, "--param", "network_process=false")
     assert result.returncode == 2
     error = result.stderr.strip().splitlines()[-1]
     assert error.startswith("hregnet replay: error:") and "truncated" in error

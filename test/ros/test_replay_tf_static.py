@@ -79,7 +79,7 @@ def test_replay_latches_the_mount_for_a_node_that_starts_after_it(tmp_path, ros_
     result = subprocess.run(
         [sys.executable, "-m", "hregnet_core.cli", "replay", str(bag), "--out", str(out),
          "--param", f"weights={fixture_checkpoint}", "--param", "num_points=1024",
-         "--param", "device=cpu", "--timeout", "60"],
+         "--param", "device=cpu", "--param", "network_process=false", "--timeout", "60"],
         env=ros_env, capture_output=True, text=True, timeout=240)
     assert result.returncode == 0, result.stderr[-2000:]
     log = (out / "node.log").read_text()
