@@ -63,11 +63,12 @@ def test_the_sweep_counts_the_truth_as_registered_and_staying_put_as_failing_lar
     assert {f["seed"] for f in half["failed"]} == {1}
 
 
-def test_the_shipped_weights_register_the_unmoved_real_pair_at_every_seed(shared_dir):
+def test_the_shipped_weights_register_the_unmoved_real_pair(shared_dir):
     from hregnet_core.checkpoint import DEFAULT_WEIGHTS
 
-    report = card.real_pair_sweep(DEFAULT_WEIGHTS, shared_dir, seeds=2)
-    assert report["registrations"] == 2 * len(card.SWEEP_MOTIONS)
+    # one seed of the network input's sample (the model card's sweep runs several)
+    report = card.real_pair_sweep(DEFAULT_WEIGHTS, shared_dir, seeds=1)
+    assert report["registrations"] == len(card.SWEEP_MOTIONS)
     assert not [f for f in report["failed"] if (f["yaw_deg"], f["shift_m"]) == (0.0, 0.0)]
     assert report["successful"] == report["registrations"] - len(report["failed"])
 

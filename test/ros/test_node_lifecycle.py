@@ -105,9 +105,10 @@ class ManagedNode:
         self.client.wait(lambda: self.client.points_pub.get_subscription_count() == 0, 30.0,
                          "the node to unsubscribe from the clouds")
 
-    def stop_with_sigint(self) -> int:
-        """SIGINT, as a launch ends the node -> its exit status."""
-        self.proc.send_signal(signal.SIGINT)
+    def stop(self, signum: int) -> int:
+        """``signum`` (SIGINT as a launch ends the node, SIGTERM as a service manager does)
+        -> its exit status."""
+        self.proc.send_signal(signum)
         return self.proc.wait(EXIT_TIMEOUT_S)
 
     def close(self) -> None:
@@ -191,7 +192,8 @@ def test_a_lifecycle_manager_configures_activates_deactivates_and_cleans_up_the_
     np.testing.assert_allclose(odometry_pose(client.odom[-1]), np.eye(4), atol=1e-6)
     assert len(managed.network_processes()) == 1
     managed.deactivate()
-    assert managed.stop_with_sigint() == 0  # from inactive (test_node_stop: from active)
+    # from inactive (test_node_stop: SIGINT from active, under load)
+    assert managed.stop(signal.SIGTERM) == 0
 
 
 def test_with_autostart_the_node_is_active_at_once_with_its_lifecycle_services(

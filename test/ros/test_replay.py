@@ -153,21 +153,20 @@ def test_truncated_bag_reports_one_error_and_keeps_what_was_replayed(bag, tmp_pa
     ("/kitti/ground_truth", "carries nav_msgs/msg/Odometry, not sensor_msgs/msg/PointCloud2"),
     ("/velodyne_points", "has no topic /velodyne_points"),
 ])
-def test_wrong_topic_fails_with_one_line_before_starting_anything(bag, tmp_path, ros_env,
-                                                                  fixture_checkpoint, topic,
-                                                                  message):
-    out = tmp_path / "replay"
-    result = _replay(bag, out, ros_env, fixture_checkpoint, "--topic", topic)
+def test_wrong_topic_fails_with_one_line_before_starting_anything(bag, tmp_path, hregnet_cli,
+                                                                  topic, message):
+    out = tmp_path / "replay"  # (in this process: nothing of ROS starts)
+    result = hregnet_cli("replay", bag, "--out", out, "--topic", topic)
     assert result.returncode == 2
     assert result.stderr.strip().count("\n") == 0 and message in result.stderr
     assert not out.exists()
 
 
-def test_poses_file_of_another_length_is_refused(bag, tmp_path, ros_env, fixture_checkpoint):
+def test_poses_file_of_another_length_is_refused(bag, tmp_path, hregnet_cli):
     poses = tmp_path / "poses.txt"
     lines = (bag.parent / "kitti" / "poses" / "00.txt").read_text().splitlines()
     poses.write_text("\n".join(lines[2:]) + "\n")  # as for a bag made with --start 2
-    result = _replay(bag, tmp_path / "replay", ros_env, fixture_checkpoint, "--poses", str(poses))
+    result = hregnet_cli("replay", bag, "--out", tmp_path / "replay", "--poses", poses)
     assert result.returncode == 2
     assert f"has {FRAMES - 2} poses but bag" in result.stderr and result.stderr.count("\n") == 1
 
