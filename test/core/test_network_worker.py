@@ -34,9 +34,12 @@ def config(shipped_weights):
                            precision="float32")
 
 
-def _keypoints(config, drive, network=None):
-    """Each network run's layer-1 keypoints over the drive (front end on this thread)."""
-    odometry = OnlineOdometry(Registrar(config), GAP, network=network)
+def _keypoints(config, drive, network=None, share: float = 1.0):
+    """Each network run's layer-1 keypoints over the drive (front end on this thread; the
+    network too, with ``share`` of the detectors' neighbours, unless ``network``)."""
+    registrar = Registrar(config)
+    registrar.use_detector_neighbours(share)
+    odometry = OnlineOdometry(registrar, GAP, network=network)
     runs = []
     for scan, stamp in zip(*drive):
         odometry.process(scan, float(stamp))
@@ -56,14 +59,14 @@ def test_the_detectors_group_the_share_of_the_papers_neighbours_asked_for(config
 
 
 def test_the_process_runs_the_threads_network_with_the_online_share(config, drive):
-    local = _keypoints(config, drive)
-    assert all(k is not None for k in local)
-    for share, same in ((1.0, True), (0.5, False)):
-        process = NetworkProcess(replace(config, online_detector_neighbours=share), kept=FRAMES)
-        try:
-            remote = _keypoints(config, drive, process)
-        finally:
-            process.close()
+    process = NetworkProcess(replace(config, online_detector_neighbours=0.5), kept=FRAMES)
+    try:
+        remote = _keypoints(config, drive, process)
+    finally:
+        process.close()
+    for share, same in ((0.5, True), (1.0, False)):  # the process's, not the paper's
+        local = _keypoints(config, drive, share=share)
+        assert all(k is not None for k in local)
         matches = [np.allclose(a, b, atol=1e-4) for a, b in zip(local, remote)]
         assert all(matches) if same else not any(matches), (share, matches)
 

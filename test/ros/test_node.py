@@ -699,7 +699,8 @@ def test_node_odometry_follows_the_ground_truth_of_a_simulated_drive(rclpy_conte
     log = (tmp_path / "node.log").open("w")
     proc = start_node(["-p", "qos:=reliable", "-p", "num_points:=8192", "-p", "device:=cpu",
                        "-p", "precision:=float32", "-p", f"weights:={shipped_weights}",
-                       "-p", "base_frame:=velodyne", "-r", "__ns:=/accuracy"], log)
+                       "-p", "base_frame:=velodyne", "-p", "network_process:=false",
+                       "-r", "__ns:=/accuracy"], log)  # (the network process: elsewhere)
     client = NodeClient("/accuracy")
     try:
         client.wait_for_node()
