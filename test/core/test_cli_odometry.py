@@ -51,7 +51,7 @@ def test_stride_keeps_every_sth_scan(tmp_path, run_odometry):
     simulate_drive(tmp_path / "kitti", "00", frames=13, seed=914, progress=False)
     result = run_odometry(str(tmp_path / "kitti"), "--sequence", "00", "--out",
                           str(tmp_path / "out"), "--stride", "3", "--frame-gap", "2",
-                          "--refinement", "none", "--json")
+                          "--refinement", "none", "--num-points", "4096", "--json")
     report = json.loads(result.stdout)
     assert report["scans"] == 5 and report["hregnet"]["frames"] == 5  # scans 0, 3, 6, 9, 12
     assert len(kitti.read_poses_kitti(tmp_path / "out" / "trajectory.kitti.txt")) == 5

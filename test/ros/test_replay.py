@@ -100,7 +100,9 @@ def _check_consistent(out: Path, bag_stamps: list[int]) -> dict:
 
 def test_rate_replay_accounts_for_every_scan(bag, tmp_path, ros_env, fixture_checkpoint):
     out = tmp_path / "replay"
-    result = _replay(bag, out, ros_env, fixture_checkpoint, "--rate", "2")
+    # online, the network on the node's thread (its own process: test_node_lifecycle, stop_soak)
+    result = _replay(bag, out, ros_env, fixture_checkpoint, "--rate", "2",
+                     "--param", "network_process=false")
     assert result.returncode == 0, result.stderr[-2000:]
     stamps = _bag_stamps(bag)
     summary = _check_consistent(out, stamps)
