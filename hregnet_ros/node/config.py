@@ -19,7 +19,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from hregnet_core.config import RegistrarConfig
+from hregnet_core.config import RegistrarConfig, check_setting
 from hregnet_core.odometry import PlausibilityLimits, VerificationLimits
 
 QOS_PROFILES = ("sensor_data", "reliable")
@@ -40,9 +40,12 @@ REGISTRAR_PARAMETERS = ("weights", "device", "num_points", "voxel_size", "min_ra
                         "refinement", "network_alone", "deskew", "deskew_spin", "deskew_start")
 
 
-def _param(default, description: str, *, range_: tuple | None = None, runtime: bool = False):
-    """A field with its parameter's description, range (from, to) and run-time changeability."""
-    metadata = {"description": description, "range": range_, "runtime": runtime}
+def _param(default, description: str, *, range_: tuple | None = None, runtime: bool = False,
+           choices: tuple | None = None):
+    """A field with its parameter's description, range (from, to), choices and run-time
+    changeability (``RegistrarConfig``'s metadata keys: ``check_setting`` checks both)."""
+    metadata = {"description": description, "range": range_, "runtime": runtime,
+                "choices": choices}
     if isinstance(default, list):
         return field(default_factory=lambda: list(default), metadata=metadata)
     if is_dataclass(default):  # a group of parameters (frozen)
@@ -85,7 +88,7 @@ class NodeConfig(RegistrarParameters):
                                      "process of its own (network_process) | lockstep: "
                                      "every scan waits for its frame-gap registration "
                                      "(offline evaluation; always so without GICP: refinement "
-                                     "none or paper)")
+                                     "none or paper)", choices=SCHEDULES)
     network_process: bool = _param(True, "With schedule online, the network runs in a process "
                                          "of its own, at a lower priority (false: on a thread "
                                          "of the node's, where it and the front end wait for "
@@ -139,7 +142,7 @@ class NodeConfig(RegistrarParameters):
                                      "matches every publisher, e.g. drivers and ros2 bag play of "
                                      "their recordings, which offers the QoS in the bag's "
                                      "metadata) | reliable (no loss, but matches only reliable "
-                                     "publishers)")
+                                     "publishers)", choices=QOS_PROFILES)
     loop_reset_s: float = _param(3.0, "A cloud stamped before the last scan is dropped (out of "
                                       f"order) unless it is more than {RESTART_PERIODS} scan "
                                       "periods or this "
@@ -182,11 +185,12 @@ class NodeConfig(RegistrarParameters):
 
     def validate(self) -> None:
         """Raise ValueError (one line) naming the first parameter with an impossible value:
-        the node's own here, the registrar's by ``RegistrarConfig.validate``."""
+        the node's own here (each one's choices and range by ``check_setting``, as the
+        registrar's), the registrar's by ``RegistrarConfig.validate``."""
+        for f in fields(NodeConfig):
+            if f.name not in REGISTRAR_PARAMETERS:
+                check_setting(f.name, f, getattr(self, f.name))
         checks = [
-            (self.frame_gap >= 1, "frame_gap must be at least 1"),
-            (self.qos in QOS_PROFILES, f"qos must be one of {', '.join(QOS_PROFILES)}"),
-            (self.schedule in SCHEDULES, f"schedule must be one of {', '.join(SCHEDULES)}"),
             (len(self.base_to_lidar) == 6, "base_to_lidar needs 6 numbers: x y z roll pitch yaw"),
             (len(self.initial_pose) == 6, "initial_pose needs 6 numbers: x y z roll pitch yaw"),
             (all(map(math.isfinite, [*self.base_to_lidar, *self.initial_pose])),
@@ -194,16 +198,8 @@ class NodeConfig(RegistrarParameters):
             (len(self.twist_covariance) == 2
              and all(math.isfinite(v) and v >= 0 for v in self.twist_covariance),
              "twist_covariance needs 2 finite variances, not negative: linear angular"),
-            (self.position_covariance >= 0 and self.orientation_covariance >= 0,
-             "covariances must not be negative"),
-            (self.fallback_covariance_scale >= 1, "fallback_covariance_scale must be >= 1"),
-            (self.loop_reset_s >= 0, "loop_reset_s must not be negative"),
-            (self.mount_timeout_s >= 0, "mount_timeout_s must not be negative"),
-            (self.stale_input_s >= 0, "stale_input_s must not be negative"),
-            (self.error_after_failures >= 0, "error_after_failures must not be negative"),
             (self.max_speed > 0 and self.max_yaw_rate > 0,
              "max_speed and max_yaw_rate must be > 0"),
-            (0 <= self.min_observability <= 1, "min_observability must be in 0..1"),
             (bool(self.odom_frame) and bool(self.base_frame),
              "odom_frame and base_frame must be set"),
         ]
