@@ -66,6 +66,7 @@ class NodeClient:
         self.node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diagnostics, 10)
         self.executor = SingleThreadedExecutor()
         self.executor.add_node(self.node)
+        self._services = {}
         self._closing = threading.Event()
         self._spinner = threading.Thread(target=self._spin, daemon=True)
         self._spinner.start()
@@ -86,6 +87,34 @@ class NodeClient:
             if time.monotonic() > deadline:
                 raise TimeoutError(f"timed out after {timeout_s} s waiting for {what}")
             time.sleep(0.005)
+
+    def call(self, service_type, name: str, request, timeout_s: float = 30.0,
+             resend_s: float | None = 5.0):
+        """Call the service ``name`` of ``service_type`` with ``request`` -> its response.
+
+        Fast DDS drops a service's answer when the server has not yet matched the caller's
+        reader, which can happen to a first call soon after discovery on a loaded machine;
+        so the request is sent again each ``resend_s`` seconds until one is answered (None:
+        once, for a request that must not be repeated). TimeoutError after ``timeout_s``.
+        One client per service name is kept for later calls.
+        """
+        service = self._services.get(name)
+        if service is None:
+            service = self._services[name] = self.node.create_client(service_type, name)
+        if not service.wait_for_service(timeout_sec=timeout_s):
+            raise TimeoutError(f"timed out after {timeout_s} s waiting for {name}")
+        deadline = time.monotonic() + timeout_s
+        while True:
+            future = service.call_async(request)
+            wait_s = min(resend_s or timeout_s, max(deadline - time.monotonic(), 0.0))
+            try:
+                self.wait(future.done, wait_s, f"{name}'s answer")
+                return future.result()
+            except TimeoutError:
+                service.remove_pending_request(future)
+                if resend_s is None or time.monotonic() >= deadline:
+                    raise TimeoutError(f"timed out after {timeout_s} s waiting for "
+                                       f"{name}'s answer") from None
 
     def wait_for_node(self, timeout_s: float = 60.0) -> None:
         """Wait until registration_node subscribes to the clouds."""

@@ -151,12 +151,7 @@ def drive_cloud(client, k: int, t_s: float | None = None, frame_id: str = "velod
 def reset(client, service_name: str = "/registration_node/reset"):
     from std_srvs.srv import Trigger
 
-    service = client.node.create_client(Trigger, service_name)
-    assert service.wait_for_service(timeout_sec=10.0)
-    future = service.call_async(Trigger.Request())
-    client.wait(future.done, 30.0, "the reset response")
-    client.node.destroy_client(service)
-    return future.result()
+    return client.call(Trigger, service_name, Trigger.Request())
 
 
 # --- the shared node ------------------------------------------------------------------

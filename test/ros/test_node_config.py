@@ -165,15 +165,10 @@ def _set(node, client, **values):
     from rcl_interfaces.srv import SetParameters
     from rclpy.parameter import Parameter
 
-    service = client.node.create_client(SetParameters,
-                                        f"{node.get_fully_qualified_name()}/set_parameters")
-    assert service.wait_for_service(timeout_sec=10.0)
     request = SetParameters.Request(parameters=[
         Parameter(name, value=value).to_parameter_msg() for name, value in values.items()])
-    future = service.call_async(request)
-    client.wait(future.done, 10.0, "the set_parameters response")
-    client.node.destroy_client(service)
-    return future.result().results
+    return client.call(SetParameters, f"{node.get_fully_qualified_name()}/set_parameters",
+                       request).results
 
 
 def test_read_only_parameters_refuse_a_change_and_keep_their_value(rclpy_context):

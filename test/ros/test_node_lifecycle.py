@@ -54,25 +54,26 @@ class Lifecycle:
     as a lifecycle manager calls them."""
 
     def __init__(self, client: NodeClient, name: str):
-        self._client = client
-        self._change = client.node.create_client(ChangeState, f"{name}/change_state")
-        self._get = client.node.create_client(GetState, f"{name}/get_state")
-        for service in (self._change, self._get):
-            assert service.wait_for_service(timeout_sec=60.0), service.srv_name
+        self._client, self._name = client, name
+        # a first call of each service, repeated until answered (see NodeClient.call), so
+        # that the transitions, which must not be sent twice, are sent once: the state, and
+        # a transition of no such label, which the node refuses and changes nothing for
+        self.state()
+        probe = ChangeState.Request(transition=Transition(label="no_such_transition"))
+        assert not self._call(ChangeState, "change_state", probe).success
 
-    def _call(self, service, request):
-        future = service.call_async(request)
-        self._client.wait(future.done, TRANSITION_TIMEOUT_S, f"{service.srv_name}'s answer")
-        return future.result()
+    def _call(self, service_type, service: str, request, resend_s: float | None = 5.0):
+        return self._client.call(service_type, f"{self._name}/{service}", request,
+                                 TRANSITION_TIMEOUT_S, resend_s)
 
     def state(self) -> str:
         """The node's state: unconfigured, inactive, active or finalized."""
-        return self._call(self._get, GetState.Request()).current_state.label
+        return self._call(GetState, "get_state", GetState.Request()).current_state.label
 
     def change(self, transition: str) -> bool:
         """Ask for ``transition`` (configure, activate, deactivate, cleanup) -> its success."""
         request = ChangeState.Request(transition=Transition(id=TRANSITIONS[transition]))
-        return self._call(self._change, request).success
+        return self._call(ChangeState, "change_state", request, resend_s=None).success
 
 
 class ManagedNode:
