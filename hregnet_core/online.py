@@ -7,7 +7,8 @@ So the work is split in two (``OnlineOdometry``):
 Front end, every scan (``process``), about 25 ms:
 
 1. Prepare the scan without the network: its network input, degeneracy check and GICP
-   input.
+   input. GICP's work here and in 3 runs on every thread, and the network is paused
+   meanwhile (``network.paused``: its process is stopped, see ``network_worker``).
 2. Predict its pose at constant velocity from the last two scans (corrected by the
    network where it reached them).
 3. Consecutive constraint: GICP of scan k into k-1 from the prediction, and from the
@@ -167,8 +168,9 @@ class OnlineOdometry(FrameGapOdometry):
 
     def extract(self, points, times_s: np.ndarray | None = None):
         """The front end's preparation of a raw scan (no network), deskewed as
-        ``FrameGapOdometry.extract``."""
-        return self.registrar.extract_front(points, **self._deskew_inputs(times_s))
+        ``FrameGapOdometry.extract``; the network is paused while GICP's input is made."""
+        return self.registrar.extract_front(points, **self._deskew_inputs(times_s),
+                                            exclusive=self.network.paused)
 
     def process(self, points: np.ndarray, stamp_s: float,
                 times_s: np.ndarray | None = None) -> OdometryStep:
@@ -226,16 +228,18 @@ class OnlineOdometry(FrameGapOdometry):
         sweep's best move about it. The better fit, verified."""
         guess = np.linalg.inv(last.sensor_pose) @ prior
         try:
-            refined, name = self.registrar.refine(features, last.features, guess), "prior"
-            usual = last.motion.fitness - SWEEP_BELOW_FITNESS if last.motion else 1.0
-            if refined.fitness < usual:
-                # without a velocity (the second scan, or after a prediction): shifts too
-                moves = TURNS if last.motion is not None else TURNS_AND_SHIFTS
-                move = self.registrar.sweep(features, last.features, guess, moves)
-                if move:
-                    other = self.registrar.refine(features, last.features, guess @ moves[move])
-                    if other.fitness > refined.fitness:
-                        refined, name = other, move
+            with self.network.paused():
+                refined, name = self.registrar.refine(features, last.features, guess), "prior"
+                usual = last.motion.fitness - SWEEP_BELOW_FITNESS if last.motion else 1.0
+                if refined.fitness < usual:
+                    # without a velocity (the second scan, or after a prediction): shifts too
+                    moves = TURNS if last.motion is not None else TURNS_AND_SHIFTS
+                    move = self.registrar.sweep(features, last.features, guess, moves)
+                    if move:
+                        other = self.registrar.refine(features, last.features,
+                                                      guess @ moves[move])
+                        if other.fitness > refined.fitness:
+                            refined, name = other, move
         except Exception as exc:  # a failing registration must not end the odometry
             rejected["consecutive"] = f"refinement raised {type(exc).__name__}: {exc}"
             return None

@@ -22,6 +22,7 @@ source is a different input to the network, whose misses depend on it.
 """
 from __future__ import annotations
 
+import contextlib
 import itertools
 import math
 import time
@@ -196,17 +197,21 @@ class Registrar:
         return xyz, xyz, xyz
 
     def extract_front(self, points, *, times_s: np.ndarray | None = None,
-                      motion: RevolutionMotion | None = None) -> ScanFeatures:
+                      motion: RevolutionMotion | None = None,
+                      exclusive=contextlib.nullcontext) -> ScanFeatures:
         """What the online front end needs of a scan, without the network: its network
         input and its GICP input (``pyramid`` stays None until ``extract_pyramid``; the
         degeneracy check is GICP's own, ``degeneracy.information_observability``).
-        ValueError where too sparse, as ``extract``; deskewed as there."""
+        ValueError where too sparse, as ``extract``; deskewed as there. ``exclusive()``
+        is entered around the GICP input's preparation, which runs on every thread."""
         if self.refinement != "gicp":
             raise ValueError("the online front end needs refinement 'gicp'")
         start = time.perf_counter()
         cropped, voxels, xyz = self._inputs(self.deskew.apply(points, times_s, motion))
+        with exclusive():
+            refine_input = self._gicp_input(cropped, voxels)
         return ScanFeatures(None, len(xyz), (time.perf_counter() - start) * 1e3, None,
-                            self._gicp_input(cropped, voxels), xyz)
+                            refine_input, xyz)
 
     def use_detector_neighbours(self, share: float) -> None:
         """Let the keypoint detectors group ``share`` of the paper's neighbours (64, 32, 16

@@ -1,9 +1,18 @@
 """The online schedule's network process: the same network as on the front end's thread,
 except that its keypoint detectors group ``online_detector_neighbours`` of the paper's
-neighbours (GICP refines its pose)."""
+neighbours (GICP refines its pose); stopped while the front end places a scan, and gone
+with the thread that started it."""
 from __future__ import annotations
 
+import contextlib
+import subprocess
+import sys
+import textwrap
+import threading
+import time
 from dataclasses import replace
+from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -58,12 +67,48 @@ def test_the_detectors_group_the_share_of_the_papers_neighbours_asked_for(config
     assert [d.k for d in detectors] == [64, 32, 16]
 
 
-def test_the_process_runs_the_threads_network_with_the_online_share(config, drive):
-    process = NetworkProcess(replace(config, online_detector_neighbours=0.5), kept=FRAMES)
+def _state(pid: int) -> str:
+    """A process's state letter (T: stopped; "" once gone)."""
     try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except FileNotFoundError:
+        return ""
+
+
+def test_the_process_waits_while_paused_and_runs_the_threads_network_with_the_online_share(
+        config, drive):
+    process = NetworkProcess(replace(config, online_detector_neighbours=0.5), kept=FRAMES)
+    pid = process._process.pid
+    try:
+        # paused, a job waits for an answer; it comes when the last (nested) block ends
+        registrar = Registrar(config)
+        with pytest.raises(LookupError, match="entered"):  # the front end's GICP pauses it
+
+            @contextlib.contextmanager
+            def entered():
+                raise LookupError("entered")
+                yield
+
+            registrar.extract_front(drive[0][0], exclusive=entered)
+        points = registrar.extract_front(drive[0][0]).points
+        job = SimpleNamespace(generation=-1, target=None,
+                              scan=SimpleNamespace(index=0, features=SimpleNamespace(
+                                  points=points)))
+        answers = []
+        worker = threading.Thread(target=lambda: answers.append(process.run(job, 0.0)))
+        with process.paused():
+            assert _state(pid) == "T"
+            with process.paused():
+                worker.start()
+            worker.join(2.0)
+            assert not answers and _state(pid) == "T"
+        worker.join(60.0)
+        assert answers and answers[0].keypoints is not None and _state(pid) in ("R", "S")
         remote = _keypoints(config, drive, process)
     finally:
-        process.close()
+        with process.paused():  # the request to end reaches a stopped child
+            process.close()
+    assert process._process.exitcode == 0
     for share, same in ((0.5, True), (1.0, False)):  # the process's, not the paper's
         local = _keypoints(config, drive, share=share)
         assert all(k is not None for k in local)
@@ -75,3 +120,25 @@ def test_the_share_must_lie_in_zero_to_one():
     for share in (0.0, 1.5):
         with pytest.raises(ValueError, match="online_detector_neighbours"):
             RegistrarConfig(online_detector_neighbours=share).validate()
+
+
+ORPHAN = textwrap.dedent("""
+    import os, sys
+    from hregnet_core.config import RegistrarConfig
+    from hregnet_core.network_worker import NetworkProcess
+    process = NetworkProcess(RegistrarConfig(weights=sys.argv[1], num_points=1024, threads=1),
+                             kept=2)
+    process.paused().__enter__()
+    print(process._process.pid, flush=True)
+    os._exit(0)  # no close: as when the node is killed while the network is stopped
+""")
+
+
+def test_a_stopped_network_process_ends_with_the_process_that_started_it(shipped_weights):
+    out = subprocess.run([sys.executable, "-c", ORPHAN, str(shipped_weights)], check=True,
+                         capture_output=True, text=True, timeout=300).stdout
+    pid = int(out.split()[-1])
+    deadline = time.monotonic() + 30.0
+    while _state(pid) not in ("", "Z") and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert _state(pid) in ("", "Z"), f"the stopped child {pid} outlived its parent"

@@ -8,6 +8,7 @@ wants (a network slower than the LiDAR).
 """
 from __future__ import annotations
 
+import contextlib
 import math
 import threading
 from dataclasses import dataclass
@@ -16,8 +17,9 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
+from hregnet_core.network_worker import LocalNetwork
 from hregnet_core.odometry import se3_log
-from hregnet_core.online import OnlineOdometry
+from hregnet_core.online import OnlineOdometry, stream_online
 from hregnet_core.refinement import Refined
 from hregnet_core.transforms import yaw_matrix
 
@@ -62,11 +64,20 @@ class DriftingRegistrar:
         self.waiting = threading.Event()
         self.retry_budget_ms = 0.0
         self.network_pairs: list[tuple[int, int]] = []
+        # (what ran: GICP's input, refine, sweep, best_refined; on which thread; whether
+        # paused() said so)
+        self.calls: list[tuple[str, str, bool]] = []
+        self.paused = lambda: False
 
     def truth(self, source, target):
         return np.linalg.inv(self.sensor_poses[target.index]) @ self.sensor_poses[source.index]
 
-    def extract_front(self, points):
+    def _record(self, name: str) -> None:
+        self.calls.append((name, threading.current_thread().name, self.paused()))
+
+    def extract_front(self, points, exclusive=contextlib.nullcontext):
+        with exclusive():
+            self._record("GICP's input")
         return Features(int(points[0, 0]))
 
     def extract_pyramid(self, features):
@@ -74,9 +85,14 @@ class DriftingRegistrar:
         return features
 
     def sweep(self, source, target, guess, moves):
+        self._record("sweep")
         return ""
 
     def refine(self, source, target, initial):
+        self._record("refine")
+        return self._refine(source, target, initial)
+
+    def _refine(self, source, target, initial):
         truth = self.truth(source, target)
         apart = np.linalg.inv(initial) @ truth
         if not (np.linalg.norm(apart[:3, 3]) < BASIN_M
@@ -87,7 +103,8 @@ class DriftingRegistrar:
         return Refined(truth, 0.8, np.diag([1e5] * 3 + [1e7] * 3), True)
 
     def best_refined(self, source, target, guesses):
-        fits = [(self.refine(source, target, guess), name) for name, guess in guesses.items()]
+        self._record("best_refined")
+        fits = [(self._refine(source, target, guess), name) for name, guess in guesses.items()]
         return max(fits, key=lambda fit: fit[0].fitness)
 
     def network_registration(self, source, target):
@@ -233,6 +250,40 @@ def test_a_frame_gap_constraint_repairs_a_scan_the_front_end_could_not_place():
     # the published poses have taken it up: what is left is the front end's drift since the
     # frame-gap targets (1 cm a scan), not the 3 m
     assert error_m(last.pose, truth[29]) < 0.1
+
+
+class PausingNetwork(LocalNetwork):
+    """The network on the caller's thread, which counts the blocks that pause it."""
+
+    def __init__(self, registrar):
+        super().__init__(registrar)
+        self.pauses = 0
+
+    @contextlib.contextmanager
+    def paused(self):
+        self.pauses += 1
+        try:
+            yield
+        finally:
+            self.pauses -= 1
+
+
+def test_the_network_is_paused_while_the_front_ends_gicp_runs_and_only_then():
+    truth = curve(12)
+    registrar = DriftingRegistrar(truth)
+    network = PausingNetwork(registrar)
+    registrar.paused = lambda: network.pauses > 0
+    sweep = registrar.sweep
+    registrar.sweep = lambda *args: sweep(*args) or next(iter(args[-1]))  # a turn fits better
+    drive = stream_online(OnlineOdometry(registrar, frame_gap=4, network=network),
+                          [scan(i) for i in range(12)], [i * DT_S for i in range(12)],
+                          rate=20.0)
+    assert len(drive.steps) == 12 and network.pauses == 0
+    front = {(name, paused) for name, thread, paused in registrar.calls if thread != "network"}
+    back = {(name, paused) for name, thread, paused in registrar.calls if thread == "network"}
+    assert front == {("GICP's input", True), ("refine", True), ("sweep", True)}
+    # the frame-gap constraint's GICP runs beside the front end
+    assert ("best_refined", False) in back and all(not paused for _, paused in back)
 
 
 def test_online_odometry_needs_a_refining_registrar():

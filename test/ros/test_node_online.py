@@ -61,7 +61,7 @@ class HeldNetworkRegistrar:
     def truth(self, source, target):
         return np.linalg.inv(self.sensor_poses[target.index]) @ self.sensor_poses[source.index]
 
-    def extract_front(self, points):
+    def extract_front(self, points, exclusive=None):
         return Scan(int(round(points[0, 0])))
 
     def extract_pyramid(self, features):
