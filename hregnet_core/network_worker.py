@@ -11,7 +11,7 @@ waits for its slowest part, so that on two cores one part sharing a core with th
 even a lower-priority one, nearly doubled the front end's time. Stopped for those 20-40 ms
 a scan, the network leaves GICP every core, and runs beside the front end's other steps
 (decoding, the voxel grid, publishing), which take one core (the README's online section
-gives the figures).
+gives the figures). The retries' time budget counts the time it is stopped.
 
 Both answer ``run(job, retry_budget_ms)`` with a ``NetworkAnswer``: the network's
 registration of the job's scan into its target (None without a target) and the scan's

@@ -31,13 +31,15 @@ def test_bench_online_reports_coverage_lag_and_the_neighbours_figures(tmp_path,
                                                                       hregnet_cli):
     simulate_drive(tmp_path, "00", frames=8, seed=4, progress=False,
                    scanner=ScannerConfig(azimuth_steps=900))
+    # at a quarter of the rate, so that beside the busy process too the network (stopped
+    # during each scan's GICP) finishes a frame-gap pair within the 8 scans
     result = hregnet_cli(
         "bench", "--root", tmp_path, "--frames", "8", "--frame-gap", "2", "--warmup", "1",
-        "--num-points", "2048", "--weights", fixture_checkpoint, "--online", "--rate", "0.5",
+        "--num-points", "2048", "--weights", fixture_checkpoint, "--online", "--rate", "0.25",
         "--neighbour", "--json")
     assert result.returncode == 0, result.stderr[-2000:]
     report = json.loads(result.stdout)
-    assert report["schedule"] == "online" and report["rate"] == 0.5
+    assert report["schedule"] == "online" and report["rate"] == 0.25
     assert 0 < report["frame_gap_coverage"] <= 1 and report["network_runs"] >= 1
     assert report["hregnet"]["frames"] == 8  # every scan placed
     near = report["neighbour"]
