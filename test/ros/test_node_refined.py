@@ -83,7 +83,8 @@ class CorridorRegistrar:
     def extract(self, points):
         return Scan(int(round(points[0, 0])))
 
-    extract_front = extract
+    def extract_front(self, points, exclusive=None):
+        return self.extract(points)
 
     def extract_pyramid(self, features):
         features.pyramid = {}
