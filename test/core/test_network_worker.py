@@ -75,6 +75,17 @@ def _state(pid: int) -> str:
         return ""
 
 
+def _comes_to(pid: int, states: tuple[str, ...], timeout_s: float = 10.0) -> bool:
+    """Whether the process reaches one of ``states`` within ``timeout_s`` (a signal takes
+    effect when the kernel next runs it, not when it is sent)."""
+    deadline = time.monotonic() + timeout_s
+    while _state(pid) not in states:
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.01)
+    return True
+
+
 def test_the_process_waits_while_paused_and_runs_the_threads_network_with_the_online_share(
         config, drive):
     process = NetworkProcess(replace(config, online_detector_neighbours=0.5), kept=FRAMES)
@@ -97,7 +108,7 @@ def test_the_process_waits_while_paused_and_runs_the_threads_network_with_the_on
         answers = []
         worker = threading.Thread(target=lambda: answers.append(process.run(job, 0.0)))
         with process.paused():
-            assert _state(pid) == "T"
+            assert _comes_to(pid, ("T",))
             with process.paused():
                 worker.start()
             worker.join(2.0)
@@ -138,7 +149,4 @@ def test_a_stopped_network_process_ends_with_the_process_that_started_it(shipped
     out = subprocess.run([sys.executable, "-c", ORPHAN, str(shipped_weights)], check=True,
                          capture_output=True, text=True, timeout=300).stdout
     pid = int(out.split()[-1])
-    deadline = time.monotonic() + 30.0
-    while _state(pid) not in ("", "Z") and time.monotonic() < deadline:
-        time.sleep(0.1)
-    assert _state(pid) in ("", "Z"), f"the stopped child {pid} outlived its parent"
+    assert _comes_to(pid, ("", "Z"), 30.0), f"the stopped child {pid} outlived its parent"
