@@ -5,11 +5,13 @@ load with ``strict=True``. The 1x1 convolutions are applied as matrix products o
 channels-last features ``[..., C]`` (``pointwise``): the same function, laid out so that the
 reductions over channels and neighbours run over contiguous memory. Data path, top-down:
 ``FeatureExtraction`` (three layers of ``KeypointDetector`` + ``DescriptorExtractor``) on each
-cloud, then ``CoarseMatcher`` on layer 3, weighted Kabsch, ``FineMatcher`` on layer 2 then
-layer 1, each refining the pose.
+cloud, then ``CoarseMatcher`` on layer 3 and its pose, ``FineMatcher`` on layer 2 then layer
+1, each refining the pose. Each pose is solved from the matcher's correspondences by the
+network's ``solve`` (``PaperSolve``: the paper's weighted Kabsch).
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import NamedTuple
 
 import torch
@@ -26,17 +28,6 @@ from hregnet_core.sampling import (
     knn,
     square_distance,
 )
-from hregnet_core.solvers import (
-    SolverSettings,
-    candidate_pose,
-    consensus_pose,
-    keypoint_normals,
-    more_agreed,
-    plane_pose,
-    sweep_pose,
-    symmetric_normals,
-)
-from hregnet_core.sweep import deskew, revolution_fraction
 
 # (keypoints M, neighbours k, input feature channels, detector MLP widths, descriptor dim)
 LAYERS = {
@@ -449,40 +440,71 @@ def transform_points(xyz: torch.Tensor, rot: torch.Tensor, trans: torch.Tensor) 
     return torch.matmul(xyz, rot.transpose(1, 2)) + trans.unsqueeze(1)
 
 
+def compose(d_rot: torch.Tensor, d_trans: torch.Tensor, rot: torch.Tensor,
+            trans: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The pose increment ``d_rot [B, 3, 3]``, ``d_trans [B, 3]`` after the pose ``rot``,
+    ``trans``: ``(R [B, 3, 3], t [B, 3])``."""
+    return (torch.matmul(d_rot, rot),
+            torch.matmul(d_rot, trans.unsqueeze(-1)).squeeze(-1) + d_trans)
+
+
+@dataclass(frozen=True)
+class PaperSolve:
+    """How ``HRegNet`` solves each layer's pose from its matcher's ``Correspondences``, as
+    the paper does: one weighted SVD (``weighted_kabsch``) of the virtual points, for the
+    coarse layer's pose and for each fine layer's increment; nothing read of a scan beyond
+    its pyramid. Training uses it.
+
+    The network's one seam: an inference may pass another solve that overrides these
+    methods (``solvers.CandidateSolve`` solves again from the matchers' candidates).
+    """
+
+    def pyramid_extras(self, pyramid: dict, points: torch.Tensor, knn_backend: str,
+                       tree=None) -> dict:
+        """What the solve reads of a scan beyond ``FeatureExtraction``'s ``pyramid`` of its
+        ``points [B, N, 3]`` (``HRegNet.extract`` adds it): nothing."""
+        return {}
+
+    def coarse_pose(self, src_xyz: torch.Tensor, coarse: Correspondences):
+        """The coarse layer's pose ``(R [B, 3, 3], t [B, 3])`` of the keypoints ``src_xyz
+        [B, N, 3]`` from the coarse matcher's ``coarse`` correspondences."""
+        return weighted_kabsch(src_xyz, coarse.points, coarse.weights)
+
+    def fine_pose(self, network: HRegNet, layer: int, src: dict, dst: dict,
+                  rot: torch.Tensor, trans: torch.Tensor, out: dict):
+        """Fine ``layer``'s pose from the pose so far ``rot [B, 3, 3]``, ``trans [B, 3]``:
+        the layer's matcher from that pose (``HRegNet.fine_match``), then the pose
+        increment of the moved keypoints (``fine_increment``). Returns the pose and the
+        ``Correspondences`` that gave it; ``out``: where a solve writes outputs of its own."""
+        moved, matched = network.fine_match(layer, src, dst, rot, trans)
+        return (*compose(*self.fine_increment(moved, matched), rot, trans), matched)
+
+    def fine_increment(self, moved: torch.Tensor, matched: Correspondences):
+        """A fine layer's pose increment ``(R [B, 3, 3], t [B, 3])`` of its keypoints
+        ``moved [B, N, 3]`` by the pose so far, from the layer's ``matched``
+        correspondences."""
+        return weighted_kabsch(moved, matched.points, matched.weights)
+
+
 class HRegNet(nn.Module):
     """The full network; ``HRegNet()`` is the paper's KITTI configuration with exact FPS.
 
     ``knn_backend`` (``torch``/``kdtree``) and ``fps_backend`` (``auto``/``torch``/``numba``
     exact, ``bucket`` approximate for layer 1) choose implementations, not the architecture.
-    ``coarse_robust_m`` and ``fine_robust_m`` above 0 solve the coarse layer's and each fine
-    layer's pose again from the candidates at that scale (``candidate_pose``: an inference
-    choice, not the paper's; 0: the paper's single weighted SVD, which training uses).
-    ``plane_m`` above 0 solves layer 1's pose point-to-plane instead, at that scale, its matcher
-    run once per ``solver.plane_pass_scales`` (``plane_pose``; ``extract`` then adds the target
-    normals ``normals_1`` that it needs). ``deskew`` (with ``plane_m``) takes the scans as a
-    moving spinning LiDAR records them and solves each one's motion during its revolution with
-    layer 1's pose (``sweep_pose``; ``hregnet_core.sweep``). ``layer1_keypoints`` above the
-    paper's 1024 samples that many layer-1 keypoints for layer 1's matching, and the paper's
-    first 1024 for layers 2 and 3 (``FeatureExtraction``; an inference choice for the plane
-    solve, which more correspondences steady). ``coarse_hypotheses`` above 0 (with
-    ``coarse_robust_m``) starts the coarse robust solve from the consensus of that many
-    three-correspondence hypotheses where more keypoints agree with it than with the weighted
-    SVD's pose (``consensus_pose``). These solves are in ``hregnet_core.solvers``; ``solver``
-    holds their tuned values (``SolverSettings``).
+    ``layer1_keypoints`` above the paper's 1024 samples that many layer-1 keypoints for layer
+    1's matching, and the paper's first 1024 for layers 2 and 3 (``FeatureExtraction``; an
+    inference choice for the point-to-plane solve, which more correspondences steady).
+    ``solve`` solves each layer's pose from its matcher's correspondences: the paper's
+    (``PaperSolve``) or another (``solvers.CandidateSolve``).
 
     ``forward(src [B, N, 3], dst [B, N, 3])`` returns ``rotation_{1,2,3} [B, 3, 3]`` and
     ``translation_{1,2,3} [B, 3]`` (layer 3 = coarse, layer 1 = final), mapping src into dst.
     """
 
     def __init__(self, knn_backend: str = "torch", fps_backend: str = "auto",
-                 coarse_robust_m: float = 0.0, fine_robust_m: float = 0.0,
-                 plane_m: float = 0.0, deskew: bool = False, layer1_keypoints: int = 0,
-                 coarse_hypotheses: int = 0, solver: SolverSettings = SolverSettings()):
+                 layer1_keypoints: int = 0, solve: PaperSolve = PaperSolve()):
         super().__init__()
-        self.solver = solver
-        self.coarse_robust_m, self.fine_robust_m = coarse_robust_m, fine_robust_m
-        self.coarse_hypotheses = coarse_hypotheses
-        self.plane_m, self.deskew, self.knn_backend = plane_m, deskew, knn_backend
+        self.solve, self.knn_backend = solve, knn_backend
         self.feature_extraction = FeatureExtraction(knn_backend, fps_backend, layer1_keypoints)
         self.coarse_corres = CoarseMatcher(LAYERS[3][4])
         self.fine_corres_2 = FineMatcher(LAYERS[2][4], knn_backend)
@@ -490,16 +512,14 @@ class HRegNet(nn.Module):
 
     def extract(self, points: torch.Tensor, tree=None) -> dict:
         """One scan's feature pyramid ``[1, N, 3]`` -> ``FeatureExtraction``'s dict plus the
-        coarse layer's neighbour-aware descriptors ``nb_desc_3``: all that ``match`` reads
-        of a scan, so that a scan's pyramid is computed once and serves every pair.
-        ``tree``: a KD-tree of ``points`` for layer 1's kNN (the kdtree backend). With
-        ``plane_m``, also layer 1's keypoint normals ``normals_1`` (``keypoint_normals``)."""
+        coarse layer's neighbour-aware descriptors ``nb_desc_3`` and what the solve reads
+        (``PaperSolve.pyramid_extras``): all that ``match`` reads of a scan, so that a
+        scan's pyramid is computed once and serves every pair. ``tree``: a KD-tree of
+        ``points`` for layer 1's kNN (the kdtree backend)."""
         pyramid = self.feature_extraction(points, tree)
         pyramid["nb_desc_3"] = self.coarse_corres.neighbour_aware(pyramid["xyz_3"],
                                                                  pyramid["desc_3"])
-        if self.plane_m > 0:
-            pyramid["normals_1"] = keypoint_normals(pyramid["xyz_1"], points, self.knn_backend,
-                                                    tree, self.solver.normal_k)
+        pyramid.update(self.solve.pyramid_extras(pyramid, points, self.knn_backend, tree))
         return pyramid
 
     def set_precision(self, features: torch.dtype | None, matchers: torch.dtype | None,
@@ -515,112 +535,40 @@ class HRegNet(nn.Module):
 
     def match(self, src: dict, dst: dict) -> dict:
         """Coarse-to-fine registration of two feature pyramids (see ``extract``)."""
-        robust = self.coarse_robust_m > 0
         coarse = self.coarse_corres(
             src["xyz_3"], src["desc_3"], dst["xyz_3"], dst["desc_3"], src["sigmas_3"],
             dst["sigmas_3"], src.get("nb_desc_3"), dst.get("nb_desc_3"))
-        weights = coarse.weights
-        rot, trans = weighted_kabsch(src["xyz_3"], coarse.points, weights)
-        if robust:
-            candidates = coarse.weights, coarse.attention, coarse.candidates
-            if self.coarse_hypotheses > 0:
-                rot, trans = self._consensus_start(src["xyz_3"], *candidates, rot, trans)
-            start = rot, trans
-            rot, trans = candidate_pose(src["xyz_3"], *candidates, self.coarse_robust_m,
-                                        (rot, trans), self.solver.coarse_robust_iterations)
-            if self.coarse_hypotheses > 0:  # the solve must not lose the start's consensus
-                rot, trans = more_agreed(src["xyz_3"], coarse.candidates, (rot, trans), start,
-                                         self.solver.consensus_m)
-        out = {"rotation_3": rot, "translation_3": trans, "weights_3": weights}
+        rot, trans = self.solve.coarse_pose(src["xyz_3"], coarse)
+        out = {"rotation_3": rot, "translation_3": trans, "weights_3": coarse.weights}
         self.fine_layers(src, dst, rot, trans, (2, 1), out)
         return out
 
-    def _consensus_start(self, src_xyz, weights, attention, cand_xyz, rot, trans):
-        """The start of the coarse robust solve: the weighted SVD's pose ``rot [B, 3, 3]``,
-        ``trans [B, 3]``, or the consensus pose where more keypoints agree with it."""
-        solver = self.solver
-        c_rot, c_trans, _ = consensus_pose(src_xyz, weights, attention, cand_xyz,
-                                           self.coarse_hypotheses, inlier_m=solver.consensus_m,
-                                           even_share=solver.consensus_even_share,
-                                           seed=solver.consensus_seed)
-        return more_agreed(src_xyz, cand_xyz, (rot, trans), (c_rot, c_trans),
-                           solver.consensus_m)
-
     def fine_layers(self, src: dict, dst: dict, rot: torch.Tensor, trans: torch.Tensor,
                     layers=(2, 1), out: dict | None = None):
-        """The fine matchers of ``layers`` in turn, from the pose ``rot [B, 3, 3]``, ``trans
+        """The fine layers ``layers`` in turn, from the pose ``rot [B, 3, 3]``, ``trans
         [B, 3]`` (``match`` starts them from the coarse layer's): the final pose, with each
-        layer's pose, weights and virtual points ``corres`` written into ``out``. With
-        ``fine_robust_m`` each layer's pose is then solved again from its candidates
-        (``candidate_pose``)."""
+        layer's pose, weights and virtual points ``corres`` written into ``out``."""
         out = {} if out is None else out
-        robust = self.fine_robust_m > 0
         for layer in layers:
-            if layer == 1 and self.plane_m > 0:
-                rot, trans = self._plane_layer(src, dst, rot, trans, out)
-                continue
-            matcher = getattr(self, f"fine_corres_{layer}")
-            moved = transform_points(src[f"xyz_{layer}"], rot, trans)
-            matched = matcher(moved, src[f"desc_{layer}"], dst[f"xyz_{layer}"],
-                              dst[f"desc_{layer}"], src[f"sigmas_{layer}"],
-                              dst[f"sigmas_{layer}"])
-            corres, weights = matched.points, matched.weights
-            d_rot, d_trans = weighted_kabsch(moved, corres, weights)
-            if robust:
-                d_rot, d_trans = candidate_pose(moved, weights, matched.attention,
-                                                matched.candidates, self.fine_robust_m,
-                                                (d_rot, d_trans),
-                                                self.solver.fine_robust_iterations)
-            rot = torch.matmul(d_rot, rot)
-            trans = torch.matmul(d_rot, trans.unsqueeze(-1)).squeeze(-1) + d_trans
+            rot, trans, matched = self.solve.fine_pose(self, layer, src, dst, rot, trans, out)
             out.update({f"rotation_{layer}": rot, f"translation_{layer}": trans,
-                        f"weights_{layer}": weights, f"corres_{layer}": corres})
+                        f"weights_{layer}": matched.weights, f"corres_{layer}": matched.points})
         return rot, trans
 
-    def _plane_layer(self, src: dict, dst: dict, rot, trans, out: dict):
-        """Layer 1 with ``plane_m``: its matcher from the pose, then the pose solved
-        point-to-plane (``plane_pose``, each plane's normal from both scans:
-        ``symmetric_normals``) at ``plane_m`` times each of ``solver.plane_pass_scales``;
-        ``fine_layers``'s outputs. With ``deskew``, the two revolutions' motions are
-        solved too (``sweep_pose``, from none) and written into ``out`` as ``sweeps_1``."""
-        if "normals_1" not in dst or "normals_1" not in src:
-            raise KeyError("plane_m needs both scans' layer-1 normals (normals_1): make their "
-                           "pyramids with HRegNet.extract of a network built with plane_m")
-        if self.deskew:
-            fractions = [revolution_fraction(scan["xyz_1"]) for scan in (src, dst)]
-            twists = [src["xyz_1"].new_zeros(src["xyz_1"].shape[0], 6) for _ in range(2)]
-        for factor in self.solver.plane_pass_scales:
-            src_xyz, dst_xyz = src["xyz_1"], dst["xyz_1"]
-            if self.deskew:  # the matcher sees the keypoints where the solve last put them
-                src_xyz, dst_xyz = (deskew(xyz, f, w) for xyz, f, w in
-                                    zip((src_xyz, dst_xyz), fractions, twists))
-            moved = transform_points(src_xyz, rot, trans)
-            corres, weights, attention, cand_xyz, cand_idx = self.fine_corres_1(
-                moved, src["desc_1"], dst_xyz, dst["desc_1"], src["sigmas_1"],
-                dst["sigmas_1"])
-            normals = symmetric_normals(group_points(dst["normals_1"], cand_idx),
-                                        src["normals_1"], rot)
-            if self.deskew:
-                rot, trans, *twists = sweep_pose(
-                    src["xyz_1"], fractions[0], weights, attention,
-                    group_points(dst["xyz_1"], cand_idx),
-                    group_points(fractions[1].unsqueeze(-1), cand_idx).squeeze(-1), normals,
-                    (rot, trans, *twists), self.plane_m * factor, self.solver)
-                out["sweeps_1"] = twists  # the source's and the target's, [B, 6] each
-            else:
-                d_rot, d_trans = plane_pose(moved, weights, attention, cand_xyz, normals,
-                                            self.plane_m * factor, self.solver)
-                rot = torch.matmul(d_rot, rot)
-                trans = torch.matmul(d_rot, trans.unsqueeze(-1)).squeeze(-1) + d_trans
-        out.update({"rotation_1": rot, "translation_1": trans, "weights_1": weights,
-                    "corres_1": corres})
-        return rot, trans
+    def fine_match(self, layer: int, src: dict, dst: dict, rot: torch.Tensor,
+                   trans: torch.Tensor) -> tuple[torch.Tensor, Correspondences]:
+        """Fine ``layer``'s matcher on the source keypoints moved by the pose ``rot
+        [B, 3, 3]``, ``trans [B, 3]``: the moved keypoints ``[B, N, 3]`` and their
+        ``Correspondences`` among the target's."""
+        moved = transform_points(src[f"xyz_{layer}"], rot, trans)
+        matcher = getattr(self, f"fine_corres_{layer}")
+        return moved, matcher(moved, src[f"desc_{layer}"], dst[f"xyz_{layer}"],
+                              dst[f"desc_{layer}"], src[f"sigmas_{layer}"],
+                              dst[f"sigmas_{layer}"])
 
     def forward(self, src, dst):
         """``src, dst [B, N, 3]`` -> the poses of every layer (see the class)."""
-        if self.plane_m > 0:
-            return self.match(self.extract(src), self.extract(dst))
-        return self.match(self.feature_extraction(src), self.feature_extraction(dst))
+        return self.match(self.extract(src), self.extract(dst))
 
 
 @torch.no_grad()

@@ -39,10 +39,11 @@ from hregnet_core.config import RegistrarConfig
 from hregnet_core.degeneracy import Observability, observability
 from hregnet_core.deskew import Deskew, RevolutionMotion
 from hregnet_core.metrics import rte_rre
-from hregnet_core.network import LAYERS, HRegNet, fold_batchnorm
+from hregnet_core.network import LAYERS, HRegNet, PaperSolve, fold_batchnorm
 from hregnet_core.preprocess import clean_and_crop, preprocess_scan, sample_voxels, voxel_downsample
 from hregnet_core.refinement import Refined, RefineInput, best_start, prepare, refine, voxel_for
 from hregnet_core.runtime import keep_freed_memory, native_bf16, resolve_device
+from hregnet_core.solvers import CandidateSolve
 from hregnet_core.threads import configure_threads
 from hregnet_core.transforms import z_rotation
 
@@ -135,15 +136,9 @@ class Registrar:
         if knn == "auto":
             knn = "kdtree" if self.device.type == "cpu" else "torch"
         self.weights_path = Path(config.weights) if config.weights else default_weights_path()
-        alone = config.network_alone
-        self.plane_m, self.coarse_hypotheses = alone.plane_m, alone.coarse_hypotheses
-        self.layer1_keypoints = alone.layer1_keypoints
+        self.layer1_keypoints = config.network_alone.layer1_keypoints
         self.model = HRegNet(knn_backend=knn, fps_backend=config.fps_backend,
-                             coarse_robust_m=config.coarse_robust_m,
-                             coarse_hypotheses=alone.coarse_hypotheses,
-                             fine_robust_m=config.fine_robust_m, plane_m=alone.plane_m,
-                             deskew=alone.solve_revolution,
-                             layer1_keypoints=alone.layer1_keypoints)
+                             layer1_keypoints=self.layer1_keypoints, solve=network_solve(config))
         self.metadata = load_weights(self.model, self.weights_path)
         self.model.eval().to(self.device)
         if config.fuse:
@@ -416,6 +411,18 @@ class Registrar:
 
 
 SAME_START_M, SAME_START_RAD = 0.05, 0.005
+
+
+def network_solve(config: RegistrarConfig) -> PaperSolve:
+    """The network's pose solve (``HRegNet``'s ``solve``) of the running ``config``: the
+    paper's where it runs none of the solves beyond it (``refinement: paper``), else
+    ``solvers.CandidateSolve`` with those that it runs."""
+    alone = config.network_alone
+    solve = CandidateSolve(coarse_robust_m=config.coarse_robust_m,
+                           fine_robust_m=config.fine_robust_m,
+                           coarse_hypotheses=alone.coarse_hypotheses, plane_m=alone.plane_m,
+                           solve_revolution=alone.solve_revolution)
+    return PaperSolve() if solve == CandidateSolve() else solve
 
 
 def mlp_precisions(precision: str, device) -> tuple[str, str]:

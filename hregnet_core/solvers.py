@@ -1,11 +1,12 @@
-"""The solves that are not the paper's, used by the network alone (``refinement: none``).
+"""The pose solves beyond the paper's, and ``CandidateSolve``, the network's solve with them.
 
 The paper solves each layer's pose by one weighted SVD over its virtual points
-(``kabsch.weighted_kabsch``, in ``network.HRegNet``). These solve it again from the
+(``kabsch.weighted_kabsch``, in ``network.PaperSolve``). These solve it again from the
 matchers' candidates: robustly (``candidate_pose``), from the consensus of three-point
 hypotheses (``consensus_pose``, kept by ``more_agreed``), point-to-plane (``plane_pose``) and
-with each scan's motion during its revolution (``sweep_pose``). Their tuned values are one
-frozen ``SolverSettings``, passed to ``HRegNet``; a study passes a variant, never edits these.
+with each scan's motion during its revolution (``sweep_pose``). ``CandidateSolve`` chooses
+among them and is given to ``network.HRegNet`` as its ``solve``; their tuned values are one
+frozen ``SolverSettings`` that it carries: a study passes a variant, never edits these.
 """
 from __future__ import annotations
 
@@ -21,7 +22,9 @@ from hregnet_core.kabsch import (
     sweep_plane_kabsch,
     weighted_kabsch,
 )
+from hregnet_core.network import Correspondences, HRegNet, PaperSolve, compose
 from hregnet_core.sampling import group_points, knn
+from hregnet_core.sweep import deskew, revolution_fraction
 
 
 @dataclass(frozen=True)
@@ -43,9 +46,9 @@ class SolverSettings:
       offsets along the surface turn the pose, and still pins what no plane constrains);
       ``plane_iterations``: its Gauss-Newton steps; ``plane_pass_scales``: layer 1's matcher
       runs, each with its robust scale as a multiple of ``plane_m``.
-    - ``sweep_prior``: with ``deskew``, the pull of each scan's revolution motion toward none
-      (rad about x, y, z, m along x, y, z: ``kabsch.sweep_plane_kabsch``'s ``prior``): a
-      car's roll and pitch rates are small, its yaw rate and speed are not.
+    - ``sweep_prior``: with ``solve_revolution``, the pull of each scan's revolution motion
+      toward none (rad about x, y, z, m along x, y, z: ``kabsch.sweep_plane_kabsch``'s
+      ``prior``): a car's roll and pitch rates are small, its yaw rate and speed are not.
     """
 
     coarse_robust_iterations: int = 8
@@ -205,3 +208,125 @@ def sweep_pose(src_xyz, src_fraction, weights, attention, cand_xyz, cand_fractio
                               (weights.unsqueeze(-1) * attention).flatten(1), start, scale_m,
                               settings.plane_point_weight, settings.plane_iterations,
                               settings.sweep_prior)
+
+
+@dataclass(frozen=True)
+class CandidateSolve(PaperSolve):
+    """The network's pose solve with the solves here beyond the paper's (an inference
+    choice: ``registrar.Registrar`` builds it from its configuration; each at 0 or False
+    leaves that part of the paper's ``PaperSolve``).
+
+    - ``coarse_robust_m`` and ``fine_robust_m`` above 0 solve the coarse layer's and each
+      fine layer's pose again from the candidates at that scale, from the paper's pose
+      (``candidate_pose``).
+    - ``coarse_hypotheses`` above 0 (with ``coarse_robust_m``) starts the coarse robust solve
+      from the consensus of that many three-correspondence hypotheses where more keypoints
+      agree with it than with the weighted SVD's pose (``consensus_pose``), and keeps that
+      start where more agree with it than with the solve's pose (``more_agreed``).
+    - ``plane_m`` above 0 solves layer 1's pose point-to-plane instead, at that scale, its
+      matcher run once per ``settings.plane_pass_scales`` (``plane_pose``); each scan's
+      pyramid then holds the layer-1 normals ``normals_1`` that it needs
+      (``keypoint_normals``).
+    - ``solve_revolution`` (with ``plane_m``) takes the scans as a moving spinning LiDAR
+      records them and solves each one's motion during its revolution with layer 1's pose
+      (``sweep_pose``; ``hregnet_core.sweep``).
+    - ``settings``: the solves' tuned values (``SolverSettings``).
+    """
+
+    coarse_robust_m: float = 0.0
+    fine_robust_m: float = 0.0
+    coarse_hypotheses: int = 0
+    plane_m: float = 0.0
+    solve_revolution: bool = False
+    settings: SolverSettings = SHIPPED
+
+    def pyramid_extras(self, pyramid: dict, points: torch.Tensor, knn_backend: str,
+                       tree=None) -> dict:
+        """With ``plane_m``, the scan's layer-1 keypoint normals ``normals_1 [B, M, 3]``."""
+        if self.plane_m <= 0:
+            return {}
+        return {"normals_1": keypoint_normals(pyramid["xyz_1"], points, knn_backend, tree,
+                                              self.settings.normal_k)}
+
+    def coarse_pose(self, src_xyz: torch.Tensor, coarse: Correspondences):
+        """The paper's coarse pose, with ``coarse_robust_m`` solved again from the coarse
+        candidates (from the consensus start with ``coarse_hypotheses``)."""
+        rot, trans = super().coarse_pose(src_xyz, coarse)
+        if self.coarse_robust_m <= 0:
+            return rot, trans
+        settings = self.settings
+        candidates = coarse.weights, coarse.attention, coarse.candidates
+        if self.coarse_hypotheses > 0:
+            rot, trans = self._consensus_start(src_xyz, *candidates, rot, trans)
+        start = rot, trans
+        rot, trans = candidate_pose(src_xyz, *candidates, self.coarse_robust_m, start,
+                                    settings.coarse_robust_iterations)
+        if self.coarse_hypotheses > 0:  # the solve must not lose the start's consensus
+            rot, trans = more_agreed(src_xyz, coarse.candidates, (rot, trans), start,
+                                     settings.consensus_m)
+        return rot, trans
+
+    def _consensus_start(self, src_xyz, weights, attention, cand_xyz, rot, trans):
+        """The start of the coarse robust solve: the weighted SVD's pose ``rot [B, 3, 3]``,
+        ``trans [B, 3]``, or the consensus pose where more keypoints agree with it."""
+        settings = self.settings
+        c_rot, c_trans, _ = consensus_pose(src_xyz, weights, attention, cand_xyz,
+                                           self.coarse_hypotheses, inlier_m=settings.consensus_m,
+                                           even_share=settings.consensus_even_share,
+                                           seed=settings.consensus_seed)
+        return more_agreed(src_xyz, cand_xyz, (rot, trans), (c_rot, c_trans),
+                           settings.consensus_m)
+
+    def fine_pose(self, network: HRegNet, layer: int, src: dict, dst: dict,
+                  rot: torch.Tensor, trans: torch.Tensor, out: dict):
+        """The paper's fine step, or with ``plane_m`` layer 1 point-to-plane
+        (``_plane_layer``)."""
+        if layer == 1 and self.plane_m > 0:
+            return self._plane_layer(network, src, dst, rot, trans, out)
+        return super().fine_pose(network, layer, src, dst, rot, trans, out)
+
+    def fine_increment(self, moved: torch.Tensor, matched: Correspondences):
+        """The paper's increment, with ``fine_robust_m`` solved again from the layer's
+        candidates."""
+        d_rot, d_trans = super().fine_increment(moved, matched)
+        if self.fine_robust_m <= 0:
+            return d_rot, d_trans
+        return candidate_pose(moved, matched.weights, matched.attention, matched.candidates,
+                              self.fine_robust_m, (d_rot, d_trans),
+                              self.settings.fine_robust_iterations)
+
+    def _plane_layer(self, network: HRegNet, src: dict, dst: dict, rot, trans, out: dict):
+        """Layer 1 with ``plane_m``: its matcher from the pose, then the pose solved
+        point-to-plane (``plane_pose``, each plane's normal from both scans:
+        ``symmetric_normals``) at ``plane_m`` times each of ``settings.plane_pass_scales``;
+        ``fine_pose``'s outputs. With ``solve_revolution``, the two revolutions' motions are
+        solved too (``sweep_pose``, from none) and written into ``out`` as ``sweeps_1``."""
+        if "normals_1" not in dst or "normals_1" not in src:
+            raise KeyError("plane_m needs both scans' layer-1 normals (normals_1): make their "
+                           "pyramids with HRegNet.extract of a network with this solve")
+        settings = self.settings
+        if self.solve_revolution:
+            fractions = [revolution_fraction(scan["xyz_1"]) for scan in (src, dst)]
+            twists = [src["xyz_1"].new_zeros(src["xyz_1"].shape[0], 6) for _ in range(2)]
+        for factor in settings.plane_pass_scales:
+            seen = src, dst
+            if self.solve_revolution:  # the matcher sees the keypoints where the last pass put them
+                seen = [{**scan, "xyz_1": deskew(scan["xyz_1"], f, w)}
+                        for scan, f, w in zip((src, dst), fractions, twists)]
+            moved, matched = network.fine_match(1, *seen, rot, trans)
+            cand_idx = matched.candidate_idx
+            normals = symmetric_normals(group_points(dst["normals_1"], cand_idx),
+                                        src["normals_1"], rot)
+            if self.solve_revolution:
+                rot, trans, *twists = sweep_pose(
+                    src["xyz_1"], fractions[0], matched.weights, matched.attention,
+                    group_points(dst["xyz_1"], cand_idx),
+                    group_points(fractions[1].unsqueeze(-1), cand_idx).squeeze(-1), normals,
+                    (rot, trans, *twists), self.plane_m * factor, settings)
+                out["sweeps_1"] = twists  # the source's and the target's, [B, 6] each
+            else:
+                d_rot, d_trans = plane_pose(moved, matched.weights, matched.attention,
+                                            matched.candidates, normals, self.plane_m * factor,
+                                            settings)
+                rot, trans = compose(d_rot, d_trans, rot, trans)
+        return rot, trans, matched

@@ -1,5 +1,5 @@
-"""The coarse layer's consensus start (solvers.consensus_pose, HRegNet._consensus_start) and
-its keeping by the robust solve (solvers.more_agreed)."""
+"""The coarse layer's consensus start (solvers.consensus_pose, CandidateSolve._consensus_start)
+and its keeping by the robust solve (solvers.more_agreed)."""
 import numpy as np
 import pytest
 import torch
@@ -9,7 +9,14 @@ from hregnet_core.kabsch import weighted_kabsch
 from hregnet_core.metrics import rte_rre
 from hregnet_core.network import Correspondences, HRegNet, transform_points
 from hregnet_core.registrar import to_matrix
-from hregnet_core.solvers import SHIPPED, agreement, candidate_pose, consensus_pose, more_agreed
+from hregnet_core.solvers import (
+    SHIPPED,
+    CandidateSolve,
+    agreement,
+    candidate_pose,
+    consensus_pose,
+    more_agreed,
+)
 from hregnet_core.transforms import yaw_matrix
 
 KEYPOINTS, CANDIDATES, TOP_ATTENTION = 256, 8, 0.6
@@ -123,21 +130,25 @@ def coarse_pose(model: HRegNet, monkeypatch, candidates, clean: bool = False):
     return pose_error(out["rotation_3"], out["translation_3"], truth)
 
 
+def consensus_started() -> HRegNet:
+    """A network whose coarse robust solve (6 m) starts from the consensus of 2000 fits."""
+    return HRegNet(solve=CandidateSolve(coarse_robust_m=6.0, coarse_hypotheses=2000))
+
+
 def test_the_coarse_robust_solve_starts_from_the_consensus_where_more_keypoints_agree(
         monkeypatch):
     candidates = sharp_turn_candidates(seed=1)
-    plain = HRegNet(coarse_robust_m=6.0)
+    plain = HRegNet(solve=CandidateSolve(coarse_robust_m=6.0))
     with torch.no_grad():
         assert coarse_pose(plain, monkeypatch, candidates)[0] > 2.0
-        rte, rre = coarse_pose(HRegNet(coarse_robust_m=6.0, coarse_hypotheses=2000),
-                               monkeypatch, candidates)
+        rte, rre = coarse_pose(consensus_started(), monkeypatch, candidates)
         # a coarse layer's accuracy (the robust solve at 6 m still feels the wrong matches)
         assert rte < 1.0 and rre < 2.0
         # the paper's solve has no robust stage to start: the consensus does not enter
-        assert coarse_pose(HRegNet(coarse_hypotheses=2000), monkeypatch, candidates)[0] > 2.0
+        assert coarse_pose(HRegNet(solve=CandidateSolve(coarse_hypotheses=2000)), monkeypatch,
+                           candidates)[0] > 2.0
         # where the weighted SVD is right already, it stays the start
-        rte, rre = coarse_pose(HRegNet(coarse_robust_m=6.0, coarse_hypotheses=2000),
-                               monkeypatch, candidates, clean=True)
+        rte, rre = coarse_pose(consensus_started(), monkeypatch, candidates, clean=True)
         assert rte < 1e-3 and rre < 1e-3
 
 
@@ -168,8 +179,8 @@ def test_the_coarse_robust_solve_keeps_the_consensus_where_a_near_wrong_pose_pul
                                  SHIPPED.coarse_robust_iterations)
         rte, rre = pose_error(*drifted, truth)
         assert rte > 2.0 and rre > 4.0
-        assert coarse_pose(HRegNet(coarse_robust_m=6.0, coarse_hypotheses=2000), monkeypatch,
-                           candidates) == pytest.approx(pose_error(*start, truth), abs=1e-4)
+        assert coarse_pose(consensus_started(), monkeypatch, candidates) == pytest.approx(
+            pose_error(*start, truth), abs=1e-4)
 
 
 def test_half_the_fits_draw_every_keypoint_as_likely_so_unconfident_true_matches_count():

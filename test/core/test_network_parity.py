@@ -5,10 +5,11 @@ import torch
 
 from hregnet_core.checkpoint import load_weights
 from hregnet_core.kabsch import robust_kabsch, weighted_kabsch
-from hregnet_core.network import HRegNet, transform_points
+from hregnet_core.network import HRegNet, PaperSolve, transform_points
 from hregnet_core.sampling import farthest_point_sample, fps_weights_from_sigmas, group_points
 from hregnet_core.solvers import (
     SHIPPED,
+    CandidateSolve,
     candidate_pose,
     keypoint_normals,
     plane_pose,
@@ -35,9 +36,11 @@ def net(fixture_checkpoint):
     return fixture_model(fixture_checkpoint)
 
 
-def fixture_model(checkpoint, **settings) -> HRegNet:
-    """An ``HRegNet(**settings)`` with the fixture's weights, in eval mode."""
-    model = HRegNet(**settings)
+def fixture_model(checkpoint, layer1_keypoints: int = 0, **solve) -> HRegNet:
+    """An ``HRegNet`` with the fixture's weights, in eval mode; ``solve``: the settings of
+    its ``CandidateSolve`` (none: the paper's solve)."""
+    model = HRegNet(layer1_keypoints=layer1_keypoints,
+                    solve=CandidateSolve(**solve) if solve else PaperSolve())
     load_weights(model, checkpoint)
     return model.eval()
 
@@ -151,6 +154,20 @@ def test_match_chains_coarse_and_fine_stages_as_the_reference_does(fixture, net)
                                    fixture[f"translation_{layer}"], atol=MATCH_TRANSLATION_ATOL_M)
 
 
+def test_the_network_solves_as_the_paper_unless_given_another_solve(fixture, fixture_checkpoint,
+                                                                    net):
+    """``HRegNet()`` solves each layer's pose as the paper does (``PaperSolve``), and a
+    ``CandidateSolve`` with every solve off gives the paper's outputs to the bit."""
+    assert net.solve == PaperSolve()
+    off = fixture_model(fixture_checkpoint, coarse_robust_m=0.0)
+    src, dst = fixture_pyramids(fixture)
+    with torch.no_grad():
+        paper, candidate = net.match(src, dst), off.match(src, dst)
+    assert list(paper) == list(candidate)
+    for key, value in paper.items():
+        assert torch.equal(value, candidate[key]), key
+
+
 def test_a_robust_coarse_layer_solves_again_from_the_candidates_and_the_fine_layers_follow(
         fixture, fixture_checkpoint):
     """``coarse_robust_m`` changes only the coarse layer's solver: from the paper's pose, it
@@ -235,13 +252,13 @@ def test_layer_one_is_solved_point_to_plane_from_its_candidates_and_both_scans_n
     assert np.abs(out["translation_1"].numpy() - paper["translation_1"].numpy()).max() > 0.01
 
 
-def test_deskew_solves_layer_one_with_each_scans_revolution_motion(fixture,
-                                                                   fixture_checkpoint):
-    """``deskew`` (with ``plane_m``) leaves layers 3 and 2 alone; each layer-1 pass matches
-    the keypoints deskewed by the motions that the pass before found, then solves the pose
-    and both motions together (``sweep_pose``, from no motion)."""
-    rigid, swept = (fixture_model(fixture_checkpoint, plane_m=0.3, deskew=deskew)
-                    for deskew in (False, True))
+def test_the_revolution_solve_solves_layer_one_with_each_scans_revolution_motion(
+        fixture, fixture_checkpoint):
+    """``solve_revolution`` (with ``plane_m``) leaves layers 3 and 2 alone; each layer-1 pass
+    matches the keypoints deskewed by the motions that the pass before found, then solves the
+    pose and both motions together (``sweep_pose``, from no motion)."""
+    rigid, swept = (fixture_model(fixture_checkpoint, plane_m=0.3, solve_revolution=revolution)
+                    for revolution in (False, True))
     src, dst = fixture_pyramids(fixture, normals=True)
     with torch.no_grad():
         out, before = swept.match(src, dst), rigid.match(src, dst)

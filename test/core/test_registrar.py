@@ -8,6 +8,7 @@ from scipy.spatial import cKDTree
 
 from hregnet_core.config import NetworkAlone
 from hregnet_core.metrics import SUCCESS_RRE_DEG, rte_rre
+from hregnet_core.network import PaperSolve
 from hregnet_core.registrar import Registrar
 from hregnet_core.transforms import yaw_matrix
 
@@ -81,7 +82,7 @@ def test_the_plane_solve_is_a_setting_that_changes_only_layer_one_and_turns_it_n
         Registrar(weights=shipped_weights, network_alone=NetworkAlone(plane_m=-0.1))
     # with GICP the network's pose is GICP's start, and layer 1 stays point-to-point
     assert Registrar(weights=shipped_weights, refinement="gicp",
-                     network_alone=NetworkAlone(plane_m=0.3)).model.plane_m == 0
+                     network_alone=NetworkAlone(plane_m=0.3)).model.solve.plane_m == 0
     sim = simulator.Simulator(seed=4245, scene="urban", frames=21)
     scans = {i: sim.scan(i) for i in (0, 5, 10, 15, 20)}
     point, plane = (Registrar(weights=shipped_weights, refinement="none",
@@ -172,7 +173,9 @@ def test_the_plane_solve_from_more_layer_one_keypoints_turns_nearer_the_truth(sh
     # would leave 1/sqrt(2) of the error, the network's own bias stays whatever their number
     assert rre[2048] < rre[1024]
     # the solve's point-to-point share (0.1 %) tilts the pose less than the 1 % before it
-    monkeypatch.setattr(more.model, "solver", replace(more.model.solver, plane_point_weight=0.01))
+    solve = more.model.solve
+    monkeypatch.setattr(more.model, "solve", replace(solve, settings=replace(
+        solve.settings, plane_point_weight=0.01)))
     before = np.mean([e for _, e in rre_of(more, features)])
     assert rre[2048] < before
 
@@ -242,9 +245,9 @@ def test_the_consensus_start_registers_turns_that_the_weighted_start_misses(
     with pytest.raises(ValueError, match="coarse_hypotheses"):
         Registrar(weights=shipped_weights, network_alone=NetworkAlone(coarse_hypotheses=-1))
     # GICP starts from the weighted solve, and the paper's solve has no robust stage to start
-    assert Registrar(weights=shipped_weights, refinement="gicp").model.coarse_hypotheses == 0
+    assert Registrar(weights=shipped_weights, refinement="gicp").model.solve.coarse_hypotheses == 0
     assert Registrar(weights=shipped_weights, refinement="none",
-                     coarse_robust_m=0.0).model.coarse_hypotheses == 0
+                     coarse_robust_m=0.0).model.solve.coarse_hypotheses == 0
     weighted, consensus = (Registrar(weights=shipped_weights, refinement="none",
                                      retry_below_overlap=0.0, **h)
                            for h in ({"network_alone": NetworkAlone(coarse_hypotheses=0)}, {}))
@@ -394,9 +397,7 @@ def test_refinement_paper_runs_the_paper_s_solves_and_the_seven_settings_give_it
     consensus start, no retries; bit for bit the network alone with those spelled out, and
     another pose than ``none``'s solves."""
     paper = Registrar(weights=shipped_weights, refinement="paper", coarse_robust_m=6.0)
-    model = paper.model
-    assert (model.coarse_robust_m, model.fine_robust_m, model.plane_m,
-            model.coarse_hypotheses) == (0.0, 0.0, 0.0, 0)
+    assert paper.model.solve == PaperSolve()
     assert paper.layer1_keypoints == 1024 and paper.retry_below_overlap == 0.0
     spelled_out = Registrar(weights=shipped_weights, refinement="none", coarse_robust_m=0.0,
                             fine_robust_m=0.0, retry_below_overlap=0.0,
