@@ -45,15 +45,15 @@ def parse_arm(text: str) -> tuple[int, float]:
 
 @contextlib.contextmanager
 def consensus_set(model, hypotheses: int, even_share: float):
-    """The model's hypothesis count and even share (its ``solver``), within the context
-    only."""
-    shipped = model.coarse_hypotheses, model.solver
-    model.coarse_hypotheses = hypotheses
-    model.solver = replace(model.solver, consensus_even_share=even_share)
+    """The model's hypothesis count and even share (of its ``solve``, a
+    ``solvers.CandidateSolve``), within the context only."""
+    shipped = model.solve
+    model.solve = replace(shipped, coarse_hypotheses=hypotheses, settings=replace(
+        shipped.settings, consensus_even_share=even_share))
     try:
         yield
     finally:
-        model.coarse_hypotheses, model.solver = shipped
+        model.solve = shipped
 
 
 def arm_errors(rows: list[dict], arm: str) -> np.ndarray:

@@ -10,7 +10,7 @@ each pair with the network alone and no retries, once with layer 1 point-to-poin
 (``plane_m = 0``) and once per schedule: layer 1's matcher run once per entry, each solve
 point-to-plane at ``--plane-m`` times that entry (``SolverSettings.plane_pass_scales``), the scans
 taken as rigid; then once per ``--sweep-priors`` entry with the shipped schedule and each
-scan's motion during its revolution solved too (``deskew``), pulled toward none by that
+scan's motion during its revolution solved too (``solve_revolution``), pulled toward none by that
 prior (``SolverSettings.sweep_prior``: rad about x, y, z, m along x, y, z); then once per
 ``--point-weights`` entry with the shipped schedule and prior, that share of the
 point-to-point residual in the solve (``SolverSettings.plane_point_weight``). Each scan's pyramid
@@ -20,8 +20,9 @@ motion distortion and by the sensor's beam count where their ``drive.json`` says
 recipe's splits); and per
 solve how many drives have a mean RTE of at most 0.15 m and a mean RRE of at most 0.3 deg
 (the issue's per-drive targets). ``--real-pair`` adds the real-pair sweep
-(as ``training.card.real_pair_sweep``, 72 tries) per solve. Each solve is a variant of
-the shipped ``solvers.SolverSettings`` given to the network (``solve``). Layer 1 has
+(as ``training.card.real_pair_sweep``, 72 tries) per solve. Each solve is a
+``solvers.CandidateSolve`` with a variant of the shipped ``solvers.SolverSettings``, given
+to the network as its ``solve`` (``solve`` here). Layer 1 has
 ``--layer1-keypoints`` keypoints (``network.HRegNet``'s ``layer1_keypoints``: the shipped
 count; 1024, the paper's) in every solve. Exact float32. Prints a Markdown
 table (``--json``: the figures only, on stdout).
@@ -41,7 +42,7 @@ from hregnet_core.config import NetworkAlone, shared_folder
 from hregnet_core.metrics import registered, rte_rre
 from hregnet_core.progress import progress
 from hregnet_core.registrar import Registrar, to_matrix
-from hregnet_core.solvers import SHIPPED, SolverSettings
+from hregnet_core.solvers import SHIPPED, CandidateSolve
 from hregnet_core.training.data import network_input
 from research.fine_layer_floor import gap10_pairs
 
@@ -79,17 +80,18 @@ def summary(errors: list) -> dict:
 
 
 def solve(scales: tuple[float, ...] | None, plane_m: float,
-          prior: tuple[float, ...] | None = None,
-          point_weight: float | None = None) -> tuple[float, bool, SolverSettings]:
-    """The ``plane_m``, ``deskew`` and solver settings of one solve: ``scales`` as
-    ``plane_pass_scales``, ``prior`` as ``sweep_prior`` and ``point_weight`` as
+          prior: tuple[float, ...] | None = None, point_weight: float | None = None,
+          base: CandidateSolve = CandidateSolve()) -> CandidateSolve:
+    """``base`` with the ``plane_m``, ``solve_revolution`` and settings of one solve:
+    ``scales`` as ``plane_pass_scales``, ``prior`` as ``sweep_prior`` and ``point_weight`` as
     ``plane_point_weight`` of the shipped settings (scales None: layer 1 point-to-point,
     ``plane_m`` 0; prior None: rigid scans; point_weight None: the shipped share)."""
     settings = replace(SHIPPED, plane_pass_scales=scales or SHIPPED.plane_pass_scales,
                        sweep_prior=prior or SHIPPED.sweep_prior,
                        plane_point_weight=SHIPPED.plane_point_weight if point_weight is None
                        else point_weight)
-    return (0.0 if scales is None else plane_m), prior is not None, settings
+    return replace(base, plane_m=0.0 if scales is None else plane_m,
+                   solve_revolution=prior is not None, settings=settings)
 
 
 def randomisation_of(root: str, sequence: str) -> dict:
@@ -155,6 +157,7 @@ def measure(root: str, every: int, plane_m: float, solves: dict, show: bool = Tr
                           network_alone=NetworkAlone(plane_m=plane_m,
                                                      layer1_keypoints=layer1_keypoints))
     model = registrar.model
+    shipped = model.solve
     errors: dict[str, list] = {name: [] for name in solves}
     drives = {seq: randomisation_of(root, seq) for seq in {pair.sequence for pair in pairs}}
     kinds = {seq: distortion(drive) for seq, drive in drives.items()}
@@ -167,8 +170,7 @@ def measure(root: str, every: int, plane_m: float, solves: dict, show: bool = Tr
                           for frame in (pair.source, pair.target))
         for name, (scales, prior, point_weight) in solves.items():
             # the pyramids already hold the normals
-            model.plane_m, model.deskew, model.solver = solve(scales, plane_m, prior,
-                                                              point_weight)
+            model.solve = solve(scales, plane_m, prior, point_weight, shipped)
             out = model.match(source.pyramid, target.pyramid)
             pose = to_matrix(out["rotation_1"], out["translation_1"])
             errors[name].append([float(x) for x in rte_rre(pose, pair.transform)])
@@ -193,14 +195,15 @@ def real_pair(plane_m: float, solves: dict,
     pairs = list(card.moved_pairs(*card.real_pair(shared_folder())))
     out = {}
     for name, (scales, prior, point_weight) in solves.items():
-        scale_m, deskew, settings = solve(scales, plane_m, prior, point_weight)
+        variant = solve(scales, plane_m, prior, point_weight)
 
-        def make(seed, scale_m=scale_m, deskew=deskew, settings=settings):
+        def make(seed, variant=variant):
             registrar = Registrar(weights=default_weights_path(), seed=seed, refinement="none",
                                   **card.EXACT, network_alone=NetworkAlone(
-                                      plane_m=scale_m, solve_revolution=deskew,
+                                      plane_m=variant.plane_m,
+                                      solve_revolution=variant.solve_revolution,
                                       layer1_keypoints=layer1_keypoints))
-            registrar.model.solver = settings
+            registrar.model.solve = replace(registrar.model.solve, settings=variant.settings)
             return registrar
 
         r = card.sweep(make, pairs, card.SWEEP_SEEDS, desc=name)

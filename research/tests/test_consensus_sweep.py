@@ -6,7 +6,7 @@ import json
 import pytest
 import torch
 
-from hregnet_core import network
+from hregnet_core import network, solvers
 from hregnet_core.config import NetworkAlone
 from hregnet_core.kitti import KittiSequence, gap_pairs
 from hregnet_core.metrics import rte_rre
@@ -22,13 +22,13 @@ def test_each_arm_matches_the_pair_with_its_own_consensus(
     simulate_drive(tmp_path, "00", frames=11, seed=5, progress=False,
                    scanner=ScannerConfig(azimuth_steps=900))
     drawn = []  # (hypotheses, even share) of each consensus the arms run
-    real = network.consensus_pose
+    real = solvers.consensus_pose
 
     def spy(*args, even_share, **kwargs):
         drawn.append((args[4], even_share))
         return real(*args, even_share=even_share, **kwargs)
 
-    monkeypatch.setattr(network, "consensus_pose", spy)
+    monkeypatch.setattr(solvers, "consensus_pose", spy)
     assert tool.main([str(tmp_path), "--gaps", "10", "--min-turn", "0", "--arms", "0:0",
                       "30:0", "30:1", "--json"]) == 0
     assert drawn == [(30, 0.0), (30, 1.0)]  # the first arm has the consensus off
@@ -52,12 +52,15 @@ def test_each_arm_matches_the_pair_with_its_own_consensus(
 
 
 def test_the_consensus_settings_are_set_within_the_context_only():
-    model = network.HRegNet(coarse_robust_m=6.0, coarse_hypotheses=2000)
+    shipped = solvers.CandidateSolve(coarse_robust_m=6.0, coarse_hypotheses=2000)
+    model = network.HRegNet(solve=shipped)
     with pytest.raises(RuntimeError):
         with tool.consensus_set(model, 10, 1.0):
-            assert (model.coarse_hypotheses, model.solver.consensus_even_share) == (10, 1.0)
+            solve = model.solve
+            assert (solve.coarse_hypotheses, solve.settings.consensus_even_share) == (10, 1.0)
+            assert solve.coarse_robust_m == 6.0
             raise RuntimeError("an arm failed")
-    assert (model.coarse_hypotheses, model.solver) == (2000, SHIPPED)
+    assert model.solve is shipped and shipped.settings == SHIPPED
     assert SHIPPED.consensus_even_share == 0.5  # the shipped settings are never edited
 
 

@@ -2,7 +2,7 @@
 with each scan's motion during its revolution at several priors."""
 import json
 
-from hregnet_core.solvers import SHIPPED
+from hregnet_core.solvers import SHIPPED, CandidateSolve
 from research import plane_sweep as tool
 
 
@@ -28,12 +28,15 @@ def test_each_solve_registers_the_pairs_its_own_way_with_its_own_settings(
     assert all(r["drives_on_target"]["drives"] == 1 and r["by_distortion"] == {}
                and r["by_beams"] == {} for r in report.values())
     # a solve is a variant of the shipped settings, and says how to register
-    scale_m, deskew, settings = tool.solve((3.0,), 0.3, (1.0,) * 6)
-    assert (scale_m, deskew) == (0.3, True)
+    variant = tool.solve((3.0,), 0.3, (1.0,) * 6)
+    assert (variant.plane_m, variant.solve_revolution) == (0.3, True)
+    settings = variant.settings
     assert settings.plane_pass_scales == (3.0,) and settings.sweep_prior == (1.0,) * 6
     assert settings.plane_point_weight == SHIPPED.plane_point_weight
-    scale_m, deskew, settings = tool.solve(None, 0.3, point_weight=0.0)
-    assert (scale_m, deskew) == (0.0, False)
+    variant = tool.solve(None, 0.3, point_weight=0.0, base=CandidateSolve(coarse_robust_m=6.0))
+    assert (variant.plane_m, variant.solve_revolution, variant.coarse_robust_m) == (0.0, False,
+                                                                                    6.0)
+    settings = variant.settings
     assert (settings.plane_pass_scales, settings.sweep_prior) == (SHIPPED.plane_pass_scales,
                                                                   SHIPPED.sweep_prior)
     assert settings.plane_point_weight == 0.0 != SHIPPED.plane_point_weight
