@@ -127,6 +127,13 @@ Registrar.register = _returning_identity(Registrar.register)
     Mutation("last GICP guess wins", replace_once(
         "hregnet_core/registrar.py", r"if best is None or refined\.fitness > best\.fitness:",
         "if True:"), REFINED_PATH),
+    # the online front end's GICP with the network stopped
+    Mutation("network never stopped", replace_once(
+        "hregnet_core/network_worker.py", r"os\.kill\(self\._process\.pid, signum\)", "pass"),
+        ("test/core/test_network_worker.py",)),
+    Mutation("consecutive GICP beside the network", replace_once(
+        "hregnet_core/online.py", r"with self\.network\.paused\(\):", "if True:"),
+        ("test/core/test_online.py",)),
     # the node's messages on the refined path: the one test of each that must notice it
     Mutation("pose covariance floor only", replace_once(
         "hregnet_ros/node/messages.py", r"return step\.covariance \+ floor", "return floor"),
