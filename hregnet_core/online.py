@@ -223,29 +223,34 @@ class OnlineOdometry(FrameGapOdometry):
 
     def _consecutive(self, features, last: _Scan, stamp_s: float, prior: np.ndarray,
                      rejected) -> _Constraint | None:
-        """GICP of the scan into ``last`` from the prediction; where that fits worse than
-        the last scan's by ``SWEEP_BELOW_FITNESS`` (or no velocity is known), also from the
-        sweep's best move about it. The better fit, verified."""
-        guess = np.linalg.inv(last.sensor_pose) @ prior
+        """GICP of the scan into ``last`` from the prediction (``_best_fit``), with the
+        network stopped meanwhile; the fit, verified."""
         try:
             with self.network.paused():
-                refined, name = self.registrar.refine(features, last.features, guess), "prior"
-                usual = last.motion.fitness - SWEEP_BELOW_FITNESS if last.motion else 1.0
-                if refined.fitness < usual:
-                    # without a velocity (the second scan, or after a prediction): shifts too
-                    moves = TURNS if last.motion is not None else TURNS_AND_SHIFTS
-                    move = self.registrar.sweep(features, last.features, guess, moves)
-                    if move:
-                        other = self.registrar.refine(features, last.features,
-                                                      guess @ moves[move])
-                        if other.fitness > refined.fitness:
-                            refined, name = other, move
+                refined, name = self._best_fit(features, last,
+                                               np.linalg.inv(last.sensor_pose) @ prior)
         except Exception as exc:  # a failing registration must not end the odometry
             rejected["consecutive"] = f"refinement raised {type(exc).__name__}: {exc}"
             return None
         return self._verified(_Constraint("consecutive", last.sensor_pose @ refined.transform,
                                           float(refined.fitness), refined.information, name),
                               last, stamp_s, rejected)
+
+    def _best_fit(self, features, last: _Scan, guess: np.ndarray):
+        """GICP from ``guess`` [4, 4] (the prediction in ``last``'s frame); where that fits
+        worse than the last scan's by ``SWEEP_BELOW_FITNESS`` (or no velocity is known),
+        also from the sweep's best move about it -> (the better fit, its start's name)."""
+        refined, name = self.registrar.refine(features, last.features, guess), "prior"
+        usual = last.motion.fitness - SWEEP_BELOW_FITNESS if last.motion else 1.0
+        if refined.fitness < usual:
+            # without a velocity (the second scan, or after a prediction): shifts too
+            moves = TURNS if last.motion is not None else TURNS_AND_SHIFTS
+            move = self.registrar.sweep(features, last.features, guess, moves)
+            if move:
+                other = self.registrar.refine(features, last.features, guess @ moves[move])
+                if other.fitness > refined.fitness:
+                    return other, move
+        return refined, name
 
     def _verified(self, constraint: _Constraint, target, stamp_s: float,
                   rejected) -> _Constraint | None:
