@@ -163,9 +163,9 @@ def onnxruntime_run(threads: int, folder: Path):
         options.intra_op_num_threads, options.inter_op_num_threads = threads, 1
         options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
         options.add_session_config_entry("session.intra_op.allow_spinning", "0")
-        session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+        runtime = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
         return flat_run(lambda rows: torch.from_numpy(
-            session.run(None, {"x": rows.numpy()})[0]), out_channels(ops))
+            runtime.run(None, {"x": rows.numpy()})[0]), out_channels(ops))
 
     return make
 
